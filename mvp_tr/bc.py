@@ -1,0 +1,274 @@
+"""Behaviour cloning with torchrl's ``BCLoss``: on cached features or end to end on pixels.
+
+The MVP recipe (ir413/mvp ``tools/train_bc.py``, ``configs/bc/real.yaml``): MSE on delta-joint
+actions, AdamW lr 1e-3 / wd 0.01 with **no weight decay on norms, biases and tokens**, a
+per-iteration cosine schedule with linear warm-up (40 of 400 epochs), batch 128, no grad clip.
+One trainer serves every encoder: frozen ones are trained on cached features (the batch holds
+``("observation","feature",cam)``), trainable ones (scratch, finetune) on the uint8 images.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.data import TensorDictReplayBuffer, TensorStorage
+from torchrl.data.replay_buffers import SamplerWithoutReplacement
+from torchrl.objectives import BCLoss
+from tqdm.auto import tqdm
+
+from mvp_tr import keys
+from mvp_tr.checkpoint import CheckpointError, atomic_save, safe_load, strict_load
+from mvp_tr.policy import ControllerConfig, controller_of, make_policy
+
+__all__ = ["BCConfig", "BCResult", "train_bc", "param_groups", "warmup_cosine", "save_policy",
+           "load_policy", "load_policy_weights", "checkpoint_meta",
+           "flush_denormal"]
+
+_NO_DECAY = ("bias", "norm", "cls_token", "pos_embed", "mask_token", "dist_token", "reg_token")
+
+
+@dataclass
+class BCConfig:
+    """BC hyper-parameters (MVP defaults, epochs scaled to the demo count by the recipes).
+
+    Args:
+        epochs: passes over the data.
+        batch_size: frames per step (MVP: 128).
+        lr, weight_decay: AdamW (MVP: 1e-3, 0.01; no decay on norm / bias / tokens).
+        warmup_epochs: linear warm-up length, then cosine to ``min_lr_ratio * lr``.
+        grad_clip: max grad norm, 0 = off (MVP default).
+        seed: seeds init-independent randomness (batch order).
+        precision: "auto" (bf16 autocast when training an encoder end to end on a CPU/GPU with
+            fast bf16), "bf16" or "fp32".
+    """
+
+    epochs: int = 100
+    batch_size: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup_epochs: float = 10.0
+    min_lr_ratio: float = 0.0
+    grad_clip: float = 0.0
+    seed: int = 0
+    precision: str = "auto"
+
+    def __post_init__(self):
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError(f"bc.epochs and bc.batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
+        if self.lr <= 0:
+            raise ValueError(f"bc.lr must be > 0, got {self.lr}")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise ValueError(f"bc.precision must be auto, bf16 or fp32, got {self.precision!r}")
+
+
+@dataclass
+class BCResult:
+    epoch_losses: list[float] = field(default_factory=list)
+    steps: int = 0
+    seconds: float = 0.0
+    checkpoint: Path | None = None
+
+    @property
+    def first_loss(self) -> float:
+        return self.epoch_losses[0]
+
+    @property
+    def final_loss(self) -> float:
+        return self.epoch_losses[-1]
+
+
+def param_groups(module: nn.Module, weight_decay: float) -> list[dict]:
+    """AdamW groups: decay on weight matrices only; none on norms, biases, tokens, 1-d params."""
+    decay, no_decay = [], []
+    for name, p in module.named_parameters():
+        if not p.requires_grad:
+            continue
+        (no_decay if p.ndim <= 1 or any(t in name for t in _NO_DECAY) else decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def warmup_cosine(step: int, total: int, warmup: int, min_ratio: float = 0.0) -> float:
+    """LR factor at ``step``: linear warm-up over ``warmup`` steps, then cosine to ``min_ratio``."""
+    if warmup > 0 and step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def _use_bf16(precision: str, trainable_encoder: bool) -> bool:
+    if precision == "fp32" or (precision == "auto" and not trainable_encoder):
+        return False
+    if torch.cuda.is_available():
+        return torch.cuda.is_bf16_supported()
+    return precision == "bf16" or torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
+@contextlib.contextmanager
+def flush_denormal():
+    """Flush denormal floats to zero inside the block (CPU maths on denormals is ~100x slower)."""
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
+@contextlib.contextmanager
+def _threads(n: int | None):
+    before = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, *,
+             out_dir: str | Path | None = None, progress: bool = True, meta: dict | None = None) -> BCResult:
+    """Train ``policy`` (from :func:`mvp_tr.policy.make_policy`) by BC on ``data``.
+
+    Args:
+        policy: the policy; its ``in_keys`` say whether it reads features or images.
+        data: ``[N]`` frames holding the policy's in_keys and ``"action"`` (memmap is fine:
+            only the needed keys are gathered per batch).
+        cfg: hyper-parameters.
+        out_dir: if given, the trained policy is written atomically to ``out_dir/policy.pt``.
+        meta: extra plain data stored in the checkpoint (encoder name, weights id, ...).
+
+    Returns:
+        :class:`BCResult` with the mean loss of every epoch.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> from mvp_tr.policy import ControllerConfig, make_policy
+        >>> td = TensorDict({("observation", "feature", "wrist"): torch.randn(64, 16),
+        ...                  ("observation", "state"): torch.randn(64, 8), "action": torch.randn(64, 8)}, [64])
+        >>> r = train_bc(make_policy(ControllerConfig(feature_dim=16)), td, BCConfig(epochs=2), progress=False)
+        >>> len(r.epoch_losses)
+        2
+    """
+    needed = [*policy.in_keys, keys.ACTION]
+    missing = [k for k in needed if k not in data.keys(include_nested=True)]
+    if missing:
+        raise KeyError(f"BC data lacks {missing}; it has {sorted(map(str, data.keys(True, True)))}")
+    if data.batch_dims != 1 or data.shape[0] == 0:
+        raise ValueError(f"BC data must be a non-empty [N] TensorDict, got batch size {tuple(data.shape)}")
+    data = data.select(*needed)
+    for k in needed:
+        v = data.get(k)
+        if v.is_floating_point() and not torch.isfinite(torch.as_tensor(v)).all():
+            raise ValueError(f"BC data key {k} holds NaN or inf values: fix or drop those frames before training")
+    controller = controller_of(policy)
+    controller.set_statistics(torch.as_tensor(data[keys.STATE]), torch.as_tensor(data[keys.ACTION]))
+
+    torch.manual_seed(cfg.seed)
+    own = {id(p) for p in controller.parameters()}
+    trainable_encoder = any(p.requires_grad and id(p) not in own for p in policy.parameters())
+    controller_only = all(id(p) in own for p in policy.parameters())
+    bf16 = _use_bf16(cfg.precision, trainable_encoder)
+    loss_fn = BCLoss(policy, loss_function="mse")
+    optim = torch.optim.AdamW(param_groups(policy, cfg.weight_decay), lr=cfg.lr)
+    rb = TensorDictReplayBuffer(storage=TensorStorage(data), sampler=SamplerWithoutReplacement(shuffle=True),
+                                batch_size=min(cfg.batch_size, data.shape[0]))
+    steps_per_epoch = math.ceil(data.shape[0] / rb.batch_size)
+    total = cfg.epochs * steps_per_epoch
+    warmup = int(cfg.warmup_epochs * steps_per_epoch)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        optim, lambda s: warmup_cosine(s, total, warmup, cfg.min_lr_ratio))
+
+    device = next(policy.parameters()).device
+    # Delta-joint actions are ~1e-2 rad, so Adam's second moments reach the denormal range,
+    # where CPU float maths is ~100x slower: flush denormals to zero while training.
+    # The controller alone is tiny: one thread beats a team (OpenMP sync costs more than the maths,
+    # ~10x more on a loaded 2-core machine). End-to-end training keeps all threads.
+    with flush_denormal(), _threads(1 if controller_only else None):
+        result = _fit(policy, rb, loss_fn, optim, sched, cfg, device, bf16, progress)
+    if out_dir is not None:
+        result.checkpoint = save_policy(Path(out_dir) / "policy.pt", policy, bc=asdict(cfg),
+                                        losses=result.epoch_losses, **(meta or {}))
+    return result
+
+
+def _fit(policy, rb, loss_fn, optim, sched, cfg: BCConfig, device, bf16: bool, progress: bool) -> BCResult:
+    result, t0 = BCResult(), time.perf_counter()
+    policy.train()
+    bar = tqdm(range(cfg.epochs), desc="BC", unit="ep", disable=not progress, leave=False)
+    for epoch in bar:
+        running, n = 0.0, 0
+        for batch in rb:
+            batch = batch.to(device)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+                loss = loss_fn(batch)["loss_bc"]
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"BC loss became {loss.item()} at epoch {epoch}: lower bc.lr "
+                                         "or check the data for NaN (nothing was saved)")
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+            optim.step()
+            sched.step()
+            running += loss.item() * batch.shape[0]
+            n += batch.shape[0]
+            result.steps += 1
+        result.epoch_losses.append(running / n)
+        bar.set_postfix(loss=f"{result.epoch_losses[-1]:.3g}", lr=f"{sched.get_last_lr()[0]:.2g}")
+    policy.eval()
+    result.seconds = time.perf_counter() - t0
+    return result
+
+
+def save_policy(path: str | Path, policy: TensorDictModuleBase, **meta) -> Path:
+    """Write the policy, its controller architecture and ``meta`` atomically (plain data only)."""
+    ctrl = controller_of(policy)
+    camera = policy.in_keys[0][-1] if isinstance(policy.in_keys[0], tuple) else keys.DEFAULT_CAMERA
+    payload = {"controller": ctrl.cfg.to_dict(), "camera": camera, "end_to_end": len(policy.in_keys) > 0
+               and policy.in_keys[0] == keys.image_key(camera), "state_dict": policy.state_dict(), "meta": meta}
+    return atomic_save(payload, path)
+
+
+def _read(path: str | Path) -> dict:
+    ck = safe_load(path)
+    if not isinstance(ck, dict) or "controller" not in ck or "state_dict" not in ck:
+        raise CheckpointError(f"{path} is not a mvp_tr policy checkpoint (expected keys 'controller', "
+                              "'state_dict'; write it with mvp_tr.bc.save_policy)")
+    return ck
+
+
+def load_policy_weights(policy: TensorDictModuleBase, path: str | Path) -> TensorDictModuleBase:
+    """Load a checkpoint into an existing policy; a different architecture raises CheckpointError."""
+    ck = _read(path)
+    want = controller_of(policy).cfg.to_dict()
+    diff = {k: (ck["controller"].get(k), v) for k, v in want.items() if ck["controller"].get(k) != v}
+    if diff:
+        raise CheckpointError(f"policy checkpoint {path} has another architecture: "
+                              + ", ".join(f"{k}={a} (expected {b})" for k, (a, b) in diff.items()))
+    strict_load(policy, ck["state_dict"], source=f"policy checkpoint {path}")
+    return policy
+
+
+def load_policy(path: str | Path, *, encoder: nn.Module | None = None) -> TensorDictModuleBase:
+    """Rebuild a policy from :func:`save_policy` output (pass the encoder for end-to-end ones)."""
+    ck = _read(path)
+    if ck.get("end_to_end") and encoder is None:
+        raise ValueError(f"{path} was trained end to end on pixels: pass the encoder "
+                         f"({ck['meta'].get('encoder', 'see its meta')}) to load_policy(..., encoder=...)")
+    cfg = ControllerConfig(**ck["controller"])
+    policy = make_policy(cfg, camera=ck["camera"], encoder=encoder if ck.get("end_to_end") else None)
+    strict_load(policy, ck["state_dict"], source=f"policy checkpoint {path}")
+    return policy.eval()
+
+
+def checkpoint_meta(path: str | Path) -> dict:
+    """The plain ``meta`` stored with a policy checkpoint."""
+    return dict(_read(path).get("meta", {}))
+

@@ -1,0 +1,18 @@
+"""The data layer: demonstrations on disk and the frozen-encoder feature cache.
+
+* :class:`EpisodeWriter` / :class:`EpisodeDataset` — one memmap TensorDict per episode,
+  published atomically, verified against a sha256 manifest (``episodes.py``).
+* :func:`collect_demos` — fill a dataset with expert rollouts; :func:`collect_task_demos` and
+  :func:`demo_dir` do it for a registered task at its canonical folder (``demos.py``).
+* :func:`cached_features` — features of a frozen encoder, computed once per
+  (dataset, encoder, camera) and memmapped (``features.py``).
+
+Test doubles of an env and an encoder live in :mod:`mvp_tr.data.testing` (not imported here).
+"""
+
+from .demos import collect_task_demos, demo_dir
+from .episodes import EpisodeDataset, EpisodeRejected, EpisodeWriter, check_demos, collect_demos
+from .features import cached_features, feature_cache_key
+
+__all__ = ["EpisodeWriter", "EpisodeDataset", "EpisodeRejected", "collect_demos", "check_demos",
+           "collect_task_demos", "demo_dir", "cached_features", "feature_cache_key"]

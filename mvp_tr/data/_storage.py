@@ -1,0 +1,223 @@
+"""Storage internals of the episode dataset: validation (D7), manifests, copy-on-write mapping.
+
+Kept apart from :mod:`mvp_tr.data.episodes` (the public classes) so each file reads top to bottom.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import re
+import time
+from pathlib import Path
+
+import torch
+from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
+
+from mvp_tr import keys as K
+from mvp_tr.checkpoint import atomic_write_text, sha256_file
+
+log = logging.getLogger("mvp_tr.data.episodes")
+
+
+FORMAT = "mvp_tr.episodes/1"
+EPISODE_FORMAT = "mvp_tr.episode/1"
+META = "meta.json"
+MANIFEST = "manifest.json"
+LOCK = ".writer.lock"
+QUARANTINE = "quarantine"
+PARTIAL_PREFIX = ".partial-"
+_EPISODE_RE = re.compile(r"^episode_(\d{6})$")
+_ALLOWED_SUFFIXES = (".memmap", ".json")   # raw tensor bytes and JSON metadata; never pickle
+_COMPUTED_META = ("format", "num_episodes", "num_frames", "schema")
+_IMAGE_ROOT = (K.OBSERVATION, "image")
+
+
+class EpisodeRejected(ValueError):
+    """An episode was refused at write time; ``reason`` says why (matrix D7)."""
+
+    def __init__(self, reason: str):
+        super().__init__(f"episode rejected: {reason}")
+        self.reason = reason
+
+
+# ----------------------------------------------------------------------------- helpers
+def episode_name(index: int) -> str:
+    """Folder name of episode ``index``: ``episode_000042``."""
+    return f"episode_{index:06d}"
+
+
+def _kstr(key) -> str:
+    return "/".join(key) if isinstance(key, tuple) else key
+
+
+def _kfrom(s: str):
+    parts = tuple(s.split("/"))
+    return parts if len(parts) > 1 else parts[0]
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _published(root: Path) -> dict[int, Path]:
+    """Complete episodes on disk: ``episode_XXXXXX`` folders holding a manifest."""
+    out = {}
+    if root.is_dir():
+        for p in root.iterdir():
+            m = _EPISODE_RE.match(p.name)
+            if m and p.is_dir() and (p / MANIFEST).is_file():
+                out[int(m.group(1))] = p
+    return dict(sorted(out.items()))
+
+
+def _read_json(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+def _quarantine(root: Path, ep_dir: Path, reason: str) -> None:
+    """Move a bad episode out of the dataset (or, if the move fails, only skip it) and log why."""
+    log.warning("quarantining %s: %s", ep_dir, reason)
+    dest = root / QUARANTINE / f"{ep_dir.name}-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
+    try:
+        dest.parent.mkdir(exist_ok=True)
+        os.rename(ep_dir, dest)
+        (dest / "REASON.txt").write_text(reason + "\n")
+    except OSError as e:
+        log.warning("could not move %s to %s (%s); it is skipped but left in place", ep_dir, dest, e)
+
+
+def _meta_counts(episodes: dict[int, int]) -> dict:
+    return {"num_episodes": len(episodes), "num_frames": int(sum(episodes.values()))}
+
+
+def _normalise(v):
+    return json.loads(json.dumps(v))
+
+
+# ----------------------------------------------------------------------------- validation (D7)
+def _leading_lengths(td: TensorDictBase) -> dict[str, int]:
+    return {_kstr(k): (v.shape[0] if v.ndim else -1)
+            for k, v in td.items(include_nested=True, leaves_only=True) if isinstance(v, torch.Tensor)}
+
+
+def _split_episode(episode, meta: dict) -> tuple[TensorDict, TensorDict, dict]:
+    """Validate a rollout and split it into (data [T] without images, frames [T+1], schema)."""
+    if not isinstance(episode, TensorDictBase):
+        raise EpisodeRejected(f"expected a TensorDict as env.rollout returns it, got {type(episode).__name__}")
+    if episode.batch_dims == 0:
+        lens = _leading_lengths(episode)
+        if len(set(lens.values())) > 1:
+            detail = ", ".join(f"{k}: {n}" for k, n in sorted(lens.items()))
+            raise EpisodeRejected(f"length mismatch between keys ({detail}); every key needs the same T steps")
+    if episode.batch_dims != 1:
+        raise EpisodeRejected(f"batch size must be [T] (one env.rollout), got {list(episode.batch_size)}; "
+                              "add each environment's trajectory separately")
+    T = episode.batch_size[0]
+    if T == 0:
+        raise EpisodeRejected("the episode has 0 steps")
+    episode = episode.to("cpu")
+    non_tensor = [k for k, v in episode.items(True, True) if not isinstance(v, torch.Tensor)]
+    if non_tensor:
+        log.warning("dropping non-tensor entries %s (demo storage holds tensors only, no pickle)",
+                    [_kstr(k) for k in non_tensor])
+        episode = episode.exclude(*non_tensor)
+    keys = set(episode.keys(True, True))
+    for required in (K.ACTION, K.STATE, K.NEXT_DONE):
+        if required not in keys:
+            raise EpisodeRejected(f"missing key {required!r} (found {sorted(_kstr(k) for k in keys)})")
+    for k, v in episode.items(True, True):
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            bad = (~torch.isfinite(v)).reshape(T, -1).any(-1).nonzero()[0, 0].item()
+            raise EpisodeRejected(f"NaN/inf in {_kstr(k)!r} at step {bad}")
+    cams = sorted(k[-1] for k in keys if len(k) == 3 and k[:2] == _IMAGE_ROOT)
+    want = meta.get("cameras")
+    if want is not None and sorted(want) != cams:
+        raise EpisodeRejected(f"cameras {cams} do not match the dataset's {sorted(want)}")
+    frames = {}
+    for cam in cams:
+        key = K.image_key(cam)
+        img, nxt = episode[key], episode.get(K.next_key(key), None)
+        if img.dtype != torch.uint8 or img.ndim != 4 or img.shape[1] != 3:
+            raise EpisodeRejected(f"{_kstr(key)} must be uint8 [T,3,H,W], got {img.dtype} {list(img.shape)}")
+        size = meta.get("image_size")
+        if size is not None and list(img.shape[-2:]) != ([size, size] if isinstance(size, int) else list(size)):
+            raise EpisodeRejected(f"{_kstr(key)} is {list(img.shape[-2:])} px, the dataset holds {size} px")
+        if nxt is None or nxt.shape != img.shape:
+            raise EpisodeRejected(f"{_kstr(K.next_key(key))} is missing or has another shape than {_kstr(key)}")
+        if T > 1 and not torch.equal(nxt[:-1], img[1:]):
+            raise EpisodeRejected(f"{_kstr(K.next_key(key))}[t] differs from {_kstr(key)}[t+1]: the rollout "
+                                  "crosses a reset; record one episode per env.rollout(break_when_any_done=True)")
+        frames[key] = torch.cat([img, nxt[-1:]])                 # [T+1,3,H,W]
+    data = episode.exclude(*frames, *(K.next_key(k) for k in frames)).filter_empty_()
+    schema = {_kstr(k): {"dtype": str(v.dtype).removeprefix("torch."), "shape": list(v.shape[1:])}
+              for k, v in episode.items(True, True)}
+    stored = meta.get("schema")
+    if stored is not None and stored != schema:
+        diff = [k for k in sorted(set(stored) | set(schema)) if stored.get(k) != schema.get(k)]
+        detail = "; ".join(f"{k}: dataset {stored.get(k)} vs episode {schema.get(k)}" for k in diff[:4])
+        raise EpisodeRejected(f"keys or shapes differ from the dataset's earlier episodes ({detail})")
+    return data, TensorDict(frames, [T + 1]), schema
+
+
+def _hash_tree(folder: Path, *, fsync: bool) -> dict[str, dict]:
+    """sha256 + size of every file under ``folder``; ``fsync`` each too so the rename publishes durable bytes."""
+    files = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            if fsync:
+                with open(p, "rb") as f:
+                    os.fsync(f.fileno())
+            files[p.relative_to(folder).as_posix()] = {"sha256": sha256_file(p), "size": p.stat().st_size}
+    return files
+
+
+def _leaf_entries(td: TensorDictBase, sub: str) -> dict[str, dict]:
+    """Key, dtype and shape of each memmap file that ``td.memmap_(folder/sub)`` wrote."""
+    return {f"{sub}/{_kstr(k)}.memmap": {"key": _kstr(k), "dtype": str(v.dtype).removeprefix("torch."),
+                                         "shape": list(v.shape)}
+            for k, v in td.items(True, True)}
+
+
+def _write_manifest(folder: Path, manifest: dict) -> None:
+    atomic_write_text(json.dumps(manifest, indent=1, sort_keys=True), folder / MANIFEST)
+
+
+# ----------------------------------------------------------------------------- reading
+def _map(path: Path, entry: dict) -> torch.Tensor:
+    dtype = getattr(torch, entry["dtype"])
+    shape = torch.Size(entry["shape"])
+    if shape.numel() == 0:
+        return torch.empty(shape, dtype=dtype)
+    t = torch.from_file(str(path), shared=False, size=shape.numel(), dtype=dtype).view(shape)  # copy-on-write
+    out = MemoryMappedTensor(t)
+    out.filename = str(path)
+    return out
+
+
+def _check_episode_dir(ep_dir: Path, manifest: dict, verify: bool) -> str | None:
+    """Why an episode folder is unusable, or None when it matches its manifest."""
+    if manifest.get("format") != EPISODE_FORMAT:
+        return f"manifest format {manifest.get('format')!r}, expected {EPISODE_FORMAT!r}"
+    files = manifest.get("files", {})
+    on_disk = {p.relative_to(ep_dir).as_posix() for p in ep_dir.rglob("*") if p.is_file()} - {MANIFEST}
+    for rel in sorted(on_disk | set(files)):
+        if not rel.endswith(_ALLOWED_SUFFIXES):
+            return f"unexpected file {rel} (only .memmap and .json are accepted; no pickle)"
+        if rel not in files:
+            return f"file {rel} is not in the manifest"
+        if rel not in on_disk:
+            return f"file {rel} is missing"
+        path = ep_dir / rel
+        if path.stat().st_size != files[rel]["size"]:
+            return f"{rel} has {path.stat().st_size} bytes, the manifest says {files[rel]['size']}"
+        if verify and sha256_file(path) != files[rel]["sha256"]:
+            return f"{rel} does not match its sha256 (bit rot or an edit after writing)"
+    return None

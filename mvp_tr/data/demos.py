@@ -1,0 +1,107 @@
+"""Where a task's demonstrations live, and collecting them with the task's scripted expert.
+
+``demo_dir`` is the one place the path is computed, so ``recipes.collect`` and
+``recipes.compare`` find the same dataset for the same (task, cameras, image size, seed).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+from mvp_tr.checkpoint import cache_dir
+
+from .episodes import EpisodeDataset, check_demos, collect_demos
+
+__all__ = ["demo_dir", "collect_task_demos"]
+
+
+def _cameras(cameras) -> list[str]:
+    if isinstance(cameras, str):
+        cameras = [cameras]
+    try:
+        cams = list(cameras)
+    except TypeError:
+        cams = None
+    if not cams or not all(isinstance(c, str) and c for c in cams):
+        raise ValueError(f"cameras must be a non-empty list of camera names, got {cameras!r}: pass e.g. cameras=[wrist]")
+    return sorted(set(cams))
+
+
+def demo_dir(task: str, cameras: Sequence[str], image_size: int, seed: int,
+             data_root: str | os.PathLike | None = None) -> Path:
+    """Dataset folder of a task's expert demos: ``<data_root>/<task>-<cams>-<size>px-seed<seed>``.
+
+    Args:
+        task: task name (``reach_block``).
+        cameras: camera names; order does not matter.
+        image_size: frame height = width in pixels.
+        seed: collection seed.
+        data_root: parent folder; default ``mvp_tr.checkpoint.cache_dir("demos")``
+            (``$MVP_TR_HOME/demos`` or ``~/.cache/mvp_tr/demos``).
+
+    Example:
+        >>> demo_dir("reach_block", ["wrist"], 224, 0, data_root="/data").as_posix()
+        '/data/reach_block-wrist-224px-seed0'
+    """
+    if not isinstance(task, str) or not task or "/" in task:
+        raise ValueError(f"task must be a task name like 'reach_block', got {task!r}")
+    if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size <= 0:
+        raise ValueError(f"image_size must be a positive int (pixels), got {image_size!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError(f"seed must be an int, got {seed!r}")
+    parent = Path(data_root).expanduser() if data_root is not None else cache_dir("demos")
+    return parent / f"{task}-{'+'.join(_cameras(cameras))}-{image_size}px-seed{seed}"
+
+
+def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wrist",), image_size: int = 224,
+                       seed: int = 0, data_root: str | os.PathLike | None = None, max_steps: int | None = None,
+                       only_success: bool = True, max_attempts: int | None = None,
+                       progress: bool = True) -> EpisodeDataset:
+    """Make ``tasks.make_env(task)``, run its expert and fill :func:`demo_dir` up to ``demos`` episodes.
+
+    Arguments are checked before the simulator is built; a dataset already holding ``demos``
+    episodes is returned without building it. Episodes use random resets
+    (``set_variation(None)``), never the evaluation variations.
+
+    Args:
+        task: registered task name.
+        demos: number of successful episodes wanted (> 0).
+        cameras, image_size: rendering of the recorded frames.
+        seed: env seed; attempt ``a`` runs after ``env.set_seed(seed + a)``.
+        data_root: parent of the dataset folder (see :func:`demo_dir`).
+        max_steps: episode step limit (default: the task's).
+        only_success, max_attempts: as in :func:`collect_demos`.
+        progress: tqdm bar.
+
+    Example:
+        >>> ds = collect_task_demos("reach_block", 20)          # doctest: +SKIP
+        >>> len(ds), ds.root.name                                 # doctest: +SKIP
+        (20, 'reach_block-wrist-224px-seed0')
+    """
+    demos = check_demos(demos)
+    cams = _cameras(cameras)
+    root = demo_dir(task, cams, image_size, seed, data_root)
+    meta = {"task": task, "cameras": cams, "image_size": image_size, "source": "scripted expert"}
+    if (root / "meta.json").exists():
+        try:
+            ds = EpisodeDataset(root)
+        except ValueError:
+            ds = None
+        want = {**meta, "only_success": only_success, "seed": seed}
+        if max_steps is not None:
+            want["max_steps"] = max_steps
+        if ds is not None and len(ds) >= demos and all(ds.meta.get(k) == v for k, v in want.items()):
+            return EpisodeDataset(root, num_episodes=demos, verify=False)
+    import tasks  # the task layer, reached through its registry only
+
+    env = tasks.make_env(task, cameras=tuple(cams), image_size=image_size, max_steps=max_steps, seed=seed)
+    try:
+        if hasattr(env, "set_variation"):
+            env.set_variation(None)
+        policy = tasks.expert(task)(env)
+        return collect_demos(env, policy, root, demos, max_steps=max_steps, only_success=only_success,
+                             progress=progress, max_attempts=max_attempts, seed=seed, meta=meta)
+    finally:
+        env.close()

@@ -1,0 +1,481 @@
+"""Demonstrations on disk: one memmap TensorDict per episode, published atomically.
+
+Layout of a dataset folder (details and guarantees in ``docs/readme_data.md``)::
+
+    root/
+      meta.json                  dataset metadata + counts, rewritten atomically after every episode
+      .writer.lock               flock held by the one EpisodeWriter open on root
+      episode_000000/            one complete episode, made visible by os.rename
+        manifest.json            length, schema, sha256 + size of every file below
+        data/...                 td.memmap_ of the TED rollout [T] without any image
+        frames/...               td.memmap_ of the camera frames [T+1]: root images + the final frame
+      .partial-episode_000007-*  an episode being written (removed when a writer next opens root)
+      quarantine/                episodes that failed verification, with the reason
+
+Images are stored once: ``("observation","image",c)`` of an episode is ``frames[:-1]`` and
+``("next","observation","image",c)`` is ``frames[1:]`` (two views of one memmap, no copy).
+Loading maps every file copy-on-write (``torch.from_file(shared=False)``) from the manifest,
+so reading never changes the dataset and never unpickles anything (matrix I7).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tqdm.auto import tqdm
+
+from mvp_tr import keys as K
+from mvp_tr.checkpoint import atomic_write_text
+
+from ._storage import (_COMPUTED_META, EPISODE_FORMAT, FORMAT, LOCK, MANIFEST, META, PARTIAL_PREFIX, EpisodeRejected,
+                       _check_episode_dir, _fsync_dir, _hash_tree, _kfrom, _leaf_entries, _map, _meta_counts,
+                       _normalise, _published, _quarantine, _read_json, _split_episode, _write_manifest,
+                       episode_name)
+
+__all__ = ["EpisodeWriter", "EpisodeDataset", "EpisodeRejected", "collect_demos", "check_demos"]
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- writer
+class EpisodeWriter:
+    """Append episodes to a dataset folder; each one becomes visible only once complete (I1, I4).
+
+    Opening takes an exclusive ``flock`` on ``root/.writer.lock`` (released by the OS even on
+    SIGKILL), deletes partial episodes a killed writer left behind, rewrites ``meta.json`` from the
+    episodes on disk and resumes numbering at the lowest free index (``len(self)`` for an intact
+    dataset). ``add`` validates the rollout (D7), writes it into a temporary folder inside root,
+    hashes every file into ``manifest.json`` and publishes it with one ``os.rename``.
+
+    A SIGKILL at any point leaves only complete episodes visible (the page cache outlives the
+    process). Surviving a *power loss* needs ``fsync=True``, which fsyncs every file before the
+    rename (~5 ms per file here, ~25 files per episode); without it, an episode whose bytes
+    were lost fails its sha256/size check at open and is quarantined rather than read.
+
+    Args:
+        root: dataset folder (created if missing).
+        meta: dataset metadata (``task``, ``cameras``, ``image_size``, ``fps`` ...). Values must
+            match those already stored in ``root/meta.json``; ``cameras``/``image_size`` are
+            inferred from the first episode when absent; ``fps`` defaults to 5 (the control rate).
+        fsync: make every published episode durable against power loss (real-robot data).
+
+    Example:
+        >>> import tempfile
+        >>> from mvp_tr.data.testing import FakeReachEnv, fake_expert
+        >>> env = FakeReachEnv(image_size=8)
+        >>> with EpisodeWriter(tempfile.mkdtemp(), meta={"task": "fake"}) as w:
+        ...     w.add(env.rollout(10, fake_expert(env), break_when_any_done=True)), len(w)
+        (0, 1)
+    """
+
+    def __init__(self, root: str | os.PathLike, *, meta: dict | None = None, fsync: bool = False):
+        self.root = Path(root)
+        self.fsync = bool(fsync)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._lock_fd = os.open(self.root / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self._lock_fd)
+            self._lock_fd = None
+            raise RuntimeError(f"another process is writing to {self.root}; wait for it or use another folder") from None
+        try:
+            self._open(dict(meta or {}))
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self, meta: dict) -> None:
+        for p in self.root.glob(f"{PARTIAL_PREFIX}*"):
+            log.warning("removing partial episode %s left by an interrupted writer", p)
+            shutil.rmtree(p, ignore_errors=True)
+        bad = [k for k in meta if k in _COMPUTED_META]
+        if bad:
+            raise ValueError(f"meta keys {bad} are computed by the writer; leave them out")
+        stored = {}
+        if (self.root / META).exists():
+            stored = _read_json(self.root / META)
+            if stored.get("format") != FORMAT:
+                raise ValueError(f"{self.root / META} is not an mvp_tr episode dataset (format "
+                                 f"{stored.get('format')!r}, expected {FORMAT!r}); use another folder")
+        for k, v in meta.items():
+            if k in stored and stored[k] != _normalise(v):
+                raise ValueError(f"{self.root} holds a dataset with {k}={stored[k]!r}, not {v!r}: "
+                                 "use another data folder or delete this one")
+        self._meta = {"format": FORMAT, "fps": 5, **stored, **_normalise(meta)}
+        self._lengths: dict[int, int] = {}
+        self._refresh()
+
+    def _refresh(self) -> None:
+        """Sync the index -> length table with the published episodes and rewrite meta.json."""
+        on_disk = _published(self.root)
+        self._lengths = {i: n for i, n in self._lengths.items() if i in on_disk}
+        for i, p in on_disk.items():
+            if i not in self._lengths:
+                try:
+                    self._lengths[i] = int(_read_json(p / MANIFEST)["length"])
+                except (OSError, ValueError, KeyError, TypeError) as e:
+                    _quarantine(self.root, p, f"unreadable manifest ({type(e).__name__}: {e})")
+        self._meta.update(_meta_counts(self._lengths))
+        atomic_write_text(json.dumps(self._meta, indent=1, sort_keys=True), self.root / META)
+
+    @property
+    def meta(self) -> dict:
+        """A copy of the dataset metadata as last written to ``meta.json``."""
+        return dict(self._meta)
+
+    def update_meta(self, **values) -> None:
+        """Set free-form metadata entries (``attempts=12``) and rewrite ``meta.json`` atomically."""
+        bad = [k for k in values if k in _COMPUTED_META]
+        if bad:
+            raise ValueError(f"meta keys {bad} are computed by the writer; leave them out")
+        self._meta.update(_normalise(values))
+        self._refresh()
+
+    def _next_index(self) -> int:
+        return next(i for i in range(len(self._lengths) + 1) if i not in self._lengths)
+
+    def add(self, episode: TensorDictBase) -> int:
+        """Validate, write and publish one episode; returns its index.
+
+        Args:
+            episode: a TED rollout ``[T]`` as ``env.rollout(..., break_when_any_done=True)`` returns it.
+
+        Raises:
+            EpisodeRejected: NaN/inf, length or shape mismatch, missing keys or cameras, or next
+                images that do not follow the root images; nothing is written then.
+        """
+        if self._lock_fd is None:
+            raise RuntimeError(f"EpisodeWriter on {self.root} is closed")
+        data, frames, schema = _split_episode(episode, self._meta)
+        index = self._next_index()
+        name = episode_name(index)
+        tmp = Path(tempfile.mkdtemp(prefix=f"{PARTIAL_PREFIX}{name}-", dir=self.root))
+        try:
+            data.memmap_(tmp / "data")
+            frames.memmap_(tmp / "frames")
+            leaves = {**_leaf_entries(data, "data"), **_leaf_entries(frames, "frames")}
+            files = _hash_tree(tmp, fsync=self.fsync)
+            unmatched = sorted(set(leaves) - set(files))
+            if unmatched:
+                raise RuntimeError(f"tensordict wrote {unmatched[0]} under another file name; "
+                                   "rename the key to plain [A-Za-z0-9_] parts")
+            for rel, entry in leaves.items():
+                files[rel].update(entry)
+            success = episode.get(K.NEXT_SUCCESS, None)
+            manifest = {"format": EPISODE_FORMAT, "index": index, "length": data.batch_size[0],
+                        "cameras": sorted(k[-1] for k in frames.keys(True, True)),
+                        "success": None if success is None else bool(success.any()),
+                        "files": files}
+            _write_manifest(tmp, manifest)
+            os.rename(tmp, self.root / name)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        _fsync_dir(self.root)
+        if "schema" not in self._meta:
+            self._meta["schema"] = schema
+            self._meta.setdefault("cameras", manifest["cameras"])
+            if manifest["cameras"]:
+                h, w = frames[K.image_key(manifest["cameras"][0])].shape[-2:]
+                self._meta.setdefault("image_size", h if h == w else [h, w])
+        self._lengths[index] = data.batch_size[0]
+        self._refresh()
+        return index
+
+    def __len__(self) -> int:
+        return len(self._lengths)
+
+    def close(self) -> None:
+        """Release the writer lock (also released when the process dies)."""
+        if getattr(self, "_lock_fd", None) is not None:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    def __enter__(self) -> EpisodeWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        self.close()
+
+
+# ----------------------------------------------------------------------------- reader
+class EpisodeDataset:
+    """Read-only view of a dataset folder written by :class:`EpisodeWriter`.
+
+    Every complete episode is checked against its manifest at open: file list, sizes and, with
+    ``verify=True`` (default), the sha256 of every file (~0.5 GB/s here: 20 demos of 224² wrist
+    frames take ~0.3 s). A failing episode is moved to ``root/quarantine/`` with a log line and
+    the others load (I3). Tensors are copy-on-write memmaps: in-place edits never reach the disk.
+
+    Args:
+        root: dataset folder.
+        verify: hash every file (True) or only check names and sizes (False).
+        num_episodes: use only the first ``num_episodes`` episodes (by index).
+
+    Attributes:
+        root, meta (counts from disk), num_frames, fingerprint (sha256 over the manifests, so it
+        covers every byte without re-hashing pixels), episode_ids (on-disk indices).
+
+    Example:
+        >>> import tempfile
+        >>> from mvp_tr.data.testing import FakeReachEnv, fake_expert
+        >>> env, root = FakeReachEnv(image_size=8), tempfile.mkdtemp()
+        >>> with EpisodeWriter(root) as w:
+        ...     _ = [w.add(env.rollout(10, fake_expert(env), break_when_any_done=True)) for _ in range(2)]
+        >>> ds = EpisodeDataset(root)
+        >>> len(ds), ds.frames()["episode"].unique().tolist()
+        (2, [0, 1])
+    """
+
+    def __init__(self, root: str | os.PathLike, *, verify: bool = True, num_episodes: int | None = None):
+        self.root = Path(root)
+        if not (self.root / META).is_file():
+            raise ValueError(f"{self.root} holds no episode dataset (no {META}); record one with "
+                             "`python -m recipes.collect task=<task> demos=<n>` or pass the right folder")
+        meta = _read_json(self.root / META)
+        if meta.get("format") != FORMAT:
+            raise ValueError(f"{self.root / META} has format {meta.get('format')!r}, expected {FORMAT!r}")
+        self._manifests: list[tuple[int, dict, bytes]] = []
+        quarantined = False
+        for index, ep_dir in _published(self.root).items():
+            try:
+                raw = (ep_dir / MANIFEST).read_bytes()
+                manifest = json.loads(raw)
+                why = _check_episode_dir(ep_dir, manifest, verify)
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                why = f"unreadable manifest or files ({type(e).__name__}: {e})"
+            if why is not None:
+                _quarantine(self.root, ep_dir, why)
+                quarantined = True
+                continue
+            self._manifests.append((index, manifest, raw))
+        lengths = {i: int(m["length"]) for i, m, _ in self._manifests}
+        counts = _meta_counts(lengths)
+        if any(meta.get(k) != v for k, v in counts.items()):
+            if not quarantined:
+                log.warning("%s says %s but the folder holds %s; using the folder", self.root / META,
+                            {k: meta.get(k) for k in counts}, counts)
+            meta.update(counts)
+            self._rewrite_meta(meta)
+        if num_episodes is not None:
+            if not isinstance(num_episodes, int) or num_episodes < 0:
+                raise ValueError(f"num_episodes must be a non-negative int, got {num_episodes!r}")
+            if num_episodes > len(self._manifests):
+                raise ValueError(f"{self.root} holds {len(self._manifests)} episodes, {num_episodes} asked for; "
+                                 "collect more with collect_demos or recipes.collect demos=<n>")
+            self._manifests = self._manifests[:num_episodes]
+        self.meta = {**meta, **_meta_counts({i: int(m["length"]) for i, m, _ in self._manifests})}
+        self.episode_ids = [i for i, _, _ in self._manifests]
+        self.lengths = [int(m["length"]) for _, m, _ in self._manifests]
+        self.num_frames = int(sum(self.lengths))
+        h = hashlib.sha256(FORMAT.encode())
+        for _, _, raw in self._manifests:
+            h.update(hashlib.sha256(raw).digest())
+        self.fingerprint = h.hexdigest()
+        self._cache: dict[int, tuple[TensorDict, TensorDict]] = {}
+
+    def _rewrite_meta(self, meta: dict) -> None:
+        """Rewrite meta.json from disk counts unless a writer holds the folder (it will do it)."""
+        try:
+            fd = os.open(self.root / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError:
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            atomic_write_text(json.dumps(meta, indent=1, sort_keys=True), self.root / META)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+
+    def __len__(self) -> int:
+        return len(self._manifests)
+
+    def __repr__(self) -> str:
+        return f"EpisodeDataset({str(self.root)!r}, episodes={len(self)}, frames={self.num_frames})"
+
+    def _load(self, i: int) -> tuple[TensorDict, TensorDict]:
+        if not isinstance(i, int) or not -len(self) <= i < len(self):
+            raise IndexError(f"episode {i!r} out of range for a dataset of {len(self)} episodes")
+        i %= len(self)
+        if i not in self._cache:
+            index, manifest, _ = self._manifests[i]
+            ep_dir = self.root / episode_name(index)
+            T = int(manifest["length"])
+            parts = {"data": TensorDict({}, [T]), "frames": TensorDict({}, [T + 1])}
+            for rel, entry in manifest["files"].items():
+                if "key" in entry:
+                    parts[rel.split("/", 1)[0]].set(_kfrom(entry["key"]), _map(ep_dir / rel, entry))
+            self._cache[i] = (parts["data"], parts["frames"])
+        return self._cache[i]
+
+    @property
+    def cameras(self) -> list[str]:
+        """Camera names stored in the dataset."""
+        return list(self.meta.get("cameras", []))
+
+    def episode(self, i: int) -> TensorDict:
+        """Episode ``i`` (position, 0..len-1) in TED layout ``[T]``, memmap-backed.
+
+        Root and next images are the views ``frames[:-1]`` and ``frames[1:]`` of one memmap.
+        """
+        data, frames = self._load(i)
+        out = data.copy()                                        # shallow: new structure, same memmaps
+        for key, f in frames.items(True, True):                  # f: [T+1,3,H,W]
+            out.set(key, f[:-1])
+            out.set(K.next_key(key), f[1:])
+        return out
+
+    def images(self, i: int, camera: str = K.DEFAULT_CAMERA) -> torch.Tensor:
+        """All ``T+1`` frames of camera ``camera`` in episode ``i``: uint8 ``[T+1,3,H,W]`` memmap."""
+        _, frames = self._load(i)
+        key = K.image_key(camera)
+        if key not in frames.keys(True, True):
+            raise KeyError(f"camera {camera!r} is not in {self.root} (cameras: {self.cameras})")
+        return frames[key]
+
+    def _default_keys(self) -> list:
+        data, _ = self._load(0)
+        return list(data.keys(True, True))
+
+    def frames(self, keys=None) -> TensorDict:
+        """All steps of all episodes concatenated: a TensorDict ``[N]`` with ``"episode"`` and ``"step"``.
+
+        Args:
+            keys: keys to include. ``None`` means every non-image key (state, action, done, ...),
+                which is small and is gathered into memory. Image keys are included only when
+                listed here; they are then copied (N x 3 x H x W bytes): for pixel training on
+                large datasets prefer :meth:`gather` on sampled indices.
+        """
+        if len(self) == 0:
+            raise ValueError(f"{self.root} holds no complete episodes")
+        keys = self._default_keys() if keys is None else list(keys)
+        parts = []
+        for pos in range(len(self)):
+            td = self.episode(pos).select(*keys)
+            T = td.batch_size[0]
+            td.set(K.EPISODE, torch.full((T,), pos, dtype=torch.int64))
+            td.set(K.STEP, torch.arange(T, dtype=torch.int64))
+            parts.append(td)
+        return torch.cat(parts)
+
+    def gather(self, index: torch.Tensor, keys=None) -> TensorDict:
+        """Frames at flat indices ``index`` (into ``frames()``) without touching any other frame.
+
+        Args:
+            index: int64 ``[B]`` in ``[0, num_frames)``.
+            keys: as in :meth:`frames`, but image keys are cheap here (only B frames are read).
+        """
+        index = torch.as_tensor(index, dtype=torch.int64).reshape(-1)
+        if index.numel() and (index.min() < 0 or index.max() >= self.num_frames):
+            raise IndexError(f"frame indices must lie in [0, {self.num_frames}), got [{index.min()}, {index.max()}]")
+        starts = torch.tensor([0, *self.lengths], dtype=torch.int64).cumsum(0)   # [E+1]
+        ep = torch.searchsorted(starts, index, right=True) - 1                   # [B]
+        keys = self._default_keys() if keys is None else list(keys)
+        parts, order = [], []
+        for pos in ep.unique().tolist():
+            sel = (ep == pos).nonzero().squeeze(-1)
+            td = self.episode(pos).select(*keys)[index[sel] - starts[pos]]
+            td.set(K.EPISODE, torch.full((len(sel),), pos, dtype=torch.int64))
+            td.set(K.STEP, index[sel] - starts[pos])
+            parts.append(td)
+            order.append(sel)
+        out = torch.cat(parts)
+        return out[torch.cat(order).argsort()]
+
+
+# ----------------------------------------------------------------------------- collection
+def check_demos(n) -> int:
+    """Validate a number of demonstrations: a positive int, else one clear ValueError."""
+    if isinstance(n, bool) or not isinstance(n, int) or n <= 0:
+        raise ValueError(f"demos must be a positive number of episodes, got {n!r}: pass e.g. demos=20")
+    return n
+
+
+def collect_demos(env, policy, root: str | os.PathLike, n: int, *, max_steps: int | None = None,
+                  only_success: bool = True, progress: bool = True, max_attempts: int | None = None,
+                  seed: int | None = None, meta: dict | None = None) -> EpisodeDataset:
+    """Record expert episodes into ``root`` until it holds ``n`` complete (successful) episodes.
+
+    Existing episodes are reused; a killed run resumes where it stopped. With ``seed``, attempt
+    ``a`` (counted across runs in ``meta.json``) runs after ``env.set_seed(seed + a)``, so the
+    dataset is the same whether it was collected in one go or in several interrupted runs.
+
+    Args:
+        env: a torchrl env with the task keys (``tasks.make_env(...)``).
+        policy: the expert for ``env.rollout`` (``tasks.expert(name)(env)``).
+        root: dataset folder.
+        n: number of episodes wanted (> 0).
+        max_steps: rollout step limit; defaults to ``env.max_steps``.
+        only_success: keep only episodes with ``("next","success")`` set at some step.
+        progress: show a tqdm bar.
+        max_attempts: rollouts allowed in this call; default ``3 * missing + 10``.
+        seed: base seed for per-attempt env seeding (None: leave the env's RNG alone).
+        meta: dataset metadata for :class:`EpisodeWriter` (``task``, ``cameras`` ...).
+
+    Returns:
+        ``EpisodeDataset(root, num_episodes=n)`` (the first n episodes).
+
+    Example:
+        >>> import tempfile
+        >>> from mvp_tr.data.testing import FakeReachEnv, fake_expert
+        >>> env = FakeReachEnv(image_size=8)
+        >>> len(collect_demos(env, fake_expert(env), tempfile.mkdtemp(), 3, progress=False))
+        3
+    """
+    n = check_demos(n)
+    max_steps = max_steps if max_steps is not None else getattr(env, "max_steps", None)
+    if not isinstance(max_steps, int) or max_steps <= 0:
+        raise ValueError(f"max_steps must be a positive int (the env has no max_steps), got {max_steps!r}")
+    meta = {"only_success": only_success, "max_steps": max_steps, **(meta or {})}
+    if seed is not None:
+        meta["seed"] = seed
+    with EpisodeWriter(root, meta=meta) as writer:
+        missing = n - len(writer)
+        budget = max_attempts if max_attempts is not None else 3 * missing + 10
+        attempt = int(writer.meta.get("attempts", 0))
+        tries = rejected = 0
+        with tqdm(total=n, initial=min(len(writer), n), disable=not progress, unit="ep",
+                  desc=f"demos {Path(root).name}") as bar:
+            while len(writer) < n:
+                if tries >= budget:
+                    raise RuntimeError(
+                        f"only {len(writer)} of {n} demos in {root} after {tries} rollouts ({rejected} "
+                        "unsuccessful or rejected): check the expert/task or raise max_attempts")
+                if seed is not None:
+                    env.set_seed(seed + attempt)
+                with torch.no_grad():
+                    td = env.rollout(max_steps, policy, break_when_any_done=True, auto_reset=True)
+                tries += 1
+                attempt += 1
+                ok = True
+                if only_success:
+                    if K.NEXT_SUCCESS not in td.keys(True, True):
+                        raise ValueError("only_success=True needs ('next', 'success') in the rollout; "
+                                         "the env does not write it (pass only_success=False)")
+                    ok = bool(td[K.NEXT_SUCCESS].any())
+                if ok:
+                    try:
+                        writer.add(td)
+                        bar.update(1)
+                    except EpisodeRejected as e:
+                        log.warning("attempt %d: %s", attempt - 1, e.reason)
+                        ok = False
+                rejected += not ok
+                writer.update_meta(attempts=attempt)
+                bar.set_postfix(rollouts=tries, kept=f"{(tries - rejected) / tries:.0%}")
+    return EpisodeDataset(root, num_episodes=n)

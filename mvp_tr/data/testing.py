@@ -1,0 +1,218 @@
+"""Tiny in-process doubles of a task env and a frozen encoder, for tests of the data layer.
+
+They speak the same keys as the real layers (``mvp_tr.keys``) so that tests of episodes, the
+feature cache, BC or evaluation need neither MuJoCo nor a ViT:
+
+* :class:`FakeReachEnv` — a torchrl ``EnvBase`` whose 8-d "joint" state walks towards a hidden
+  target; images are rendered from the state, so consecutive frames differ. It can sleep per
+  step and write a progress marker (for kill tests) and inject a NaN into the state.
+* :func:`fake_expert` — the scripted policy for it (reads the privileged target).
+* :class:`FakeEncoder` — an ``nn.Module`` with ``name``, ``embed_dim``, ``fingerprint`` and
+  ``trainable`` that mean-pools pixels and applies a fixed Linear; it counts its forward calls.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+
+__all__ = ["FakeReachEnv", "fake_expert", "FakeEncoder"]
+
+_DIM = 8
+_CAP = 0.2  # per-step delta cap: episodes last ~4-7 steps
+
+
+class FakeReachEnv(EnvBase):
+    """A ReachBlock stand-in with the task layer's keys; no physics, no rendering library.
+
+    Args:
+        cameras: camera names; each yields ``("observation","image",cam)`` uint8 ``[3,H,W]``.
+        image_size: H = W of the frames.
+        max_steps: episode step limit (``done`` is set at it).
+        seed: seed of the reset generator.
+        step_delay: seconds to sleep in every step (makes a recorder deterministically slow).
+        marker: file rewritten at every reset/step with ``"<resets> <step>"`` so a test can tell
+            where a recorder is.
+        nan_at: ``(episode, step)`` — write NaN into the state of that reset count and step.
+        fail_episodes: reset counts (1-based) at which the target is out of the expert's reach,
+            so the episode ends unsuccessful.
+
+    Example:
+        >>> env = FakeReachEnv(image_size=8, max_steps=5)
+        >>> td = env.rollout(5, fake_expert(env), break_when_any_done=True)
+        >>> td["observation", "image", "wrist"].dtype, td["next", "success"][-1].item()
+        (torch.uint8, True)
+    """
+
+    def __init__(self, *, cameras=("wrist",), image_size: int = 16, max_steps: int = 10, seed: int = 0,
+                 step_delay: float = 0.0, marker: str | os.PathLike | None = None,
+                 nan_at: tuple[int, int] | None = None, fail_episodes=()):
+        super().__init__(batch_size=torch.Size([]))
+        self.cameras = tuple(cameras)
+        self.image_size = int(image_size)
+        self.max_steps = int(max_steps)
+        self.step_delay = float(step_delay)
+        self.marker = Path(marker) if marker is not None else None
+        self.nan_at = nan_at
+        self.fail_episodes = set(fail_episodes)
+        self._variation: int | None = None
+        self._gen = torch.Generator().manual_seed(seed)
+        self.resets = 0
+        self._t = 0
+        self._state = torch.zeros(_DIM)
+        self.target = torch.zeros(_DIM)
+        h = self.image_size
+        self.observation_spec = Composite(
+            observation=Composite(
+                image=Composite({c: Bounded(0, 255, shape=(3, h, h), dtype=torch.uint8) for c in self.cameras}),
+                state=Unbounded(shape=(_DIM,), dtype=torch.float32),
+            ),
+            variation=Unbounded(shape=(1,), dtype=torch.int64),
+            success=Unbounded(shape=(1,), dtype=torch.bool),
+        )
+        self.action_spec = Bounded(-_CAP, _CAP, shape=(_DIM,), dtype=torch.float32)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32)
+
+    # ------------------------------------------------------------------ task-layer surface
+    def set_variation(self, k: int | None) -> None:
+        """Fix the next resets to variation ``k`` (target on a grid), or ``None`` for random."""
+        self._variation = None if k is None else int(k)
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self._gen.manual_seed(int(seed))
+
+    # ------------------------------------------------------------------ internals
+    def _render(self, state: torch.Tensor, cam_i: int) -> torch.Tensor:
+        h = self.image_size
+        ramp = torch.linspace(0, 1, h)
+        base = (state[:3, None, None] * 40 + 128 + 20 * cam_i)          # [3,1,1]
+        img = base + 30 * ramp[None, :, None] * torch.cos(state[3:6, None, None])  # [3,H,1]
+        img = img + 30 * ramp[None, None, :] * torch.sin(state[5:8, None, None])   # [3,H,W]
+        return img.nan_to_num(0).clamp(0, 255).to(torch.uint8)
+
+    def _obs(self, success: bool) -> TensorDict:
+        images = {c: self._render(self._state, i) for i, c in enumerate(self.cameras)}
+        var = -1 if self._variation is None else self._variation
+        return TensorDict({
+            "observation": {"image": images, "state": self._state.clone()},
+            "variation": torch.tensor([var], dtype=torch.int64),
+            "success": torch.tensor([success]),
+        }, [])
+
+    def _mark(self) -> None:
+        if self.marker is not None:
+            tmp = self.marker.with_suffix(".tmp")
+            tmp.write_text(f"{self.resets} {self._t}")
+            os.replace(tmp, self.marker)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self.resets += 1
+        self._t = 0
+        if self._variation is None:
+            self.target = torch.rand(_DIM, generator=self._gen) * 2 - 1
+            self._state = (torch.rand(_DIM, generator=self._gen) * 2 - 1) * 0.2
+        else:
+            self.target = torch.full((_DIM,), (self._variation % 4) / 3 - 0.5)
+            self.target[0] = (self._variation // 4) / 3 - 0.5
+            self._state = torch.zeros(_DIM)
+        if self.resets in self.fail_episodes:
+            self.target = self.target + 100.0
+        out = self._obs(False)
+        out.update({"done": torch.zeros(1, dtype=torch.bool), "terminated": torch.zeros(1, dtype=torch.bool)})
+        self._mark()
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.step_delay:
+            time.sleep(self.step_delay)
+        self._t += 1
+        action = tensordict["action"].clamp(-_CAP, _CAP)
+        self._state = self._state + action
+        if self.nan_at is not None and (self.resets, self._t) == tuple(self.nan_at):
+            self._state[2] = float("nan")
+        dist = (self._state - self.target).abs().max()
+        success = bool(dist < 0.05)
+        done = success or self._t >= self.max_steps
+        out = self._obs(success)
+        out.update({"reward": torch.tensor([float(success)]), "done": torch.tensor([done]),
+                    "terminated": torch.tensor([success])})
+        self._mark()
+        return out
+
+
+def fake_expert(env: FakeReachEnv):
+    """Scripted policy for :class:`FakeReachEnv`: step towards the privileged target.
+
+    Example:
+        >>> env = FakeReachEnv()
+        >>> policy = fake_expert(env)
+        >>> policy(env.reset())["action"].shape
+        torch.Size([8])
+    """
+    def policy(td: TensorDictBase) -> TensorDictBase:
+        delta = (env.target - td["observation", "state"]).clamp(-_CAP, _CAP)   # [8]
+        td.set("action", delta.to(torch.float32))
+        return td
+
+    return policy
+
+
+class FakeEncoder(nn.Module):
+    """Frozen stand-in for ``encoders.create_encoder``: uint8 ``[...,3,H,W]`` -> float32 ``[...,D]``.
+
+    Args:
+        embed_dim: output width D.
+        seed: seed of the fixed Linear(3 -> D); part of the fingerprint.
+        name: encoder name (part of the fingerprint).
+        delay: seconds to sleep per forward call (for kill tests).
+        marker: file touched with the call count after every forward call.
+
+    Attributes:
+        calls: number of forward calls; frames: number of images encoded.
+
+    Example:
+        >>> enc = FakeEncoder(embed_dim=4)
+        >>> enc(torch.zeros(2, 5, 3, 8, 8, dtype=torch.uint8)).shape, enc.calls
+        (torch.Size([2, 5, 4]), 1)
+    """
+
+    trainable = False
+
+    def __init__(self, embed_dim: int = 6, *, seed: int = 0, name: str = "fake_pool", delay: float = 0.0,
+                 marker: str | os.PathLike | None = None):
+        super().__init__()
+        self.name = name
+        self.embed_dim = int(embed_dim)
+        self.proj = nn.Linear(3, self.embed_dim)
+        with torch.no_grad():
+            g = torch.Generator().manual_seed(seed)
+            self.proj.weight.copy_(torch.randn(self.embed_dim, 3, generator=g))
+            self.proj.bias.copy_(torch.randn(self.embed_dim, generator=g))
+        self.requires_grad_(False)
+        self.fingerprint = hashlib.sha256(f"{name}|seed={seed}|mean-pool/255|D={embed_dim}".encode()).hexdigest()
+        self.delay = float(delay)
+        self.marker = Path(marker) if marker is not None else None
+        self.calls = 0
+        self.frames = 0
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        if images.dtype != torch.uint8 or images.shape[-3] != 3:
+            raise ValueError(f"FakeEncoder expects uint8 [...,3,H,W] images, got {images.dtype} {tuple(images.shape)}")
+        self.calls += 1
+        self.frames += images[..., 0, 0, 0].numel()
+        if self.delay:
+            time.sleep(self.delay)
+        if self.marker is not None:
+            self.marker.write_text(str(self.calls))
+        pooled = images.float().mean(dim=(-1, -2)) / 255.0   # [...,3]
+        return self.proj(pooled)                               # [...,D]

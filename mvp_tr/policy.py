@@ -1,0 +1,151 @@
+"""The MVP controller (paper §4, ir413/mvp ``PixelActor``) as a torchrl ``TensorDictModule``.
+
+image feature ─ Linear(D→128) ─┐
+                               ├─ concat(256) ─ MLP [256,128,64] with SELU after each hidden ─ Δq (+ gripper)
+joint state  ─ Linear(s→128) ──┘
+
+Inputs and outputs are in robot units (rad, normalised gripper); the module holds the
+dataset's state / action statistics as buffers so the MLP works on standardised numbers.
+``normalize=False`` gives the MVP code's raw-unit behaviour exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.modules import MLP
+
+from mvp_tr import keys
+
+__all__ = ["ControllerConfig", "MVPController", "make_policy", "controller_of"]
+
+PAPER_HIDDEN = (256, 128, 64)
+PICK_SINK_HIDDEN = (512, 256, 128)
+
+
+@dataclass
+class ControllerConfig:
+    """Architecture of the controller; saved with every policy checkpoint.
+
+    Args:
+        feature_dim: image-feature size D (the encoder's ``embed_dim``).
+        state_dim: proprio size (7 joints + gripper = 8 for the xArm7).
+        action_dim: action size (delta joints + gripper = 8).
+        hidden: MLP hidden sizes; the paper uses [256,128,64] ([512,256,128] for PickSink).
+        proj_dim: size of each linear projection before the concat (128 in MVP).
+        use_image / use_state: the paper's modality ablation (drop one input).
+        normalize: standardise state and action with dataset statistics (off = MVP raw units).
+    """
+
+    feature_dim: int
+    state_dim: int = 8
+    action_dim: int = 8
+    hidden: Sequence[int] = field(default_factory=lambda: list(PAPER_HIDDEN))
+    proj_dim: int = 128
+    use_image: bool = True
+    use_state: bool = True
+    normalize: bool = True
+
+    def __post_init__(self):
+        self.hidden = [int(h) for h in self.hidden]
+        if self.feature_dim <= 0 or self.state_dim <= 0 or self.action_dim <= 0:
+            raise ValueError(f"controller sizes must be positive, got {self}")
+        if not (self.use_image or self.use_state):
+            raise ValueError("the controller needs at least one input: set use_image or use_state to true")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class MVPController(nn.Module):
+    """Projections + SELU MLP. ``forward(feature [..., D], state [..., s]) -> action [..., a]``.
+
+    Example:
+        >>> c = MVPController(ControllerConfig(feature_dim=384))
+        >>> c(torch.zeros(4, 384), torch.zeros(4, 8)).shape
+        torch.Size([4, 8])
+    """
+
+    def __init__(self, cfg: ControllerConfig):
+        super().__init__()
+        self.cfg = cfg
+        n_in = cfg.proj_dim * (int(cfg.use_image) + int(cfg.use_state))
+        self.feature_proj = nn.Linear(cfg.feature_dim, cfg.proj_dim)
+        self.state_proj = nn.Linear(cfg.state_dim, cfg.proj_dim)
+        self.mlp = MLP(in_features=n_in, out_features=cfg.action_dim, num_cells=cfg.hidden,
+                       activation_class=nn.SELU)
+        for name, size in (("state", cfg.state_dim), ("action", cfg.action_dim)):
+            self.register_buffer(f"{name}_loc", torch.zeros(size))
+            self.register_buffer(f"{name}_scale", torch.ones(size))
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        # MVP: orthogonal init, gain sqrt(2) for hidden layers and 0.01 for the output layer.
+        linears = [m for m in self.mlp.modules() if isinstance(m, nn.Linear)]
+        for m in [self.feature_proj, self.state_proj, *linears]:
+            nn.init.orthogonal_(m.weight, gain=0.01 if m is linears[-1] else math.sqrt(2))
+            nn.init.zeros_(m.bias)
+
+    @torch.no_grad()
+    def set_statistics(self, state: torch.Tensor, action: torch.Tensor, eps: float = 1e-3) -> None:
+        """Set the standardisation from training data ``state [N, s]`` and ``action [N, a]``."""
+        if not self.cfg.normalize:
+            return
+        for name, x in (("state", state), ("action", action)):
+            x = x.reshape(-1, x.shape[-1]).double()
+            getattr(self, f"{name}_loc").copy_(x.mean(0).float())
+            getattr(self, f"{name}_scale").copy_(x.std(0, unbiased=False).clamp_min(eps).float())
+
+    def forward(self, feature: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        parts = []
+        if self.cfg.use_image:
+            parts.append(self.feature_proj(feature.float()))                              # [..., 128]
+        if self.cfg.use_state:
+            parts.append(self.state_proj((state.float() - self.state_loc) / self.state_scale))  # [..., 128]
+        out = self.mlp(torch.cat(parts, dim=-1))                                          # [..., a]
+        return out * self.action_scale + self.action_loc
+
+
+def make_policy(cfg: ControllerConfig, *, camera: str = keys.DEFAULT_CAMERA,
+                encoder: nn.Module | None = None) -> TensorDictModule | TensorDictSequential:
+    """Build the policy as a TensorDict module.
+
+    Without ``encoder`` the policy reads ``("observation","feature",camera)`` (cached features, or an
+    env wrapped in ``EncoderTransform``); with an encoder (scratch / finetune) it reads the uint8
+    image and trains end to end.
+
+    Args:
+        cfg: controller architecture.
+        camera: which camera's feature / image to read.
+        encoder: an ``encoders.Encoder`` to prepend (its output size must be ``cfg.feature_dim``).
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> p = make_policy(ControllerConfig(feature_dim=16))
+        >>> td = TensorDict({("observation", "feature", "wrist"): torch.zeros(2, 16),
+        ...                  ("observation", "state"): torch.zeros(2, 8)}, [2])
+        >>> p(td)["action"].shape
+        torch.Size([2, 8])
+    """
+    controller = TensorDictModule(MVPController(cfg), in_keys=[keys.feature_key(camera), keys.STATE],
+                                  out_keys=[keys.ACTION])
+    if encoder is None:
+        return controller
+    if getattr(encoder, "embed_dim", cfg.feature_dim) != cfg.feature_dim:
+        raise ValueError(f"encoder embed_dim {encoder.embed_dim} != controller feature_dim {cfg.feature_dim}")
+    enc = TensorDictModule(encoder, in_keys=[keys.image_key(camera)], out_keys=[keys.feature_key(camera)])
+    return TensorDictSequential(enc, controller)
+
+
+def controller_of(policy: TensorDictModule | TensorDictSequential) -> MVPController:
+    """The :class:`MVPController` inside a policy built by :func:`make_policy`."""
+    for m in policy.modules():
+        if isinstance(m, MVPController):
+            return m
+    raise ValueError("policy holds no MVPController: build it with mvp_tr.policy.make_policy")
+

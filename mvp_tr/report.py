@@ -1,0 +1,98 @@
+"""Run outputs: ``results.json``, ``report.md`` and a bar chart with Wilson intervals."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+
+from mvp_tr.checkpoint import atomic_write_text
+from mvp_tr.stats import mcnemar_exact, success_summary
+
+__all__ = ["build_results", "write_results", "write_report", "plot_success"]
+
+
+def build_results(*, task: str, demos: int, seed: int, outcomes: Mapping[str, list[bool]],
+                  encoders: Mapping[str, Mapping], extra: Mapping | None = None) -> dict:
+    """The ``results.json`` document.
+
+    Args:
+        outcomes: alias -> per-variation success (the protocol's order).
+        encoders: alias -> ``{"name", "weights", ...}`` describing each encoder honestly
+            (``weights`` says "random init ..." for random weights, never "pretrained").
+    """
+    variations = {len(v) for v in outcomes.values()}
+    if len(variations) != 1:
+        raise ValueError(f"every model must be evaluated on the same variations, got lengths {variations}")
+    out = {"task": task, "demos": int(demos), "variations": variations.pop(), "seed": int(seed), "encoders": {}}
+    for alias, succ in outcomes.items():
+        s = success_summary(succ)
+        out["encoders"][alias] = {**dict(encoders[alias]), "success_rate": s["success_rate"],
+                                  "ci95": s["ci95"], "successes": s["successes"]}
+    if extra:
+        out.update(extra)
+    return out
+
+
+def write_results(results: dict, run_dir: str | Path) -> Path:
+    return atomic_write_text(json.dumps(results, indent=2), Path(run_dir) / "results.json")
+
+
+def _mark(s: bool) -> str:
+    return "✓" if s else "·"
+
+
+def write_report(results: dict, run_dir: str | Path, *, plot_name: str = "success.png") -> Path:
+    """``report.md``: the results table, per-variation outcomes and paired tests against the best."""
+    enc = results["encoders"]
+    lines = [f"# {results['task']}: {results['demos']} demos, {results['variations']} variations, "
+             f"seed {results['seed']}", ""]
+    lines += ["| model | encoder | weights | success | 95% CI (Wilson) |", "|---|---|---|---|---|"]
+    for alias, e in enc.items():
+        lo, hi = e["ci95"]
+        lines.append(f"| {alias} | `{e['name']}` | {e['weights']} | {100 * e['success_rate']:.1f}% "
+                     f"({sum(e['successes'])}/{len(e['successes'])}) | [{100 * lo:.1f}, {100 * hi:.1f}] |")
+    k = results["variations"]
+    lines += ["", "Per variation (✓ success, · failure), all models run at each variation in turn:", "",
+              "| model | " + " | ".join(str(i) for i in range(k)) + " |", "|---|" + "---|" * k]
+    for alias, e in enc.items():
+        lines.append(f"| {alias} | " + " | ".join(_mark(s) for s in e["successes"]) + " |")
+    if len(enc) > 1:
+        best = max(enc, key=lambda a: enc[a]["success_rate"])
+        lines += ["", f"Paired exact McNemar test against the best model ({best}):", ""]
+        for alias, e in enc.items():
+            if alias != best:
+                p = mcnemar_exact(enc[best]["successes"], e["successes"])
+                lines.append(f"- {best} vs {alias}: p = {p:.3g}")
+    for key in ("timings", "notes"):
+        if key in results:
+            lines += ["", f"## {key}", ""] + [f"- {k}: {v}" for k, v in results[key].items()]
+    lines += ["", f"![success rates]({plot_name})", ""]
+    return atomic_write_text("\n".join(lines), Path(run_dir) / "report.md")
+
+
+def plot_success(results: dict, run_dir: str | Path, name: str = "success.png") -> Path:
+    """Bar chart of success rates with Wilson 95% error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    enc = results["encoders"]
+    aliases = list(enc)
+    rates = [100 * enc[a]["success_rate"] for a in aliases]
+    err = [[r - 100 * enc[a]["ci95"][0] for a, r in zip(aliases, rates)],
+           [100 * enc[a]["ci95"][1] - r for a, r in zip(aliases, rates)]]
+    fig, ax = plt.subplots(figsize=(max(3.0, 1.2 * len(aliases) + 1), 3.2), dpi=120)
+    ax.bar(aliases, rates, yerr=err, capsize=4, color="tab:blue", alpha=0.85)
+    for i, r in enumerate(rates):
+        ax.text(i, r + 2, f"{r:.0f}%", ha="center", va="bottom", fontsize=8)
+    ax.set_ylim(0, 110)
+    ax.set_ylabel("success (%)")
+    ax.set_title(f"{results['task']} · {results['demos']} demos · {results['variations']} variations", fontsize=9)
+    ax.tick_params(axis="x", labelsize=8)
+    fig.tight_layout()
+    path = Path(run_dir) / name
+    fig.savefig(path)
+    plt.close(fig)
+    return path

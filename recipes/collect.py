@@ -1,0 +1,40 @@
+"""Record expert demonstrations for a task: ``python -m recipes.collect task=reach_block demos=20``.
+
+Overrides: ``task=``, ``demos=``, ``seed=``, ``'cameras=[wrist,table]'``, ``image_size=``,
+``max_steps=``, ``data_root=``, ``hydra.run.dir=``. The dataset goes to
+``mvp_tr.data.demo_dir(...)`` (reused by ``recipes.compare``); its path is printed last.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco / torchrl.envs
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+
+def run(cfg: DictConfig):
+    """Collect (or reuse) the demos described by ``cfg``; returns the EpisodeDataset."""
+    from mvp_tr.data import collect_task_demos
+
+    cameras = OmegaConf.to_container(cfg.cameras) if OmegaConf.is_config(cfg.cameras) else cfg.cameras
+    return collect_task_demos(
+        cfg.task, cfg.demos, cameras=cameras, image_size=cfg.image_size, seed=cfg.seed,
+        data_root=cfg.data_root, max_steps=cfg.max_steps, only_success=cfg.only_success,
+        max_attempts=cfg.max_attempts, progress=cfg.progress)
+
+
+@hydra.main(version_base=None, config_path="conf", config_name="collect")
+def main(cfg: DictConfig) -> None:
+    try:
+        ds = run(cfg)
+    except (ValueError, KeyError) as e:   # user errors: one line, no traceback
+        raise SystemExit(f"recipes.collect: {e.args[0] if e.args else e}") from None
+    print(f"{len(ds)} episodes, {ds.num_frames} frames, cameras {ds.cameras}, {ds.meta.get('image_size')} px")
+    print(ds.root)
+
+
+if __name__ == "__main__":
+    main()

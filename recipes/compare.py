@@ -1,0 +1,39 @@
+"""Compare encoders on one task under the paper's protocol.
+
+    python -m recipes.compare                                  # embedded default
+    python -m recipes.compare task=reach_block 'encoders=[mae,scratch]' demos=20 variations=16 seed=0
+
+Writes results.json, report.md, success.png and policies/<alias>/policy.pt into the Hydra run dir
+(``hydra.run.dir=...``) and prints that dir as its last line.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import hydra  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+
+
+@hydra.main(version_base=None, config_path="conf", config_name="compare")
+def main(cfg: DictConfig) -> None:
+    from mvp_tr.pipeline import run_compare
+    from recipes._cli import user_errors
+
+    run_dir = HydraConfig.get().runtime.output_dir
+    c = OmegaConf.to_container(cfg, resolve=True)
+    with user_errors():
+        results = run_compare(task=c["task"], encoders=c["encoders"], demos=c["demos"], variations=c["variations"],
+                              seed=c["seed"], camera=c["camera"], image_size=c["image_size"], run_dir=run_dir,
+                              encoder_defs=c["encoder_defs"], controller=c["controller"], bc=c["bc"],
+                              bc_end_to_end=c["bc_end_to_end"], data_root=c["data_root"], progress=c["progress"])
+    print(open(os.path.join(run_dir, "report.md")).read().split("\n\nPer variation")[0])
+    print(f"total {results['timings']['total_s']} s")
+    print(run_dir)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,13 @@
+# python -m recipes.collect task=reach_block demos=20
+# Demos go to mvp_tr.data.demo_dir(task, cameras, image_size, seed, data_root), not the run dir,
+# so recipes.compare reuses them. Re-running with a larger `demos` only records the missing ones.
+task: reach_block        # a name from tasks.list_tasks()
+demos: 20                # successful expert episodes wanted (> 0)
+seed: 0                  # env seed; attempt a runs after env.set_seed(seed + a)
+cameras: [wrist]         # recorded cameras (wrist, table); quote lists in a shell: 'cameras=[wrist,table]'
+image_size: 224          # frame height = width (px)
+max_steps: null          # episode step limit; null = the task's own
+only_success: true       # drop episodes where the expert failed
+max_attempts: null       # rollouts allowed; null = 3 x missing + 10
+data_root: null          # parent folder of datasets; null = $MVP_TR_HOME/demos (~/.cache/mvp_tr/demos)
+progress: true

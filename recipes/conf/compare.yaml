@@ -1,0 +1,56 @@
+# python -m recipes.compare [task=...] ['encoders=[mae,scratch]'] [demos=20] [variations=16] [seed=0]
+# Collects (or reuses) expert demos, caches frozen-encoder features, trains one BC policy per
+# encoder and evaluates all of them under the fixed-variation protocol.
+task: reach_block
+# aliases from encoder_defs below, or registry names with optional weights: mae_vit_small:random
+encoders: [mae, mae_random, scratch]
+demos: 20
+variations: 16
+seed: 0
+camera: wrist
+image_size: 224
+# demos and the feature cache live here (default: $MVP_TR_HOME or ~/.cache/mvp_tr)
+data_root: null
+progress: true
+
+encoder_defs:
+  # the project's own MAE, pre-trained on rendered sim frames (python -m recipes.pretrain)
+  mae: {name: mae_vit_tiny, weights: embedded}
+  # the same architecture with random weights: what pre-training adds
+  mae_random: {name: mae_vit_tiny, weights: random}
+  # end-to-end from scratch; a small CNN so the default fits 2 CPU cores (the paper's is ViT-B:
+  # use scratch_vit_base)
+  scratch: {name: scratch_convnet, weights: random}
+  mvp: {name: mae_vit_base, weights: published}
+  clip: {name: clip, weights: published}
+  imagenet: {name: imagenet, weights: published}
+  r3m: {name: r3m, weights: published}
+
+controller:
+  hidden: [256, 128, 64]     # [512, 256, 128] for pick_sink
+  proj_dim: 128
+  normalize: true            # false = MVP's raw units
+
+bc:                          # frozen encoders, cached features (MVP: 400 epochs, 40 warm-up)
+  epochs: 400
+  batch_size: 128
+  lr: 1.0e-3
+  weight_decay: 0.01
+  warmup_epochs: 40
+  seed: ${seed}
+
+bc_end_to_end:               # scratch / finetune on pixels: fewer epochs to fit CPU time
+  epochs: 40
+  batch_size: 64
+  lr: 1.0e-3
+  weight_decay: 0.01
+  warmup_epochs: 4
+  seed: ${seed}
+
+hydra:
+  run:
+    dir: outputs/compare/${task}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/compare/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,40 @@
+"""MAE pre-training entry point: Hydra config -> :func:`mvp_tr.mae.engine.pretrain`.
+
+Examples::
+
+    python -m recipes.pretrain                               # embedded default (sim frames, ViT-tiny)
+    python -m recipes.pretrain model=vit_tiny data.root=/data/frames epochs=2 batch_size=32 \\
+        seed=0 checkpoint_every=100 resume=auto hydra.run.dir=runs/mae_tiny
+    torchrun --standalone --nproc_per_node=2 -m recipes.pretrain model=vit_small data=folder data.root=/data
+    python -m recipes.pretrain model=vit_base data=ego data.base=/datasets   # the paper's Ego mixture
+
+Writes into the Hydra run dir: ``checkpoints/``, ``logs/`` (CSV or TensorBoard scalars),
+``recon/final.png`` and ``encoder.pth`` + ``encoder.safetensors``; prints the run dir last.
+"""
+
+from __future__ import annotations
+
+import hydra
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from mvp_tr.mae.engine import PretrainConfig, pretrain
+
+ConfigStore.instance().store(name="pretrain_schema", node=PretrainConfig)
+
+
+def to_config(cfg: DictConfig) -> PretrainConfig:
+    """The validated :class:`PretrainConfig` of a composed Hydra config (runs ``__post_init__`` checks)."""
+    return OmegaConf.to_object(cfg)
+
+
+@hydra.main(version_base=None, config_path="conf", config_name="pretrain")
+def main(cfg: DictConfig) -> None:
+    run_dir = HydraConfig.get().runtime.output_dir
+    pretrain(to_config(cfg), run_dir)
+    print(run_dir)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,152 @@
+"""Simulated xArm7 tasks: a registry, torchrl envs, gymnasium ids and scripted experts.
+
+Each task is one file in this package that registers itself with :func:`register_task`; every
+registered task is also a gymnasium id ``mvp_tr/<CamelName>-v0``.
+
+Example:
+    >>> from tasks import list_tasks, make_env, expert
+    >>> "reach_block" in list_tasks()
+    True
+    >>> env = make_env("reach_block", cameras=("wrist",), seed=0)
+    >>> env.set_variation(3)
+    >>> td = env.rollout(50, policy=expert("reach_block")(env))
+"""
+
+from __future__ import annotations
+
+import os
+
+# MuJoCo picks its GL backend at import; torchrl imports mujoco too. Headless EGL unless the user chose.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from tasks.base import Task, TaskConfig  # noqa: E402
+
+__all__ = ["register_task", "list_tasks", "make_env", "make_core", "expert", "gym_id", "Task", "TaskConfig"]
+
+_TASKS: dict[str, type[Task]] = {}
+_GYM_IDS: dict[str, str] = {}
+
+
+def _camel(name: str) -> str:
+    return "".join(part.capitalize() for part in name.split("_"))
+
+
+def register_task(name: str, *, gym_id: str | None = None):
+    """Class decorator registering a :class:`tasks.base.Task` subclass under ``name``.
+
+    Args:
+        name: registry name (snake_case), e.g. ``"reach_block"``.
+        gym_id: gymnasium id; default ``mvp_tr/<CamelName>-v0``.
+
+    Example:
+        >>> @register_task("my_task")          # doctest: +SKIP
+        ... class MyTask(Task): ...
+    """
+
+    def deco(cls: type[Task]) -> type[Task]:
+        if not (isinstance(cls, type) and issubclass(cls, Task)):
+            raise TypeError(f"register_task({name!r}) decorates a tasks.base.Task subclass, got {cls!r}")
+        if name in _TASKS and _TASKS[name] is not cls:
+            raise ValueError(f"task {name!r} is already registered by {_TASKS[name].__module__}")
+        cls.name = name
+        _TASKS[name] = cls
+        gid = gym_id or f"mvp_tr/{_camel(name)}-v0"
+        _GYM_IDS[name] = gid
+        import gymnasium
+
+        if gid not in gymnasium.registry:
+            gymnasium.register(id=gid, entry_point="tasks.gym_env:TaskGymEnv", kwargs={"task": name})
+        return cls
+
+    return deco
+
+
+def list_tasks() -> list[str]:
+    """Names of all registered tasks, sorted.
+
+    Example:
+        >>> list_tasks()[:1]
+        ['reach_block']
+    """
+    return sorted(_TASKS)
+
+
+def _task_class(name: str) -> type[Task]:
+    if name not in _TASKS:
+        raise ValueError(f"unknown task {name!r}; available tasks: {list_tasks()}")
+    return _TASKS[name]
+
+
+def gym_id(name: str) -> str:
+    """Gymnasium id of a task, e.g. ``gym_id("reach_block") == "mvp_tr/ReachBlock-v0"``."""
+    _task_class(name)
+    return _GYM_IDS[name]
+
+
+def make_core(name: str, *, seed: int | None = None, **cfg) -> Task:
+    """The bare MuJoCo/numpy task (no torch), shared by the torchrl and gymnasium adapters.
+
+    Args:
+        name: task name from :func:`list_tasks`.
+        seed: seed of the random resets.
+        **cfg: fields of :class:`tasks.base.TaskConfig` (cameras, image_size, max_steps, max_delta, ...).
+
+    Example:
+        >>> core = make_core("reach_block", cameras=("table",), image_size=64)
+        >>> core.reset()["image"]["table"].shape
+        (3, 64, 64)
+    """
+    cls = _task_class(name)
+    return cls(TaskConfig.from_kwargs(name, **cfg), seed=seed)
+
+
+def make_env(name: str, *, cameras=("wrist",), image_size: int = 224, max_steps: int | None = None,
+             seed: int | None = None, render_quality: str = "fast", device="cpu", **cfg):
+    """Build a task as a torchrl ``EnvBase`` (:class:`tasks.torchrl_env.TaskEnv`, batch size ``[]``).
+
+    Args:
+        name: task name from :func:`list_tasks`.
+        cameras: cameras to render, any of ``("wrist", "table")``.
+        image_size: square image side (pixels).
+        max_steps: episode step limit (``None``: the task's default, 50 for reach_block).
+        seed: seed for random resets (also ``env.set_seed``).
+        render_quality: ``"fast"`` (no shadows/multisampling/reflections/skybox) or ``"high"``.
+        device: torch device of the output tensors.
+        **cfg: further :class:`tasks.base.TaskConfig` fields: ``max_delta`` (0.1 rad/step),
+            ``gripper_max_delta`` (0.25/step), ``joint_margin`` (0.05 rad), ``joint_table`` ("X4"),
+            ``control_dt`` (0.2 s), ``timestep`` (0.004 s), ``robot_noise`` (0.1 rad).
+
+    Example:
+        >>> env = make_env("reach_block", cameras=("wrist", "table"), image_size=128, seed=0)
+        >>> env.reset()["observation", "image", "table"].shape
+        torch.Size([3, 128, 128])
+    """
+    from tasks.torchrl_env import TaskEnv
+
+    core = make_core(name, cameras=cameras, image_size=image_size, max_steps=max_steps,
+                     render_quality=render_quality, **cfg)
+    env = TaskEnv(core, device=device)
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def expert(name: str) -> type:
+    """The scripted expert class of a task; ``expert(name)(env)`` is a policy ``TensorDict -> TensorDict``.
+
+    Args:
+        name: task name from :func:`list_tasks`.
+
+    Example:
+        >>> env = make_env("reach_block", seed=0)
+        >>> policy = expert("reach_block")(env)
+        >>> td = env.rollout(50, policy=policy)
+    """
+    cls = _task_class(name)
+    if cls.expert_class is None:
+        raise ValueError(f"task {name!r} has no scripted expert")
+    return cls.expert_class
+
+
+# Each task file registers itself on import.
+from tasks import reach_block  # noqa: E402,F401

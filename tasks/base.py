@@ -1,0 +1,303 @@
+"""The MuJoCo/numpy core shared by every task and by both adapters (torchrl and gymnasium).
+
+A task is one subclass of :class:`Task` that adds its objects to the table-top scene, places them
+for random resets and for the 16 evaluation variations, and says when the episode succeeded.
+Everything else lives here once: the xArm7 scene (``tasks/robots/scene.xml``), the 5 Hz
+delta-joint control through :class:`tasks.safety.SafetyLayer`, the PD servos' physics sub-steps,
+robot initial-pose randomisation, and rendering of the requested cameras with one reused
+``mujoco.Renderer``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from mvp_tr.keys import CAMERAS, NUM_VARIATIONS, RANDOM_VARIATION
+from tasks.safety import SafetyLayer
+
+__all__ = ["HOME", "GRIPPER_TRAVEL", "Task", "TaskConfig", "grid_point", "ROBOTS_DIR"]
+
+ROBOTS_DIR = Path(__file__).resolve().parent / "robots"
+SCENE_XML = ROBOTS_DIR / "scene.xml"
+HOME = np.array([0.0, -0.247, 0.0, 0.909, 0.0, 1.15644, 0.0])  # keyframe "home", rad
+GRIPPER_TRAVEL = 0.0425  # m each finger moves from open (85 mm gap) to closed
+ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
+RENDER_QUALITIES = ("fast", "high")
+
+
+@dataclass
+class TaskConfig:
+    """Settings common to every task (pass any of them to ``make_env(..., **cfg)``).
+
+    Args:
+        cameras: cameras to render, any of ``("wrist", "table")``.
+        image_size: square image side in pixels (16..1024).
+        max_steps: episode step limit; ``None`` uses the task's default.
+        render_quality: ``"fast"`` (no shadows, reflections, skybox; offsamples=0) or ``"high"``.
+        max_delta: per-step cap on each joint's target change, rad (0.1 rad / 200 ms = 0.5 rad/s).
+        gripper_max_delta: per-step cap on the normalised gripper command (0 open .. 1 closed).
+        joint_margin: rad kept from each limit of the xArm7 joint table.
+        joint_table: ``"X4"`` (standard) or ``"X4_1305"`` (serial numbers 1305-8499).
+        control_dt: control period in s (0.2 = 5 Hz); physics sub-steps fill it.
+        timestep: physics time step in s (0.004: 50 sub-steps per control step).
+        robot_noise: half-width (rad) of the uniform noise on each joint around the centre pose
+            for random training resets.
+    """
+
+    cameras: tuple[str, ...] = ("wrist",)
+    image_size: int = 224
+    max_steps: int | None = None
+    render_quality: str = "fast"
+    max_delta: float = 0.1
+    gripper_max_delta: float = 0.25
+    joint_margin: float = 0.05
+    joint_table: str = "X4"
+    control_dt: float = 0.2
+    timestep: float = 0.004
+    robot_noise: float = 0.1
+
+    def __post_init__(self):
+        if isinstance(self.cameras, str):
+            self.cameras = (self.cameras,)
+        self.cameras = tuple(self.cameras)
+        bad = [c for c in self.cameras if c not in CAMERAS]
+        if not self.cameras or bad or len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"cameras={self.cameras!r} is invalid; give distinct names from {CAMERAS}")
+        if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 1024:
+            raise ValueError(f"image_size={self.image_size!r} must be an int in [16, 1024], e.g. 224")
+        if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps < 1):
+            raise ValueError(f"max_steps={self.max_steps!r} must be a positive int or None")
+        if self.render_quality not in RENDER_QUALITIES:
+            raise ValueError(f"render_quality={self.render_quality!r}; choose one of {RENDER_QUALITIES}")
+        substeps = self.control_dt / self.timestep
+        if self.timestep <= 0 or substeps < 1 or abs(substeps - round(substeps)) > 1e-6:
+            raise ValueError(f"control_dt={self.control_dt} must be a positive multiple of timestep={self.timestep}")
+        if not 0.0 <= self.robot_noise <= 0.5:
+            raise ValueError(f"robot_noise={self.robot_noise} rad must be in [0, 0.5]")
+
+    @classmethod
+    def from_kwargs(cls, task_name: str, **kwargs) -> "TaskConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(kwargs) - names)
+        if unknown:
+            raise ValueError(f"unknown option(s) {unknown} for task {task_name!r}; valid: {sorted(names)}")
+        return cls(**kwargs)
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.control_dt / self.timestep))
+
+
+def grid_point(k: int, low, high, n: int = 4) -> np.ndarray:
+    """Centre of cell ``k`` of an ``n x n`` grid over the box ``[low, high]`` (row-major, x first).
+
+    Example:
+        >>> grid_point(0, (0.0, 0.0), (0.4, 0.4))
+        array([0.05, 0.05])
+    """
+    low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+    ix, iy = k // n, k % n
+    return low + (np.array([ix, iy]) + 0.5) * (high - low) / n
+
+
+def _preload_triton() -> None:
+    """Import triton (if installed) before the first EGL context exists.
+
+    Loading triton's bundled LLVM after Mesa's llvmpipe has created an EGL context segfaults the
+    process (seen here with torch 2.14 / triton and Mesa 22.3); torch._dynamo, and so tensordict and
+    torchrl, import triton lazily. Importing it first (~0.3 s) makes any later import order safe.
+    """
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        try:
+            import triton  # noqa: F401
+        except ImportError:
+            pass
+
+
+class Task:
+    """Base class of a table-top xArm7 task (the simulator core, no torch).
+
+    Subclasses set ``name`` (done by ``register_task``), ``default_max_steps``, ``expert_class`` and
+    implement :meth:`add_objects`, :meth:`place_objects` and :meth:`is_success`.
+
+    Args:
+        config: a :class:`TaskConfig`.
+        seed: seed of the random resets (``None``: fresh entropy).
+
+    Example:
+        >>> from tasks import make_core
+        >>> core = make_core("reach_block")
+        >>> obs = core.reset()
+        >>> obs["state"].shape, obs["image"]["wrist"].shape
+        ((8,), (3, 224, 224))
+    """
+
+    name: str = "task"
+    default_max_steps: int = 50
+    expert_class: type | None = None
+    num_variations: int = NUM_VARIATIONS
+    state_dim = 8
+    action_dim = 8
+
+    def __init__(self, config: TaskConfig | None = None, seed: int | None = None):
+        self.config = config or TaskConfig()
+        self.max_steps = self.config.max_steps or self.default_max_steps
+        self.safety = SafetyLayer(max_delta=self.config.max_delta, gripper_max_delta=self.config.gripper_max_delta,
+                                  margin=self.config.joint_margin, table=self.config.joint_table)
+        spec = mujoco.MjSpec.from_file(str(SCENE_XML))
+        self.add_objects(spec)
+        self.model = spec.compile()
+        self.model.opt.timestep = self.config.timestep
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
+        self.arm_dofs = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
+        self.finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
+        self.tcp_site = m.site("tcp").id
+        self.rng = np.random.default_rng(seed)
+        self.variation: int | None = None
+        self.current_variation = RANDOM_VARIATION
+        self.target = np.append(HOME, 0.0)  # [8] absolute joint targets (rad) + gripper (0..1)
+        self.steps = 0
+        self._renderer: mujoco.Renderer | None = None
+        self._scene_flags_set = False
+
+    # ---- to implement by each task -------------------------------------------------------------
+    def add_objects(self, spec: mujoco.MjSpec) -> None:
+        """Add the task's bodies to the scene spec (``spec.worldbody.add_body(...)``)."""
+        raise NotImplementedError
+
+    def place_objects(self, variation: int | None) -> None:
+        """Set the objects' poses in ``self.data`` for variation k, or at random (``self.rng``) for None."""
+        raise NotImplementedError
+
+    def is_success(self) -> bool:
+        """Whether the current state satisfies the task's success criterion."""
+        raise NotImplementedError
+
+    # ---- shared machinery ----------------------------------------------------------------------
+    def seed(self, seed: int | None) -> None:
+        """Reseed the random training resets."""
+        self.rng = np.random.default_rng(seed)
+
+    def set_variation(self, k: int | None) -> None:
+        """Fix the next resets to evaluation variation ``k`` in [0, 16), or ``None`` for random resets."""
+        if k is not None and (isinstance(k, bool) or not isinstance(k, (int, np.integer))
+                              or not 0 <= int(k) < self.num_variations):
+            raise ValueError(f"variation {k!r} is out of range; use an int in [0, {self.num_variations}) or None")
+        self.variation = None if k is None else int(k)
+
+    def centre_pose(self) -> np.ndarray:
+        """Robot joint positions ``[7]`` at the centre of the initial-pose randomisation (home)."""
+        return HOME.copy()
+
+    def reset(self) -> dict:
+        """Reset robot and objects (variation or random) and return the first observation."""
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        q = self.centre_pose()
+        if self.variation is None:
+            q = q + self.rng.uniform(-self.config.robot_noise, self.config.robot_noise, size=7)
+        q = self.safety.clip_target(np.append(q, 0.0))[:7]
+        d.qpos[self.arm_qpos] = q
+        d.qpos[self.finger_qpos] = 0.0
+        self.place_objects(self.variation)
+        self.target = np.append(q, 0.0)
+        self._apply_ctrl()
+        mujoco.mj_forward(m, d)
+        self.steps = 0
+        self.current_variation = RANDOM_VARIATION if self.variation is None else self.variation
+        self.safety.reset()
+        return self.observation()
+
+    def step(self, action) -> tuple[dict, float, bool, bool, dict]:
+        """Apply one 200 ms control step of a delta action ``[8]`` through the safety layer.
+
+        Returns:
+            ``(obs, reward, terminated, truncated, info)``; ``info`` has ``success`` and ``safety_violation``.
+        """
+        self.target, report = self.safety.apply(action, self.target)
+        self._apply_ctrl()
+        m, d = self.model, self.data
+        bad_before = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
+        mujoco.mj_step(m, d, nstep=self.config.substeps)
+        mujoco.mj_forward(m, d)  # positions/sites consistent with the final qpos for reward and render
+        if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number != bad_before:
+            raise RuntimeError(f"{self.name}: MuJoCo became unstable (bad qacc) at step {self.steps}; "
+                               "lower timestep or the PD gains")
+        self.steps += 1
+        success = bool(self.is_success())
+        terminated = success
+        truncated = (not terminated) and self.steps >= self.max_steps
+        info = {"success": success, "safety_violation": self.safety.episode_flagged, "safety": report}
+        return self.observation(), float(success), terminated, truncated, info
+
+    def _apply_ctrl(self) -> None:
+        self.data.ctrl[:7] = self.target[:7]
+        self.data.ctrl[7] = self.target[7] * GRIPPER_TRAVEL
+
+    # ---- observation -----------------------------------------------------------------------------
+    def joint_state(self) -> np.ndarray:
+        """Proprio ``[8]`` float32: 7 joint positions (rad) + gripper (0 open .. 1 closed)."""
+        grip = np.clip(self.data.qpos[self.finger_qpos[0]] / GRIPPER_TRAVEL, 0.0, 1.0)
+        return np.append(self.data.qpos[self.arm_qpos], grip).astype(np.float32)
+
+    def observation(self) -> dict:
+        return {"image": self.render(), "state": self.joint_state(), "variation": self.current_variation}
+
+    def tcp_pos(self) -> np.ndarray:
+        """World position ``[3]`` of the gripper's TCP site."""
+        return self.data.site_xpos[self.tcp_site].copy()
+
+    def render(self) -> dict[str, np.ndarray]:
+        """Render every requested camera: ``{camera: uint8 [3, H, W]}``."""
+        if self._renderer is None:
+            self._make_renderer()
+        images = {}
+        for cam in self.config.cameras:
+            self._renderer.update_scene(self.data, camera=cam)
+            self._renderer.render(out=self._hwc)  # [H, W, 3], reused buffer
+            chw = np.empty((3, *self._hwc.shape[:2]), dtype=np.uint8)
+            np.copyto(chw, self._hwc.transpose(2, 0, 1))  # [3, H, W], fresh array per frame (2x faster than ascontiguousarray)
+            images[cam] = chw
+        return images
+
+    def _make_renderer(self) -> None:
+        _preload_triton()
+        size = self.config.image_size
+        vis = self.model.vis
+        vis.global_.offwidth = max(vis.global_.offwidth, size)
+        vis.global_.offheight = max(vis.global_.offheight, size)
+        fast = self.config.render_quality == "fast"
+        if fast:
+            vis.quality.offsamples = 0
+            vis.quality.shadowsize = 0
+        self._renderer = mujoco.Renderer(self.model, size, size)
+        self._hwc = np.empty((size, size, 3), dtype=np.uint8)
+        flags = self._renderer.scene.flags
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                     mujoco.mjtRndFlag.mjRND_SKYBOX):
+            flags[flag] = 0 if fast else 1
+
+    def close(self) -> None:
+        """Release the renderer's GL context."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ---- helpers for tasks -----------------------------------------------------------------------
+    def set_free_body(self, body: str, pos, yaw: float = 0.0) -> None:
+        """Place a free-joint body at ``pos`` [3] with rotation ``yaw`` (rad) about world z, at rest."""
+        m, d = self.model, self.data
+        jnt = m.body(body).jntadr[0]
+        adr, dof = m.jnt_qposadr[jnt], m.jnt_dofadr[jnt]
+        d.qpos[adr:adr + 3] = pos
+        d.qpos[adr + 3:adr + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        d.qvel[dof:dof + 6] = 0.0

@@ -1,0 +1,143 @@
+"""torchrl adapter: :class:`TaskEnv`, an ``EnvBase`` (batch size ``[]``) over a :class:`tasks.base.Task`."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import Binary, Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from mvp_tr.keys import (ACTION, DONE, OBSERVATION, RANDOM_VARIATION, REWARD, SAFETY_VIOLATION, STATE, SUCCESS,
+                         TERMINATED, TRUNCATED, VARIATION, image_key)
+from tasks.base import Task
+
+__all__ = ["TaskEnv"]
+
+
+class TaskEnv(EnvBase):
+    """A simulated xArm7 task as a torchrl env. Build it with :func:`tasks.make_env`.
+
+    Keys (DESIGN.md): ``("observation", "image", cam)`` uint8 ``[3, H, W]`` per camera,
+    ``("observation", "state")`` float32 ``[8]`` (7 joint positions in rad + gripper 0 open .. 1 closed),
+    ``"variation"`` int64 ``[1]`` (-1 for random resets), ``"action"`` float32 ``[8]`` delta target bounded
+    by the per-step cap, ``"reward"`` float32 ``[1]`` (1 on success), ``"done"/"terminated"/"truncated"``,
+    ``"success"`` and ``"safety_violation"`` bool ``[1]``.
+
+    Args:
+        core: the simulator task.
+        device: device of the output tensors.
+
+    Example:
+        >>> from tasks import make_env
+        >>> env = make_env("reach_block")
+        >>> env.set_variation(0)
+        >>> env.reset()["variation"]
+        tensor([0])
+    """
+
+    batch_locked = True
+
+    def __init__(self, core: Task, device="cpu"):
+        super().__init__(device=device, batch_size=torch.Size([]))
+        self.core = core
+        size = core.config.image_size
+        images = Composite(
+            {cam: Bounded(low=0, high=255, shape=(3, size, size), dtype=torch.uint8, device=self.device)
+             for cam in core.config.cameras},
+            device=self.device)
+        self.observation_spec = Composite(
+            {
+                OBSERVATION: Composite(image=images,
+                                       state=Unbounded(shape=(core.state_dim,), dtype=torch.float32, device=self.device),
+                                       device=self.device),
+                VARIATION: Bounded(low=RANDOM_VARIATION, high=core.num_variations - 1, shape=(1,), dtype=torch.int64,
+                                   device=self.device),
+                SUCCESS: Binary(n=1, shape=(1,), dtype=torch.bool, device=self.device),
+                SAFETY_VIOLATION: Binary(n=1, shape=(1,), dtype=torch.bool, device=self.device),
+            },
+            device=self.device)
+        cap = torch.as_tensor(core.safety.cap, dtype=torch.float32)
+        self.action_spec = Bounded(low=-cap, high=cap, shape=(core.action_dim,), dtype=torch.float32, device=self.device)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(
+            {k: Binary(n=1, shape=(1,), dtype=torch.bool, device=self.device) for k in (DONE, TERMINATED, TRUNCATED)},
+            device=self.device)
+
+    # ---- public attributes -----------------------------------------------------------------------
+    @property
+    def task_name(self) -> str:
+        return self.core.name
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.core.config.cameras
+
+    @property
+    def image_size(self) -> int:
+        return self.core.config.image_size
+
+    @property
+    def state_dim(self) -> int:
+        return self.core.state_dim
+
+    @property
+    def action_dim(self) -> int:
+        return self.core.action_dim
+
+    @property
+    def max_steps(self) -> int:
+        return self.core.max_steps
+
+    @property
+    def num_variations(self) -> int:
+        return self.core.num_variations
+
+    @property
+    def safety(self):
+        """The :class:`tasks.safety.SafetyLayer` every action goes through (``.counts`` per kind)."""
+        return self.core.safety
+
+    def set_variation(self, k: int | None) -> None:
+        """Fix the next resets to evaluation variation ``k`` in [0, 16); ``None`` restores random resets.
+
+        Raises:
+            ValueError: ``k`` is not an int in [0, 16) or None.
+        """
+        self.core.set_variation(k)
+
+    # ---- EnvBase -------------------------------------------------------------------------------
+    def _obs_td(self, obs: dict, success: bool, violation: bool, **extra) -> TensorDict:
+        out = {image_key(cam): torch.from_numpy(img) for cam, img in obs["image"].items()}
+        out.update({
+            STATE: torch.from_numpy(obs["state"]),
+            VARIATION: torch.tensor([obs["variation"]], dtype=torch.int64),
+            SUCCESS: torch.tensor([success]),
+            SAFETY_VIOLATION: torch.tensor([violation]),
+            **extra,
+        })
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _reset(self, tensordict=None, **kwargs) -> TensorDict:
+        false = torch.zeros(1, dtype=torch.bool)
+        return self._obs_td(self.core.reset(), False, False,
+                            **{DONE: false, TERMINATED: false.clone(), TRUNCATED: false.clone()})
+
+    def _step(self, tensordict: TensorDict) -> TensorDict:
+        obs, reward, terminated, truncated, info = self.core.step(tensordict.get(ACTION))
+        return self._obs_td(obs, info["success"], info["safety_violation"],
+                            **{REWARD: torch.tensor([reward], dtype=torch.float32),
+                               TERMINATED: torch.tensor([terminated]), TRUNCATED: torch.tensor([truncated]),
+                               DONE: torch.tensor([terminated or truncated])})
+
+    def _set_seed(self, seed: int | None):
+        self.core.seed(None if seed is None else int(seed))
+        return seed
+
+    def close(self, *, raise_if_closed: bool = True):
+        self.core.close()
+        return super().close(raise_if_closed=raise_if_closed)
+
+    def __repr__(self) -> str:
+        return (f"TaskEnv(task={self.task_name!r}, cameras={self.cameras}, image_size={self.image_size}, "
+                f"max_steps={self.max_steps}, variation={self.core.variation})")
+

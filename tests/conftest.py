@@ -1,0 +1,20 @@
+"""Test-wide settings: offline hubs, headless MuJoCo, a per-session cache dir (never ~/.cache)."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ["HF_HUB_OFFLINE"] = "1"
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _isolated_cache(tmp_path_factory):
+    """Point MVP_TR_HOME at a temporary folder so tests never touch the user's cache."""
+    old = os.environ.get("MVP_TR_HOME")
+    os.environ["MVP_TR_HOME"] = str(tmp_path_factory.mktemp("mvp_tr_home"))
+    yield
+    if old is None:
+        os.environ.pop("MVP_TR_HOME", None)
+    else:
+        os.environ["MVP_TR_HOME"] = old

@@ -1,0 +1,157 @@
+"""Policy, BC trainer, checkpoints, the evaluation protocol and the report, on a fast fake task."""
+
+import json
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+
+from mvp_tr import keys
+from mvp_tr.bc import BCConfig, load_policy, load_policy_weights, param_groups, train_bc, warmup_cosine
+from mvp_tr.checkpoint import CheckpointError, atomic_save
+from mvp_tr.evaluate import Contender, evaluate_protocol
+from mvp_tr.policy import ControllerConfig, MVPController, make_policy
+from mvp_tr.report import build_results, plot_success, write_report, write_results
+from mvp_tr.stats import mcnemar_exact, wilson_interval
+from tests.fake_task import PixelEncoder, PointExpert, PointReachEnv
+
+
+def _demos(n=80, seed=0):
+    env = PointReachEnv(seed=seed)
+    eps = [env.rollout(env.max_steps, PointExpert(env), break_when_any_done=True) for _ in range(n)]
+    return torch.cat(eps, 0)
+
+
+@pytest.fixture(scope="module")
+def demo_frames():
+    frames = _demos()
+    enc = PixelEncoder()
+    frames[keys.feature_key("wrist")] = enc(frames[keys.image_key("wrist")])
+    return frames
+
+
+def test_controller_architecture_is_the_papers():
+    c = MVPController(ControllerConfig(feature_dim=384))
+    linears = [m for m in c.mlp.modules() if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [(256, 256), (256, 128), (128, 64), (64, 8)]
+    assert sum(isinstance(m, torch.nn.SELU) for m in c.mlp.modules()) == 3
+    assert (c.feature_proj.in_features, c.feature_proj.out_features) == (384, 128)
+    assert (c.state_proj.in_features, c.state_proj.out_features) == (8, 128)
+
+
+def test_param_groups_skip_norm_bias_tokens():
+    m = torch.nn.Module()
+    m.lin = torch.nn.Linear(4, 4)
+    m.norm = torch.nn.LayerNorm(4)
+    m.cls_token = torch.nn.Parameter(torch.zeros(1, 1, 4))
+    decay, no_decay = param_groups(m, 0.05)
+    assert [p.shape for p in decay["params"]] == [torch.Size([4, 4])]
+    assert len(no_decay["params"]) == 4 and no_decay["weight_decay"] == 0.0
+
+
+def test_warmup_cosine_shape():
+    f = [warmup_cosine(s, 100, 10) for s in range(100)]
+    assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)
+    assert f[10] == pytest.approx(1.0) and f[-1] < 0.01
+    assert all(a >= b for a, b in zip(f[10:], f[11:]))
+
+
+def test_bc_loss_falls_tenfold_and_policy_succeeds(demo_frames, tmp_path):
+    torch.manual_seed(0)
+    policy = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim))
+    res = train_bc(policy, demo_frames, BCConfig(epochs=300, batch_size=64, warmup_epochs=10), out_dir=tmp_path,
+                   progress=False)
+    assert res.final_loss < res.first_loss / 10, res.epoch_losses[::10]
+    assert (tmp_path / "policy.pt").exists()
+    # evaluate: the frozen encoder runs in front of the trained controller
+    enc = TensorDictModule(PixelEncoder(), in_keys=[keys.image_key("wrist")], out_keys=[keys.feature_key("wrist")])
+    trials = evaluate_protocol(PointReachEnv(seed=1), {"bc": Contender(TensorDictSequential(enc, policy))},
+                               variations=16, seed=3, progress=False)
+    assert [t.variation for t in trials["bc"]] == list(range(16))
+    assert sum(t.success for t in trials["bc"]) >= 13
+
+
+class _Recorder(torch.nn.Module):
+    """Records (model, variation, first state) for every trial to check the protocol's order."""
+
+    def __init__(self, name, log, env):
+        super().__init__()
+        self.name, self.log, self.env = name, log, env
+
+    def forward(self, td):
+        if self.env.t == 0:
+            self.log.append((self.name, int(td[keys.VARIATION]), td[keys.STATE].clone(), self.env.target.clone()))
+        td["action"] = torch.zeros(8)
+        return td
+
+
+def test_protocol_runs_all_models_per_variation_from_the_same_start():
+    env, log = PointReachEnv(max_steps=3), []
+    contenders = {n: Contender(_Recorder(n, log, env)) for n in ("a", "b", "c")}
+    out = evaluate_protocol(env, contenders, variations=4, seed=7, progress=False)
+    assert [(n, v) for n, v, _, _ in log] == [(n, k) for k in range(4) for n in ("a", "b", "c")]
+    for k in range(4):
+        same = [e for e in log if e[1] == k]
+        assert all(torch.equal(same[0][2], e[2]) and torch.equal(same[0][3], e[3]) for e in same)
+    assert all(len(v) == 4 and not any(t.success for t in v) for v in out.values())
+    assert env._variation is None  # training resets restored afterwards
+    with pytest.raises(ValueError, match="variations must be an integer in \\[1, 16\\]"):
+        evaluate_protocol(env, contenders, variations=17, progress=False)
+    with pytest.raises(ValueError, match="variations"):
+        evaluate_protocol(env, contenders, variations=0, progress=False)
+
+
+def test_report_files(tmp_path):
+    outcomes = {"mae": [True] * 12 + [False] * 4, "scratch": [False] * 10 + [True] * 6}
+    encs = {"mae": {"name": "mae_vit_tiny", "weights": "pretrained here on 100 sim frames, 1 epochs"},
+            "scratch": {"name": "scratch_convnet", "weights": "random init (seed 0)"}}
+    res = build_results(task="reach_block", demos=20, seed=0, outcomes=outcomes, encoders=encs)
+    write_results(res, tmp_path)
+    write_report(res, tmp_path)
+    png = plot_success(res, tmp_path)
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert doc["encoders"]["mae"]["success_rate"] == 0.75 and len(doc["encoders"]["mae"]["successes"]) == 16
+    assert doc["variations"] == 16 and doc["encoders"]["scratch"]["ci95"][0] < 0.375 < doc["encoders"]["scratch"]["ci95"][1]
+    md = (tmp_path / "report.md").read_text()
+    assert "random init (seed 0)" in md and "75.0% (12/16)" in md
+    assert png.stat().st_size > 1000 and png.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="same variations"):
+        build_results(task="t", demos=1, seed=0, outcomes={"a": [True], "b": [True, False]}, encoders=encs)
+
+
+def test_checkpoint_round_trip_and_wrong_architecture(demo_frames, tmp_path):
+    policy = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim))
+    train_bc(policy, demo_frames, BCConfig(epochs=2), out_dir=tmp_path, progress=False)
+    again = load_policy(tmp_path / "policy.pt")
+    td = demo_frames[:5].select(keys.feature_key("wrist"), keys.STATE)
+    torch.testing.assert_close(again(td.clone())["action"], policy(td.clone())["action"])
+    other = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim, hidden=[512, 256, 128]))
+    with pytest.raises(CheckpointError, match="another architecture"):
+        load_policy_weights(other, tmp_path / "policy.pt")
+    atomic_save({"model": {}}, tmp_path / "junk.pt")
+    with pytest.raises(CheckpointError, match="not a mvp_tr policy"):
+        load_policy(tmp_path / "junk.pt")
+
+
+def test_bc_rejects_nan_and_missing_keys(demo_frames):
+    policy = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim))
+    with pytest.raises(KeyError, match="lacks"):
+        train_bc(policy, demo_frames.exclude(keys.feature_key("wrist")), BCConfig(epochs=1), progress=False)
+    bad = demo_frames.select(keys.feature_key("wrist"), keys.STATE, keys.ACTION).contiguous()
+    bad["action"][0, 0] = float("nan")
+    with pytest.raises(ValueError, match="action.*NaN"):
+        train_bc(policy, bad, BCConfig(epochs=1, batch_size=len(bad)), progress=False)
+    huge = demo_frames.select(keys.feature_key("wrist"), keys.STATE, keys.ACTION).contiguous()
+    huge["action"][0] = 1e30
+    with pytest.raises(FloatingPointError, match="nothing was saved"):
+        train_bc(policy, huge, BCConfig(epochs=3, lr=1e3, batch_size=len(huge)), progress=False)
+
+
+def test_wilson_and_mcnemar():
+    assert wilson_interval(0, 16)[0] == 0.0 and wilson_interval(16, 16)[1] == 1.0
+    lo, hi = wilson_interval(12, 16)
+    assert lo == pytest.approx(0.5050, abs=1e-3) and hi == pytest.approx(0.8982, abs=1e-3)
+    assert mcnemar_exact([True] * 16, [True] * 16) == 1.0
+    assert mcnemar_exact([True] * 8 + [False] * 8, [False] * 16) == pytest.approx(2 / 256)
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)

@@ -1,0 +1,86 @@
+"""recipes.collect: records real ReachBlock expert demos at demo_dir(...), reuses them, clear errors."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from mvp_tr import keys as K
+from mvp_tr.data import EpisodeDataset, demo_dir
+
+REPO = Path(__file__).resolve().parents[1]
+CONF = str(REPO / "recipes" / "conf")
+
+
+def cfg(*overrides):
+    with initialize_config_dir(version_base=None, config_dir=CONF):
+        return compose("collect", overrides=["progress=false", *overrides])
+
+
+def test_collect_command_writes_reusable_demos(tmp_path):
+    data_root, run_dir = tmp_path / "demos", tmp_path / "run"
+    cmd = [sys.executable, "-m", "recipes.collect", "task=reach_block", "demos=2", "image_size=32", "seed=3",
+           f"data_root={data_root}", f"hydra.run.dir={run_dir}", "progress=false"]
+    out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    expected = demo_dir("reach_block", ["wrist"], 32, 3, data_root=data_root)
+    assert out.stdout.strip().splitlines()[-1] == str(expected)
+    assert not list(run_dir.rglob("episode_*"))                 # demos live outside the run dir
+    ds = EpisodeDataset(expected)
+    assert len(ds) == 2 and ds.meta["task"] == "reach_block" and ds.meta["image_size"] == 32
+    assert ds.meta["num_episodes"] == 2 and ds.meta["seed"] == 3
+    for i in range(2):
+        ep = ds.episode(i)
+        assert bool(ep[K.NEXT_SUCCESS][-1]) and ep[K.image_key("wrist")].shape[1:] == (3, 32, 32)
+        assert ep[K.ACTION].shape[-1] == 8 and ep[K.STATE].shape[-1] == 8
+
+    from recipes.collect import run                            # same config, in-process: reused as is
+    attempts = ds.meta["attempts"]
+    again = run(cfg("demos=2", "image_size=32", "seed=3", f"data_root={data_root}"))
+    assert again.fingerprint == ds.fingerprint
+    assert EpisodeDataset(expected).meta["attempts"] == attempts
+    more = run(cfg("demos=3", "image_size=32", "seed=3", f"data_root={data_root}"))
+    assert len(more) == 3 and more.root == expected
+
+
+@pytest.mark.parametrize("override, message", [
+    ("demos=0", "demos must be a positive number of episodes, got 0"),
+    ("image_size=-4", "image_size must be a positive int"),
+    ("cameras=[]", "cameras must be a non-empty list"),
+])
+def test_bad_config_fails_before_the_simulator(tmp_path, override, message):
+    from recipes.collect import run
+
+    with pytest.raises(ValueError, match=message):
+        run(cfg(override, f"data_root={tmp_path}"))
+    assert not any(tmp_path.iterdir())
+
+
+def test_unknown_task_is_one_line(tmp_path, monkeypatch):
+    from recipes.collect import main
+
+    monkeypatch.setattr(sys, "argv", ["recipes.collect", "task=nope", "demos=1", f"data_root={tmp_path}",
+                                      f"hydra.run.dir={tmp_path / 'run'}", "hydra/job_logging=disabled"])
+    with pytest.raises(SystemExit) as exit_info:
+        main()
+    message = str(exit_info.value.code)
+    assert message.startswith("recipes.collect: unknown task 'nope'") and "\n" not in message
+
+
+def test_demo_dir_is_keyed_by_task_cameras_size_seed(tmp_path):
+    a = demo_dir("reach_block", ["wrist", "table"], 224, 0, data_root=tmp_path)
+    assert a == demo_dir("reach_block", ("table", "wrist"), 224, 0, data_root=tmp_path)
+    assert a.name == "reach_block-table+wrist-224px-seed0"
+    others = {demo_dir("reach_block", ["wrist"], 224, 0, data_root=tmp_path),
+              demo_dir("reach_block", ["wrist", "table"], 128, 0, data_root=tmp_path),
+              demo_dir("reach_block", ["wrist", "table"], 224, 1, data_root=tmp_path),
+              demo_dir("pick_sink", ["wrist", "table"], 224, 0, data_root=tmp_path)}
+    assert a not in others and len(others) == 4
+    assert demo_dir("reach_block", "wrist", 224, 0).parent.name == "demos"   # default: the user cache

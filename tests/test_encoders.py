@@ -1,0 +1,322 @@
+"""Encoder registry, Encoder semantics, preprocessing, precision and safe strict loading (offline, CPU)."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import time
+
+import pytest
+import timm
+import torch
+
+from encoders import create_encoder, declare_checkpoint, get_cfg, list_aliases, list_encoders
+from encoders.mae import build_vit, checkpoint_meta
+from mvp_tr.checkpoint import CheckpointError, atomic_save, record_sha256, save_state_dict_file, sha256_file
+
+
+def _imgs(n=2, h=60, w=80, seed=0):
+    return torch.randint(0, 256, (n, 3, h, w), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed))
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("MVP_TR_HOME", str(tmp_path / "cache"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+
+
+def _timm_ref(name, seed=0, **kw):
+    torch.manual_seed(seed)
+    return timm.create_model(name, pretrained=False, num_classes=0, **kw).eval()
+
+
+def _mae_sd(ref):
+    """A MAE-pretraining-style state dict: encoder + decoder keys + mask token."""
+    sd = dict(ref.state_dict())
+    d = ref.embed_dim
+    sd["mask_token"] = torch.zeros(1, 1, 512)
+    sd["decoder_embed.weight"] = torch.randn(512, d)
+    sd["decoder_pred.bias"] = torch.randn(768)
+    return sd
+
+
+# ------------------------------------------------------------------ registry
+def test_registry_names_aliases_and_unknown():
+    names = list_encoders()
+    assert {"mae_vit_tiny", "mae_vit_small.mvp_hoi", "mae_vit_base.mvp_ego", "mae_vit_large_256.mvp_ego",
+            "scratch_convnet", "scratch_vit_base", "scratch_resnet18", "scratch_resnet50"} <= set(names)
+    assert list_encoders("scratch") == sorted(n for n in names if n.startswith("scratch_"))
+    assert list_aliases()["mae"] == "mae_vit_base.mvp_ego" and list_aliases()["scratch"] == "scratch_vit_base"
+    assert get_cfg("mae_vit_small").name == "mae_vit_small.mvp_hoi"  # untagged -> default tag, like timm
+    c = get_cfg("mae_vit_small.mvp_hoi")
+    assert (c.params["num_heads"], c.embed_dim, c.input_size) == (12, 384, 224)
+    big = get_cfg("mae_vit_large_256")
+    assert (big.input_size, big.params["num_heads"], big.embed_dim) == (256, 16, 1024)
+    with pytest.raises(ValueError, match=r"unknown encoder 'mae_vit_smal'.*did you mean.*mae_vit_small"):
+        create_encoder("mae_vit_smal")
+    with pytest.raises(ValueError, match="unknown encoder family"):
+        list_encoders("nope")
+    with pytest.raises(ValueError, match="feature mode"):
+        create_encoder("mae_vit_tiny", feature="avg")
+    with pytest.raises(ValueError, match="precision"):
+        create_encoder("mae_vit_tiny", precision="fp16")
+    with pytest.raises(ValueError, match="weights must be"):
+        create_encoder("mae_vit_tiny", weights=None)
+
+
+def test_mvp_vits_has_12_heads_and_timm_layout():
+    vit = build_vit("vit_small")
+    assert vit.blocks[0].attn.num_heads == 12 and vit.embed_dim == 384 and vit.num_classes == 0
+    assert vit.norm.eps == 1e-6 and vit.blocks[0].attn.qkv.bias is not None
+    assert build_vit("vit_large_256").pos_embed.shape == (1, 257, 1024)
+    ref = _timm_ref("vit_small_patch16_224", num_heads=12)
+    assert set(ref.state_dict()) == set(vit.state_dict())
+
+
+def test_every_entry_builds_random_and_maps_uint8_to_features():
+    for name in list_encoders():
+        cfg = get_cfg(name)
+        enc = create_encoder(name, precision="bf16" if not cfg.trainable else "fp32")
+        out = enc(_imgs(2, 40, 56))
+        assert out.shape == (2, cfg.embed_dim) and out.dtype == torch.float32, name
+        assert torch.isfinite(out).all(), name
+        assert enc.weights_id == "random-seed0" and enc.weights_description == "random init (seed 0)"
+        assert enc.embed_dim == cfg.embed_dim and enc.name == name
+        del enc
+
+
+def test_random_init_is_seeded_and_leaves_global_rng_alone():
+    x = _imgs(2)
+    torch.manual_seed(123)
+    before = torch.rand(1)
+    torch.manual_seed(123)
+    a = create_encoder("mae_vit_tiny", seed=0, precision="fp32")(x)
+    after = torch.rand(1)
+    b = create_encoder("mae_vit_tiny", seed=0, precision="fp32")(x)
+    c = create_encoder("mae_vit_tiny", seed=1, precision="fp32")(x)
+    assert torch.equal(before, after)
+    assert torch.equal(a, b) and (a - c).abs().max() > 1e-2
+    f0 = create_encoder("mae_vit_tiny", seed=0).fingerprint
+    assert f0 == create_encoder("mae_vit_tiny", seed=0).fingerprint != create_encoder("mae_vit_tiny", seed=1).fingerprint
+    assert f0 != create_encoder("mae_vit_tiny", seed=0, feature="mean").fingerprint
+
+
+# ------------------------------------------------------------------ semantics
+def test_frozen_stays_frozen_finetune_and_scratch_train():
+    enc = create_encoder("mae_vit_tiny")
+    enc.train()
+    assert not enc.trainable and not enc.training and not any(p.requires_grad for p in enc.parameters())
+    assert not enc(_imgs(1)).requires_grad
+    ft = create_encoder("mae_vit_tiny", finetune=True)
+    ft.train()
+    assert ft.trainable and ft.training and ft.precision == "fp32"
+    ft(_imgs(2)).pow(2).sum().backward()  # (a plain sum of LayerNorm outputs has zero gradient)
+    assert ft.backbone.vit.blocks[0].attn.qkv.weight.grad.abs().sum() > 0
+    sc = create_encoder("scratch_convnet")
+    assert sc.trainable and all(p.requires_grad for p in sc.parameters())
+    sc(_imgs(2)).pow(2).sum().backward()
+    assert all(p.grad is not None for p in sc.parameters())
+    with pytest.raises(ValueError, match="uint8"):
+        enc(torch.rand(1, 3, 8, 8))
+
+
+def test_preprocess_passthrough_resize_and_crop():
+    enc = create_encoder("mae_vit_tiny", precision="fp32")
+    x = _imgs(2, 224, 224)
+    mean, std = torch.tensor(enc.cfg.mean).view(1, 3, 1, 1), torch.tensor(enc.cfg.std).view(1, 3, 1, 1)
+    torch.testing.assert_close(enc.preprocess(x), (x.float() / 255 - mean) / std, rtol=0, atol=1e-5)  # no resize
+    assert enc.preprocess(_imgs(3, 120, 160)).shape == (3, 3, 224, 224)
+    # "shortest" rule == torchvision Resize(int) + CenterCrop on the same tensor
+    import torchvision.transforms.v2.functional as TF
+
+    enc.cfg = enc.cfg.replace(resize="shortest", resize_size=248, interpolation="bicubic")
+    y = _imgs(2, 120, 200)
+    ref = TF.center_crop(TF.resize(y.float(), [248], interpolation=TF.InterpolationMode.BICUBIC, antialias=True)
+                         .clamp(0, 255), [224, 224])
+    torch.testing.assert_close(enc.preprocess(y), (ref / 255 - mean) / std, rtol=0, atol=1e-4)
+
+
+def test_feature_modes_and_leading_dims():
+    x = _imgs(6, 32, 32).view(2, 3, 3, 32, 32)
+    cls = create_encoder("mae_vit_tiny", precision="fp32")
+    mean = create_encoder("mae_vit_tiny", precision="fp32", feature="mean")
+    patch = create_encoder("mae_vit_tiny", precision="fp32", feature="patch")
+    p = patch(x)
+    assert p.shape == (2, 3, 196, 192) and patch.feature_shape == (196, 192)
+    torch.testing.assert_close(mean(x), p.mean(-2), rtol=0, atol=1e-5)
+    ref = cls.backbone.vit.forward_features(cls.preprocess(x))[:, 0].view(2, 3, 192)
+    torch.testing.assert_close(cls(x), ref, rtol=0, atol=1e-5)
+
+
+def test_bf16_features_within_1e2_of_fp32():
+    x = _imgs(4, 96, 96)
+    f32 = create_encoder("mae_vit_small", precision="fp32")
+    b16 = create_encoder("mae_vit_small", precision="bf16")
+    a, b = f32(x), b16(x)
+    assert b.dtype == torch.float32 and b16.precision == "bf16"
+    rel = (a - b).norm() / a.norm()
+    assert rel < 1e-2, float(rel)
+
+
+# ------------------------------------------------------------------ local files
+def test_local_mae_container_equals_reference_timm_forward(tmp_path):
+    ref = _timm_ref("vit_tiny_patch16_224", seed=3)  # timm's own ViT-Ti: 192/12/3, like MVP's layout
+    path = tmp_path / "enc.pth"
+    meta = checkpoint_meta("vit_tiny", description="pretrained here on 40 sim frames, 2 epochs")
+    atomic_save({"model": _mae_sd(ref), "meta": meta, "epoch": 2}, path)
+    enc = create_encoder("mae_vit_tiny", weights=str(path), precision="fp32")
+    x = _imgs(3, 100, 120)
+    with torch.no_grad():
+        want = ref(enc.preprocess(x))  # CLS after the final LayerNorm
+    torch.testing.assert_close(enc(x), want, rtol=0, atol=1e-5)
+    sha = sha256_file(path)
+    assert enc.weights_id == sha and enc.weights == str(path)
+    assert str(path) in enc.weights_description and sha[:12] in enc.weights_description
+    assert "pretrained here on 40 sim frames, 2 epochs" in enc.weights_description
+    # bare state dict
+    bare = tmp_path / "bare.pt"
+    torch.save(ref.state_dict(), bare)
+    torch.testing.assert_close(create_encoder("mae_vit_tiny", weights=bare, precision="fp32")(x), want, rtol=0, atol=1e-5)
+
+
+def test_safetensors_twin_is_preferred(tmp_path):
+    a, b = _timm_ref("vit_tiny_patch16_224", seed=1), _timm_ref("vit_tiny_patch16_224", seed=2)
+    atomic_save({"model": a.state_dict()}, tmp_path / "w.pth")
+    save_state_dict_file(b.state_dict(), tmp_path / "w.safetensors", metadata={"description": "st twin"})
+    enc = create_encoder("mae_vit_tiny", weights=tmp_path / "w.pth", precision="fp32")
+    x = _imgs(2, 224, 224)
+    with torch.no_grad():
+        torch.testing.assert_close(enc(x), b(enc.preprocess(x)), rtol=0, atol=1e-5)
+    assert "w.safetensors" in enc.weights_description and "st twin" in enc.weights_description
+
+
+def test_wrong_shape_checkpoint_names_the_file(tmp_path):
+    path = tmp_path / "small.pth"
+    atomic_save({"model": build_vit("vit_small").state_dict()}, path)
+    with pytest.raises(CheckpointError, match=r"small\.pth.*(shape|does not fit)"):
+        create_encoder("mae_vit_tiny", weights=path)
+    extra = tmp_path / "extra.pth"
+    sd = dict(build_vit("vit_tiny").state_dict(), **{"head.weight": torch.zeros(10, 192)})
+    atomic_save({"model": sd}, extra)
+    with pytest.raises(CheckpointError, match=r"extra\.pth.*unexpected keys \['head.weight'\]"):
+        create_encoder("mae_vit_tiny", weights=extra)
+    missing = tmp_path / "missing.pth"
+    atomic_save({"model": {k: v for k, v in build_vit("vit_tiny").state_dict().items() if k != "norm.weight"}}, missing)
+    with pytest.raises(CheckpointError, match=r"missing\.pth.*missing keys \['norm.weight'\]"):
+        create_encoder("mae_vit_tiny", weights=missing)
+
+
+def test_12_vs_6_heads_trap_is_caught(tmp_path):
+    six = _timm_ref("vit_small_patch16_224", seed=0)  # timm ViT-S: 6 heads, same shapes as MVP's 12
+    assert six.blocks[0].attn.num_heads == 6
+    declared = tmp_path / "six.pth"
+    atomic_save({"model": six.state_dict(), "meta": {"arch": "vit_small_patch16_224", "num_heads": 6}}, declared)
+    with pytest.raises(CheckpointError, match=r"six\.pth declares a different architecture.*num_heads=6 \(entry has 12\)"):
+        create_encoder("mae_vit_small", weights=declared)
+    unlabelled = tmp_path / "unlabelled.pth"
+    atomic_save({"model": six.state_dict()}, unlabelled)
+    with pytest.raises(CheckpointError, match=r"unlabelled\.pth declares no architecture.*declare_checkpoint"):
+        create_encoder("mae_vit_small", weights=unlabelled)
+    # declared as MVP ViT-S (12 heads) it loads, and equals a 12-head reference forward
+    twelve = _timm_ref("vit_small_patch16_224", seed=4, num_heads=12)
+    mine = tmp_path / "mine.pth"
+    atomic_save({"model": _mae_sd(twelve)}, mine)
+    out = declare_checkpoint(mine, "mae_vit_small", description="my 12-head ViT-S")
+    enc = create_encoder("mae_vit_small", weights=out, precision="fp32")
+    x = _imgs(2, 224, 224)
+    with torch.no_grad():
+        torch.testing.assert_close(enc(x), twelve(enc.preprocess(x)), rtol=0, atol=1e-5)
+        assert (six(enc.preprocess(x)) - enc(x)).abs().max() > 1e-3  # the 6-head reading really differs
+    assert "my 12-head ViT-S" in enc.weights_description
+
+
+class _Evil:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_malicious_pickle_refused_and_side_effect_never_happens(tmp_path):
+    marker = tmp_path / "pwned"
+    path = tmp_path / "evil.pth"
+    with open(path, "wb") as f:
+        pickle.dump({"model": _Evil(str(marker))}, f)
+    torch_path = tmp_path / "evil_torch.pth"
+    torch.save({"model": {"w": _Evil(str(marker))}}, torch_path)
+    for p in (path, torch_path):
+        with pytest.raises(CheckpointError, match=rf"{p.name}.*refused for safety|{p.name}.*not a torch"):
+            create_encoder("mae_vit_tiny", weights=p)
+    assert not marker.exists()
+    # through the published path too: a recorded hash does not make it loadable
+    from encoders.weights import published_cache_path
+
+    cfg = get_cfg("mae_vit_small.mvp_hoi")
+    dest = published_cache_path(cfg)
+    dest.write_bytes(torch_path.read_bytes())
+    record_sha256(cfg.file, sha256_file(dest))
+    with pytest.raises(CheckpointError, match="refused for safety"):
+        create_encoder("mae_vit_small.mvp_hoi", weights="published")
+    assert not marker.exists()
+
+
+def test_truncated_zero_length_and_wrong_hash_rejected(tmp_path, monkeypatch):
+    good = tmp_path / "good.pth"
+    atomic_save({"model": build_vit("vit_tiny").state_dict()}, good)
+    trunc = tmp_path / "trunc.pth"
+    trunc.write_bytes(good.read_bytes()[:-1])
+    empty = tmp_path / "empty.pth"
+    empty.write_bytes(b"")
+    for p in (trunc, empty, tmp_path / "absent.pth"):
+        with pytest.raises(CheckpointError, match=p.name):
+            create_encoder("mae_vit_tiny", weights=p)
+    # published: the MVP md5 prefix does not match a stand-in placed in the cache -> rejected, not kept
+    from encoders.weights import published_cache_path
+
+    cfg = get_cfg("mae_vit_small.mvp_hoi")
+    dest = published_cache_path(cfg)
+    dest.write_bytes(good.read_bytes())
+    with pytest.raises(CheckpointError, match=rf"{cfg.file}.*md5"):
+        create_encoder("mae_vit_small.mvp_hoi", weights="published")
+    assert not dest.exists()
+    # a verified download (file:// URL) with a wrong pinned sha256 is not kept in the cache either
+    monkeypatch.delenv("HF_HUB_OFFLINE")
+    from encoders.weights import fetch_published
+
+    bad = cfg.replace(url=good.as_uri(), sha256="0" * 64, md5_prefix=None)
+    with pytest.raises(CheckpointError, match=rf"{cfg.file}.*sha256"):
+        fetch_published(bad)
+    assert not dest.exists() and not list(dest.parent.glob("*.part"))
+    ok = cfg.replace(url=good.as_uri(), sha256=sha256_file(good), md5_prefix=None)
+    assert fetch_published(ok) == dest and sha256_file(dest) == sha256_file(good)
+
+
+def test_published_offline_fails_at_once_with_file_url_and_cache_path():
+    cfg = get_cfg("mae_vit_base.mvp_ego")
+    t = time.perf_counter()
+    with pytest.raises(CheckpointError) as e:
+        create_encoder("mae", weights="published")
+    assert time.perf_counter() - t < 5
+    msg = str(e.value)
+    assert cfg.file in msg and cfg.url in msg and os.environ["MVP_TR_HOME"] in msg
+    with pytest.raises(ValueError, match="no published weights"):
+        create_encoder("mae_vit_tiny", weights="published")
+
+
+def test_published_mvp_stand_in_loads_exactly(tmp_path):
+    """A 12-head ViT-S stand-in in MVP's container, placed in the cache with its hash recorded."""
+    from encoders.weights import published_cache_path
+
+    twelve = _timm_ref("vit_small_patch16_224", seed=5, num_heads=12)
+    cfg = get_cfg("mae_vit_small.mvp_hoi")
+    dest = published_cache_path(cfg)
+    atomic_save({"model": _mae_sd(twelve)}, dest)
+    record_sha256(cfg.file, sha256_file(dest))
+    enc = create_encoder("mae_vit_small.mvp_hoi", weights="published", precision="fp32")
+    x = _imgs(2, 224, 224)
+    with torch.no_grad():
+        torch.testing.assert_close(enc(x), twelve(enc.preprocess(x)), rtol=0, atol=1e-5)
+    assert enc.weights_description.startswith("published mvp_hoi weights") and enc.weights_id == sha256_file(dest)
+    # the same file given as a local path is recognised by its recorded hash: no declaration needed
+    assert create_encoder("mae_vit_small", weights=dest, precision="fp32").weights_id == enc.weights_id

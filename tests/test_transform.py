@@ -1,0 +1,217 @@
+"""EncoderTransform against torchrl's transform test contract (TransformBase), on CPU.
+
+A tiny torchrl-native env of our own emits random uint8 frames at ("observation", "image",
+"wrist"), so these tests depend on nothing but encoders/ and the base keys.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.data import Bounded, Categorical, Composite, LazyTensorStorage, ReplayBuffer, Unbounded
+from torchrl.envs import Compose, EnvBase, ParallelEnv, SerialEnv, TransformedEnv, UnsqueezeTransform
+from torchrl.envs.utils import check_env_specs
+
+from encoders import EncoderTransform, create_encoder
+from mvp_tr.keys import STATE, feature_key, image_key, next_key
+
+IMG, FEAT = image_key("wrist"), feature_key("wrist")
+H, W = 24, 32
+
+
+class ImageEnv(EnvBase):
+    """Random uint8 wrist frames [3, H, W] and an 8-d state; episodes end after ``max_steps``."""
+
+    def __init__(self, max_steps: int = 4, seed: int = 0):
+        super().__init__(batch_size=torch.Size([]))
+        obs = Composite()
+        obs[IMG] = Bounded(0, 255, (3, H, W), dtype=torch.uint8)
+        obs[STATE] = Unbounded((8,))
+        obs["steps"] = Unbounded((1,), dtype=torch.int64)
+        self.observation_spec = obs
+        self.action_spec = Bounded(-1.0, 1.0, (8,))
+        self.reward_spec = Unbounded((1,))
+        self.full_done_spec = Composite(done=Categorical(2, (1,), dtype=torch.bool),
+                                        terminated=Categorical(2, (1,), dtype=torch.bool))
+        self.max_steps = max_steps
+        self._set_seed(seed)
+
+    def _obs(self, steps: int) -> TensorDict:
+        td = TensorDict({"steps": torch.tensor([steps])}, [])
+        td[IMG] = torch.randint(0, 256, (3, H, W), dtype=torch.uint8, generator=self.rng)
+        td[STATE] = torch.randn(8, generator=self.rng)
+        return td
+
+    def _reset(self, tensordict=None, **kwargs):
+        td = self._obs(0)
+        td["done"] = torch.zeros(1, dtype=torch.bool)
+        td["terminated"] = torch.zeros(1, dtype=torch.bool)
+        return td
+
+    def _step(self, tensordict):
+        steps = int(tensordict["steps"].item()) + 1
+        td = self._obs(steps)
+        done = torch.tensor([steps >= self.max_steps])
+        td["done"], td["terminated"] = done, done.clone()
+        td["reward"] = torch.zeros(1)
+        return td
+
+    def _set_seed(self, seed):
+        self.rng = torch.Generator().manual_seed(int(seed or 0))
+        return seed
+
+
+def _encoder(name="scratch_convnet", **kw):
+    kw.setdefault("precision", "fp32")
+    return create_encoder(name, **kw)
+
+
+@pytest.fixture(scope="module")
+def frozen():
+    return _encoder("mae_vit_tiny")
+
+
+def _make_transformed_env():
+    return TransformedEnv(ImageEnv(), EncoderTransform(_encoder("mae_vit_tiny")))
+
+
+def _images(*lead):
+    return torch.randint(0, 256, (*lead, 3, H, W), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+
+
+# ------------------------------------------------------------------ env contract
+def test_single_trans_env_check(frozen):
+    env = TransformedEnv(ImageEnv(), EncoderTransform(frozen))
+    check_env_specs(env)
+    spec = env.observation_spec[FEAT]
+    assert isinstance(spec, Unbounded) and spec.shape == (192,) and spec.dtype == torch.float32
+    reset = env.reset()
+    assert reset[FEAT].shape == (192,)  # _reset encodes the first frame too
+    torch.testing.assert_close(reset[FEAT], frozen(reset[IMG]), rtol=0, atol=1e-6)
+    r = env.rollout(3)
+    assert r[FEAT].shape == (3, 192) and r[next_key(FEAT)].shape == (3, 192)
+    torch.testing.assert_close(r[next_key(FEAT)], frozen(r[next_key(IMG)]), rtol=0, atol=1e-6)
+
+
+def test_serial_trans_env_check():
+    env = SerialEnv(2, _make_transformed_env)
+    check_env_specs(env)
+    assert env.rollout(2)[FEAT].shape == (2, 2, 192)
+    env.close()
+
+
+def test_trans_serial_env_check(frozen):
+    env = TransformedEnv(SerialEnv(2, ImageEnv), EncoderTransform(frozen, del_keys=True))
+    check_env_specs(env)
+    r = env.rollout(2)
+    assert r[FEAT].shape == (2, 2, 192) and IMG not in r.keys(True)
+    assert IMG not in env.observation_spec.keys(True)
+    env.close()
+
+
+@pytest.mark.slow
+def test_parallel_trans_env_check():
+    env = ParallelEnv(2, _make_transformed_env, mp_start_method="fork")
+    try:
+        check_env_specs(env)
+        assert env.rollout(2)[FEAT].shape == (2, 2, 192)
+    finally:
+        env.close()
+
+
+def test_trans_parallel_env_check(frozen):
+    env = TransformedEnv(ParallelEnv(2, ImageEnv, mp_start_method="fork"), EncoderTransform(frozen))
+    try:
+        check_env_specs(env)
+        r = env.rollout(2)
+        assert r[FEAT].shape == (2, 2, 192)
+        torch.testing.assert_close(r[FEAT], frozen(r[IMG]), rtol=0, atol=1e-5)
+    finally:
+        env.close()
+
+
+# ------------------------------------------------------------------ offline contract
+def test_transform_no_env(frozen):
+    t = EncoderTransform(frozen)
+    td = TensorDict({IMG: _images(4)}, [4])
+    out = t(td)
+    assert out[FEAT].shape == (4, 192) and out[FEAT].dtype == torch.float32
+    torch.testing.assert_close(out[FEAT], frozen(td[IMG]), rtol=0, atol=0)
+
+
+def test_leading_batch_dims(frozen):
+    t = EncoderTransform(frozen)
+    imgs = _images(2, 5)
+    out = t(TensorDict({IMG: imgs}, [2, 5]))[FEAT]  # [2, 5, 3, H, W] -> [2, 5, D]
+    assert out.shape == (2, 5, 192)
+    flat = frozen(imgs.reshape(10, 3, H, W))
+    torch.testing.assert_close(out.reshape(10, 192), flat, rtol=0, atol=1e-6)
+
+
+def test_transform_compose(frozen):
+    t = Compose(EncoderTransform(frozen), UnsqueezeTransform(dim=-2, in_keys=[FEAT], out_keys=[("obs", "feat_u")]))
+    out = t(TensorDict({IMG: _images(3)}, [3]))
+    assert out["obs", "feat_u"].shape == (3, 1, 192)
+    env = TransformedEnv(ImageEnv(), t.clone())
+    check_env_specs(env)
+    assert env.rollout(2)["obs", "feat_u"].shape == (2, 1, 192)
+
+
+def test_transform_rb(frozen):
+    t = EncoderTransform(frozen, in_keys=[IMG, next_key(IMG)], out_keys=[FEAT, next_key(FEAT)])
+    rb = ReplayBuffer(storage=LazyTensorStorage(16), transform=t, batch_size=5)
+    data = TensorDict({IMG: _images(10)}, [10])
+    data[next_key(IMG)] = _images(10).flip(0)
+    rb.extend(data)
+    s = rb.sample()
+    assert s[FEAT].shape == (5, 192) and s[next_key(FEAT)].shape == (5, 192)
+    torch.testing.assert_close(s[FEAT], frozen(s[IMG]), rtol=0, atol=1e-6)
+    assert FEAT not in rb.storage[torch.arange(10)].keys(True)  # the stored data is never modified
+
+
+def test_transform_inverse(frozen):
+    t = EncoderTransform(frozen)
+    td = TensorDict({IMG: _images(2), "action": torch.ones(2, 8)}, [2])
+    back = t.inv(td.clone())
+    assert set(back.keys(True)) == set(td.keys(True))
+    torch.testing.assert_close(back["action"], td["action"])
+    env = TransformedEnv(ImageEnv(), EncoderTransform(frozen))
+    assert env.action_spec.shape == (8,)  # no inverse keys: action spec untouched
+
+
+def test_transform_model_frozen_feeds_trainable_policy(frozen):
+    t = EncoderTransform(frozen)
+    head = TensorDictModule(torch.nn.Linear(192, 8), in_keys=[FEAT], out_keys=["action"])
+    model = torch.nn.Sequential(t, head)
+    model.train()
+    assert not frozen.training and t.encoder.training is False  # frozen stays in eval through .train()
+    out = model(TensorDict({IMG: _images(3)}, [3]))
+    assert not out[FEAT].requires_grad  # computed under no_grad, but not an inference tensor:
+    out["action"].pow(2).sum().backward()  # a trainable head can backprop from it
+    assert head.module.weight.grad is not None and head.module.weight.grad.abs().sum() > 0
+    assert all(p.grad is None and not p.requires_grad for p in frozen.parameters())
+
+
+def test_transform_trainable_scratch_gets_gradients():
+    enc = _encoder("scratch_convnet")
+    t = EncoderTransform(enc)
+    t.train()
+    assert enc.training
+    out = t(TensorDict({IMG: _images(4)}, [4]))[FEAT]
+    assert out.shape == (4, 256) and out.requires_grad
+    out.pow(2).mean().backward()
+    grads = [p.grad for p in enc.parameters()]
+    assert all(g is not None for g in grads) and sum(float(g.abs().sum()) for g in grads) > 0
+    t.eval()
+    assert not enc.training
+
+
+def test_transform_bad_arguments(frozen):
+    with pytest.raises(ValueError, match="out_key"):
+        EncoderTransform(frozen, in_keys=[IMG, next_key(IMG)], out_keys=[FEAT])
+    with pytest.raises(ValueError, match="create_encoder"):
+        EncoderTransform(torch.nn.Linear(2, 2))
+    with pytest.raises(ValueError, match="uint8"):
+        EncoderTransform(frozen)(TensorDict({IMG: torch.rand(2, 3, H, W)}, [2]))
