@@ -1,16 +1,23 @@
-"""ReachBlock steps/s through ``TaskEnv.step`` vs a bare MuJoCo step+render loop.
+"""Steps/s of every task through ``TaskEnv.step`` vs a bare MuJoCo step+render loop, and ParallelEnv 2 vs 1.
 
-Both loops use the same compiled model, the same physics sub-steps per 200 ms control step and
-the same renderer settings (224 x 224 wrist camera, fast quality); torch runs on one thread.
+For each task both loops use the same compiled scene, the same physics sub-steps per 200 ms
+control step and the same renderer settings (224 x 224 wrist camera, fast quality), and follow the
+same periodic joint motion from the same start state (variation 0). The bare loop is what a user
+of plain ``mujoco`` writes: ``data.ctrl[:7] = target; mj_step(nstep=50); renderer.update_scene;
+renderer.render()``. The env loop is the full torchrl path: safety layer, success check, proprio,
+CHW image, output TensorDict, ``EnvBase.step``.
+
 "One core" is meant literally: torch uses one thread and Mesa llvmpipe rasterises in the calling
 thread (``LP_NUM_THREADS=0`` unless set), so each loop's thread CPU time (``time.thread_time``) is
-its full cost and does not depend on what else runs on a shared machine. The two loops run in
+its full cost and does not depend much on what else runs on a shared machine. The two loops run in
 alternating blocks of ``--block`` steps; like ``timeit``, each rate comes from a loop's fastest
 block (the one least disturbed by other processes), and the ratio is of those CPU-time rates.
-With ``--parallel`` it also times a torchrl ``ParallelEnv`` of 2 workers vs 1 (spawn; ~10 s startup).
+ParallelEnv (spawn) of 1 and 2 workers is timed on the wall clock after start-up (random actions);
+its 2-vs-1 ratio needs two idle cores.
 
 Usage:
-    python -m benchmarks.sim_step [--rounds 20] [--block 25] [--parallel]
+    python -m benchmarks.sim_step [--tasks reach_block close_fridge] [--rounds 20] [--block 25]
+                                  [--parallel-steps 60] [--no-parallel]
 """
 
 from __future__ import annotations
@@ -28,47 +35,76 @@ import torch  # noqa: E402
 
 import tasks  # noqa: E402
 
+SIZE = 224
 
-def _make_reach_env():
+
+def _make_env(task: str):
     import tasks as _tasks  # spawned workers import the package themselves
 
-    return _tasks.make_env("reach_block", cameras=("wrist",), image_size=224, seed=0, max_steps=10**9)
+    return _tasks.make_env(task, cameras=("wrist",), image_size=SIZE, seed=0, max_steps=10**9)
+
+
+class _MakeEnv:
+    """Picklable env factory for ParallelEnv workers (spawn)."""
+
+    def __init__(self, task: str):
+        self.task = task
+
+    def __call__(self):
+        return _make_env(self.task)
+
+
+def _targets(steps: int, start: int) -> np.ndarray:
+    """Joint targets ``[steps, 7]``: every joint swings 0.15 rad around home with a 40-step period.
+
+    Both loops follow this same bounded, periodic motion from the same start state, so they render
+    the same frames (llvmpipe's cost depends on what is on screen) and simulate the same contacts.
+    """
+    t = np.arange(start, start + steps)[:, None]
+    return tasks.base.HOME + 0.15 * np.sin(2 * np.pi * t / 40 + np.arange(7))
 
 
 class BareLoop:
     """mj_step x substeps + update_scene + render on the task's own compiled model and renderer settings."""
 
-    def __init__(self):
-        self.core = tasks.make_core("reach_block", cameras=("wrist",), image_size=224, seed=0)
+    def __init__(self, task: str):
+        self.core = tasks.make_core(task, cameras=("wrist",), image_size=SIZE, seed=0)
+        self.core.set_variation(0)
         self.core.reset()
         self.core.render()  # creates the renderer with the task's fast settings
-        self.ctrl = self.core.data.ctrl.copy()
-        self.rng = np.random.default_rng(0)
+        self.t = 0
 
-    def run(self, steps: int) -> float:
+    def run(self, steps: int) -> tuple[float, float]:
         model, data, renderer = self.core.model, self.core.data, self.core._renderer
         substeps = self.core.config.substeps
-        deltas = self.rng.uniform(-0.02, 0.02, size=(steps, model.nu))
+        targets = _targets(steps, self.t + 1)
+        self.t += steps
         t0, c0 = time.perf_counter(), time.thread_time()
         for i in range(steps):
-            self.ctrl += deltas[i]
-            data.ctrl[:] = self.ctrl
+            data.ctrl[:7] = targets[i]
             mujoco.mj_step(model, data, nstep=substeps)
             renderer.update_scene(data, camera="wrist")
             renderer.render()
         return time.perf_counter() - t0, time.thread_time() - c0
 
+    def close(self):
+        self.core.close()
+
 
 class EnvLoop:
-    """The same control steps through the torchrl TaskEnv (safety layer, observation, specs)."""
+    """The same control steps through the torchrl TaskEnv (safety layer, observation, TensorDicts)."""
 
-    def __init__(self):
-        self.env = _make_reach_env()
+    def __init__(self, task: str):
+        self.env = _make_env(task)
+        self.env.set_variation(0)
         self.td = self.env.reset()
-        self.rng = np.random.default_rng(0)
+        self.t = 0
 
-    def run(self, steps: int) -> float:
-        actions = torch.as_tensor(self.rng.uniform(-0.02, 0.02, size=(steps, 8)), dtype=torch.float32)
+    def run(self, steps: int) -> tuple[float, float]:
+        targets = _targets(steps + 1, self.t)
+        actions = torch.zeros(steps, 8)
+        actions[:, :7] = torch.as_tensor(np.diff(targets, axis=0), dtype=torch.float32)  # deltas, within the cap
+        self.t += steps
         td, env = self.td, self.env
         t0, c0 = time.perf_counter(), time.thread_time()
         for i in range(steps):
@@ -77,52 +113,86 @@ class EnvLoop:
         self.td = td
         return time.perf_counter() - t0, time.thread_time() - c0
 
-
-def bench_parallel(workers: int, steps: int) -> float:
-    from torchrl.envs import ParallelEnv
-
-    env = ParallelEnv(workers, _make_reach_env)
-    td = env.reset()
-    for _ in range(5):
-        td = env.step(env.rand_action(td))["next"]
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        td = env.step(env.rand_action(td))["next"]
-    rate = workers * steps / (time.perf_counter() - t0)
-    env.close()
-    return rate
+    def close(self):
+        self.env.close()
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rounds", type=int, default=20)
-    parser.add_argument("--block", type=int, default=25)
-    parser.add_argument("--parallel", action="store_true", help="also time ParallelEnv 2 vs 1 workers")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    bare, env = BareLoop(), EnvLoop()
+def bench_single(task: str, rounds: int, block: int) -> dict:
+    """CPU-time and wall-clock steps/s of the bare loop and the env loop (fastest of ``rounds`` blocks)."""
+    bare, env = BareLoop(task), EnvLoop(task)
     bare.run(10), env.run(10)  # warm-up
     wall_bare, wall_env, cpu_bare, cpu_env = [], [], [], []
-    for _ in range(args.rounds):
-        wb, cb = bare.run(args.block)
-        we, ce = env.run(args.block)
+    for _ in range(rounds):
+        wb, cb = bare.run(block)
+        we, ce = env.run(block)
         wall_bare.append(wb), cpu_bare.append(cb), wall_env.append(we), cpu_env.append(ce)
-    n = args.block
-    rows = [("bare mujoco step+render, CPU time", n / min(cpu_bare)),
-            ("TaskEnv.step reach_block, CPU time", n / min(cpu_env)),
-            ("bare mujoco step+render, wall clock", n / min(wall_bare)),
-            ("TaskEnv.step reach_block, wall clock", n / min(wall_env))]
-    if args.parallel:
-        p1 = bench_parallel(1, 100)
-        p2 = bench_parallel(2, 100)
-        rows += [("ParallelEnv 1 worker", p1), ("ParallelEnv 2 workers (total)", p2)]
-    print(f"{'loop (224x224 wrist camera, 5 Hz control)':<44} {'steps/s':>9}")
-    for name, rate in rows:
-        print(f"{name:<44} {rate:>9.1f}")
-    if args.parallel:
-        print(f"ParallelEnv 2 vs 1 workers: {p2 / p1:.2f}x")
-    print(f"TaskEnv / bare ratio (CPU time, best of {args.rounds} blocks): {min(cpu_bare) / min(cpu_env):.2f}x "
-          "(target >= 0.8x, >= 150 steps/s)")
+    bare.close(), env.close()
+    return {"bare_cpu": block / min(cpu_bare), "env_cpu": block / min(cpu_env),
+            "bare_wall": block / min(wall_bare), "env_wall": block / min(wall_env)}
+
+
+def bench_parallel(task: str, workers: int, steps: int) -> float:
+    """Total env-steps/s (wall clock) of a torchrl ParallelEnv of ``workers`` after start-up."""
+    from torchrl.envs import ParallelEnv
+
+    env = ParallelEnv(workers, _MakeEnv(task))
+    try:
+        td = env.reset()
+        for _ in range(5):
+            td = env.step(env.rand_action(td))["next"]
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            td = env.step(env.rand_action(td))["next"]
+        return workers * steps / (time.perf_counter() - t0)
+    finally:
+        env.close()
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", nargs="+", default=None, help="default: every registered task")
+    parser.add_argument("--rounds", type=int, default=20)
+    parser.add_argument("--block", type=int, default=25)
+    parser.add_argument("--parallel-steps", type=int, default=60)
+    parser.add_argument("--no-parallel", action="store_true", help="skip the ParallelEnv 2 vs 1 timing")
+    args = parser.parse_args(argv)
+    names = args.tasks or tasks.list_tasks()
+    unknown = sorted(set(names) - set(tasks.list_tasks()))
+    if unknown:
+        raise SystemExit(f"unknown task(s) {unknown}; choose from {tasks.list_tasks()}")
+    torch.set_num_threads(1)
+    results = {}
+    for name in names:
+        r = bench_single(name, args.rounds, args.block)
+        if not args.no_parallel:
+            r["par1"] = bench_parallel(name, 1, args.parallel_steps)
+            r["par2"] = bench_parallel(name, 2, args.parallel_steps)
+        results[name] = r
+    head = f"{'task':<13} {'bare CPU':>9} {'env CPU':>9} {'bare wall':>9} {'env wall':>9}"
+    if not args.no_parallel:
+        head += f" {'par 1':>7} {'par 2':>7}"
+    print(f"steps/s, {SIZE}x{SIZE} wrist camera, 5 Hz control (one core; CPU = thread CPU time)")
+    print(head)
+    for name, r in results.items():
+        line = f"{name:<13} {r['bare_cpu']:>9.1f} {r['env_cpu']:>9.1f} {r['bare_wall']:>9.1f} {r['env_wall']:>9.1f}"
+        if not args.no_parallel:
+            line += f" {r['par1']:>7.1f} {r['par2']:>7.1f}"
+        print(line)
+    print()
+    for name, r in results.items():
+        line = f"{name:<13} TaskEnv / bare (CPU time, best of {args.rounds} blocks): {r['env_cpu'] / r['bare_cpu']:.2f}x"
+        if not args.no_parallel:
+            line += f"   ParallelEnv 2 vs 1 workers: {r['par2'] / r['par1']:.2f}x"
+        print(line)
+    ratios = [r["env_cpu"] / r["bare_cpu"] for r in results.values()]
+    worst = min(results, key=lambda n: results[n]["env_cpu"] / results[n]["bare_cpu"])
+    slowest = min(r["env_cpu"] for r in results.values())
+    if not args.no_parallel:
+        par = min(r["par2"] / r["par1"] for r in results.values())
+        print(f"ParallelEnv 2 vs 1 workers, lowest over tasks: {par:.2f}x (target >= 1.7x)")
+    print(f"TaskEnv / bare ratio, lowest over {len(results)} task(s) ({worst}): {min(ratios):.2f}x "
+          f"(target >= 0.8x; slowest env {slowest:.0f} steps/s, target >= 150)")
+    return results
 
 
 if __name__ == "__main__":

@@ -101,6 +101,12 @@ class Encoder(nn.Module):
         self._cast_bf16 = precision == "bf16" and cfg.bf16 == "cast" and not trainable
         if self._cast_bf16:
             self.backbone.to(torch.bfloat16)
+        elif precision == "bf16" and not trainable:
+            # Autocast re-casts frozen (requires_grad=False) weights on every call: cast the Linear
+            # weights once instead; norms, tokens and the residual stream stay fp32 (same numbers).
+            for m in self.backbone.modules():
+                if isinstance(m, nn.Linear):
+                    m.to(torch.bfloat16)
         mean = torch.tensor(cfg.mean if cfg.mean is not None else (0.0, 0.0, 0.0)).view(1, 3, 1, 1)
         std = torch.tensor(cfg.std if cfg.std is not None else (1.0, 1.0, 1.0)).view(1, 3, 1, 1)
         # Folded so that normalise = x * scale + shift on 0..255 input.
@@ -194,8 +200,9 @@ class Encoder(nn.Module):
             out = self.encode_preprocessed(self.preprocess(flat.to(dev)))
         else:
             with torch.no_grad():
-                out = torch.cat([self.encode_preprocessed(self.preprocess(flat[i:i + self.chunk_size].to(dev)))
-                                 for i in range(0, flat.shape[0], self.chunk_size)])
+                outs = [self.encode_preprocessed(self.preprocess(flat[i:i + self.chunk_size].to(dev)))
+                        for i in range(0, flat.shape[0], self.chunk_size)]
+            out = outs[0] if len(outs) == 1 else torch.cat(outs)
         return out.reshape(*lead, *self.feature_shape).to(images.device)
 
     def num_parameters(self) -> int:
@@ -255,6 +262,8 @@ def create_encoder(name_or_alias: str, *, weights: str | Path = "random", finetu
         loaded = read_weights(entry, fetch_published(cfg), published=True)
     elif weights != "random":
         loaded = read_weights(entry, Path(weights).expanduser())
+    if loaded is not None:
+        cfg = loaded.cfg  # == entry.cfg unless the checkpoint declares its own input size
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         backbone = entry.build(cfg, feature)

@@ -17,6 +17,10 @@ Preprocessing: MVP entries resize bilinearly to the input size (224, or 256 for 
 ImageNet mean/std; MVP's lower-centre 448 crop of 480×640 frames is a camera setting (env /
 dataset importer), not part of the entry. MAE IN-1k entries use timm's eval transform
 (bicubic shortest-side 248, centre crop 224).
+
+Input size from the checkpoint: a file whose ``meta`` declares ``img_size`` (the project's own
+MAE exports do, e.g. the embedded ViT-Ti pre-trained at 112 px) builds the ViT at that size and
+resizes frames to it; every other declared field (heads, width, depth, patch) must still match.
 """
 
 from __future__ import annotations
@@ -116,7 +120,7 @@ class ViTFeatures(nn.Module):
 
 def build_mae(cfg: EncoderCfg, feature: str) -> nn.Module:
     """Registry builder for MVP-architecture ViTs."""
-    return ViTFeatures(build_vit(cfg.arch), feature)
+    return ViTFeatures(build_vit(cfg.arch, img_size=cfg.input_size), feature)
 
 
 def load_vit(backbone: nn.Module, sd: dict, meta: dict, cfg: EncoderCfg, source: str) -> None:
@@ -128,7 +132,7 @@ def load_vit(backbone: nn.Module, sd: dict, meta: dict, cfg: EncoderCfg, source:
 def _vit_fields(arch: str, **kw) -> dict:
     d = ARCHS[arch][0]
     return dict(family=kw.pop("family", "mae"), arch=arch, embed_dim=d, feature_dims={m: d for m in FEATURES},
-                input_size=ARCHS[arch][3], params=arch_params(arch), **kw)
+                input_size=ARCHS[arch][3], params={**arch_params(arch), "resolution_from_meta": True}, **kw)
 
 
 _BOX = "https://berkeley.box.com/shared/static/"

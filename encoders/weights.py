@@ -169,6 +169,7 @@ class LoadedWeights:
     path: Path
     sha256: str
     description: str
+    cfg: EncoderCfg  # the entry's cfg, or a copy at the checkpoint's declared input size
 
 
 def read_weights(entry: EncoderEntry, path: Path, *, published: bool = False) -> LoadedWeights:
@@ -185,23 +186,30 @@ def read_weights(entry: EncoderEntry, path: Path, *, published: bool = False) ->
         raise ValueError(f"{cfg.name} cannot load weight files (random init only)")
     sd, meta, used = read_checkpoint(path, cfg.container_key)
     sha = sha256_file(used)
+    img, note = meta.get("img_size"), ""
+    if cfg.params.get("resolution_from_meta") and isinstance(img, int) and img != cfg.input_size:
+        # our own MAE exports declare the input size they were trained at (e.g. ViT-Ti at 112 px)
+        if img <= 0 or img % cfg.params["patch_size"]:
+            raise CheckpointError(f"checkpoint {used} declares img_size={img}, not a multiple of patch {cfg.params['patch_size']}")
+        cfg = cfg.replace(input_size=img, params={**cfg.params, "img_size": img})
+        note = f", input {img} px as the checkpoint declares"
     declared = check_declared_arch(meta, cfg, f"checkpoint {used}")
     if cfg.params.get("heads_ambiguous") and not declared and not published:
         _check_ambiguous(used, sha, cfg)
     if published:
         desc = f"published {cfg.tag or cfg.name} weights ({cfg.file}, sha256 {sha[:12]}…; {cfg.source})"
     else:
-        desc = f"local file {used} (sha256 {sha[:12]}…)"
+        desc = f"local file {used} (sha256 {sha[:12]}…{note})"
         if meta.get("description"):
             desc += f": {meta['description']}"
-    return LoadedWeights(sd, meta, used, sha, desc)
+    return LoadedWeights(sd, meta, used, sha, desc, cfg)
 
 
 def apply_weights(entry: EncoderEntry, backbone: torch.nn.Module, w: LoadedWeights) -> None:
     """Strictly load ``w`` into a freshly built ``backbone``; any misfit is a CheckpointError naming the file."""
     source = f"checkpoint {w.path}"
     try:
-        entry.load(backbone, w.state_dict, w.meta, entry.cfg, source)
+        entry.load(backbone, w.state_dict, w.meta, w.cfg, source)
     except CheckpointError:
         raise
     except (RuntimeError, KeyError, ValueError) as e:

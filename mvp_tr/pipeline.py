@@ -85,7 +85,7 @@ def prepare_demos(task: str, demos: int, *, camera: str, image_size: int, seed: 
     from mvp_tr.data import collect_task_demos
 
     return collect_task_demos(task, demos, cameras=(camera,), image_size=image_size, seed=seed,
-                              data_root=Path(data_root) / "demos" if data_root else None, progress=progress)
+                              data_root=data_root, progress=progress)
 
 
 def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: Mapping, bc: Mapping,

@@ -85,8 +85,8 @@ def plot_success(results: dict, run_dir: str | Path, name: str = "success.png") 
            [100 * enc[a]["ci95"][1] - r for a, r in zip(aliases, rates)]]
     fig, ax = plt.subplots(figsize=(max(3.0, 1.2 * len(aliases) + 1), 3.2), dpi=120)
     ax.bar(aliases, rates, yerr=err, capsize=4, color="tab:blue", alpha=0.85)
-    for i, r in enumerate(rates):
-        ax.text(i, r + 2, f"{r:.0f}%", ha="center", va="bottom", fontsize=8)
+    for i, (r, up) in enumerate(zip(rates, err[1])):
+        ax.text(i + 0.08, r + up + 1.5, f"{r:.0f}%", ha="left", va="bottom", fontsize=8)
     ax.set_ylim(0, 110)
     ax.set_ylabel("success (%)")
     ax.set_title(f"{results['task']} · {results['demos']} demos · {results['variations']} variations", fontsize=9)

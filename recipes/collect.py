@@ -28,10 +28,10 @@ def run(cfg: DictConfig):
 
 @hydra.main(version_base=None, config_path="conf", config_name="collect")
 def main(cfg: DictConfig) -> None:
-    try:
+    from recipes._cli import user_errors
+
+    with user_errors():
         ds = run(cfg)
-    except (ValueError, KeyError) as e:   # user errors: one line, no traceback
-        raise SystemExit(f"recipes.collect: {e.args[0] if e.args else e}") from None
     print(f"{len(ds)} episodes, {ds.num_frames} frames, cameras {ds.cameras}, {ds.meta.get('image_size')} px")
     print(ds.root)
 

@@ -148,5 +148,15 @@ def expert(name: str) -> type:
     return cls.expert_class
 
 
-# Each task file registers itself on import.
-from tasks import reach_block  # noqa: E402,F401
+# Each task file registers itself on import; a new task is one file plus its name here.
+_TASK_MODULES = ("reach_block", "close_fridge", "pick_cube", "push_cube", "pick_fruit", "pick_sink")
+
+
+def _import_tasks() -> None:
+    import importlib
+
+    for module in _TASK_MODULES:
+        importlib.import_module(f"tasks.{module}")
+
+
+_import_tasks()

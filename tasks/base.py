@@ -11,6 +11,7 @@ robot initial-pose randomisation, and rendering of the requested cameras with on
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -19,6 +20,11 @@ import numpy as np
 
 from mvp_tr.keys import CAMERAS, NUM_VARIATIONS, RANDOM_VARIATION
 from tasks.safety import SafetyLayer
+
+try:  # opencv-python-headless (a dependency) splits HWC frames into CHW planes fastest
+    import cv2 as _cv2
+except ImportError:  # pragma: no cover - numpy fallback gives the same pixels
+    _cv2 = None
 
 __all__ = ["HOME", "GRIPPER_TRAVEL", "Task", "TaskConfig", "grid_point", "ROBOTS_DIR"]
 
@@ -47,6 +53,10 @@ class TaskConfig:
         timestep: physics time step in s (0.004: 50 sub-steps per control step).
         robot_noise: half-width (rad) of the uniform noise on each joint around the centre pose
             for random training resets.
+        robot: ``"embedded"`` (the package's own xArm7 model) or ``"menagerie"`` (MuJoCo Menagerie's
+            ``ufactory_xarm7`` from a local copy; see :mod:`tasks.menagerie`).
+        menagerie_path: the Menagerie checkout (or its ``ufactory_xarm7`` folder) for
+            ``robot="menagerie"``; ``None`` reads ``$MVP_TR_MENAGERIE``.
     """
 
     cameras: tuple[str, ...] = ("wrist",)
@@ -60,6 +70,8 @@ class TaskConfig:
     control_dt: float = 0.2
     timestep: float = 0.004
     robot_noise: float = 0.1
+    robot: str = "embedded"
+    menagerie_path: str | None = None
 
     def __post_init__(self):
         if isinstance(self.cameras, str):
@@ -79,6 +91,8 @@ class TaskConfig:
             raise ValueError(f"control_dt={self.control_dt} must be a positive multiple of timestep={self.timestep}")
         if not 0.0 <= self.robot_noise <= 0.5:
             raise ValueError(f"robot_noise={self.robot_noise} rad must be in [0, 0.5]")
+        if self.robot not in ("embedded", "menagerie"):
+            raise ValueError(f"robot={self.robot!r} is unknown; choose 'embedded' (default) or 'menagerie'")
 
     @classmethod
     def from_kwargs(cls, task_name: str, **kwargs) -> "TaskConfig":
@@ -145,21 +159,27 @@ class Task:
     num_variations: int = NUM_VARIATIONS
     state_dim = 8
     action_dim = 8
+    #: hidden sizes of the BC controller MLP the paper uses for this task (recipes read it)
+    controller_hidden: tuple[int, ...] = (256, 128, 64)
 
     def __init__(self, config: TaskConfig | None = None, seed: int | None = None):
         self.config = config or TaskConfig()
         self.max_steps = self.config.max_steps or self.default_max_steps
         self.safety = SafetyLayer(max_delta=self.config.max_delta, gripper_max_delta=self.config.gripper_max_delta,
                                   margin=self.config.joint_margin, table=self.config.joint_table)
-        spec = mujoco.MjSpec.from_file(str(SCENE_XML))
+        from tasks.menagerie import build_scene  # robot=embedded (tasks/robots/scene.xml) or menagerie
+
+        spec, self.robot = build_scene(self.config.robot, self.config.menagerie_path)
         self.add_objects(spec)
-        self.model = spec.compile()
+        with warnings.catch_warnings():  # a Menagerie robot is attached with an empty name prefix (tasks/menagerie.py)
+            warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+            self.model = spec.compile()
         self.model.opt.timestep = self.config.timestep
         self.data = mujoco.MjData(self.model)
         m = self.model
         self.arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
         self.arm_dofs = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
-        self.finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ("left_finger", "right_finger")])
+        self.finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in self.robot.gripper_joints])
         self.tcp_site = m.site("tcp").id
         self.rng = np.random.default_rng(seed)
         self.variation: int | None = None
@@ -167,7 +187,6 @@ class Task:
         self.target = np.append(HOME, 0.0)  # [8] absolute joint targets (rad) + gripper (0..1)
         self.steps = 0
         self._renderer: mujoco.Renderer | None = None
-        self._scene_flags_set = False
 
     # ---- to implement by each task -------------------------------------------------------------
     def add_objects(self, spec: mujoco.MjSpec) -> None:
@@ -228,7 +247,10 @@ class Task:
         m, d = self.model, self.data
         bad_before = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         mujoco.mj_step(m, d, nstep=self.config.substeps)
-        mujoco.mj_forward(m, d)  # positions/sites consistent with the final qpos for reward and render
+        # body/site/camera poses of the final qpos for success and rendering (a full mj_forward
+        # would also redo collision and dynamics: ~6x the cost)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
         if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number != bad_before:
             raise RuntimeError(f"{self.name}: MuJoCo became unstable (bad qacc) at step {self.steps}; "
                                "lower timestep or the PD gains")
@@ -241,13 +263,16 @@ class Task:
 
     def _apply_ctrl(self) -> None:
         self.data.ctrl[:7] = self.target[:7]
-        self.data.ctrl[7] = self.target[7] * GRIPPER_TRAVEL
+        self.data.ctrl[7] = self.target[7] * self.robot.gripper_ctrl
 
     # ---- observation -----------------------------------------------------------------------------
     def joint_state(self) -> np.ndarray:
         """Proprio ``[8]`` float32: 7 joint positions (rad) + gripper (0 open .. 1 closed)."""
-        grip = np.clip(self.data.qpos[self.finger_qpos[0]] / GRIPPER_TRAVEL, 0.0, 1.0)
-        return np.append(self.data.qpos[self.arm_qpos], grip).astype(np.float32)
+        qpos = self.data.qpos
+        state = np.empty(8, dtype=np.float32)  # [8]
+        state[:7] = qpos[self.arm_qpos]
+        state[7] = min(max(qpos[self.finger_qpos[0]] / self.robot.gripper_travel, 0.0), 1.0)
+        return state
 
     def observation(self) -> dict:
         return {"image": self.render(), "state": self.joint_state(), "variation": self.current_variation}
@@ -262,10 +287,25 @@ class Task:
             self._make_renderer()
         images = {}
         for cam in self.config.cameras:
-            self._renderer.update_scene(self.data, camera=cam)
-            self._renderer.render(out=self._hwc)  # [H, W, 3], reused buffer
-            chw = np.empty((3, *self._hwc.shape[:2]), dtype=np.uint8)
-            np.copyto(chw, self._hwc.transpose(2, 0, 1))  # [3, H, W], fresh array per frame (2x faster than ascontiguousarray)
+            chw = np.empty((3, *self._hwc.shape[:2]), dtype=np.uint8)  # [3, H, W], fresh array per frame
+            r = self._renderer
+            if self._fast_readout:
+                # = Renderer.update_scene + render, without the per-call camera lookup and flag
+                # save/restore, and with the vertical flip (two full-image copies there) fused into
+                # the one CHW copy; the pixels are identical (tests/test_task_suite.py)
+                mujoco.mjv_updateScene(self.model, self.data, r._scene_option, None, self._cameras[cam],
+                                       mujoco.mjtCatBit.mjCAT_ALL.value, r._scene)
+                r._gl_context.make_current()
+                mujoco.mjr_render(r._rect, r._scene, r._mjr_context)
+                mujoco.mjr_readPixels(self._hwc, None, r._rect, r._mjr_context)  # [H, W, 3], bottom row first
+                if _cv2 is not None:  # ~45 us at 224^2 vs ~90 us for numpy's strided copy
+                    _cv2.split(_cv2.flip(self._hwc, 0, dst=self._flipped), [chw[0], chw[1], chw[2]])
+                else:
+                    np.copyto(chw, self._hwc[::-1].transpose(2, 0, 1))
+            else:
+                r.update_scene(self.data, camera=cam)
+                r.render(out=self._hwc)  # [H, W, 3], reused buffer
+                np.copyto(chw, self._hwc.transpose(2, 0, 1))  # 2x faster than ascontiguousarray
             images[cam] = chw
         return images
 
@@ -281,10 +321,19 @@ class Task:
             vis.quality.shadowsize = 0
         self._renderer = mujoco.Renderer(self.model, size, size)
         self._hwc = np.empty((size, size, 3), dtype=np.uint8)
+        self._flipped = np.empty_like(self._hwc)
         flags = self._renderer.scene.flags
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
                      mujoco.mjtRndFlag.mjRND_SKYBOX):
             flags[flag] = 0 if fast else 1
+        self._cameras = {}
+        for cam in self.config.cameras:
+            self._cameras[cam] = mujoco.MjvCamera()
+            self._cameras[cam].type = mujoco.mjtCamera.mjCAMERA_FIXED
+            self._cameras[cam].fixedcamid = self.model.camera(cam).id
+        r = self._renderer  # the fast readout uses mujoco.Renderer's internals where they are as expected
+        self._fast_readout = (all(hasattr(r, a) for a in ("_scene_option", "_scene", "_rect", "_mjr_context"))
+                              and getattr(r, "_gl_context", None) is not None)
 
     def close(self) -> None:
         """Release the renderer's GL context."""

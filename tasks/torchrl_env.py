@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.data import Binary, Bounded, Composite, Unbounded
@@ -12,6 +13,8 @@ from mvp_tr.keys import (ACTION, DONE, OBSERVATION, RANDOM_VARIATION, REWARD, SA
 from tasks.base import Task
 
 __all__ = ["TaskEnv"]
+
+_IMAGE, _STATE = image_key()[1], STATE[1]  # the nested names under "observation"
 
 
 class TaskEnv(EnvBase):
@@ -40,28 +43,22 @@ class TaskEnv(EnvBase):
     def __init__(self, core: Task, device="cpu"):
         super().__init__(device=device, batch_size=torch.Size([]))
         self.core = core
-        size = core.config.image_size
-        images = Composite(
-            {cam: Bounded(low=0, high=255, shape=(3, size, size), dtype=torch.uint8, device=self.device)
-             for cam in core.config.cameras},
-            device=self.device)
-        self.observation_spec = Composite(
-            {
-                OBSERVATION: Composite(image=images,
-                                       state=Unbounded(shape=(core.state_dim,), dtype=torch.float32, device=self.device),
-                                       device=self.device),
-                VARIATION: Bounded(low=RANDOM_VARIATION, high=core.num_variations - 1, shape=(1,), dtype=torch.int64,
-                                   device=self.device),
-                SUCCESS: Binary(n=1, shape=(1,), dtype=torch.bool, device=self.device),
-                SAFETY_VIOLATION: Binary(n=1, shape=(1,), dtype=torch.bool, device=self.device),
-            },
-            device=self.device)
+        self._true, self._false = torch.ones(1, dtype=torch.bool), torch.zeros(1, dtype=torch.bool)
+        size, dev = core.config.image_size, self.device
+        flag = lambda: Binary(n=1, shape=(1,), dtype=torch.bool, device=dev)  # noqa: E731
+        obs = Composite(device=dev)
+        for cam in core.config.cameras:
+            obs[image_key(cam)] = Bounded(low=0, high=255, shape=(3, size, size), dtype=torch.uint8, device=dev)
+        obs[STATE] = Unbounded(shape=(core.state_dim,), dtype=torch.float32, device=dev)
+        obs[VARIATION] = Bounded(low=RANDOM_VARIATION, high=core.num_variations - 1, shape=(1,), dtype=torch.int64,
+                                 device=dev)
+        obs[SUCCESS] = flag()
+        obs[SAFETY_VIOLATION] = flag()
+        self.observation_spec = obs
         cap = torch.as_tensor(core.safety.cap, dtype=torch.float32)
         self.action_spec = Bounded(low=-cap, high=cap, shape=(core.action_dim,), dtype=torch.float32, device=self.device)
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        self.done_spec = Composite(
-            {k: Binary(n=1, shape=(1,), dtype=torch.bool, device=self.device) for k in (DONE, TERMINATED, TRUNCATED)},
-            device=self.device)
+        self.done_spec = Composite({k: flag() for k in (DONE, TERMINATED, TRUNCATED)}, device=dev)
 
     # ---- public attributes -----------------------------------------------------------------------
     @property
@@ -106,28 +103,42 @@ class TaskEnv(EnvBase):
         self.core.set_variation(k)
 
     # ---- EnvBase -------------------------------------------------------------------------------
+    # Per step this builds the output TensorDict directly (nested, unvalidated: every entry has the
+    # spec's dtype and shape by construction) from preallocated flag tensors, and skips EnvBase's
+    # per-step shape fix-ups (see _step_proc_data). Same keys, values and dtypes as the generic path.
+    def _flag(self, value: bool) -> torch.Tensor:
+        return (self._true if value else self._false).clone()
+
     def _obs_td(self, obs: dict, success: bool, violation: bool, **extra) -> TensorDict:
-        out = {image_key(cam): torch.from_numpy(img) for cam, img in obs["image"].items()}
-        out.update({
-            STATE: torch.from_numpy(obs["state"]),
-            VARIATION: torch.tensor([obs["variation"]], dtype=torch.int64),
-            SUCCESS: torch.tensor([success]),
-            SAFETY_VIOLATION: torch.tensor([violation]),
-            **extra,
-        })
-        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+        variation = torch.from_numpy(np.array([obs["variation"]], dtype=np.int64))
+        if self.device is not None and self.device.type != "cpu":
+            out = {image_key(cam): torch.from_numpy(img) for cam, img in obs["image"].items()}
+            out.update({STATE: torch.from_numpy(obs["state"]), VARIATION: variation,
+                        SUCCESS: self._flag(success), SAFETY_VIOLATION: self._flag(violation), **extra})
+            return TensorDict(out, batch_size=self.batch_size, device=self.device)
+        new, size, dev = TensorDict._new_unsafe, self.batch_size, self.device
+        images = new({cam: torch.from_numpy(img) for cam, img in obs["image"].items()}, batch_size=size, device=dev)
+        observation = new({_IMAGE: images, _STATE: torch.from_numpy(obs["state"])}, batch_size=size, device=dev)
+        return new({OBSERVATION: observation, VARIATION: variation, SUCCESS: self._flag(success),
+                    SAFETY_VIOLATION: self._flag(violation), **extra}, batch_size=size, device=dev)
 
     def _reset(self, tensordict=None, **kwargs) -> TensorDict:
-        false = torch.zeros(1, dtype=torch.bool)
         return self._obs_td(self.core.reset(), False, False,
-                            **{DONE: false, TERMINATED: false.clone(), TRUNCATED: false.clone()})
+                            **{DONE: self._flag(False), TERMINATED: self._flag(False), TRUNCATED: self._flag(False)})
 
     def _step(self, tensordict: TensorDict) -> TensorDict:
         obs, reward, terminated, truncated, info = self.core.step(tensordict.get(ACTION))
         return self._obs_td(obs, info["success"], info["safety_violation"],
-                            **{REWARD: torch.tensor([reward], dtype=torch.float32),
-                               TERMINATED: torch.tensor([terminated]), TRUNCATED: torch.tensor([truncated]),
-                               DONE: torch.tensor([terminated or truncated])})
+                            **{REWARD: torch.from_numpy(np.array([reward], dtype=np.float32)),
+                               TERMINATED: self._flag(terminated), TRUNCATED: self._flag(truncated),
+                               DONE: self._flag(terminated or truncated)})
+
+    def _step_proc_data(self, next_tensordict_out):
+        # EnvBase reshapes rewards/dones that do not match their specs and fills missing done keys;
+        # _step always writes all of them at the spec's shape, so that is a no-op here (~25 us).
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict_out)
+        return next_tensordict_out
 
     def _set_seed(self, seed: int | None):
         self.core.seed(None if seed is None else int(seed))

@@ -63,21 +63,20 @@ def test_bad_config_fails_before_the_simulator(tmp_path, override, message):
     assert not any(tmp_path.iterdir())
 
 
-def test_unknown_task_is_one_line(tmp_path, monkeypatch):
+def test_unknown_task_is_one_line(tmp_path, capsys):
     from recipes.collect import main
 
-    monkeypatch.setattr(sys, "argv", ["recipes.collect", "task=nope", "demos=1", f"data_root={tmp_path}",
-                                      f"hydra.run.dir={tmp_path / 'run'}", "hydra/job_logging=disabled"])
-    with pytest.raises(SystemExit) as exit_info:
-        main()
-    message = str(exit_info.value.code)
-    assert message.startswith("recipes.collect: unknown task 'nope'") and "\n" not in message
+    with pytest.raises(SystemExit) as exit_info:                # the recipe body, without Hydra's argv parsing
+        main.__wrapped__(cfg("task=nope", "demos=1", f"data_root={tmp_path}"))
+    assert exit_info.value.code == 2
+    message = capsys.readouterr().err.strip()
+    assert message.startswith("error: unknown task 'nope'") and "\n" not in message
 
 
 def test_demo_dir_is_keyed_by_task_cameras_size_seed(tmp_path):
     a = demo_dir("reach_block", ["wrist", "table"], 224, 0, data_root=tmp_path)
     assert a == demo_dir("reach_block", ("table", "wrist"), 224, 0, data_root=tmp_path)
-    assert a.name == "reach_block-table+wrist-224px-seed0"
+    assert a.name == "reach_block-table+wrist-224px-seed0" and a.parent == tmp_path / "demos"
     others = {demo_dir("reach_block", ["wrist"], 224, 0, data_root=tmp_path),
               demo_dir("reach_block", ["wrist", "table"], 128, 0, data_root=tmp_path),
               demo_dir("reach_block", ["wrist", "table"], 224, 1, data_root=tmp_path),

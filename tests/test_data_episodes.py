@@ -219,3 +219,15 @@ def test_exception_mid_recording_leaves_a_loadable_dataset(tmp_path):
     ds = EpisodeDataset(tmp_path)
     assert len(ds) == 2 and ds.meta["num_episodes"] == 2
     assert not list(tmp_path.glob(".partial-*"))
+
+
+def test_tampered_manifest_is_quarantined(tmp_path):
+    write(tmp_path, rollouts(2))
+    path = tmp_path / "episode_000001" / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["files"]["data/action.memmap"]["dtype"] = "load"          # not a dtype: never getattr-called
+    path.write_text(json.dumps(manifest))
+    ds = EpisodeDataset(tmp_path, verify=False)
+    assert len(ds) == 1 and ds.episode_ids == [0]
+    reason = next((tmp_path / "quarantine").iterdir()) / "REASON.txt"
+    assert "bad dtype/shape 'load'" in reason.read_text()

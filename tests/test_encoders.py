@@ -68,21 +68,11 @@ def test_mvp_vits_has_12_heads_and_timm_layout():
     vit = build_vit("vit_small")
     assert vit.blocks[0].attn.num_heads == 12 and vit.embed_dim == 384 and vit.num_classes == 0
     assert vit.norm.eps == 1e-6 and vit.blocks[0].attn.qkv.bias is not None
-    assert build_vit("vit_large_256").pos_embed.shape == (1, 257, 1024)
+    with torch.device("meta"):  # shapes only, nothing allocated
+        big = build_vit("vit_large_256")
+    assert big.pos_embed.shape == (1, 257, 1024) and big.blocks[0].attn.num_heads == 16 and len(big.blocks) == 24
     ref = _timm_ref("vit_small_patch16_224", num_heads=12)
     assert set(ref.state_dict()) == set(vit.state_dict())
-
-
-def test_every_entry_builds_random_and_maps_uint8_to_features():
-    for name in list_encoders():
-        cfg = get_cfg(name)
-        enc = create_encoder(name, precision="bf16" if not cfg.trainable else "fp32")
-        out = enc(_imgs(2, 40, 56))
-        assert out.shape == (2, cfg.embed_dim) and out.dtype == torch.float32, name
-        assert torch.isfinite(out).all(), name
-        assert enc.weights_id == "random-seed0" and enc.weights_description == "random init (seed 0)"
-        assert enc.embed_dim == cfg.embed_dim and enc.name == name
-        del enc
 
 
 def test_random_init_is_seeded_and_leaves_global_rng_alone():
@@ -320,3 +310,22 @@ def test_published_mvp_stand_in_loads_exactly(tmp_path):
     assert enc.weights_description.startswith("published mvp_hoi weights") and enc.weights_id == sha256_file(dest)
     # the same file given as a local path is recognised by its recorded hash: no declaration needed
     assert create_encoder("mae_vit_small", weights=dest, precision="fp32").weights_id == enc.weights_id
+
+
+def test_mae_export_at_declared_112px_builds_at_that_size(tmp_path):
+    """The project's own MAE exports (meta img_size=112) load into mae_vit_tiny at 112 px."""
+    ref = _timm_ref("vit_tiny_patch16_224", seed=6, img_size=112)
+    path = tmp_path / "sim112.pth"
+    atomic_save({"model": _mae_sd(ref), "meta": dict(checkpoint_meta("vit_tiny"), img_size=112,
+                                                      description="pretrained here")}, path)
+    enc = create_encoder("mae_vit_tiny", weights=path, precision="fp32")
+    assert enc.input_size == 112 and enc.cfg.params["img_size"] == 112 and "input 112 px" in enc.weights_description
+    x = _imgs(2, 224, 224)
+    assert enc.preprocess(x).shape == (2, 3, 112, 112)
+    with torch.no_grad():
+        torch.testing.assert_close(enc(x), ref(enc.preprocess(x)), rtol=0, atol=1e-5)
+    assert enc.fingerprint != create_encoder("mae_vit_tiny", precision="fp32").fingerprint
+    lie = tmp_path / "lie.pth"  # declares 112 px but holds 224-px weights: shapes disagree -> error
+    atomic_save({"model": build_vit("vit_tiny").state_dict(), "meta": {"img_size": 112}}, lie)
+    with pytest.raises(CheckpointError, match=r"lie\.pth.*pos_embed"):
+        create_encoder("mae_vit_tiny", weights=lie)

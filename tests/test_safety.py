@@ -140,7 +140,7 @@ def test_r13_fuzz_no_joint_limit_violation_and_no_nan(table):
             assert np.all(np.abs(core.target - prev) <= core.safety.cap + 1e-9)  # R2 on the command stream
             assert np.all(core.target >= core.safety.lower) and np.all(core.target <= core.safety.upper)
             prev = core.target.copy()
-    assert worst < 0.0, f"joint-limit violation of {worst:.4f} rad"
+    assert worst < -0.02, f"joint came within {-worst:.4f} rad of (or past) its table limit; margin is 0.05"
     counts = core.safety.counts
     assert counts["nonfinite"] == 4 * 50 and counts["bad_shape"] == 4 * 50
     assert counts["delta_clipped"] > 0 and counts["limit_clipped"] > 0

@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import re
 import time
@@ -99,7 +100,7 @@ def _meta_counts(episodes: dict[int, int]) -> dict:
 
 
 def _normalise(v):
-    return json.loads(json.dumps(v))
+    return json.loads(json.dumps(v, default=str))
 
 
 # ----------------------------------------------------------------------------- validation (D7)
@@ -206,7 +207,19 @@ def _check_episode_dir(ep_dir: Path, manifest: dict, verify: bool) -> str | None
     """Why an episode folder is unusable, or None when it matches its manifest."""
     if manifest.get("format") != EPISODE_FORMAT:
         return f"manifest format {manifest.get('format')!r}, expected {EPISODE_FORMAT!r}"
+    T = manifest.get("length")
+    if isinstance(T, bool) or not isinstance(T, int) or T < 1:
+        return f"manifest length {T!r} is not a positive int"
     files = manifest.get("files", {})
+    for rel, entry in files.items():
+        if "key" in entry:
+            dtype = getattr(torch, str(entry.get("dtype")), None)
+            shape = entry.get("shape")
+            if not isinstance(dtype, torch.dtype) or not isinstance(shape, list) \
+                    or not all(isinstance(n, int) and n >= 0 for n in shape):
+                return f"{rel}: bad dtype/shape {entry.get('dtype')!r} {shape!r} in the manifest"
+            if shape[:1] not in ([T], [T + 1]) or entry["size"] != math.prod(shape) * dtype.itemsize:
+                return f"{rel}: shape {shape} / {entry['size']} bytes do not fit an episode of {T} steps"
     on_disk = {p.relative_to(ep_dir).as_posix() for p in ep_dir.rglob("*") if p.is_file()} - {MANIFEST}
     for rel in sorted(on_disk | set(files)):
         if not rel.endswith(_ALLOWED_SUFFIXES):

@@ -31,19 +31,19 @@ def _cameras(cameras) -> list[str]:
 
 def demo_dir(task: str, cameras: Sequence[str], image_size: int, seed: int,
              data_root: str | os.PathLike | None = None) -> Path:
-    """Dataset folder of a task's expert demos: ``<data_root>/<task>-<cams>-<size>px-seed<seed>``.
+    """Dataset folder of a task's expert demos: ``<data_root>/demos/<task>-<cams>-<size>px-seed<seed>``.
 
     Args:
         task: task name (``reach_block``).
         cameras: camera names; order does not matter.
         image_size: frame height = width in pixels.
         seed: collection seed.
-        data_root: parent folder; default ``mvp_tr.checkpoint.cache_dir("demos")``
-            (``$MVP_TR_HOME/demos`` or ``~/.cache/mvp_tr/demos``).
+        data_root: the project's data folder (demos go to its ``demos/``, the feature cache to
+            its ``features/``); default ``$MVP_TR_HOME`` or ``~/.cache/mvp_tr``.
 
     Example:
         >>> demo_dir("reach_block", ["wrist"], 224, 0, data_root="/data").as_posix()
-        '/data/reach_block-wrist-224px-seed0'
+        '/data/demos/reach_block-wrist-224px-seed0'
     """
     if not isinstance(task, str) or not task or "/" in task:
         raise ValueError(f"task must be a task name like 'reach_block', got {task!r}")
@@ -51,7 +51,7 @@ def demo_dir(task: str, cameras: Sequence[str], image_size: int, seed: int,
         raise ValueError(f"image_size must be a positive int (pixels), got {image_size!r}")
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ValueError(f"seed must be an int, got {seed!r}")
-    parent = Path(data_root).expanduser() if data_root is not None else cache_dir("demos")
+    parent = Path(data_root).expanduser() / "demos" if data_root is not None else cache_dir("demos")
     return parent / f"{task}-{'+'.join(_cameras(cameras))}-{image_size}px-seed{seed}"
 
 

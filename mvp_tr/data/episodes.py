@@ -122,9 +122,13 @@ class EpisodeWriter:
         for i, p in on_disk.items():
             if i not in self._lengths:
                 try:
-                    self._lengths[i] = int(_read_json(p / MANIFEST)["length"])
+                    manifest = _read_json(p / MANIFEST)
+                    self._lengths[i] = int(manifest["length"])
                 except (OSError, ValueError, KeyError, TypeError) as e:
                     _quarantine(self.root, p, f"unreadable manifest ({type(e).__name__}: {e})")
+                    continue
+                if "schema" not in self._meta and "schema" in manifest:   # killed before meta.json caught up
+                    self._meta["schema"] = manifest["schema"]
         self._meta.update(_meta_counts(self._lengths))
         atomic_write_text(json.dumps(self._meta, indent=1, sort_keys=True), self.root / META)
 
@@ -175,7 +179,7 @@ class EpisodeWriter:
             manifest = {"format": EPISODE_FORMAT, "index": index, "length": data.batch_size[0],
                         "cameras": sorted(k[-1] for k in frames.keys(True, True)),
                         "success": None if success is None else bool(success.any()),
-                        "files": files}
+                        "schema": schema, "files": files}
             _write_manifest(tmp, manifest)
             os.rename(tmp, self.root / name)
         except BaseException:
@@ -217,8 +221,8 @@ class EpisodeDataset:
     """Read-only view of a dataset folder written by :class:`EpisodeWriter`.
 
     Every complete episode is checked against its manifest at open: file list, sizes and, with
-    ``verify=True`` (default), the sha256 of every file (~0.5 GB/s here: 20 demos of 224² wrist
-    frames take ~0.3 s). A failing episode is moved to ``root/quarantine/`` with a log line and
+    ``verify=True`` (default), the sha256 of every file (~2 ms/MB here: 20 demos of 50 steps of
+    224² wrist frames take ~0.3 s); dtypes and shapes must fit the episode length. A failing episode is moved to ``root/quarantine/`` with a log line and
     the others load (I3). Tensors are copy-on-write memmaps: in-place edits never reach the disk.
 
     Args:
@@ -266,11 +270,10 @@ class EpisodeDataset:
         lengths = {i: int(m["length"]) for i, m, _ in self._manifests}
         counts = _meta_counts(lengths)
         if any(meta.get(k) != v for k, v in counts.items()):
-            if not quarantined:
-                log.warning("%s says %s but the folder holds %s; using the folder", self.root / META,
-                            {k: meta.get(k) for k in counts}, counts)
+            stale = {k: meta.get(k) for k in counts}
             meta.update(counts)
-            self._rewrite_meta(meta)
+            if self._rewrite_meta(meta) and not quarantined:     # no writer is mid-episode
+                log.warning("%s said %s but the folder holds %s; rewrote it", self.root / META, stale, counts)
         if num_episodes is not None:
             if not isinstance(num_episodes, int) or num_episodes < 0:
                 raise ValueError(f"num_episodes must be a non-negative int, got {num_episodes!r}")
@@ -288,17 +291,18 @@ class EpisodeDataset:
         self.fingerprint = h.hexdigest()
         self._cache: dict[int, tuple[TensorDict, TensorDict]] = {}
 
-    def _rewrite_meta(self, meta: dict) -> None:
-        """Rewrite meta.json from disk counts unless a writer holds the folder (it will do it)."""
+    def _rewrite_meta(self, meta: dict) -> bool:
+        """Rewrite meta.json with disk counts unless a writer holds the folder (it will); True if done."""
         try:
             fd = os.open(self.root / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError:
-            return
+            return False
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             atomic_write_text(json.dumps(meta, indent=1, sort_keys=True), self.root / META)
+            return True
         except OSError:
-            pass
+            return False
         finally:
             os.close(fd)
 
@@ -381,7 +385,9 @@ class EpisodeDataset:
             keys: as in :meth:`frames`, but image keys are cheap here (only B frames are read).
         """
         index = torch.as_tensor(index, dtype=torch.int64).reshape(-1)
-        if index.numel() and (index.min() < 0 or index.max() >= self.num_frames):
+        if index.numel() == 0:
+            raise ValueError("gather needs at least one frame index")
+        if index.min() < 0 or index.max() >= self.num_frames:
             raise IndexError(f"frame indices must lie in [0, {self.num_frames}), got [{index.min()}, {index.max()}]")
         starts = torch.tensor([0, *self.lengths], dtype=torch.int64).cumsum(0)   # [E+1]
         ep = torch.searchsorted(starts, index, right=True) - 1                   # [B]
@@ -441,6 +447,9 @@ def collect_demos(env, policy, root: str | os.PathLike, n: int, *, max_steps: in
     max_steps = max_steps if max_steps is not None else getattr(env, "max_steps", None)
     if not isinstance(max_steps, int) or max_steps <= 0:
         raise ValueError(f"max_steps must be a positive int (the env has no max_steps), got {max_steps!r}")
+    if max_attempts is not None and (isinstance(max_attempts, bool) or not isinstance(max_attempts, int)
+                                     or max_attempts <= 0):
+        raise ValueError(f"max_attempts must be a positive int or None, got {max_attempts!r}")
     meta = {"only_success": only_success, "max_steps": max_steps, **(meta or {})}
     if seed is not None:
         meta["seed"] = seed

@@ -26,9 +26,9 @@ EMBEDDED_ENCODER_NAME = "mae_vit_tiny"
 
 
 def _embedded_config():
-    from mvp_tr.mae.engine import PretrainConfig
+    from mvp_tr.mae.engine import embedded_config
 
-    return PretrainConfig(resume="auto", logger="csv", vis_every=0)
+    return embedded_config()
 
 
 def embedded_encoder_path(progress: bool = True) -> Path:

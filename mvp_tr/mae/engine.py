@@ -31,9 +31,11 @@ import torch  # noqa: E402
 from mvp_tr.mae.checkpoints import (CheckpointManager, check_resume_config, gather_rng_states,  # noqa: E402
                                     set_rng_states)
 from mvp_tr.mae.data import DataConfig, ResumableDistributedSampler, build_dataset  # noqa: E402
-from mvp_tr.mae.model import IMAGENET_MEAN, IMAGENET_STD, MAEConfig, MaskedAutoencoder  # noqa: E402
+from mvp_tr.mae.model import (IMAGENET_MEAN, IMAGENET_STD, MAEConfig, MaskedAutoencoder,  # noqa: E402
+                              set_attention)
 
-__all__ = ["PretrainConfig", "NonFiniteLossError", "pretrain", "param_groups", "lr_at", "export_encoder",
+__all__ = ["PretrainConfig", "embedded_config", "NonFiniteLossError", "pretrain", "param_groups", "lr_at",
+           "export_encoder",
            "resolve_amp", "embedded_model_config"]
 
 AMP = ("auto", "bf16", "fp16", "fp32")
@@ -61,6 +63,8 @@ class PretrainConfig:
         weight_decay, beta1, beta2: AdamW (MAE: 0.05, 0.9, 0.95).
         clip_grad: gradient-norm clip (None = off; the norm is still checked for finite values).
         amp: ``auto`` (bf16 where the hardware has it), ``bf16``, ``fp16`` (CUDA, GradScaler) or ``fp32``.
+        attention: ``auto`` (fused SDPA on CUDA, explicit matmuls on CPU, where the fused
+            backward is slow), ``sdpa`` or ``math``; same function, different kernels.
         seed: seeds init, masking (per rank) and the sampler.
         deterministic: ``torch.use_deterministic_algorithms(True)`` (exact-resume tests).
         threads: torch intra-op threads (None = leave as is).
@@ -71,6 +75,10 @@ class PretrainConfig:
         log_every: steps between scalar log lines; logger: ``csv``, ``tensorboard`` or ``none``.
         vis_every: steps between reconstruction pictures (0 = only at the end); vis_images: how many.
         nonfinite_tolerance: non-finite steps skipped before stopping (0 = stop at the first).
+        time_limit_min: stop this many minutes after ``pretrain`` started, frame rendering and
+            extraction included (at a step boundary, with a checkpoint and the export); None = no
+            limit. The embedded default sets 9 so that it keeps its 10-minute promise on a busy
+            machine; the export's meta records the epochs actually done.
         progress: tqdm bar on rank 0.
         export: write ``encoder.pth`` / ``encoder.safetensors`` at the end.
     """
@@ -90,6 +98,7 @@ class PretrainConfig:
     beta2: float = 0.95
     clip_grad: Optional[float] = None
     amp: str = "auto"
+    attention: str = "auto"
     seed: int = 0
     deterministic: bool = False
     threads: Optional[int] = None
@@ -102,6 +111,7 @@ class PretrainConfig:
     vis_every: int = 0
     vis_images: int = 8
     nonfinite_tolerance: int = 0
+    time_limit_min: Optional[float] = None
     progress: bool = True
     export: bool = True
 
@@ -112,6 +122,8 @@ class PretrainConfig:
             self.data = DataConfig(**self.data)
         if self.amp not in AMP:
             raise ValueError(f"amp={self.amp!r} must be one of {AMP}")
+        if self.attention not in ("auto", "sdpa", "math"):
+            raise ValueError(f"attention={self.attention!r} must be auto, sdpa or math")
         if self.logger not in ("csv", "tensorboard", "none"):
             raise ValueError(f"logger={self.logger!r} must be csv, tensorboard or none")
         for name in ("epochs", "batch_size", "accum_iter", "checkpoint_every", "log_every"):
@@ -123,6 +135,16 @@ class PretrainConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def embedded_config() -> PretrainConfig:
+    """The embedded default run (``python -m recipes.pretrain`` with no arguments).
+
+    ViT-tiny/16 at 112 px with a 256-d × 2 decoder on 12,000 rendered sim frames, batch 128,
+    4 epochs, base lr 1.5e-3 (10× MAE's: a short run needs a larger step), capped at 9 minutes
+    (rendering included) so the whole run stays within 10 minutes on 2 cores.
+    """
+    return PretrainConfig(epochs=4, batch_size=128, blr=1.5e-3, warmup_epochs=0.5, time_limit_min=9.0)
 
 
 class NonFiniteLossError(RuntimeError):
@@ -292,6 +314,7 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
     from torch.utils.data import DataLoader
     from tqdm.auto import tqdm
 
+    t_start = time.perf_counter()  # time_limit_min counts from here (frame rendering included)
     run_dir = Path(run_dir)
     rank, world, dev = _setup_distributed(cfg.device)
     say = echo if rank == 0 else (lambda *_: None)
@@ -303,6 +326,8 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
 
     torch.manual_seed(cfg.seed)  # same init on every rank (DDP also broadcasts rank 0's)
     model = MaskedAutoencoder(cfg.model).to(dev)
+    attention = cfg.attention if cfg.attention != "auto" else ("sdpa" if dev.type == "cuda" else "math")
+    set_attention(model, attention)
     ctx = torch.distributed.barrier if world > 1 else (lambda: None)
     if rank != 0:
         ctx()  # let rank 0 render / extract frames first
@@ -330,7 +355,7 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
     manager = CheckpointManager(run_dir / "checkpoints", keep=cfg.keep_checkpoints)
     run_info = {**cfg.to_dict(), "world_size": world, "effective_batch": eff_batch, "dataset_size": len(dataset),
                 "steps_per_epoch": steps_per_epoch}
-    step, epoch, pos, resumed_from = 0, 0, 0, None
+    step, epoch, pos, resumed_from, skipped_before = 0, 0, 0, None, 0
     found = manager.resolve(cfg.resume, warn=say)
     if found is not None:
         resumed_from, state = found
@@ -345,6 +370,7 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
         if pos >= batches_per_epoch:
             epoch, pos = epoch + 1, 0
         set_rng_states(state["rng"], rank)
+        skipped_before = int(state.get("skipped_images", 0))
         say(f"resumed from {resumed_from} (step {step}, epoch {epoch}, batch {pos})")
     else:
         torch.manual_seed(cfg.seed + 1000 * rank)  # masking noise differs per rank
@@ -353,7 +379,7 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
     loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.data.num_workers,
                         drop_last=True, pin_memory=dev.type == "cuda", generator=torch.Generator(),
                         persistent_workers=cfg.data.num_workers > 0,
-                        multiprocessing_context="fork" if cfg.data.num_workers > 0 and os.name == "posix" else None)
+                        multiprocessing_context="spawn" if cfg.data.num_workers > 0 else None)
     logger = _make_logger(cfg.logger, run_dir) if rank == 0 else None
     vis = (torch.stack([dataset[(i % len(dataset), i)]["image"] for i in range(cfg.vis_images)])
            if rank == 0 and cfg.vis_images > 0 else None)
@@ -367,14 +393,15 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
             manager.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                           "scaler": scaler.state_dict(), "step": at_step, "epoch": at_epoch, "batch_in_epoch": at_pos,
                           "samples_in_epoch": at_pos * cfg.batch_size, "rng": rng, "config": run_info,
-                          "versions": {"torch": torch.__version__}, "skipped_images": skipped_total}, at_step)
+                          "versions": {"torch": str(torch.__version__)}, "skipped_images": skipped_total}, at_step)
 
     say(f"MAE {cfg.model.arch} @ {cfg.model.img_size}px, decoder {cfg.model.decoder_embed_dim}x"
         f"{cfg.model.decoder_depth}, {len(dataset):,} images, {world} process(es), effective batch {eff_batch}, "
-        f"lr {peak_lr:.2e}, {amp}, {steps_per_epoch} steps/epoch, {total_steps} steps")
-    losses, skipped_total, seen, nonfinite = [], 0, 0, 0
+        f"lr {peak_lr:.2e}, {amp}, {attention} attention, {steps_per_epoch} steps/epoch, {total_steps} steps")
+    losses, skipped_total, seen, nonfinite = [], skipped_before, 0, 0
     bar = tqdm(total=total_steps, initial=step, desc="mae", disable=not (cfg.progress and rank == 0), unit="step")
     t_last, n_last = time.perf_counter(), 0
+    out_of_time = False
     model.train()
     while step < total_steps and epoch < cfg.epochs:
         sampler.set_epoch(epoch)
@@ -417,14 +444,17 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
                     f"loss or gradient became non-finite at step {step} (epoch {epoch}); the step was not applied and "
                     f"training stopped (no checkpoint was written for it). Lower blr/lr, set clip_grad, check the "
                     f"data, or raise nonfinite_tolerance; resume=auto continues from {manager.latest() or 'scratch'}")
-            if seen >= 100 and skipped_total > cfg.data.max_skip_fraction * seen:
+            if seen >= 100 and skipped_total - skipped_before > cfg.data.max_skip_fraction * seen:
                 from mvp_tr.mae.data import BadDataError
 
-                raise BadDataError(f"{skipped_total} of {seen} images were unreadable (> data.max_skip_fraction="
-                                   f"{cfg.data.max_skip_fraction}); see the 'skipping bad image' lines and fix the data")
+                raise BadDataError(f"{skipped_total - skipped_before} of {seen} images were unreadable "
+                                   f"(> data.max_skip_fraction={cfg.data.max_skip_fraction}); see the "
+                                   "'skipping bad image' lines and fix the data")
             losses.append((step, loss_v))
             epoch_end = pos >= batches_per_epoch
-            if step % cfg.checkpoint_every == 0 or step == total_steps:
+            if cfg.time_limit_min is not None:
+                out_of_time = _all_min((time.perf_counter() - t_start) / 60 >= cfg.time_limit_min, world, dev)
+            if step % cfg.checkpoint_every == 0 or step == total_steps or out_of_time:
                 save_checkpoint(step, epoch + 1 if epoch_end else epoch, 0 if epoch_end else pos)
             if rank == 0:
                 bar.update(1)
@@ -434,7 +464,8 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
                     t_last, n_last = now, seen * world
                     bar.set_postfix(loss=f"{loss_v:.4f}", lr=f"{lr:.2e}", ips=f"{ips:.1f} img/s")
                     if logger is not None:
-                        for k, v in (("loss", loss_v), ("lr", lr), ("img_per_s", ips), ("epoch", epoch + pos / batches_per_epoch),
+                        for k, v in (("loss", loss_v), ("lr", lr), ("img_per_s", ips),
+                                     ("epoch", epoch + pos / batches_per_epoch),
                                      ("skipped_images", skipped_total), ("grad_norm", float(gnorm))):
                             logger.log_scalar(k, v, step=step)
                 if cfg.vis_every and step % cfg.vis_every == 0 and vis is not None:
@@ -442,6 +473,12 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
             if epoch_end:
                 epoch, pos = epoch + 1, 0
                 break
+            if out_of_time:
+                break
+        if out_of_time:
+            say(f"time_limit_min={cfg.time_limit_min} reached at step {step}/{total_steps}: stopping "
+                "(set time_limit_min=null for the full schedule; resume=auto would continue it)")
+            break
     bar.close()
     encoder_path = None
     epochs_done = step / steps_per_epoch

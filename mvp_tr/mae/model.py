@@ -19,7 +19,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-__all__ = ["ARCHS", "MAEConfig", "MaskedAutoencoder", "build_encoder", "sincos_pos_embed_2d",
+__all__ = ["ARCHS", "ATTENTION", "MAEConfig", "MaskedAutoencoder", "build_encoder", "set_attention",
+           "sincos_pos_embed_2d",
            "patchify", "unpatchify", "IMAGENET_MEAN", "IMAGENET_STD"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -137,6 +138,50 @@ def unpatchify(x: torch.Tensor, p: int, c: int = 3) -> torch.Tensor:
     g = int(math.isqrt(n))
     x = x.reshape(b, g, g, p, p, c)
     return torch.einsum("nhwpqc->nchpwq", x).reshape(b, c, g * p, g * p)
+
+
+ATTENTION = ("sdpa", "math")
+
+
+def _math_attention(self, x: torch.Tensor, attn_mask=None, is_causal: bool = False) -> torch.Tensor:
+    # timm Attention.forward with explicit matmuls and the softmax kept in the input dtype: on CPU
+    # the fused SDPA *backward* is the slowest op of an MAE step under bf16 (measured, see
+    # benchmarks/mae.py); the forward result equals SDPA's up to rounding.
+    if attn_mask is not None or is_causal:
+        return type(self).forward(self, x, attn_mask=attn_mask, is_causal=is_causal)
+    b, n, _ = x.shape
+    qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+    q, k, v = qkv.unbind(0)  # [B, H, N, hd]
+    q, k = self.q_norm(q), self.k_norm(k)
+    attn = (q * self.scale) @ k.transpose(-2, -1)  # [B, H, N, N]
+    with torch.autocast(x.device.type, enabled=False):
+        attn = attn.softmax(dim=-1)
+    x = (attn @ v).transpose(1, 2).reshape(b, n, self.attn_dim)  # [B, N, C]
+    return self.proj_drop(self.proj(self.norm(x)))
+
+
+def set_attention(module: nn.Module, impl: str) -> nn.Module:
+    """Switch every timm ``Attention`` inside ``module`` to ``"sdpa"`` (fused) or ``"math"``.
+
+    The weights and the function computed are the same; only the kernels differ. Returns ``module``.
+
+    Example:
+        >>> vit = build_encoder(MAEConfig(arch="custom", img_size=32, embed_dim=32, depth=1, num_heads=2))
+        >>> set_attention(vit, "math").blocks[0].attn.forward.__name__
+        '_math_attention'
+    """
+    from timm.layers.attention import Attention
+
+    if impl not in ATTENTION:
+        raise ValueError(f"attention={impl!r} must be one of {ATTENTION}")
+    for m in module.modules():
+        if isinstance(m, Attention):
+            if impl == "math":
+                m.forward = _math_attention.__get__(m)
+            else:
+                m.__dict__.pop("forward", None)
+                m.fused_attn = True
+    return module
 
 
 def _timm_vit(cfg: MAEConfig) -> nn.Module:

@@ -53,13 +53,13 @@ def scene_xml(use_project_robot: bool = True) -> str:
   <visual><quality shadowsize="0" offsamples="0"/><global offwidth="640" offheight="640"/></visual>
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1=".8 .8 .8" rgb2=".5 .5 .5" width="256" height="256"/>
-    <material name="floor" texture="grid" texrepeat="6 6"/>
+    <material name="floor" texture="grid" texrepeat="24 24"/>
     <material name="arm" rgba=".85 .85 .88 1"/>
   </asset>
   <worldbody>
     <light name="l0" pos="0 0 2" dir="0 0 -1" castshadow="false"/>
     <light name="l1" pos="1 1 2" dir="-1 -1 -2" castshadow="false"/>
-    <geom name="floor" type="plane" size="3 3 .1" material="floor"/>
+    <geom name="floor" type="plane" size="12 12 .1" material="floor"/>
     <geom name="table" type="box" pos="0.45 0 0.35" size="0.45 0.6 0.02"/>
     <geom name="table_leg" type="box" pos="0.45 0 0.17" size="0.05 0.05 0.17"/>
     <body name="robot" pos="0 0 0.37">{_arm_xml()}</body>
@@ -102,12 +102,18 @@ class SimFrameRenderer:
         self.arm_geoms = [g for g in range(m.ngeom) if m.geom_matid[g] == arm_mat]
         self.cam = mujoco.MjvCamera()
         self.types = {t: getattr(mujoco.mjtGeom, f"mjGEOM_{t.upper()}") for t in _TYPES}
+        # every field _randomise touches is restored first, so frame(i) never depends on frame(i-1)
+        self._fields = ("geom_type", "geom_size", "geom_rbound", "geom_rgba", "body_pos", "body_quat",
+                        "light_pos", "light_dir", "light_diffuse", "light_ambient")
+        self._initial = {f: getattr(m, f).copy() for f in self._fields}
 
     def close(self) -> None:
         self.renderer.close()
 
     def _randomise(self, rng: np.random.Generator) -> None:
         m, d = self.model, self.data
+        for f, v in self._initial.items():
+            getattr(m, f)[:] = v
         n_obj = int(rng.integers(3, N_OBJECTS + 1))
         for k, (g, b) in enumerate(zip(self.obj_geoms, self.obj_bodies)):
             if k >= n_obj:
@@ -121,8 +127,9 @@ class SimFrameRenderer:
                 half_h = m.geom_size[g][1] + (m.geom_size[g][0] if t == "capsule" else 0)
             m.geom_rbound[g] = float(np.linalg.norm(m.geom_size[g])) * 2
             m.body_pos[b] = (rng.uniform(0.15, 0.85), rng.uniform(-0.5, 0.5), 0.37 + half_h)
-            q = rng.normal(size=4)
-            m.body_quat[b] = q / np.linalg.norm(q) if rng.random() < 0.4 else (np.cos(a := rng.uniform(0, np.pi)), 0, 0, np.sin(a))
+            q, yaw = rng.normal(size=4), rng.uniform(0, np.pi)
+            # 40% tumbled at random, the rest upright with a random yaw
+            m.body_quat[b] = q / np.linalg.norm(q) if rng.random() < 0.4 else (np.cos(yaw), 0, 0, np.sin(yaw))
             m.geom_rgba[g] = (*rng.uniform(0, 1, 3), 1)
         m.geom_rgba[self.floor] = (*rng.uniform(0.3, 1, 3), 1)
         table_rgba = (*rng.uniform(0.1, 1, 3), 1)
@@ -135,7 +142,7 @@ class SimFrameRenderer:
             m.light_pos[li] = (rng.uniform(-1, 2), rng.uniform(-1.5, 1.5), rng.uniform(1.0, 3.0))
             direction = np.array([0.45, 0, 0.37]) - m.light_pos[li]
             m.light_dir[li] = direction / np.linalg.norm(direction)
-            m.light_diffuse[li] = rng.uniform(0.2, 0.9, 3) * rng.uniform(0.6, 1.0)
+            m.light_diffuse[li] = rng.uniform(0.4, 1.0, 3) * rng.uniform(0.6, 1.0)
             m.light_ambient[li] = rng.uniform(0.0, 0.25, 3)
         d.qpos[:] = rng.uniform(-1.2, 1.2, m.nq)
         d.qpos[1] = rng.uniform(-0.2, 1.3)  # shoulder mostly forward, over the table
@@ -145,7 +152,7 @@ class SimFrameRenderer:
         self.cam.lookat[:] = np.asarray(target) + rng.normal(0, 0.03, 3)
         self.cam.distance = rng.uniform(0.25, 0.5) if close else rng.uniform(0.7, 1.8)
         self.cam.azimuth = rng.uniform(0, 360)
-        self.cam.elevation = rng.uniform(-75, -10)
+        self.cam.elevation = rng.uniform(-75, -20)
 
     def frame(self, i: int) -> np.ndarray:
         """Frame ``i`` as ``uint8 [size, size, 3]`` (RGB)."""

@@ -9,5 +9,5 @@ image_size: 224          # frame height = width (px)
 max_steps: null          # episode step limit; null = the task's own
 only_success: true       # drop episodes where the expert failed
 max_attempts: null       # rollouts allowed; null = 3 x missing + 10
-data_root: null          # parent folder of datasets; null = $MVP_TR_HOME/demos (~/.cache/mvp_tr/demos)
+data_root: null          # project data folder (demos in <data_root>/demos); null = $MVP_TR_HOME or ~/.cache/mvp_tr
 progress: true

@@ -1,8 +1,17 @@
-# Embedded default: frames rendered from the project's simulated scenes (mvp_tr.mae.sim_frames),
-# cached under the user cache. Setting data.root=<folder> trains on that image folder instead.
-root: null
-sources: null
-sim_frames: 12000
-sim_size: 112
-sim_seed: 0
-num_workers: 1
+# @package _global_
+# The embedded default: frames rendered from the project's simulated scenes (mvp_tr.mae.sim_frames),
+# cached in the user cache, and the short-run schedule that fits in 10 minutes on 2 CPU cores
+# (mvp_tr.mae.engine.embedded_config). data.root=<folder> keeps this schedule but reads the folder;
+# data=folder / data=ego use the general schedule of pretrain.yaml instead.
+data:
+  root: null
+  sources: null
+  sim_frames: 12000
+  sim_size: 112
+  sim_seed: 0
+  num_workers: 1
+epochs: 4
+batch_size: 128
+blr: 1.5e-3
+warmup_epochs: 0.5
+time_limit_min: 9.0

@@ -1,0 +1,214 @@
+"""Encoder throughput: ``EncoderTransform`` vs the bare model, bf16 vs timm autocast, wrist-frame latency.
+
+    python -m benchmarks.encoders            # full run (ViT-L fp32 at batch 32 takes a while on 2 cores)
+    python -m benchmarks.encoders --quick    # batch 8 only, no ViT-L
+
+Tables (issue 3, item 8):
+
+1. fp32 images/s at batch 8 and 32 for ViT-S/B/L, ResNet-50 and CLIP ViT-B-16: uint8 frames at the
+   input size through ``EncoderTransform`` (preprocessing included) vs the bare backbone forward on
+   already-preprocessed float tensors (target >= 0.9x);
+2. ViT-B in bf16 (our ``precision="bf16"`` path through the transform) vs bare timm
+   ``vit_base_patch16_224`` under bf16 autocast (target >= 1.5x), plus achieved GFLOP/s as a fraction
+   of the bf16 matmul peak measured here;
+3. p50/p99 latency of one wrist frame through frozen ViT-B (precision auto) + the MVP controller
+   (target p99 <= 100 ms, half the 5 Hz control period).
+
+Random weights throughout (speed does not depend on them). The ratio is printed last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import torch
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+MODELS = {"ViT-S": "mae_vit_small", "ViT-B": "mae_vit_base", "ViT-L": "mae_vit_large", "ResNet-50": "sup_resnet50",
+          "CLIP ViT-B-16": "clip_vit_b16"}
+
+
+def _rate(fn, n_img: int, repeats: int) -> float:
+    """Images/s of ``fn()`` (one warm-up call, then ``repeats`` timed calls)."""
+    fn()
+    t = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return n_img * repeats / (time.perf_counter() - t)
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def _td(images):
+    from tensordict import TensorDict
+
+    from mvp_tr.keys import image_key
+
+    return TensorDict({image_key("wrist"): images}, batch_size=images.shape[:1], device=images.device)
+
+
+def matmul_peak(dtype: torch.dtype, device: str, n: int = 2048, repeats: int = 5) -> float:
+    """Measured GFLOP/s of an n×n matmul."""
+    a = torch.randn(n, n, device=device, dtype=dtype)
+    b = torch.randn(n, n, device=device, dtype=dtype)
+    a @ b
+    _sync(device)
+    t = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    _sync(device)
+    return 2 * n ** 3 * repeats / (time.perf_counter() - t) / 1e9
+
+
+def flops_per_image(model, size: int, device: str) -> float:
+    """Forward FLOPs of one image (FlopCounterMode, 2 × MAC)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    x = torch.zeros(1, 3, size, size, device=device)
+    with torch.no_grad(), FlopCounterMode(display=False) as fc:
+        model(x)
+    return float(fc.get_total_flops())
+
+
+def fp32_table(labels, batches, repeats, device):
+    from encoders import EncoderTransform, create_encoder
+
+    rows = []
+    for label in labels:
+        enc = create_encoder(MODELS[label], precision="fp32").to(device)
+        t = EncoderTransform(enc)
+        s = enc.input_size
+        for bs in batches:
+            imgs = torch.randint(0, 256, (bs, 3, s, s), dtype=torch.uint8, device=device)
+            pre = enc.preprocess(imgs)
+            td = _td(imgs)
+
+            def through():
+                t(td.clone(False))
+                _sync(device)
+
+            def bare():
+                with torch.no_grad():
+                    enc.backbone(pre)
+                _sync(device)
+
+            r_t, r_b = _rate(through, bs, repeats), _rate(bare, bs, repeats)
+            rows.append((label, bs, r_t, r_b, r_t / r_b))
+            print(f"  {label} bs {bs}: transform {r_t:.1f} img/s, bare {r_b:.1f} img/s", file=sys.stderr)
+        del enc, t
+    return rows
+
+
+def bf16_table(batches, repeats, device):
+    import timm
+
+    from encoders import EncoderTransform, create_encoder
+
+    enc = create_encoder("mae_vit_base", precision="bf16").to(device)
+    t = EncoderTransform(enc)
+    bare = timm.create_model("vit_base_patch16_224", pretrained=False, num_classes=0).eval().to(device)
+    fp = flops_per_image(bare, 224, device)
+    peak = matmul_peak(torch.bfloat16, device)
+    rows = []
+    for bs in batches:
+        imgs = torch.randint(0, 256, (bs, 3, 224, 224), dtype=torch.uint8, device=device)
+        pre = enc.preprocess(imgs)
+        td = _td(imgs)
+
+        def ours():
+            t(td.clone(False))
+            _sync(device)
+
+        def timm_autocast():
+            with torch.no_grad(), torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16):
+                bare(pre)
+            _sync(device)
+
+        r_o, r_t = _rate(ours, bs, repeats), _rate(timm_autocast, bs, repeats)
+        gflops = r_o * fp / 1e9
+        rows.append((bs, r_o, r_t, r_o / r_t, gflops, gflops / peak))
+        print(f"  ViT-B bf16 bs {bs}: ours {r_o:.1f} img/s, timm autocast {r_t:.1f} img/s", file=sys.stderr)
+    return rows, peak, fp
+
+
+def latency(frames: int, device: str):
+    from encoders import EncoderTransform, create_encoder
+    from mvp_tr.keys import STATE, image_key
+    from mvp_tr.policy import ControllerConfig, make_policy
+
+    enc = create_encoder("mae_vit_base").to(device)  # precision auto
+    t = EncoderTransform(enc)
+    policy = make_policy(ControllerConfig(feature_dim=enc.embed_dim)).to(device).eval()
+    td = _td(torch.randint(0, 256, (1, 3, 224, 224), dtype=torch.uint8, device=device))
+    td[STATE] = torch.zeros(1, 8, device=device)
+    times = []
+    with torch.no_grad():
+        for i in range(frames + 5):
+            x = td.clone(False)
+            x[image_key("wrist")] = torch.randint(0, 256, (1, 3, 224, 224), dtype=torch.uint8, device=device)
+            t0 = time.perf_counter()
+            policy(t(x))
+            _sync(device)
+            if i >= 5:
+                times.append((time.perf_counter() - t0) * 1e3)
+    times.sort()
+    p99 = times[min(len(times) - 1, int(round(0.99 * (len(times) - 1))))]
+    return statistics.median(times), p99, enc.precision
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.encoders", description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="batch 8 only, no ViT-L, fewer latency frames")
+    p.add_argument("--models", default=None, help=f"comma list from {list(MODELS)}")
+    p.add_argument("--batches", default="8,32")
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--frames", type=int, default=100, help="latency samples")
+    p.add_argument("--device", default="cpu")
+    args = p.parse_args(argv)
+    labels = list(MODELS) if args.models is None else [m.strip() for m in args.models.split(",")]
+    unknown = [m for m in labels if m not in MODELS]
+    if unknown:
+        p.error(f"unknown models {unknown}; choose from {list(MODELS)}")
+    batches = [int(b) for b in args.batches.split(",")]
+    if args.quick:
+        labels = [m for m in labels if m != "ViT-L"]
+        batches, args.frames = [8], min(args.frames, 30)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"device {args.device}, torch threads {torch.get_num_threads()}, load average {load:.1f}, "
+          f"repeats {args.repeats}", flush=True)
+
+    rows = fp32_table(labels, batches, args.repeats, args.device)
+    print("\n1. fp32 images/s: EncoderTransform (uint8 in, preprocessing included) vs bare forward on preprocessed input")
+    print(f"{'model':<14} {'batch':>5} {'transform':>10} {'bare':>8} {'ratio':>6}")
+    for label, bs, r_t, r_b, ratio in rows:
+        print(f"{label:<14} {bs:>5} {r_t:>10.1f} {r_b:>8.1f} {ratio:>5.2f}x")
+
+    b_rows, peak, fp = bf16_table(batches, args.repeats, args.device)
+    print(f"\n2. ViT-B bf16: ours (EncoderTransform, precision=bf16) vs bare timm under bf16 autocast "
+          f"({fp / 1e9:.1f} GFLOP/img; bf16 matmul peak measured {peak:.0f} GFLOP/s)")
+    print(f"{'batch':>5} {'ours':>8} {'timm ac':>8} {'ratio':>6} {'GFLOP/s':>8} {'of peak':>8}")
+    for bs, r_o, r_t, ratio, gf, frac in b_rows:
+        print(f"{bs:>5} {r_o:>8.1f} {r_t:>8.1f} {ratio:>5.2f}x {gf:>8.0f} {frac:>7.0%}")
+
+    p50, p99, prec = latency(args.frames, args.device)
+    print(f"\n3. one wrist frame through frozen ViT-B ({prec}) + MVP controller: p50 {p50:.1f} ms, p99 {p99:.1f} ms "
+          f"(target p99 <= 100 ms) [{args.frames} frames]")
+
+    worst = min(r[4] for r in rows)
+    bf = min(r[3] for r in b_rows)
+    print(f"\nsummary: fp32 transform/bare worst {worst:.2f}x (target >= 0.9x); ViT-B bf16 ours/timm-autocast "
+          f"worst {bf:.2f}x (target >= 1.5x); p99 {p99:.1f} ms (target <= 100 ms)")
+    print(f"ratio (EncoderTransform / bare forward, fp32, worst case): {worst:.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,274 @@
+"""The encoder zoo (issue 3): every entry builds; each container format loads exactly; every loader is safe."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+import timm
+import torch
+import torch.nn as nn
+
+from encoders import Encoder, create_encoder, get_cfg, list_encoders
+from encoders.registry import get_entry
+from encoders.weights import fetch_published, published_cache_path
+from mvp_tr.checkpoint import CheckpointError, atomic_save, save_state_dict_file, sha256_file
+
+MEAN = torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1)
+STD = torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1)
+
+
+def _imgs(n=2, h=60, w=80, seed=0):
+    return torch.randint(0, 256, (n, 3, h, w), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed))
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("MVP_TR_HOME", str(tmp_path / "cache"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+
+
+def test_every_entry_builds_random_and_maps_uint8_to_features():
+    """Loop over list_encoders(). Entries that share one backbone (same builder, arch and timm /
+    open_clip model) are built once and the backbone is reused under each entry's own Encoder
+    (preprocessing, feature mode); every backbone is still built and run with random weights."""
+    shared: dict[tuple, nn.Module] = {}
+    names = list_encoders()
+    assert len(names) >= 25
+    for name in names:
+        entry = get_entry(name)
+        cfg = entry.cfg
+        key = (entry.build, cfg.arch, cfg.feature, str(cfg.params.get("timm_name")), cfg.trainable)
+        if key not in shared:
+            enc = create_encoder(name, precision="fp32" if cfg.trainable else "bf16")
+            shared[key] = enc.backbone
+        else:
+            enc = Encoder(shared[key], cfg, feature=cfg.feature, weights="random", weights_id="random-seed0",
+                          weights_description="random init (seed 0)", trainable=cfg.trainable,
+                          precision="fp32" if cfg.trainable else "bf16", feature_shape=(cfg.embed_dim,))
+        x = _imgs(1, 40, 56)
+        assert enc.preprocess(x).shape == (1, 3, cfg.input_size, cfg.input_size), name
+        out = enc(x)
+        assert out.shape == (1, cfg.embed_dim) and out.dtype == torch.float32, name
+        assert torch.isfinite(out).all() and out.abs().sum() > 0, name
+        assert enc.trainable == (cfg.family == "scratch"), name
+    assert {"mae", "clip", "imagenet", "r3m", "vip", "vc1", "dinov2", "scratch"} == {get_cfg(n).family for n in names}
+
+
+def test_family_defaults_are_the_paper_models():
+    assert get_cfg("mae").name == "mae_vit_base.mvp_ego"
+    assert get_cfg("clip").name == "clip_vit_b16.openai"
+    assert get_cfg("imagenet").name == "sup_vit_base.in21k"
+    assert get_cfg("r3m").name == "r3m_resnet50" and get_cfg("r3m").embed_dim == 2048
+    assert get_cfg("scratch").name == "scratch_vit_base"
+    mvp = [get_cfg(n) for n in ("mae_vit_small.mvp_hoi", "mae_vit_small.mvp_in", "sup_vit_small.mvp_in")]
+    assert all(c.params["num_heads"] == 12 and c.md5_prefix for c in mvp)
+    assert get_cfg("mae_vit_large_256.mvp_ego").md5_prefix == "5352b0"
+
+
+# ------------------------------------------------------------------ CLIP (open_clip)
+@pytest.fixture(scope="module")
+def clip_ref():
+    import open_clip
+
+    torch.manual_seed(7)
+    return open_clip.create_model("ViT-B-32", pretrained=None, force_quick_gelu=True).eval()
+
+
+def test_clip_open_clip_checkpoint_equals_encode_image(tmp_path, clip_ref):
+    path = tmp_path / "clip.safetensors"
+    save_state_dict_file(clip_ref.state_dict(), path)  # full CLIP: visual.* + the text tower
+    enc = create_encoder("clip_vit_b32.openai", weights=path, precision="fp32")
+    pre = create_encoder("clip_vit_b32.openai", weights=path, precision="fp32", feature="pre")
+    x = _imgs(2, 240, 320)
+    with torch.no_grad():
+        want = clip_ref.encode_image(enc.preprocess(x))  # [2, 512]
+    got = enc(x)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
+    p = pre(x)
+    assert p.shape == (2, 768) and pre.embed_dim == 768 and enc.embed_dim == 512
+    torch.testing.assert_close(p @ clip_ref.visual.proj, got, rtol=0, atol=1e-4)  # pre-projection @ proj == projected
+
+
+def test_clip_preprocessing_matches_open_clip_transform(clip_ref):
+    import open_clip
+    from PIL import Image
+
+    _, _, val = open_clip.create_model_and_transforms("ViT-B-32", pretrained=None)
+    enc = create_encoder("clip_vit_b32.openai", precision="fp32")
+    x = _imgs(1, 180, 300, seed=3)
+    ref = val(Image.fromarray(x[0].permute(1, 2, 0).numpy()))  # PIL bicubic, centre crop, CLIP mean/std
+    got = enc.preprocess(x)[0]
+    assert got.shape == ref.shape == (3, 224, 224)
+    assert (got - ref).abs().mean() < 0.02  # PIL vs antialiased torch bicubic differ by ~1/255 per pixel
+
+
+def test_clip_bf16_weight_cast_within_1e2():
+    x = _imgs(2, 224, 224)
+    f32 = create_encoder("clip_vit_b32.openai", precision="fp32", seed=1)
+    b16 = create_encoder("clip_vit_b32.openai", precision="bf16", seed=1)
+    assert b16.cfg.bf16 == "cast" and next(b16.backbone.parameters()).dtype == torch.bfloat16
+    a, b = f32(x), b16(x)
+    assert b.dtype == torch.float32
+    assert (a - b).norm() / a.norm() < 1e-2
+
+
+# ------------------------------------------------------------------ R3M / VIP (torchvision ResNet)
+def _tv_resnet(arch, seed, head=None):
+    import torchvision
+
+    torch.manual_seed(seed)
+    net = getattr(torchvision.models, arch)(weights=None)
+    net.fc = nn.Identity() if head is None else head
+    return net.eval()
+
+
+def test_r3m_container_equals_torchvision_resnet(tmp_path):
+    ref = _tv_resnet("resnet18", 11)
+    sd = {f"module.convnet.{k}": v for k, v in ref.state_dict().items()}
+    sd["module.lang_enc.proj.weight"] = torch.randn(4, 4)
+    sd["module.lang_rew.0.weight"] = torch.randn(4, 4)
+    path = tmp_path / "model.pt"
+    atomic_save({"r3m": sd, "global_step": 20000}, path)
+    enc = create_encoder("r3m_resnet18", weights=path, precision="fp32")
+    x = _imgs(2, 240, 320)
+    pre = enc.preprocess(x)  # 0..255 float: R3M normalises inside
+    assert pre.shape == (2, 3, 224, 224) and pre.max() > 200 and pre.min() >= 0
+    with torch.no_grad():
+        want = ref((pre / 255 - MEAN) / STD)
+    torch.testing.assert_close(enc(x), want, rtol=0, atol=1e-5)
+    sd["module.critic.w"] = torch.zeros(1)
+    atomic_save({"r3m": sd}, path)
+    with pytest.raises(CheckpointError, match=r"model\.pt has unexpected keys \['module.critic.w'\]"):
+        create_encoder("r3m_resnet18", weights=path)
+    atomic_save({"vip": sd}, tmp_path / "wrong.pt")
+    with pytest.raises(CheckpointError, match=r"wrong\.pt has no 'r3m' entry"):
+        create_encoder("r3m_resnet18", weights=tmp_path / "wrong.pt")
+
+
+def test_vip_container_equals_torchvision_resnet(tmp_path):
+    ref = _tv_resnet("resnet50", 12, head=nn.Linear(2048, 1024))
+    path = tmp_path / "model.pt"
+    atomic_save({"vip": {f"module.convnet.{k}": v for k, v in ref.state_dict().items()}}, path)
+    enc = create_encoder("vip_resnet50", weights=path, precision="fp32")
+    x = _imgs(1, 224, 224)
+    with torch.no_grad():
+        want = ref((x.float() / 255 - MEAN) / STD)
+    torch.testing.assert_close(enc(x), want, rtol=0, atol=1e-5)
+    assert enc.embed_dim == 1024
+
+
+def test_frozen_resnet_batchnorm_stays_in_eval_finetune_trains():
+    enc = create_encoder("r3m_resnet18", precision="fp32")
+    bn = enc.backbone.convnet.bn1
+    before = bn.running_mean.clone()
+    enc.train()
+    enc(_imgs(4))
+    assert not bn.training and torch.equal(bn.running_mean, before)
+    ft = create_encoder("r3m_resnet18", finetune=True)
+    ft.train()
+    ft(_imgs(4)).pow(2).mean().backward()
+    assert ft.backbone.convnet.bn1.training and not torch.equal(ft.backbone.convnet.bn1.running_mean, before)
+    assert ft.backbone.convnet.conv1.weight.grad.abs().sum() > 0
+
+
+# ------------------------------------------------------------------ timm Hub formats
+def test_imagenet_resnet_timm_safetensors_with_head(tmp_path):
+    torch.manual_seed(13)
+    ref = timm.create_model("resnet50", pretrained=False).eval()  # with its 1000-class fc
+    path = tmp_path / "model.safetensors"
+    save_state_dict_file(ref.state_dict(), path)
+    enc = create_encoder("sup_resnet50.tv_in1k", weights=path, precision="fp32")
+    x = _imgs(1, 256, 256)
+    with torch.no_grad():
+        want = ref.forward_head(ref.forward_features(enc.preprocess(x)), pre_logits=True)
+    torch.testing.assert_close(enc(x), want, rtol=0, atol=1e-5)
+    assert enc.cfg.resize_size == 256 and enc.cfg.interpolation == "bilinear"  # timm's crop_pct 0.875
+
+
+def test_dinov2_518px_pos_embed_is_resampled_like_timm(tmp_path):
+    from timm.models.vision_transformer import checkpoint_filter_fn
+
+    torch.manual_seed(14)
+    src = timm.create_model("vit_small_patch14_dinov2", pretrained=False, num_classes=0)  # 518 px: 37x37 grid
+    assert src.pos_embed.shape == (1, 1370, 384)
+    path = tmp_path / "model.safetensors"
+    save_state_dict_file(src.state_dict(), path)
+    enc = create_encoder("dinov2_vits14.lvd142m", weights=path, precision="fp32")
+    ref = timm.create_model("vit_small_patch14_dinov2", pretrained=False, num_classes=0, img_size=224).eval()
+    ref.load_state_dict(checkpoint_filter_fn(src.state_dict(), ref))
+    x = _imgs(1, 224, 224)
+    with torch.no_grad():
+        torch.testing.assert_close(enc(x), ref.forward_features(enc.preprocess(x))[:, 0], rtol=0, atol=1e-5)
+
+
+def test_vc1_entries_use_the_mae_container_and_eai_vc_preprocessing():
+    """VC-1 files are MAE containers: same strict loader as the mae family (tested there on timm ViTs)."""
+    from encoders.mae import load_vit
+
+    for name, heads in (("vc1_vit_base", 12), ("vc1_vit_large", 16)):
+        cfg, entry = get_cfg(name), get_entry(name)
+        assert (cfg.resize, cfg.resize_size, cfg.interpolation, cfg.input_size) == ("shortest", 256, "bicubic", 224)
+        assert entry.load is load_vit and cfg.container_key == "model" and cfg.params["num_heads"] == heads
+        assert set(cfg.allow_unexpected) == {"decoder", "mask_token"} and cfg.feature == "cls"
+    assert get_cfg("vc1").name == "vc1_vit_large"
+
+
+# ------------------------------------------------------------------ safety of every loader
+class _Evil:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+LOADERS = ["mae_vit_tiny", "sup_vit_small.mvp_in", "clip_rn50.openai", "sup_resnet50.tv_in1k", "r3m_resnet18",
+           "vip_resnet50", "vc1_vit_base", "dinov2_vits14.lvd142m", "scratch_convnet"]
+
+
+@pytest.mark.parametrize("name", LOADERS)
+def test_every_loader_refuses_malicious_pickle_and_corrupt_files(tmp_path, name):
+    marker = tmp_path / "pwned"
+    key = get_cfg(name).container_key or "model"
+    evil = tmp_path / "evil.pth"
+    torch.save({key: {"w": _Evil(str(marker))}}, evil)
+    with pytest.raises(CheckpointError, match=r"evil\.pth.*refused for safety"):
+        create_encoder(name, weights=evil)
+    assert not marker.exists()
+    good = tmp_path / "good.pth"
+    atomic_save({key: {"w": torch.zeros(3)}}, good)
+    (tmp_path / "trunc.pth").write_bytes(good.read_bytes()[:-1])
+    (tmp_path / "empty.pth").write_bytes(b"")
+    for bad in ("trunc.pth", "empty.pth"):
+        with pytest.raises(CheckpointError, match=bad):
+            create_encoder(name, weights=tmp_path / bad)
+
+
+@pytest.mark.parametrize("name", ["clip", "imagenet", "r3m", "vip", "vc1", "dinov2", "sup_vit_small.mvp_in"])
+def test_published_offline_fails_at_once(name):
+    cfg = get_cfg(name)
+    t = time.perf_counter()
+    with pytest.raises(CheckpointError) as e:
+        create_encoder(name, weights="published")
+    assert time.perf_counter() - t < 2
+    assert cfg.file in str(e.value) and cfg.url in str(e.value) and str(published_cache_path(cfg)) in str(e.value)
+
+
+def test_download_records_sha256_on_first_use_and_rejects_altered_file(tmp_path, monkeypatch):
+    """R3M publishes no hash: the first verified download records one; an altered copy is refused and deleted."""
+    monkeypatch.delenv("HF_HUB_OFFLINE")
+    ref = _tv_resnet("resnet18", 15)
+    src = tmp_path / "r3m_18.pt"
+    atomic_save({"r3m": {f"module.convnet.{k}": v for k, v in ref.state_dict().items()}}, src)
+    cfg = get_cfg("r3m_resnet18").replace(url=src.as_uri())
+    dest = fetch_published(cfg)
+    assert dest == published_cache_path(cfg) and sha256_file(dest) == sha256_file(src)
+    enc = create_encoder("r3m_resnet18", weights="published", precision="fp32")  # now cached and recorded
+    assert enc.weights_id == sha256_file(src) and enc.weights_description.startswith("published")
+    data = bytearray(dest.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    dest.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=rf"{cfg.file}.*sha256"):
+        create_encoder("r3m_resnet18", weights="published")
+    assert not dest.exists()

@@ -1,0 +1,267 @@
+"""Checkpoints and resume of MAE pre-training: matrix C1, C2, C6, C8, C9, C10 (CPU, deterministic)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from mvp_tr.checkpoint import CheckpointError, safe_load
+from mvp_tr.mae.checkpoints import CheckpointManager, ResumeConfigWarning
+from mvp_tr.mae.data import DataConfig
+from mvp_tr.mae.engine import NonFiniteLossError, PretrainConfig, pretrain
+from mvp_tr.mae.model import MAEConfig, MaskedAutoencoder
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = dict(arch="custom", img_size=32, patch_size=8, embed_dim=32, depth=2, num_heads=2,
+            decoder_embed_dim=32, decoder_depth=1, decoder_num_heads=2)
+
+
+def image_folder(root: Path, n: int = 24) -> Path:
+    rng = np.random.default_rng(0)
+    root.mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        Image.fromarray(rng.integers(0, 255, (40, 44, 3), dtype=np.uint8)).save(root / f"{i:03d}.png")
+    return root
+
+
+def tiny_cfg(data_root: Path, **kw) -> PretrainConfig:
+    # 24 images / batch 4 = 6 batches per epoch, accum 2 -> 3 steps per epoch, 3 epochs -> 9 steps
+    base = dict(model=MAEConfig(**TINY), data=DataConfig(root=str(data_root), num_workers=0), epochs=3,
+                batch_size=4, accum_iter=2, amp="fp32", deterministic=True, threads=1, logger="none",
+                progress=False, vis_images=0, checkpoint_every=2, warmup_epochs=1.0, blr=1e-2)
+    base.update(kw)
+    return PretrainConfig(**base)
+
+
+@pytest.fixture()
+def det_torch():
+    threads = torch.get_num_threads()
+    yield
+    torch.use_deterministic_algorithms(False)
+    torch.set_num_threads(threads)
+
+
+def quiet(*_):
+    pass
+
+
+CHILD = textwrap.dedent("""
+    import os, signal, sys, json
+    from pathlib import Path
+    from mvp_tr.mae.data import DataConfig
+    from mvp_tr.mae.engine import PretrainConfig, pretrain
+    from mvp_tr.mae.model import MAEConfig
+    data, run, kw, kill_at = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), int(sys.argv[4])
+    model = MAEConfig(**kw.pop("model"))
+    cfg = PretrainConfig(model=model, data=DataConfig(root=data, num_workers=kw.pop("num_workers")), **kw)
+    def die(ev):
+        if ev["step"] == kill_at:
+            os.kill(os.getpid(), signal.SIGKILL)
+    pretrain(cfg, run, callbacks=[die], echo=lambda *_: None)
+""")
+
+
+def run_child_killed(data: Path, run: Path, cfg_kw: dict, kill_at: int) -> None:
+    import json
+
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    p = subprocess.run([sys.executable, "-c", CHILD, str(data), str(run), json.dumps(cfg_kw), str(kill_at)],
+                       env=env, capture_output=True, text=True, timeout=240)
+    assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
+
+
+@pytest.mark.parametrize("checkpoint_every,kill_at,num_workers", [(2, 5, 0), (3, 5, 1)],
+                         ids=["mid_epoch", "epoch_boundary"])
+def test_c1_sigkill_then_resume_equals_uninterrupted(tmp_path, det_torch, checkpoint_every, kill_at, num_workers):
+    data = image_folder(tmp_path / "imgs")
+    kw = dict(checkpoint_every=checkpoint_every)
+    ref = pretrain(tiny_cfg(data, **kw, data=DataConfig(root=str(data), num_workers=num_workers)),
+                   tmp_path / "ref", echo=quiet)
+    assert ref["steps"] == 9 and ref["epochs"] == 3
+    child_kw = dict(kw, model=TINY, num_workers=num_workers, epochs=3, batch_size=4, accum_iter=2, amp="fp32",
+                    deterministic=True, threads=1, logger="none", progress=False, vis_images=0, blr=1e-2,
+                    warmup_epochs=1.0)
+    run = tmp_path / "killed"
+    run_child_killed(data, run, child_kw, kill_at)
+    ckpts = CheckpointManager(run / "checkpoints").list()
+    last = (kill_at - 1) // checkpoint_every * checkpoint_every
+    assert ckpts[-1].name == f"checkpoint-{last:08d}.pth" and not (run / "encoder.pth").exists()
+    state = safe_load(ckpts[-1])
+    # mid_epoch: step 4 = epoch 1, batch 2 of 6; epoch_boundary: step 3 = epoch 1, batch 0
+    assert (state["epoch"], state["batch_in_epoch"]) == ((1, 2) if checkpoint_every == 2 else (1, 0))
+    res = pretrain(tiny_cfg(data, **kw, data=DataConfig(root=str(data), num_workers=num_workers)), run, echo=quiet)
+    assert res["resumed_from"] == ckpts[-1] and res["steps"] == 9
+    a = safe_load(tmp_path / "ref" / "checkpoints" / "checkpoint-00000009.pth")["model"]
+    b = safe_load(run / "checkpoints" / "checkpoint-00000009.pth")["model"]
+    diff = max((a[k] - b[k]).abs().max().item() for k in a)
+    assert diff <= 1e-6
+    assert [s for s, _ in res["losses"]] == list(range(last + 1, 10))
+    np.testing.assert_allclose([v for _, v in res["losses"]], [v for s, v in ref["losses"] if s > last],
+                               rtol=0, atol=1e-7)
+    torch.manual_seed(0)  # pretrain's own init seed: training did move the weights away from it
+    fresh = MaskedAutoencoder(MAEConfig(**TINY)).state_dict()
+    assert max((a[k] - fresh[k]).abs().max().item() for k in a) > 1e-3
+
+
+SLOW_SAVE = textwrap.dedent("""
+    import sys, time, torch
+    from pathlib import Path
+    from mvp_tr.mae.checkpoints import CheckpointManager
+    from mvp_tr.checkpoint import safe_load
+    run = Path(sys.argv[1])
+    m = CheckpointManager(run / "checkpoints", keep=3)
+    state = safe_load(m.latest())
+    real = torch.save
+    def slow(obj, f, *a, **k):
+        f.write(b"PK-partial-checkpoint-bytes" * 100); f.flush()
+        (run / "writing").write_text("now")
+        time.sleep(120)
+    torch.save = slow
+    state["step"] = 99
+    m.save(state, 99)
+""")
+
+
+def test_c2_sigkill_during_checkpoint_write_keeps_previous(tmp_path, det_torch):
+    data = image_folder(tmp_path / "imgs")
+    run = tmp_path / "run"
+    pretrain(tiny_cfg(data, max_steps=4), run, echo=quiet)
+    before = CheckpointManager(run / "checkpoints").list()
+    assert [p.name for p in before] == ["checkpoint-00000002.pth", "checkpoint-00000004.pth"]
+    child = subprocess.Popen([sys.executable, "-c", SLOW_SAVE, str(run)], env={**os.environ, "PYTHONPATH": str(REPO)},
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 120
+        while not (run / "writing").exists():
+            assert child.poll() is None and time.time() < deadline, child.stderr.read().decode()[-2000:]
+            time.sleep(0.1)
+        child.send_signal(signal.SIGKILL)
+        child.wait(30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    tmp_files = [p.name for p in (run / "checkpoints").iterdir() if p.name.endswith(".tmp")]
+    assert tmp_files, "the interrupted write should have left its temporary file"
+    manager = CheckpointManager(run / "checkpoints")
+    assert manager.list() == before  # the partial file is never a candidate
+    path, state = manager.resolve("auto", warn=quiet)
+    assert path == before[-1] and state["step"] == 4
+    res = pretrain(tiny_cfg(data), run, echo=quiet)  # resume succeeds and finishes
+    assert res["resumed_from"] == before[-1] and res["steps"] == 9 and len(manager.list()) >= 2
+
+
+def test_c6_nonfinite_loss_skips_step_and_stops_without_nan_checkpoint(tmp_path, det_torch, monkeypatch):
+    data = image_folder(tmp_path / "imgs")
+    real = MaskedAutoencoder.forward_loss
+    calls = {"n": 0}
+
+    def poisoned(self, imgs, pred, mask):
+        calls["n"] += 1
+        loss = real(self, imgs, pred, mask)
+        return loss * float("nan") if calls["n"] == 5 else loss  # 5th micro-batch = step 3
+
+    monkeypatch.setattr(MaskedAutoencoder, "forward_loss", poisoned)
+    snaps = {}
+
+    def snap(ev):
+        snaps[ev["step"]] = ({k: v.clone() for k, v in ev["model"].state_dict().items()}, ev["skipped_step"])
+
+    run = tmp_path / "stop"
+    with pytest.raises(NonFiniteLossError, match="non-finite at step 3.*not applied"):
+        pretrain(tiny_cfg(data, checkpoint_every=1), run, callbacks=[snap], echo=quiet)
+    files = CheckpointManager(run / "checkpoints").list()
+    assert [p.name for p in files] == ["checkpoint-00000001.pth", "checkpoint-00000002.pth"]
+    for p in files:
+        assert all(torch.isfinite(t).all() for t in safe_load(p)["model"].values() if t.is_floating_point())
+    w2, w3 = snaps[2][0], snaps[3][0]
+    assert snaps[3][1] and all(torch.equal(w2[k], w3[k]) for k in w2)  # step 3 not applied
+    # with a tolerance the run skips the bad step, counts it and carries on
+    calls["n"] = 0
+    snaps.clear()
+    res = pretrain(tiny_cfg(data, nonfinite_tolerance=1, checkpoint_every=100), tmp_path / "skip",
+                   callbacks=[snap], echo=quiet)
+    assert res["steps"] == 9 and [s for s, (_, sk) in snaps.items() if sk] == [3]
+    assert all(torch.equal(snaps[2][0][k], snaps[3][0][k]) for k in snaps[2][0])
+    assert not all(torch.equal(snaps[3][0][k], snaps[4][0][k]) for k in snaps[3][0])
+
+
+def test_c8_corrupt_checkpoints_named_and_refused(tmp_path, det_torch):
+    data = image_folder(tmp_path / "imgs")
+    run = tmp_path / "run"
+    pretrain(tiny_cfg(data, max_steps=6, keep_checkpoints=3), run, echo=quiet)
+    m = CheckpointManager(run / "checkpoints")
+    c2, c4, c6 = m.list()
+    c6.write_bytes(c6.read_bytes()[:-1])  # truncated by one byte
+    msgs: list[str] = []
+    with pytest.warns(ResumeConfigWarning, match="checkpoint-00000006"):
+        path, state = m.resolve("auto", warn=msgs.append)
+    assert path == c4 and state["step"] == 4 and "checkpoint-00000006.pth" in msgs[0]
+    with pytest.raises(CheckpointError, match="checkpoint-00000006.pth"):
+        m.resolve(str(c6))
+    c4.write_bytes(b"")  # zero-length
+    c2.write_text("not a checkpoint at all")  # wrong format
+    with pytest.warns(ResumeConfigWarning), pytest.raises(CheckpointError, match="no valid checkpoint.*resume=none"):
+        pretrain(tiny_cfg(data), run, echo=quiet)  # never a silent restart from scratch
+    safe = tmp_path / "other.pth"
+    torch.save({"model": {}}, safe)
+    with pytest.raises(CheckpointError, match="other.pth is not an MAE training checkpoint"):
+        m.resolve(str(safe))
+
+
+def test_c9_resume_with_changed_batch_size_warns_and_lists_changes(tmp_path, det_torch):
+    data = image_folder(tmp_path / "imgs")
+    run = tmp_path / "run"
+    pretrain(tiny_cfg(data, max_steps=2), run, echo=quiet)
+    msgs: list[str] = []
+    with pytest.warns(ResumeConfigWarning, match=r"batch_size: 4 -> 2.*effective_batch: 8 -> 4"):
+        res = pretrain(tiny_cfg(data, batch_size=2, max_steps=4), run, echo=msgs.append)
+    assert res["resumed_from"].name == "checkpoint-00000002.pth" and res["steps"] == 4
+    assert any("changed settings" in m for m in msgs)
+    with pytest.raises(ValueError, match="another model.*embed_dim: 32 -> 64"):
+        pretrain(tiny_cfg(data, model=MAEConfig(**{**TINY, "embed_dim": 64})), run, echo=quiet)
+
+
+def test_c10_failed_save_does_not_prune(tmp_path, monkeypatch):
+    import mvp_tr.mae.checkpoints as ck
+
+    m = CheckpointManager(tmp_path / "c", keep=2)
+    state = {"model": {"w": torch.ones(2)}, "optimizer": {}, "scaler": {}, "step": 0, "epoch": 0,
+             "samples_in_epoch": 0, "rng": [], "config": {}}
+    m.save(state, 1)
+    m.save(state, 2)
+
+    def broken(obj, path):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ck, "atomic_save", broken)
+    with pytest.raises(OSError, match="disk full"):
+        m.save(state, 3)
+    assert [p.name for p in m.list()] == ["checkpoint-00000001.pth", "checkpoint-00000002.pth"]
+    monkeypatch.undo()
+    m.save(state, 3)
+    assert [p.name for p in m.list()] == ["checkpoint-00000002.pth", "checkpoint-00000003.pth"]
+    with pytest.raises(CheckpointError, match="holds NaN"):
+        m.save({**state, "model": {"w": torch.tensor([float("nan")])}}, 4)
+
+
+def test_d4_skip_fraction_aborts_training_with_summary(tmp_path):
+    from mvp_tr.mae.data import BadDataError
+
+    data = image_folder(tmp_path / "imgs", n=20)
+    for i in range(20):
+        (data / f"{i:03d}b.png").write_bytes(b"<html>not an image</html>")  # every other file is bad
+    seen = []
+    with pytest.raises(BadDataError, match=r"of 100 images were unreadable .*max_skip_fraction=0.1"):
+        pretrain(tiny_cfg(data, accum_iter=1, epochs=5, checkpoint_every=100), tmp_path / "run",
+                 callbacks=[seen.append], echo=quiet)
+    assert len(seen) == 25  # 25 steps x 4 images, then the check fires

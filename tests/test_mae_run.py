@@ -1,0 +1,150 @@
+"""MAE recipe end to end: Hydra overrides, export into the encoder zoo, 2-process CPU DDP."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from mvp_tr.checkpoint import load_state_dict_file, safe_load
+from mvp_tr.mae.data import DataConfig
+from mvp_tr.mae.engine import PretrainConfig, _normalise, pretrain
+from mvp_tr.mae.model import MAEConfig
+
+REPO = Path(__file__).resolve().parents[1]
+CONF = REPO / "recipes" / "conf"
+TINY_OVERRIDES = ["model.arch=custom", "model.img_size=32", "model.patch_size=8", "model.embed_dim=32",
+                  "model.depth=2", "model.num_heads=2", "model.decoder_embed_dim=32", "model.decoder_depth=1",
+                  "model.decoder_num_heads=2"]
+
+
+def image_folder(root: Path, n: int, size=(40, 44)) -> Path:
+    rng = np.random.default_rng(1)
+    root.mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        Image.fromarray(rng.integers(0, 255, (*size, 3), dtype=np.uint8)).save(root / f"{i:03d}.jpg")
+    return root
+
+
+def run_env() -> dict:
+    return {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+
+
+@pytest.mark.parametrize("model", ["vit_tiny_sim", "vit_tiny", "vit_small", "vit_base", "vit_large", "vit_large_256"])
+@pytest.mark.parametrize("data", ["sim", "folder", "ego"])
+def test_every_config_group_composes_and_validates(model, data):
+    from hydra import compose, initialize_config_dir
+
+    from recipes.pretrain import to_config
+
+    extra = {"folder": ["data.root=/x"], "ego": ["data.base=/datasets"], "sim": []}[data]
+    with initialize_config_dir(version_base=None, config_dir=str(CONF)):
+        cfg = to_config(compose("pretrain", overrides=[f"model={model}", f"data={data}", *extra]))
+    assert isinstance(cfg, PretrainConfig) and cfg.model.arch == model.replace("_sim", "")
+    assert cfg.model.img_size == {"vit_tiny_sim": 112, "vit_large_256": 256}.get(model, 224)
+    assert (cfg.model.decoder_embed_dim, cfg.model.decoder_depth) == ((256, 2) if model == "vit_tiny_sim" else (512, 8))
+    if data == "ego":
+        assert cfg.data.sources["ego4d"].fps == 0.2 and cfg.data.sources["epic_kitchens"].fps == 1.0
+        assert cfg.data.sources["something_something"].fps == 0.3
+        assert cfg.data.sources["imagenet"].root == "/datasets/imagenet/train" and "100doh" in cfg.data.sources
+
+
+def test_embedded_default_is_small_and_recorded():
+    from hydra import compose, initialize_config_dir
+
+    from recipes.pretrain import to_config
+
+    from mvp_tr.mae.engine import embedded_config
+
+    with initialize_config_dir(version_base=None, config_dir=str(CONF)):
+        cfg = to_config(compose("pretrain"))
+        general = to_config(compose("pretrain", overrides=["data=folder", "data.root=/x"]))
+    assert cfg == embedded_config()  # the yaml and embedded_encoder_path() build the same run
+    assert cfg.data.root is None and cfg.model.img_size == 112 and cfg.model.decoder_depth == 2
+    assert cfg.time_limit_min == 9.0 and general.time_limit_min is None and general.blr == 1.5e-4
+
+
+def test_recipe_with_required_overrides_exports_loadable_encoder(tmp_path):
+    """The issue's override set on a ViT-tiny at 224 px, then create_encoder / timm load it strictly."""
+    pytest.importorskip("encoders.mae", reason="encoders/ (the mae family) is not in this tree yet")
+    from encoders import create_encoder
+
+    data = image_folder(tmp_path / "imgs", 4, size=(230, 240))
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "recipes.pretrain", "model=vit_tiny", f"data.root={data}", "epochs=1", "batch_size=2",
+           "seed=0", "checkpoint_every=1", "resume=auto", f"hydra.run.dir={run}", "data.num_workers=0",
+           "model.decoder_embed_dim=64", "model.decoder_depth=1", "model.decoder_num_heads=2", "amp=fp32",
+           "progress=false", "vis_images=2"]
+    p = subprocess.run(cmd, cwd=tmp_path, env=run_env(), capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.stdout.strip().splitlines()[-1] == str(run)  # the run dir is printed last
+    enc_path = run / "encoder.pth"
+    assert enc_path.exists() and enc_path.with_suffix(".safetensors").exists()
+    assert (run / "recon" / "final.png").exists() and (run / "logs" / "mae" / "scalars" / "loss.csv").exists()
+    assert [c.name for c in (run / "checkpoints").iterdir()] and safe_load(enc_path)["meta"]["img_size"] == 224
+    ckpt = sorted((run / "checkpoints").glob("checkpoint-*.pth"))[-1]
+    state = safe_load(ckpt)
+    assert state["step"] == 2 and state["config"]["batch_size"] == 2
+
+    # the trained encoder (from the final training checkpoint) vs the reloaded one
+    from mvp_tr.mae.model import MaskedAutoencoder
+
+    mae = MaskedAutoencoder(MAEConfig(arch="vit_tiny", decoder_embed_dim=64, decoder_depth=1, decoder_num_heads=2))
+    mae.load_state_dict(state["model"])
+    mae.eval()
+    x = torch.from_numpy(np.random.default_rng(2).integers(0, 255, (3, 3, 224, 224), dtype=np.uint8))
+    with torch.no_grad():
+        want = mae.encoder(_normalise(x))  # [3, 192] CLS after the final LayerNorm
+    for path in (enc_path, enc_path.with_suffix(".safetensors")):
+        enc = create_encoder("mae_vit_tiny", weights=path, precision="fp32")
+        got = enc(x)
+        assert got.shape == (3, 192)
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert enc.weights_description.endswith("pretrained here on 4 frames (folder 4), 1 epochs")
+    import timm
+
+    vit = timm.create_model("vit_tiny_patch16_224", pretrained=False, num_classes=0)
+    vit.load_state_dict(load_state_dict_file(enc_path), strict=True)  # timm loads it 1:1
+    with torch.no_grad():
+        torch.testing.assert_close(vit.eval()(_normalise(x)), want, atol=1e-5, rtol=1e-5)
+
+
+def test_small_input_export_records_img_size_and_pos_embed(tmp_path):
+    data = image_folder(tmp_path / "imgs", 8)
+    cfg = PretrainConfig(model=MAEConfig(arch="custom", img_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2,
+                                         decoder_embed_dim=32, decoder_depth=1, decoder_num_heads=2),
+                         data=DataConfig(root=str(data), num_workers=0), epochs=2, batch_size=4, amp="fp32",
+                         logger="none", progress=False, vis_images=0)
+    res = pretrain(cfg, tmp_path / "run", echo=lambda *_: None)
+    meta = safe_load(res["encoder"])["meta"]
+    assert meta["img_size"] == 32 and meta["pos_embed_shape"] == [1, 17, 32] and meta["epochs"] == 2
+    assert meta["description"] == "pretrained here on 8 frames (folder 8), 2 epochs"
+    sd = load_state_dict_file(res["encoder"])
+    assert tuple(sd["pos_embed"].shape) == (1, 17, 32) and not any(k.startswith("decoder") for k in sd)
+
+
+def test_ddp_two_cpu_processes(tmp_path):
+    data = image_folder(tmp_path / "imgs", 16)
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m",
+           "recipes.pretrain", *TINY_OVERRIDES, f"data.root={data}", "data.num_workers=0", "epochs=2",
+           "batch_size=2", "checkpoint_every=2", f"hydra.run.dir={run}", "progress=false", "amp=fp32", "vis_images=0",
+           "hydra.output_subdir=null", "hydra/job_logging=disabled", "hydra/hydra_logging=disabled"]
+    p = subprocess.run(cmd, cwd=tmp_path, env=run_env(), capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, (p.stdout[-2000:], p.stderr[-3000:])
+    ckpts = sorted((run / "checkpoints").glob("checkpoint-*.pth"))
+    state = safe_load(ckpts[-1])
+    # 16 images over 2 ranks, batch 2 per rank -> 4 steps per epoch, 2 epochs
+    assert state["step"] == 8 and state["config"]["world_size"] == 2 and state["config"]["effective_batch"] == 4
+    assert len(state["rng"]) == 2 and not torch.equal(state["rng"][0]["torch"], state["rng"][1]["torch"])
+    assert (run / "encoder.pth").exists()
+    # resume=auto under torchrun with nothing left to do keeps the same final weights
+    p2 = subprocess.run(cmd, cwd=tmp_path, env=run_env(), capture_output=True, text=True, timeout=300)
+    assert p2.returncode == 0, p2.stderr[-3000:]
+    assert "resumed from" in p2.stdout and "step 8" in p2.stdout
