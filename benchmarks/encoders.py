@@ -33,13 +33,17 @@ MODELS = {"ViT-S": "mae_vit_small", "ViT-B": "mae_vit_base", "ViT-L": "mae_vit_l
           "CLIP ViT-B-16": "clip_vit_b16"}
 
 
-def _rate(fn, n_img: int, repeats: int) -> float:
-    """Images/s of ``fn()`` (one warm-up call, then ``repeats`` timed calls)."""
-    fn()
-    t = time.perf_counter()
+def _paired(fa, fb, n_img: int, repeats: int) -> tuple[float, float]:
+    """Images/s of ``fa()`` and ``fb()``, measured interleaved (A, B, A, B, ...) after one warm-up
+    each, median of ``repeats`` calls: on a shared machine both see the same background load."""
+    fa(), fb()
+    ta, tb = [], []
     for _ in range(repeats):
-        fn()
-    return n_img * repeats / (time.perf_counter() - t)
+        for fn, acc in ((fa, ta), (fb, tb)):
+            t = time.perf_counter()
+            fn()
+            acc.append(time.perf_counter() - t)
+    return n_img / statistics.median(ta), n_img / statistics.median(tb)
 
 
 def _sync(device: str) -> None:
@@ -100,7 +104,7 @@ def fp32_table(labels, batches, repeats, device):
                     enc.backbone(pre)
                 _sync(device)
 
-            r_t, r_b = _rate(through, bs, repeats), _rate(bare, bs, repeats)
+            r_t, r_b = _paired(through, bare, bs, repeats)
             rows.append((label, bs, r_t, r_b, r_t / r_b))
             print(f"  {label} bs {bs}: transform {r_t:.1f} img/s, bare {r_b:.1f} img/s", file=sys.stderr)
         del enc, t
@@ -132,7 +136,7 @@ def bf16_table(batches, repeats, device):
                 bare(pre)
             _sync(device)
 
-        r_o, r_t = _rate(ours, bs, repeats), _rate(timm_autocast, bs, repeats)
+        r_o, r_t = _paired(ours, timm_autocast, bs, repeats)
         gflops = r_o * fp / 1e9
         rows.append((bs, r_o, r_t, r_o / r_t, gflops, gflops / peak))
         print(f"  ViT-B bf16 bs {bs}: ours {r_o:.1f} img/s, timm autocast {r_t:.1f} img/s", file=sys.stderr)
@@ -169,9 +173,10 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="batch 8 only, no ViT-L, fewer latency frames")
     p.add_argument("--models", default=None, help=f"comma list from {list(MODELS)}")
     p.add_argument("--batches", default="8,32")
-    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=3, help="timed calls per measurement (median)")
     p.add_argument("--frames", type=int, default=100, help="latency samples")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--sections", default="1,2,3", help="which tables to run (1 fp32, 2 bf16, 3 latency)")
     args = p.parse_args(argv)
     labels = list(MODELS) if args.models is None else [m.strip() for m in args.models.split(",")]
     unknown = [m for m in labels if m not in MODELS]
@@ -185,28 +190,32 @@ def main(argv=None) -> int:
     print(f"device {args.device}, torch threads {torch.get_num_threads()}, load average {load:.1f}, "
           f"repeats {args.repeats}", flush=True)
 
-    rows = fp32_table(labels, batches, args.repeats, args.device)
-    print("\n1. fp32 images/s: EncoderTransform (uint8 in, preprocessing included) vs bare forward on preprocessed input")
-    print(f"{'model':<14} {'batch':>5} {'transform':>10} {'bare':>8} {'ratio':>6}")
-    for label, bs, r_t, r_b, ratio in rows:
-        print(f"{label:<14} {bs:>5} {r_t:>10.1f} {r_b:>8.1f} {ratio:>5.2f}x")
-
-    b_rows, peak, fp = bf16_table(batches, args.repeats, args.device)
-    print(f"\n2. ViT-B bf16: ours (EncoderTransform, precision=bf16) vs bare timm under bf16 autocast "
-          f"({fp / 1e9:.1f} GFLOP/img; bf16 matmul peak measured {peak:.0f} GFLOP/s)")
-    print(f"{'batch':>5} {'ours':>8} {'timm ac':>8} {'ratio':>6} {'GFLOP/s':>8} {'of peak':>8}")
-    for bs, r_o, r_t, ratio, gf, frac in b_rows:
-        print(f"{bs:>5} {r_o:>8.1f} {r_t:>8.1f} {ratio:>5.2f}x {gf:>8.0f} {frac:>7.0%}")
-
-    p50, p99, prec = latency(args.frames, args.device)
-    print(f"\n3. one wrist frame through frozen ViT-B ({prec}) + MVP controller: p50 {p50:.1f} ms, p99 {p99:.1f} ms "
-          f"(target p99 <= 100 ms) [{args.frames} frames]")
-
-    worst = min(r[4] for r in rows)
-    bf = min(r[3] for r in b_rows)
-    print(f"\nsummary: fp32 transform/bare worst {worst:.2f}x (target >= 0.9x); ViT-B bf16 ours/timm-autocast "
-          f"worst {bf:.2f}x (target >= 1.5x); p99 {p99:.1f} ms (target <= 100 ms)")
-    print(f"ratio (EncoderTransform / bare forward, fp32, worst case): {worst:.2f}x")
+    sections = {int(x) for x in args.sections.split(",")}
+    summary, ratio = [], None
+    if 1 in sections:
+        rows = fp32_table(labels, batches, args.repeats, args.device)
+        print("\n1. fp32 images/s: EncoderTransform (uint8 in, preprocessing included) vs bare forward on preprocessed input")
+        print(f"{'model':<14} {'batch':>5} {'transform':>10} {'bare':>8} {'ratio':>6}")
+        for label, bs, r_t, r_b, r in rows:
+            print(f"{label:<14} {bs:>5} {r_t:>10.1f} {r_b:>8.1f} {r:>5.2f}x")
+        ratio = min(r[4] for r in rows)
+        summary.append(f"fp32 transform/bare worst {ratio:.2f}x (target >= 0.9x)")
+    if 2 in sections:
+        b_rows, peak, fp = bf16_table(batches, args.repeats, args.device)
+        print(f"\n2. ViT-B bf16: ours (EncoderTransform, precision=bf16) vs bare timm under bf16 autocast "
+              f"({fp / 1e9:.1f} GFLOP/img; bf16 matmul peak measured {peak:.0f} GFLOP/s)")
+        print(f"{'batch':>5} {'ours':>8} {'timm ac':>8} {'ratio':>6} {'GFLOP/s':>8} {'of peak':>8}")
+        for bs, r_o, r_t, r, gf, frac in b_rows:
+            print(f"{bs:>5} {r_o:>8.1f} {r_t:>8.1f} {r:>5.2f}x {gf:>8.0f} {frac:>7.0%}")
+        summary.append(f"ViT-B bf16 ours/timm-autocast worst {min(r[3] for r in b_rows):.2f}x (target >= 1.5x)")
+    if 3 in sections:
+        p50, p99, prec = latency(args.frames, args.device)
+        print(f"\n3. one wrist frame through frozen ViT-B ({prec}) + MVP controller: p50 {p50:.1f} ms, p99 {p99:.1f} ms "
+              f"(target p99 <= 100 ms) [{args.frames} frames]")
+        summary.append(f"p99 {p99:.1f} ms (target <= 100 ms)")
+    print("\nsummary: " + "; ".join(summary))
+    if ratio is not None:
+        print(f"ratio (EncoderTransform / bare forward, fp32, worst case): {ratio:.2f}x")
     return 0
 
 

@@ -20,7 +20,9 @@ import os
 import socket
 import time
 
-import torch
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as recipes.pretrain sets it (see there)
+
+import torch  # noqa: E402
 
 REF_BF16 = {"vit_small": 11.0, "vit_tiny": 11.6}  # MAE repo on this machine kind (issue 5)
 REF_FP32 = {"vit_small": 4.8, "vit_tiny": 5.4}

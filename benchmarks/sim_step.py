@@ -155,6 +155,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--block", type=int, default=25)
     parser.add_argument("--parallel-steps", type=int, default=60)
     parser.add_argument("--no-parallel", action="store_true", help="skip the ParallelEnv 2 vs 1 timing")
+    parser.add_argument("--parallel", action="store_true", help=argparse.SUPPRESS)  # old flag: now the default
     args = parser.parse_args(argv)
     names = args.tasks or tasks.list_tasks()
     unknown = sorted(set(names) - set(tasks.list_tasks()))
@@ -180,7 +181,8 @@ def main(argv=None) -> dict:
         print(line)
     print()
     for name, r in results.items():
-        line = f"{name:<13} TaskEnv / bare (CPU time, best of {args.rounds} blocks): {r['env_cpu'] / r['bare_cpu']:.2f}x"
+        ratio = r["env_cpu"] / r["bare_cpu"]
+        line = f"{name:<13} TaskEnv / bare (CPU time, best of {args.rounds} blocks): {ratio:.2f}x"
         if not args.no_parallel:
             line += f"   ParallelEnv 2 vs 1 workers: {r['par2'] / r['par1']:.2f}x"
         print(line)

@@ -102,4 +102,4 @@ for _arch, (_oc, _hub, _dims) in ARCHS.items():
         file=f"{_hub.replace('/', '--')}.open_clip_model.safetensors", url=hf_url(_hub, "open_clip_model.safetensors"),
         container_key=None, licence="MIT (openai/CLIP)",
         source=f"OpenAI CLIP {_oc} (Radford et al. 2021) via open_clip pretrained='openai'",
-        params={"open_clip_name": _oc, "hf_hub": _hub})
+        params={"open_clip_name": _oc, "hf_hub": _hub, "hf_file": "open_clip_model.safetensors"})

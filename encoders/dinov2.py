@@ -17,8 +17,7 @@ for _arch, _d, _heads in (("vits14", 384, 6), ("vitb14", 768, 12)):
     register_encoder(
         f"dinov2_{_arch}.lvd142m", aliases=("dinov2",) if _arch == "vitb14" else (), build=build_timm, load=load_timm,
         family="dinov2", arch=_arch, embed_dim=_d, feature_dims={m: _d for m in FEATURES}, resize="shortest",
-        resize_size=256, interpolation="bicubic", paper=False, licence="apache-2.0",
+        resize_size=256, interpolation="bicubic", paper=False, licence="apache-2.0", allow_unexpected=("mask_token",),
         source=f"DINOv2 ViT-{_arch[3].upper()}/14 (timm {_tag})",
-        params={"timm_name": _tag, "timm_kwargs": {"img_size": 224}, "embed_dim": _d, "num_heads": _heads,
-                "patch_size": 14, "img_size": 224},
-        **timm_entry(_tag))
+        **timm_entry(_tag, params={"timm_name": _tag, "timm_kwargs": {"img_size": 224}, "embed_dim": _d,
+                                   "num_heads": _heads, "patch_size": 14, "img_size": 224}))

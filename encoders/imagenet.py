@@ -63,7 +63,8 @@ def load_timm(backbone: nn.Module, sd: dict, meta: dict, cfg: EncoderCfg, source
 def timm_entry(timm_tag: str, **kw) -> dict:
     """Common EncoderCfg fields of a timm Hub-backed entry."""
     hub = f"timm/{timm_tag}"
-    return dict(file=f"timm--{timm_tag}.safetensors", url=hf_url(hub), container_key=None, **kw)
+    params = {"hf_hub": hub, "hf_file": "model.safetensors", **kw.pop("params", {})}
+    return dict(file=f"timm--{timm_tag}.safetensors", url=hf_url(hub), container_key=None, params=params, **kw)
 
 
 _vit_dims = {m: 768 for m in FEATURES}
@@ -71,14 +72,13 @@ register_encoder(
     "sup_vit_base.in21k", aliases=("imagenet",), build=build_timm, load=load_timm, family="imagenet", arch="vit_base",
     embed_dim=768, feature_dims=_vit_dims, allow_unexpected=("head.",),
     source="supervised ImageNet-21k ViT-B/16 (timm augreg, Steiner et al. 2021)",
-    params={"timm_name": "vit_base_patch16_224.augreg_in21k", "embed_dim": 768, "depth": 12, "num_heads": 12,
-            "patch_size": 16, "img_size": 224},
-    **timm_entry("vit_base_patch16_224.augreg_in21k", **timm_preprocessing("vit_base_patch16_224.augreg_in21k")))
+    **timm_entry("vit_base_patch16_224.augreg_in21k", **timm_preprocessing("vit_base_patch16_224.augreg_in21k"),
+                 params={"timm_name": "vit_base_patch16_224.augreg_in21k", "embed_dim": 768, "depth": 12,
+                         "num_heads": 12, "patch_size": 16, "img_size": 224}))
 register_encoder(
     "sup_resnet50.tv_in1k", build=build_timm, load=load_timm, family="imagenet", arch="resnet50", embed_dim=2048,
     feature="pool", allow_unexpected=("fc.",), source="supervised ImageNet-1k ResNet-50 (torchvision weights via timm)",
-    params={"timm_name": "resnet50.tv_in1k"},
-    **timm_entry("resnet50.tv_in1k", **timm_preprocessing("resnet50.tv_in1k")))
+    **timm_entry("resnet50.tv_in1k", **timm_preprocessing("resnet50.tv_in1k"), params={"timm_name": "resnet50.tv_in1k"}))
 register_encoder(
     "sup_vit_small.mvp_in", build=build_mae, load=load_vit, family="imagenet", arch="vit_small", embed_dim=384,
     feature_dims={m: 384 for m in FEATURES}, file="sup_pretrain_imagenet_vit_small.pth",

@@ -216,6 +216,24 @@ def apply_weights(entry: EncoderEntry, backbone: torch.nn.Module, w: LoadedWeigh
         raise CheckpointError(f"{source} does not fit {entry.cfg.name}: {e}") from None
 
 
+def _copy_from_hf_cache(cfg: EncoderCfg, dest: Path) -> None:
+    """Hub-backed entries: reuse a copy already in the Hugging Face cache (e.g. from timm/open_clip), offline."""
+    hub, fname = cfg.params.get("hf_hub"), cfg.params.get("hf_file")
+    if not hub or not fname:
+        return
+    try:
+        from huggingface_hub import try_to_load_from_cache
+    except ImportError:
+        return
+    found = try_to_load_from_cache(hub, fname, cache_dir=os.environ.get("HF_HUB_CACHE") or None)
+    if isinstance(found, str) and Path(found).is_file():
+        import shutil
+
+        tmp = dest.with_name(f".{dest.name}.hfcopy")
+        shutil.copyfile(found, tmp)
+        os.replace(tmp, dest)  # verified (or its sha256 recorded) by download_verified next
+
+
 def fetch_published(cfg: EncoderCfg) -> Path:
     """Verified local copy of ``cfg``'s published file (download on first use).
 
@@ -227,6 +245,8 @@ def fetch_published(cfg: EncoderCfg) -> Path:
     if not cfg.has_published:
         raise ValueError(f"{cfg.name} has no published weights; use weights='random' or a local path")
     dest = published_cache_path(cfg)
+    if not dest.exists():
+        _copy_from_hf_cache(cfg, dest)
     if not dest.exists() and offline():
         raise CheckpointError(f"published weights {cfg.file} for {cfg.name} are not in the cache and downloads are off "
                               f"(HF_HUB_OFFLINE/MVP_TR_OFFLINE): download {cfg.url} elsewhere and place it at {dest}")

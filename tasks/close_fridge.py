@@ -58,7 +58,10 @@ LEAD = math.radians(15.0)  # the sweep target leads the door by this angle
 
 
 def variation_params(k: int) -> dict:
-    """Fridge placement of evaluation variation ``k`` in [0, 16) (robot at home).
+    """Fridge placement of evaluation variation ``k`` (robot at home).
+
+    Args:
+        k: variation index in [0, 16).
 
     Returns:
         ``{"xy": [2] front centre (m), "yaw": 45 deg in rad, "side": "right"|"left", "angle": door angle (rad)}``.
@@ -82,7 +85,20 @@ class CloseFridgeExpert(IKExpert):
     """Close the door from its outer face: stage outside the free edge, descend, sweep around the hinge.
 
     Stateless: each step's goal is a function of the door angle and the TCP position, so it also
-    recovers if it loses the door. Example as for :class:`tasks.experts.IKExpert`.
+    recovers if it loses the door. Gripper closed (command 1) throughout: the closed fingers are
+    the pusher.
+
+    Args:
+        env: a single close_fridge env (``TaskEnv``, gymnasium env or core); see
+            :class:`tasks.experts.IKExpert` for the IK options.
+
+    Example:
+        >>> from tasks import make_env, expert
+        >>> env = make_env("close_fridge", image_size=32, seed=0)
+        >>> env.set_variation(3)
+        >>> td = env.rollout(env.max_steps, policy=expert("close_fridge")(env))
+        >>> bool(td["next", "success"][-1])
+        True
     """
 
     def goal(self, core) -> tuple[np.ndarray, float]:
@@ -109,7 +125,16 @@ class CloseFridgeExpert(IKExpert):
 
 @register_task("close_fridge")
 class CloseFridge(Task):
-    """Close a toy fridge's door: success when the hinge angle is <= 3 deg (module docstring)."""
+    """Close a toy fridge's door: success when the hinge angle is <= 3 deg (see the module docstring).
+
+    Example:
+        >>> from tasks import make_core
+        >>> core = make_core("close_fridge", image_size=32)
+        >>> core.set_variation(0)
+        >>> _ = core.reset()
+        >>> core.side, round(math.degrees(core.door_angle())), core.is_success()
+        ('right', 40, False)
+    """
 
     default_max_steps = 60
     expert_class = CloseFridgeExpert
@@ -136,8 +161,8 @@ class CloseFridge(Task):
         door.add_joint(name="fridge_door", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1], range=DOOR_RANGE,
                        damping=0.3, frictionloss=0.05, armature=0.002)
         # 5 mm clear of the table: the door swings freely
-        door.add_geom(name="fridge_door", type=box, pos=[DOOR_T / 2, hw, hh + 0.0025], size=[DOOR_T / 2, hw, hh - 0.0025],
-                      mass=0.3, rgba=[0.86, 0.9, 0.96, 1.0], **solid)
+        door.add_geom(name="fridge_door", type=box, pos=[DOOR_T / 2, hw, hh + 0.0025],
+                      size=[DOOR_T / 2, hw, hh - 0.0025], mass=0.3, rgba=[0.86, 0.9, 0.96, 1.0], **solid)
         door.add_geom(name="fridge_handle", type=box, pos=[-0.008, WIDTH - 0.02, 0.62 * HEIGHT],
                       size=[0.006, 0.006, 0.05], rgba=[0.15, 0.15, 0.17, 1.0], contype=0, conaffinity=0, mass=0.0)
 
@@ -164,10 +189,17 @@ class CloseFridge(Task):
         self.set_fridge(xy, yaw, side, angle)
 
     def set_fridge(self, xy, yaw: float, side: str, angle: float) -> None:
-        """Place the fridge (front centre ``xy`` [2] m, ``yaw`` rad), hinge ``side`` and door ``angle`` (rad).
+        """Place the fridge, choose its hinge side and open the door (model fields and ``qpos``).
 
-        Model fields change here (the fridge is welded to the world and the hinge side mirrors the
-        door), so the next ``mj_forward`` (done by ``reset``) makes the scene consistent.
+        The fridge is welded to the world, so its pose lives in the model; the hinge side mirrors
+        the door (body, joint axis, geoms, mass centre). Body poses are recomputed here; ``reset``
+        then runs ``mj_forward``.
+
+        Args:
+            xy: ``[2]`` world position of the carcass front centre (m).
+            yaw: rotation about z (rad); 0 has the front facing the robot (-x).
+            side: ``"right"`` or ``"left"`` hinge, as one faces the front.
+            angle: door opening (rad), clipped to [0, 100 deg].
 
         Example:
             >>> from tasks import make_core
@@ -187,6 +219,7 @@ class CloseFridge(Task):
         m.body_pos[self._door_body] = [-DOOR_T, -s * hw, 0.0]
         m.jnt_axis[self._door_jnt] = [0.0, 0.0, s]
         m.geom_pos[self._door_geom][1] = s * hw
+        m.body_ipos[self._door_body][1] = s * hw  # the door's centre of mass mirrors with it
         m.geom_pos[self._handle_geom][1] = s * (WIDTH - 0.02)
         d.qpos[self._door_qpos] = float(np.clip(angle, *DOOR_RANGE))
         d.qvel[m.jnt_dofadr[self._door_jnt]] = 0.0

@@ -25,7 +25,7 @@
   10 episodes of each fruit, whether or not some expert attempts fail (a failed attempt's fruit
   is simply drawn again). The counts are per env (``core.fruit_successes``), so a collection
   resumed in a new process is balanced only over the episodes recorded after the restart.
-  ``core.fruit`` names the current fruit (also ``info["fruit"]`` in the gymnasium/core step).
+  ``core.fruit`` names the current fruit (also ``info["fruit"]`` of ``core.step``).
 * Variations k = 0..15: robot at home, fruit ``FRUITS[k % 8]`` (every fruit twice) at the centre
   of cell k of a 4 x 4 grid over the same area (x index ``k // 4``, y index ``k % 4``), yaw
   ``(k % 4) * 45 - 45`` deg.

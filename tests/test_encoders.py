@@ -80,15 +80,16 @@ def test_random_init_is_seeded_and_leaves_global_rng_alone():
     torch.manual_seed(123)
     before = torch.rand(1)
     torch.manual_seed(123)
-    a = create_encoder("mae_vit_tiny", seed=0, precision="fp32")(x)
+    ea = create_encoder("mae_vit_tiny", seed=0, precision="fp32")
     after = torch.rand(1)
-    b = create_encoder("mae_vit_tiny", seed=0, precision="fp32")(x)
-    c = create_encoder("mae_vit_tiny", seed=1, precision="fp32")(x)
+    eb = create_encoder("mae_vit_tiny", seed=0, precision="fp32")
+    ec = create_encoder("mae_vit_tiny", seed=1, precision="fp32")
+    a, b, c = ea(x), eb(x), ec(x)
     assert torch.equal(before, after)
     assert torch.equal(a, b) and (a - c).abs().max() > 1e-2
-    f0 = create_encoder("mae_vit_tiny", seed=0).fingerprint
-    assert f0 == create_encoder("mae_vit_tiny", seed=0).fingerprint != create_encoder("mae_vit_tiny", seed=1).fingerprint
-    assert f0 != create_encoder("mae_vit_tiny", seed=0, feature="mean").fingerprint
+    assert ea.fingerprint == eb.fingerprint != ec.fingerprint
+    assert ea.fingerprint != create_encoder("mae_vit_tiny", seed=0, precision="fp32", feature="mean").fingerprint
+    assert ea.fingerprint != create_encoder("mae_vit_tiny", seed=0, precision="bf16").fingerprint
 
 
 # ------------------------------------------------------------------ semantics
@@ -329,3 +330,36 @@ def test_mae_export_at_declared_112px_builds_at_that_size(tmp_path):
     atomic_save({"model": build_vit("vit_tiny").state_dict(), "meta": {"img_size": 112}}, lie)
     with pytest.raises(CheckpointError, match=r"lie\.pth.*pos_embed"):
         create_encoder("mae_vit_tiny", weights=lie)
+
+
+def test_non_allowlisted_global_is_refused_without_unsafe_retry(tmp_path, monkeypatch):
+    """A MAE *training* checkpoint keeps an argparse.Namespace: refused (matrix S2), never retried unsafely."""
+    import argparse
+
+    calls = []
+    real_load = torch.load
+
+    def spy(*a, **kw):
+        calls.append(kw.get("weights_only"))
+        return real_load(*a, **kw)
+
+    monkeypatch.setattr(torch, "load", spy)
+    path = tmp_path / "checkpoint-799.pth"
+    torch.save({"model": build_vit("vit_tiny").state_dict(), "args": argparse.Namespace(lr=1.5e-4)}, path)
+    with pytest.raises(CheckpointError, match=r"checkpoint-799\.pth.*refused for safety"):
+        create_encoder("mae_vit_tiny", weights=path)
+    assert calls == [True]
+
+
+def test_list_command_prints_the_table(capsys):
+    from encoders.__main__ import main
+
+    assert main(["list", "--family", "mae"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].split() == ["name", "family", "params", "embed_dim", "input", "licence", "published", "aliases"]
+    rows = {line.split()[0]: line.split() for line in out[2:]}
+    assert set(rows) == set(list_encoders("mae"))
+    assert rows["mae_vit_small.mvp_hoi"][2:5] == ["21.7M", "384", "224"]
+    assert rows["mae_vit_large_256.mvp_ego"][2:5] == ["303.4M", "1024", "256"]
+    assert "missing" in rows["mae_vit_base.mvp_ego"] and "mae,mvp_vitb" in rows["mae_vit_base.mvp_ego"]
+    assert main(["list", "--family", "nope"]) == 2

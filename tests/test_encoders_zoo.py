@@ -173,7 +173,7 @@ def test_frozen_resnet_batchnorm_stays_in_eval_finetune_trains():
 
 
 # ------------------------------------------------------------------ timm Hub formats
-def test_imagenet_resnet_timm_safetensors_with_head(tmp_path):
+def test_imagenet_resnet_timm_safetensors_with_head(tmp_path, monkeypatch):
     torch.manual_seed(13)
     ref = timm.create_model("resnet50", pretrained=False).eval()  # with its 1000-class fc
     path = tmp_path / "model.safetensors"
@@ -184,6 +184,16 @@ def test_imagenet_resnet_timm_safetensors_with_head(tmp_path):
         want = ref.forward_head(ref.forward_features(enc.preprocess(x)), pre_logits=True)
     torch.testing.assert_close(enc(x), want, rtol=0, atol=1e-5)
     assert enc.cfg.resize_size == 256 and enc.cfg.interpolation == "bilinear"  # timm's crop_pct 0.875
+    # published, offline: a copy already in the Hugging Face cache (timm's own download) is reused
+    snap = tmp_path / "hf" / "models--timm--resnet50.tv_in1k"
+    (snap / "snapshots" / "0123abcd").mkdir(parents=True)
+    (snap / "refs").mkdir()
+    (snap / "refs" / "main").write_text("0123abcd")
+    (snap / "snapshots" / "0123abcd" / "model.safetensors").write_bytes(path.read_bytes())
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf"))
+    pub = create_encoder("sup_resnet50.tv_in1k", weights="published", precision="fp32")
+    torch.testing.assert_close(pub(x), want, rtol=0, atol=1e-5)
+    assert pub.weights_id == sha256_file(path) and published_cache_path(pub.cfg).exists()
 
 
 def test_dinov2_518px_pos_embed_is_resampled_like_timm(tmp_path):

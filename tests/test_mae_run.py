@@ -148,3 +148,48 @@ def test_ddp_two_cpu_processes(tmp_path):
     p2 = subprocess.run(cmd, cwd=tmp_path, env=run_env(), capture_output=True, text=True, timeout=300)
     assert p2.returncode == 0, p2.stderr[-3000:]
     assert "resumed from" in p2.stdout and "step 8" in p2.stdout
+
+
+def test_embedded_encoder_path_builds_once_and_caches(monkeypatch):
+    import mvp_tr.mae as mae_pkg
+    import mvp_tr.mae.engine as engine
+
+    tiny = PretrainConfig(model=MAEConfig(arch="custom", img_size=32, patch_size=8, embed_dim=32, depth=1,
+                                          num_heads=2, decoder_embed_dim=32, decoder_depth=1, decoder_num_heads=2),
+                          data=DataConfig(sim_frames=8, sim_size=32, num_workers=0), epochs=1, batch_size=4,
+                          amp="fp32", logger="none", progress=False, vis_images=0)
+    monkeypatch.setattr(mae_pkg, "_embedded_config", lambda: tiny)
+    path = mae_pkg.embedded_encoder_path(progress=False)
+    assert path.parent == Path(os.environ["MVP_TR_HOME"]) / "pretrained" and path.name.startswith("mae_custom_sim32_")
+    meta = safe_load(path)["meta"]
+    assert meta["description"] == "pretrained here on 8 sim frames, 1 epochs" and meta["frames"] == 8
+    assert path.with_suffix(".safetensors").exists()
+
+    def no_rebuild(*a, **k):
+        raise AssertionError("the cached encoder must not be rebuilt")
+
+    monkeypatch.setattr(engine, "pretrain", no_rebuild)
+    assert mae_pkg.embedded_encoder_path(progress=False) == path
+
+
+def test_small_input_vit_tiny_export_loads_into_mae_vit_tiny_at_its_size(tmp_path):
+    """The embedded default's shape (ViT-tiny/16 at 112 px): create_encoder builds it at the declared size."""
+    pytest.importorskip("encoders.mae", reason="encoders/ (the mae family) is not in this tree yet")
+    from encoders import create_encoder
+    from mvp_tr.mae.engine import embedded_model_config
+    from mvp_tr.mae.model import MaskedAutoencoder
+
+    data = image_folder(tmp_path / "imgs", 8, size=(120, 128))
+    model = embedded_model_config()
+    cfg = PretrainConfig(model=model, data=DataConfig(root=str(data), num_workers=0), epochs=1, batch_size=4,
+                         amp="fp32", logger="none", progress=False, vis_images=0)
+    res = pretrain(cfg, tmp_path / "run", echo=lambda *_: None)
+    state = safe_load(sorted((tmp_path / "run" / "checkpoints").glob("*.pth"))[-1])
+    mae = MaskedAutoencoder(model)
+    mae.load_state_dict(state["model"])
+    x = torch.from_numpy(np.random.default_rng(3).integers(0, 255, (2, 3, 112, 112), dtype=np.uint8))
+    with torch.no_grad():
+        want = mae.eval().encoder(_normalise(x))
+    enc = create_encoder("mae_vit_tiny", weights=res["encoder"], precision="fp32")
+    assert enc.cfg.input_size == 112
+    torch.testing.assert_close(enc(x), want, atol=1e-5, rtol=1e-5)

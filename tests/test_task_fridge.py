@@ -81,6 +81,8 @@ def test_hinge_side_mirrors_the_door_and_it_opens_towards_the_robot(side):
     open_edge = _free_edge(core)
     assert abs(np.linalg.norm(open_edge - hinge) - cf.WIDTH) < 1e-6
     assert (open_edge - closed_edge) @ front_dir > 0.08  # swung out of the front, towards the robot side
+    door = core.model.body("fridge_door").id  # mass centre = the door panel's centre, on either side
+    assert np.allclose(core.data.xipos[door], core.data.geom_xpos[core.model.geom("fridge_door").id], atol=1e-3)
     u, n = core.door_frame(core.door_angle())
     assert np.allclose(hinge + cf.WIDTH * u, open_edge, atol=1e-6)  # the expert's geometry matches the sim
     with pytest.raises(ValueError, match="hinge side"):
@@ -128,8 +130,9 @@ def test_door_stays_open_without_the_expert():
     env.close()
 
 
-def test_expert_16_variations_and_100_random_resets():  # ~8 s at 24 px: fast enough to always run
-    """The issue's thresholds: >= 15/16 variations and >= 90 of 100 random resets (seeds 0 and 1)."""
+def test_expert_16_variations_and_100_random_resets():  # ~6 s at 24 px: fast enough to always run
+    """The issue's thresholds: >= 15/16 variations and >= 90 of 100 random resets (seed 1; tests/test_tasks.py
+    runs seed 0 through the torchrl env)."""
     core = _core(seed=0)
     policy = tasks.expert("close_fridge")(core)
     per_variation = []
@@ -139,13 +142,12 @@ def test_expert_16_variations_and_100_random_resets():  # ~8 s at 24 px: fast en
         per_variation.append(_rollout(core, policy)[0])
     assert sum(per_variation) >= 15, per_variation
     core.set_variation(None)
-    for seed in (0, 1):
-        core.seed(seed)
-        wins = 0
-        for _ in range(100):
-            core.reset()
-            wins += _rollout(core, policy)[0]
-        assert wins >= 90, f"seed {seed}: {wins}/100 random resets"
+    core.seed(1)
+    wins = 0
+    for _ in range(100):
+        core.reset()
+        wins += _rollout(core, policy)[0]
+    assert wins >= 90, f"{wins}/100 random resets"
     # the expert acts only through the capped interface: the safety layer never had to intervene
     assert core.safety.counts["delta_clipped"] == 0 and core.safety.counts["bad_shape"] == 0
 

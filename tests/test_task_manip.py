@@ -213,3 +213,55 @@ def test_pick_sink_scene_rests_and_success_needs_bottle_above_rim():
         core.reset()
         seeds.add(core.clutter_seed)
     assert len(seeds) == 5
+
+
+def _run_core(core, expert, disturb=None) -> tuple[bool, list[str]]:
+    """Run one episode on the core; ``disturb(core, expert)`` is called before every step."""
+    phases = []
+    for _ in range(core.max_steps):
+        action = expert.act()
+        phases.append(expert.phase)
+        if disturb is not None:
+            disturb(core, expert)
+        _, _, terminated, truncated, _ = core.step(action)
+        if terminated or truncated:
+            return terminated, phases
+    return False, phases
+
+
+def test_pick_expert_regrasps_after_a_slip():
+    core = tasks.make_core("pick_cube", image_size=16)
+    core.set_variation(5)
+    core.reset()
+    expert = tasks.expert("pick_cube")(core)
+    dropped = []
+
+    def drop(core, expert):  # the first time the cube is 1.5 cm up, it falls out of the hand 4 cm aside
+        if expert.phase == "lift" and not dropped and core.data.body("cube").xpos[2] > 0.04:
+            pos = core.data.body("cube").xpos
+            core.set_free_body("cube", [pos[0], pos[1] + 0.04, 0.025])
+            dropped.append(True)
+
+    ok, phases = _run_core(core, expert, drop)
+    assert dropped and "release" in phases and ok
+    assert phases.index("release") < len(phases) - 1 - phases[::-1].index("approach")  # approached again
+
+
+def test_push_expert_lines_up_again_after_the_cube_is_knocked_aside():
+    core = tasks.make_core("push_cube", image_size=16)
+    core.set_variation(2)
+    core.reset()
+    expert = tasks.expert("push_cube")(core)
+    knocked = []
+
+    def knock(core, expert):  # once pushing, the cube jumps 4 cm sideways
+        if expert.phase == "push" and expert.phase_steps >= 2 and not knocked:
+            pos = core.data.body("cube").xpos.copy()
+            tgt = core.target_xy()
+            side = np.array([-(tgt - pos[:2])[1], (tgt - pos[:2])[0]])
+            side = 0.04 * side / np.linalg.norm(side)
+            core.set_free_body("cube", [pos[0] + side[0], pos[1] + side[1], 0.025])
+            knocked.append(True)
+
+    ok, phases = _run_core(core, expert, knock)
+    assert knocked and "retreat" in phases and ok

@@ -267,6 +267,15 @@ def test_fast_readout_matches_mujoco_renderer(name):
     core.close()
 
 
+def test_fast_readout_matches_mujoco_renderer_high_quality():  # multisampling, shadows, reflections on
+    core = tasks.make_core("close_fridge", cameras=("table",), image_size=40, seed=0, render_quality="high")
+    core.set_variation(1)
+    fast = core.reset()["image"]["table"]
+    core._renderer.update_scene(core.data, camera="table")
+    assert np.array_equal(fast, core._renderer.render().transpose(2, 0, 1))
+    core.close()
+
+
 def test_gallery_writes_one_labelled_grid_per_task(tmp_path):
     import cv2
 

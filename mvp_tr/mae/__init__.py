@@ -19,10 +19,7 @@ import os
 import shutil
 from pathlib import Path
 
-__all__ = ["embedded_encoder_path", "EMBEDDED_ENCODER_NAME"]
-
-# create_encoder name that the embedded checkpoint is meant for (see docs/readme_mae.md)
-EMBEDDED_ENCODER_NAME = "mae_vit_tiny"
+__all__ = ["embedded_encoder_path"]
 
 
 def _embedded_config():
@@ -40,8 +37,10 @@ def embedded_encoder_path(progress: bool = True) -> Path:
     ``mvp_tr.checkpoint.cache_dir("pretrained")``. The cache name carries a hash of the
     configuration, so a changed default builds a new file. An interrupted build resumes from
     its last checkpoint; concurrent callers wait on a file lock. The checkpoint's
-    ``meta["description"]`` reads "pretrained here on N sim frames, E epochs" and
-    ``meta["img_size"]`` records its input size.
+    ``meta["description"]`` reads "pretrained here on N sim frames, E epochs";
+    ``meta["img_size"]`` (112) and ``meta["pos_embed_shape"]`` (``[1, 50, 192]``) record its
+    input size; ``encoders.create_encoder("mae_vit_tiny", weights=path)`` builds the ViT at the
+    declared 112 px and resizes frames to it.
 
     Args:
         progress: show progress bars while building.

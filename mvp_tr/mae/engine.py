@@ -481,7 +481,7 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
             break
     bar.close()
     encoder_path = None
-    epochs_done = step / steps_per_epoch
+    epochs_done = round(step / steps_per_epoch, 2)
     if rank == 0:
         if vis is not None:
             save_reconstruction(model, vis, run_dir / "recon" / "final.png", cfg.seed)

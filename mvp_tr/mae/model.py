@@ -196,24 +196,21 @@ def _timm_vit(cfg: MAEConfig) -> nn.Module:
 def build_encoder(cfg: MAEConfig) -> nn.Module:
     """The timm ``VisionTransformer`` of ``cfg``; the ``mae`` family's ``build_vit`` when it fits.
 
-    For a published arch at its own input size this is ``encoders.mae.build_vit(arch)`` (one
-    definition of the architecture); other sizes and ``custom`` shapes build the same timm class
-    with the same hyper-parameters directly.
+    For a published arch this is ``encoders.mae.build_vit(arch, img_size=...)`` (one definition
+    of the architecture); ``custom`` shapes build the same timm class with the same
+    hyper-parameters directly.
 
     Example:
         >>> vit = build_encoder(MAEConfig(arch="vit_tiny", decoder_depth=1))
         >>> vit.pos_embed.shape
         torch.Size([1, 197, 192])
     """
-    if cfg.arch in ARCHS and cfg.img_size == ARCHS[cfg.arch][3]:
+    if cfg.arch in ARCHS and cfg.patch_size == 16 and cfg.mlp_ratio == 4.0:
         try:
             from encoders.mae import build_vit
-        except ImportError:
-            build_vit = None
-        if build_vit is not None:
-            vit = build_vit(cfg.arch)
-            if vit.pos_embed.shape[1] == 1 + (cfg.img_size // cfg.patch_size) ** 2:
-                return vit
+        except ImportError:  # the encoder zoo is optional for pre-training
+            return _timm_vit(cfg)
+        return build_vit(cfg.arch, img_size=cfg.img_size)
     return _timm_vit(cfg)
 
 
