@@ -141,6 +141,12 @@ _MVP = dict(licence="see github.com/ir413/mvp", allow_unexpected=MAE_DROP)
 register_encoder("mae_vit_tiny", build=build_mae, load=load_vit, paper=False,
                  source="no published weights; the project's own MAE pre-training target",
                  **_vit_fields("vit_tiny", licence="n/a", allow_unexpected=MAE_DROP))
+# The same ViT-tiny at 112 px: the input size of the project's embedded MAE, pre-trained on rendered
+# sim frames (mvp_tr.mae.embedded_encoder_path); with weights="random" it is that model's untrained twin.
+_tiny112 = _vit_fields("vit_tiny", licence="n/a", allow_unexpected=MAE_DROP)
+_tiny112.update(input_size=112, params={**_tiny112["params"], "img_size": 112})
+register_encoder("mae_vit_tiny_112", build=build_mae, load=load_vit, paper=False,
+                 source="no published weights; the embedded MAE's input size (112 px)", **_tiny112)
 register_encoder("mae_vit_small.mvp_hoi", aliases=("mvp_vits",), build=build_mae, load=load_vit,
                  file="mae_pretrain_hoi_vit_small.pth", url=_BOX + "m93ynem558jo8vltlads5rcmnahgsyzr.pth",
                  md5_prefix="fe6e30", source="MVP (Xiao et al. 2022), MAE on HOI frames", **_vit_fields("vit_small", **_MVP))

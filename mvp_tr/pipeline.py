@@ -76,7 +76,7 @@ def build_encoder(choice: EncoderChoice, *, progress: bool = True):
 
 
 def prepare_demos(task: str, demos: int, *, camera: str, image_size: int, seed: int,
-                  data_root: str | None = None, progress: bool = True):
+                  data_root: str | None = None, progress: bool = True, env_cfg: Mapping | None = None):
     """Collect (or reuse) ``demos`` successful expert episodes; returns the ``EpisodeDataset``.
 
     Demos live under ``<data_root>/demos`` (default: the user cache), keyed by task, camera,
@@ -85,7 +85,7 @@ def prepare_demos(task: str, demos: int, *, camera: str, image_size: int, seed: 
     from mvp_tr.data import collect_task_demos
 
     return collect_task_demos(task, demos, cameras=(camera,), image_size=image_size, seed=seed,
-                              data_root=data_root, progress=progress)
+                              data_root=data_root, progress=progress, env_cfg=env_cfg)
 
 
 def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: Mapping, bc: Mapping,
@@ -135,11 +135,12 @@ def _check_names(choices: Sequence[EncoderChoice]) -> None:
 def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: int, seed: int, camera: str,
                 image_size: int, run_dir: str | Path, encoder_defs: Mapping | None = None,
                 controller: Mapping | None = None, bc: Mapping | None = None, bc_end_to_end: Mapping | None = None,
-                data_root: str | None = None, progress: bool = True) -> dict:
+                data_root: str | None = None, progress: bool = True, env_cfg: Mapping | None = None) -> dict:
     """Collect or reuse demos, train one policy per encoder, evaluate all under the protocol, report.
 
     Writes ``results.json``, ``report.md``, ``success.png`` and one ``policies/<alias>/policy.pt``
-    per model into ``run_dir``; returns the results dict.
+    per model into ``run_dir``; returns the results dict. ``env_cfg`` holds extra
+    ``tasks.make_env`` options (``robot="menagerie"``, ``menagerie_path=...``).
     """
     import tasks
 
@@ -156,18 +157,22 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     timings, t0 = {}, time.perf_counter()
+    env_cfg = {k: v for k, v in (env_cfg or {}).items() if v is not None}
     dataset = prepare_demos(task, demos, camera=camera, image_size=image_size, seed=seed,
-                            data_root=data_root, progress=progress)
+                            data_root=data_root, progress=progress, env_cfg=env_cfg)
     timings["demos_s"] = round(time.perf_counter() - t0, 1)
     cache_root = str(Path(data_root) / "features") if data_root else None
-    contenders, infos = {}, {}
-    for c in choices:
-        contenders[c.alias], infos[c.alias] = train_contender(
-            c, dataset, camera=camera, controller=controller or {}, bc=bc or {}, bc_end_to_end=bc_end_to_end or {},
-            out_dir=run_dir / "policies" / c.alias, cache_root=cache_root, progress=progress)
-    timings["train_s"] = round(time.perf_counter() - t0 - timings["demos_s"], 1)
-    env = tasks.make_env(task, cameras=(camera,), image_size=image_size, seed=seed)
+    env = tasks.make_env(task, cameras=(camera,), image_size=image_size, seed=seed, **env_cfg)
     try:
+        controller = dict(controller or {})
+        if controller.get("hidden") is None:  # the task's own width (PickSink: [512, 256, 128])
+            controller["hidden"] = list(env.core.controller_hidden)
+        contenders, infos = {}, {}
+        for c in choices:
+            contenders[c.alias], infos[c.alias] = train_contender(
+                c, dataset, camera=camera, controller=controller, bc=bc or {}, bc_end_to_end=bc_end_to_end or {},
+                out_dir=run_dir / "policies" / c.alias, cache_root=cache_root, progress=progress)
+        timings["train_s"] = round(time.perf_counter() - t0 - timings["demos_s"], 1)
         trials = evaluate_protocol(env, contenders, variations=variations, seed=seed, progress=progress)
     finally:
         env.close()

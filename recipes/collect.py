@@ -10,6 +10,8 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco / torchrl.envs
+# Idle OpenMP threads that spin make small ops ~10x slower on a busy 2-core machine.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
@@ -23,7 +25,8 @@ def run(cfg: DictConfig):
     return collect_task_demos(
         cfg.task, cfg.demos, cameras=cameras, image_size=cfg.image_size, seed=cfg.seed,
         data_root=cfg.data_root, max_steps=cfg.max_steps, only_success=cfg.only_success,
-        max_attempts=cfg.max_attempts, progress=cfg.progress)
+        max_attempts=cfg.max_attempts, progress=cfg.progress,
+        env_cfg={"robot": cfg.robot, "menagerie_path": cfg.menagerie_path})
 
 
 @hydra.main(version_base=None, config_path="conf", config_name="collect")

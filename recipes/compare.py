@@ -12,6 +12,8 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Idle OpenMP threads that spin make small ops ~10x slower on a busy 2-core machine.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import hydra  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
@@ -29,7 +31,8 @@ def main(cfg: DictConfig) -> None:
         results = run_compare(task=c["task"], encoders=c["encoders"], demos=c["demos"], variations=c["variations"],
                               seed=c["seed"], camera=c["camera"], image_size=c["image_size"], run_dir=run_dir,
                               encoder_defs=c["encoder_defs"], controller=c["controller"], bc=c["bc"],
-                              bc_end_to_end=c["bc_end_to_end"], data_root=c["data_root"], progress=c["progress"])
+                              bc_end_to_end=c["bc_end_to_end"], data_root=c["data_root"], progress=c["progress"],
+                              env_cfg={"robot": c["robot"], "menagerie_path": c["menagerie_path"]})
     print(open(os.path.join(run_dir, "report.md")).read().split("\n\nPer variation")[0])
     print(f"total {results['timings']['total_s']} s")
     print(run_dir)

@@ -113,7 +113,7 @@ def test_trans_serial_env_check(frozen):
 
 @pytest.mark.slow
 def test_parallel_trans_env_check():
-    env = ParallelEnv(2, _make_transformed_env, mp_start_method="fork")
+    env = ParallelEnv(2, _make_transformed_env, mp_start_method="spawn")
     try:
         check_env_specs(env)
         assert env.rollout(2)[FEAT].shape == (2, 2, 192)
@@ -122,7 +122,7 @@ def test_parallel_trans_env_check():
 
 
 def test_trans_parallel_env_check(frozen):
-    env = TransformedEnv(ParallelEnv(2, ImageEnv, mp_start_method="fork"), EncoderTransform(frozen))
+    env = TransformedEnv(ParallelEnv(2, ImageEnv, mp_start_method="spawn"), EncoderTransform(frozen))
     try:
         check_env_specs(env)
         r = env.rollout(2)

@@ -6,8 +6,10 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from mvp_tr.checkpoint import cache_dir
@@ -29,8 +31,16 @@ def _cameras(cameras) -> list[str]:
     return sorted(set(cams))
 
 
+def _env_suffix(env_cfg: Mapping | None) -> str:
+    cfg = {k: v for k, v in sorted((env_cfg or {}).items()) if v is not None}
+    if not cfg or cfg == {"robot": "embedded"}:
+        return ""
+    blob = json.dumps(cfg, sort_keys=True, default=str)
+    return "-env" + hashlib.sha256(blob.encode()).hexdigest()[:8]
+
+
 def demo_dir(task: str, cameras: Sequence[str], image_size: int, seed: int,
-             data_root: str | os.PathLike | None = None) -> Path:
+             data_root: str | os.PathLike | None = None, env_cfg: Mapping | None = None) -> Path:
     """Dataset folder of a task's expert demos: ``<data_root>/demos/<task>-<cams>-<size>px-seed<seed>``.
 
     Args:
@@ -40,6 +50,8 @@ def demo_dir(task: str, cameras: Sequence[str], image_size: int, seed: int,
         seed: collection seed.
         data_root: the project's data folder (demos go to its ``demos/``, the feature cache to
             its ``features/``); default ``$MVP_TR_HOME`` or ``~/.cache/mvp_tr``.
+        env_cfg: extra ``tasks.make_env`` options (``robot="menagerie"``, ``max_delta`` ...); a
+            non-default set adds a short hash to the folder name so datasets never mix.
 
     Example:
         >>> demo_dir("reach_block", ["wrist"], 224, 0, data_root="/data").as_posix()
@@ -52,13 +64,13 @@ def demo_dir(task: str, cameras: Sequence[str], image_size: int, seed: int,
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ValueError(f"seed must be an int, got {seed!r}")
     parent = Path(data_root).expanduser() / "demos" if data_root is not None else cache_dir("demos")
-    return parent / f"{task}-{'+'.join(_cameras(cameras))}-{image_size}px-seed{seed}"
+    return parent / f"{task}-{'+'.join(_cameras(cameras))}-{image_size}px-seed{seed}{_env_suffix(env_cfg)}"
 
 
 def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wrist",), image_size: int = 224,
                        seed: int = 0, data_root: str | os.PathLike | None = None, max_steps: int | None = None,
                        only_success: bool = True, max_attempts: int | None = None,
-                       progress: bool = True) -> EpisodeDataset:
+                       progress: bool = True, env_cfg: Mapping | None = None) -> EpisodeDataset:
     """Make ``tasks.make_env(task)``, run its expert and fill :func:`demo_dir` up to ``demos`` episodes.
 
     Arguments are checked before the simulator is built; a dataset already holding ``demos``
@@ -74,6 +86,8 @@ def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wris
         max_steps: episode step limit (default: the task's).
         only_success, max_attempts: as in :func:`collect_demos`.
         progress: tqdm bar.
+        env_cfg: extra ``tasks.make_env`` options, e.g. ``{"robot": "menagerie",
+            "menagerie_path": "/src/mujoco_menagerie"}``.
 
     Example:
         >>> ds = collect_task_demos("reach_block", 20)          # doctest: +SKIP
@@ -82,8 +96,11 @@ def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wris
     """
     demos = check_demos(demos)
     cams = _cameras(cameras)
-    root = demo_dir(task, cams, image_size, seed, data_root)
+    env_cfg = {k: v for k, v in (env_cfg or {}).items() if v is not None}
+    root = demo_dir(task, cams, image_size, seed, data_root, env_cfg)
     meta = {"task": task, "cameras": cams, "image_size": image_size, "source": "scripted expert"}
+    if _env_suffix(env_cfg):
+        meta["env_cfg"] = {k: str(v) for k, v in sorted(env_cfg.items())}
     if (root / "meta.json").exists():
         try:
             ds = EpisodeDataset(root)
@@ -96,7 +113,8 @@ def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wris
             return EpisodeDataset(root, num_episodes=demos, verify=False)
     import tasks  # the task layer, reached through its registry only
 
-    env = tasks.make_env(task, cameras=tuple(cams), image_size=image_size, max_steps=max_steps, seed=seed)
+    env = tasks.make_env(task, cameras=tuple(cams), image_size=image_size, max_steps=max_steps, seed=seed,
+                         **env_cfg)
     try:
         if hasattr(env, "set_variation"):
             env.set_variation(None)

@@ -57,8 +57,9 @@ def embedded_encoder_path(progress: bool = True) -> Path:
     from mvp_tr.checkpoint import cache_dir
 
     cfg = _embedded_config()
-    blob = json.dumps({k: v for k, v in cfg.to_dict().items() if k not in ("progress", "resume", "logger")},
-                      sort_keys=True, default=str)
+    spec = {k: v for k, v in cfg.to_dict().items() if k not in ("progress", "resume", "logger")}
+    spec["data"] = {k: v for k, v in spec["data"].items() if k != "num_workers"}
+    blob = json.dumps(spec, sort_keys=True, default=str)
     tag = hashlib.sha256(blob.encode()).hexdigest()[:10]
     root = cache_dir("pretrained")
     dest = root / f"mae_{cfg.model.arch}_sim{cfg.model.img_size}_{tag}.pth"
@@ -71,6 +72,9 @@ def embedded_encoder_path(progress: bool = True) -> Path:
         from mvp_tr.mae.engine import pretrain
 
         cfg.progress = progress
+        # no DataLoader worker: spawned workers re-import the caller's __main__, which breaks scripts
+        # without a main guard; crops are seeded per sample, so the result does not depend on it
+        cfg.data.num_workers = 0
         run_dir = root / f"run_{dest.stem}"
         summary = pretrain(cfg, run_dir)
         src = Path(summary["encoder"])

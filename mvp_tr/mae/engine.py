@@ -378,7 +378,6 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
     net = DDP(model, device_ids=[dev.index] if dev.type == "cuda" else None) if world > 1 else model
     loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.data.num_workers,
                         drop_last=True, pin_memory=dev.type == "cuda", generator=torch.Generator(),
-                        persistent_workers=cfg.data.num_workers > 0,
                         multiprocessing_context="spawn" if cfg.data.num_workers > 0 else None)
     logger = _make_logger(cfg.logger, run_dir) if rank == 0 else None
     vis = (torch.stack([dataset[(i % len(dataset), i)]["image"] for i in range(cfg.vis_images)])
@@ -403,82 +402,89 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
     t_last, n_last = time.perf_counter(), 0
     out_of_time = False
     model.train()
-    while step < total_steps and epoch < cfg.epochs:
-        sampler.set_epoch(epoch)
-        sampler.start = pos * cfg.batch_size
-        it = iter(loader)
-        while pos < batches_per_epoch and step < total_steps:
-            lr = lr_at(epoch + pos / batches_per_epoch, peak_lr, cfg.epochs, cfg.warmup_epochs, cfg.min_lr)
-            for g in optimizer.param_groups:
-                g["lr"] = lr
-            loss_sum = torch.zeros((), device=dev)
-            for micro in range(cfg.accum_iter):
-                batch = next(it)
-                skipped_total += int(batch["skipped"].sum())
-                seen += batch["image"].shape[0]
-                x = _normalise(batch["image"].to(dev, non_blocking=True))
-                sync = net.no_sync() if (world > 1 and micro < cfg.accum_iter - 1) else contextlib.nullcontext()
-                with sync:
-                    with autocast():
-                        loss, _, _ = net(x)
-                    scaler.scale(loss / cfg.accum_iter).backward()
-                loss_sum += loss.detach().float()
-            scaler.unscale_(optimizer)
-            gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.clip_grad or float("inf"))
-            finite = _all_min(bool(torch.isfinite(loss_sum)) and bool(torch.isfinite(gnorm)), world, dev)
-            pos += cfg.accum_iter
-            step += 1
-            if finite or amp == "fp16":  # fp16: GradScaler skips inf steps itself and lowers the scale
-                scaler.step(optimizer)
-                scaler.update()
-            optimizer.zero_grad(set_to_none=True)
-            loss_v = float(loss_sum) / cfg.accum_iter
-            if not finite:
-                nonfinite += 1
-                say(f"non-finite loss/gradient at step {step} (loss {loss_v}, grad norm {float(gnorm)}): "
-                    f"step skipped [{nonfinite} so far]")
-            for cb in callbacks:
-                cb({"step": step, "epoch": epoch, "loss": loss_v, "lr": lr, "skipped_step": not finite, "model": model})
-            if not finite and amp != "fp16" and nonfinite > cfg.nonfinite_tolerance:
-                raise NonFiniteLossError(
-                    f"loss or gradient became non-finite at step {step} (epoch {epoch}); the step was not applied and "
-                    f"training stopped (no checkpoint was written for it). Lower blr/lr, set clip_grad, check the "
-                    f"data, or raise nonfinite_tolerance; resume=auto continues from {manager.latest() or 'scratch'}")
-            if seen >= 100 and skipped_total - skipped_before > cfg.data.max_skip_fraction * seen:
-                from mvp_tr.mae.data import BadDataError
+    it = None
+    try:
+        while step < total_steps and epoch < cfg.epochs:
+            sampler.set_epoch(epoch)
+            sampler.start = pos * cfg.batch_size
+            it = iter(loader)
+            while pos < batches_per_epoch and step < total_steps:
+                lr = lr_at(epoch + pos / batches_per_epoch, peak_lr, cfg.epochs, cfg.warmup_epochs, cfg.min_lr)
+                for g in optimizer.param_groups:
+                    g["lr"] = lr
+                loss_sum = torch.zeros((), device=dev)
+                for micro in range(cfg.accum_iter):
+                    batch = next(it)
+                    skipped_total += int(batch["skipped"].sum())
+                    seen += batch["image"].shape[0]
+                    x = _normalise(batch["image"].to(dev, non_blocking=True))
+                    sync = net.no_sync() if (world > 1 and micro < cfg.accum_iter - 1) else contextlib.nullcontext()
+                    with sync:
+                        with autocast():
+                            loss, _, _ = net(x)
+                        scaler.scale(loss / cfg.accum_iter).backward()
+                    loss_sum += loss.detach().float()
+                scaler.unscale_(optimizer)
+                gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.clip_grad or float("inf"))
+                finite = _all_min(bool(torch.isfinite(loss_sum)) and bool(torch.isfinite(gnorm)), world, dev)
+                pos += cfg.accum_iter
+                step += 1
+                if finite or amp == "fp16":  # fp16: GradScaler skips inf steps itself and lowers the scale
+                    scaler.step(optimizer)
+                    scaler.update()
+                optimizer.zero_grad(set_to_none=True)
+                loss_v = float(loss_sum) / cfg.accum_iter
+                if not finite:
+                    nonfinite += 1
+                    say(f"non-finite loss/gradient at step {step} (loss {loss_v}, grad norm {float(gnorm)}): "
+                        f"step skipped [{nonfinite} so far]")
+                for cb in callbacks:
+                    cb({"step": step, "epoch": epoch, "loss": loss_v, "lr": lr, "skipped_step": not finite,
+                        "model": model})
+                if not finite and amp != "fp16" and nonfinite > cfg.nonfinite_tolerance:
+                    raise NonFiniteLossError(
+                        f"loss or gradient became non-finite at step {step} (epoch {epoch}); the step was not "
+                        "applied and training stopped (no checkpoint was written for it). Lower blr/lr, set "
+                        "clip_grad, check the data, or raise nonfinite_tolerance; resume=auto continues from "
+                        f"{manager.latest() or 'scratch'}")
+                if seen >= 100 and skipped_total - skipped_before > cfg.data.max_skip_fraction * seen:
+                    from mvp_tr.mae.data import BadDataError
 
-                raise BadDataError(f"{skipped_total - skipped_before} of {seen} images were unreadable "
-                                   f"(> data.max_skip_fraction={cfg.data.max_skip_fraction}); see the "
-                                   "'skipping bad image' lines and fix the data")
-            losses.append((step, loss_v))
-            epoch_end = pos >= batches_per_epoch
-            if cfg.time_limit_min is not None:
-                out_of_time = _all_min((time.perf_counter() - t_start) / 60 >= cfg.time_limit_min, world, dev)
-            if step % cfg.checkpoint_every == 0 or step == total_steps or out_of_time:
-                save_checkpoint(step, epoch + 1 if epoch_end else epoch, 0 if epoch_end else pos)
-            if rank == 0:
-                bar.update(1)
-                if step % cfg.log_every == 0 or step == total_steps:
-                    now = time.perf_counter()
-                    ips = (seen * world - n_last) / max(now - t_last, 1e-9)
-                    t_last, n_last = now, seen * world
-                    bar.set_postfix(loss=f"{loss_v:.4f}", lr=f"{lr:.2e}", ips=f"{ips:.1f} img/s")
-                    if logger is not None:
-                        for k, v in (("loss", loss_v), ("lr", lr), ("img_per_s", ips),
-                                     ("epoch", epoch + pos / batches_per_epoch),
-                                     ("skipped_images", skipped_total), ("grad_norm", float(gnorm))):
-                            logger.log_scalar(k, v, step=step)
-                if cfg.vis_every and step % cfg.vis_every == 0 and vis is not None:
-                    save_reconstruction(model, vis, run_dir / "recon" / f"step_{step:07d}.png", cfg.seed)
-            if epoch_end:
-                epoch, pos = epoch + 1, 0
-                break
+                    raise BadDataError(f"{skipped_total - skipped_before} of {seen} images were unreadable "
+                                       f"(> data.max_skip_fraction={cfg.data.max_skip_fraction}); see the "
+                                       "'skipping bad image' lines and fix the data")
+                losses.append((step, loss_v))
+                epoch_end = pos >= batches_per_epoch
+                if cfg.time_limit_min is not None:
+                    out_of_time = _all_min((time.perf_counter() - t_start) / 60 >= cfg.time_limit_min, world, dev)
+                if step % cfg.checkpoint_every == 0 or step == total_steps or out_of_time:
+                    save_checkpoint(step, epoch + 1 if epoch_end else epoch, 0 if epoch_end else pos)
+                if rank == 0:
+                    bar.update(1)
+                    if step % cfg.log_every == 0 or step == total_steps:
+                        now = time.perf_counter()
+                        ips = (seen * world - n_last) / max(now - t_last, 1e-9)
+                        t_last, n_last = now, seen * world
+                        bar.set_postfix(loss=f"{loss_v:.4f}", lr=f"{lr:.2e}", ips=f"{ips:.1f} img/s")
+                        if logger is not None:
+                            for k, v in (("loss", loss_v), ("lr", lr), ("img_per_s", ips),
+                                         ("epoch", epoch + pos / batches_per_epoch),
+                                         ("skipped_images", skipped_total), ("grad_norm", float(gnorm))):
+                                logger.log_scalar(k, v, step=step)
+                    if cfg.vis_every and step % cfg.vis_every == 0 and vis is not None:
+                        save_reconstruction(model, vis, run_dir / "recon" / f"step_{step:07d}.png", cfg.seed)
+                if epoch_end:
+                    epoch, pos = epoch + 1, 0
+                    break
+                if out_of_time:
+                    break
+            it = None  # shuts its workers down now, not at interpreter exit
             if out_of_time:
+                say(f"time_limit_min={cfg.time_limit_min} reached at step {step}/{total_steps}: stopping "
+                    "(set time_limit_min=null for the full schedule; resume=auto would continue it)")
                 break
-        if out_of_time:
-            say(f"time_limit_min={cfg.time_limit_min} reached at step {step}/{total_steps}: stopping "
-                "(set time_limit_min=null for the full schedule; resume=auto would continue it)")
-            break
+    finally:
+        it = None  # a stopped run (error, time limit) shuts its DataLoader workers down here
     bar.close()
     encoder_path = None
     epochs_done = round(step / steps_per_epoch, 2)

@@ -12,22 +12,26 @@ image_size: 224
 # demos and the feature cache live here (default: $MVP_TR_HOME or ~/.cache/mvp_tr)
 data_root: null
 progress: true
+robot: embedded          # embedded | menagerie (MuJoCo Menagerie's ufactory_xarm7 from a local copy)
+menagerie_path: null     # folder of a mujoco_menagerie checkout (or set MVP_TR_MENAGERIE)
 
 encoder_defs:
-  # the project's own MAE, pre-trained on rendered sim frames (python -m recipes.pretrain)
-  mae: {name: mae_vit_tiny, weights: embedded}
-  # the same architecture with random weights: what pre-training adds
-  mae_random: {name: mae_vit_tiny, weights: random}
+  # the project's own MAE: ViT-tiny/16 at 112 px pre-trained on rendered sim frames, built on
+  # first use (~10 min on 2 cores) and cached (mvp_tr.mae.embedded_encoder_path)
+  mae: {name: mae_vit_tiny_112, weights: embedded}
+  # the same architecture and input size with random weights: what pre-training adds
+  mae_random: {name: mae_vit_tiny_112, weights: random}
   # end-to-end from scratch; a small CNN so the default fits 2 CPU cores (the paper's is ViT-B:
   # use scratch_vit_base)
   scratch: {name: scratch_convnet, weights: random}
+  # published weights (download once, or place the file in $MVP_TR_HOME/weights by hand)
   mvp: {name: mae_vit_base, weights: published}
   clip: {name: clip, weights: published}
   imagenet: {name: imagenet, weights: published}
   r3m: {name: r3m, weights: published}
 
 controller:
-  hidden: [256, 128, 64]     # [512, 256, 128] for pick_sink
+  hidden: null               # null = the task's: [256,128,64]; [512,256,128] for pick_sink
   proj_dim: 128
   normalize: true            # false = MVP's raw units
 
