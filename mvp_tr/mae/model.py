@@ -19,21 +19,15 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+# One definition of the MVP ViTs (arch -> (embed_dim, depth, num_heads, default img_size); MVP's
+# ViT-S has 12 heads, not timm's 6), shared with the encoder zoo so weights move 1:1.
+from encoders.mae import ARCHS
+from encoders.registry import IMAGENET_MEAN, IMAGENET_STD
+
 __all__ = ["ARCHS", "ATTENTION", "MAEConfig", "MaskedAutoencoder", "build_encoder", "set_attention",
            "sincos_pos_embed_2d",
            "patchify", "unpatchify", "IMAGENET_MEAN", "IMAGENET_STD"]
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-# arch -> (embed_dim, depth, num_heads, default img_size); MVP's ViT-S has 12 heads, not timm's 6.
-ARCHS: dict[str, tuple[int, int, int, int]] = {
-    "vit_tiny": (192, 12, 3, 224),
-    "vit_small": (384, 12, 12, 224),
-    "vit_base": (768, 12, 12, 224),
-    "vit_large": (1024, 24, 16, 224),
-    "vit_large_256": (1024, 24, 16, 256),
-}
 
 
 @dataclass

@@ -4,7 +4,7 @@
 task: reach_block
 # aliases from encoder_defs below, or registry names with optional weights: mae_vit_small:random
 encoders: [mae, mae_random, scratch]
-demos: 20
+demos: 80               # the paper collects 80 per task (20-80 in its sample-complexity study)
 variations: 16
 seed: 0
 camera: wrist
