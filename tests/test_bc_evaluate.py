@@ -102,9 +102,11 @@ def test_protocol_runs_all_models_per_variation_from_the_same_start():
 
 
 def test_report_files(tmp_path):
-    outcomes = {"mae": [True] * 12 + [False] * 4, "scratch": [False] * 10 + [True] * 6}
+    outcomes = {"mae": [True] * 12 + [False] * 4, "scratch": [False] * 10 + [True] * 6,
+                "all": [True] * 16, "none": [False] * 16}  # rates 1 and 0 meet their interval bounds
     encs = {"mae": {"name": "mae_vit_tiny", "weights": "pretrained here on 100 sim frames, 1 epochs"},
-            "scratch": {"name": "scratch_convnet", "weights": "random init (seed 0)"}}
+            "scratch": {"name": "scratch_convnet", "weights": "random init (seed 0)"},
+            "all": {"name": "x", "weights": "random init (seed 1)"}, "none": {"name": "y", "weights": "random init (seed 2)"}}
     res = build_results(task="reach_block", demos=20, seed=0, outcomes=outcomes, encoders=encs)
     write_results(res, tmp_path)
     write_report(res, tmp_path)
@@ -149,6 +151,7 @@ def test_bc_rejects_nan_and_missing_keys(demo_frames):
 
 def test_wilson_and_mcnemar():
     assert wilson_interval(0, 16)[0] == 0.0 and wilson_interval(16, 16)[1] == 1.0
+    assert all(wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 1.0 for n in range(1, 40))
     lo, hi = wilson_interval(12, 16)
     assert lo == pytest.approx(0.5050, abs=1e-3) and hi == pytest.approx(0.8982, abs=1e-3)
     assert mcnemar_exact([True] * 16, [True] * 16) == 1.0

@@ -24,7 +24,7 @@ def tiny_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("compare")
     run_dir = tmp / "run"
     out = _compare("task=reach_block", "encoders=[mae_vit_tiny:random,scratch]", "demos=2", "variations=3",
-                   "seed=1", "bc.epochs=20", "bc_end_to_end.epochs=1", "progress=false",
+                   "seed=1", "bc.epochs=150", "bc.warmup_epochs=10", "bc_end_to_end.epochs=1", "progress=false",
                    f"data_root={tmp / 'data'}", f"hydra.run.dir={run_dir}", cwd=ROOT)
     assert out.returncode == 0, out.stderr[-3000:]
     return run_dir, out
@@ -43,6 +43,7 @@ def test_compare_writes_results_report_and_plot(tiny_run):
         assert 0 <= lo <= e["success_rate"] <= hi <= 1
         assert (run_dir / "policies" / alias / "policy.pt").exists()
     mae = res["encoders"]["mae_vit_tiny:random"]
+    assert mae["bc_final_loss"] < mae["bc_first_loss"] / 10  # BC on real ReachBlock expert demos
     assert mae["name"] == "mae_vit_tiny" and "random" in mae["weights"] and "pretrained" not in mae["weights"]
     assert "random" in res["encoders"]["scratch"]["weights"]
     assert "| mae_vit_tiny:random |" in (run_dir / "report.md").read_text()
