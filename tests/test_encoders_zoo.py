@@ -29,7 +29,7 @@ def _private_cache(tmp_path, monkeypatch):
 
 
 def test_every_entry_builds_random_and_maps_uint8_to_features():
-    """Loop over list_encoders(). Entries that share one backbone (same builder, arch and timm /
+    """Loop over list_encoders(). Entries that share one backbone (same builder, arch, input size and timm /
     open_clip model) are built once and the backbone is reused under each entry's own Encoder
     (preprocessing, feature mode); every backbone is still built and run with random weights."""
     shared: dict[tuple, nn.Module] = {}
@@ -38,7 +38,7 @@ def test_every_entry_builds_random_and_maps_uint8_to_features():
     for name in names:
         entry = get_entry(name)
         cfg = entry.cfg
-        key = (entry.build, cfg.arch, cfg.feature, str(cfg.params.get("timm_name")), cfg.trainable)
+        key = (entry.build, cfg.arch, cfg.input_size, cfg.feature, str(cfg.params.get("timm_name")), cfg.trainable)
         if key not in shared:
             enc = create_encoder(name, precision="fp32" if cfg.trainable else "bf16")
             shared[key] = enc.backbone
