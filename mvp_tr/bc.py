@@ -108,7 +108,9 @@ def _use_bf16(precision: str, trainable_encoder: bool) -> bool:
         return False
     if torch.cuda.is_available():
         return torch.cuda.is_bf16_supported()
-    return precision == "bf16" or torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    from encoders import cpu_has_bf16  # one definition of "this CPU has fast bf16" (AMX / AVX512-BF16)
+
+    return precision == "bf16" or cpu_has_bf16()
 
 
 @contextlib.contextmanager

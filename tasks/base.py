@@ -342,6 +342,16 @@ class Task:
             self._renderer = None
 
     # ---- helpers for tasks -----------------------------------------------------------------------
+    @staticmethod
+    def add_free_box(spec: mujoco.MjSpec, name: str, half: float, *, mass: float, rgba, friction,
+                     **geom) -> None:
+        """Add a free-joint cube of half size ``half`` (m) resting on the table, colliding with the
+        robot and the scene (``contype=1, conaffinity=3``); extra ``geom`` fields (solref ...) pass through."""
+        body = spec.worldbody.add_body(name=name, pos=[0.45, 0.0, half])
+        body.add_freejoint(name=name)
+        body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=[half] * 3, mass=mass, rgba=rgba,
+                      contype=1, conaffinity=3, friction=friction, **geom)
+
     def set_free_body(self, body: str, pos, yaw: float = 0.0) -> None:
         """Place a free-joint body at ``pos`` [3] with rotation ``yaw`` (rad) about world z, at rest."""
         m, d = self.model, self.data

@@ -85,11 +85,8 @@ class PickCube(Task):
     expert_class = PickExpert
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
-        body = spec.worldbody.add_body(name="cube", pos=[0.45, 0.0, HALF])
-        body.add_freejoint(name="cube")
-        body.add_geom(name="cube", type=mujoco.mjtGeom.mjGEOM_BOX, size=[HALF] * 3, mass=0.08,
-                      rgba=[0.95, 0.78, 0.08, 1.0], contype=1, conaffinity=3, friction=[1.0, 0.01, 0.001],
-                      solref=GRIP_SOLREF, solimp=GRIP_SOLIMP, solmix=GRIP_SOLMIX)
+        self.add_free_box(spec, "cube", HALF, mass=0.08, rgba=[0.95, 0.78, 0.08, 1.0], friction=[1.0, 0.01, 0.001],
+                          solref=GRIP_SOLREF, solimp=GRIP_SOLIMP, solmix=GRIP_SOLMIX)
 
     def place_objects(self, variation: int | None) -> None:
         if variation is None:

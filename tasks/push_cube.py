@@ -53,10 +53,7 @@ class PushCube(Task):
         target = spec.worldbody.add_body(name="target", pos=[0.45, 0.12, 0.0], mocap=True)
         target.add_geom(name="target", type=mujoco.mjtGeom.mjGEOM_BOX, size=[PATCH, PATCH, 0.0005],
                         pos=[0, 0, 0.0005], rgba=[0.15, 0.62, 0.3, 1.0], contype=0, conaffinity=0)
-        body = spec.worldbody.add_body(name="cube", pos=[0.45, 0.0, HALF])
-        body.add_freejoint(name="cube")
-        body.add_geom(name="cube", type=mujoco.mjtGeom.mjGEOM_BOX, size=[HALF] * 3, mass=0.06,
-                      rgba=[0.55, 0.36, 0.18, 1.0], contype=1, conaffinity=3, friction=[0.6, 0.01, 0.001])
+        self.add_free_box(spec, "cube", HALF, mass=0.06, rgba=[0.55, 0.36, 0.18, 1.0], friction=[0.6, 0.01, 0.001])
 
     def place_objects(self, variation: int | None) -> None:
         if variation is None:

@@ -46,10 +46,7 @@ class ReachBlock(Task):
     expert_class = ReachBlockExpert
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
-        body = spec.worldbody.add_body(name="block", pos=[0.45, 0.0, HALF])
-        body.add_freejoint(name="block")
-        body.add_geom(name="block", type=mujoco.mjtGeom.mjGEOM_BOX, size=[HALF] * 3, mass=0.1,
-                      rgba=[0.85, 0.08, 0.08, 1.0], contype=1, conaffinity=3, friction=[1.0, 0.01, 0.001])
+        self.add_free_box(spec, "block", HALF, mass=0.1, rgba=[0.85, 0.08, 0.08, 1.0], friction=[1.0, 0.01, 0.001])
 
     def place_objects(self, variation: int | None) -> None:
         if variation is None:

@@ -18,14 +18,7 @@ MEAN = torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1)
 STD = torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1)
 
 
-def _imgs(n=2, h=60, w=80, seed=0):
-    return torch.randint(0, 256, (n, 3, h, w), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed))
-
-
-@pytest.fixture(autouse=True)
-def _private_cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("MVP_TR_HOME", str(tmp_path / "cache"))
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+from tests.test_encoders import _imgs, _private_cache  # noqa: F401  (autouse fixture shared with test_encoders)
 
 
 def test_every_entry_builds_random_and_maps_uint8_to_features():
