@@ -233,8 +233,8 @@ def save_policy(path: str | Path, policy: TensorDictModuleBase, **meta) -> Path:
     """Write the policy, its controller architecture and ``meta`` atomically (plain data only)."""
     ctrl = controller_of(policy)
     camera = policy.in_keys[0][-1] if isinstance(policy.in_keys[0], tuple) else keys.DEFAULT_CAMERA
-    payload = {"controller": ctrl.cfg.to_dict(), "camera": camera, "end_to_end": len(policy.in_keys) > 0
-               and policy.in_keys[0] == keys.image_key(camera), "state_dict": policy.state_dict(), "meta": meta}
+    payload = {"controller": ctrl.cfg.to_dict(), "camera": camera, "end_to_end": keys.image_key(camera) in policy.in_keys,
+               "state_dict": policy.state_dict(), "meta": meta}
     return atomic_save(payload, path)
 
 

@@ -103,7 +103,7 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     if encoder.trainable:  # scratch / finetune: end to end on pixels
         policy = make_policy(ccfg, camera=camera, encoder=encoder)
         data = dataset.frames(keys=[keys.image_key(camera), keys.STATE, keys.ACTION])
-        bcfg, contender = BCConfig(**dict(bc_end_to_end)), None
+        bcfg = BCConfig(**dict(bc_end_to_end))
     else:                  # frozen: features computed once, cached on disk
         policy = make_policy(ccfg, camera=camera)
         data = cached_features(dataset, encoder, camera=camera, cache_root=cache_root, progress=progress)
@@ -111,11 +111,9 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     t1 = time.perf_counter()
     result = train_bc(policy, data, bcfg, out_dir=out_dir, progress=progress,
                       meta={"encoder": encoder.name, "weights_id": encoder.weights_id})
-    if not encoder.trainable:
-        contender = Contender(policy, EncoderTransform(encoder, in_keys=[keys.image_key(camera)],
-                                                       out_keys=[keys.feature_key(camera)]))
-    else:
-        contender = Contender(policy)
+    # frozen encoders run as a transform on the eval env; end-to-end policies read the image themselves
+    contender = Contender(policy) if encoder.trainable else Contender(
+        policy, EncoderTransform(encoder, in_keys=[keys.image_key(camera)], out_keys=[keys.feature_key(camera)]))
     info.update(bc_first_loss=result.first_loss, bc_final_loss=result.final_loss,
                 features_s=round(t1 - t0, 2), bc_s=round(result.seconds, 2))
     return contender, info
