@@ -18,6 +18,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ._bf16 import convert_linears
 from .registry import EncoderCfg, get_entry
 from .weights import apply_weights, fetch_published, read_weights
 
@@ -53,6 +54,13 @@ def resolve_precision(precision: str, *, trainable: bool) -> str:
     if trainable:
         return "fp32"
     return "bf16" if (torch.cuda.is_available() or cpu_has_bf16()) else "fp32"
+
+
+def bf16_mode(cfg: EncoderCfg, backbone: nn.Module) -> str:
+    """The entry's ``bf16`` mode, ``"auto"`` resolved: ``"linear"`` for backbones declaring ``bf16_linear`` (timm ViTs)."""
+    if cfg.bf16 != "auto":
+        return cfg.bf16
+    return "linear" if getattr(backbone, "bf16_linear", False) else "autocast"
 
 
 class Encoder(nn.Module):
@@ -98,15 +106,16 @@ class Encoder(nn.Module):
         self.trainable = trainable
         self.precision = precision
         self.chunk_size = 64
-        self._cast_bf16 = precision == "bf16" and cfg.bf16 == "cast" and not trainable
-        if self._cast_bf16:
+        # How a frozen bf16 encoder runs (None: fp32, or trainable under autocast).
+        self.bf16_mode = bf16_mode(cfg, backbone) if precision == "bf16" and not trainable else None
+        if self.bf16_mode == "cast":
             self.backbone.to(torch.bfloat16)
-        elif precision == "bf16" and not trainable:
-            # Autocast re-casts frozen (requires_grad=False) weights on every call: cast the Linear
-            # weights once instead; norms, tokens and the residual stream stay fp32 (same numbers).
-            for m in self.backbone.modules():
-                if isinstance(m, nn.Linear):
-                    m.to(torch.bfloat16)
+        elif self.bf16_mode is not None:
+            # Autocast re-casts frozen weights (and GELU runs apart) on every call: bf16 Linears
+            # prepacked for oneDNN instead (encoders._bf16); norms, tokens and the residual
+            # stream stay fp32. "linear" then runs without autocast (ViTs: every matmul is a
+            # Linear or SDPA on bf16 q/k/v); "autocast" keeps it for the convolutions.
+            convert_linears(self.backbone)
         mean = torch.tensor(cfg.mean if cfg.mean is not None else (0.0, 0.0, 0.0)).view(1, 3, 1, 1)
         std = torch.tensor(cfg.std if cfg.std is not None else (1.0, 1.0, 1.0)).view(1, 3, 1, 1)
         # Folded so that normalise = x * scale + shift on 0..255 input.
@@ -177,9 +186,9 @@ class Encoder(nn.Module):
     # ------------------------------------------------------------------ forward
     def encode_preprocessed(self, x: torch.Tensor) -> torch.Tensor:
         """The backbone on already preprocessed float ``[N, 3, S, S]`` -> float32 ``[N, *feature_shape]``, at this encoder's precision."""
-        if self.precision == "bf16":
-            if self._cast_bf16:
-                return self.backbone(x.to(torch.bfloat16)).float()
+        if self.bf16_mode == "cast":
+            return self.backbone(x.to(torch.bfloat16)).float()
+        if self.precision == "bf16" and self.bf16_mode != "linear":
             with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16):
                 return self.backbone(x).float()
         return self.backbone(x).float()

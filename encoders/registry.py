@@ -30,6 +30,7 @@ CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 RESIZE_RULES = ("resize", "shortest")
 INTERPOLATIONS = ("bilinear", "bicubic")
 INPUT_RANGES = ("unit", "0-255")
+BF16_MODES = ("auto", "linear", "autocast", "cast")
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,11 @@ class EncoderCfg:
         allow_unexpected: key prefixes dropped from a checkpoint (decoder, mask_token, heads).
         licence, source: where the weights come from and under which licence.
         trainable: True for the scratch family (trains end to end with the policy).
-        bf16: ``"autocast"`` or ``"cast"`` (weights cast to bf16; open_clip ViTs, stack notes §5).
+        bf16: how the frozen encoder runs at ``precision="bf16"``: ``"linear"`` (bf16 oneDNN-packed
+            Linears, the rest fp32, no autocast: timm ViTs), ``"autocast"`` (the same Linears
+            inside bf16 autocast, for the convolutions: ResNets), ``"cast"`` (everything cast to
+            bf16: open_clip ViTs, stack notes §5) or ``"auto"`` (``linear`` for backbones that
+            declare ``bf16_linear``, else ``autocast``).
         paper: False for the "beyond the paper" entries.
         params: architecture hyper-parameters the loader checks a checkpoint's metadata against.
     """
@@ -87,7 +92,7 @@ class EncoderCfg:
     licence: str = "unknown"
     source: str = ""
     trainable: bool = False
-    bf16: str = "autocast"
+    bf16: str = "auto"
     paper: bool = True
     params: dict[str, Any] = field(default_factory=dict)
 
@@ -98,6 +103,8 @@ class EncoderCfg:
             raise ValueError(f"{self.name}: interpolation={self.interpolation!r}, expected {INTERPOLATIONS}")
         if self.input_range not in INPUT_RANGES:
             raise ValueError(f"{self.name}: input_range={self.input_range!r}, expected {INPUT_RANGES}")
+        if self.bf16 not in BF16_MODES:
+            raise ValueError(f"{self.name}: bf16={self.bf16!r}, expected one of {BF16_MODES}")
         if not self.feature_dims:
             object.__setattr__(self, "feature_dims", {self.feature: self.embed_dim})
         if self.feature not in self.feature_dims:
