@@ -12,8 +12,10 @@ thread (``LP_NUM_THREADS=0`` unless set), so each loop's thread CPU time (``time
 its full cost and does not depend much on what else runs on a shared machine. The two loops run in
 alternating blocks of ``--block`` steps; like ``timeit``, each rate comes from a loop's fastest
 block (the one least disturbed by other processes), and the ratio is of those CPU-time rates.
-ParallelEnv (spawn) of 1 and 2 workers is timed on the wall clock after start-up (random actions);
-its 2-vs-1 ratio needs two idle cores.
+``tasks.make_parallel_env`` (torchrl ParallelEnv, spawn, with a parent that sleeps while it waits)
+of 1 and 2 workers is timed on the wall clock after start-up (random actions), and torchrl's stock
+``ParallelEnv`` (whose parent spin-waits) with 2 workers beside it; the 2-vs-1 ratio needs two
+idle cores.
 
 Usage:
     python -m benchmarks.sim_step [--tasks reach_block close_fridge] [--rounds 20] [--block 25]
@@ -131,11 +133,13 @@ def bench_single(task: str, rounds: int, block: int) -> dict:
             "bare_wall": block / min(wall_bare), "env_wall": block / min(wall_env)}
 
 
-def bench_parallel(task: str, workers: int, steps: int) -> float:
-    """Total env-steps/s (wall clock) of a torchrl ParallelEnv of ``workers`` after start-up."""
+def bench_parallel(task: str, workers: int, steps: int, stock: bool = False) -> float:
+    """Total env-steps/s (wall clock) after start-up of ``tasks.make_parallel_env`` (or, with
+    ``stock``, torchrl's own ``ParallelEnv``, whose parent spin-waits) with ``workers`` workers."""
     from torchrl.envs import ParallelEnv
 
-    env = ParallelEnv(workers, _MakeEnv(task))
+    env = ParallelEnv(workers, _MakeEnv(task)) if stock else tasks.make_parallel_env(
+        task, workers, cameras=("wrist",), image_size=SIZE, seed=0, max_steps=10**9)
     try:
         td = env.reset()
         for _ in range(5):
@@ -153,7 +157,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--tasks", nargs="+", default=None, help="default: every registered task")
     parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--block", type=int, default=25)
-    parser.add_argument("--parallel-steps", type=int, default=60)
+    parser.add_argument("--parallel-steps", type=int, default=150)
     parser.add_argument("--no-parallel", action="store_true", help="skip the ParallelEnv 2 vs 1 timing")
     parser.add_argument("--parallel", action="store_true", help=argparse.SUPPRESS)  # old flag: now the default
     args = parser.parse_args(argv)
@@ -168,16 +172,17 @@ def main(argv=None) -> dict:
         if not args.no_parallel:
             r["par1"] = bench_parallel(name, 1, args.parallel_steps)
             r["par2"] = bench_parallel(name, 2, args.parallel_steps)
+            r["stock2"] = bench_parallel(name, 2, args.parallel_steps, stock=True)
         results[name] = r
     head = f"{'task':<13} {'bare CPU':>9} {'env CPU':>9} {'bare wall':>9} {'env wall':>9}"
     if not args.no_parallel:
-        head += f" {'par 1':>7} {'par 2':>7}"
+        head += f" {'par 1':>7} {'par 2':>7} {'stock 2':>8}"
     print(f"steps/s, {SIZE}x{SIZE} wrist camera, 5 Hz control (one core; CPU = thread CPU time)")
     print(head)
     for name, r in results.items():
         line = f"{name:<13} {r['bare_cpu']:>9.1f} {r['env_cpu']:>9.1f} {r['bare_wall']:>9.1f} {r['env_wall']:>9.1f}"
         if not args.no_parallel:
-            line += f" {r['par1']:>7.1f} {r['par2']:>7.1f}"
+            line += f" {r['par1']:>7.1f} {r['par2']:>7.1f} {r['stock2']:>8.1f}"
         print(line)
     print()
     for name, r in results.items():

@@ -21,7 +21,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from tasks.base import Task, TaskConfig  # noqa: E402
 
-__all__ = ["register_task", "list_tasks", "make_env", "make_core", "expert", "gym_id", "Task", "TaskConfig"]
+__all__ = ["register_task", "list_tasks", "make_env", "make_parallel_env", "make_core", "expert", "gym_id", "Task", "TaskConfig"]
 
 _TASKS: dict[str, type[Task]] = {}
 _GYM_IDS: dict[str, str] = {}
@@ -129,6 +129,17 @@ def make_env(name: str, *, cameras=("wrist",), image_size: int = 224, max_steps:
     if seed is not None:
         env.set_seed(seed)
     return env
+
+
+def make_parallel_env(name: str, num_workers: int = 2, *, seed: int | None = None, **make_env_kwargs):
+    """``num_workers`` copies of a task in spawned worker processes: a torchrl ``ParallelEnv``
+    (:class:`tasks.parallel.TaskParallelEnv`, whose parent sleeps instead of spinning while the
+    workers step), batch size ``[num_workers]``; ``make_env_kwargs`` go to :func:`make_env`.
+    Scripts that use it need an ``if __name__ == "__main__":`` guard (spawn).
+    """
+    from tasks.parallel import make_parallel_env as _make
+
+    return _make(name, num_workers, seed=seed, **make_env_kwargs)
 
 
 def expert(name: str) -> type:
