@@ -82,6 +82,7 @@ class Encoder(nn.Module):
         fingerprint: stable hash of name, weights_id, preprocessing, feature mode and precision.
         backbone: the bare model on preprocessed float input ``[N, 3, S, S]``.
         chunk_size: frozen forward encodes at most this many frames at once (bounds memory).
+        cpu_chunk_size: the same on CPU (8: faster per image there than larger batches).
 
     Example:
         >>> import torch
@@ -106,6 +107,9 @@ class Encoder(nn.Module):
         self.trainable = trainable
         self.precision = precision
         self.chunk_size = 64
+        # On CPU smaller micro-batches are faster per image (activations stay in cache): ViT-B bf16
+        # 27.8 img/s at batch 8 vs 18.8 at 32 (benchmarks.encoders); frozen forward uses this there.
+        self.cpu_chunk_size = 8
         # How a frozen bf16 encoder runs (None: fp32, or trainable under autocast).
         self.bf16_mode = bf16_mode(cfg, backbone) if precision == "bf16" and not trainable else None
         if self.bf16_mode == "cast":
@@ -208,9 +212,10 @@ class Encoder(nn.Module):
         if self.trainable:
             out = self.encode_preprocessed(self.preprocess(flat.to(dev)))
         else:
+            step = self.cpu_chunk_size if dev.type == "cpu" else self.chunk_size
             with torch.no_grad():
-                outs = [self.encode_preprocessed(self.preprocess(flat[i:i + self.chunk_size].to(dev)))
-                        for i in range(0, flat.shape[0], self.chunk_size)]
+                outs = [self.encode_preprocessed(self.preprocess(flat[i:i + step].to(dev)))
+                        for i in range(0, flat.shape[0], step)]
             out = outs[0] if len(outs) == 1 else torch.cat(outs)
         return out.reshape(*lead, *self.feature_shape).to(images.device)
 
