@@ -59,6 +59,16 @@ def _td(images):
     return TensorDict({image_key("wrist"): images}, batch_size=images.shape[:1], device=images.device)
 
 
+def _through(transform, td, device: str):
+    """A call of ``transform`` on a fresh shallow copy of ``td`` (uint8 frames -> features), synced."""
+
+    def call():
+        transform(td.clone(False))
+        _sync(device)
+
+    return call
+
+
 def matmul_peak(dtype: torch.dtype, device: str, n: int = 2048, repeats: int = 5) -> float:
     """Measured GFLOP/s of an n×n matmul."""
     a = torch.randn(n, n, device=device, dtype=dtype)
@@ -93,18 +103,13 @@ def fp32_table(labels, batches, repeats, device):
         for bs in batches:
             imgs = torch.randint(0, 256, (bs, 3, s, s), dtype=torch.uint8, device=device)
             pre = enc.preprocess(imgs)
-            td = _td(imgs)
-
-            def through():
-                t(td.clone(False))
-                _sync(device)
 
             def bare():
                 with torch.no_grad():
                     enc.backbone(pre)
                 _sync(device)
 
-            r_t, r_b = _paired(through, bare, bs, repeats)
+            r_t, r_b = _paired(_through(t, _td(imgs), device), bare, bs, repeats)
             rows.append((label, bs, r_t, r_b, r_t / r_b))
             print(f"  {label} bs {bs}: transform {r_t:.1f} img/s, bare {r_b:.1f} img/s", file=sys.stderr)
         del enc, t
@@ -125,18 +130,13 @@ def bf16_table(batches, repeats, device):
     for bs in batches:
         imgs = torch.randint(0, 256, (bs, 3, 224, 224), dtype=torch.uint8, device=device)
         pre = enc.preprocess(imgs)
-        td = _td(imgs)
-
-        def ours():
-            t(td.clone(False))
-            _sync(device)
 
         def timm_autocast():
             with torch.no_grad(), torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16):
                 bare(pre)
             _sync(device)
 
-        r_o, r_t = _paired(ours, timm_autocast, bs, repeats)
+        r_o, r_t = _paired(_through(t, _td(imgs), device), timm_autocast, bs, repeats)
         gflops = r_o * fp / 1e9
         rows.append((bs, r_o, r_t, r_o / r_t, gflops, gflops / peak))
         print(f"  ViT-B bf16 bs {bs}: ours {r_o:.1f} img/s, timm autocast {r_t:.1f} img/s", file=sys.stderr)

@@ -25,6 +25,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import time
 
@@ -38,22 +39,11 @@ import torch  # noqa: E402
 import tasks  # noqa: E402
 
 SIZE = 224
+ENV_KW = dict(cameras=("wrist",), image_size=SIZE, max_steps=10**9)  # every loop's env
 
 
 def _make_env(task: str):
-    import tasks as _tasks  # spawned workers import the package themselves
-
-    return _tasks.make_env(task, cameras=("wrist",), image_size=SIZE, seed=0, max_steps=10**9)
-
-
-class _MakeEnv:
-    """Picklable env factory for ParallelEnv workers (spawn)."""
-
-    def __init__(self, task: str):
-        self.task = task
-
-    def __call__(self):
-        return _make_env(self.task)
+    return tasks.make_env(task, seed=0, **ENV_KW)
 
 
 def _targets(steps: int, start: int) -> np.ndarray:
@@ -70,7 +60,7 @@ class BareLoop:
     """mj_step x substeps + update_scene + render on the task's own compiled model and renderer settings."""
 
     def __init__(self, task: str):
-        self.core = tasks.make_core(task, cameras=("wrist",), image_size=SIZE, seed=0)
+        self.core = tasks.make_core(task, seed=0, **ENV_KW)
         self.core.set_variation(0)
         self.core.reset()
         self.core.render()  # creates the renderer with the task's fast settings
@@ -138,8 +128,8 @@ def bench_parallel(task: str, workers: int, steps: int, stock: bool = False) -> 
     ``stock``, torchrl's own ``ParallelEnv``, whose parent spin-waits) with ``workers`` workers."""
     from torchrl.envs import ParallelEnv
 
-    env = ParallelEnv(workers, _MakeEnv(task)) if stock else tasks.make_parallel_env(
-        task, workers, cameras=("wrist",), image_size=SIZE, seed=0, max_steps=10**9)
+    env = (ParallelEnv(workers, functools.partial(tasks.make_env, task, seed=0, **ENV_KW)) if stock
+           else tasks.make_parallel_env(task, workers, seed=0, **ENV_KW))
     try:
         td = env.reset()
         for _ in range(5):
@@ -159,7 +149,6 @@ def main(argv=None) -> dict:
     parser.add_argument("--block", type=int, default=25)
     parser.add_argument("--parallel-steps", type=int, default=150)
     parser.add_argument("--no-parallel", action="store_true", help="skip the ParallelEnv 2 vs 1 timing")
-    parser.add_argument("--parallel", action="store_true", help=argparse.SUPPRESS)  # old flag: now the default
     args = parser.parse_args(argv)
     names = args.tasks or tasks.list_tasks()
     unknown = sorted(set(names) - set(tasks.list_tasks()))
@@ -169,6 +158,7 @@ def main(argv=None) -> dict:
     results = {}
     for name in names:
         r = bench_single(name, args.rounds, args.block)
+        r["ratio"] = r["env_cpu"] / r["bare_cpu"]
         if not args.no_parallel:
             r["par1"] = bench_parallel(name, 1, args.parallel_steps)
             r["par2"] = bench_parallel(name, 2, args.parallel_steps)
@@ -186,18 +176,16 @@ def main(argv=None) -> dict:
         print(line)
     print()
     for name, r in results.items():
-        ratio = r["env_cpu"] / r["bare_cpu"]
-        line = f"{name:<13} TaskEnv / bare (CPU time, best of {args.rounds} blocks): {ratio:.2f}x"
+        line = f"{name:<13} TaskEnv / bare (CPU time, best of {args.rounds} blocks): {r['ratio']:.2f}x"
         if not args.no_parallel:
             line += f"   ParallelEnv 2 vs 1 workers: {r['par2'] / r['par1']:.2f}x"
         print(line)
-    ratios = [r["env_cpu"] / r["bare_cpu"] for r in results.values()]
-    worst = min(results, key=lambda n: results[n]["env_cpu"] / results[n]["bare_cpu"])
+    worst = min(results, key=lambda n: results[n]["ratio"])
     slowest = min(r["env_cpu"] for r in results.values())
     if not args.no_parallel:
         par = min(r["par2"] / r["par1"] for r in results.values())
         print(f"ParallelEnv 2 vs 1 workers, lowest over tasks: {par:.2f}x (target >= 1.7x)")
-    print(f"TaskEnv / bare ratio, lowest over {len(results)} task(s) ({worst}): {min(ratios):.2f}x "
+    print(f"TaskEnv / bare ratio, lowest over {len(results)} task(s) ({worst}): {results[worst]['ratio']:.2f}x "
           f"(target >= 0.8x; slowest env {slowest:.0f} steps/s, target >= 150)")
     return results
 

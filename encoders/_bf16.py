@@ -10,7 +10,8 @@ other devices, or a torch without those kernels, it is a plain bf16 ``F.linear``
 
 Everything else (patch embedding, LayerNorms, the residual stream, CLS and position tokens) stays
 fp32, so the output error is that of bf16 matmuls alone (within 1e-2 of fp32, tested), as under
-autocast. Used by :class:`encoders.base.Encoder` for ``precision="bf16"`` ViTs (``bf16="linear"``).
+autocast. Used by :class:`encoders.base.Encoder` for frozen ``precision="bf16"`` encoders in the
+``linear`` (timm ViTs, no autocast) and ``autocast`` (ResNets: around the convolutions) modes.
 """
 
 from __future__ import annotations

@@ -11,7 +11,6 @@ robot initial-pose randomisation, and rendering of the requested cameras with on
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -21,17 +20,16 @@ import numpy as np
 from mvp_tr.keys import CAMERAS, NUM_VARIATIONS, RANDOM_VARIATION
 from tasks.safety import SafetyLayer
 
-try:  # opencv-python-headless (a dependency) splits HWC frames into CHW planes fastest
-    import cv2 as _cv2
-except ImportError:  # pragma: no cover - numpy fallback gives the same pixels
-    _cv2 = None
+import cv2  # opencv-python-headless (a dependency): splits HWC frames into CHW planes fastest
 
-__all__ = ["HOME", "GRIPPER_TRAVEL", "Task", "TaskConfig", "grid_point", "ROBOTS_DIR"]
+__all__ = ["HOME", "GRIPPER_TRAVEL", "Task", "TaskConfig", "grid_point", "ROBOTS_DIR", "GRIP_CONTACT",
+           "fingers_touch", "body_yaw", "grasp_height"]
 
 ROBOTS_DIR = Path(__file__).resolve().parent / "robots"
 SCENE_XML = ROBOTS_DIR / "scene.xml"
 HOME = np.array([0.0, -0.247, 0.0, 0.909, 0.0, 1.15644, 0.0])  # keyframe "home", rad
 GRIPPER_TRAVEL = 0.0425  # m each finger moves from open (85 mm gap) to closed
+ROBOTS = ("embedded", "menagerie")  # robot models a task can be built with (tasks/menagerie.py)
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 RENDER_QUALITIES = ("fast", "high")
 
@@ -91,7 +89,7 @@ class TaskConfig:
             raise ValueError(f"control_dt={self.control_dt} must be a positive multiple of timestep={self.timestep}")
         if not 0.0 <= self.robot_noise <= 0.5:
             raise ValueError(f"robot_noise={self.robot_noise} rad must be in [0, 0.5]")
-        if self.robot not in ("embedded", "menagerie"):
+        if self.robot not in ROBOTS:
             raise ValueError(f"robot={self.robot!r} is unknown; choose 'embedded' (default) or 'menagerie'")
 
     @classmethod
@@ -105,6 +103,51 @@ class TaskConfig:
     @property
     def substeps(self) -> int:
         return int(round(self.control_dt / self.timestep))
+
+
+# ---- grasping helpers shared by the pick and push tasks --------------------------------------------
+# Stiffer contacts on grasped objects (their solmix makes them win the mix with the fingers' defaults):
+# MuJoCo's default solref (0.02 s) lets the light fingers sink ~1 cm into an object at 40 N and the
+# grip creep; 0.008 s (2 physics steps) and dmax 0.99 keep it to a few mm.
+GRIP_CONTACT = dict(solref=[0.008, 1.0], solimp=[0.95, 0.99, 0.001, 0.5, 2.0], solmix=100.0)
+GRASP_DEPTH = 0.005  # TCP this far below the object's centre (never below 8 mm above the table)
+
+
+def fingers_touch(core: Task, body: str) -> bool:
+    """Whether both gripper fingers are in contact with ``body`` (any of its geoms) right now.
+
+    Example:
+        >>> from tasks import make_core
+        >>> core = make_core("pick_cube", image_size=32)
+        >>> _ = core.reset()
+        >>> fingers_touch(core, "cube")
+        False
+    """
+    m, d = core.model, core.data
+    if d.ncon == 0:
+        return False
+    bodies = m.geom_bodyid[d.contact.geom[: d.ncon]]  # [ncon, 2]
+    target = m.body(body).id
+    left, right = core.finger_bodies
+    touched = set()
+    for b1, b2 in bodies:
+        if b1 == target:
+            touched.add(b2)
+        elif b2 == target:
+            touched.add(b1)
+    return left in touched and right in touched
+
+
+def body_yaw(core: Task, body: str) -> float:
+    """Yaw (rad, about world z) of a body's x axis."""
+    rot = core.data.body(body).xmat.reshape(3, 3)
+    return math.atan2(rot[1, 0], rot[0, 0])
+
+
+def grasp_height(centre_z: float) -> float:
+    """TCP height for a side grasp of an object whose centre is at ``centre_z`` (m)."""
+    return max(centre_z - GRASP_DEPTH, 0.008)
+
 
 
 def grid_point(k: int, low, high, n: int = 4) -> np.ndarray:
@@ -167,12 +210,11 @@ class Task:
         self.max_steps = self.config.max_steps or self.default_max_steps
         self.safety = SafetyLayer(max_delta=self.config.max_delta, gripper_max_delta=self.config.gripper_max_delta,
                                   margin=self.config.joint_margin, table=self.config.joint_table)
-        from tasks.menagerie import build_scene  # robot=embedded (tasks/robots/scene.xml) or menagerie
+        from tasks.menagerie import build_scene, empty_prefix_quiet  # robot=embedded (tasks/robots/scene.xml) or menagerie
 
         spec, self.robot = build_scene(self.config.robot, self.config.menagerie_path)
         self.add_objects(spec)
-        with warnings.catch_warnings():  # a Menagerie robot is attached with an empty name prefix (tasks/menagerie.py)
-            warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+        with empty_prefix_quiet():  # a Menagerie robot is attached with an empty name prefix
             self.model = spec.compile()
         self.model.opt.timestep = self.config.timestep
         self.data = mujoco.MjData(self.model)
@@ -181,6 +223,7 @@ class Task:
         self.arm_dofs = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
         self.finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in self.robot.gripper_joints])
         self.tcp_site = m.site("tcp").id
+        self.finger_bodies = (m.body("left_finger").id, m.body("right_finger").id)  # for fingers_touch
         self.rng = np.random.default_rng(seed)
         self.variation: int | None = None
         self.current_variation = RANDOM_VARIATION
@@ -298,10 +341,8 @@ class Task:
                 r._gl_context.make_current()
                 mujoco.mjr_render(r._rect, r._scene, r._mjr_context)
                 mujoco.mjr_readPixels(self._hwc, None, r._rect, r._mjr_context)  # [H, W, 3], bottom row first
-                if _cv2 is not None:  # ~45 us at 224^2 vs ~90 us for numpy's strided copy
-                    _cv2.split(_cv2.flip(self._hwc, 0, dst=self._flipped), [chw[0], chw[1], chw[2]])
-                else:
-                    np.copyto(chw, self._hwc[::-1].transpose(2, 0, 1))
+                # ~45 us at 224^2 vs ~90 us for numpy's strided copy
+                cv2.split(cv2.flip(self._hwc, 0, dst=self._flipped), [chw[0], chw[1], chw[2]])
             else:
                 r.update_scene(self.data, camera=cam)
                 r.render(out=self._hwc)  # [H, W, 3], reused buffer

@@ -74,10 +74,11 @@ class IKExpert:
         site = core.tcp_site
         pos_err = target_pos - d.site_xpos[site]  # [3]
         rot = d.site_xmat[site].reshape(3, 3)  # columns: tool x, y (jaw axis), z (tool axis)
-        rot_err = np.cross(rot[:, 2], np.array([0.0, 0.0, -1.0]))  # [3] axis * sin(angle)
-        if self.jaw_yaw is not None:  # full orientation: tool z down, jaw axis at jaw_yaw
+        z_des = np.array([0.0, 0.0, -1.0])
+        if self.jaw_yaw is None:  # tool z down only: [3] axis * sin(angle)
+            rot_err = np.cross(rot[:, 2], z_des)
+        else:  # full orientation: tool z down, jaw axis at jaw_yaw
             y_des = np.array([math.cos(self.jaw_yaw), math.sin(self.jaw_yaw), 0.0])
-            z_des = np.array([0.0, 0.0, -1.0])
             x_des = np.cross(y_des, z_des)
             rot_err = 0.5 * (np.cross(rot[:, 0], x_des) + np.cross(rot[:, 1], y_des) + np.cross(rot[:, 2], z_des))
         mujoco.mj_jacSite(m, d, self._jacp, self._jacr, site)

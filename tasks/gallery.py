@@ -15,12 +15,9 @@ Writes ``<out>/<task>.png`` and prints each path.
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 import numpy as np
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 __all__ = ["task_grid", "write_gallery", "main"]
 

@@ -10,8 +10,9 @@ What the loader adapts so that the rest of the package runs unchanged on either 
 * the scene is ``tasks/robots/scene.xml`` without its robot include, with Menagerie's arm attached
   at the same place (the arm's ``link_base`` at z = 0.12 m on the pedestal); compiler angles in
   radians and the ``implicitfast`` integrator as in the embedded model;
-* a ``tcp`` site (= Menagerie's ``link_tcp``, 0.172 m from the gripper base) and the ``wrist``
-  camera are added to ``xarm_gripper_base_link`` at the embedded model's poses;
+* Menagerie's ``link_tcp`` site (0.172 m from the gripper base, where the embedded model has its
+  ``tcp``) is renamed ``tcp``, and the ``wrist`` camera is added to ``xarm_gripper_base_link`` at
+  the embedded model's pose;
 * robot bodies get ``gravcomp`` (as the embedded model; the real controller compensates gravity)
   and robot geoms the embedded collision filter (``contype=2, conaffinity=1``: no self-contacts);
 * the gripper command 0 (open) .. 1 (closed) maps to Menagerie's tendon actuator 0 .. 255, the
@@ -21,6 +22,7 @@ What the loader adapts so that the rest of the package runs unchanged on either 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
 from dataclasses import dataclass
@@ -28,20 +30,19 @@ from pathlib import Path
 
 import mujoco
 
+from tasks.base import GRIPPER_TRAVEL, ROBOTS, SCENE_XML
+
 __all__ = ["ENV_VAR", "ROBOTS", "RobotSpec", "EMBEDDED", "MENAGERIE", "build_scene", "find_menagerie_xml"]
 
 ENV_VAR = "MVP_TR_MENAGERIE"
-ROBOTS = ("embedded", "menagerie")
-ROBOTS_DIR = Path(__file__).resolve().parent / "robots"
-SCENE_XML = ROBOTS_DIR / "scene.xml"
 ROBOT_INCLUDE = '<include file="xarm7.xml"/>'
 MENAGERIE_URL = "https://github.com/google-deepmind/mujoco_menagerie"
 
 ARM_BODIES = ("link_base", "link1", "link2", "link3", "link4", "link5", "link6", "link7")
 GRIPPER_BODY = "xarm_gripper_base_link"
-# the embedded wrist camera and TCP, in the gripper-base frame (tasks/robots/xarm7.xml)
+# the embedded wrist camera, in the gripper-base frame (tasks/robots/xarm7.xml)
 WRIST_CAMERA = dict(pos=[0.072, 0.0, 0.095], xyaxes=[0, 1, 0, 0.956, 0, 0.292], fovy=65.0)
-TCP_POS = [0.0, 0.0, 0.172]
+EMPTY_PREFIX_WARNING = "Attaching a spec with an empty prefix"
 
 
 @dataclass(frozen=True)
@@ -61,7 +62,7 @@ class RobotSpec:
     gripper_ctrl: float
 
 
-EMBEDDED = RobotSpec("embedded", ("left_finger", "right_finger"), 0.0425, 0.0425)
+EMBEDDED = RobotSpec("embedded", ("left_finger", "right_finger"), GRIPPER_TRAVEL, GRIPPER_TRAVEL)
 MENAGERIE = RobotSpec("menagerie", ("left_driver_joint", "right_driver_joint", "left_finger_joint",
                                     "right_finger_joint", "left_inner_knuckle_joint", "right_inner_knuckle_joint"),
                       0.85, 255.0)
@@ -132,9 +133,11 @@ def _menagerie_arm(xml: Path) -> mujoco.MjSpec:
     for geom in arm.geoms:
         if geom.contype or geom.conaffinity:
             geom.contype, geom.conaffinity = 2, 1
-    gripper = arm.body(GRIPPER_BODY)
-    gripper.add_site(name="tcp", pos=TCP_POS, size=[0.006, 0.006, 0.006], rgba=[0, 1, 0, 0.6], group=3)
-    gripper.add_camera(name="wrist", **WRIST_CAMERA)
+    tcp = arm.site("link_tcp")  # Menagerie's TCP, 0.172 m from the gripper base, as the embedded "tcp"
+    if tcp is None:
+        raise _missing(f"found no link_tcp site in {xml}")
+    tcp.name = "tcp"
+    arm.body(GRIPPER_BODY).add_camera(name="wrist", **WRIST_CAMERA)
     return arm
 
 
@@ -160,15 +163,22 @@ def build_scene(robot: str = "embedded", menagerie_path: str | os.PathLike | Non
         raise ValueError(f"robot={robot!r} is unknown; choose one of {ROBOTS}")
     arm = _menagerie_arm(find_menagerie_xml(menagerie_path))
     spec = _table_scene()
-    # An empty prefix keeps Menagerie's names (joint1.., link_tcp), which the tasks look up. MuJoCo
-    # then warns (here from C, at compile time from Python; tasks/base.py silences that one) that
+    # An empty prefix keeps Menagerie's names (joint1.., the gripper joints), which the tasks look
+    # up. MuJoCo then warns (here from C, at compile time from Python; empty_prefix_quiet) that
     # such a spec may not save to XML, which the package never does.
     previous = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(lambda message: None)
     try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+        with empty_prefix_quiet():
             spec.worldbody.add_frame().attach_body(arm.body("link_base"), "", "")
     finally:
         mujoco.set_mju_user_warning(previous)
     return spec, MENAGERIE
+
+
+@contextlib.contextmanager
+def empty_prefix_quiet():
+    """Silence MuJoCo's Python warning about a spec attached with an empty prefix (attach and compile)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=EMPTY_PREFIX_WARNING)
+        yield

@@ -23,60 +23,15 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.base import Task, grid_point
+from tasks.base import GRIP_CONTACT, Task, body_yaw, fingers_touch, grasp_height, grid_point
 from tasks.experts import PickExpert
 
-__all__ = ["PickCube", "fingers_touch", "body_yaw"]
+__all__ = ["PickCube"]
 
 AREA_LOW = np.array([0.35, -0.10])
 AREA_HIGH = np.array([0.55, 0.10])
 HALF = 0.025  # cube half size, m
 LIFT = 0.05  # success height above rest, m
-# Stiffer contacts on grasped objects (their solmix makes them win the mix with the fingers' defaults):
-# MuJoCo's default solref (0.02 s) lets the light fingers sink ~1 cm into an object at 40 N and the
-# grip creep; 0.008 s (2 physics steps) and dmax 0.99 keep it to a few mm.
-GRIP_SOLREF = [0.008, 1.0]
-GRIP_SOLIMP = [0.95, 0.99, 0.001, 0.5, 2.0]
-GRIP_SOLMIX = 100.0
-GRASP_DEPTH = 0.005  # TCP this far below the object's centre (never below 8 mm above the table)
-
-
-def fingers_touch(core: Task, body: str) -> bool:
-    """Whether both gripper fingers are in contact with ``body`` (any of its geoms) right now.
-
-    Example:
-        >>> from tasks import make_core
-        >>> core = make_core("pick_cube", image_size=32)
-        >>> _ = core.reset()
-        >>> fingers_touch(core, "cube")
-        False
-    """
-    m, d = core.model, core.data
-    if d.ncon == 0:
-        return False
-    bodies = m.geom_bodyid[d.contact.geom[: d.ncon]]  # [ncon, 2]
-    target = m.body(body).id
-    left, right = m.body("left_finger").id, m.body("right_finger").id
-    touched = set()
-    for b1, b2 in bodies:
-        if b1 == target:
-            touched.add(b2)
-        elif b2 == target:
-            touched.add(b1)
-    return left in touched and right in touched
-
-
-def body_yaw(core: Task, body: str) -> float:
-    """Yaw (rad, about world z) of a body's x axis."""
-    rot = core.data.body(body).xmat.reshape(3, 3)
-    return math.atan2(rot[1, 0], rot[0, 0])
-
-
-def grasp_height(centre_z: float) -> float:
-    """TCP height for a side grasp of an object whose centre is at ``centre_z`` (m)."""
-    return max(centre_z - GRASP_DEPTH, 0.008)
-
-
 @register_task("pick_cube")
 class PickCube(Task):
     """Pick a yellow cube: success when it is held with both fingers >= 5 cm above its rest height."""
@@ -86,7 +41,7 @@ class PickCube(Task):
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
         self.add_free_box(spec, "cube", HALF, mass=0.08, rgba=[0.95, 0.78, 0.08, 1.0], friction=[1.0, 0.01, 0.001],
-                          solref=GRIP_SOLREF, solimp=GRIP_SOLIMP, solmix=GRIP_SOLMIX)
+                          **GRIP_CONTACT)
 
     def place_objects(self, variation: int | None) -> None:
         if variation is None:

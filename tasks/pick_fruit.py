@@ -43,9 +43,8 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.base import Task, grid_point
+from tasks.base import GRIP_CONTACT, Task, body_yaw, fingers_touch, grasp_height, grid_point
 from tasks.experts import PickExpert
-from tasks.pick_cube import GRIP_SOLIMP, GRIP_SOLMIX, GRIP_SOLREF, body_yaw, fingers_touch, grasp_height
 
 __all__ = ["PickFruit", "FRUITS"]
 
@@ -131,7 +130,7 @@ class PickFruit(Task):
                                      pos=pos, rgba=rgba, mass=collide_mass if collides else 0.001,
                                      contype=1 if collides else 0, conaffinity=3 if collides else 0,
                                      friction=[1.2, 0.01, 0.001], condim=4 if collides else 3,
-                                     solref=GRIP_SOLREF, solimp=GRIP_SOLIMP, solmix=GRIP_SOLMIX)
+                                     **GRIP_CONTACT)
                 if axis_yaw is not None:  # local z (the capsule axis) -> (cos a, sin a, 0)
                     geom.quat = _horizontal_axis_quat(axis_yaw)
 

@@ -32,9 +32,8 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.base import Task, grid_point
+from tasks.base import GRIP_CONTACT, Task, body_yaw, fingers_touch, grid_point
 from tasks.experts import PickExpert
-from tasks.pick_cube import GRIP_SOLIMP, GRIP_SOLMIX, GRIP_SOLREF, body_yaw, fingers_touch
 
 __all__ = ["PickSink", "clutter_layout"]
 
@@ -126,7 +125,7 @@ class PickSink(Task):
         bottle.add_freejoint(name="bottle")
         bottle.add_geom(name="bottle", type=BOX, size=BOTTLE, mass=0.25, rgba=[0.1, 0.42, 0.85, 1],
                         contype=1, conaffinity=3, friction=[1.2, 0.01, 0.001], condim=4,
-                        solref=GRIP_SOLREF, solimp=GRIP_SOLIMP, solmix=GRIP_SOLMIX)
+                        **GRIP_CONTACT)
         bottle.add_geom(name="bottle_label", type=BOX, size=[0.0005, 0.014, 0.035], pos=[BOTTLE[0], 0, -0.01],
                         rgba=[0.95, 0.95, 0.95, 1], contype=0, conaffinity=0, mass=0.001)
         bottle.add_geom(name="bottle_neck", type=CYL, size=[0.011, 0.012, 0], pos=[0, 0, BOTTLE[2] + 0.012],

@@ -21,15 +21,15 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.base import Task, grid_point
+from tasks.base import Task, body_yaw, grid_point
 from tasks.experts import PushExpert
-from tasks.pick_cube import body_yaw
 
 __all__ = ["PushCube"]
 
@@ -70,12 +70,17 @@ class PushCube(Task):
             theta = math.radians((1 if iy < 2 else -1) * (90 - 20 * (ix - 1.5)))
             tgt = xy + 0.12 * np.array([math.cos(theta), math.sin(theta)])
         self.set_free_body("cube", [xy[0], xy[1], HALF], yaw)
-        self.data.mocap_pos[self.model.body("target").mocapid[0]] = [tgt[0], tgt[1], 0.0]
+        self.data.mocap_pos[self._target_mocap] = [tgt[0], tgt[1], 0.0]
 
     # ---- privileged state for the expert ---------------------------------------------------------
     def target_xy(self) -> np.ndarray:
         """Centre ``[2]`` of the target patch (m)."""
-        return self.data.mocap_pos[self.model.body("target").mocapid[0], :2].copy()
+        return self.data.mocap_pos[self._target_mocap, :2].copy()
+
+    @functools.cached_property
+    def _target_mocap(self) -> int:
+        """Mocap index of the target patch (looked up once: read every step by the success check)."""
+        return int(self.model.body("target").mocapid[0])
 
     def push_state(self) -> tuple[np.ndarray, np.ndarray, float, float]:
         """``(cube_xy [2], target_xy [2], back, push_z)`` for :class:`tasks.experts.PushExpert`."""

@@ -111,16 +111,13 @@ class TaskEnv(EnvBase):
 
     def _obs_td(self, obs: dict, success: bool, violation: bool, **extra) -> TensorDict:
         variation = torch.from_numpy(np.array([obs["variation"]], dtype=np.int64))
-        if self.device is not None and self.device.type != "cpu":
-            out = {image_key(cam): torch.from_numpy(img) for cam, img in obs["image"].items()}
-            out.update({STATE: torch.from_numpy(obs["state"]), VARIATION: variation,
-                        SUCCESS: self._flag(success), SAFETY_VIOLATION: self._flag(violation), **extra})
-            return TensorDict(out, batch_size=self.batch_size, device=self.device)
-        new, size, dev = TensorDict._new_unsafe, self.batch_size, self.device
+        on_cpu = self.device is None or self.device.type == "cpu"
+        new, size, dev = TensorDict._new_unsafe, self.batch_size, self.device if on_cpu else torch.device("cpu")
         images = new({cam: torch.from_numpy(img) for cam, img in obs["image"].items()}, batch_size=size, device=dev)
         observation = new({_IMAGE: images, _STATE: torch.from_numpy(obs["state"])}, batch_size=size, device=dev)
-        return new({OBSERVATION: observation, VARIATION: variation, SUCCESS: self._flag(success),
-                    SAFETY_VIOLATION: self._flag(violation), **extra}, batch_size=size, device=dev)
+        td = new({OBSERVATION: observation, VARIATION: variation, SUCCESS: self._flag(success),
+                  SAFETY_VIOLATION: self._flag(violation), **extra}, batch_size=size, device=dev)
+        return td if on_cpu else td.to(self.device)  # numpy-backed on CPU, then one move
 
     def _reset(self, tensordict=None, **kwargs) -> TensorDict:
         return self._obs_td(self.core.reset(), False, False,

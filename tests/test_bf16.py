@@ -40,7 +40,8 @@ def _rel(a, b):
 @pytest.mark.parametrize("bias", [True, False])
 def test_bf16_linear_matches_plain_bf16_linear(monkeypatch, packed, act, bias):
     if packed and not bf16.onednn_linear_available():
-        pytest.skip("this torch has no oneDNN bf16 linear")
+        pytest.skip("this torch build has no oneDNN bf16 linear (mkldnn._linear_pointwise); runs on x86 "
+                    "CPU builds of torch with mkldnn enabled (torch.backends.mkldnn.is_available())")
     if not packed:
         monkeypatch.setattr(bf16, "onednn_linear_available", lambda: False)
     lin = _lin(bias=bias)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import time
@@ -34,7 +35,7 @@ def _run(env, actions):
 def test_parallel_env_matches_stock_parallel_env_and_passes_specs():
     kw = dict(image_size=32, max_steps=50)
     ours = tasks.make_parallel_env("reach_block", 2, seed=3, **kw)
-    stock = ParallelEnv(2, tasks.parallel.functools.partial(tasks.make_env, "reach_block", **kw))
+    stock = ParallelEnv(2, functools.partial(tasks.make_env, "reach_block", **kw))
     try:
         assert isinstance(ours, TaskParallelEnv) and ours.batch_size == (2,)
         check_env_specs(ours, seed=3)
@@ -52,7 +53,7 @@ def test_parallel_env_matches_stock_parallel_env_and_passes_specs():
         stock.close()
 
 
-def test_parallel_env_parent_sleeps_while_waiting():
+def test_parallel_env_parent_sleeps_while_waiting(monkeypatch):
     env = tasks.make_parallel_env("reach_block", 1, seed=0, image_size=32)
     try:
         td = env.reset()
@@ -60,14 +61,14 @@ def test_parallel_env_parent_sleeps_while_waiting():
         # the worker idles; a wait that cannot finish must not burn the parent's core
         flags, idx = env._shm_done_flags, env._worker_indices
         assert not flags[idx[0]]
-        env.BATCHED_PIPE_TIMEOUT = 0.5
+        monkeypatch.setattr(env, "BATCHED_PIPE_TIMEOUT", 0.5)
         c0, t0 = time.process_time(), time.monotonic()
         with pytest.raises(RuntimeError, match="time limit"):
             env._wait_for_workers(range(1))
         cpu, wall = time.process_time() - c0, time.monotonic() - t0
         assert wall >= 0.5 and cpu < 0.5 * wall, (cpu, wall)
     finally:
-        env.BATCHED_PIPE_TIMEOUT = 30.0
+        monkeypatch.undo()
         env.close(raise_if_closed=False)
 
 

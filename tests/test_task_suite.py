@@ -47,6 +47,31 @@ def _cube_stl(half: float) -> bytes:
     return bytes(out)
 
 
+_FINGER_XML = """\
+                      <body name="{side}_outer_knuckle" pos="0 {y:.3f} 0.059">
+                        <inertial pos="0 {y_c:.2f} 0.015" mass="0.034" diaginertia="2e-5 2e-5 2e-6"/>
+                        <joint name="{side}_driver_joint" axis="{ax} 0 0" class="driver"/>
+                        <geom class="visual" type="box" pos="0 {y_g:.3f} 0.02" size="0.01 0.005 0.02"/>
+                        <body name="{side}_finger" pos="0 {y:.3f} 0.042">
+                          <inertial pos="0 {f_c:.3f} 0.029" mass="0.048" diaginertia="2e-5 2e-5 4e-6"/>
+                          <joint name="{side}_finger_joint" axis="{fax} 0 0" class="follower"/>
+                          <geom name="{side}_finger_pad_1" type="box" pos="0 {f_p:.3f} 0.04" size="0.015 0.002 0.02"/>
+                        </body>
+                      </body>
+                      <body name="{side}_inner_knuckle" pos="0 {y_c:.2f} 0.074">
+                        <inertial pos="0 {y_i:.3f} 0.026" mass="0.023" diaginertia="8e-6 6e-6 3e-6"/>
+                        <joint name="{side}_inner_knuckle_joint" axis="{ax} 0 0" range="0 0.85"/>
+                      </body>
+"""
+
+
+def _fingers() -> str:
+    """Both gripper fingers: the right one is the left one mirrored in y (and its joint axes flipped)."""
+    return "".join(_FINGER_XML.format(side=side, y=0.035 * s, y_c=0.02 * s, y_g=0.015 * s, f_c=-0.016 * s,
+                                      f_p=-0.024 * s, y_i=0.022 * s, ax=s, fax=-s)
+                   for side, s in (("left", 1), ("right", -1)))
+
+
 FAKE_XML = """<mujoco model="xarm7">
   <compiler angle="radian" autolimits="true" meshdir="assets"/>
   <option integrator="implicitfast"/>
@@ -102,35 +127,7 @@ FAKE_XML = """<mujoco model="xarm7">
                     <body name="xarm_gripper_base_link" quat="0 0 0 1">
                       <inertial pos="0 0 0.048" mass="0.542" diaginertia="0.0005 0.0003 0.00025"/>
                       <geom type="box" pos="0 0 0.05" size="0.03 0.05 0.05"/>
-                      <body name="left_outer_knuckle" pos="0 0.035 0.059">
-                        <inertial pos="0 0.02 0.015" mass="0.034" diaginertia="2e-5 2e-5 2e-6"/>
-                        <joint name="left_driver_joint" axis="1 0 0" class="driver"/>
-                        <geom class="visual" type="box" pos="0 0.015 0.02" size="0.01 0.005 0.02"/>
-                        <body name="left_finger" pos="0 0.035 0.042">
-                          <inertial pos="0 -0.016 0.029" mass="0.048" diaginertia="2e-5 2e-5 4e-6"/>
-                          <joint name="left_finger_joint" axis="-1 0 0" class="follower"/>
-                          <geom name="left_finger_pad_1" type="box" pos="0 -0.024 0.04" size="0.015 0.002 0.02"/>
-                        </body>
-                      </body>
-                      <body name="left_inner_knuckle" pos="0 0.02 0.074">
-                        <inertial pos="0 0.022 0.026" mass="0.023" diaginertia="8e-6 6e-6 3e-6"/>
-                        <joint name="left_inner_knuckle_joint" axis="1 0 0" range="0 0.85"/>
-                      </body>
-                      <body name="right_outer_knuckle" pos="0 -0.035 0.059">
-                        <inertial pos="0 -0.02 0.015" mass="0.034" diaginertia="2e-5 2e-5 2e-6"/>
-                        <joint name="right_driver_joint" axis="-1 0 0" class="driver"/>
-                        <geom class="visual" type="box" pos="0 -0.015 0.02" size="0.01 0.005 0.02"/>
-                        <body name="right_finger" pos="0 -0.035 0.042">
-                          <inertial pos="0 0.016 0.029" mass="0.048" diaginertia="2e-5 2e-5 4e-6"/>
-                          <joint name="right_finger_joint" axis="1 0 0" class="follower"/>
-                          <geom name="right_finger_pad_1" type="box" pos="0 0.024 0.04" size="0.015 0.002 0.02"/>
-                        </body>
-                      </body>
-                      <body name="right_inner_knuckle" pos="0 -0.02 0.074">
-                        <inertial pos="0 -0.022 0.026" mass="0.023" diaginertia="8e-6 6e-6 3e-6"/>
-                        <joint name="right_inner_knuckle_joint" axis="-1 0 0" range="0 0.85"/>
-                      </body>
-                      <site name="link_tcp" pos="0 0 .172"/>
+{fingers}                      <site name="link_tcp" pos="0 0 .172"/>
                     </body>
                   </body>
                 </body>
@@ -168,7 +165,7 @@ FAKE_XML = """<mujoco model="xarm7">
     <key name="home" qpos="0 -.247 0 .909 0 1.15644 0 0 0 0 0 0 0" ctrl="0 -.247 0 .909 0 1.15644 0 0"/>
   </keyframe>
 </mujoco>
-"""
+""".format(fingers=_fingers())
 
 def make_fake_menagerie(root: Path) -> Path:
     """Write ``root/ufactory_xarm7/{xarm7.xml, assets/link_base.stl}`` and return the folder."""

@@ -378,6 +378,7 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
     net = DDP(model, device_ids=[dev.index] if dev.type == "cuda" else None) if world > 1 else model
     loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.data.num_workers,
                         drop_last=True, pin_memory=dev.type == "cuda", generator=torch.Generator(),
+                        persistent_workers=cfg.data.num_workers > 0,  # spawned once, not per epoch (torch import ~5 s)
                         multiprocessing_context="spawn" if cfg.data.num_workers > 0 else None)
     logger = _make_logger(cfg.logger, run_dir) if rank == 0 else None
     vis = (torch.stack([dataset[(i % len(dataset), i)]["image"] for i in range(cfg.vis_images)])
@@ -402,7 +403,6 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
     t_last, n_last = time.perf_counter(), 0
     out_of_time = False
     model.train()
-    it = None
     try:
         while step < total_steps and epoch < cfg.epochs:
             sampler.set_epoch(epoch)
@@ -478,13 +478,12 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
                     break
                 if out_of_time:
                     break
-            it = None  # shuts its workers down now, not at interpreter exit
             if out_of_time:
                 say(f"time_limit_min={cfg.time_limit_min} reached at step {step}/{total_steps}: stopping "
                     "(set time_limit_min=null for the full schedule; resume=auto would continue it)")
                 break
     finally:
-        it = None  # a stopped run (error, time limit) shuts its DataLoader workers down here
+        it = loader = None  # drops the last references: the persistent workers shut down here, not at exit
     bar.close()
     encoder_path = None
     epochs_done = round(step / steps_per_epoch, 2)

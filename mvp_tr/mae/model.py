@@ -17,11 +17,10 @@ from typing import Optional
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 # One definition of the MVP ViTs (arch -> (embed_dim, depth, num_heads, default img_size); MVP's
 # ViT-S has 12 heads, not timm's 6), shared with the encoder zoo so weights move 1:1.
-from encoders.mae import ARCHS
+from encoders.mae import ARCHS, build_vit
 from encoders.registry import IMAGENET_MEAN, IMAGENET_STD
 
 __all__ = ["ARCHS", "ATTENTION", "MAEConfig", "MaskedAutoencoder", "build_encoder", "set_attention",
@@ -137,32 +136,17 @@ def unpatchify(x: torch.Tensor, p: int, c: int = 3) -> torch.Tensor:
 ATTENTION = ("sdpa", "math")
 
 
-def _math_attention(self, x: torch.Tensor, attn_mask=None, is_causal: bool = False) -> torch.Tensor:
-    # timm Attention.forward with explicit matmuls and the softmax kept in the input dtype: on CPU
-    # the fused SDPA *backward* is the slowest op of an MAE step under bf16 (measured, see
-    # benchmarks/mae.py); the forward result equals SDPA's up to rounding.
-    if attn_mask is not None or is_causal:
-        return type(self).forward(self, x, attn_mask=attn_mask, is_causal=is_causal)
-    b, n, _ = x.shape
-    qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-    q, k, v = qkv.unbind(0)  # [B, H, N, hd]
-    q, k = self.q_norm(q), self.k_norm(k)
-    attn = (q * self.scale) @ k.transpose(-2, -1)  # [B, H, N, N]
-    with torch.autocast(x.device.type, enabled=False):
-        attn = attn.softmax(dim=-1)
-    x = (attn @ v).transpose(1, 2).reshape(b, n, self.attn_dim)  # [B, N, C]
-    return self.proj_drop(self.proj(self.norm(x)))
-
-
 def set_attention(module: nn.Module, impl: str) -> nn.Module:
     """Switch every timm ``Attention`` inside ``module`` to ``"sdpa"`` (fused) or ``"math"``.
 
-    The weights and the function computed are the same; only the kernels differ. Returns ``module``.
+    ``math`` is timm's own explicit-matmul path (``fused_attn=False``): on CPU the fused SDPA
+    *backward* is the slowest op of an MAE step under bf16 (measured, see benchmarks/mae.py). The
+    weights and the function computed are the same; only the kernels differ. Returns ``module``.
 
     Example:
         >>> vit = build_encoder(MAEConfig(arch="custom", img_size=32, embed_dim=32, depth=1, num_heads=2))
-        >>> set_attention(vit, "math").blocks[0].attn.forward.__name__
-        '_math_attention'
+        >>> set_attention(vit, "math").blocks[0].attn.fused_attn
+        False
     """
     from timm.layers.attention import Attention
 
@@ -170,42 +154,22 @@ def set_attention(module: nn.Module, impl: str) -> nn.Module:
         raise ValueError(f"attention={impl!r} must be one of {ATTENTION}")
     for m in module.modules():
         if isinstance(m, Attention):
-            if impl == "math":
-                m.forward = _math_attention.__get__(m)
-            else:
-                m.__dict__.pop("forward", None)
-                m.fused_attn = True
+            m.fused_attn = impl == "sdpa"
     return module
 
 
-def _timm_vit(cfg: MAEConfig) -> nn.Module:
-    from timm.models.vision_transformer import VisionTransformer
-
-    return VisionTransformer(img_size=cfg.img_size, patch_size=cfg.patch_size, embed_dim=cfg.embed_dim,
-                             depth=cfg.depth, num_heads=cfg.num_heads, mlp_ratio=cfg.mlp_ratio,
-                             qkv_bias=True, norm_layer=partial(nn.LayerNorm, eps=1e-6),
-                             class_token=True, global_pool="token", num_classes=0)
-
-
 def build_encoder(cfg: MAEConfig) -> nn.Module:
-    """The timm ``VisionTransformer`` of ``cfg``; the ``mae`` family's ``build_vit`` when it fits.
-
-    For a published arch this is ``encoders.mae.build_vit(arch, img_size=...)`` (one definition
-    of the architecture); ``custom`` shapes build the same timm class with the same
-    hyper-parameters directly.
+    """The timm ``VisionTransformer`` of ``cfg``, built by the ``mae`` family's ``build_vit`` (one
+    definition of the architecture); ``custom`` shapes override its width, depth and heads.
 
     Example:
         >>> vit = build_encoder(MAEConfig(arch="vit_tiny", decoder_depth=1))
         >>> vit.pos_embed.shape
         torch.Size([1, 197, 192])
     """
-    if cfg.arch in ARCHS and cfg.patch_size == 16 and cfg.mlp_ratio == 4.0:
-        try:
-            from encoders.mae import build_vit
-        except ImportError:  # the encoder zoo is optional for pre-training
-            return _timm_vit(cfg)
-        return build_vit(cfg.arch, img_size=cfg.img_size)
-    return _timm_vit(cfg)
+    shape = {} if cfg.arch in ARCHS else dict(embed_dim=cfg.embed_dim, depth=cfg.depth, num_heads=cfg.num_heads)
+    return build_vit(cfg.arch if cfg.arch in ARCHS else "vit_tiny", img_size=cfg.img_size, patch_size=cfg.patch_size,
+                     mlp_ratio=cfg.mlp_ratio, **shape)
 
 
 class MaskedAutoencoder(nn.Module):
