@@ -28,16 +28,6 @@ REF_BF16 = {"vit_small": 11.0, "vit_tiny": 11.6}  # MAE repo on this machine kin
 REF_FP32 = {"vit_small": 4.8, "vit_tiny": 5.4}
 
 
-def matmul_peak(dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    for _ in range(2):
-        a @ b
-    t = time.perf_counter()
-    for _ in range(reps):
-        a @ b
-    return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
-
-
 def _model(arch: str, img: int, decoder=(512, 8, 16), attention: str = "math"):
     from mvp_tr.mae.model import MAEConfig, MaskedAutoencoder, set_attention
     from mvp_tr.mae.engine import param_groups
@@ -120,7 +110,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="1 timed step per row, fewer DDP steps")
     args = ap.parse_args()
     steps = 1 if args.quick else 2
-    peak32, peak16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    from benchmarks.encoders import matmul_peak
+
+    peak32, peak16 = matmul_peak(torch.float32, "cpu", repeats=10), matmul_peak(torch.bfloat16, "cpu", repeats=10)
     print(f"threads {torch.get_num_threads()}, matmul peak 2048²: fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s")
     rows, best = [], {}
     for arch in ("vit_tiny", "vit_small"):

@@ -69,7 +69,7 @@ class BF16Linear(nn.Module):
 
     def _packed_weight(self, rows: int) -> torch.Tensor:
         w = self.weight
-        key = (w.data_ptr(), w._version, None if self.bias is None else self.bias._version)
+        key = (w.data_ptr(), w._version)  # the bias is passed as is, never packed
         if self._packed is None or self._packed[0] != key:
             self._packed = (key, torch.ops.mkldnn._reorder_linear_weight(w.detach(), rows))
         return self._packed[1]
@@ -96,13 +96,11 @@ def convert_linears(module: nn.Module) -> int:
     """Replace, in place, every ``nn.Linear`` under ``module`` by a :class:`BF16Linear`; returns how many.
 
     A timm ``Mlp`` (``fc1 -> act -> ... -> fc2``) with exact GELU gets it fused into ``fc1``
-    (``act`` becomes ``Identity``). Linears owned by ``nn.MultiheadAttention`` (which reads their
-    weights directly) are left alone.
+    (``act`` becomes ``Identity``). Only exact ``nn.Linear`` children are replaced, so
+    ``nn.MultiheadAttention``'s ``out_proj`` (a subclass whose weight it reads directly) stays.
     """
     n = 0
     for parent in list(module.modules()):
-        if isinstance(parent, (nn.MultiheadAttention, BF16Linear)):
-            continue
         fuse = _fusable_mlp(parent)
         for name, child in list(parent.named_children()):
             if type(child) is nn.Linear:

@@ -110,9 +110,6 @@ class EncoderCfg:
         if self.feature not in self.feature_dims:
             raise ValueError(f"{self.name}: default feature {self.feature!r} not in {sorted(self.feature_dims)}")
 
-    def __hash__(self) -> int:  # dict fields are not hashable; the name + preprocessing identify an entry
-        return hash((self.name, self.input_size, self.resize, self.resize_size, self.interpolation, self.mean, self.std))
-
     @property
     def tag(self) -> str | None:
         """The part after the dot (``mvp_hoi``), None for an untagged entry."""

@@ -225,13 +225,24 @@ def _copy_from_hf_cache(cfg: EncoderCfg, dest: Path) -> None:
         from huggingface_hub import try_to_load_from_cache
     except ImportError:
         return
+    # HF_HUB_CACHE read now: huggingface_hub reads it once, at its import
     found = try_to_load_from_cache(hub, fname, cache_dir=os.environ.get("HF_HUB_CACHE") or None)
     if isinstance(found, str) and Path(found).is_file():
         import shutil
+        import tempfile
 
-        tmp = dest.with_name(f".{dest.name}.hfcopy")
-        shutil.copyfile(found, tmp)
-        os.replace(tmp, dest)  # verified (or its sha256 recorded) by download_verified next
+        blob = os.path.realpath(found)  # the snapshot entry is a symlink into blobs/
+        fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".hf", dir=dest.parent)
+        os.close(fd)
+        os.unlink(tmp)
+        try:
+            try:
+                os.link(blob, tmp)  # same file system: no second copy of a 0.3-1.2 GB file
+            except OSError:
+                shutil.copyfile(blob, tmp)
+            os.replace(tmp, dest)  # verified (or its sha256 recorded) by download_verified next
+        finally:
+            Path(tmp).unlink(missing_ok=True)
 
 
 def fetch_published(cfg: EncoderCfg) -> Path:

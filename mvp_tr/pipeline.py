@@ -155,22 +155,24 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     timings, t0 = {}, time.perf_counter()
-    env_cfg = {k: v for k, v in (env_cfg or {}).items() if v is not None}
+    from mvp_tr.data import env_options
+
+    env_cfg = env_options(env_cfg)
     dataset = prepare_demos(task, demos, camera=camera, image_size=image_size, seed=seed,
                             data_root=data_root, progress=progress, env_cfg=env_cfg)
     timings["demos_s"] = round(time.perf_counter() - t0, 1)
     cache_root = str(Path(data_root) / "features") if data_root else None
+    controller = dict(controller or {})
+    if controller.get("hidden") is None:  # the task's own width (PickSink: [512, 256, 128])
+        controller["hidden"] = list(tasks.task_class(task).controller_hidden)
+    contenders, infos = {}, {}
+    for c in choices:
+        contenders[c.alias], infos[c.alias] = train_contender(
+            c, dataset, camera=camera, controller=controller, bc=bc or {}, bc_end_to_end=bc_end_to_end or {},
+            out_dir=run_dir / "policies" / c.alias, cache_root=cache_root, progress=progress)
+    timings["train_s"] = round(time.perf_counter() - t0 - timings["demos_s"], 1)
     env = tasks.make_env(task, cameras=(camera,), image_size=image_size, seed=seed, **env_cfg)
     try:
-        controller = dict(controller or {})
-        if controller.get("hidden") is None:  # the task's own width (PickSink: [512, 256, 128])
-            controller["hidden"] = list(env.core.controller_hidden)
-        contenders, infos = {}, {}
-        for c in choices:
-            contenders[c.alias], infos[c.alias] = train_contender(
-                c, dataset, camera=camera, controller=controller, bc=bc or {}, bc_end_to_end=bc_end_to_end or {},
-                out_dir=run_dir / "policies" / c.alias, cache_root=cache_root, progress=progress)
-        timings["train_s"] = round(time.perf_counter() - t0 - timings["demos_s"], 1)
         trials = evaluate_protocol(env, contenders, variations=variations, seed=seed, progress=progress)
     finally:
         env.close()

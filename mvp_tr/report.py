@@ -81,9 +81,8 @@ def plot_success(results: dict, run_dir: str | Path, name: str = "success.png") 
     enc = results["encoders"]
     aliases = list(enc)
     rates = [100 * enc[a]["success_rate"] for a in aliases]
-    # clamp: the Wilson bounds meet the rate at 0 and 1, where rounding can leave -1e-14
-    err = [[max(0.0, r - 100 * enc[a]["ci95"][0]) for a, r in zip(aliases, rates)],
-           [max(0.0, 100 * enc[a]["ci95"][1] - r) for a, r in zip(aliases, rates)]]
+    err = [[r - 100 * enc[a]["ci95"][0] for a, r in zip(aliases, rates)],  # Wilson: exact at 0 and K (stats)
+           [100 * enc[a]["ci95"][1] - r for a, r in zip(aliases, rates)]]
     fig, ax = plt.subplots(figsize=(max(3.0, 1.2 * len(aliases) + 1), 3.2), dpi=120)
     ax.bar(aliases, rates, yerr=err, capsize=4, color="tab:blue", alpha=0.85)
     for i, (r, up) in enumerate(zip(rates, err[1])):

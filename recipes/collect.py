@@ -7,12 +7,6 @@ Overrides: ``task=``, ``demos=``, ``seed=``, ``'cameras=[wrist,table]'``, ``imag
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco / torchrl.envs
-# Idle OpenMP threads that spin make small ops ~10x slower on a busy 2-core machine.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
 import hydra
 from omegaconf import DictConfig, OmegaConf
 

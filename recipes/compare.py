@@ -9,15 +9,11 @@ Writes results.json, report.md, success.png and policies/<alias>/policy.pt into 
 
 from __future__ import annotations
 
-import os
+from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-# Idle OpenMP threads that spin make small ops ~10x slower on a busy 2-core machine.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-import hydra  # noqa: E402
-from hydra.core.hydra_config import HydraConfig  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
 
 
 @hydra.main(version_base=None, config_path="conf", config_name="compare")
@@ -33,7 +29,7 @@ def main(cfg: DictConfig) -> None:
                               encoder_defs=c["encoder_defs"], controller=c["controller"], bc=c["bc"],
                               bc_end_to_end=c["bc_end_to_end"], data_root=c["data_root"], progress=c["progress"],
                               env_cfg={"robot": c["robot"], "menagerie_path": c["menagerie_path"]})
-    print(open(os.path.join(run_dir, "report.md")).read().split("\n\nPer variation")[0])
+    print(Path(run_dir, "report.md").read_text().split("\n\nPer variation")[0])
     print(f"total {results['timings']['total_s']} s")
     print(run_dir)
 

@@ -14,18 +14,12 @@ Writes into the Hydra run dir: ``checkpoints/``, ``logs/`` (CSV or TensorBoard s
 
 from __future__ import annotations
 
-import os
+import hydra
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
 
-# Before torch loads OpenMP: idle OpenMP threads sleep instead of spinning. On a shared 2-core
-# machine spinning threads made an MAE step ~12x slower (measured: 5.2 vs 63.6 img/s).
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-import hydra  # noqa: E402
-from hydra.core.config_store import ConfigStore  # noqa: E402
-from hydra.core.hydra_config import HydraConfig  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
-
-from mvp_tr.mae.engine import PretrainConfig, pretrain  # noqa: E402
+from mvp_tr.mae.engine import PretrainConfig, pretrain
 
 ConfigStore.instance().store(name="pretrain_schema", node=PretrainConfig)
 

@@ -21,7 +21,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from tasks.base import Task, TaskConfig  # noqa: E402
 
-__all__ = ["register_task", "list_tasks", "make_env", "make_parallel_env", "make_core", "expert", "gym_id", "Task", "TaskConfig"]
+__all__ = ["register_task", "list_tasks", "task_class", "make_env", "make_parallel_env", "make_core", "expert", "gym_id", "Task", "TaskConfig"]
 
 _TASKS: dict[str, type[Task]] = {}
 _GYM_IDS: dict[str, str] = {}
@@ -71,7 +71,13 @@ def list_tasks() -> list[str]:
     return sorted(_TASKS)
 
 
-def _task_class(name: str) -> type[Task]:
+def task_class(name: str) -> type[Task]:
+    """The registered :class:`tasks.base.Task` subclass of ``name`` (its class attributes without building it).
+
+    Example:
+        >>> task_class("pick_sink").controller_hidden
+        (512, 256, 128)
+    """
     if name not in _TASKS:
         raise ValueError(f"unknown task {name!r}; available tasks: {list_tasks()}")
     return _TASKS[name]
@@ -79,7 +85,7 @@ def _task_class(name: str) -> type[Task]:
 
 def gym_id(name: str) -> str:
     """Gymnasium id of a task, e.g. ``gym_id("reach_block") == "mvp_tr/ReachBlock-v0"``."""
-    _task_class(name)
+    task_class(name)
     return _GYM_IDS[name]
 
 
@@ -96,7 +102,7 @@ def make_core(name: str, *, seed: int | None = None, **cfg) -> Task:
         >>> core.reset()["image"]["table"].shape
         (3, 64, 64)
     """
-    cls = _task_class(name)
+    cls = task_class(name)
     return cls(TaskConfig.from_kwargs(name, **cfg), seed=seed)
 
 
@@ -153,7 +159,7 @@ def expert(name: str) -> type:
         >>> policy = expert("reach_block")(env)
         >>> td = env.rollout(50, policy=policy)
     """
-    cls = _task_class(name)
+    cls = task_class(name)
     if cls.expert_class is None:
         raise ValueError(f"task {name!r} has no scripted expert")
     return cls.expert_class

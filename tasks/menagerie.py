@@ -10,9 +10,8 @@ What the loader adapts so that the rest of the package runs unchanged on either 
 * the scene is ``tasks/robots/scene.xml`` without its robot include, with Menagerie's arm attached
   at the same place (the arm's ``link_base`` at z = 0.12 m on the pedestal); compiler angles in
   radians and the ``implicitfast`` integrator as in the embedded model;
-* Menagerie's ``link_tcp`` site (0.172 m from the gripper base, where the embedded model has its
-  ``tcp``) is renamed ``tcp``, and the ``wrist`` camera is added to ``xarm_gripper_base_link`` at
-  the embedded model's pose;
+* a ``tcp`` site (= Menagerie's ``link_tcp``, 0.172 m from the gripper base) and the ``wrist``
+  camera are added to ``xarm_gripper_base_link`` at the embedded model's poses;
 * robot bodies get ``gravcomp`` (as the embedded model; the real controller compensates gravity)
   and robot geoms the embedded collision filter (``contype=2, conaffinity=1``: no self-contacts);
 * the gripper command 0 (open) .. 1 (closed) maps to Menagerie's tendon actuator 0 .. 255, the
@@ -40,8 +39,9 @@ MENAGERIE_URL = "https://github.com/google-deepmind/mujoco_menagerie"
 
 ARM_BODIES = ("link_base", "link1", "link2", "link3", "link4", "link5", "link6", "link7")
 GRIPPER_BODY = "xarm_gripper_base_link"
-# the embedded wrist camera, in the gripper-base frame (tasks/robots/xarm7.xml)
+# the embedded wrist camera and TCP, in the gripper-base frame (tasks/robots/xarm7.xml)
 WRIST_CAMERA = dict(pos=[0.072, 0.0, 0.095], xyaxes=[0, 1, 0, 0.956, 0, 0.292], fovy=65.0)
+TCP_POS = [0.0, 0.0, 0.172]
 EMPTY_PREFIX_WARNING = "Attaching a spec with an empty prefix"
 
 
@@ -133,11 +133,9 @@ def _menagerie_arm(xml: Path) -> mujoco.MjSpec:
     for geom in arm.geoms:
         if geom.contype or geom.conaffinity:
             geom.contype, geom.conaffinity = 2, 1
-    tcp = arm.site("link_tcp")  # Menagerie's TCP, 0.172 m from the gripper base, as the embedded "tcp"
-    if tcp is None:
-        raise _missing(f"found no link_tcp site in {xml}")
-    tcp.name = "tcp"
-    arm.body(GRIPPER_BODY).add_camera(name="wrist", **WRIST_CAMERA)
+    gripper = arm.body(GRIPPER_BODY)
+    gripper.add_site(name="tcp", pos=TCP_POS, size=[0.006, 0.006, 0.006], rgba=[0, 1, 0, 0.6], group=3)
+    gripper.add_camera(name="wrist", **WRIST_CAMERA)
     return arm
 
 
@@ -163,7 +161,7 @@ def build_scene(robot: str = "embedded", menagerie_path: str | os.PathLike | Non
         raise ValueError(f"robot={robot!r} is unknown; choose one of {ROBOTS}")
     arm = _menagerie_arm(find_menagerie_xml(menagerie_path))
     spec = _table_scene()
-    # An empty prefix keeps Menagerie's names (joint1.., the gripper joints), which the tasks look
+    # An empty prefix keeps Menagerie's names (joint1.., link_tcp), which the tasks and tests look
     # up. MuJoCo then warns (here from C, at compile time from Python; empty_prefix_quiet) that
     # such a spec may not save to XML, which the package never does.
     previous = mujoco.get_mju_user_warning()

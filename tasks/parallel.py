@@ -85,7 +85,7 @@ def make_parallel_env(name: str, num_workers: int = 2, *, seed: int | None = Non
     """
     import tasks
 
-    tasks._task_class(name)  # an unknown name fails here, before any worker is spawned
+    tasks.task_class(name)  # an unknown name fails here, before any worker is spawned
     env = TaskParallelEnv(int(num_workers), functools.partial(tasks.make_env, name, **make_env_kwargs))
     if seed is not None:
         env.set_seed(seed)

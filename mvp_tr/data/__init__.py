@@ -10,9 +10,9 @@
 Test doubles of an env and an encoder live in :mod:`mvp_tr.data.testing` (not imported here).
 """
 
-from .demos import collect_task_demos, demo_dir
+from .demos import collect_task_demos, demo_dir, env_options
 from .episodes import EpisodeDataset, EpisodeRejected, EpisodeWriter, check_demos, collect_demos
 from .features import cached_features, feature_cache_key
 
-__all__ = ["EpisodeWriter", "EpisodeDataset", "EpisodeRejected", "collect_demos", "check_demos",
+__all__ = ["env_options", "EpisodeWriter", "EpisodeDataset", "EpisodeRejected", "collect_demos", "check_demos",
            "collect_task_demos", "demo_dir", "cached_features", "feature_cache_key"]

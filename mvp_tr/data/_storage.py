@@ -218,8 +218,8 @@ def _check_episode_dir(ep_dir: Path, manifest: dict, verify: bool) -> str | None
             if not isinstance(dtype, torch.dtype) or not isinstance(shape, list) \
                     or not all(isinstance(n, int) and n >= 0 for n in shape):
                 return f"{rel}: bad dtype/shape {entry.get('dtype')!r} {shape!r} in the manifest"
-            if shape[:1] not in ([T], [T + 1]) or entry["size"] != math.prod(shape) * dtype.itemsize:
-                return f"{rel}: shape {shape} / {entry['size']} bytes do not fit an episode of {T} steps"
+            if shape[:1] not in ([T], [T + 1]) or entry.get("size") != math.prod(shape) * dtype.itemsize:
+                return f"{rel}: shape {shape} / {entry.get('size')} bytes do not fit an episode of {T} steps"
     on_disk = {p.relative_to(ep_dir).as_posix() for p in ep_dir.rglob("*") if p.is_file()} - {MANIFEST}
     for rel in sorted(on_disk | set(files)):
         if not rel.endswith(_ALLOWED_SUFFIXES):

@@ -31,9 +31,25 @@ def _cameras(cameras) -> list[str]:
     return sorted(set(cams))
 
 
+def env_options(env_cfg: Mapping | None) -> dict:
+    """The ``tasks.make_env`` options of ``env_cfg`` that change the env: ``None`` values and values
+    equal to the :class:`tasks.base.TaskConfig` default dropped, sorted by name.
+
+    Example:
+        >>> env_options({"robot": "embedded", "menagerie_path": None, "max_delta": 0.05})
+        {'max_delta': 0.05}
+    """
+    import dataclasses
+
+    from tasks.base import TaskConfig  # the task layer's config schema (no simulator is built)
+
+    defaults = {f.name: f.default for f in dataclasses.fields(TaskConfig) if f.default is not dataclasses.MISSING}
+    return {k: v for k, v in sorted((env_cfg or {}).items()) if v is not None and not (k in defaults and v == defaults[k])}
+
+
 def _env_suffix(env_cfg: Mapping | None) -> str:
-    cfg = {k: v for k, v in sorted((env_cfg or {}).items()) if v is not None}
-    if not cfg or cfg == {"robot": "embedded"}:
+    cfg = env_options(env_cfg)
+    if not cfg:
         return ""
     blob = json.dumps(cfg, sort_keys=True, default=str)
     return "-env" + hashlib.sha256(blob.encode()).hexdigest()[:8]
@@ -96,11 +112,11 @@ def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wris
     """
     demos = check_demos(demos)
     cams = _cameras(cameras)
-    env_cfg = {k: v for k, v in (env_cfg or {}).items() if v is not None}
+    env_cfg = env_options(env_cfg)
     root = demo_dir(task, cams, image_size, seed, data_root, env_cfg)
     meta = {"task": task, "cameras": cams, "image_size": image_size, "source": "scripted expert"}
-    if _env_suffix(env_cfg):
-        meta["env_cfg"] = {k: str(v) for k, v in sorted(env_cfg.items())}
+    if env_cfg:
+        meta["env_cfg"] = {k: str(v) for k, v in env_cfg.items()}
     if (root / "meta.json").exists():
         try:
             ds = EpisodeDataset(root)

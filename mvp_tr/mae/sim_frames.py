@@ -103,9 +103,9 @@ class SimFrameRenderer:
         self.cam = mujoco.MjvCamera()
         self.types = {t: getattr(mujoco.mjtGeom, f"mjGEOM_{t.upper()}") for t in _TYPES}
         # every field _randomise touches is restored first, so frame(i) never depends on frame(i-1)
-        self._fields = ("geom_type", "geom_size", "geom_rbound", "geom_rgba", "body_pos", "body_quat",
+        fields = ("geom_type", "geom_size", "geom_rbound", "geom_rgba", "body_pos", "body_quat",
                         "light_pos", "light_dir", "light_diffuse", "light_ambient")
-        self._initial = {f: getattr(m, f).copy() for f in self._fields}
+        self._initial = {f: getattr(m, f).copy() for f in fields}
 
     def close(self) -> None:
         self.renderer.close()
