@@ -186,9 +186,12 @@ def main(argv=None) -> int:
     if args.quick:
         labels = [m for m in labels if m != "ViT-L"]
         batches, args.frames = [8], min(args.frames, 30)
+    from mvp_tr.runtime import keep_freed_memory
+
+    kept = keep_freed_memory()  # as the recipes set the process up (both columns of every table share it)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"device {args.device}, torch threads {torch.get_num_threads()}, load average {load:.1f}, "
-          f"repeats {args.repeats}", flush=True)
+          f"repeats {args.repeats}, glibc keeps freed memory: {kept}", flush=True)
 
     sections = {int(x) for x in args.sections.split(",")}
     summary, ratio = [], None

@@ -11,6 +11,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
+
 from mvp_tr import keys
 from mvp_tr.bc import BCConfig, train_bc
 from mvp_tr.evaluate import Contender, evaluate_protocol
@@ -100,14 +102,16 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     ccfg = ControllerConfig(feature_dim=encoder.embed_dim, **dict(controller))
     info = {"name": encoder.name, "weights": encoder.weights_description, "weights_id": encoder.weights_id,
             "trainable": bool(encoder.trainable)}
+    bcfg = BCConfig(**dict(bc_end_to_end if encoder.trainable else bc))
+    # the controller's init depends on the seed alone, not on what ran before in the process (another
+    # contender, a weights file read, a cache hit), so reruns and reorderings train the same policies
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(bcfg.seed)
+        policy = make_policy(ccfg, camera=camera, encoder=encoder if encoder.trainable else None)
     if encoder.trainable:  # scratch / finetune: end to end on pixels
-        policy = make_policy(ccfg, camera=camera, encoder=encoder)
         data = dataset.frames(keys=[keys.image_key(camera), keys.STATE, keys.ACTION])
-        bcfg = BCConfig(**dict(bc_end_to_end))
     else:                  # frozen: features computed once, cached on disk
-        policy = make_policy(ccfg, camera=camera)
         data = cached_features(dataset, encoder, camera=camera, cache_root=cache_root, progress=progress)
-        bcfg = BCConfig(**dict(bc))
     t1 = time.perf_counter()
     result = train_bc(policy, data, bcfg, out_dir=out_dir, progress=progress,
                       meta={"encoder": encoder.name, "weights_id": encoder.weights_id})

@@ -92,3 +92,24 @@ def test_encoders_must_be_a_list():
         == ["random", "published", "/x.pth"]
     with pytest.raises(ValueError, match="twice"):
         resolve_encoders(["mae", "mae"])
+
+
+def test_controller_init_depends_on_the_seed_not_on_the_process_history(tiny_run, tmp_path):
+    """Two contenders trained after different amounts of unrelated random draws are the same policy."""
+    import torch
+
+    from mvp_tr.pipeline import prepare_demos, train_contender
+
+    data = tiny_run[0].parent / "data"
+    dataset = prepare_demos("reach_block", 2, camera="wrist", image_size=224, seed=1, data_root=str(data),
+                            progress=False)
+    (choice,) = resolve_encoders(["mae_vit_tiny:random"])
+    states = []
+    for i, history in enumerate((0, 1)):
+        torch.manual_seed(123 + history)  # what ran before differs (another contender, a file read ...)
+        contender, _ = train_contender(choice, dataset, camera="wrist", controller={"hidden": [32]},
+                                       bc={"epochs": 1, "seed": 1}, bc_end_to_end={}, out_dir=tmp_path / str(i),
+                                       cache_root=str(data / "features"), progress=False)
+        states.append({k: v.clone() for k, v in contender.policy.state_dict().items()})
+    assert states[0].keys() == states[1].keys()
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])

@@ -33,6 +33,7 @@ from mvp_tr.mae.checkpoints import (CheckpointManager, check_resume_config, gath
 from mvp_tr.mae.data import DataConfig, ResumableDistributedSampler, build_dataset  # noqa: E402
 from mvp_tr.mae.model import (IMAGENET_MEAN, IMAGENET_STD, MAEConfig, MaskedAutoencoder,  # noqa: E402
                               set_attention)
+from mvp_tr.runtime import keep_freed_memory, oversubscribed  # noqa: E402
 
 __all__ = ["PretrainConfig", "embedded_config", "NonFiniteLossError", "pretrain", "param_groups", "lr_at",
            "export_encoder",
@@ -142,9 +143,12 @@ def embedded_config() -> PretrainConfig:
 
     ViT-tiny/16 at 112 px with a 256-d × 2 decoder on 12,000 rendered sim frames, batch 128,
     4 epochs, base lr 1.5e-3 (10× MAE's: a short run needs a larger step), capped at 9 minutes
-    (rendering included) so the whole run stays within 10 minutes on 2 cores.
+    (rendering included) so the whole run stays within 10 minutes on 2 cores. The frames are in
+    memory, so they are cropped in-process (``num_workers=0``): a loader worker beside spinning
+    OpenMP threads made this run 3-5x slower on 2 cores (see :mod:`mvp_tr.runtime`).
     """
-    return PretrainConfig(epochs=4, batch_size=128, blr=1.5e-3, warmup_epochs=0.5, time_limit_min=9.0)
+    return PretrainConfig(data=DataConfig(num_workers=0), epochs=4, batch_size=128, blr=1.5e-3, warmup_epochs=0.5,
+                          time_limit_min=9.0)
 
 
 class NonFiniteLossError(RuntimeError):
@@ -320,6 +324,12 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
     say = echo if rank == 0 else (lambda *_: None)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    if dev.type == "cpu":
+        keep_freed_memory()  # large activations are reused, not page-faulted in again (mvp_tr.runtime)
+        if oversubscribed(torch.get_num_threads(), cfg.data.num_workers):
+            say(f"warning: {torch.get_num_threads()} spinning OpenMP threads and data.num_workers="
+                f"{cfg.data.num_workers} share {os.cpu_count()} CPUs; the spinning starves the loader "
+                "(measured 3-5x slower). Set data.num_workers=0 or export OMP_WAIT_POLICY=PASSIVE.")
     if cfg.deterministic:
         torch.use_deterministic_algorithms(True)
     amp = resolve_amp(cfg.amp, dev)

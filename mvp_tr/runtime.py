@@ -1,0 +1,81 @@
+"""Process-wide CPU settings that sit below torch: glibc's allocator and OpenMP's waiting threads.
+
+Imports nothing heavy (no torch), so the recipes can apply it before torch loads OpenMP.
+
+* :func:`keep_freed_memory` — glibc serves every allocation above its mmap threshold (which it
+  raises to at most 32 MiB) with a fresh ``mmap`` and unmaps it again on ``free``, so a large
+  temporary is page-faulted in, zero page by zero page, every time it is made. An MAE decoder makes
+  eight 40 MB attention matrices (``[32, 16, 197, 197]`` bf16) per step. Keeping freed memory in the
+  process (``mallopt``: no mmap, trim only above 1 GiB) measured, on this 2-core machine, softmax
+  26.5 → 12.3 ms and ``q·kᵀ`` 15.8 → 10.1 ms on that shape, and a ViT-S MAE bf16 step 4.8 → 3.6 s.
+* :func:`openmp_spins` — whether OpenMP's idle threads spin between parallel regions (libgomp's
+  default: for a bounded spin count, then sleep) or sleep at once (``OMP_WAIT_POLICY=PASSIVE``).
+  Spinning is what makes back-to-back ops cheap: a ViT-S MAE bf16 step ran at 10.5–13.0 img/s
+  spinning and 7.1–8.8 img/s with PASSIVE, the embedded pre-training 140–212 vs 97–113 img/s. It
+  is harmful only when other busy processes of the same job share the cores (a spinning pool
+  starves a DataLoader worker: the embedded pre-training with one worker dropped to 23–34 img/s),
+  so the engine warns about that combination (see :func:`oversubscribed`).
+
+Example:
+    >>> from mvp_tr.runtime import keep_freed_memory
+    >>> keep_freed_memory() in (True, False)
+    True
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import sys
+
+__all__ = ["keep_freed_memory", "openmp_spins", "oversubscribed"]
+
+# glibc <malloc.h>
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_MAX = -4
+
+_kept: bool | None = None
+
+
+def keep_freed_memory(trim_threshold: int = 1 << 30) -> bool:
+    """Make glibc keep freed memory for reuse instead of unmapping it (idempotent, process-wide).
+
+    Sets ``M_MMAP_MAX=0`` (large blocks come from the heap, where a freed block is reused by the
+    next allocation of its size) and ``M_TRIM_THRESHOLD=trim_threshold`` (free memory at the top
+    of the heap is returned to the system only above this many bytes). The environment variable
+    ``MVP_TR_KEEP_FREED_MEMORY=0`` turns it off.
+
+    Returns:
+        True when applied (now or before); False off glibc (macOS, musl) or when disabled.
+    """
+    global _kept
+    if _kept is not None:
+        return _kept
+    _kept = False
+    if os.environ.get("MVP_TR_KEEP_FREED_MEMORY", "1") == "0" or not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None)  # the libc this process already runs on
+    except OSError:
+        return False
+    if not hasattr(libc, "gnu_get_libc_version"):  # glibc only (musl's mallopt does nothing)
+        return False
+    mallopt = libc.mallopt
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    _kept = bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, int(trim_threshold)))
+    return _kept
+
+
+def openmp_spins(environ=None) -> bool:
+    """Whether this process's OpenMP threads spin while idle (anything but ``OMP_WAIT_POLICY=PASSIVE``
+    or ``GOMP_SPINCOUNT=0``), as libgomp read it when torch loaded."""
+    env = os.environ if environ is None else environ
+    return env.get("OMP_WAIT_POLICY", "").strip().upper() != "PASSIVE" and env.get("GOMP_SPINCOUNT", "").strip() != "0"
+
+
+def oversubscribed(threads: int, helpers: int, cpus: int | None = None) -> bool:
+    """True when ``threads`` spinning OpenMP threads plus ``helpers`` busy processes (DataLoader
+    workers) outnumber the CPUs this process may run on, i.e. the spinning steals their cores."""
+    if cpus is None:
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return helpers > 0 and threads > 1 and openmp_spins() and threads + helpers > cpus
