@@ -85,10 +85,13 @@ def _in_fresh_process(target, *args):
     q = ctx.SimpleQueue()
     p = ctx.Process(target=target, args=(*args, q))
     p.start()
+    while p.is_alive() and q.empty():  # read before joining; a child that dies early leaves it empty
+        time.sleep(0.05)
+    out = None if q.empty() else q.get()
     p.join()
-    if p.exitcode != 0:
+    if p.exitcode != 0 or out is None:
         raise RuntimeError(f"benchmark process {target.__name__}{args} failed with exit code {p.exitcode}")
-    return q.get()
+    return out
 
 
 def train_rate(way: str, arch: str, bf16: bool, batch: int = 32, steps: int = 2) -> tuple[float, float]:
@@ -141,6 +144,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="1 timed step per row, fewer DDP steps")
     ap.add_argument("--repeats", type=int, default=2, help="alternating measurements per row (best kept)")
     args = ap.parse_args()
+    if args.repeats < 1:
+        ap.error("--repeats must be >= 1")
     steps = 1 if args.quick else 2
     from benchmarks.encoders import matmul_peak
 
@@ -150,6 +155,8 @@ def main() -> None:
     peak32, peak16 = peaks()
     print(f"threads {torch.get_num_threads()}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(libgomp default)')}, "
           f"matmul peak 2048² at the start: fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s", flush=True)
+    if os.environ.get("MVP_TR_KEEP_FREED_MEMORY") == "0":
+        print("note: MVP_TR_KEEP_FREED_MEMORY=0 is exported, so 'ours' runs with glibc's allocator as it comes")
     rows, got = [], {}
     for arch in ("vit_tiny", "vit_small"):
         for mode in ("fp32", "bf16"):

@@ -28,7 +28,7 @@ import ctypes
 import os
 import sys
 
-__all__ = ["keep_freed_memory", "openmp_spins", "oversubscribed"]
+__all__ = ["keep_freed_memory", "openmp_spins", "oversubscribed", "usable_cpus"]
 
 # glibc <malloc.h>
 _M_TRIM_THRESHOLD = -1
@@ -49,6 +49,8 @@ def keep_freed_memory(trim_threshold: int = 1 << 30) -> bool:
         True when applied (now or before); False off glibc (macOS, musl) or when disabled.
     """
     global _kept
+    if not 0 <= int(trim_threshold) < 2**31:
+        raise ValueError(f"trim_threshold={trim_threshold} must be in [0, 2**31) (a C int)")
     if _kept is not None:
         return _kept
     _kept = False
@@ -67,15 +69,21 @@ def keep_freed_memory(trim_threshold: int = 1 << 30) -> bool:
 
 
 def openmp_spins(environ=None) -> bool:
-    """Whether this process's OpenMP threads spin while idle (anything but ``OMP_WAIT_POLICY=PASSIVE``
-    or ``GOMP_SPINCOUNT=0``), as libgomp read it when torch loaded."""
+    """Whether OpenMP threads spin while idle under ``environ`` (default: the current environment):
+    anything but ``OMP_WAIT_POLICY=PASSIVE`` or ``GOMP_SPINCOUNT=0``. libgomp reads these once, when
+    torch loads it, so this answers for the running process only if they were not changed since."""
     env = os.environ if environ is None else environ
     return env.get("OMP_WAIT_POLICY", "").strip().upper() != "PASSIVE" and env.get("GOMP_SPINCOUNT", "").strip() != "0"
 
 
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity mask where the OS has one, else ``os.cpu_count()``)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def oversubscribed(threads: int, helpers: int, cpus: int | None = None) -> bool:
     """True when ``threads`` spinning OpenMP threads plus ``helpers`` busy processes (DataLoader
-    workers) outnumber the CPUs this process may run on, i.e. the spinning steals their cores."""
-    if cpus is None:
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    workers) outnumber ``cpus`` (default :func:`usable_cpus`), i.e. the spinning steals their cores.
+    Counts one process: DDP ranks on the same machine each check their own share."""
+    cpus = usable_cpus() if cpus is None else cpus
     return helpers > 0 and threads > 1 and openmp_spins() and threads + helpers > cpus

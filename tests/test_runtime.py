@@ -2,6 +2,7 @@
 OpenMP oversubscription rule the pre-training engine warns with."""
 
 import json
+import platform
 import subprocess
 import sys
 import textwrap
@@ -33,15 +34,15 @@ def _probe(keep: bool) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt")
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc mallopt")
 def test_freed_memory_is_reused_instead_of_faulted_in_again():
     kept, default = _probe(True), _probe(False)
     assert kept["applied"] is True and default["applied"] is False
-    pages = 64 * 2**20 // 4096
-    # glibc's default: every 64 MiB temporary is a fresh mmap whose pages all fault in again
-    assert min(default["faults"][-3:]) > pages, default
-    # kept: after a warm-up the temporaries reuse freed heap memory
-    assert max(kept["faults"][-2:]) < pages // 20, kept
+    # glibc's default: every 64 MiB temporary is a fresh mmap whose pages all fault in again (16,384
+    # faults with 4 KiB pages, ~32 where transparent huge pages are always on); kept: after a warm-up
+    # the temporaries reuse freed heap memory
+    assert min(default["faults"][-3:]) >= 16, default
+    assert 20 * max(kept["faults"][-2:]) < min(default["faults"][-3:]), (kept, default)
 
 
 def test_keep_freed_memory_is_idempotent():

@@ -33,7 +33,7 @@ from mvp_tr.mae.checkpoints import (CheckpointManager, check_resume_config, gath
 from mvp_tr.mae.data import DataConfig, ResumableDistributedSampler, build_dataset  # noqa: E402
 from mvp_tr.mae.model import (IMAGENET_MEAN, IMAGENET_STD, MAEConfig, MaskedAutoencoder,  # noqa: E402
                               set_attention)
-from mvp_tr.runtime import keep_freed_memory, oversubscribed  # noqa: E402
+from mvp_tr.runtime import keep_freed_memory, oversubscribed, usable_cpus  # noqa: E402
 
 __all__ = ["PretrainConfig", "embedded_config", "NonFiniteLossError", "pretrain", "param_groups", "lr_at",
            "export_encoder",
@@ -326,9 +326,10 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
         torch.set_num_threads(cfg.threads)
     if dev.type == "cpu":
         keep_freed_memory()  # large activations are reused, not page-faulted in again (mvp_tr.runtime)
-        if oversubscribed(torch.get_num_threads(), cfg.data.num_workers):
+        cpus = usable_cpus()
+        if oversubscribed(torch.get_num_threads(), cfg.data.num_workers, cpus):
             say(f"warning: {torch.get_num_threads()} spinning OpenMP threads and data.num_workers="
-                f"{cfg.data.num_workers} share {os.cpu_count()} CPUs; the spinning starves the loader "
+                f"{cfg.data.num_workers} share {cpus} CPUs; the spinning starves the loader "
                 "(measured 3-5x slower). Set data.num_workers=0 or export OMP_WAIT_POLICY=PASSIVE.")
     if cfg.deterministic:
         torch.use_deterministic_algorithms(True)
