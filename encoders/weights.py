@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,8 +25,9 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from mvp_tr.checkpoint import (CheckpointError, atomic_save, cache_dir, download_verified, md5_file, record_sha256,
-                               recorded_sha256, safe_load, save_state_dict_file, sha256_file)
+from mvp_tr.checkpoint import (CheckpointError, atomic_save, cache_dir, download_verified, md5_file, record_revision,
+                               record_sha256, recorded_revision, recorded_sha256, safe_load, save_state_dict_file,
+                               sha256_file)
 
 if TYPE_CHECKING:
     from .registry import EncoderCfg, EncoderEntry
@@ -216,6 +218,26 @@ def apply_weights(entry: EncoderEntry, backbone: torch.nn.Module, w: LoadedWeigh
         raise CheckpointError(f"{source} does not fit {entry.cfg.name}: {e}") from None
 
 
+_HF_MAIN = "/resolve/main/"
+_COMMIT = re.compile(r"[0-9a-f]{40}")
+
+
+def pinned_revision(cfg: EncoderCfg) -> str | None:
+    """The Hub commit a Hub-backed entry's weights come from (matrix S8): the entry's own
+    ``params["hf_revision"]`` if it declares one, else the commit recorded on the first verified
+    download (the ``X-Repo-Commit`` the Hub answered with), else None (the ``main`` branch)."""
+    rev = cfg.params.get("hf_revision") or recorded_revision(cfg.file)
+    if rev is not None and not _COMMIT.fullmatch(rev):
+        raise ValueError(f"{cfg.name}: hf_revision {rev!r} is not a 40-hex commit hash")
+    return rev
+
+
+def published_url(cfg: EncoderCfg) -> str:
+    """``cfg.url`` with a Hub ``resolve/main`` path pinned to :func:`pinned_revision`'s commit."""
+    rev = pinned_revision(cfg)
+    return cfg.url.replace(_HF_MAIN, f"/resolve/{rev}/", 1) if rev and _HF_MAIN in cfg.url else cfg.url
+
+
 def _copy_from_hf_cache(cfg: EncoderCfg, dest: Path) -> None:
     """Hub-backed entries: reuse a copy already in the Hugging Face cache (e.g. from timm/open_clip), offline."""
     hub, fname = cfg.params.get("hf_hub"), cfg.params.get("hf_file")
@@ -226,7 +248,8 @@ def _copy_from_hf_cache(cfg: EncoderCfg, dest: Path) -> None:
     except ImportError:
         return
     # HF_HUB_CACHE read now: huggingface_hub reads it once, at its import
-    found = try_to_load_from_cache(hub, fname, cache_dir=os.environ.get("HF_HUB_CACHE") or None)
+    found = try_to_load_from_cache(hub, fname, cache_dir=os.environ.get("HF_HUB_CACHE") or None,
+                                   revision=pinned_revision(cfg))  # None: what refs/main points at
     if isinstance(found, str) and Path(found).is_file():
         import shutil
         import tempfile
@@ -258,12 +281,17 @@ def fetch_published(cfg: EncoderCfg) -> Path:
     dest = published_cache_path(cfg)
     if not dest.exists():
         _copy_from_hf_cache(cfg, dest)
+    url = published_url(cfg)
     if not dest.exists() and offline():
         raise CheckpointError(f"published weights {cfg.file} for {cfg.name} are not in the cache and downloads are off "
-                              f"(HF_HUB_OFFLINE/MVP_TR_OFFLINE): download {cfg.url} elsewhere and place it at {dest}")
-    path = download_verified(cfg.url, cfg.file, sha256=cfg.sha256, md5_prefix=cfg.md5_prefix)
+                              f"(HF_HUB_OFFLINE/MVP_TR_OFFLINE): download {url} elsewhere and place it at {dest}")
+    headers: dict = {}
+    path = download_verified(url, cfg.file, sha256=cfg.sha256, md5_prefix=cfg.md5_prefix, response_headers=headers)
     if cfg.sha256 is None and cfg.md5_prefix is None and recorded_sha256(cfg.file) is None:
         record_sha256(cfg.file, sha256_file(path))  # trust on first use; later loads must match
+    commit = headers.get("x-repo-commit", "")
+    if _HF_MAIN in url and _COMMIT.fullmatch(commit):
+        record_revision(cfg.file, commit)  # pinned: a re-download asks for this commit, not main
     return path
 
 

@@ -41,6 +41,8 @@ __all__ = [
     "download_verified",
     "recorded_sha256",
     "record_sha256",
+    "recorded_revision",
+    "record_revision",
 ]
 
 
@@ -243,12 +245,12 @@ def cache_dir(*parts: str) -> Path:
     return p
 
 
-def _recorded_hashes_path() -> Path:
-    return cache_dir("weights") / "recorded_sha256.json"
+def _recorded_hashes_path(table: str = "sha256") -> Path:
+    return cache_dir("weights") / f"recorded_{table}.json"
 
 
-def _recorded(fname: str) -> str | None:
-    p = _recorded_hashes_path()
+def _recorded(fname: str, table: str = "sha256") -> str | None:
+    p = _recorded_hashes_path(table)
     if not p.exists():
         return None
     try:
@@ -257,8 +259,8 @@ def _recorded(fname: str) -> str | None:
         return None
 
 
-def _record(fname: str, digest: str) -> None:
-    p = _recorded_hashes_path()
+def _record(fname: str, digest: str, table: str = "sha256") -> None:
+    p = _recorded_hashes_path(table)
     table = {}
     if p.exists():
         try:
@@ -297,12 +299,15 @@ def verify_file(path: Path, *, sha256: str | None = None, md5_prefix: str | None
 
 
 def download_verified(url: str, fname: str, *, sha256: str | None = None, md5_prefix: str | None = None,
-                      subdir: str = "weights", timeout: float = 30.0) -> Path:
+                      subdir: str = "weights", timeout: float = 30.0,
+                      response_headers: dict | None = None) -> Path:
     """Return a verified local copy of ``url`` in the cache, downloading it if needed.
 
     The download goes to a temporary file, is verified (sha256 pinned, recorded, or md5 prefix),
     and only then renamed to ``<cache>/<subdir>/<fname>``; a file that fails verification is
     deleted, never kept. Offline, one error names the file, the URL and where to place it.
+    ``response_headers``, when given, receives the response's headers (lower-case names) after a
+    verified download; it stays empty when the cached copy was used.
     """
     dest = cache_dir(subdir) / fname
     if dest.exists():
@@ -318,6 +323,7 @@ def download_verified(url: str, fname: str, *, sha256: str | None = None, md5_pr
     try:
         try:
             with urllib.request.urlopen(url, timeout=timeout) as r, open(tmp, "wb") as f:
+                headers = {k.lower(): v for k, v in r.headers.items()}
                 while block := r.read(1 << 20):
                     f.write(block)
         except OSError as e:
@@ -331,6 +337,8 @@ def download_verified(url: str, fname: str, *, sha256: str | None = None, md5_pr
         os.replace(tmp, dest)
     finally:
         tmp.unlink(missing_ok=True)
+    if response_headers is not None:
+        response_headers.update(headers)
     return dest
 
 
@@ -344,3 +352,14 @@ def record_sha256(fname: str, digest: str) -> None:
     """Record ``digest`` as the sha256 of ``fname`` (trust on first use for files published
     without any hash); every later :func:`verify_file` of that name must match it."""
     _record(fname, digest)
+
+
+def recorded_revision(fname: str) -> str | None:
+    """The Hub commit ``fname`` was first downloaded from (recorded by :func:`record_revision`)."""
+    return _recorded(fname, "revision")
+
+
+def record_revision(fname: str, commit: str) -> None:
+    """Pin ``fname`` to the Hub commit it was first downloaded from: later downloads of it (after
+    the cached copy is deleted) ask for that commit instead of the moving ``main`` branch."""
+    _record(fname, commit, "revision")

@@ -275,3 +275,69 @@ def test_download_records_sha256_on_first_use_and_rejects_altered_file(tmp_path,
     with pytest.raises(CheckpointError, match=rf"{cfg.file}.*sha256"):
         create_encoder("r3m_resnet18", weights="published")
     assert not dest.exists()
+
+
+# ----------------------------------------------------------------------------- S8: Hub revisions pinned
+_COMMIT_A, _COMMIT_B = "a" * 40, "b" * 40
+
+
+def _hub_server(payload: bytes, commit: str):
+    """A local stand-in for the Hub's ``resolve`` endpoint: any path returns ``payload`` with the
+    ``X-Repo-Commit`` header the Hub sends; the requested paths are kept in ``server.paths``."""
+    import threading
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    class Handler(BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 (http.server's name)
+            self.server.paths.append(self.path)
+            self.send_response(200)
+            self.send_header("Content-Length", str(len(payload)))
+            self.send_header("X-Repo-Commit", commit)
+            self.end_headers()
+            self.wfile.write(payload)
+
+        def log_message(self, *args):
+            pass
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    server.paths = []
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server
+
+
+def test_hub_download_pins_the_commit_it_came_from(monkeypatch):
+    from encoders.weights import pinned_revision, published_url
+
+    monkeypatch.delenv("HF_HUB_OFFLINE")
+    server = _hub_server(b"weights v1", _COMMIT_A)
+    try:
+        base = f"http://127.0.0.1:{server.server_address[1]}"
+        cfg = get_cfg("imagenet").replace(file="s8-pin.safetensors",
+                                          url=f"{base}/timm/vit/resolve/main/model.safetensors")
+        assert pinned_revision(cfg) is None and published_url(cfg) == cfg.url
+        dest = fetch_published(cfg)
+        assert dest.read_bytes() == b"weights v1" and server.paths == ["/timm/vit/resolve/main/model.safetensors"]
+        assert pinned_revision(cfg) == _COMMIT_A  # recorded from the X-Repo-Commit header
+        dest.unlink()
+        fetch_published(cfg)  # a re-download asks for the pinned commit, not the moving main branch
+        assert server.paths[-1] == f"/timm/vit/resolve/{_COMMIT_A}/model.safetensors"
+    finally:
+        server.shutdown()
+
+
+def test_offline_load_uses_the_pinned_snapshot_of_the_hf_cache(tmp_path, monkeypatch):
+    cfg = get_cfg("imagenet")
+    hub, fname = cfg.params["hf_hub"], cfg.params["hf_file"]
+    repo = tmp_path / "hf" / f"models--{hub.replace('/', '--')}"
+    for commit, data in ((_COMMIT_A, b"pinned snapshot"), (_COMMIT_B, b"newer main")):
+        (repo / "snapshots" / commit).mkdir(parents=True)
+        (repo / "snapshots" / commit / fname).write_bytes(data)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(_COMMIT_B)
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf"))  # HF_HUB_OFFLINE=1 (conftest): no network
+    pinned = cfg.replace(file="s8-snapshot-pinned.safetensors", params={**cfg.params, "hf_revision": _COMMIT_A})
+    assert fetch_published(pinned).read_bytes() == b"pinned snapshot"
+    unpinned = cfg.replace(file="s8-snapshot-main.safetensors")
+    assert fetch_published(unpinned).read_bytes() == b"newer main"
+    with pytest.raises(ValueError, match="40-hex"):
+        fetch_published(cfg.replace(file="s8-bad.safetensors", params={**cfg.params, "hf_revision": "main"}))
