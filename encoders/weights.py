@@ -232,13 +232,12 @@ def pinned_revision(cfg: EncoderCfg) -> str | None:
     return rev
 
 
-def published_url(cfg: EncoderCfg) -> str:
-    """``cfg.url`` with a Hub ``resolve/main`` path pinned to :func:`pinned_revision`'s commit."""
-    rev = pinned_revision(cfg)
+def published_url(cfg: EncoderCfg, rev: str | None) -> str:
+    """``cfg.url`` with a Hub ``resolve/main`` path pinned to commit ``rev`` (None: unchanged)."""
     return cfg.url.replace(_HF_MAIN, f"/resolve/{rev}/", 1) if rev and _HF_MAIN in cfg.url else cfg.url
 
 
-def _copy_from_hf_cache(cfg: EncoderCfg, dest: Path) -> None:
+def _copy_from_hf_cache(cfg: EncoderCfg, dest: Path, rev: str | None) -> None:
     """Hub-backed entries: reuse a copy already in the Hugging Face cache (e.g. from timm/open_clip), offline."""
     hub, fname = cfg.params.get("hf_hub"), cfg.params.get("hf_file")
     if not hub or not fname:
@@ -249,7 +248,7 @@ def _copy_from_hf_cache(cfg: EncoderCfg, dest: Path) -> None:
         return
     # HF_HUB_CACHE read now: huggingface_hub reads it once, at its import
     found = try_to_load_from_cache(hub, fname, cache_dir=os.environ.get("HF_HUB_CACHE") or None,
-                                   revision=pinned_revision(cfg))  # None: what refs/main points at
+                                   revision=rev)  # None: what refs/main points at
     if isinstance(found, str) and Path(found).is_file():
         import shutil
         import tempfile
@@ -279,9 +278,10 @@ def fetch_published(cfg: EncoderCfg) -> Path:
     if not cfg.has_published:
         raise ValueError(f"{cfg.name} has no published weights; use weights='random' or a local path")
     dest = published_cache_path(cfg)
+    rev = pinned_revision(cfg)
     if not dest.exists():
-        _copy_from_hf_cache(cfg, dest)
-    url = published_url(cfg)
+        _copy_from_hf_cache(cfg, dest, rev)
+    url = published_url(cfg, rev)
     if not dest.exists() and offline():
         raise CheckpointError(f"published weights {cfg.file} for {cfg.name} are not in the cache and downloads are off "
                               f"(HF_HUB_OFFLINE/MVP_TR_OFFLINE): download {url} elsewhere and place it at {dest}")

@@ -245,12 +245,12 @@ def cache_dir(*parts: str) -> Path:
     return p
 
 
-def _recorded_hashes_path(table: str = "sha256") -> Path:
-    return cache_dir("weights") / f"recorded_{table}.json"
+def _recorded_hashes_path(kind: str = "sha256") -> Path:
+    return cache_dir("weights") / f"recorded_{kind}.json"
 
 
-def _recorded(fname: str, table: str = "sha256") -> str | None:
-    p = _recorded_hashes_path(table)
+def _recorded(fname: str, kind: str = "sha256") -> str | None:
+    p = _recorded_hashes_path(kind)
     if not p.exists():
         return None
     try:
@@ -259,15 +259,15 @@ def _recorded(fname: str, table: str = "sha256") -> str | None:
         return None
 
 
-def _record(fname: str, digest: str, table: str = "sha256") -> None:
-    p = _recorded_hashes_path(table)
+def _record(fname: str, value: str, kind: str = "sha256") -> None:
+    p = _recorded_hashes_path(kind)
     table = {}
     if p.exists():
         try:
             table = json.loads(p.read_text())
         except (OSError, json.JSONDecodeError):
             table = {}
-    table[fname] = digest
+    table[fname] = value
     atomic_write_text(json.dumps(table, indent=2, sort_keys=True), p)
 
 

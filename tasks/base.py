@@ -14,13 +14,12 @@ import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+import cv2  # opencv-python-headless (a dependency): splits HWC frames into CHW planes fastest
 import mujoco
 import numpy as np
 
 from mvp_tr.keys import CAMERAS, NUM_VARIATIONS, RANDOM_VARIATION
 from tasks.safety import SafetyLayer
-
-import cv2  # opencv-python-headless (a dependency): splits HWC frames into CHW planes fastest
 
 __all__ = ["HOME", "GRIPPER_TRAVEL", "Task", "TaskConfig", "grid_point", "ROBOTS_DIR", "GRIP_CONTACT",
            "fingers_touch", "body_yaw", "grasp_height"]
@@ -147,7 +146,6 @@ def body_yaw(core: Task, body: str) -> float:
 def grasp_height(centre_z: float) -> float:
     """TCP height for a side grasp of an object whose centre is at ``centre_z`` (m)."""
     return max(centre_z - GRASP_DEPTH, 0.008)
-
 
 
 def grid_point(k: int, low, high, n: int = 4) -> np.ndarray:

@@ -314,7 +314,7 @@ def test_hub_download_pins_the_commit_it_came_from(monkeypatch):
         base = f"http://127.0.0.1:{server.server_address[1]}"
         cfg = get_cfg("imagenet").replace(file="s8-pin.safetensors",
                                           url=f"{base}/timm/vit/resolve/main/model.safetensors")
-        assert pinned_revision(cfg) is None and published_url(cfg) == cfg.url
+        assert pinned_revision(cfg) is None and published_url(cfg, pinned_revision(cfg)) == cfg.url
         dest = fetch_published(cfg)
         assert dest.read_bytes() == b"weights v1" and server.paths == ["/timm/vit/resolve/main/model.safetensors"]
         assert pinned_revision(cfg) == _COMMIT_A  # recorded from the X-Repo-Commit header

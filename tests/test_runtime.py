@@ -34,7 +34,8 @@ def _probe(keep: bool) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc mallopt")
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="keep_freed_memory uses glibc's mallopt and "
+                    "does nothing on other C libraries (musl, macOS); runs on a glibc Linux")
 def test_freed_memory_is_reused_instead_of_faulted_in_again():
     kept, default = _probe(True), _probe(False)
     assert kept["applied"] is True and default["applied"] is False
