@@ -1,4 +1,4 @@
-"""Steps/s of every task through ``TaskEnv.step`` vs a bare MuJoCo step+render loop, and ParallelEnv 2 vs 1.
+"""Steps/s of every task through ``TaskEnv.step`` vs a bare MuJoCo step+render loop, and batched envs 2 vs 1.
 
 For each task both loops use the same compiled scene, the same physics sub-steps per 200 ms
 control step and the same renderer settings (224 x 224 wrist camera, fast quality), and follow the
@@ -12,14 +12,18 @@ thread (``LP_NUM_THREADS=0`` unless set), so each loop's thread CPU time (``time
 its full cost and does not depend much on what else runs on a shared machine. The two loops run in
 alternating blocks of ``--block`` steps; like ``timeit``, each rate comes from a loop's fastest
 block (the one least disturbed by other processes), and the ratio is of those CPU-time rates.
-``tasks.make_parallel_env`` (torchrl ParallelEnv, spawn, with a parent that sleeps while it waits)
-of 1 and 2 workers is timed on the wall clock after start-up (random actions), and torchrl's stock
-``ParallelEnv`` (whose parent spin-waits) with 2 workers beside it; the 2-vs-1 ratio needs two
-idle cores.
+Then three batched envs of 1 and 2 workers are timed on the wall clock after start-up (random
+actions drawn before the clock starts; the 1- and 2-worker envs alternate blocks of ``--block``
+steps and each rate is its fastest block): ``tasks.make_parallel_env`` (torchrl ParallelEnv, spawn,
+with a parent that sleeps while it waits), torchrl's stock ``ParallelEnv`` (whose parent
+spin-waits), and ``tasks.make_vector_env`` (gymnasium ``AsyncVectorEnv`` workers behind the same
+torchrl keys and specs). Beside them, 1 and 2 independent processes each stepping its own
+``TaskEnv`` ("indep": no parent, no communication) give the ceiling that any 2-worker env could
+reach on the machine at that moment. The 2-vs-1 ratios need two idle cores.
 
 Usage:
     python -m benchmarks.sim_step [--tasks reach_block close_fridge] [--rounds 20] [--block 25]
-                                  [--parallel-steps 60] [--no-parallel]
+                                  [--parallel-rounds 8] [--no-parallel]
 """
 
 from __future__ import annotations
@@ -123,23 +127,80 @@ def bench_single(task: str, rounds: int, block: int) -> dict:
             "bare_wall": block / min(wall_bare), "env_wall": block / min(wall_env)}
 
 
-def bench_parallel(task: str, workers: int, steps: int, stock: bool = False) -> float:
-    """Total env-steps/s (wall clock) after start-up of ``tasks.make_parallel_env`` (or, with
-    ``stock``, torchrl's own ``ParallelEnv``, whose parent spin-waits) with ``workers`` workers."""
+PARALLEL_KINDS = ("task", "stock", "vector")  # TaskParallelEnv, torchrl's ParallelEnv, TaskVectorEnv
+COLUMNS = PARALLEL_KINDS + ("indep",)  # + independent processes: the ceiling
+
+
+def _batched_env(task: str, workers: int, kind: str):
     from torchrl.envs import ParallelEnv
 
-    env = (ParallelEnv(workers, functools.partial(tasks.make_env, task, seed=0, **ENV_KW)) if stock
-           else tasks.make_parallel_env(task, workers, seed=0, **ENV_KW))
+    if kind == "stock":
+        return ParallelEnv(workers, functools.partial(tasks.make_env, task, seed=0, **ENV_KW))
+    if kind == "vector":
+        return tasks.make_vector_env(task, workers, seed=0, **ENV_KW)
+    return tasks.make_parallel_env(task, workers, seed=0, **ENV_KW)
+
+
+def bench_parallel(task: str, kind: str, rounds: int, block: int) -> tuple[float, float]:
+    """Total env-steps/s (wall clock) of one batched env ``kind`` with 1 and with 2 workers.
+
+    Kinds: ``"task"`` (``tasks.make_parallel_env``: torchrl's ``ParallelEnv`` with a parent that
+    sleeps), ``"stock"`` (torchrl's own ``ParallelEnv``, whose parent spin-waits), ``"vector"``
+    (``tasks.make_vector_env``: gymnasium ``AsyncVectorEnv`` workers). Both envs are started first;
+    then blocks of ``block`` steps alternate between them for ``rounds`` rounds, and each rate is its
+    fastest block (as for the single-env loops). The random actions are drawn before the clock starts.
+    """
+    envs, tds, best = {}, {}, {1: 0.0, 2: 0.0}
     try:
-        td = env.reset()
-        for _ in range(5):
-            td = env.step(env.rand_action(td))["next"]
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            td = env.step(env.rand_action(td))["next"]
-        return workers * steps / (time.perf_counter() - t0)
+        for n in (1, 2):
+            envs[n] = env = _batched_env(task, n, kind)
+            td = env.reset()
+            for _ in range(5):  # warm-up
+                td["action"] = env.action_spec.rand()
+                td = env.step(td)["next"]
+            tds[n] = td
+        for _ in range(rounds):
+            for n, env in envs.items():
+                actions, td = [env.action_spec.rand() for _ in range(block)], tds[n]
+                t0 = time.perf_counter()
+                for a in actions:
+                    td["action"] = a
+                    td = env.step(td)["next"]
+                best[n] = max(best[n], n * block / (time.perf_counter() - t0))
+                tds[n] = td
+        return best[1], best[2]
     finally:
-        env.close()
+        for env in envs.values():
+            env.close()
+
+
+def _independent_worker(task: str, block: int, rounds: int, go, out) -> None:
+    torch.set_num_threads(1)
+    loop = EnvLoop(task)
+    loop.run(10)  # warm-up
+    go.wait()
+    out.put(max(block / loop.run(block)[0] for _ in range(rounds)))
+    loop.close()
+
+
+def bench_independent(task: str, rounds: int, block: int) -> tuple[float, float]:
+    """The machine's ceiling for any 2-worker env: total steps/s of 1 and of 2 independent processes
+    each stepping its own ``TaskEnv`` (no parent, no communication), fastest of ``rounds`` blocks."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    rates = []
+    for n in (1, 2):
+        go, out = ctx.Event(), ctx.Queue()
+        procs = [ctx.Process(target=_independent_worker, args=(task, block, rounds, go, out)) for _ in range(n)]
+        for p in procs:
+            p.start()
+        time.sleep(3.0)  # let every process build its scene and warm up before the common start
+        go.set()
+        rates.append(sum(out.get(timeout=600) for _ in procs))
+        for p in procs:
+            p.join()
+    return rates[0], rates[1]
 
 
 def main(argv=None) -> dict:
@@ -147,7 +208,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--tasks", nargs="+", default=None, help="default: every registered task")
     parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--block", type=int, default=25)
-    parser.add_argument("--parallel-steps", type=int, default=150)
+    parser.add_argument("--parallel-rounds", type=int, default=8,
+                        help="alternating blocks of --block steps per batched env and worker count")
     parser.add_argument("--no-parallel", action="store_true", help="skip the ParallelEnv 2 vs 1 timing")
     args = parser.parse_args(argv)
     names = args.tasks or tasks.list_tasks()
@@ -160,31 +222,33 @@ def main(argv=None) -> dict:
         r = bench_single(name, args.rounds, args.block)
         r["ratio"] = r["env_cpu"] / r["bare_cpu"]
         if not args.no_parallel:
-            r["par1"] = bench_parallel(name, 1, args.parallel_steps)
-            r["par2"] = bench_parallel(name, 2, args.parallel_steps)
-            r["stock2"] = bench_parallel(name, 2, args.parallel_steps, stock=True)
+            for kind in PARALLEL_KINDS:
+                r[f"{kind}1"], r[f"{kind}2"] = bench_parallel(name, kind, args.parallel_rounds, args.block)
+            r["indep1"], r["indep2"] = bench_independent(name, args.parallel_rounds, args.block)
         results[name] = r
     head = f"{'task':<13} {'bare CPU':>9} {'env CPU':>9} {'bare wall':>9} {'env wall':>9}"
     if not args.no_parallel:
-        head += f" {'par 1':>7} {'par 2':>7} {'stock 2':>8}"
+        head += "".join(f" {f'{kind} {n}':>9}" for kind in COLUMNS for n in (1, 2))
     print(f"steps/s, {SIZE}x{SIZE} wrist camera, 5 Hz control (one core; CPU = thread CPU time)")
     print(head)
     for name, r in results.items():
         line = f"{name:<13} {r['bare_cpu']:>9.1f} {r['env_cpu']:>9.1f} {r['bare_wall']:>9.1f} {r['env_wall']:>9.1f}"
         if not args.no_parallel:
-            line += f" {r['par1']:>7.1f} {r['par2']:>7.1f} {r['stock2']:>8.1f}"
+            line += "".join(f" {r[f'{kind}{n}']:>9.1f}" for kind in COLUMNS for n in (1, 2))
         print(line)
     print()
     for name, r in results.items():
         line = f"{name:<13} TaskEnv / bare (CPU time, best of {args.rounds} blocks): {r['ratio']:.2f}x"
         if not args.no_parallel:
-            line += f"   ParallelEnv 2 vs 1 workers: {r['par2'] / r['par1']:.2f}x"
+            line += "   2 vs 1 workers: " + ", ".join(f"{kind} {r[f'{kind}2'] / r[f'{kind}1']:.2f}x"
+                                                      for kind in COLUMNS)
         print(line)
     worst = min(results, key=lambda n: results[n]["ratio"])
     slowest = min(r["env_cpu"] for r in results.values())
     if not args.no_parallel:
-        par = min(r["par2"] / r["par1"] for r in results.values())
-        print(f"ParallelEnv 2 vs 1 workers, lowest over tasks: {par:.2f}x (target >= 1.7x)")
+        for kind, label in (("task", "TaskParallelEnv (torchrl ParallelEnv)"), ("vector", "TaskVectorEnv (gymnasium workers)")):
+            par = min(r[f"{kind}2"] / r[f"{kind}1"] for r in results.values())
+            print(f"{label} 2 vs 1 workers, lowest over tasks: {par:.2f}x (target >= 1.7x)")
     print(f"TaskEnv / bare ratio, lowest over {len(results)} task(s) ({worst}): {results[worst]['ratio']:.2f}x "
           f"(target >= 0.8x; slowest env {slowest:.0f} steps/s, target >= 150)")
     return results

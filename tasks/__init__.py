@@ -21,7 +21,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from tasks.base import Task, TaskConfig  # noqa: E402
 
-__all__ = ["register_task", "list_tasks", "task_class", "make_env", "make_parallel_env", "make_core", "expert", "gym_id", "Task", "TaskConfig"]
+__all__ = ["register_task", "list_tasks", "task_class", "make_env", "make_parallel_env", "make_vector_env", "make_core", "expert", "gym_id", "Task", "TaskConfig"]
 
 _TASKS: dict[str, type[Task]] = {}
 _GYM_IDS: dict[str, str] = {}
@@ -144,6 +144,17 @@ def make_parallel_env(name: str, num_workers: int = 2, *, seed: int | None = Non
     Scripts that use it need an ``if __name__ == "__main__":`` guard (spawn).
     """
     from tasks.parallel import make_parallel_env as _make
+
+    return _make(name, num_workers, seed=seed, **make_env_kwargs)
+
+
+def make_vector_env(name: str, num_workers: int = 2, *, seed: int | None = None, **make_env_kwargs):
+    """``num_workers`` copies of a task in gymnasium ``AsyncVectorEnv`` worker processes, as a torchrl
+    env with :func:`make_env`'s keys and specs stacked to ``[num_workers]``
+    (:class:`tasks.vector.TaskVectorEnv`; lighter per step than :func:`make_parallel_env`).
+    Scripts that use it need an ``if __name__ == "__main__":`` guard (spawn).
+    """
+    from tasks.vector import make_vector_env as _make
 
     return _make(name, num_workers, seed=seed, **make_env_kwargs)
 

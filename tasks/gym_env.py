@@ -53,10 +53,27 @@ class TaskGymEnv(gymnasium.Env):
         cap = self.core.safety.cap.astype(np.float32)
         self.action_space = spaces.Box(-cap, cap, (self.core.action_dim,), np.float32)
         self._last_obs = None
+        self._core_seed = None
 
     def set_variation(self, k: int | None) -> None:
         """Fix the next resets to evaluation variation ``k`` in [0, 16) (``None``: random resets)."""
         self.core.set_variation(k)
+
+    @property
+    def core_seed(self) -> int | None:
+        """The seed last given to the simulator's reset RNG; setting it reseeds without a reset
+        (``AsyncVectorEnv.set_attr("core_seed", seeds)`` seeds each worker, see ``tasks.vector``)."""
+        return self._core_seed
+
+    @core_seed.setter
+    def core_seed(self, seed: int | None) -> None:
+        self._core_seed = seed
+        self.core.seed(seed)
+
+    @property
+    def safety_counts(self) -> dict:
+        """Safety-layer interventions so far by kind (a copy of ``SafetyLayer.counts``)."""
+        return dict(self.core.safety.counts)
 
     def _obs(self, obs: dict) -> dict:
         self._last_obs = obs
@@ -66,7 +83,7 @@ class TaskGymEnv(gymnasium.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         if seed is not None:
-            self.core.seed(seed)
+            self.core_seed = seed
         if options and "variation" in options:
             self.core.set_variation(options["variation"])
         return self._obs(self.core.reset()), {"success": False, "safety_violation": False}

@@ -223,10 +223,10 @@ class _MakeEnv:
         return t.make_env(self.name, image_size=24, seed=0)
 
 
-def _parallel_run(make):
+def _parallel_run(make=None, vector_task=None):
     from torchrl.envs import ParallelEnv
 
-    env = ParallelEnv(2, make)
+    env = ParallelEnv(2, make) if vector_task is None else tasks.make_vector_env(vector_task, 2, image_size=24)
     try:
         check_env_specs(env, seed=0)
         td = env.rollout(4)
@@ -246,6 +246,12 @@ def test_parallel_env_two_workers_close_fridge():  # ~10 s: two spawned workers
 @pytest.mark.parametrize("name", ALL_TASKS)
 def test_parallel_env_two_workers_every_task(name):  # ~10 s per task
     _parallel_run(_MakeEnv(name))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ALL_TASKS)
+def test_vector_env_two_workers_every_task(name):  # ~8 s per task
+    _parallel_run(vector_task=name)
 
 
 # ---- rendering ------------------------------------------------------------------------------------------

@@ -1,0 +1,136 @@
+"""tasks.make_vector_env: gymnasium AsyncVectorEnv workers behind TaskEnv's torchrl keys (spawned, ~10 s a test)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl._utils import seed_generator
+from torchrl.envs.utils import check_env_specs
+
+import tasks
+from mvp_tr import keys
+from tasks.vector import TaskVectorEnv
+
+KW = dict(image_size=32, max_steps=50)
+
+
+def _actions(n, steps, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(steps, n, 8, generator=g) - 0.5) * 0.1  # within the 0.1 rad cap
+
+
+@pytest.fixture(scope="module")
+def venv():
+    env = tasks.make_vector_env("reach_block", 2, seed=3, **KW)
+    yield env
+    env.close(raise_if_closed=False)
+
+
+def test_vector_env_has_task_env_specs_and_each_worker_is_a_seeded_task_env(venv):
+    assert isinstance(venv, TaskVectorEnv) and venv.batch_size == (2,)
+    single = [tasks.make_env("reach_block", seed=3, **KW), tasks.make_env("reach_block", seed=seed_generator(3), **KW)]
+    try:
+        check_env_specs(venv, seed=3)
+        # the same keys, dtypes and per-worker shapes as TaskEnv
+        for spec_name in ("observation_spec", "action_spec", "reward_spec", "full_done_spec"):
+            ours, ref = getattr(venv, spec_name), getattr(single[0], spec_name)
+            assert ours == ref.expand(2, *ref.shape), spec_name
+        # worker i is TaskEnv seeded like ParallelEnv's worker i: same resets, same steps, same pixels
+        assert venv.set_seed(3) == seed_generator(seed_generator(3))
+        td, tds = venv.reset(), [e.reset() for e in single]
+        for a in _actions(2, 4):
+            td["action"] = a
+            td = venv.step(td)["next"]
+            for i, e in enumerate(single):
+                tds[i]["action"] = a[i]
+                tds[i] = e.step(tds[i])["next"]
+        assert set(td.keys(True, True)) == set(tds[0].keys(True, True))
+        for i in range(2):
+            for key in tds[i].keys(True, True):
+                torch.testing.assert_close(td[key][i], tds[i][key], rtol=0, atol=0, msg=str(key))
+        assert not torch.equal(td[keys.STATE][0], td[keys.STATE][1])  # different seeds, different resets
+    finally:
+        for e in single:
+            e.close()
+
+
+def test_vector_env_partial_reset_resets_only_the_masked_worker(venv):
+    td = venv.reset()
+    for a in _actions(2, 3, seed=1):
+        td["action"] = a
+        td = venv.step(td)["next"]
+    before = td[keys.STATE].clone()
+    mask = torch.tensor([[False], [True]])
+    # the env's own reset output: worker 0's current observation, worker 1 freshly reset
+    out = venv._reset(TensorDict({"_reset": mask}, batch_size=[2]))
+    torch.testing.assert_close(out[keys.STATE][0], before[0], rtol=0, atol=0)
+    assert not torch.equal(out[keys.STATE][1], before[1])
+    td.set("_reset", mask)  # torchrl's partial reset (as step_and_maybe_reset calls it)
+    again = venv.reset(td)
+    torch.testing.assert_close(again[keys.STATE][0], before[0], rtol=0, atol=0)
+    assert not torch.equal(again[keys.STATE][1], out[keys.STATE][1])  # reset twice: a new random reset
+    # rollouts run through episode ends (torchrl drives the resets; gymnasium's autoreset is off)
+    short = tasks.make_vector_env("reach_block", 2, seed=0, image_size=32, max_steps=3)
+    try:
+        ro = short.rollout(7, break_when_any_done=False)
+        assert ro.batch_size == (2, 7)
+        done = ro["next", "done"].squeeze(-1)
+        assert done[:, 2].all() and done[:, 5].all() and done.sum() == 4
+    finally:
+        short.close()
+
+
+def test_vector_env_variation_is_broadcast_and_matches_task_env(venv):
+    single = tasks.make_env("reach_block", **KW)
+    try:
+        venv.set_variation(5)
+        single.set_variation(5)
+        td, ref = venv.reset(), single.reset()
+        assert td["variation"].tolist() == [[5], [5]]
+        for i in range(2):  # the same k gives the same first image, whichever worker
+            assert torch.equal(td[keys.image_key()][i], ref[keys.image_key()])
+        venv.set_variation(None)
+        assert venv.reset()["variation"].tolist() == [[keys.RANDOM_VARIATION]] * 2
+    finally:
+        single.close()
+
+
+def test_vector_env_counts_safety_interventions_per_worker(venv):
+    td = venv.reset()
+    before = venv.safety_counts()
+    td["action"] = torch.tensor([[float("nan")] * 8, [0.0] * 8])  # the NaN action is held, not simulated
+    td = venv.step(td)["next"]
+    after = venv.safety_counts()
+    assert after[0]["nonfinite"] == before[0]["nonfinite"] + 1 and after[1]["nonfinite"] == before[1]["nonfinite"]
+    assert td["safety_violation"].squeeze(-1).tolist() == [True, False]
+    assert torch.isfinite(td[keys.STATE]).all()
+
+
+def test_vector_env_reports_a_killed_worker_instead_of_hanging():
+    env = tasks.make_vector_env("reach_block", 2, seed=0, image_size=32)
+    try:
+        td = env.reset()
+        proc = env._venv.processes[1]
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.join(5)
+        t0 = time.monotonic()
+        with pytest.raises((EOFError, BrokenPipeError, ConnectionError, RuntimeError)):
+            env.step(env.rand_action(td))
+        assert time.monotonic() - t0 < 10
+    finally:
+        try:
+            env.close(raise_if_closed=False)
+        except Exception:  # noqa: BLE001 - gymnasium may already have torn the pool down
+            pass
+
+
+def test_make_vector_env_rejects_an_unknown_task_and_zero_workers():
+    with pytest.raises(ValueError, match="unknown task"):
+        tasks.make_vector_env("no_such_task", 2)
+    with pytest.raises(ValueError, match="num_workers"):
+        TaskVectorEnv("reach_block", 0)
