@@ -17,9 +17,10 @@ actions drawn before the clock starts; the 1- and 2-worker envs alternate blocks
 steps and each rate is its fastest block): ``tasks.make_parallel_env`` (torchrl ParallelEnv, spawn,
 with a parent that sleeps while it waits), torchrl's stock ``ParallelEnv`` (whose parent
 spin-waits), and ``tasks.make_vector_env`` (gymnasium ``AsyncVectorEnv`` workers behind the same
-torchrl keys and specs). Beside them, 1 and 2 independent processes each stepping its own
-``TaskEnv`` ("indep": no parent, no communication) give the ceiling that any 2-worker env could
-reach on the machine at that moment. The 2-vs-1 ratios need two idle cores.
+torchrl keys and specs). Beside them, 1 and 2 independent processes each step their own
+``TaskEnv`` ("indep": the same random actions from random resets, no parent, no communication,
+started together and timed over one common window): what two free-running simulators get from the
+machine at that moment, against which the lock-step batched envs can be read. The 2-vs-1 ratios need two idle cores.
 
 Usage:
     python -m benchmarks.sim_step [--tasks reach_block close_fridge] [--rounds 20] [--block 25]
@@ -174,33 +175,48 @@ def bench_parallel(task: str, kind: str, rounds: int, block: int) -> tuple[float
             env.close()
 
 
-def _independent_worker(task: str, block: int, rounds: int, go, out) -> None:
+def _independent_worker(task: str, seed: int, steps: int, start, out) -> None:
     torch.set_num_threads(1)
-    loop = EnvLoop(task)
-    loop.run(10)  # warm-up
-    go.wait()
-    out.put(max(block / loop.run(block)[0] for _ in range(rounds)))
-    loop.close()
+    env = tasks.make_env(task, seed=seed, **ENV_KW)
+    td = env.reset()
+    actions = [env.action_spec.rand() for _ in range(steps + 5)]
+    for a in actions[:5]:  # warm-up
+        td["action"] = a
+        td = env.step(td)["next"]
+    start.wait()  # every process is built and warm: all start together
+    t0 = time.monotonic()  # CLOCK_MONOTONIC: one clock for all processes
+    for a in actions[5:]:
+        td["action"] = a
+        td = env.step(td)["next"]
+    out.put((t0, time.monotonic()))
+    env.close()
 
 
-def bench_independent(task: str, rounds: int, block: int) -> tuple[float, float]:
-    """The machine's ceiling for any 2-worker env: total steps/s of 1 and of 2 independent processes
-    each stepping its own ``TaskEnv`` (no parent, no communication), fastest of ``rounds`` blocks."""
+def bench_independent(task: str, rounds: int, block: int, tries: int = 2) -> tuple[float, float]:
+    """Total steps/s of 1 and of 2 independent processes, each stepping its own ``TaskEnv`` with random
+    actions from random resets (as the batched envs do) but with no parent and no communication,
+    started together and timed over one common window; fastest of ``tries`` alternating tries."""
     import multiprocessing as mp
 
-    ctx = mp.get_context("spawn")
-    rates = []
-    for n in (1, 2):
-        go, out = ctx.Event(), ctx.Queue()
-        procs = [ctx.Process(target=_independent_worker, args=(task, block, rounds, go, out)) for _ in range(n)]
-        for p in procs:
-            p.start()
-        time.sleep(3.0)  # let every process build its scene and warm up before the common start
-        go.set()
-        rates.append(sum(out.get(timeout=600) for _ in procs))
-        for p in procs:
-            p.join()
-    return rates[0], rates[1]
+    ctx, steps = mp.get_context("spawn"), rounds * block
+    best = {1: 0.0, 2: 0.0}
+    for _ in range(tries):
+        for n in (1, 2):
+            start, out = ctx.Barrier(n), ctx.Queue()
+            procs = [ctx.Process(target=_independent_worker, args=(task, i, steps, start, out), daemon=True)
+                     for i in range(n)]
+            for p in procs:
+                p.start()
+            try:
+                spans = [out.get(timeout=300) for _ in procs]
+            finally:
+                for p in procs:
+                    p.join(10)
+                    if p.is_alive():
+                        p.kill()
+            window = max(t1 for _, t1 in spans) - min(t0 for t0, _ in spans)
+            best[n] = max(best[n], n * steps / window)
+    return best[1], best[2]
 
 
 def main(argv=None) -> dict:
@@ -210,7 +226,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--block", type=int, default=25)
     parser.add_argument("--parallel-rounds", type=int, default=8,
                         help="alternating blocks of --block steps per batched env and worker count")
-    parser.add_argument("--no-parallel", action="store_true", help="skip the ParallelEnv 2 vs 1 timing")
+    parser.add_argument("--no-parallel", action="store_true",
+                        help="skip the batched envs and independent processes (the 2 vs 1 timings)")
     args = parser.parse_args(argv)
     names = args.tasks or tasks.list_tasks()
     unknown = sorted(set(names) - set(tasks.list_tasks()))

@@ -22,7 +22,7 @@ from mvp_tr.keys import CAMERAS, NUM_VARIATIONS, RANDOM_VARIATION
 from tasks.safety import SafetyLayer
 
 __all__ = ["HOME", "GRIPPER_TRAVEL", "Task", "TaskConfig", "grid_point", "ROBOTS_DIR", "GRIP_CONTACT",
-           "fingers_touch", "body_yaw", "grasp_height"]
+           "fingers_touch", "body_yaw", "grasp_height", "check_variation"]
 
 ROBOTS_DIR = Path(__file__).resolve().parent / "robots"
 SCENE_XML = ROBOTS_DIR / "scene.xml"
@@ -31,6 +31,14 @@ GRIPPER_TRAVEL = 0.0425  # m each finger moves from open (85 mm gap) to closed
 ROBOTS = ("embedded", "menagerie")  # robot models a task can be built with (tasks/menagerie.py)
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 RENDER_QUALITIES = ("fast", "high")
+
+
+def check_variation(k, num_variations: int) -> int | None:
+    """``k`` as an int in [0, num_variations), or None; anything else raises ``ValueError``."""
+    if k is not None and (isinstance(k, bool) or not isinstance(k, (int, np.integer))
+                          or not 0 <= int(k) < num_variations):
+        raise ValueError(f"variation {k!r} is out of range; use an int in [0, {num_variations}) or None")
+    return None if k is None else int(k)
 
 
 @dataclass
@@ -249,10 +257,7 @@ class Task:
 
     def set_variation(self, k: int | None) -> None:
         """Fix the next resets to evaluation variation ``k`` in [0, 16), or ``None`` for random resets."""
-        if k is not None and (isinstance(k, bool) or not isinstance(k, (int, np.integer))
-                              or not 0 <= int(k) < self.num_variations):
-            raise ValueError(f"variation {k!r} is out of range; use an int in [0, {self.num_variations}) or None")
-        self.variation = None if k is None else int(k)
+        self.variation = check_variation(k, self.num_variations)
 
     def centre_pose(self) -> np.ndarray:
         """Robot joint positions ``[7]`` at the centre of the initial-pose randomisation (home)."""

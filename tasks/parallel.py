@@ -78,8 +78,8 @@ def make_parallel_env(name: str, num_workers: int = 2, *, seed: int | None = Non
     Args:
         name: task name from :func:`tasks.list_tasks`.
         num_workers: worker processes.
-        seed: seeds the workers ``seed, seed + 1, ...`` (torchrl's ``set_seed``), so their random
-            resets differ.
+        seed: seeds the workers through torchrl's ``set_seed`` (worker 0 ``seed``, each next one
+            torchrl's ``seed_generator`` of the previous), so their random resets differ.
         **make_env_kwargs: passed to :func:`tasks.make_env` in every worker (``cameras``,
             ``image_size``, ``max_steps``, ``robot``, ...).
     """

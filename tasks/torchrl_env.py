@@ -12,9 +12,37 @@ from mvp_tr.keys import (ACTION, DONE, OBSERVATION, RANDOM_VARIATION, REWARD, SA
                          TERMINATED, TRUNCATED, VARIATION, image_key)
 from tasks.base import Task
 
-__all__ = ["TaskEnv"]
+__all__ = ["TaskEnv", "output_td", "skip_step_proc_data"]
 
 _IMAGE, _STATE = image_key()[1], STATE[1]  # the nested names under "observation"
+
+
+def output_td(env: EnvBase, images: dict, state: torch.Tensor, variation: torch.Tensor, **entries) -> TensorDict:
+    """An env's output TensorDict in the TaskEnv layout, built nested and unvalidated (every entry
+    already has its spec's dtype and shape), on ``env.device``.
+
+    Args:
+        env: the env (its ``batch_size`` and ``device``).
+        images: camera name -> uint8 ``[*batch, 3, H, W]``.
+        state, variation: ``("observation", "state")`` and ``"variation"``.
+        **entries: the other root entries (``success``, ``safety_violation``, reward, done keys).
+    """
+    on_cpu = env.device is None or env.device.type == "cpu"
+    new, size, dev = TensorDict._new_unsafe, env.batch_size, env.device if on_cpu else torch.device("cpu")
+    observation = new({_IMAGE: new(images, batch_size=size, device=dev), _STATE: state}, batch_size=size, device=dev)
+    td = new({OBSERVATION: observation, VARIATION: variation, **entries}, batch_size=size, device=dev)
+    return td if on_cpu else td.to(env.device)  # built on CPU, then one move
+
+
+def skip_step_proc_data(self, next_tensordict_out):
+    """``EnvBase._step_proc_data`` only when ``run_type_checks`` is on.
+
+    EnvBase reshapes rewards/dones that do not match their specs and fills missing done keys; an
+    env whose ``_step`` always writes all of them at the spec's shape makes that a no-op (~25 us).
+    """
+    if self.run_type_checks:
+        return EnvBase._step_proc_data(self, next_tensordict_out)
+    return next_tensordict_out
 
 
 class TaskEnv(EnvBase):
@@ -110,14 +138,10 @@ class TaskEnv(EnvBase):
         return (self._true if value else self._false).clone()
 
     def _obs_td(self, obs: dict, success: bool, violation: bool, **extra) -> TensorDict:
-        variation = torch.from_numpy(np.array([obs["variation"]], dtype=np.int64))
-        on_cpu = self.device is None or self.device.type == "cpu"
-        new, size, dev = TensorDict._new_unsafe, self.batch_size, self.device if on_cpu else torch.device("cpu")
-        images = new({cam: torch.from_numpy(img) for cam, img in obs["image"].items()}, batch_size=size, device=dev)
-        observation = new({_IMAGE: images, _STATE: torch.from_numpy(obs["state"])}, batch_size=size, device=dev)
-        td = new({OBSERVATION: observation, VARIATION: variation, SUCCESS: self._flag(success),
-                  SAFETY_VIOLATION: self._flag(violation), **extra}, batch_size=size, device=dev)
-        return td if on_cpu else td.to(self.device)  # numpy-backed on CPU, then one move
+        images = {cam: torch.from_numpy(img) for cam, img in obs["image"].items()}
+        return output_td(self, images, torch.from_numpy(obs["state"]),
+                         torch.from_numpy(np.array([obs["variation"]], dtype=np.int64)),
+                         **{SUCCESS: self._flag(success), SAFETY_VIOLATION: self._flag(violation)}, **extra)
 
     def _reset(self, tensordict=None, **kwargs) -> TensorDict:
         return self._obs_td(self.core.reset(), False, False,
@@ -130,12 +154,7 @@ class TaskEnv(EnvBase):
                                TERMINATED: self._flag(terminated), TRUNCATED: self._flag(truncated),
                                DONE: self._flag(terminated or truncated)})
 
-    def _step_proc_data(self, next_tensordict_out):
-        # EnvBase reshapes rewards/dones that do not match their specs and fills missing done keys;
-        # _step always writes all of them at the spec's shape, so that is a no-op here (~25 us).
-        if self.run_type_checks:
-            return super()._step_proc_data(next_tensordict_out)
-        return next_tensordict_out
+    _step_proc_data = skip_step_proc_data
 
     def _set_seed(self, seed: int | None):
         self.core.seed(None if seed is None else int(seed))

@@ -7,12 +7,24 @@ memory, commands and small results over pipes, a parent that blocks on the pipes
 Each worker runs the task's gymnasium env (:class:`tasks.gym_env.TaskGymEnv`, the same simulator core),
 so a worker step is the simulator plus a few dict writes, where torchrl's ``ParallelEnv`` worker also
 copies and updates TensorDicts on both sides of every step. It is the batched env to use when
-throughput matters (``python -m benchmarks.sim_step`` measures both). Differences from ``ParallelEnv``:
-no per-worker devices, and ``set_variation`` is broadcast to every worker (as ``ParallelEnv`` does).
+throughput matters (``python -m benchmarks.sim_step`` measures both).
 
-Autoreset is off (gymnasium's ``AutoresetMode.DISABLED``): torchrl drives resets, partial resets
-included (``"_reset"`` masks map to gymnasium's ``reset_mask``), so rollouts, collectors and
-``step_and_maybe_reset`` work as with any torchrl env.
+Seeding follows ``ParallelEnv.set_seed`` (worker 0 gets the seed, each next one torchrl's
+``seed_generator`` of the previous, without a reset), so worker ``i`` gives the same states and
+pixels as ``ParallelEnv``'s worker ``i``. Autoreset is off (gymnasium's ``AutoresetMode.DISABLED``):
+torchrl drives resets, and a ``"_reset"`` mask maps to gymnasium's ``reset_mask``, so rollouts,
+collectors and ``step_and_maybe_reset`` work as with any torchrl env.
+
+Differences from ``ParallelEnv``:
+
+* ``reset(td)`` without a ``"_reset"`` entry resets every worker (``ParallelEnv`` resets only those
+  whose done flags are set); ``step_and_maybe_reset`` always passes the mask.
+* Partial steps (a ``"_step"`` mask with False entries, as ``rollout(break_when_any_done=False,
+  break_when_all_done=True)`` makes) raise ``NotImplementedError``: gymnasium steps every worker.
+* ``set_variation`` is checked in the parent and broadcast to every worker (as ``ParallelEnv`` does).
+  Any exception inside a worker ends that worker (gymnasium's worker loop), and the env must be
+  rebuilt; waits time out after torchrl's ``BATCHED_PIPE_TIMEOUT`` (``timeout`` per instance).
+* No per-worker devices.
 
 Example:
     >>> from tasks import make_vector_env
@@ -29,15 +41,14 @@ import gymnasium
 import numpy as np
 import torch
 from tensordict import TensorDict
+from torchrl._utils import BATCHED_PIPE_TIMEOUT, seed_generator
 from torchrl.envs import EnvBase
-from torchrl._utils import seed_generator
 
-from mvp_tr.keys import (ACTION, DONE, OBSERVATION, REWARD, SAFETY_VIOLATION, STATE, SUCCESS, TERMINATED, TRUNCATED,
-                         VARIATION, image_key)
+from mvp_tr.keys import (ACTION, DONE, REWARD, SAFETY_VIOLATION, SUCCESS, TERMINATED, TRUNCATED)
+from tasks.base import check_variation
+from tasks.torchrl_env import output_td, skip_step_proc_data
 
 __all__ = ["TaskVectorEnv", "make_vector_env"]
-
-_IMAGE, _STATE = image_key()[1], STATE[1]
 
 
 def _gym_task(name: str, cfg: dict):
@@ -55,6 +66,8 @@ class TaskVectorEnv(EnvBase):
         num_workers: worker processes (the batch size).
         device: device of the output tensors.
         context: multiprocessing start method of the workers (``"spawn"``: safe with EGL and torch).
+        timeout: seconds a reset or step may take before ``multiprocessing.TimeoutError``
+            (default: torchrl's ``BATCHED_PIPE_TIMEOUT``, as for ``ParallelEnv``).
         **cfg: as for :func:`tasks.make_core` (``cameras``, ``image_size``, ``max_steps``,
             ``render_quality``, ``max_delta``, ...).
 
@@ -62,8 +75,10 @@ class TaskVectorEnv(EnvBase):
     """
 
     batch_locked = True
+    _step_proc_data = skip_step_proc_data
 
-    def __init__(self, name: str, num_workers: int = 2, *, device="cpu", context: str = "spawn", **cfg):
+    def __init__(self, name: str, num_workers: int = 2, *, device="cpu", context: str = "spawn",
+                 timeout: float | None = None, **cfg):
         import tasks
         from tasks.torchrl_env import TaskEnv
 
@@ -80,36 +95,37 @@ class TaskVectorEnv(EnvBase):
         self.state_dim, self.action_dim = meta.state_dim, meta.action_dim
         self.max_steps, self.num_variations = meta.max_steps, meta.num_variations
         meta.close()
+        self.timeout = BATCHED_PIPE_TIMEOUT if timeout is None else float(timeout)
         self._venv = gymnasium.vector.AsyncVectorEnv(
             [functools.partial(_gym_task, name, dict(cfg)) for _ in range(num_workers)], shared_memory=True,
             copy=False, context=context, autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED)
-        self._false = torch.zeros(num_workers, 1, dtype=torch.bool)
+        # each worker's last success / safety flags: rows a partial reset leaves alone keep theirs
+        self._success = torch.zeros(num_workers, 1, dtype=torch.bool)
+        self._violation = torch.zeros(num_workers, 1, dtype=torch.bool)
 
     # ---- attributes forwarded to every worker --------------------------------------------------
     def set_variation(self, k: int | None) -> None:
-        """Fix every worker's next resets to evaluation variation ``k`` in [0, 16) (``None``: random)."""
-        self._venv.call("set_variation", k)
+        """Fix every worker's next resets to evaluation variation ``k`` in [0, 16) (``None``: random).
+
+        Raises:
+            ValueError: ``k`` is not an int in [0, 16) or None (checked here, so no worker fails).
+        """
+        self._venv.call("set_variation", check_variation(k, self.num_variations))
 
     def safety_counts(self) -> list[dict]:
         """Each worker's safety-layer intervention counts (``SafetyLayer.counts``)."""
         return list(self._venv.get_attr("safety_counts"))
 
     # ---- EnvBase -------------------------------------------------------------------------------
-    def _obs_td(self, obs: dict, success, violation, **extra) -> TensorDict:
-        # The shared-memory arrays are overwritten by the next step: copy once, then build the nested
-        # TensorDict unvalidated (every entry has its spec's dtype and shape by construction).
-        new, size = TensorDict._new_unsafe, self.batch_size
-        images = new({cam: torch.from_numpy(img.copy()) for cam, img in obs["image"].items()}, batch_size=size)
-        observation = new({_IMAGE: images, _STATE: torch.from_numpy(obs["state"].copy())}, batch_size=size)
-        td = new({OBSERVATION: observation, VARIATION: torch.from_numpy(obs["variation"].copy()),
-                  SUCCESS: success, SAFETY_VIOLATION: violation, **extra}, batch_size=size)
-        return td if self.device is None or self.device.type == "cpu" else td.to(self.device)
+    def _obs_td(self, obs: dict, **entries) -> TensorDict:
+        # The shared-memory arrays are overwritten by the next step: copy each once.
+        images = {cam: torch.from_numpy(img.copy()) for cam, img in obs["image"].items()}
+        return output_td(self, images, torch.from_numpy(obs["state"].copy()),
+                         torch.from_numpy(obs["variation"].copy()),
+                         **{SUCCESS: self._success.clone(), SAFETY_VIOLATION: self._violation.clone()}, **entries)
 
     def _flags(self, infos: dict, key: str) -> torch.Tensor:
-        value = infos.get(key)
-        if value is None:
-            return self._false.clone()
-        return torch.from_numpy(np.asarray(value, dtype=bool).reshape(-1, 1).copy())
+        return torch.from_numpy(np.asarray(infos[key], dtype=bool).reshape(-1, 1).copy())
 
     def _reset(self, tensordict=None, **kwargs) -> TensorDict:
         mask = None if tensordict is None else tensordict.get("_reset", None)
@@ -117,25 +133,30 @@ class TaskVectorEnv(EnvBase):
         if mask is not None:
             mask = mask.reshape(self.batch_size[0], -1).any(-1).cpu().numpy()
             options = None if mask.all() else {"reset_mask": mask}
-        obs, _ = self._venv.reset(options=options)
-        false = self._false
-        return self._obs_td(obs, false.clone(), false.clone(),
-                            **{DONE: false.clone(), TERMINATED: false.clone(), TRUNCATED: false.clone()})
+        if mask is not None and not mask.any():
+            obs = self._venv.observations  # nothing to reset: the current observations
+        else:
+            self._venv.reset_async(options=options)
+            obs, _ = self._venv.reset_wait(timeout=self.timeout)
+        rows = slice(None) if options is None else torch.from_numpy(mask)
+        self._success[rows] = False
+        self._violation[rows] = False
+        false = torch.zeros(self.batch_size[0], 1, dtype=torch.bool)
+        return self._obs_td(obs, **{DONE: false, TERMINATED: false.clone(), TRUNCATED: false.clone()})
 
     def _step(self, tensordict: TensorDict) -> TensorDict:
-        action = tensordict.get(ACTION).detach().cpu().numpy()
-        obs, reward, terminated, truncated, infos = self._venv.step(action)
+        partial = tensordict.get("_step", None)
+        if partial is not None and not bool(partial.all()):
+            raise NotImplementedError("TaskVectorEnv steps every worker: partial steps (a '_step' mask) are not "
+                                      "supported; use tasks.make_parallel_env, or rollout(..., break_when_any_done=False) "
+                                      "without break_when_all_done")
+        self._venv.step_async(tensordict.get(ACTION).detach().cpu().numpy())
+        obs, reward, terminated, truncated, infos = self._venv.step_wait(timeout=self.timeout)
+        self._success, self._violation = self._flags(infos, SUCCESS), self._flags(infos, SAFETY_VIOLATION)
         terminated = torch.from_numpy(terminated.reshape(-1, 1))
         truncated = torch.from_numpy(truncated.reshape(-1, 1))
-        return self._obs_td(obs, self._flags(infos, SUCCESS), self._flags(infos, SAFETY_VIOLATION),
-                            **{REWARD: torch.from_numpy(reward.astype(np.float32).reshape(-1, 1)),
-                               TERMINATED: terminated, TRUNCATED: truncated, DONE: terminated | truncated})
-
-    def _step_proc_data(self, next_tensordict_out):
-        # as TaskEnv: _step writes every reward / done key at its spec's shape
-        if self.run_type_checks:
-            return super()._step_proc_data(next_tensordict_out)
-        return next_tensordict_out
+        return self._obs_td(obs, **{REWARD: torch.from_numpy(reward.astype(np.float32).reshape(-1, 1)),
+                                    TERMINATED: terminated, TRUNCATED: truncated, DONE: terminated | truncated})
 
     def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
         """Seed the workers' random resets without resetting them, as ``ParallelEnv.set_seed`` does:
@@ -153,9 +174,17 @@ class TaskVectorEnv(EnvBase):
         return self.set_seed(seed)
 
     def close(self, *, raise_if_closed: bool = True):
-        if getattr(self, "_venv", None) is not None:
-            self._venv.close()
-            self._venv = None
+        """Stop the workers. A pool with a dead or hung worker is terminated instead, without raising."""
+        venv, self._venv = getattr(self, "_venv", None), None
+        if venv is not None:
+            try:
+                venv.close(timeout=min(self.timeout, 30.0))
+            except Exception:  # noqa: BLE001 - a dead worker's pipe: terminate what is left
+                for proc in venv.processes:
+                    if proc.is_alive():
+                        proc.kill()
+                    proc.join(5)
+                venv.closed = True
         return super().close(raise_if_closed=raise_if_closed)
 
     def __repr__(self) -> str:
@@ -170,7 +199,8 @@ def make_vector_env(name: str, num_workers: int = 2, *, seed: int | None = None,
     Args:
         name: task name from :func:`tasks.list_tasks`.
         num_workers: worker processes (batch size ``[num_workers]``).
-        seed: seeds the workers ``seed, seed + 1, ...`` so their random resets differ.
+        seed: seeds the workers like ``ParallelEnv.set_seed`` (worker 0 ``seed``, then torchrl's
+            ``seed_generator`` chain), so their random resets differ.
         device: device of the output tensors.
         **cfg: as for :func:`tasks.make_env` (``cameras``, ``image_size``, ``max_steps``, ...).
     """

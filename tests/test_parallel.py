@@ -45,7 +45,7 @@ def test_parallel_env_matches_stock_parallel_env_and_passes_specs():
         s_ours, td = _run(ours, acts)
         s_stock, _ = _run(stock, acts)
         torch.testing.assert_close(s_ours, s_stock, rtol=0, atol=0)  # same workers, same seeds, same steps
-        assert not torch.equal(s_ours[0, 0], s_ours[0, 1])  # seeds 3 and 4: different random resets
+        assert not torch.equal(s_ours[0, 0], s_ours[0, 1])  # seed 3 and its seed_generator successor: different resets
         assert td[keys.image_key("wrist")].shape == (2, 3, 32, 32)
         assert ours.rollout(4).shape == (2, 4)
     finally:

@@ -59,35 +59,62 @@ def test_vector_env_has_task_env_specs_and_each_worker_is_a_seeded_task_env(venv
             e.close()
 
 
+def _step_and_maybe_reset(env, td, steps, seed=0):
+    """``steps`` steps through torchrl's step_and_maybe_reset; returns the done flags ``[steps, N]``."""
+    dones = []
+    for a in _actions(env.batch_size[0], steps, seed=seed):
+        td["action"] = a
+        out, td = env.step_and_maybe_reset(td)
+        dones.append(out["next", "done"].squeeze(-1).clone())
+    return torch.stack(dones), td
+
+
 def test_vector_env_partial_reset_resets_only_the_masked_worker(venv):
     td = venv.reset()
     for a in _actions(2, 3, seed=1):
         td["action"] = a
         td = venv.step(td)["next"]
     before = td[keys.STATE].clone()
-    mask = torch.tensor([[False], [True]])
     # the env's own reset output: worker 0's current observation, worker 1 freshly reset
-    out = venv._reset(TensorDict({"_reset": mask}, batch_size=[2]))
+    out = venv._reset(TensorDict({"_reset": torch.tensor([[False], [True]])}, batch_size=[2]))
     torch.testing.assert_close(out[keys.STATE][0], before[0], rtol=0, atol=0)
     assert not torch.equal(out[keys.STATE][1], before[1])
-    td.set("_reset", mask)  # torchrl's partial reset (as step_and_maybe_reset calls it)
-    again = venv.reset(td)
-    torch.testing.assert_close(again[keys.STATE][0], before[0], rtol=0, atol=0)
-    assert not torch.equal(again[keys.STATE][1], out[keys.STATE][1])  # reset twice: a new random reset
-    # rollouts run through episode ends (torchrl drives the resets; gymnasium's autoreset is off)
-    short = tasks.make_vector_env("reach_block", 2, seed=0, image_size=32, max_steps=3)
+    # an all-False mask resets nothing
+    same = venv._reset(TensorDict({"_reset": torch.zeros(2, 1, dtype=torch.bool)}, batch_size=[2]))
+    torch.testing.assert_close(same[keys.STATE], out[keys.STATE], rtol=0, atol=0)
+
+
+def test_vector_env_workers_out_of_step_reset_on_their_own_episode_ends():
+    env = tasks.make_vector_env("reach_block", 2, seed=0, image_size=32, max_steps=3)
     try:
-        ro = short.rollout(7, break_when_any_done=False)
-        assert ro.batch_size == (2, 7)
-        done = ro["next", "done"].squeeze(-1)
-        assert done[:, 2].all() and done[:, 5].all() and done.sum() == 4
+        td = env.reset()
+        td["action"] = torch.zeros(2, 8)
+        td = env.step(td)["next"]  # both at step 1
+        td.set("_reset", torch.tensor([[False], [True]]))
+        td = env.reset(td)  # worker 1 back to step 0: the two episodes are now one step apart
+        dones, _ = _step_and_maybe_reset(env, td, 7)
+        # worker 0 ends after 2 more steps, then every 3; worker 1 one step later. Resetting all
+        # workers on any done (or none) would put both on the same beat.
+        assert dones[:, 0].nonzero().flatten().tolist() == [1, 4]
+        assert dones[:, 1].nonzero().flatten().tolist() == [2, 5]
     finally:
-        short.close()
+        env.close()
+
+
+def test_vector_env_partial_steps_are_refused_not_silently_run(venv):
+    td = venv.reset()
+    td["action"] = torch.zeros(2, 8)
+    td["_step"] = torch.tensor([[True], [False]])
+    with pytest.raises(NotImplementedError, match="partial steps"):
+        venv.step(td)
 
 
 def test_vector_env_variation_is_broadcast_and_matches_task_env(venv):
     single = tasks.make_env("reach_block", **KW)
     try:
+        with pytest.raises(ValueError, match="out of range"):  # checked in the parent: no worker dies
+            venv.set_variation(16)
+        assert venv.reset().device == torch.device("cpu")
         venv.set_variation(5)
         single.set_variation(5)
         td, ref = venv.reset(), single.reset()
@@ -109,24 +136,42 @@ def test_vector_env_counts_safety_interventions_per_worker(venv):
     assert after[0]["nonfinite"] == before[0]["nonfinite"] + 1 and after[1]["nonfinite"] == before[1]["nonfinite"]
     assert td["safety_violation"].squeeze(-1).tolist() == [True, False]
     assert torch.isfinite(td[keys.STATE]).all()
+    # a partial reset of worker 1 leaves worker 0's episode flag as it was
+    out = venv._reset(TensorDict({"_reset": torch.tensor([[False], [True]])}, batch_size=[2]))
+    assert out["safety_violation"].squeeze(-1).tolist() == [True, False]
+    assert not venv.reset()["safety_violation"].any()
 
 
-def test_vector_env_reports_a_killed_worker_instead_of_hanging():
+@pytest.mark.timeout(60)
+def test_vector_env_reports_a_killed_worker_instead_of_hanging_and_still_closes():
     env = tasks.make_vector_env("reach_block", 2, seed=0, image_size=32)
+    procs = list(env._venv.processes)
+    td = env.reset()
+    os.kill(procs[1].pid, signal.SIGKILL)
+    procs[1].join(5)
+    t0 = time.monotonic()
+    with pytest.raises((EOFError, BrokenPipeError, ConnectionError, RuntimeError)):
+        env.step(env.rand_action(td))
+    assert time.monotonic() - t0 < 10
+    env.close()  # does not raise, and the surviving worker is stopped too
+    assert not any(p.is_alive() for p in procs)
+
+
+@pytest.mark.timeout(60)
+def test_vector_env_times_out_on_a_hung_worker():
+    env = tasks.make_vector_env("reach_block", 1, seed=0, image_size=32, timeout=2.0)
+    procs = list(env._venv.processes)
     try:
         td = env.reset()
-        proc = env._venv.processes[1]
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.join(5)
+        os.kill(procs[0].pid, signal.SIGSTOP)  # alive, but never answers
         t0 = time.monotonic()
-        with pytest.raises((EOFError, BrokenPipeError, ConnectionError, RuntimeError)):
+        with pytest.raises(Exception, match="timed out"):
             env.step(env.rand_action(td))
         assert time.monotonic() - t0 < 10
     finally:
-        try:
-            env.close(raise_if_closed=False)
-        except Exception:  # noqa: BLE001 - gymnasium may already have torn the pool down
-            pass
+        os.kill(procs[0].pid, signal.SIGCONT)
+        env.close()
+    assert not any(p.is_alive() for p in procs)
 
 
 def test_make_vector_env_rejects_an_unknown_task_and_zero_workers():
