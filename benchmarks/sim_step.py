@@ -17,7 +17,8 @@ actions drawn before the clock starts; the 1- and 2-worker envs alternate blocks
 steps and each rate is its fastest block): ``tasks.make_parallel_env`` (torchrl ParallelEnv, spawn,
 with a parent that sleeps while it waits), torchrl's stock ``ParallelEnv`` (whose parent
 spin-waits), and ``tasks.make_vector_env`` (gymnasium ``AsyncVectorEnv`` workers behind the same
-torchrl keys and specs). Beside them, 1 and 2 independent processes each step their own
+torchrl keys and specs), with its workers' default spinning wait and with ``spin_s=0``
+("vecblk"). Beside them, 1 and 2 independent processes each step their own
 ``TaskEnv`` ("indep": the same random actions from random resets, no parent, no communication,
 started together and timed over one common window): what two free-running simulators get from the
 machine at that moment, against which the lock-step batched envs can be read. The 2-vs-1 ratios need two idle cores.
@@ -42,6 +43,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import tasks  # noqa: E402
+from tasks.vector import SPIN_S  # noqa: E402
 
 SIZE = 224
 ENV_KW = dict(cameras=("wrist",), image_size=SIZE, max_steps=10**9)  # every loop's env
@@ -128,7 +130,8 @@ def bench_single(task: str, rounds: int, block: int) -> dict:
             "bare_wall": block / min(wall_bare), "env_wall": block / min(wall_env)}
 
 
-PARALLEL_KINDS = ("task", "stock", "vector")  # TaskParallelEnv, torchrl's ParallelEnv, TaskVectorEnv
+PARALLEL_KINDS = ("task", "stock", "vector", "vecblk")  # TaskParallelEnv, torchrl's ParallelEnv, TaskVectorEnv
+# with its workers' spinning wait, TaskVectorEnv with gymnasium's blocking wait (spin_s=0)
 COLUMNS = PARALLEL_KINDS + ("indep",)  # + independent processes: the ceiling
 
 
@@ -137,8 +140,8 @@ def _batched_env(task: str, workers: int, kind: str):
 
     if kind == "stock":
         return ParallelEnv(workers, functools.partial(tasks.make_env, task, seed=0, **ENV_KW))
-    if kind == "vector":
-        return tasks.make_vector_env(task, workers, seed=0, **ENV_KW)
+    if kind in ("vector", "vecblk"):
+        return tasks.make_vector_env(task, workers, seed=0, spin_s=0.0 if kind == "vecblk" else SPIN_S, **ENV_KW)
     return tasks.make_parallel_env(task, workers, seed=0, **ENV_KW)
 
 
@@ -147,7 +150,8 @@ def bench_parallel(task: str, kind: str, rounds: int, block: int) -> tuple[float
 
     Kinds: ``"task"`` (``tasks.make_parallel_env``: torchrl's ``ParallelEnv`` with a parent that
     sleeps), ``"stock"`` (torchrl's own ``ParallelEnv``, whose parent spin-waits), ``"vector"``
-    (``tasks.make_vector_env``: gymnasium ``AsyncVectorEnv`` workers). Both envs are started first;
+    (``tasks.make_vector_env``: gymnasium ``AsyncVectorEnv`` workers, spinning wait) or ``"vecblk"``
+    (the same with gymnasium's blocking wait, ``spin_s=0``). Both envs are started first;
     then blocks of ``block`` steps alternate between them for ``rounds`` rounds, and each rate is its
     fastest block (as for the single-env loops). The random actions are drawn before the clock starts.
     """

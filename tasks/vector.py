@@ -36,6 +36,8 @@ Example:
 from __future__ import annotations
 
 import functools
+import os
+import time
 
 import gymnasium
 import numpy as np
@@ -48,7 +50,9 @@ from mvp_tr.keys import (ACTION, DONE, REWARD, SAFETY_VIOLATION, SUCCESS, TERMIN
 from tasks.base import check_variation
 from tasks.torchrl_env import output_td, skip_step_proc_data
 
-__all__ = ["TaskVectorEnv", "make_vector_env"]
+__all__ = ["TaskVectorEnv", "make_vector_env", "SPIN_S"]
+
+SPIN_S = 0.001  # default spinning wait of a worker between commands (s)
 
 
 def _gym_task(name: str, cfg: dict):
@@ -56,6 +60,34 @@ def _gym_task(name: str, cfg: dict):
     from tasks.gym_env import TaskGymEnv
 
     return TaskGymEnv(name, **cfg)
+
+
+class _SpinningPipe:
+    """A worker's end of its command pipe whose ``recv`` polls for up to ``spin_s`` (yielding the
+    CPU between polls) before it blocks; everything else is the pipe's own."""
+
+    def __init__(self, pipe, spin_s: float):
+        self._pipe, self._spin_s = pipe, spin_s
+
+    def recv(self):
+        pipe = self._pipe
+        if not pipe.poll(0):
+            end = time.perf_counter() + self._spin_s
+            while time.perf_counter() < end and not pipe.poll(0):
+                os.sched_yield()
+        return pipe.recv()
+
+    def __getattr__(self, name):
+        return getattr(self._pipe, name)
+
+
+def _spinning_worker(index, env_fn, pipe, parent_pipe, shared_memory, error_queue, autoreset_mode, semaphore,
+                     *, spin_s: float):
+    """gymnasium's own worker loop, reading its commands through a :class:`_SpinningPipe`."""
+    from gymnasium.vector.async_vector_env import _async_worker
+
+    _async_worker(index, env_fn, _SpinningPipe(pipe, spin_s), parent_pipe, shared_memory, error_queue, autoreset_mode,
+                  semaphore)
 
 
 class TaskVectorEnv(EnvBase):
@@ -68,6 +100,9 @@ class TaskVectorEnv(EnvBase):
         context: multiprocessing start method of the workers (``"spawn"``: safe with EGL and torch).
         timeout: seconds a reset or step may take before ``multiprocessing.TimeoutError``
             (default: torchrl's ``BATCHED_PIPE_TIMEOUT``, as for ``ParallelEnv``).
+        spin_s: after each command a worker polls for the next one this long (yielding the CPU
+            between polls) before it blocks. A core that idles between steps runs the next step
+            slower on the machines measured here; ``0`` keeps gymnasium's blocking wait.
         **cfg: as for :func:`tasks.make_core` (``cameras``, ``image_size``, ``max_steps``,
             ``render_quality``, ``max_delta``, ...).
 
@@ -78,7 +113,7 @@ class TaskVectorEnv(EnvBase):
     _step_proc_data = skip_step_proc_data
 
     def __init__(self, name: str, num_workers: int = 2, *, device="cpu", context: str = "spawn",
-                 timeout: float | None = None, **cfg):
+                 timeout: float | None = None, spin_s: float = SPIN_S, **cfg):
         import tasks
         from tasks.torchrl_env import TaskEnv
 
@@ -96,9 +131,13 @@ class TaskVectorEnv(EnvBase):
         self.max_steps, self.num_variations = meta.max_steps, meta.num_variations
         meta.close()
         self.timeout = BATCHED_PIPE_TIMEOUT if timeout is None else float(timeout)
+        if spin_s < 0:
+            raise ValueError(f"spin_s={spin_s}; need >= 0")
+        self.spin_s = float(spin_s)
+        worker = functools.partial(_spinning_worker, spin_s=self.spin_s) if self.spin_s > 0 else None
         self._venv = gymnasium.vector.AsyncVectorEnv(
             [functools.partial(_gym_task, name, dict(cfg)) for _ in range(num_workers)], shared_memory=True,
-            copy=False, context=context, autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED)
+            copy=False, context=context, autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED, worker=worker)
         # each worker's last success / safety flags: rows a partial reset leaves alone keep theirs
         self._success = torch.zeros(num_workers, 1, dtype=torch.bool)
         self._violation = torch.zeros(num_workers, 1, dtype=torch.bool)

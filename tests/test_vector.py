@@ -174,8 +174,40 @@ def test_vector_env_times_out_on_a_hung_worker():
     assert not any(p.is_alive() for p in procs)
 
 
+def _cpu_seconds(pid: int) -> float:
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/stat"), reason="reads worker CPU time from /proc (Linux)")
+def test_vector_env_spinning_wait_is_bounded_and_changes_no_result(venv):
+    assert venv.spin_s > 0  # the default: workers poll a moment for the next command, then block
+    blocking = tasks.make_vector_env("reach_block", 2, seed=3, spin_s=0.0, **KW)
+    try:
+        venv.set_seed(3)
+        acts = _actions(2, 3, seed=2)
+        states = []
+        for env in (venv, blocking):
+            td = env.reset()
+            for a in acts:
+                td["action"] = a
+                td = env.step(td)["next"]
+            states.append(td[keys.STATE])
+        torch.testing.assert_close(states[0], states[1], rtol=0, atol=0)
+        # an idle spinning worker stops spinning after spin_s: ~no CPU over half a second
+        pids = [p.pid for p in venv._venv.processes]
+        before = [_cpu_seconds(p) for p in pids]
+        time.sleep(0.5)
+        used = [_cpu_seconds(p) - b for p, b in zip(pids, before)]
+        assert max(used) < 0.1, used
+    finally:
+        blocking.close()
+
+
 def test_make_vector_env_rejects_an_unknown_task_and_zero_workers():
     with pytest.raises(ValueError, match="unknown task"):
         tasks.make_vector_env("no_such_task", 2)
     with pytest.raises(ValueError, match="num_workers"):
         TaskVectorEnv("reach_block", 0)
+    with pytest.raises(ValueError, match="spin_s"):
+        TaskVectorEnv("reach_block", 1, spin_s=-1.0)
