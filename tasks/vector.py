@@ -81,13 +81,12 @@ class _SpinningPipe:
         return getattr(self._pipe, name)
 
 
-def _spinning_worker(index, env_fn, pipe, parent_pipe, shared_memory, error_queue, autoreset_mode, semaphore,
-                     *, spin_s: float):
-    """gymnasium's own worker loop, reading its commands through a :class:`_SpinningPipe`."""
+def _spinning_worker(index, env_fn, pipe, *rest, spin_s: float):
+    """gymnasium's own worker loop, reading its commands through a :class:`_SpinningPipe` (the other
+    arguments, which vary across gymnasium 1.x versions, are passed through as they come)."""
     from gymnasium.vector.async_vector_env import _async_worker
 
-    _async_worker(index, env_fn, _SpinningPipe(pipe, spin_s), parent_pipe, shared_memory, error_queue, autoreset_mode,
-                  semaphore)
+    _async_worker(index, env_fn, _SpinningPipe(pipe, spin_s), *rest)
 
 
 class TaskVectorEnv(EnvBase):
