@@ -21,7 +21,8 @@ torchrl keys and specs), with its workers' default spinning wait and with ``spin
 ("vecblk"). Beside them, 1 and 2 independent processes each step their own
 ``TaskEnv`` ("indep": the same random actions from random resets, no parent, no communication,
 started together and timed over one common window): what two free-running simulators get from the
-machine at that moment, against which the lock-step batched envs can be read. The 2-vs-1 ratios need two idle cores.
+machine at that moment, against which the lock-step batched envs can be read. The 2-vs-1 ratios
+need two idle cores.
 
 Usage:
     python -m benchmarks.sim_step [--tasks reach_block close_fridge] [--rounds 20] [--block 25]
@@ -90,6 +91,14 @@ class BareLoop:
         self.core.close()
 
 
+def _run(env, td, actions):
+    """Step ``env`` through ``actions`` from ``td``; returns the last ``"next"`` TensorDict."""
+    for a in actions:
+        td["action"] = a
+        td = env.step(td)["next"]
+    return td
+
+
 class EnvLoop:
     """The same control steps through the torchrl TaskEnv (safety layer, observation, TensorDicts)."""
 
@@ -104,12 +113,8 @@ class EnvLoop:
         actions = torch.zeros(steps, 8)
         actions[:, :7] = torch.as_tensor(np.diff(targets, axis=0), dtype=torch.float32)  # deltas, within the cap
         self.t += steps
-        td, env = self.td, self.env
         t0, c0 = time.perf_counter(), time.thread_time()
-        for i in range(steps):
-            td["action"] = actions[i]
-            td = env.step(td)["next"]
-        self.td = td
+        self.td = _run(self.env, self.td, actions)
         return time.perf_counter() - t0, time.thread_time() - c0
 
     def close(self):
@@ -132,7 +137,7 @@ def bench_single(task: str, rounds: int, block: int) -> dict:
 
 PARALLEL_KINDS = ("task", "stock", "vector", "vecblk")  # TaskParallelEnv, torchrl's ParallelEnv, TaskVectorEnv
 # with its workers' spinning wait, TaskVectorEnv with gymnasium's blocking wait (spin_s=0)
-COLUMNS = PARALLEL_KINDS + ("indep",)  # + independent processes: the ceiling
+COLUMNS = PARALLEL_KINDS + ("indep",)  # + free-running independent processes
 
 
 def _batched_env(task: str, workers: int, kind: str):
@@ -159,20 +164,13 @@ def bench_parallel(task: str, kind: str, rounds: int, block: int) -> tuple[float
     try:
         for n in (1, 2):
             envs[n] = env = _batched_env(task, n, kind)
-            td = env.reset()
-            for _ in range(5):  # warm-up
-                td["action"] = env.action_spec.rand()
-                td = env.step(td)["next"]
-            tds[n] = td
+            tds[n] = _run(env, env.reset(), [env.action_spec.rand() for _ in range(5)])  # warm-up
         for _ in range(rounds):
             for n, env in envs.items():
-                actions, td = [env.action_spec.rand() for _ in range(block)], tds[n]
+                actions = [env.action_spec.rand() for _ in range(block)]
                 t0 = time.perf_counter()
-                for a in actions:
-                    td["action"] = a
-                    td = env.step(td)["next"]
+                tds[n] = _run(env, tds[n], actions)
                 best[n] = max(best[n], n * block / (time.perf_counter() - t0))
-                tds[n] = td
         return best[1], best[2]
     finally:
         for env in envs.values():
@@ -182,16 +180,11 @@ def bench_parallel(task: str, kind: str, rounds: int, block: int) -> tuple[float
 def _independent_worker(task: str, seed: int, steps: int, start, out) -> None:
     torch.set_num_threads(1)
     env = tasks.make_env(task, seed=seed, **ENV_KW)
-    td = env.reset()
     actions = [env.action_spec.rand() for _ in range(steps + 5)]
-    for a in actions[:5]:  # warm-up
-        td["action"] = a
-        td = env.step(td)["next"]
+    td = _run(env, env.reset(), actions[:5])  # warm-up
     start.wait()  # every process is built and warm: all start together
     t0 = time.monotonic()  # CLOCK_MONOTONIC: one clock for all processes
-    for a in actions[5:]:
-        td["action"] = a
-        td = env.step(td)["next"]
+    _run(env, td, actions[5:])
     out.put((t0, time.monotonic()))
     env.close()
 

@@ -119,6 +119,8 @@ class TaskVectorEnv(EnvBase):
         num_workers = int(num_workers)
         if num_workers < 1:
             raise ValueError(f"num_workers={num_workers}; need at least 1")
+        if spin_s < 0:
+            raise ValueError(f"spin_s={spin_s}; need >= 0")
         meta = TaskEnv(tasks.make_core(name, **cfg), device=device)  # specs and attributes, never stepped
         super().__init__(device=device, batch_size=torch.Size([num_workers]))
         self.observation_spec = meta.observation_spec.expand(num_workers).clone()
@@ -130,8 +132,6 @@ class TaskVectorEnv(EnvBase):
         self.max_steps, self.num_variations = meta.max_steps, meta.num_variations
         meta.close()
         self.timeout = BATCHED_PIPE_TIMEOUT if timeout is None else float(timeout)
-        if spin_s < 0:
-            raise ValueError(f"spin_s={spin_s}; need >= 0")
         self.spin_s = float(spin_s)
         worker = functools.partial(_spinning_worker, spin_s=self.spin_s) if self.spin_s > 0 else None
         self._venv = gymnasium.vector.AsyncVectorEnv(
@@ -167,16 +167,17 @@ class TaskVectorEnv(EnvBase):
 
     def _reset(self, tensordict=None, **kwargs) -> TensorDict:
         mask = None if tensordict is None else tensordict.get("_reset", None)
-        options = None
         if mask is not None:
             mask = mask.reshape(self.batch_size[0], -1).any(-1).cpu().numpy()
-            options = None if mask.all() else {"reset_mask": mask}
+        if mask is None or mask.all():
+            rows, options = slice(None), None
+        else:
+            rows, options = torch.from_numpy(mask), {"reset_mask": mask}
         if mask is not None and not mask.any():
             obs = self._venv.observations  # nothing to reset: the current observations
         else:
             self._venv.reset_async(options=options)
             obs, _ = self._venv.reset_wait(timeout=self.timeout)
-        rows = slice(None) if options is None else torch.from_numpy(mask)
         self._success[rows] = False
         self._violation[rows] = False
         false = torch.zeros(self.batch_size[0], 1, dtype=torch.bool)
