@@ -170,7 +170,10 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
         if v.is_floating_point() and not torch.isfinite(torch.as_tensor(v)).all():
             raise ValueError(f"BC data key {k} holds NaN or inf values: fix or drop those frames before training")
     controller = controller_of(policy)
-    controller.set_statistics(torch.as_tensor(data[keys.STATE]), torch.as_tensor(data[keys.ACTION]))
+    # a policy on fixed features reads ("observation", "feature", cam); an end-to-end one reads pixels
+    fixed = [k for k in policy.in_keys if isinstance(k, tuple) and k[:2] == keys.feature_key()[:2]]
+    feature = torch.as_tensor(data[fixed[0]]) if fixed and controller.cfg.normalize_features else None
+    controller.set_statistics(torch.as_tensor(data[keys.STATE]), torch.as_tensor(data[keys.ACTION]), feature=feature)
 
     torch.manual_seed(cfg.seed)
     own = {id(p) for p in controller.parameters()}
@@ -246,11 +249,17 @@ def _read(path: str | Path) -> dict:
     return ck
 
 
+def _saved_controller(ck: dict) -> dict:
+    """The checkpoint's controller config; policies saved before ``normalize_features`` existed had it off."""
+    return {"normalize_features": False, **ck["controller"]}
+
+
 def load_policy_weights(policy: TensorDictModuleBase, path: str | Path) -> TensorDictModuleBase:
     """Load a checkpoint into an existing policy; a different architecture raises CheckpointError."""
     ck = _read(path)
     want = controller_of(policy).cfg.to_dict()
-    diff = {k: (ck["controller"].get(k), v) for k, v in want.items() if ck["controller"].get(k) != v}
+    saved = _saved_controller(ck)
+    diff = {k: (saved.get(k), v) for k, v in want.items() if saved.get(k) != v}
     if diff:
         raise CheckpointError(f"policy checkpoint {path} has another architecture: "
                               + ", ".join(f"{k}={a} (expected {b})" for k, (a, b) in diff.items()))
@@ -264,7 +273,7 @@ def load_policy(path: str | Path, *, encoder: nn.Module | None = None) -> Tensor
     if ck.get("end_to_end") and encoder is None:
         raise ValueError(f"{path} was trained end to end on pixels: pass the encoder "
                          f"({ck['meta'].get('encoder', 'see its meta')}) to load_policy(..., encoder=...)")
-    cfg = ControllerConfig(**ck["controller"])
+    cfg = ControllerConfig(**_saved_controller(ck))
     policy = make_policy(cfg, camera=ck["camera"], encoder=encoder if ck.get("end_to_end") else None)
     strict_load(policy, ck["state_dict"], source=f"policy checkpoint {path}")
     return policy.eval()

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
@@ -40,6 +40,11 @@ class ControllerConfig:
         proj_dim: size of each linear projection before the concat (128 in MVP).
         use_image / use_state: the paper's modality ablation (drop one input).
         normalize: standardise state and action with dataset statistics (off = MVP raw units).
+        normalize_features: also standardise each feature dimension with the training frames'
+            statistics (MVP feeds raw features; on ReachBlock the embedded MAE went from 0/16 to
+            16/16 with this, see the README). Applies to policies trained on fixed (cached)
+            features; :func:`make_policy` turns it off when it prepends an encoder, whose features
+            move while it trains.
     """
 
     feature_dim: int
@@ -50,6 +55,7 @@ class ControllerConfig:
     use_image: bool = True
     use_state: bool = True
     normalize: bool = True
+    normalize_features: bool = True
 
     def __post_init__(self):
         self.hidden = [int(h) for h in self.hidden]
@@ -79,7 +85,9 @@ class MVPController(nn.Module):
         self.state_proj = nn.Linear(cfg.state_dim, cfg.proj_dim)
         self.mlp = MLP(in_features=n_in, out_features=cfg.action_dim, num_cells=cfg.hidden,
                        activation_class=nn.SELU)
-        for name, size in (("state", cfg.state_dim), ("action", cfg.action_dim)):
+        stats = [("state", cfg.state_dim), ("action", cfg.action_dim)]
+        # feature buffers only when used, so policies saved without them keep loading strictly
+        for name, size in stats + ([("feature", cfg.feature_dim)] if cfg.normalize_features else []):
             self.register_buffer(f"{name}_loc", torch.zeros(size))
             self.register_buffer(f"{name}_scale", torch.ones(size))
         self._init_weights()
@@ -92,11 +100,17 @@ class MVPController(nn.Module):
             nn.init.zeros_(m.bias)
 
     @torch.no_grad()
-    def set_statistics(self, state: torch.Tensor, action: torch.Tensor, eps: float = 1e-3) -> None:
-        """Set the standardisation from training data ``state [N, s]`` and ``action [N, a]``."""
-        if not self.cfg.normalize:
-            return
-        for name, x in (("state", state), ("action", action)):
+    def set_statistics(self, state: torch.Tensor, action: torch.Tensor, eps: float = 1e-3,
+                       feature: torch.Tensor | None = None) -> None:
+        """Set the standardisation from training data ``state [N, s]``, ``action [N, a]`` and, with
+        ``normalize_features``, ``feature [N, D]`` (required then)."""
+        todo = [("state", state), ("action", action)] if self.cfg.normalize else []
+        if self.cfg.normalize_features:
+            if feature is None:
+                raise ValueError("normalize_features=true needs the training features: it only works for policies "
+                                 "trained on fixed (cached) features, not end to end")
+            todo.append(("feature", feature))
+        for name, x in todo:
             x = x.reshape(-1, x.shape[-1]).double()
             getattr(self, f"{name}_loc").copy_(x.mean(0).float())
             getattr(self, f"{name}_scale").copy_(x.std(0, unbiased=False).clamp_min(eps).float())
@@ -104,7 +118,10 @@ class MVPController(nn.Module):
     def forward(self, feature: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         parts = []
         if self.cfg.use_image:
-            parts.append(self.feature_proj(feature.float()))                              # [..., 128]
+            f = feature.float()
+            if self.cfg.normalize_features:
+                f = (f - self.feature_loc) / self.feature_scale
+            parts.append(self.feature_proj(f))                                            # [..., 128]
         if self.cfg.use_state:
             parts.append(self.state_proj((state.float() - self.state_loc) / self.state_scale))  # [..., 128]
         out = self.mlp(torch.cat(parts, dim=-1))                                          # [..., a]
@@ -132,6 +149,8 @@ def make_policy(cfg: ControllerConfig, *, camera: str = keys.DEFAULT_CAMERA,
         >>> p(td)["action"].shape
         torch.Size([2, 8])
     """
+    if encoder is not None and cfg.normalize_features:  # its features are not fixed: no statistics to take
+        cfg = replace(cfg, normalize_features=False)
     controller = TensorDictModule(MVPController(cfg), in_keys=[keys.feature_key(camera), keys.STATE],
                                   out_keys=[keys.ACTION])
     if encoder is None:

@@ -10,7 +10,7 @@ from mvp_tr import keys
 from mvp_tr.bc import BCConfig, load_policy, load_policy_weights, param_groups, train_bc, warmup_cosine
 from mvp_tr.checkpoint import CheckpointError, atomic_save
 from mvp_tr.evaluate import Contender, evaluate_protocol
-from mvp_tr.policy import ControllerConfig, MVPController, make_policy
+from mvp_tr.policy import ControllerConfig, MVPController, controller_of, make_policy
 from mvp_tr.report import build_results, plot_success, write_report, write_results
 from mvp_tr.stats import mcnemar_exact, wilson_interval
 from tests.fake_task import PixelEncoder, PointExpert, PointReachEnv
@@ -133,6 +133,44 @@ def test_checkpoint_round_trip_and_wrong_architecture(demo_frames, tmp_path):
     atomic_save({"model": {}}, tmp_path / "junk.pt")
     with pytest.raises(CheckpointError, match="not a mvp_tr policy"):
         load_policy(tmp_path / "junk.pt")
+
+
+def test_feature_standardisation_statistics_switch_and_old_checkpoints(demo_frames, tmp_path):
+    fk = keys.feature_key("wrist")
+    frames = demo_frames.clone()
+    frames[fk] = 50.0 + 0.01 * frames[fk]  # a large shared offset, small frame-to-frame variation
+    policy = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim))  # on by default
+    c = policy.module
+    assert c.cfg.normalize_features
+    res = train_bc(policy, frames, BCConfig(epochs=30, batch_size=64, warmup_epochs=2), out_dir=tmp_path,
+                   progress=False)
+    f = frames[fk].double()
+    torch.testing.assert_close(c.feature_loc, f.mean(0).float())
+    torch.testing.assert_close(c.feature_scale, f.std(0, unbiased=False).clamp_min(1e-3).float())
+    td = frames[:4].select(fk, keys.STATE)
+    manual = c.mlp(torch.cat([c.feature_proj((td[fk] - c.feature_loc) / c.feature_scale),
+                              c.state_proj((td[keys.STATE] - c.state_loc) / c.state_scale)], -1))
+    torch.testing.assert_close(policy(td.clone())["action"], manual * c.action_scale + c.action_loc)
+    torch.testing.assert_close(load_policy(tmp_path / "policy.pt")(td.clone())["action"], policy(td.clone())["action"])
+    # the same data with raw features (MVP) learns far less in the same epochs
+    raw = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim, normalize_features=False))
+    assert "feature_loc" not in raw.module.state_dict()
+    res_raw = train_bc(raw, frames, BCConfig(epochs=30, batch_size=64, warmup_epochs=2), progress=False)
+    assert res.final_loss < 0.3 * res_raw.final_loss, (res.final_loss, res_raw.final_loss)  # measured 0.05x
+    # a policy saved before the switch existed (no key, no buffers) still loads, with it off
+    ck = torch.load(tmp_path / "policy.pt", weights_only=True)
+    ck["controller"].pop("normalize_features")
+    ck["state_dict"] = raw.state_dict()
+    atomic_save(ck, tmp_path / "old.pt")
+    old = load_policy(tmp_path / "old.pt")
+    assert not old.module.cfg.normalize_features
+    load_policy_weights(make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim, normalize_features=False)),
+                        tmp_path / "old.pt")
+    # an encoder inside the policy (end to end) has no fixed features: make_policy turns it off
+    e2e = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim), encoder=PixelEncoder())
+    assert not controller_of(e2e).cfg.normalize_features
+    with pytest.raises(ValueError, match="needs the training features"):
+        c.set_statistics(frames[keys.STATE], frames[keys.ACTION])
 
 
 def test_bc_rejects_nan_and_missing_keys(demo_frames):

@@ -80,15 +80,17 @@ def run_child_killed(data: Path, run: Path, cfg_kw: dict, kill_at: int) -> None:
     assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
 
 
-@pytest.mark.parametrize("checkpoint_every,kill_at,num_workers", [(2, 5, 0), (3, 5, 1)],
-                         ids=["mid_epoch", "epoch_boundary"])
-def test_c1_sigkill_then_resume_equals_uninterrupted(tmp_path, det_torch, checkpoint_every, kill_at, num_workers):
+@pytest.mark.parametrize("checkpoint_every,kill_at,num_workers,amp", [(2, 5, 0, "fp32"), (3, 5, 1, "fp32"),
+                                                                      (2, 5, 0, "auto")],
+                         ids=["mid_epoch", "epoch_boundary", "mid_epoch_amp_auto"])
+def test_c1_sigkill_then_resume_equals_uninterrupted(tmp_path, det_torch, checkpoint_every, kill_at, num_workers, amp):
+    # amp=auto is bf16 autocast on a CPU with AMX / AVX512-BF16 (the recipe's default there), else fp32
     data = image_folder(tmp_path / "imgs")
-    kw = dict(checkpoint_every=checkpoint_every)
+    kw = dict(checkpoint_every=checkpoint_every, amp=amp)
     ref = pretrain(tiny_cfg(data, **kw, data=DataConfig(root=str(data), num_workers=num_workers)),
                    tmp_path / "ref", echo=quiet)
     assert ref["steps"] == 9 and ref["epochs"] == 3
-    child_kw = dict(kw, model=TINY, num_workers=num_workers, epochs=3, batch_size=4, accum_iter=2, amp="fp32",
+    child_kw = dict(kw, model=TINY, num_workers=num_workers, epochs=3, batch_size=4, accum_iter=2,
                     deterministic=True, threads=1, logger="none", progress=False, vis_images=0, blr=1e-2,
                     warmup_epochs=1.0)
     run = tmp_path / "killed"

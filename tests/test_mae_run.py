@@ -14,7 +14,7 @@ from PIL import Image
 
 from mvp_tr.checkpoint import load_state_dict_file, safe_load
 from mvp_tr.mae.data import DataConfig
-from mvp_tr.mae.engine import PretrainConfig, _normalise, pretrain
+from mvp_tr.mae.engine import PretrainConfig, _normalise, pretrain, resolve_amp
 from mvp_tr.mae.model import MAEConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -134,10 +134,12 @@ def test_ddp_two_cpu_processes(tmp_path):
     run = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m",
            "recipes.pretrain", *TINY_OVERRIDES, f"data.root={data}", "data.num_workers=0", "epochs=2",
-           "batch_size=2", "checkpoint_every=2", f"hydra.run.dir={run}", "progress=false", "amp=fp32", "vis_images=0",
+           "batch_size=2", "checkpoint_every=2", f"hydra.run.dir={run}", "progress=false", "vis_images=0",
            "hydra.output_subdir=null", "hydra/job_logging=disabled", "hydra/hydra_logging=disabled"]
     p = subprocess.run(cmd, cwd=tmp_path, env=run_env(), capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, (p.stdout[-2000:], p.stderr[-3000:])
+    amp = resolve_amp("auto", torch.device("cpu"))  # the default amp: bf16 autocast under DDP where the CPU has it
+    assert f"2 process(es), effective batch 4, lr 2.34e-05, {amp}, math attention" in p.stdout, p.stdout[-2000:]
     ckpts = sorted((run / "checkpoints").glob("checkpoint-*.pth"))
     state = safe_load(ckpts[-1])
     # 16 images over 2 ranks, batch 2 per rank -> 4 steps per epoch, 2 epochs
@@ -193,3 +195,21 @@ def test_small_input_vit_tiny_export_loads_into_mae_vit_tiny_at_its_size(tmp_pat
     enc = create_encoder("mae_vit_tiny", weights=res["encoder"], precision="fp32")
     assert enc.cfg.input_size == 112
     torch.testing.assert_close(enc(x), want, atol=1e-5, rtol=1e-5)
+
+
+def test_bf16_loss_curve_follows_fp32(tmp_path):
+    # "the loss curve matching fp32 within noise": bf16 autocast against fp32, same seed, data and schedule
+    data = image_folder(tmp_path / "imgs", 64, size=(32, 32))
+    curves = {}
+    for amp in ("fp32", "bf16"):
+        cfg = PretrainConfig(model=MAEConfig(arch="custom", img_size=32, patch_size=8, embed_dim=64, depth=2,
+                                             num_heads=4, decoder_embed_dim=64, decoder_depth=1, decoder_num_heads=4),
+                             data=DataConfig(root=str(data), num_workers=0), epochs=4, batch_size=16, blr=1e-2,
+                             warmup_epochs=1.0, amp=amp, logger="none", progress=False, vis_images=0, export=False,
+                             threads=1)
+        res = pretrain(cfg, tmp_path / amp, echo=lambda *_: None)
+        curves[amp] = np.array([v for _, v in res["losses"]])
+    ref, b16 = curves["fp32"], curves["bf16"]
+    assert len(ref) == 16 and ref[-4:].mean() < ref[:4].mean() - 0.05  # it does learn
+    assert np.abs(b16 - ref).max() < 1e-2, (b16, ref)  # measured 3e-4
+    assert not np.array_equal(b16, ref)  # bf16 did run

@@ -49,7 +49,8 @@ def embedded_model_config() -> MAEConfig:
 
 @dataclass
 class PretrainConfig:
-    """Everything :func:`pretrain` needs; the defaults are the embedded default run.
+    """Everything :func:`pretrain` needs. The defaults are ``recipes/conf/pretrain.yaml``'s top level
+    (epochs 6, batch 64, blr 1.5e-4); the embedded default run is :func:`embedded_config`.
 
     Args:
         model: :class:`~mvp_tr.mae.model.MAEConfig`.
