@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers import SamplerWithoutReplacement
@@ -170,9 +170,12 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
         if v.is_floating_point() and not torch.isfinite(torch.as_tensor(v)).all():
             raise ValueError(f"BC data key {k} holds NaN or inf values: fix or drop those frames before training")
     controller = controller_of(policy)
-    # a policy on fixed features reads ("observation", "feature", cam); an end-to-end one reads pixels
-    fixed = [k for k in policy.in_keys if isinstance(k, tuple) and k[:2] == keys.feature_key()[:2]]
-    feature = torch.as_tensor(data[fixed[0]]) if fixed and controller.cfg.normalize_features else None
+    # the controller's own feature input, when the policy reads it from the data (fixed features);
+    # an end-to-end policy computes it from pixels inside
+    feature_key = next((m.in_keys[0] for m in policy.modules()
+                        if isinstance(m, TensorDictModule) and m.module is controller), None)
+    feature = (torch.as_tensor(data[feature_key]) if controller.cfg.normalize_features and
+               feature_key is not None and feature_key in policy.in_keys else None)
     controller.set_statistics(torch.as_tensor(data[keys.STATE]), torch.as_tensor(data[keys.ACTION]), feature=feature)
 
     torch.manual_seed(cfg.seed)

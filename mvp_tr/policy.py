@@ -6,7 +6,7 @@ joint state  ─ Linear(s→128) ──┘
 
 Inputs and outputs are in robot units (rad, normalised gripper); the module holds the
 dataset's state / action statistics as buffers so the MLP works on standardised numbers.
-``normalize=False`` gives the MVP code's raw-unit behaviour exactly.
+``normalize=False`` with ``normalize_features=False`` gives the MVP code's raw-unit behaviour exactly.
 """
 
 from __future__ import annotations
@@ -43,8 +43,8 @@ class ControllerConfig:
         normalize_features: also standardise each feature dimension with the training frames'
             statistics (MVP feeds raw features; on ReachBlock the embedded MAE went from 0/16 to
             16/16 with this, see the README). Applies to policies trained on fixed (cached)
-            features; :func:`make_policy` turns it off when it prepends an encoder, whose features
-            move while it trains.
+            features; :func:`make_policy` turns it off whenever it prepends an encoder (trainable or
+            not: BC then sees images, not features to take statistics of).
     """
 
     feature_dim: int
@@ -103,7 +103,10 @@ class MVPController(nn.Module):
     def set_statistics(self, state: torch.Tensor, action: torch.Tensor, eps: float = 1e-3,
                        feature: torch.Tensor | None = None) -> None:
         """Set the standardisation from training data ``state [N, s]``, ``action [N, a]`` and, with
-        ``normalize_features``, ``feature [N, D]`` (required then)."""
+        ``normalize_features``, ``feature [N, D]`` (required then).
+
+        Scales are floored at ``eps``; a feature dimension's also at 1 % of the median feature
+        spread, so a dimension nearly constant in the demos is not blown up at evaluation."""
         todo = [("state", state), ("action", action)] if self.cfg.normalize else []
         if self.cfg.normalize_features:
             if feature is None:
@@ -112,8 +115,10 @@ class MVPController(nn.Module):
             todo.append(("feature", feature))
         for name, x in todo:
             x = x.reshape(-1, x.shape[-1]).double()
+            std = x.std(0, unbiased=False)
+            floor = max(eps, 0.01 * float(std.median())) if name == "feature" else eps
             getattr(self, f"{name}_loc").copy_(x.mean(0).float())
-            getattr(self, f"{name}_scale").copy_(x.std(0, unbiased=False).clamp_min(eps).float())
+            getattr(self, f"{name}_scale").copy_(std.clamp_min(floor).float())
 
     def forward(self, feature: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         parts = []

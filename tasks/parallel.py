@@ -18,6 +18,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import time
 
@@ -59,6 +60,36 @@ class TaskParallelEnv(ParallelEnv):
                 time.sleep(self.sleep_s)
             if polls % self.health_every == 0:
                 self._check_workers(workers_range, flags, index, t0, timeout)
+
+    # torchrl checks for dead workers before each reset / step and then stops the live ones with
+    # terminate(), sleep(0.1 s) and close(); a worker slower than that to exit (a loaded machine)
+    # makes close() raise "Cannot close a process while it is still running" instead of naming the
+    # dead worker. Finish the shutdown and raise what happened.
+    def _step(self, tensordict):
+        try:
+            return super()._step(tensordict)
+        except ValueError as err:
+            self._raise_dead_worker(err)
+
+    def _reset(self, tensordict=None, **kwargs):
+        try:
+            return super()._reset(tensordict, **kwargs)
+        except ValueError as err:
+            self._raise_dead_worker(err)
+
+    def _raise_dead_worker(self, err: ValueError):
+        if "still running" not in str(err):
+            raise err
+        codes = []
+        for w in self._workers:
+            with contextlib.suppress(ValueError):  # already closed by torchrl
+                w.join(2)
+                if w.is_alive():
+                    w.kill()
+                    w.join(5)
+            codes.append(getattr(w, "_popen", None) and w.exitcode)
+        raise RuntimeError(f"a ParallelEnv worker died; all workers are stopped now (exit codes {codes}; "
+                           "None = closed before its code was read)") from err
 
     def _check_workers(self, workers_range, flags, index, t0, timeout) -> None:
         if time.monotonic() - t0 > timeout:

@@ -145,8 +145,10 @@ def test_feature_standardisation_statistics_switch_and_old_checkpoints(demo_fram
     res = train_bc(policy, frames, BCConfig(epochs=30, batch_size=64, warmup_epochs=2), out_dir=tmp_path,
                    progress=False)
     f = frames[fk].double()
+    std = f.std(0, unbiased=False)
+    floor = max(1e-3, 0.01 * float(std.median()))
     torch.testing.assert_close(c.feature_loc, f.mean(0).float())
-    torch.testing.assert_close(c.feature_scale, f.std(0, unbiased=False).clamp_min(1e-3).float())
+    torch.testing.assert_close(c.feature_scale, std.clamp_min(floor).float())
     td = frames[:4].select(fk, keys.STATE)
     manual = c.mlp(torch.cat([c.feature_proj((td[fk] - c.feature_loc) / c.feature_scale),
                               c.state_proj((td[keys.STATE] - c.state_loc) / c.state_scale)], -1))
@@ -171,6 +173,13 @@ def test_feature_standardisation_statistics_switch_and_old_checkpoints(demo_fram
     assert not controller_of(e2e).cfg.normalize_features
     with pytest.raises(ValueError, match="needs the training features"):
         c.set_statistics(frames[keys.STATE], frames[keys.ACTION])
+    # a feature dimension constant in the demos gets 1 % of the median spread as its scale, not 1e-3
+    small = MVPController(ControllerConfig(feature_dim=4))
+    feats = torch.randn(200, 4, generator=torch.Generator().manual_seed(0)) * torch.tensor([1.0, 1.0, 1.0, 0.0]) + 5
+    small.set_statistics(torch.randn(200, 8), torch.randn(200, 8), feature=feats)
+    std = feats.double().std(0, unbiased=False)
+    assert small.feature_scale[3].item() == pytest.approx(0.01 * float(std.median()), rel=1e-5)
+    torch.testing.assert_close(small.feature_scale[:3], std[:3].float())
 
 
 def test_bc_rejects_nan_and_missing_keys(demo_frames):

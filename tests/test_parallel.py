@@ -89,6 +89,32 @@ def test_parallel_env_reports_a_killed_worker_instead_of_hanging():
             pass
 
 
+def test_parallel_env_names_a_dead_worker_when_the_shutdown_races(monkeypatch):
+    import torchrl.envs.batched_envs as batched
+
+    env = tasks.make_parallel_env("reach_block", 2, seed=0, image_size=32)
+    try:
+        td = env.reset()
+        live, dead = env._workers
+        os.kill(dead.pid, signal.SIGKILL)
+        dead.join(5)
+
+        def racing_check(processes):  # torchrl's dead-worker check when a live worker is slow to exit
+            os.kill(live.pid, signal.SIGSTOP)
+            live.terminate()
+            live.close()  # ValueError: still running
+
+        monkeypatch.setattr(batched, "_check_for_faulty_process", racing_check)
+        with pytest.raises(RuntimeError, match="a ParallelEnv worker died"):
+            env.step(env.rand_action(td))
+        assert not live.is_alive() and live.exitcode in (-signal.SIGTERM, -signal.SIGKILL)
+    finally:
+        try:
+            env.close(raise_if_closed=False)
+        except Exception:  # noqa: BLE001 - the pool is already torn down after a dead worker
+            pass
+
+
 def test_make_parallel_env_rejects_an_unknown_task():
     with pytest.raises(ValueError, match="unknown task"):
         tasks.make_parallel_env("no_such_task", 2)

@@ -33,7 +33,7 @@ encoder_defs:
 controller:
   hidden: null               # null = the task's: [256,128,64]; [512,256,128] for pick_sink
   proj_dim: 128
-  normalize: true            # false = MVP's raw units
+  normalize: true            # state and action; false (with normalize_features: false) = MVP's raw units
   normalize_features: true   # standardise frozen features per dimension too; false = MVP's raw features
 
 bc:                          # frozen encoders, cached features (MVP: 400 epochs, 40 warm-up)
