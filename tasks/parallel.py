@@ -80,16 +80,16 @@ class TaskParallelEnv(ParallelEnv):
     def _raise_dead_worker(self, err: ValueError):
         if "still running" not in str(err):
             raise err
-        codes = []
-        for w in self._workers:
-            with contextlib.suppress(ValueError):  # already closed by torchrl
+        codes = {}
+        for i, w in enumerate(self._workers):
+            with contextlib.suppress(ValueError):  # closed by torchrl already: nothing left to stop or read
                 w.join(2)
                 if w.is_alive():
                     w.kill()
                     w.join(5)
-            codes.append(getattr(w, "_popen", None) and w.exitcode)
-        raise RuntimeError(f"a ParallelEnv worker died; all workers are stopped now (exit codes {codes}; "
-                           "None = closed before its code was read)") from err
+                codes[i] = w.exitcode
+        raise RuntimeError(f"a ParallelEnv worker died; all workers are stopped now (exit codes by worker "
+                           f"{codes})") from err
 
     def _check_workers(self, workers_range, flags, index, t0, timeout) -> None:
         if time.monotonic() - t0 > timeout:

@@ -15,13 +15,9 @@ from torchrl.envs.utils import check_env_specs
 import tasks
 from mvp_tr import keys
 from tasks.vector import TaskVectorEnv
+from tests.test_parallel import _actions
 
 KW = dict(image_size=32, max_steps=50)
-
-
-def _actions(n, steps, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    return (torch.rand(steps, n, 8, generator=g) - 0.5) * 0.1  # within the 0.1 rad cap
 
 
 @pytest.fixture(scope="module")
