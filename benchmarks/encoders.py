@@ -9,8 +9,10 @@ Tables (issue 3, item 8):
    input size through ``EncoderTransform`` (preprocessing included) vs the bare backbone forward on
    already-preprocessed float tensors (target >= 0.9x);
 2. ViT-B in bf16 (our ``precision="bf16"`` path through the transform) vs bare timm
-   ``vit_base_patch16_224`` under bf16 autocast (target >= 1.5x), plus achieved GFLOP/s as a fraction
-   of the bf16 matmul peak measured here;
+   ``vit_base_patch16_224`` under bf16 autocast (target >= 1.5x), timm measured twice: interleaved
+   with ours in this process (which keeps freed memory, as the recipes set it up) and in a fresh
+   process with glibc as it comes (as a user runs timm); plus achieved GFLOP/s as a fraction of the
+   bf16 matmul peak measured here;
 3. p50/p99 latency of one wrist frame through frozen ViT-B (precision auto) + the MVP controller
    (target p99 <= 100 ms, half the 5 Hz control period).
 
@@ -26,6 +28,8 @@ import sys
 import time
 
 import torch
+
+from benchmarks import in_fresh_process
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -116,6 +120,21 @@ def fp32_table(labels, batches, repeats, device):
     return rows
 
 
+def _timm_autocast_worker(bs: int, repeats: int, device: str, out) -> None:
+    """Bare timm ViT-B/16 under bf16 autocast as a user runs it: own process, glibc as it comes."""
+    import timm
+
+    model = timm.create_model("vit_base_patch16_224", pretrained=False, num_classes=0).eval().to(device)
+    x = torch.randn(bs, 3, 224, 224, device=device)
+
+    def call():
+        with torch.no_grad(), torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16):
+            model(x)
+        _sync(device)
+
+    out.put(_paired(call, call, bs, repeats)[0])
+
+
 def bf16_table(batches, repeats, device):
     import timm
 
@@ -137,9 +156,11 @@ def bf16_table(batches, repeats, device):
             _sync(device)
 
         r_o, r_t = _paired(_through(t, _td(imgs), device), timm_autocast, bs, repeats)
+        r_f = in_fresh_process(_timm_autocast_worker, bs, repeats, device)
         gflops = r_o * fp / 1e9
-        rows.append((bs, r_o, r_t, r_o / r_t, gflops, gflops / peak))
-        print(f"  ViT-B bf16 bs {bs}: ours {r_o:.1f} img/s, timm autocast {r_t:.1f} img/s", file=sys.stderr)
+        rows.append((bs, r_o, r_t, r_o / r_t, gflops, gflops / peak, r_f, r_o / r_f))
+        print(f"  ViT-B bf16 bs {bs}: ours {r_o:.1f} img/s, timm autocast {r_t:.1f} img/s (same process), "
+              f"{r_f:.1f} img/s (own process)", file=sys.stderr)
     return rows, peak, fp
 
 
@@ -207,10 +228,14 @@ def main(argv=None) -> int:
         b_rows, peak, fp = bf16_table(batches, args.repeats, args.device)
         print(f"\n2. ViT-B bf16: ours (EncoderTransform, precision=bf16) vs bare timm under bf16 autocast "
               f"({fp / 1e9:.1f} GFLOP/img; bf16 matmul peak measured {peak:.0f} GFLOP/s)")
-        print(f"{'batch':>5} {'ours':>8} {'timm ac':>8} {'ratio':>6} {'GFLOP/s':>8} {'of peak':>8}")
-        for bs, r_o, r_t, r, gf, frac in b_rows:
-            print(f"{bs:>5} {r_o:>8.1f} {r_t:>8.1f} {r:>5.2f}x {gf:>8.0f} {frac:>7.0%}")
-        summary.append(f"ViT-B bf16 ours/timm-autocast worst {min(r[3] for r in b_rows):.2f}x (target >= 1.5x)")
+        print("   'same proc.': timm in this process, with the recipes' allocator setting; 'own proc.': timm as a "
+              "user runs it, in a fresh process with glibc as it comes")
+        print(f"{'batch':>5} {'ours':>8} {'timm same proc.':>16} {'ratio':>6} {'timm own proc.':>15} {'ratio':>6} "
+              f"{'GFLOP/s':>8} {'of peak':>8}")
+        for bs, r_o, r_t, r, gf, frac, r_f, r_own in b_rows:
+            print(f"{bs:>5} {r_o:>8.1f} {r_t:>16.1f} {r:>5.2f}x {r_f:>15.1f} {r_own:>5.2f}x {gf:>8.0f} {frac:>7.0%}")
+        summary.append(f"ViT-B bf16 ours/timm-autocast worst {min(r[7] for r in b_rows):.2f}x vs timm in its own "
+                       f"process, {min(r[3] for r in b_rows):.2f}x vs timm in ours (target >= 1.5x)")
     if 3 in sections:
         p50, p99, prec = latency(args.frames, args.device)
         print(f"\n3. one wrist frame through frozen ViT-B ({prec}) + MVP controller: p50 {p50:.1f} ms, p99 {p99:.1f} ms "

@@ -30,6 +30,8 @@ import time
 
 import torch
 
+from benchmarks import in_fresh_process
+
 REF_BF16 = {"vit_small": 11.0, "vit_tiny": 11.6}  # MAE repo on an idle machine of this kind (issue 5)
 REF_FP32 = {"vit_small": 4.8, "vit_tiny": 5.4}
 WAYS = ("mae_repo", "ours")
@@ -78,25 +80,9 @@ def _rate_worker(way: str, arch: str, bf16: bool, batch: int, steps: int, out) -
     out.put((batch / dt, fc.get_total_flops() / 1e9))
 
 
-def _in_fresh_process(target, *args):
-    import torch.multiprocessing as mp
-
-    ctx = mp.get_context("spawn")
-    q = ctx.SimpleQueue()
-    p = ctx.Process(target=target, args=(*args, q))
-    p.start()
-    while p.is_alive() and q.empty():  # read before joining; a child that dies early leaves it empty
-        time.sleep(0.05)
-    out = None if q.empty() else q.get()
-    p.join()
-    if p.exitcode != 0 or out is None:
-        raise RuntimeError(f"benchmark process {target.__name__}{args} failed with exit code {p.exitcode}")
-    return out
-
-
 def train_rate(way: str, arch: str, bf16: bool, batch: int = 32, steps: int = 2) -> tuple[float, float]:
     """(img/s, GFLOP per step) of fwd + bwd + AdamW step at 224 px, in a fresh process."""
-    return _in_fresh_process(_rate_worker, way, arch, bf16, batch, steps)
+    return in_fresh_process(_rate_worker, way, arch, bf16, batch, steps)
 
 
 def _ddp_worker(rank: int, world: int, port: int, steps: int, batch: int, out):

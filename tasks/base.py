@@ -31,6 +31,7 @@ GRIPPER_TRAVEL = 0.0425  # m each finger moves from open (85 mm gap) to closed
 ROBOTS = ("embedded", "menagerie")  # robot models a task can be built with (tasks/menagerie.py)
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 RENDER_QUALITIES = ("fast", "high")
+PARKED_GROUP = 5  # geom group of parked bodies (Task.park_body): not drawn by MuJoCo's default scene option
 
 
 def check_variation(k, num_variations: int) -> int | None:
@@ -236,6 +237,7 @@ class Task:
         self.target = np.append(HOME, 0.0)  # [8] absolute joint targets (rad) + gripper (0..1)
         self.steps = 0
         self._renderer: mujoco.Renderer | None = None
+        self._parked: dict[int, tuple] = {}  # body id -> its own collision, group and gravcomp settings
 
     # ---- to implement by each task -------------------------------------------------------------
     def add_objects(self, spec: mujoco.MjSpec) -> None:
@@ -397,10 +399,40 @@ class Task:
                       contype=1, conaffinity=3, friction=friction, **geom)
 
     def set_free_body(self, body: str, pos, yaw: float = 0.0) -> None:
-        """Place a free-joint body at ``pos`` [3] with rotation ``yaw`` (rad) about world z, at rest."""
+        """Place a free-joint body at ``pos`` [3] with rotation ``yaw`` (rad) about world z, at rest
+        (a parked body, :meth:`park_body`, is brought back into play first)."""
         m, d = self.model, self.data
+        b = m.body(body).id
+        if b in self._parked:
+            contype, conaffinity, group, body_flags = self._parked.pop(b)
+            geoms = slice(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b])
+            m.geom_contype[geoms], m.geom_conaffinity[geoms], m.geom_group[geoms] = contype, conaffinity, group
+            m.body_contype[b], m.body_conaffinity[b], m.body_gravcomp[b] = body_flags
         jnt = m.body(body).jntadr[0]
         adr, dof = m.jnt_qposadr[jnt], m.jnt_dofadr[jnt]
         d.qpos[adr:adr + 3] = pos
         d.qpos[adr + 3:adr + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
         d.qvel[dof:dof + 6] = 0.0
+
+    def park_body(self, body: str, pos) -> None:
+        """Take a free-joint body out of play at ``pos`` [3]: at rest, gravity-compensated, without
+        contacts and not drawn (its geoms move to group :data:`PARKED_GROUP`).
+
+        Objects a task does not use in an episode (PickFruit's other seven fruits, PickSink's unused
+        clutter) wait like this under the table: resting on the floor they cost ~20 contacts per
+        physics sub-step and, though out of view, their share of every render. The robot's own
+        gravcomp bodies make MuJoCo apply ``body_gravcomp`` at run time. :meth:`set_free_body`
+        restores the body's contacts, group and gravcomp.
+        """
+        self.set_free_body(body, pos)  # at rest, and with its own settings if it was parked already
+        m = self.model
+        if not m.ngravcomp:  # MuJoCo skips body_gravcomp unless some body had it at compile time
+            raise RuntimeError(f"park_body({body!r}): the scene has no gravcomp body, so a parked body would fall")
+        b = m.body(body).id
+        geoms = slice(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b])
+        self._parked[b] = (m.geom_contype[geoms].copy(), m.geom_conaffinity[geoms].copy(), m.geom_group[geoms].copy(),
+                           (m.body_contype[b], m.body_conaffinity[b], m.body_gravcomp[b]))
+        m.geom_contype[geoms] = m.geom_conaffinity[geoms] = 0
+        m.body_contype[b] = m.body_conaffinity[b] = 0
+        m.geom_group[geoms] = PARKED_GROUP
+        m.body_gravcomp[b] = 1.0

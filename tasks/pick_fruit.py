@@ -16,8 +16,8 @@
   strawberry  ellipsoid + green calyx                          4.0 x 4.8    red
   ========== ================================================ ============ ========
 
-  One fruit is on the table per episode; the other seven wait on the floor under the table
-  (out of both cameras' view).
+  One fruit is on the table per episode; the other seven wait under the table, out of both
+  cameras' view, parked (:meth:`tasks.base.Task.park_body`: no contacts, no gravity, not drawn).
 * Random resets: the fruit's position uniformly in x in [0.35, 0.55] m, y in [-0.10, 0.10] m,
   its yaw uniformly in [-90, 90] deg, the robot's joints within ``robot_noise`` of home. The
   fruit is **balanced**: each reset takes the fruit with the fewest successful episodes so far
@@ -100,7 +100,7 @@ def _horizontal_axis_quat(yaw: float) -> np.ndarray:
 
 
 def _park(i: int, rest_z: float) -> list[float]:
-    """Where fruit ``i`` waits: on the floor under the table, out of both cameras' view."""
+    """Where fruit ``i`` waits, parked: on the floor under the table, out of both cameras' view."""
     return [0.0 + 0.12 * i, 0.35, -0.75 + rest_z]
 
 
@@ -145,7 +145,7 @@ class PickFruit(Task):
             xy, yaw = grid_point(variation, AREA_LOW, AREA_HIGH), math.radians((variation % 4) * 45 - 45)
         for i, (name, spec) in enumerate(FRUIT_SPECS.items()):
             if i != index:
-                self.set_free_body(name, _park(i, spec[0]))
+                self.park_body(name, _park(i, spec[0]))
         self.fruit = FRUITS[index]
         self._rest_z = FRUIT_SPECS[self.fruit][0]
         self.set_free_body(self.fruit, [xy[0], xy[1], self._rest_z], yaw)

@@ -8,7 +8,8 @@
   a spoon and a knife lying on the sink floor. Each reset draws a clutter seed; from it come how
   many of each (1-2 plates, 1-2 mugs, 2-3 pieces of silverware) and where they lie (uniform
   positions and yaws, no two overlapping, none over the bottle): the arrangement varies without
-  bound. Unused pieces wait under the table, out of view. Clutter collides through hidden boxes
+  bound. Unused pieces wait under the table, out of view, parked
+  (:meth:`tasks.base.Task.park_body`). Clutter collides through hidden boxes
   (box-box contacts rest flat), drawn as cylinders/ellipsoids.
 * Random resets: bottle uniformly in x in [0.37, 0.55] m, y in [-0.14, 0.14] m with yaw in
   [-90, 90] deg; a fresh clutter seed from the task RNG; robot joints within ``robot_noise`` of home.
@@ -180,7 +181,7 @@ class PickSink(Task):
         for i, (name, pose) in enumerate(clutter_layout(self.clutter_seed, xy).items()):
             z = REST_Z[_kind(name)]
             if pose is None:
-                self.set_free_body(name, _park(i) + [-0.75 + z - FLOOR])
+                self.park_body(name, _park(i) + [-0.75 + z - FLOOR])
             else:
                 self.set_free_body(name, [pose[0], pose[1], z], pose[2])
 

@@ -148,6 +148,55 @@ def test_pick_fruit_variations_cover_every_fruit_twice():
     assert min(gaps) > 0.3  # every fruit changes the wrist image's mean colour
 
 
+def test_parked_bodies_are_out_of_play_and_come_back_whole():
+    """Unused fruit wait parked: no contacts, no fall, not drawn; placed again they collide as built."""
+    from tasks.base import PARKED_GROUP
+
+    core = tasks.make_core("pick_fruit", image_size=32, seed=0)
+    built = core.model.__copy__()  # collision and group settings as compiled
+    m = core.model
+
+    def geoms(name):
+        b = m.body(name).id
+        return slice(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b])
+
+    core.set_variation(0)
+    core.reset()
+    parked = [f for f in FRUITS if f != core.fruit]
+    start = {f: core.data.body(f).xpos.copy() for f in parked}
+    for _ in range(5):
+        core.step(np.zeros(8, dtype=np.float32))
+    parked_ids = {m.body(f).id for f in parked}
+    touching = {m.geom_bodyid[g] for c in core.data.contact[:core.data.ncon] for g in (c.geom1, c.geom2)}
+    assert not touching & parked_ids  # no contact involves a parked fruit
+    for f in parked:
+        assert np.abs(core.data.body(f).xpos - start[f]).max() < 1e-6  # gravity-compensated, at rest
+        assert (m.geom_contype[geoms(f)] == 0).all() and (m.geom_group[geoms(f)] == PARKED_GROUP).all()
+        assert m.body_gravcomp[m.body(f).id] == 1.0
+    # the renderer's scene holds only the drawn geoms: none of a parked fruit's
+    r = core._renderer
+    drawn = {int(r.scene.geoms[i].objid) for i in range(r.scene.ngeom)
+             if r.scene.geoms[i].objtype == mujoco.mjtObj.mjOBJ_GEOM}
+    assert not drawn & {g for f in parked for g in range(m.ngeom)[geoms(f)]}
+    assert drawn & set(range(m.ngeom)[geoms(core.fruit)])
+    # the next variation's fruit was parked; in play again it has its compiled settings and rests
+    core.set_variation(1)
+    core.reset()
+    fruit = core.fruit
+    assert fruit in parked
+    for field in ("geom_contype", "geom_conaffinity", "geom_group"):
+        np.testing.assert_array_equal(getattr(m, field)[geoms(fruit)], getattr(built, field)[geoms(fruit)])
+    b = m.body(fruit).id
+    assert (m.body_contype[b], m.body_conaffinity[b], m.body_gravcomp[b]) == (
+        built.body_contype[b], built.body_conaffinity[b], built.body_gravcomp[b])
+    z = core.data.body(fruit).xpos[2]
+    for _ in range(5):
+        core.step(np.zeros(8, dtype=np.float32))
+    assert z > 0.0 and abs(core.data.body(fruit).xpos[2] - z) < 0.003  # on the table, held up by contacts
+    assert m.body(fruit).id in {m.geom_bodyid[g] for c in core.data.contact[:core.data.ncon]
+                                for g in (c.geom1, c.geom2)}
+
+
 def test_pick_fruit_collect_is_balanced_despite_failures(tmp_path):
     """16 demos through the real collector with two sabotaged attempts: exactly 2 of each fruit."""
     from mvp_tr.data.episodes import collect_demos
