@@ -1,0 +1,171 @@
+"""The prepared accelerator run: ``python -m benchmarks.gpu [--smoke] [--device cuda]``.
+
+One script for a session that is lent a GPU (issue 5 item 8, issue 3 item 8), sized to finish in
+a few minutes of device time:
+
+1. the card (name, memory, compute capability) and its measured bf16 matmul peak (8192² ``mm``);
+2. MAE pre-training throughput, the engine's GPU settings (bf16 autocast, timm's fused
+   ``scaled_dot_product_attention``, fused AdamW): img/s of forward + backward + step for ViT-B
+   (and ViT-S, ViT-L) with the 512 × 8 decoder at 224 px, mask 0.75, and the model-FLOP
+   utilisation (FLOPs of the step from ``torch.utils.flop_counter`` × img/s over the measured peak);
+3. frozen-encoder inference: the paper's ViT-L at 256 px (``mae_vit_large_256``) and ViT-B through
+   ``EncoderTransform`` (uint8 frames in, bf16) vs bare timm under bf16 autocast on preprocessed
+   tensors, img/s and achieved TFLOP/s.
+
+``--smoke`` shrinks every size (ViT-tiny MAE at 64 px, ViT-S encoder, tiny batches) so the whole
+path runs on a CPU in seconds; ``tests/test_benchmarks.py`` runs it that way. The MFU of the
+ViT-B MAE row is printed last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import torch
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def card(device: torch.device) -> str:
+    """One line naming the device."""
+    if device.type != "cuda":
+        return f"{device} (no accelerator), torch {torch.__version__}, {torch.get_num_threads()} threads"
+    p = torch.cuda.get_device_properties(device)
+    return (f"{p.name}, {p.total_memory / 2**30:.0f} GiB, compute capability {p.major}.{p.minor}, "
+            f"torch {torch.__version__}, CUDA {torch.version.cuda}")
+
+
+def bf16_peak(device: torch.device, n: int) -> float:
+    """Measured GFLOP/s of an ``n``² bf16 matmul (median of 10 after a warm-up)."""
+    a = torch.randn(n, n, device=device, dtype=torch.bfloat16)
+    b = torch.randn(n, n, device=device, dtype=torch.bfloat16)
+    a @ b
+    _sync(device)
+    times = []
+    for _ in range(10):
+        t = time.perf_counter()
+        a @ b
+        _sync(device)
+        times.append(time.perf_counter() - t)
+    return 2 * n ** 3 / statistics.median(times) / 1e9
+
+
+def mae_row(arch: str, img: int, batch: int, steps: int, device: torch.device, decoder=(512, 8, 16)) -> dict:
+    """img/s, GFLOP per image and peak memory of MAE training steps with the engine's GPU settings."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from mvp_tr.mae.engine import param_groups
+    from mvp_tr.mae.model import MAEConfig, MaskedAutoencoder, set_attention
+
+    torch.manual_seed(0)
+    d, depth, heads = decoder
+    model = MaskedAutoencoder(MAEConfig(arch=arch, img_size=img, decoder_embed_dim=d, decoder_depth=depth,
+                                        decoder_num_heads=heads)).to(device)
+    set_attention(model, "sdpa")  # the engine's choice off CPU (attention=auto)
+    opt = torch.optim.AdamW(param_groups(model, 0.05), lr=1e-4, betas=(0.9, 0.95), fused=True)
+    x = torch.randn(batch, 3, img, img, device=device)
+
+    def step():
+        with torch.autocast(device.type, dtype=torch.bfloat16):
+            loss, _, _ = model(x)
+        loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+
+    with FlopCounterMode(display=False) as fc:
+        step()  # also the first warm-up
+    for _ in range(2):
+        step()
+    _sync(device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    t = time.perf_counter()
+    for _ in range(steps):
+        step()
+    _sync(device)
+    dt = (time.perf_counter() - t) / steps
+    mem = torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else float("nan")
+    return {"arch": arch, "img": img, "batch": batch, "ips": batch / dt,
+            "gflop_per_img": fc.get_total_flops() / 1e9 / batch, "mem_gib": mem}
+
+
+def encoder_row(name: str, timm_name: str, img: int, batch: int, repeats: int, device: torch.device) -> dict:
+    """Frozen encoder (bf16 through ``EncoderTransform``, uint8 in) vs bare timm under bf16 autocast."""
+    import timm
+
+    from benchmarks.encoders import _paired, _td, _through, flops_per_image
+    from encoders import EncoderTransform, create_encoder
+
+    enc = create_encoder(name, precision="bf16").to(device)
+    transform = EncoderTransform(enc)
+    bare = timm.create_model(timm_name, pretrained=False, num_classes=0, img_size=img).eval().to(device)
+    frames = torch.randint(0, 256, (batch, 3, img, img), dtype=torch.uint8, device=device)
+    pre = enc.preprocess(frames)
+
+    def timm_autocast():
+        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16):
+            bare(pre)
+        _sync(device)
+
+    r_ours, r_timm = _paired(_through(transform, _td(frames), device.type), timm_autocast, batch, repeats)
+    gflop = flops_per_image(bare, img, device.type) / 1e9
+    return {"name": name, "img": img, "batch": batch, "ours": r_ours, "timm": r_timm, "gflop_per_img": gflop}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.gpu", description=__doc__.split("\n")[0])
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--smoke", action="store_true", help="tiny sizes: checks the whole path on a CPU in seconds")
+    p.add_argument("--steps", type=int, default=10, help="timed MAE steps per row")
+    p.add_argument("--repeats", type=int, default=10, help="timed encoder calls per row (median)")
+    args = p.parse_args(argv)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        p.error("--device cuda: no CUDA device here (use --device cpu --smoke to check the script)")
+    if args.smoke:
+        mae = [("vit_tiny", 64, 4)]
+        enc = [("mae_vit_small", "vit_small_patch16_224", 224, 2)]
+        steps, repeats, n = 1, 1, 512
+    else:  # ViT-B first: the row the issue asks for
+        mae = [("vit_base", 224, 128), ("vit_small", 224, 256), ("vit_large", 224, 64)]
+        enc = [("mae_vit_large_256", "vit_large_patch16_224", 256, 64), ("mae_vit_base", "vit_base_patch16_224", 224, 128)]
+        steps, repeats, n = args.steps, args.repeats, 8192
+    print(f"device: {card(device)}", flush=True)
+    peak = bf16_peak(device, n)
+    print(f"bf16 matmul peak, {n}² mm: {peak / 1e3:.1f} TFLOP/s", flush=True)
+
+    rows = []
+    for arch, img, batch in mae:
+        r = mae_row(arch, img, batch, steps, device)
+        r["mfu"] = r["gflop_per_img"] * r["ips"] / peak
+        rows.append(r)
+        print(f"  MAE {arch} {img}px batch {batch}: {r['ips']:.1f} img/s, MFU {r['mfu']:.0%}", flush=True)
+    erows = [encoder_row(name, tname, img, batch, repeats, device) for name, tname, img, batch in enc]
+
+    print("\nMAE pre-training, bf16 autocast + fused SDPA + fused AdamW, 512x8 decoder, mask 0.75 (fwd + bwd + step)")
+    print(f"{'encoder':<10}{'px':>5}{'batch':>7}{'img/s':>9}{'GFLOP/img':>11}{'TFLOP/s':>9}{'MFU':>6}{'peak mem':>10}")
+    for r in rows:
+        print(f"{r['arch']:<10}{r['img']:>5}{r['batch']:>7}{r['ips']:>9.1f}{r['gflop_per_img']:>11.1f}"
+              f"{r['gflop_per_img'] * r['ips'] / 1e3:>9.1f}{r['mfu']:>6.0%}{r['mem_gib']:>8.1f} GiB")
+    print("\nFrozen encoders, bf16: EncoderTransform on uint8 frames vs bare timm under bf16 autocast on preprocessed input")
+    print(f"{'encoder':<20}{'px':>5}{'batch':>7}{'ours img/s':>12}{'timm img/s':>12}{'ratio':>7}{'TFLOP/s':>9}")
+    for r in erows:
+        print(f"{r['name']:<20}{r['img']:>5}{r['batch']:>7}{r['ours']:>12.1f}{r['timm']:>12.1f}"
+              f"{r['ours'] / r['timm']:>6.2f}x{r['gflop_per_img'] * r['ours'] / 1e3:>9.2f}")
+    first = rows[0]
+    print(f"\nMFU of MAE {first['arch']} bf16 on {card(device).split(',')[0]}: {first['mfu']:.1%} "
+          f"({first['ips']:.1f} img/s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,31 @@
+"""The prepared accelerator benchmark runs end to end (``--smoke`` sizes, on the CPU)."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+
+def test_gpu_benchmark_smoke_runs_every_row(capsys):
+    from benchmarks import gpu
+
+    assert gpu.main(["--smoke", "--device", "cpu"]) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[0].startswith("device: cpu")
+    mae = re.search(r"^vit_tiny\s+64\s+4\s+([\d.]+)\s+([\d.]+)\s+[\d.]+\s+(\d+)%", out, re.M)
+    assert mae and float(mae.group(1)) > 0 and float(mae.group(2)) > 0  # img/s, GFLOP per image
+    enc = re.search(r"^mae_vit_small\s+224\s+2\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)x", out, re.M)
+    assert enc and float(enc.group(1)) > 0 and float(enc.group(2)) > 0
+    assert re.search(r"^MFU of MAE vit_tiny bf16 on cpu \(no accelerator\): [\d.]+% \([\d.]+ img/s\)$", out.strip(), re.M)
+
+
+def test_gpu_benchmark_refuses_cuda_without_a_card():
+    import torch
+
+    from benchmarks import gpu
+
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA device is present")
+    with pytest.raises(SystemExit):
+        gpu.main(["--device", "cuda"])
