@@ -55,6 +55,17 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
+def autocast_call(model, x, device: str):
+    """A no-grad call of ``model(x)`` under bf16 autocast on ``device``, synced: bare timm as timed here."""
+
+    def call():
+        with torch.no_grad(), torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16):
+            model(x)
+        _sync(device)
+
+    return call
+
+
 def _td(images):
     from tensordict import TensorDict
 
@@ -125,14 +136,14 @@ def _timm_autocast_worker(bs: int, repeats: int, device: str, out) -> None:
     import timm
 
     model = timm.create_model("vit_base_patch16_224", pretrained=False, num_classes=0).eval().to(device)
-    x = torch.randn(bs, 3, 224, 224, device=device)
-
-    def call():
-        with torch.no_grad(), torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16):
-            model(x)
-        _sync(device)
-
-    out.put(_paired(call, call, bs, repeats)[0])
+    call = autocast_call(model, torch.randn(bs, 3, 224, 224, device=device), device)
+    call()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t)
+    out.put(bs / statistics.median(times))
 
 
 def bf16_table(batches, repeats, device):
@@ -148,14 +159,8 @@ def bf16_table(batches, repeats, device):
     rows = []
     for bs in batches:
         imgs = torch.randint(0, 256, (bs, 3, 224, 224), dtype=torch.uint8, device=device)
-        pre = enc.preprocess(imgs)
-
-        def timm_autocast():
-            with torch.no_grad(), torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16):
-                bare(pre)
-            _sync(device)
-
-        r_o, r_t = _paired(_through(t, _td(imgs), device), timm_autocast, bs, repeats)
+        r_o, r_t = _paired(_through(t, _td(imgs), device), autocast_call(bare, enc.preprocess(imgs), device), bs,
+                           repeats)
         r_f = in_fresh_process(_timm_autocast_worker, bs, repeats, device)
         gflops = r_o * fp / 1e9
         rows.append((bs, r_o, r_t, r_o / r_t, gflops, gflops / peak, r_f, r_o / r_f))

@@ -21,18 +21,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 import time
 
 import torch
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def card(device: torch.device) -> str:
@@ -44,54 +38,26 @@ def card(device: torch.device) -> str:
             f"torch {torch.__version__}, CUDA {torch.version.cuda}")
 
 
-def bf16_peak(device: torch.device, n: int) -> float:
-    """Measured GFLOP/s of an ``n``² bf16 matmul (median of 10 after a warm-up)."""
-    a = torch.randn(n, n, device=device, dtype=torch.bfloat16)
-    b = torch.randn(n, n, device=device, dtype=torch.bfloat16)
-    a @ b
-    _sync(device)
-    times = []
-    for _ in range(10):
-        t = time.perf_counter()
-        a @ b
-        _sync(device)
-        times.append(time.perf_counter() - t)
-    return 2 * n ** 3 / statistics.median(times) / 1e9
-
-
 def mae_row(arch: str, img: int, batch: int, steps: int, device: torch.device, decoder=(512, 8, 16)) -> dict:
     """img/s, GFLOP per image and peak memory of MAE training steps with the engine's GPU settings."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from mvp_tr.mae.engine import param_groups
-    from mvp_tr.mae.model import MAEConfig, MaskedAutoencoder, set_attention
+    from benchmarks.encoders import _sync
+    from benchmarks.mae import _model, _step
 
-    torch.manual_seed(0)
-    d, depth, heads = decoder
-    model = MaskedAutoencoder(MAEConfig(arch=arch, img_size=img, decoder_embed_dim=d, decoder_depth=depth,
-                                        decoder_num_heads=heads)).to(device)
-    set_attention(model, "sdpa")  # the engine's choice off CPU (attention=auto)
-    opt = torch.optim.AdamW(param_groups(model, 0.05), lr=1e-4, betas=(0.9, 0.95), fused=True)
+    model, opt = _model(arch, img, decoder, way="ours", attention="sdpa", device=str(device))
     x = torch.randn(batch, 3, img, img, device=device)
-
-    def step():
-        with torch.autocast(device.type, dtype=torch.bfloat16):
-            loss, _, _ = model(x)
-        loss.backward()
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-
     with FlopCounterMode(display=False) as fc:
-        step()  # also the first warm-up
+        _step(model, opt, x, True)  # also the first warm-up
     for _ in range(2):
-        step()
-    _sync(device)
+        _step(model, opt, x, True)
+    _sync(str(device))
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     t = time.perf_counter()
     for _ in range(steps):
-        step()
-    _sync(device)
+        _step(model, opt, x, True)
+    _sync(str(device))
     dt = (time.perf_counter() - t) / steps
     mem = torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else float("nan")
     return {"arch": arch, "img": img, "batch": batch, "ips": batch / dt,
@@ -102,21 +68,15 @@ def encoder_row(name: str, timm_name: str, img: int, batch: int, repeats: int, d
     """Frozen encoder (bf16 through ``EncoderTransform``, uint8 in) vs bare timm under bf16 autocast."""
     import timm
 
-    from benchmarks.encoders import _paired, _td, _through, flops_per_image
+    from benchmarks.encoders import _paired, _td, _through, autocast_call, flops_per_image
     from encoders import EncoderTransform, create_encoder
 
     enc = create_encoder(name, precision="bf16").to(device)
     transform = EncoderTransform(enc)
     bare = timm.create_model(timm_name, pretrained=False, num_classes=0, img_size=img).eval().to(device)
     frames = torch.randint(0, 256, (batch, 3, img, img), dtype=torch.uint8, device=device)
-    pre = enc.preprocess(frames)
-
-    def timm_autocast():
-        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16):
-            bare(pre)
-        _sync(device)
-
-    r_ours, r_timm = _paired(_through(transform, _td(frames), device.type), timm_autocast, batch, repeats)
+    r_ours, r_timm = _paired(_through(transform, _td(frames), device.type),
+                             autocast_call(bare, enc.preprocess(frames), device.type), batch, repeats)
     gflop = flops_per_image(bare, img, device.type) / 1e9
     return {"name": name, "img": img, "batch": batch, "ours": r_ours, "timm": r_timm, "gflop_per_img": gflop}
 
@@ -140,7 +100,9 @@ def main(argv=None) -> int:
         enc = [("mae_vit_large_256", "vit_large_patch16_224", 256, 64), ("mae_vit_base", "vit_base_patch16_224", 224, 128)]
         steps, repeats, n = args.steps, args.repeats, 8192
     print(f"device: {card(device)}", flush=True)
-    peak = bf16_peak(device, n)
+    from benchmarks.encoders import matmul_peak
+
+    peak = matmul_peak(torch.bfloat16, device.type, n=n, repeats=10)
     print(f"bf16 matmul peak, {n}² mm: {peak / 1e3:.1f} TFLOP/s", flush=True)
 
     rows = []

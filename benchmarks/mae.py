@@ -39,8 +39,10 @@ REF_FP32 = {"vit_small": 4.8, "vit_tiny": 5.4}
 WAYS = ("mae_repo", "ours")
 
 
-def _model(arch: str, img: int, decoder=(512, 8, 16), way: str = "ours"):
-    """A seeded MAE and its AdamW, set up the way ``way`` runs it (see the module docstring)."""
+def _model(arch: str, img: int, decoder=(512, 8, 16), way: str = "ours", attention: str = "math",
+           device: str = "cpu"):
+    """A seeded MAE on ``device`` and its AdamW, set up the way ``way`` runs it (see the module
+    docstring); ``attention="sdpa"`` is the engine's choice off CPU."""
     from mvp_tr.mae.engine import param_groups
     from mvp_tr.mae.model import MAEConfig, MaskedAutoencoder, set_attention
 
@@ -51,20 +53,20 @@ def _model(arch: str, img: int, decoder=(512, 8, 16), way: str = "ours"):
     torch.manual_seed(0)
     d, depth, heads = decoder
     m = MaskedAutoencoder(MAEConfig(arch=arch, img_size=img, decoder_embed_dim=d, decoder_depth=depth,
-                                    decoder_num_heads=heads))
-    set_attention(m, "math")  # the engine's CPU choice (attention=auto); the MAE repo's timm 0.3.2 Block
+                                    decoder_num_heads=heads)).to(device)
+    set_attention(m, attention)  # math: the engine's CPU choice (attention=auto); the MAE repo's timm 0.3.2 Block
     impl = dict(fused=True) if way == "ours" else dict(foreach=False)  # torch's CPU default: a for-loop
     opt = torch.optim.AdamW(param_groups(m, 0.05), lr=1e-4, betas=(0.9, 0.95), **impl)
     return m, opt
 
 
-def _step(net, opt, x, bf16: bool) -> float:
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+def _step(net, opt, x, bf16: bool) -> None:
+    """One forward + backward + AdamW step on ``x``'s device (no host sync: callers time whole loops)."""
+    with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=bf16):
         loss, _, _ = net(x)
     loss.backward()
     opt.step()
     opt.zero_grad(set_to_none=True)
-    return float(loss.detach())
 
 
 def _rate_worker(way: str, arch: str, bf16: bool, batch: int, steps: int, out) -> None:

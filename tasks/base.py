@@ -401,18 +401,13 @@ class Task:
     def set_free_body(self, body: str, pos, yaw: float = 0.0) -> None:
         """Place a free-joint body at ``pos`` [3] with rotation ``yaw`` (rad) about world z, at rest
         (a parked body, :meth:`park_body`, is brought back into play first)."""
-        m, d = self.model, self.data
+        m = self.model
         b = m.body(body).id
         if b in self._parked:
-            contype, conaffinity, group, body_flags = self._parked.pop(b)
-            geoms = slice(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b])
-            m.geom_contype[geoms], m.geom_conaffinity[geoms], m.geom_group[geoms] = contype, conaffinity, group
+            geoms = self._geoms(b)
+            m.geom_contype[geoms], m.geom_conaffinity[geoms], m.geom_group[geoms], body_flags = self._parked.pop(b)
             m.body_contype[b], m.body_conaffinity[b], m.body_gravcomp[b] = body_flags
-        jnt = m.body(body).jntadr[0]
-        adr, dof = m.jnt_qposadr[jnt], m.jnt_dofadr[jnt]
-        d.qpos[adr:adr + 3] = pos
-        d.qpos[adr + 3:adr + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
-        d.qvel[dof:dof + 6] = 0.0
+        self._place(b, pos, yaw)
 
     def park_body(self, body: str, pos) -> None:
         """Take a free-joint body out of play at ``pos`` [3]: at rest, gravity-compensated, without
@@ -424,15 +419,29 @@ class Task:
         gravcomp bodies make MuJoCo apply ``body_gravcomp`` at run time. :meth:`set_free_body`
         restores the body's contacts, group and gravcomp.
         """
-        self.set_free_body(body, pos)  # at rest, and with its own settings if it was parked already
         m = self.model
         if not m.ngravcomp:  # MuJoCo skips body_gravcomp unless some body had it at compile time
             raise RuntimeError(f"park_body({body!r}): the scene has no gravcomp body, so a parked body would fall")
         b = m.body(body).id
-        geoms = slice(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b])
-        self._parked[b] = (m.geom_contype[geoms].copy(), m.geom_conaffinity[geoms].copy(), m.geom_group[geoms].copy(),
-                           (m.body_contype[b], m.body_conaffinity[b], m.body_gravcomp[b]))
-        m.geom_contype[geoms] = m.geom_conaffinity[geoms] = 0
-        m.body_contype[b] = m.body_conaffinity[b] = 0
-        m.geom_group[geoms] = PARKED_GROUP
-        m.body_gravcomp[b] = 1.0
+        if b not in self._parked:  # a body parked already keeps its saved settings and is only moved
+            geoms = self._geoms(b)
+            self._parked[b] = (m.geom_contype[geoms].copy(), m.geom_conaffinity[geoms].copy(),
+                               m.geom_group[geoms].copy(), (m.body_contype[b], m.body_conaffinity[b], m.body_gravcomp[b]))
+            m.geom_contype[geoms] = m.geom_conaffinity[geoms] = 0
+            m.body_contype[b] = m.body_conaffinity[b] = 0
+            m.geom_group[geoms] = PARKED_GROUP
+            m.body_gravcomp[b] = 1.0
+        self._place(b, pos, 0.0)
+
+    def _geoms(self, b: int) -> slice:
+        """The geoms of body ``b`` (contiguous in a compiled model)."""
+        return slice(self.model.body_geomadr[b], self.model.body_geomadr[b] + self.model.body_geomnum[b])
+
+    def _place(self, b: int, pos, yaw: float) -> None:
+        """Free-joint pose of body ``b`` at ``pos`` with ``yaw`` about world z, velocity zero."""
+        m, d = self.model, self.data
+        jnt = m.body_jntadr[b]
+        adr, dof = m.jnt_qposadr[jnt], m.jnt_dofadr[jnt]
+        d.qpos[adr:adr + 3] = pos
+        d.qpos[adr + 3:adr + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        d.qvel[dof:dof + 6] = 0.0

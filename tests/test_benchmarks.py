@@ -20,12 +20,11 @@ def test_gpu_benchmark_smoke_runs_every_row(capsys):
     assert re.search(r"^MFU of MAE vit_tiny bf16 on cpu \(no accelerator\): [\d.]+% \([\d.]+ img/s\)$", out.strip(), re.M)
 
 
-def test_gpu_benchmark_refuses_cuda_without_a_card():
+def test_gpu_benchmark_refuses_cuda_without_a_card(monkeypatch):
     import torch
 
     from benchmarks import gpu
 
-    if torch.cuda.is_available():
-        pytest.skip("a CUDA device is present")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # a machine without a card, on any machine
     with pytest.raises(SystemExit):
         gpu.main(["--device", "cuda"])
