@@ -21,12 +21,12 @@ import numpy as np
 from mvp_tr.keys import CAMERAS, NUM_VARIATIONS, RANDOM_VARIATION
 from tasks.safety import SafetyLayer
 
-__all__ = ["HOME", "GRIPPER_TRAVEL", "Task", "TaskConfig", "grid_point", "ROBOTS_DIR", "GRIP_CONTACT",
+__all__ = ["HOME", "GRIPPER_TRAVEL", "Task", "TaskConfig", "grid_point", "ROBOTS_DIR", "GRIP_CONTACT", "GRIP_PRIORITY", "add_grip_pairs",
            "fingers_touch", "body_yaw", "grasp_height", "check_variation"]
 
 ROBOTS_DIR = Path(__file__).resolve().parent / "robots"
 SCENE_XML = ROBOTS_DIR / "scene.xml"
-HOME = np.array([0.0, -0.247, 0.0, 0.909, 0.0, 1.15644, 0.0])  # keyframe "home", rad
+HOME = np.array([0.0, -0.247, 0.0, 0.909, 0.0, 1.15644, 0.0])  # the home pose, rad (every reset starts from it)
 GRIPPER_TRAVEL = 0.0425  # m each finger moves from open (85 mm gap) to closed
 ROBOTS = ("embedded", "menagerie")  # robot models a task can be built with (tasks/menagerie.py)
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
@@ -114,10 +114,52 @@ class TaskConfig:
 
 
 # ---- grasping helpers shared by the pick and push tasks --------------------------------------------
-# Stiffer contacts on grasped objects (their solmix makes them win the mix with the fingers' defaults):
-# MuJoCo's default solref (0.02 s) lets the light fingers sink ~1 cm into an object at 40 N and the
-# grip creep; 0.008 s (2 physics steps) and dmax 0.99 keep it to a few mm.
-GRIP_CONTACT = dict(solref=[0.008, 1.0], solimp=[0.95, 0.99, 0.001, 0.5, 2.0], solmix=100.0)
+# Grasped objects' contact parameters win over the fingers' defaults. MuJoCo's default solref
+# (0.02 s) lets the light fingers sink ~1 cm into an object at 40 N and the grip creep; 0.008 s
+# (2 physics steps) and dmax 0.99 keep it to a few mm. Written with ``priority`` (MuJoCo >= 2.3, kept
+# in 4.1, which dropped ``solmix``): against the table, the robot's links and other objects a grasped
+# geom's own solref / solimp / friction / condim are used, and :func:`add_grip_pairs` gives every
+# finger-object pair an explicit contact with the friction and condim the two geoms mix to (their
+# element-wise maximum, MuJoCo's rule for equal priority) and the object's solref / solimp.
+GRIP_PRIORITY = 1
+GRIP_CONTACT = dict(solref=[0.008, 1.0], solimp=[0.95, 0.99, 0.001, 0.5, 2.0], priority=GRIP_PRIORITY)
+
+
+def _collides(geom) -> bool:
+    return bool(geom.contype or geom.conaffinity)
+
+
+def add_grip_pairs(spec: mujoco.MjSpec, finger_bodies=("left_finger", "right_finger")) -> int:
+    """Add an explicit contact pair between each finger geom and each grasped-object geom
+    (``priority == GRIP_PRIORITY``) of a scene spec; returns the number of pairs added.
+
+    Each pair has the two geoms' element-wise maximum friction and condim (what MuJoCo mixes for
+    geoms of equal priority) and the object's solref / solimp; MuJoCo then skips the dynamic contact
+    of those two geoms. Unnamed finger geoms are named ``<finger body>_geom<i>``.
+    """
+    fingers = []
+    for body_name in finger_bodies:
+        for i, geom in enumerate(spec.body(body_name).find_all(mujoco.mjtObj.mjOBJ_GEOM)):
+            if _collides(geom):
+                geom.name = geom.name or f"{body_name}_geom{i}"
+                fingers.append(geom)
+    finger_names = {g.name for g in fingers}
+    objects = [g for g in spec.geoms if g.priority == GRIP_PRIORITY and _collides(g) and g.name not in finger_names]
+    pairs = 0
+    for obj in objects:
+        if not obj.name:
+            raise ValueError("a grasped-object geom (GRIP_CONTACT) needs a name for its finger contact pairs")
+        for finger in fingers:
+            if not (obj.contype & finger.conaffinity or finger.contype & obj.conaffinity):
+                continue
+            slide, spin, roll = np.maximum(obj.friction, finger.friction)
+            spec.add_pair(geomname1=obj.name, geomname2=finger.name, condim=max(obj.condim, finger.condim),
+                          friction=[slide, slide, spin, roll, roll], solref=obj.solref, solimp=obj.solimp,
+                          margin=max(obj.margin, finger.margin), gap=max(obj.gap, finger.gap))
+            pairs += 1
+    return pairs
+
+
 GRASP_DEPTH = 0.005  # TCP this far below the object's centre (never below 8 mm above the table)
 
 
@@ -221,6 +263,7 @@ class Task:
 
         spec, self.robot = build_scene(self.config.robot, self.config.menagerie_path)
         self.add_objects(spec)
+        add_grip_pairs(spec)
         with empty_prefix_quiet():  # a Menagerie robot is attached with an empty name prefix
             self.model = spec.compile()
         self.model.opt.timestep = self.config.timestep
