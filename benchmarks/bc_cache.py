@@ -39,7 +39,7 @@ def main(argv=None) -> float:
     import torch
 
     from encoders import create_encoder
-    from mvp_tr import keys
+    from mvp_tr.core import keys
     from mvp_tr.bc import BCConfig, train_bc
     from mvp_tr.data import cached_features, collect_task_demos
     from mvp_tr.policy import ControllerConfig, make_policy

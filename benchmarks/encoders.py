@@ -69,7 +69,7 @@ def autocast_call(model, x, device: str):
 def _td(images):
     from tensordict import TensorDict
 
-    from mvp_tr.keys import image_key
+    from mvp_tr.core.keys import image_key
 
     return TensorDict({image_key("wrist"): images}, batch_size=images.shape[:1], device=images.device)
 
@@ -171,7 +171,7 @@ def bf16_table(batches, repeats, device):
 
 def latency(frames: int, device: str):
     from encoders import EncoderTransform, create_encoder
-    from mvp_tr.keys import STATE, image_key
+    from mvp_tr.core.keys import STATE, image_key
     from mvp_tr.policy import ControllerConfig, make_policy
 
     enc = create_encoder("mae_vit_base").to(device)  # precision auto
@@ -212,7 +212,7 @@ def main(argv=None) -> int:
     if args.quick:
         labels = [m for m in labels if m != "ViT-L"]
         batches, args.frames = [8], min(args.frames, 30)
-    from mvp_tr.runtime import keep_freed_memory
+    from mvp_tr.core.runtime import keep_freed_memory
 
     kept = keep_freed_memory()  # as the recipes set the process up (both columns of every table share it)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")

@@ -47,7 +47,7 @@ def _model(arch: str, img: int, decoder=(512, 8, 16), way: str = "ours", attenti
     from mvp_tr.mae.model import MAEConfig, MaskedAutoencoder, set_attention
 
     if way == "ours":
-        from mvp_tr.runtime import keep_freed_memory
+        from mvp_tr.core.runtime import keep_freed_memory
 
         keep_freed_memory()
     torch.manual_seed(0)

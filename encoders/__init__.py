@@ -20,6 +20,7 @@ Example:
     torch.Size([2, 192])
 """
 
+import mvp_tr.core  # noqa: F401,I001  (first: the MUJOCO_GL default, before torchrl imports mujoco)
 from .registry import (EncoderCfg, get_cfg, list_aliases, list_encoders, register_encoder,  # noqa: F401
                        resolve_name)
 from .base import Encoder, create_encoder, cpu_has_bf16, resolve_precision  # noqa: F401

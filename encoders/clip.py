@@ -25,7 +25,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from mvp_tr.checkpoint import strict_load
+from mvp_tr.core.checkpoint import strict_load
 
 from ._timm import hf_url
 from .registry import CLIP_MEAN, CLIP_STD, EncoderCfg, register_encoder

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch.nn as nn
 
-from mvp_tr.checkpoint import strict_load
+from mvp_tr.core.checkpoint import strict_load
 
 from ._timm import hf_url, strip_module_prefix, timm_preprocessing
 from .mae import FEATURES, MAE_DROP, ViTFeatures, arch_params, build_mae, load_vit

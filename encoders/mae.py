@@ -30,7 +30,7 @@ from functools import partial
 import torch
 import torch.nn as nn
 
-from mvp_tr.checkpoint import strict_load
+from mvp_tr.core.checkpoint import strict_load
 
 from ._timm import strip_module_prefix, timm_preprocessing
 from .registry import EncoderCfg, register_encoder

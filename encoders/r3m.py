@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from mvp_tr.checkpoint import strict_load
+from mvp_tr.core.checkpoint import strict_load
 
 from .registry import IMAGENET_MEAN, IMAGENET_STD, EncoderCfg, register_encoder
 from .weights import take_prefix

@@ -61,7 +61,7 @@ def _build(cfg: EncoderCfg, feature: str) -> nn.Module:
 
 def _load(backbone: nn.Module, sd: dict, meta: dict, cfg: EncoderCfg, source: str) -> None:
     """Scratch encoders can resume from their own saved state dicts (strict)."""
-    from mvp_tr.checkpoint import strict_load
+    from mvp_tr.core.checkpoint import strict_load
 
     strict_load(backbone, sd, source=source)
 

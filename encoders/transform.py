@@ -20,7 +20,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 from torchrl.envs.transforms.utils import _set_missing_tolerance
 
-from mvp_tr.keys import feature_key, image_key
+from mvp_tr.core.keys import feature_key, image_key
 
 from .base import Encoder
 

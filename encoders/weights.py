@@ -1,6 +1,6 @@
 """Reading encoder weights safely: local files, verified published downloads, declared architectures.
 
-Every read goes through :mod:`mvp_tr.checkpoint` (``weights_only=True``, no unsafe retry,
+Every read goes through :mod:`mvp_tr.core.checkpoint` (``weights_only=True``, no unsafe retry,
 ``.safetensors`` preferred, files named in every error). On top of it this module
 
 * unwraps the entry's container (``{"model": sd}``, ``{"r3m": sd}``, a bare state dict) and the
@@ -25,9 +25,10 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from mvp_tr.checkpoint import (CheckpointError, atomic_save, cache_dir, download_verified, md5_file, record_revision,
-                               record_sha256, recorded_revision, recorded_sha256, safe_load, save_state_dict_file,
-                               sha256_file)
+from mvp_tr.core.checkpoint import (CheckpointError, atomic_save, download_verified, md5_file, record_revision,
+                                    record_sha256, recorded_revision, recorded_sha256, safe_load, save_state_dict_file,
+                                    sha256_file)
+from mvp_tr.core.paths import cache_dir
 
 if TYPE_CHECKING:
     from .registry import EncoderCfg, EncoderEntry
@@ -61,7 +62,7 @@ def read_checkpoint(path: Path, key: str | None) -> tuple[dict[str, torch.Tensor
     if path.suffix != ".safetensors" and twin.exists():
         path = twin
     if path.suffix == ".safetensors":
-        from mvp_tr.checkpoint import load_state_dict_file
+        from mvp_tr.core.checkpoint import load_state_dict_file
         from safetensors import safe_open
 
         sd = load_state_dict_file(path)

@@ -24,8 +24,8 @@ from torchrl.data.replay_buffers import SamplerWithoutReplacement
 from torchrl.objectives import BCLoss
 from tqdm.auto import tqdm
 
-from mvp_tr import keys
-from mvp_tr.checkpoint import CheckpointError, atomic_save, safe_load, strict_load
+from mvp_tr.core import keys
+from mvp_tr.core.checkpoint import CheckpointError, atomic_save, safe_load, strict_load
 from mvp_tr.policy import ControllerConfig, controller_of, make_policy
 
 __all__ = ["BCConfig", "BCResult", "train_bc", "param_groups", "warmup_cosine", "save_policy",

@@ -20,7 +20,7 @@ import torch
 from torchrl.envs import EnvBase, Transform, TransformedEnv
 from tqdm.auto import tqdm
 
-from mvp_tr import keys
+from mvp_tr.core import keys
 from mvp_tr.bc import flush_denormal
 
 __all__ = ["Contender", "Trial", "evaluate_protocol"]

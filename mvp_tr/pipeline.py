@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from mvp_tr import keys
+from mvp_tr.core import keys
 from mvp_tr.bc import BCConfig, train_bc
 from mvp_tr.evaluate import Contender, evaluate_protocol
 from mvp_tr.policy import ControllerConfig, make_policy

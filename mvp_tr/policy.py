@@ -20,7 +20,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import MLP
 
-from mvp_tr import keys
+from mvp_tr.core import keys
 
 __all__ = ["ControllerConfig", "MVPController", "make_policy", "controller_of"]
 

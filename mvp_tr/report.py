@@ -6,7 +6,7 @@ import json
 from collections.abc import Mapping
 from pathlib import Path
 
-from mvp_tr.checkpoint import atomic_write_text
+from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.stats import mcnemar_exact, success_summary
 
 __all__ = ["build_results", "write_results", "write_report", "plot_success"]

@@ -1,4 +1,4 @@
-"""Shared recipe plumbing: user mistakes end in one line, not a traceback."""
+"""Shared recipe plumbing: process settings applied once at the entry point, user mistakes in one line."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import contextlib
 import os
 import sys
 
-from mvp_tr.checkpoint import CheckpointError
+from mvp_tr.core.checkpoint import CheckpointError
 
 USER_ERRORS = (ValueError, KeyError, FileNotFoundError, CheckpointError)
 
@@ -25,3 +25,13 @@ def user_errors():
         msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
         print(f"error: {msg}", file=sys.stderr)
         sys.exit(2)
+
+
+def setup_process(recipe: str) -> dict:
+    """Apply the process settings (:func:`mvp_tr.core.runtime.apply_process_settings`) and print
+    them once, as the first line of the run's log. Every recipe's ``main`` calls it first."""
+    from mvp_tr.core.runtime import apply_process_settings
+
+    settings = apply_process_settings()
+    print(f"[{recipe}] process: " + ", ".join(f"{k}={v}" for k, v in settings.items()), flush=True)
+    return settings

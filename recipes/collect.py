@@ -25,6 +25,9 @@ def run(cfg: DictConfig):
 
 @hydra.main(version_base=None, config_path="conf", config_name="collect")
 def main(cfg: DictConfig) -> None:
+    from recipes._cli import setup_process
+
+    setup_process("collect")
     from recipes._cli import user_errors
 
     with user_errors():

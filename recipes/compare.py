@@ -18,6 +18,9 @@ from omegaconf import DictConfig, OmegaConf
 
 @hydra.main(version_base=None, config_path="conf", config_name="compare")
 def main(cfg: DictConfig) -> None:
+    from recipes._cli import setup_process
+
+    setup_process("compare")
     from mvp_tr.pipeline import run_compare
     from recipes._cli import user_errors
 

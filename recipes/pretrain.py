@@ -31,6 +31,9 @@ def to_config(cfg: DictConfig) -> PretrainConfig:
 
 @hydra.main(version_base=None, config_path="conf", config_name="pretrain")
 def main(cfg: DictConfig) -> None:
+    from recipes._cli import setup_process
+
+    setup_process("pretrain")
     run_dir = HydraConfig.get().runtime.output_dir
     pretrain(to_config(cfg), run_dir)
     print(run_dir)

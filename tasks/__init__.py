@@ -14,12 +14,8 @@ Example:
 
 from __future__ import annotations
 
-import os
-
-# MuJoCo picks its GL backend at import; torchrl imports mujoco too. Headless EGL unless the user chose.
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-from tasks.base import Task, TaskConfig  # noqa: E402
+import mvp_tr.core  # noqa: F401  (first: the project's MUJOCO_GL default, before mujoco loads)
+from tasks.base import Task, TaskConfig
 
 __all__ = ["register_task", "list_tasks", "task_class", "make_env", "make_parallel_env", "make_vector_env", "make_core", "expert", "gym_id", "Task", "TaskConfig"]
 

@@ -18,7 +18,7 @@ import cv2  # opencv-python-headless (a dependency): splits HWC frames into CHW 
 import mujoco
 import numpy as np
 
-from mvp_tr.keys import CAMERAS, NUM_VARIATIONS, RANDOM_VARIATION
+from mvp_tr.core.keys import CAMERAS, NUM_VARIATIONS, RANDOM_VARIATION
 from tasks.safety import SafetyLayer
 
 __all__ = ["HOME", "GRIPPER_TRAVEL", "Task", "TaskConfig", "grid_point", "ROBOTS_DIR", "GRIP_CONTACT", "GRIP_PRIORITY", "add_grip_pairs",

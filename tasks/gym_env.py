@@ -9,7 +9,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from mvp_tr.keys import RANDOM_VARIATION
+from mvp_tr.core.keys import RANDOM_VARIATION
 
 __all__ = ["TaskGymEnv"]
 

@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from mvp_tr.keys import (ACTION, DONE, OBSERVATION, RANDOM_VARIATION, REWARD, SAFETY_VIOLATION, STATE, SUCCESS,
+from mvp_tr.core.keys import (ACTION, DONE, OBSERVATION, RANDOM_VARIATION, REWARD, SAFETY_VIOLATION, STATE, SUCCESS,
                          TERMINATED, TRUNCATED, VARIATION, image_key)
 from tasks.base import Task
 

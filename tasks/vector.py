@@ -46,7 +46,7 @@ from tensordict import TensorDict
 from torchrl._utils import BATCHED_PIPE_TIMEOUT, seed_generator
 from torchrl.envs import EnvBase
 
-from mvp_tr.keys import (ACTION, DONE, REWARD, SAFETY_VIOLATION, SUCCESS, TERMINATED, TRUNCATED)
+from mvp_tr.core.keys import (ACTION, DONE, REWARD, SAFETY_VIOLATION, SUCCESS, TERMINATED, TRUNCATED)
 from tasks.base import check_variation
 from tasks.torchrl_env import output_td, skip_step_proc_data
 

@@ -13,7 +13,7 @@ from torch import nn
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from mvp_tr import keys
+from mvp_tr.core import keys
 
 SIZE = 16
 

@@ -6,9 +6,9 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
-from mvp_tr import keys
+from mvp_tr.core import keys
 from mvp_tr.bc import BCConfig, load_policy, load_policy_weights, param_groups, train_bc, warmup_cosine
-from mvp_tr.checkpoint import CheckpointError, atomic_save
+from mvp_tr.core.checkpoint import CheckpointError, atomic_save
 from mvp_tr.evaluate import Contender, evaluate_protocol
 from mvp_tr.policy import ControllerConfig, MVPController, controller_of, make_policy
 from mvp_tr.report import build_results, plot_success, write_report, write_results

@@ -12,7 +12,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import pytest
 from hydra import compose, initialize_config_dir
 
-from mvp_tr import keys as K
+from mvp_tr.core import keys as K
 from mvp_tr.data import EpisodeDataset, demo_dir
 
 REPO = Path(__file__).resolve().parents[1]

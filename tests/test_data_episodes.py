@@ -12,7 +12,7 @@ import pytest
 import torch
 from tensordict import MemoryMappedTensor, TensorDict
 
-from mvp_tr import keys as K
+from mvp_tr.core import keys as K
 from mvp_tr.data import EpisodeDataset, EpisodeRejected, EpisodeWriter, collect_demos
 from mvp_tr.data.testing import FakeReachEnv, fake_expert
 

@@ -15,7 +15,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import pytest
 import torch
 
-from mvp_tr import keys as K
+from mvp_tr.core import keys as K
 from mvp_tr.data import EpisodeWriter, cached_features, collect_demos
 from mvp_tr.data.testing import FakeEncoder, FakeReachEnv, fake_expert
 

@@ -12,7 +12,7 @@ import torch
 
 from encoders import create_encoder, declare_checkpoint, get_cfg, list_aliases, list_encoders
 from encoders.mae import build_vit, checkpoint_meta
-from mvp_tr.checkpoint import CheckpointError, atomic_save, record_sha256, save_state_dict_file, sha256_file
+from mvp_tr.core.checkpoint import CheckpointError, atomic_save, record_sha256, save_state_dict_file, sha256_file
 
 
 def _imgs(n=2, h=60, w=80, seed=0):

@@ -12,7 +12,7 @@ import torch.nn as nn
 from encoders import Encoder, create_encoder, get_cfg, list_encoders
 from encoders.registry import get_entry
 from encoders.weights import fetch_published, published_cache_path
-from mvp_tr.checkpoint import CheckpointError, atomic_save, save_state_dict_file, sha256_file
+from mvp_tr.core.checkpoint import CheckpointError, atomic_save, save_state_dict_file, sha256_file
 
 MEAN = torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1)
 STD = torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1)

@@ -15,7 +15,7 @@ import pytest
 import torch
 from PIL import Image
 
-from mvp_tr.checkpoint import CheckpointError, safe_load
+from mvp_tr.core.checkpoint import CheckpointError, safe_load
 from mvp_tr.mae.checkpoints import CheckpointManager, ResumeConfigWarning
 from mvp_tr.mae.data import DataConfig
 from mvp_tr.mae.engine import NonFiniteLossError, PretrainConfig, pretrain
@@ -119,7 +119,7 @@ SLOW_SAVE = textwrap.dedent("""
     import sys, time, torch
     from pathlib import Path
     from mvp_tr.mae.checkpoints import CheckpointManager
-    from mvp_tr.checkpoint import safe_load
+    from mvp_tr.core.checkpoint import safe_load
     run = Path(sys.argv[1])
     m = CheckpointManager(run / "checkpoints", keep=3)
     state = safe_load(m.latest())

@@ -12,7 +12,7 @@ import pytest
 import torch
 from PIL import Image
 
-from mvp_tr.checkpoint import load_state_dict_file, safe_load
+from mvp_tr.core.checkpoint import load_state_dict_file, safe_load
 from mvp_tr.mae.data import DataConfig
 from mvp_tr.mae.engine import PretrainConfig, _normalise, pretrain, resolve_amp
 from mvp_tr.mae.model import MAEConfig

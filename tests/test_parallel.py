@@ -13,7 +13,7 @@ from torchrl.envs import ParallelEnv
 from torchrl.envs.utils import check_env_specs
 
 import tasks
-from mvp_tr import keys
+from mvp_tr.core import keys
 from tasks.parallel import TaskParallelEnv
 
 

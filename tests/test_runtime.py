@@ -1,4 +1,4 @@
-"""mvp_tr.runtime: glibc keeps freed memory (fewer page faults, measured in fresh processes) and the
+"""mvp_tr.core.runtime: glibc keeps freed memory (fewer page faults, measured in fresh processes) and the
 OpenMP oversubscription rule the pre-training engine warns with."""
 
 import json
@@ -9,12 +9,12 @@ import textwrap
 
 import pytest
 
-from mvp_tr import runtime
+from mvp_tr.core import runtime
 
 _PROBE = textwrap.dedent("""
     import json, resource
     import torch
-    from mvp_tr.runtime import keep_freed_memory
+    from mvp_tr.core.runtime import keep_freed_memory
     applied = keep_freed_memory()
     a = torch.randn(16, 1024, 1024)  # 64 MiB, above glibc's largest mmap threshold (32 MiB)
     faults = []

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import tasks
-from mvp_tr import keys
+from mvp_tr.core import keys
 from tasks.safety import JOINT_TABLES, SafetyLayer, joint_table
 
 DEG = math.pi / 180

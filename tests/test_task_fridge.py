@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import tasks
-from mvp_tr import keys
+from mvp_tr.core import keys
 from tasks import close_fridge as cf
 
 

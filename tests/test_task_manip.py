@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import tasks
-from mvp_tr import keys
+from mvp_tr.core import keys
 from tasks.pick_fruit import FRUITS
 from tasks.pick_sink import FOOTPRINT, INNER, RIM, SINK_CENTRE, _kind, clutter_layout
 

@@ -18,7 +18,7 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 import tasks
-from mvp_tr import keys
+from mvp_tr.core import keys
 from tasks import menagerie
 
 CAMERA_SETS = [("wrist",), ("table",), ("wrist", "table")]

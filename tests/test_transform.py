@@ -15,7 +15,7 @@ from torchrl.envs import Compose, EnvBase, ParallelEnv, SerialEnv, TransformedEn
 from torchrl.envs.utils import check_env_specs
 
 from encoders import EncoderTransform, create_encoder
-from mvp_tr.keys import STATE, feature_key, image_key, next_key
+from mvp_tr.core.keys import STATE, feature_key, image_key, next_key
 
 IMG, FEAT = image_key("wrist"), feature_key("wrist")
 H, W = 24, 32

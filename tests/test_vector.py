@@ -13,7 +13,7 @@ from torchrl._utils import seed_generator
 from torchrl.envs.utils import check_env_specs
 
 import tasks
-from mvp_tr import keys
+from mvp_tr.core import keys
 from tasks.vector import TaskVectorEnv
 from tests.test_parallel import _actions
 

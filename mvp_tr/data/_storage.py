@@ -17,8 +17,8 @@ from pathlib import Path
 import torch
 from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 
-from mvp_tr import keys as K
-from mvp_tr.checkpoint import atomic_write_text, sha256_file
+from mvp_tr.core import keys as K
+from mvp_tr.core.checkpoint import atomic_write_text, sha256_file
 
 log = logging.getLogger("mvp_tr.data.episodes")
 

@@ -12,7 +12,7 @@ import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from mvp_tr.checkpoint import cache_dir
+from mvp_tr.core.paths import cache_dir
 
 from .episodes import EpisodeDataset, check_demos, collect_demos
 

@@ -33,8 +33,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
-from mvp_tr import keys as K
-from mvp_tr.checkpoint import atomic_write_text
+from mvp_tr.core import keys as K
+from mvp_tr.core.checkpoint import atomic_write_text
 
 from ._storage import (_COMPUTED_META, EPISODE_FORMAT, FORMAT, LOCK, MANIFEST, META, PARTIAL_PREFIX, EpisodeRejected,
                        _check_episode_dir, _fsync_dir, _hash_tree, _kfrom, _leaf_entries, _map, _meta_counts,

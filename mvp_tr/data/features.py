@@ -30,8 +30,9 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from mvp_tr import keys as K
-from mvp_tr.checkpoint import atomic_write_text, cache_dir
+from mvp_tr.core import keys as K
+from mvp_tr.core.checkpoint import atomic_write_text
+from mvp_tr.core.paths import cache_dir
 
 from ._storage import _kfrom, _kstr, _map
 from .episodes import EpisodeDataset
@@ -162,7 +163,7 @@ def cached_features(dataset: EpisodeDataset, encoder, *, camera: str = K.DEFAULT
         encoder: frozen ``encoders.create_encoder(...)`` module (uint8 ``[B,3,H,W]`` ->
             float32 ``[B,D]``) with ``name``, ``embed_dim``, ``fingerprint``, ``trainable``.
         camera: which camera's frames to encode.
-        cache_root: folder of cache entries; default ``mvp_tr.checkpoint.cache_dir("features")``.
+        cache_root: folder of cache entries; default ``mvp_tr.core.paths.cache_dir("features")``.
         batch_size: images per encoder call (batches run across episode boundaries).
         progress: tqdm bar over frames.
 

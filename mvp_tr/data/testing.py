@@ -1,6 +1,6 @@
 """Tiny in-process doubles of a task env and a frozen encoder, for tests of the data layer.
 
-They speak the same keys as the real layers (``mvp_tr.keys``) so that tests of episodes, the
+They speak the same keys as the real layers (``mvp_tr.core.keys``) so that tests of episodes, the
 feature cache, BC or evaluation need neither MuJoCo nor a ViT:
 
 * :class:`FakeReachEnv` — a torchrl ``EnvBase`` whose 8-d "joint" state walks towards a hidden

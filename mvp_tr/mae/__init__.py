@@ -34,7 +34,7 @@ def embedded_encoder_path(progress: bool = True) -> Path:
     On first use this renders the sim frames and runs the embedded default pre-training
     (``python -m recipes.pretrain`` with no arguments; ≤ 10 minutes on 2 cores) with a
     progress bar, then caches ``encoder.pth`` (+ ``.safetensors``) under
-    ``mvp_tr.checkpoint.cache_dir("pretrained")``. The cache name carries a hash of the
+    ``mvp_tr.core.paths.cache_dir("pretrained")``. The cache name carries a hash of the
     configuration, so a changed default builds a new file. An interrupted build resumes from
     its last checkpoint; concurrent callers wait on a file lock. The checkpoint's
     ``meta["description"]`` reads "pretrained here on N sim frames, E epochs";
@@ -54,7 +54,7 @@ def embedded_encoder_path(progress: bool = True) -> Path:
         >>> path.name  # doctest: +SKIP
         'mae_vit_tiny_sim112_3f2a9c1b0d.pth'
     """
-    from mvp_tr.checkpoint import cache_dir
+    from mvp_tr.core.paths import cache_dir
 
     cfg = _embedded_config()
     spec = {k: v for k, v in cfg.to_dict().items() if k not in ("progress", "resume", "logger")}

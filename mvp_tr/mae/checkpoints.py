@@ -1,6 +1,6 @@
 """Training checkpoints of MAE pre-training: atomic, rotated, validated, with per-rank RNG states.
 
-* ``checkpoint-<step:08d>.pth`` is written through :func:`mvp_tr.checkpoint.atomic_save` (temp
+* ``checkpoint-<step:08d>.pth`` is written through :func:`mvp_tr.core.checkpoint.atomic_save` (temp
   file + fsync + rename), so a process killed mid-write leaves only a hidden ``.tmp`` file that
   never matches the pattern, and the previous checkpoint stays the latest (matrix C2).
 * Older checkpoints are pruned only *after* a successful save (C10); at least two are kept.
@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from mvp_tr.checkpoint import CheckpointError, atomic_save, safe_load
+from mvp_tr.core.checkpoint import CheckpointError, atomic_save, safe_load
 
 __all__ = ["CheckpointManager", "ResumeConfigWarning", "check_resume_config", "rng_state", "set_rng_states",
            "gather_rng_states"]

@@ -30,7 +30,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, DistributedSampler
 
-from mvp_tr.checkpoint import atomic_write_text, cache_dir
+from mvp_tr.core.checkpoint import atomic_write_text
+from mvp_tr.core.paths import cache_dir
 
 __all__ = ["IMAGE_EXTS", "VIDEO_EXTS", "BadDataError", "SourceConfig", "DataConfig", "list_images",
            "decode_image", "MAEImageDataset", "ResumableDistributedSampler", "extract_video_frames",

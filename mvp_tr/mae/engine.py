@@ -24,8 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, List, Optional
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # torchrl (loggers) imports mujoco
-
+import mvp_tr.core  # noqa: F401  (first: MUJOCO_GL default; torchrl's loggers import mujoco)
 import torch  # noqa: E402
 
 from mvp_tr.mae.checkpoints import (CheckpointManager, check_resume_config, gather_rng_states,  # noqa: E402
@@ -33,7 +32,7 @@ from mvp_tr.mae.checkpoints import (CheckpointManager, check_resume_config, gath
 from mvp_tr.mae.data import DataConfig, ResumableDistributedSampler, build_dataset  # noqa: E402
 from mvp_tr.mae.model import (IMAGENET_MEAN, IMAGENET_STD, MAEConfig, MaskedAutoencoder,  # noqa: E402
                               set_attention)
-from mvp_tr.runtime import keep_freed_memory, oversubscribed, usable_cpus  # noqa: E402
+from mvp_tr.core.runtime import keep_freed_memory, oversubscribed, usable_cpus  # noqa: E402
 
 __all__ = ["PretrainConfig", "embedded_config", "NonFiniteLossError", "pretrain", "param_groups", "lr_at",
            "export_encoder",
@@ -146,7 +145,7 @@ def embedded_config() -> PretrainConfig:
     4 epochs, base lr 1.5e-3 (10× MAE's: a short run needs a larger step), capped at 9 minutes
     (rendering included) so the whole run stays within 10 minutes on 2 cores. The frames are in
     memory, so they are cropped in-process (``num_workers=0``): a loader worker beside spinning
-    OpenMP threads made this run 3-5x slower on 2 cores (see :mod:`mvp_tr.runtime`).
+    OpenMP threads made this run 3-5x slower on 2 cores (see :mod:`mvp_tr.core.runtime`).
     """
     return PretrainConfig(data=DataConfig(num_workers=0), epochs=4, batch_size=128, blr=1.5e-3, warmup_epochs=0.5,
                           time_limit_min=9.0)
@@ -214,7 +213,7 @@ def export_encoder(model: MaskedAutoencoder, path: str | os.PathLike, meta: dict
     """
     import json
 
-    from mvp_tr.checkpoint import atomic_save, save_state_dict_file
+    from mvp_tr.core.checkpoint import atomic_save, save_state_dict_file
 
     path = Path(path)
     sd = {k: v.detach().cpu().contiguous().clone() for k, v in model.encoder.state_dict().items()}
@@ -326,7 +325,7 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: List
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if dev.type == "cpu":
-        keep_freed_memory()  # large activations are reused, not page-faulted in again (mvp_tr.runtime)
+        keep_freed_memory()  # large activations are reused, not page-faulted in again (mvp_tr.core.runtime)
         cpus = usable_cpus()
         if oversubscribed(torch.get_num_threads(), cfg.data.num_workers, cpus):
             say(f"warning: {torch.get_num_threads()} spinning OpenMP threads and data.num_workers="

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mvp_tr.checkpoint import atomic_write_text, cache_dir
+from mvp_tr.core.checkpoint import atomic_write_text
+from mvp_tr.core.paths import cache_dir
 
 __all__ = ["scene_xml", "SimFrameRenderer", "render_sim_frames"]
 
@@ -82,8 +83,7 @@ class SimFrameRenderer:
     """
 
     def __init__(self, size: int = 112, seed: int = 0):
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        import mujoco
+        import mujoco  # MUJOCO_GL: mvp_tr.core's default applies (imported above)
 
         self.mj = mujoco
         self.model = mujoco.MjModel.from_xml_string(scene_xml())

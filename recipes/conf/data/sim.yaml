@@ -9,7 +9,7 @@ data:
   sim_frames: 12000
   sim_size: 112
   sim_seed: 0
-  num_workers: 0  # frames are in memory: in-process crops, all cores for the OpenMP threads (mvp_tr.runtime)
+  num_workers: 0  # frames are in memory: in-process crops, all cores for the OpenMP threads (mvp_tr.core.runtime)
 epochs: 4
 batch_size: 128
 blr: 1.5e-3

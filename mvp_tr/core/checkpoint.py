@@ -9,7 +9,7 @@ Rules kept here once so no other module re-invents them:
 * ``.safetensors`` is preferred when it sits beside a ``.pth`` (S6);
 * downloads land in a temporary file, are verified against a sha256 and only then renamed (S5).
 
-This module imports nothing else of ours.
+This module imports nothing of ours outside :mod:`mvp_tr.core`.
 """
 
 from __future__ import annotations
@@ -25,6 +25,8 @@ from typing import Any
 
 import torch
 
+from mvp_tr.core.paths import cache_dir
+
 __all__ = [
     "CheckpointError",
     "atomic_save",
@@ -37,7 +39,6 @@ __all__ = [
     "sha256_file",
     "md5_file",
     "verify_file",
-    "cache_dir",
     "download_verified",
     "recorded_sha256",
     "record_sha256",
@@ -233,16 +234,6 @@ def md5_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
-
-
-def cache_dir(*parts: str) -> Path:
-    """Per-user cache folder: ``$MVP_TR_HOME`` or ``$XDG_CACHE_HOME/mvp_tr`` (``~/.cache/mvp_tr``)."""
-    root = os.environ.get("MVP_TR_HOME")
-    if root is None:
-        root = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "mvp_tr")
-    p = Path(root).expanduser().joinpath(*parts)
-    p.mkdir(parents=True, exist_ok=True)
-    return p
 
 
 def _recorded_hashes_path(kind: str = "sha256") -> Path:

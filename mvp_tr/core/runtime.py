@@ -17,7 +17,7 @@ Imports nothing heavy (no torch), so the recipes can apply it before torch loads
   so the engine warns about that combination (see :func:`oversubscribed`).
 
 Example:
-    >>> from mvp_tr.runtime import keep_freed_memory
+    >>> from mvp_tr.core.runtime import keep_freed_memory
     >>> keep_freed_memory() in (True, False)
     True
 """
@@ -28,7 +28,7 @@ import ctypes
 import os
 import sys
 
-__all__ = ["keep_freed_memory", "openmp_spins", "oversubscribed", "usable_cpus"]
+__all__ = ["apply_process_settings", "keep_freed_memory", "openmp_spins", "oversubscribed", "usable_cpus"]
 
 # glibc <malloc.h>
 _M_TRIM_THRESHOLD = -1
@@ -87,3 +87,18 @@ def oversubscribed(threads: int, helpers: int, cpus: int | None = None) -> bool:
     Counts one process: DDP ranks on the same machine each check their own share."""
     cpus = usable_cpus() if cpus is None else cpus
     return helpers > 0 and threads > 1 and openmp_spins() and threads + helpers > cpus
+
+
+def apply_process_settings() -> dict:
+    """Apply the recipes' process settings once and describe the process they run in.
+
+    Called by the recipes' entry points only (never at import, never by library code):
+    :func:`keep_freed_memory`. Returns what a run's log shows: the allocator setting, OpenMP's
+    wait policy, the usable CPUs and ``MUJOCO_GL``.
+
+    Example:
+        >>> sorted(apply_process_settings())
+        ['MUJOCO_GL', 'cpus', 'keep_freed_memory', 'openmp_spins']
+    """
+    return {"keep_freed_memory": keep_freed_memory(), "openmp_spins": openmp_spins(), "cpus": usable_cpus(),
+            "MUJOCO_GL": os.environ.get("MUJOCO_GL")}
