@@ -77,7 +77,7 @@ def build_encoders():
 @stage("recipes.compare on 2 demos")
 def compare(work: Path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    cmd = [sys.executable, "-m", "recipes.compare", "task=pick_cube", "encoders=[mae_random,scratch]", "demos=2",
+    cmd = [sys.executable, "-m", "recipes.compare", "task=pick_cube", "encoders=[mae_sim_random,scratch_convnet]", "demos=2",
            "variations=2", "bc.epochs=20", "bc.warmup_epochs=2", "bc_end_to_end.epochs=1", "progress=false",
            f"data_root={work / 'data'}", f"hydra.run.dir={work / 'run'}"]
     out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)

@@ -3,7 +3,7 @@
     python -m benchmarks.encoders            # full run (ViT-L fp32 at batch 32 takes a while on 2 cores)
     python -m benchmarks.encoders --quick    # batch 8 only, no ViT-L
 
-Tables (issue 3, item 8):
+Tables:
 
 1. fp32 images/s at batch 8 and 32 for ViT-S/B/L, ResNet-50 and CLIP ViT-B-16: uint8 frames at the
    input size through ``EncoderTransform`` (preprocessing included) vs the bare backbone forward on

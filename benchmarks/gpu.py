@@ -1,6 +1,6 @@
 """The prepared accelerator run: ``python -m benchmarks.gpu [--smoke] [--device cuda]``.
 
-One script for a session that is lent a GPU (issue 5 item 8, issue 3 item 8), sized to finish in
+One script for a session that is lent a GPU, sized to finish in
 a few minutes of device time:
 
 1. the card (name, memory, compute capability) and its measured bf16 matmul peak (8192² ``mm``);

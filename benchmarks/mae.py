@@ -34,7 +34,7 @@ import torch
 
 from benchmarks import in_fresh_process
 
-REF_BF16 = {"vit_small": 11.0, "vit_tiny": 11.6}  # MAE repo on an idle machine of this kind (issue 5)
+REF_BF16 = {"vit_small": 11.0, "vit_tiny": 11.6}  # MAE repo on an idle machine of this kind
 REF_FP32 = {"vit_small": 4.8, "vit_tiny": 5.4}
 WAYS = ("mae_repo", "ours")
 

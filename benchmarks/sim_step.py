@@ -12,13 +12,10 @@ thread (``LP_NUM_THREADS=0`` unless set), so each loop's thread CPU time (``time
 its full cost and does not depend much on what else runs on a shared machine. The two loops run in
 alternating blocks of ``--block`` steps; like ``timeit``, each rate comes from a loop's fastest
 block (the one least disturbed by other processes), and the ratio is of those CPU-time rates.
-Then three batched envs of 1 and 2 workers are timed on the wall clock after start-up (random
-actions drawn before the clock starts; the 1- and 2-worker envs alternate blocks of ``--block``
-steps and each rate is its fastest block): ``tasks.make_parallel_env`` (torchrl ParallelEnv, spawn,
-with a parent that sleeps while it waits), torchrl's stock ``ParallelEnv`` (whose parent
-spin-waits), and ``tasks.make_vector_env`` (gymnasium ``AsyncVectorEnv`` workers behind the same
-torchrl keys and specs), with its workers' default spinning wait and with ``spin_s=0``
-("vecblk"). Beside them, 1 and 2 independent processes each step their own
+Then the batched env ``tasks.make_env(task, num_envs=N)`` (torchrl's ``ParallelEnv``, spawn) with
+1 and 2 workers is timed on the wall clock after start-up (random actions drawn before the clock
+starts; the 1- and 2-worker envs alternate blocks of ``--block`` steps and each rate is its
+fastest block). Beside it, 1 and 2 independent processes each step their own
 ``TaskEnv`` ("indep": the same random actions from random resets, no parent, no communication,
 started together and timed over one common window): what two free-running simulators get from the
 machine at that moment, against which the lock-step batched envs can be read. The 2-vs-1 ratios
@@ -44,7 +41,6 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import tasks  # noqa: E402
-from tasks.vector import SPIN_S  # noqa: E402
 
 SIZE = 224
 ENV_KW = dict(cameras=("wrist",), image_size=SIZE, max_steps=10**9)  # every loop's env
@@ -61,21 +57,21 @@ def _targets(steps: int, start: int) -> np.ndarray:
     the same frames (llvmpipe's cost depends on what is on screen) and simulate the same contacts.
     """
     t = np.arange(start, start + steps)[:, None]
-    return tasks.base.HOME + 0.15 * np.sin(2 * np.pi * t / 40 + np.arange(7))
+    return tasks.robots.HOME + 0.15 * np.sin(2 * np.pi * t / 40 + np.arange(7))
 
 
 class BareLoop:
     """mj_step x substeps + update_scene + render on the task's own compiled model and renderer settings."""
 
     def __init__(self, task: str):
-        self.core = tasks.make_core(task, seed=0, **ENV_KW)
+        self.core = tasks.make_sim(task, seed=0, **ENV_KW)
         self.core.set_variation(0)
         self.core.reset()
         self.core.render()  # creates the renderer with the task's fast settings
         self.t = 0
 
     def run(self, steps: int) -> tuple[float, float]:
-        model, data, renderer = self.core.model, self.core.data, self.core._renderer
+        model, data, renderer = self.core.model, self.core.data, self.core.renderer.mujoco_renderer
         substeps = self.core.config.substeps
         targets = _targets(steps, self.t + 1)
         self.t += steps
@@ -135,28 +131,18 @@ def bench_single(task: str, rounds: int, block: int) -> dict:
             "bare_wall": block / min(wall_bare), "env_wall": block / min(wall_env)}
 
 
-PARALLEL_KINDS = ("task", "stock", "vector", "vecblk")  # TaskParallelEnv, torchrl's ParallelEnv, TaskVectorEnv
-# with its workers' spinning wait, TaskVectorEnv with gymnasium's blocking wait (spin_s=0)
+PARALLEL_KINDS = ("parallel",)  # tasks.make_env(task, num_envs=N): torchrl's ParallelEnv
 COLUMNS = PARALLEL_KINDS + ("indep",)  # + free-running independent processes
 
 
 def _batched_env(task: str, workers: int, kind: str):
-    from torchrl.envs import ParallelEnv
-
-    if kind == "stock":
-        return ParallelEnv(workers, functools.partial(tasks.make_env, task, seed=0, **ENV_KW))
-    if kind in ("vector", "vecblk"):
-        return tasks.make_vector_env(task, workers, seed=0, spin_s=0.0 if kind == "vecblk" else SPIN_S, **ENV_KW)
-    return tasks.make_parallel_env(task, workers, seed=0, **ENV_KW)
+    return tasks.make_env(task, num_envs=workers, seed=0, **ENV_KW)
 
 
 def bench_parallel(task: str, kind: str, rounds: int, block: int) -> tuple[float, float]:
     """Total env-steps/s (wall clock) of one batched env ``kind`` with 1 and with 2 workers.
 
-    Kinds: ``"task"`` (``tasks.make_parallel_env``: torchrl's ``ParallelEnv`` with a parent that
-    sleeps), ``"stock"`` (torchrl's own ``ParallelEnv``, whose parent spin-waits), ``"vector"``
-    (``tasks.make_vector_env``: gymnasium ``AsyncVectorEnv`` workers, spinning wait) or ``"vecblk"``
-    (the same with gymnasium's blocking wait, ``spin_s=0``). Both envs are started first;
+    Kind ``"parallel"``: ``tasks.make_env(task, num_envs=N)`` (torchrl's ``ParallelEnv``). Both envs are started first;
     then blocks of ``block`` steps alternate between them for ``rounds`` rounds, and each rate is its
     fastest block (as for the single-env loops). The random actions are drawn before the clock starts.
     """
@@ -260,9 +246,8 @@ def main(argv=None) -> dict:
     worst = min(results, key=lambda n: results[n]["ratio"])
     slowest = min(r["env_cpu"] for r in results.values())
     if not args.no_parallel:
-        for kind, label in (("task", "TaskParallelEnv (torchrl ParallelEnv)"), ("vector", "TaskVectorEnv (gymnasium workers)")):
-            par = min(r[f"{kind}2"] / r[f"{kind}1"] for r in results.values())
-            print(f"{label} 2 vs 1 workers, lowest over tasks: {par:.2f}x (target >= 1.7x)")
+        par = min(r["parallel2"] / r["parallel1"] for r in results.values())
+        print(f"make_env(num_envs=N) 2 vs 1 workers, lowest over tasks: {par:.2f}x (target >= 1.7x)")
     print(f"TaskEnv / bare ratio, lowest over {len(results)} task(s) ({worst}): {results[worst]['ratio']:.2f}x "
           f"(target >= 0.8x; slowest env {slowest:.0f} steps/s, target >= 150)")
     return results

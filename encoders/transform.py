@@ -1,16 +1,23 @@
 """``EncoderTransform``: any registered encoder as a torchrl ``Transform``.
 
-Images under ``in_keys`` (uint8 ``[..., 3, H, W]``) become features under ``out_keys``
-(float32 ``[..., embed_dim]``). It follows torchrl's transform contract: ``_apply_transform`` per
-key, ``_call`` on env steps, ``forward`` on replay-buffer samples and plain TensorDicts,
-``_reset`` (without it reset TensorDicts would lack the features, stack notes §2) and an output
-spec built from ``encoder.embed_dim``. Frozen encoders run under ``torch.no_grad()`` — never
-``inference_mode``, whose tensors cannot feed a trainable policy — and stay in eval mode
-through ``.train()``; trainable ones (scratch, ``finetune=True``) keep their graph.
+Images under ``in_keys`` become features under ``out_keys`` (float32 ``[..., embed_dim]``). Frames
+may come in our layout (uint8 ``[..., 3, H, W]``) or in torchrl's pixel conventions: uint8
+``[..., H, W, 3]`` as ``GymEnv(from_pixels=True)`` emits, float in [0, 1] in either layout as
+``ToTensorImage`` leaves them. The transform brings them to uint8 ``[..., 3, H, W]``; the
+:class:`~encoders.base.Encoder` does all preprocessing from there (one definition per weight entry).
+
+It follows torchrl's transform contract: ``_apply_transform`` per key, ``_call`` on env steps,
+``forward`` on replay-buffer samples and plain TensorDicts, ``_reset`` (reset TensorDicts carry
+the features too), an output spec built from ``encoder.embed_dim``, and with ``del_keys=True`` the
+image keys are removed from the TensorDict it is given (in place) and from the spec. Frozen
+encoders run under ``torch.no_grad()`` — never ``inference_mode``, whose tensors cannot feed a
+trainable policy — and stay in eval mode through ``.train()``; trainable ones (scratch,
+``finetune=True``) keep their graph.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import torch
@@ -18,7 +25,6 @@ from tensordict import TensorDictBase
 from tensordict.nn import dispatch
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
-from torchrl.envs.transforms.utils import _set_missing_tolerance
 
 from mvp_tr.core.keys import feature_key, image_key
 
@@ -31,24 +37,55 @@ def _as_list(keys) -> list:
     return list(keys)
 
 
+def _channels_last(shape, where: str) -> bool:
+    """True for ``[..., H, W, 3]``, False for ``[..., 3, H, W]`` (preferred when both read as 3)."""
+    if len(shape) >= 3 and shape[-3] == 3:
+        return False
+    if len(shape) >= 3 and shape[-1] == 3:
+        return True
+    raise ValueError(f"EncoderTransform: {where} is shaped {tuple(shape)}; expected RGB frames [..., 3, H, W] "
+                     "or [..., H, W, 3] (repeat grayscale frames to 3 channels first)")
+
+
+def _delete(container, keys) -> None:
+    """Delete ``keys`` from a TensorDict or Composite, then the parents they leave empty (never ``"next"``)."""
+    for key in keys:
+        if container.get(key, None) is None:
+            continue
+        del container[key]
+        key = key if isinstance(key, tuple) else (key,)
+        for n in range(len(key) - 1, 0, -1):
+            if key[:n] == ("next",) or len(container[key[:n]].keys()) > 0:
+                break
+            del container[key[:n]]
+
+
 class EncoderTransform(Transform):
     """Encode camera frames into features with a registered :class:`~encoders.base.Encoder`.
+
+    Accepted frames, any leading batch dims: uint8 ``[..., 3, H, W]`` or ``[..., H, W, 3]``
+    (0..255; other integer dtypes are read the same way), float ``[..., 3, H, W]`` or
+    ``[..., H, W, 3]`` in [0, 1]. Float frames are quantised to uint8 (``x * 255`` rounded) before
+    the encoder's preprocessing, which is exact for ``ToTensorImage`` output of uint8 frames;
+    values outside the range are clipped, with a warning the first time.
 
     Args:
         encoder: from :func:`encoders.create_encoder`.
         in_keys: image keys (default ``("observation", "image", "wrist")``); add the ``("next", ...)``
             twins for offline data / replay buffers.
         out_keys: feature keys, one per in_key (default ``("observation", "feature", "wrist")``).
-        del_keys: drop the image keys after encoding (and from the observation spec).
+        del_keys: remove the image keys after encoding, from the TensorDict itself (as torchrl's
+            transforms edit it in place) and from the observation spec.
 
     Example:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from encoders import create_encoder, EncoderTransform
-        >>> t = EncoderTransform(create_encoder("mae_vit_tiny", precision="fp32"))
-        >>> td = TensorDict({("observation", "image", "wrist"): torch.zeros(4, 3, 64, 64, dtype=torch.uint8)}, [4])
-        >>> t(td)["observation", "feature", "wrist"].shape
-        torch.Size([4, 192])
+        >>> t = EncoderTransform(create_encoder("mae_vit_tiny", precision="fp32"), in_keys=["pixels"],
+        ...                      out_keys=["vec"], del_keys=True)
+        >>> td = TensorDict({"pixels": torch.zeros(4, 64, 64, 3, dtype=torch.uint8)}, [4])  # GymEnv layout
+        >>> t(td) is td, td["vec"].shape, "pixels" in td.keys()
+        (True, torch.Size([4, 192]), False)
     """
 
     def __init__(self, encoder: Encoder, in_keys: Sequence | None = None, out_keys: Sequence | None = None,
@@ -62,38 +99,80 @@ class EncoderTransform(Transform):
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.encoder = encoder
         self.del_keys = bool(del_keys)
+        self._range_warned = False
 
     @property
     def embed_dim(self) -> int:
         """Feature size of the wrapped encoder."""
         return self.encoder.embed_dim
 
-    def _apply_transform(self, images: torch.Tensor) -> torch.Tensor:
-        return self.encoder(images)  # uint8 [..., 3, H, W] -> float32 [..., D]; no_grad inside when frozen
+    @property
+    def _deleted_keys(self) -> list:
+        # An in_key reused as its out_key holds the features: never delete it.
+        return [k for k in self.in_keys if k not in self.out_keys] if self.del_keys else []
 
+    # ------------------------------------------------------------------ tensors
+    def _as_encoder_input(self, images: torch.Tensor) -> torch.Tensor:
+        """Any accepted frame layout/dtype -> uint8 ``[..., 3, H, W]``, what the encoder takes."""
+        if not isinstance(images, torch.Tensor):
+            raise ValueError(f"EncoderTransform expects image tensors, got {type(images).__name__}")
+        if _channels_last(images.shape, "an image"):
+            images = images.movedim(-1, -3)  # [..., H, W, 3] -> [..., 3, H, W]
+        if images.dtype == torch.uint8:
+            return images
+        if images.dtype == torch.bool or images.is_complex():
+            raise ValueError(f"EncoderTransform expects uint8 (0..255) or float ([0, 1]) images, got {images.dtype}")
+        top = 1 if images.is_floating_point() else 255
+        images = images.detach()
+        if not self._range_warned and images.numel() and bool((images.amin() < 0) | (images.amax() > top)):
+            self._range_warned = True
+            warnings.warn(f"EncoderTransform: {images.dtype} frames outside [0, {top}] are clipped (float frames are read "
+                          "as [0, 1], torchrl's ToTensorImage convention; pass uint8, or divide 0..255 floats by 255)",
+                          stacklevel=2)
+        if top == 1:
+            return images.clamp(0.0, 1.0).mul(255.0).round().to(torch.uint8)  # exact for uint8 / 255
+        return images.clamp(0, min(255, torch.iinfo(images.dtype).max)).to(torch.uint8)
+
+    def _apply_transform(self, images: torch.Tensor) -> torch.Tensor:
+        return self.encoder(self._as_encoder_input(images))  # -> float32 [..., D]; no_grad inside when frozen
+
+    # ------------------------------------------------------------------ TensorDicts
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        out = super()._call(next_tensordict)
-        return out.exclude(*self.in_keys) if self.del_keys else out
+        next_tensordict = super()._call(next_tensordict)  # writes out_keys into next_tensordict
+        _delete(next_tensordict, self._deleted_keys)
+        return next_tensordict
 
     @dispatch(source="in_keys", dest="out_keys")
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Encode a plain TensorDict / replay-buffer sample (any batch dims)."""
-        out = super().forward(tensordict)
-        return out.exclude(*self.in_keys) if self.del_keys else out
+        """Encode a plain TensorDict / replay-buffer sample (any batch dims), in place.
+
+        Args:
+            tensordict: holds the ``in_keys``; gets the ``out_keys`` (and loses the ``in_keys`` with
+                ``del_keys=True``). Returned as well.
+        """
+        tensordict = super().forward(tensordict)
+        _delete(tensordict, self._deleted_keys)
+        return tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        with _set_missing_tolerance(self, True):
+        tolerant = self.missing_tolerance  # as torchrl's observation transforms: a reset may lack a key
+        self.set_missing_tolerance(True)
+        try:
             return self._call(tensordict_reset)
+        finally:
+            self.set_missing_tolerance(tolerant)
 
+    # ------------------------------------------------------------------ specs
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         for ik, ok in zip(self.in_keys, self.out_keys):
-            if ik not in observation_spec.keys(True, True):
+            if observation_spec.get(ik, None) is None:
                 continue
             s = observation_spec[ik]
-            observation_spec[ok] = Unbounded(shape=(*s.shape[:-3], *self.encoder.feature_shape), dtype=torch.float32,
+            _channels_last(s.shape, f"the spec of {ik!r}")
+            lead = s.shape[:-3]  # batch dims of the env
+            observation_spec[ok] = Unbounded(shape=(*lead, *self.encoder.feature_shape), dtype=torch.float32,
                                              device=s.device)
-            if self.del_keys:
-                del observation_spec[ik]
+        _delete(observation_spec, self._deleted_keys)
         return observation_spec
 
     def __repr__(self) -> str:

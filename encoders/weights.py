@@ -224,7 +224,7 @@ _COMMIT = re.compile(r"[0-9a-f]{40}")
 
 
 def pinned_revision(cfg: EncoderCfg) -> str | None:
-    """The Hub commit a Hub-backed entry's weights come from (matrix S8): the entry's own
+    """The Hub commit a Hub-backed entry's weights come from: the entry's own
     ``params["hf_revision"]`` if it declares one, else the commit recorded on the first verified
     download (the ``X-Repo-Commit`` the Hub answered with), else None (the ``main`` branch)."""
     rev = cfg.params.get("hf_revision") or recorded_revision(cfg.file)

@@ -3,13 +3,13 @@
 The MVP recipe (ir413/mvp ``tools/train_bc.py``, ``configs/bc/real.yaml``): MSE on delta-joint
 actions, AdamW lr 1e-3 / wd 0.01 with **no weight decay on norms, biases and tokens**, a
 per-iteration cosine schedule with linear warm-up (40 of 400 epochs), batch 128, no grad clip.
+The parameter groups and the schedule are :mod:`mvp_tr.optim`'s, shared with MAE pre-training.
 One trainer serves every encoder: frozen ones are trained on cached features (the batch holds
 ``("observation","feature",cam)``), trainable ones (scratch, finetune) on the uint8 images.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -26,13 +26,12 @@ from tqdm.auto import tqdm
 
 from mvp_tr.core import keys
 from mvp_tr.core.checkpoint import CheckpointError, atomic_save, safe_load, strict_load
+from mvp_tr.core.runtime import torch_state
+from mvp_tr.optim import param_groups, warmup_cosine
 from mvp_tr.policy import ControllerConfig, controller_of, make_policy
 
-__all__ = ["BCConfig", "BCResult", "train_bc", "param_groups", "warmup_cosine", "save_policy",
-           "load_policy", "load_policy_weights", "checkpoint_meta",
-           "flush_denormal"]
-
-_NO_DECAY = ("bias", "norm", "cls_token", "pos_embed", "mask_token", "dist_token", "reg_token")
+__all__ = ["BCConfig", "BCResult", "train_bc", "save_policy", "load_policy", "load_policy_weights",
+           "checkpoint_meta", "flush_denormal"]
 
 
 @dataclass
@@ -43,9 +42,11 @@ class BCConfig:
         epochs: passes over the data.
         batch_size: frames per step (MVP: 128).
         lr, weight_decay: AdamW (MVP: 1e-3, 0.01; no decay on norm / bias / tokens).
-        warmup_epochs: linear warm-up length, then cosine to ``min_lr_ratio * lr``.
+        warmup_epochs: linear warm-up length (from 0), then cosine to ``min_lr_ratio * lr``
+            (:func:`mvp_tr.optim.lr_at`, per step).
         grad_clip: max grad norm, 0 = off (MVP default).
-        seed: seeds init-independent randomness (batch order).
+        seed: seeds init-independent randomness (batch order) while training; the caller's RNG
+            states are back afterwards.
         precision: "auto" (bf16 autocast when training an encoder end to end on a CPU/GPU with
             fast bf16), "bf16" or "fp32".
     """
@@ -85,24 +86,6 @@ class BCResult:
         return self.epoch_losses[-1]
 
 
-def param_groups(module: nn.Module, weight_decay: float) -> list[dict]:
-    """AdamW groups: decay on weight matrices only; none on norms, biases, tokens, 1-d params."""
-    decay, no_decay = [], []
-    for name, p in module.named_parameters():
-        if not p.requires_grad:
-            continue
-        (no_decay if p.ndim <= 1 or any(t in name for t in _NO_DECAY) else decay).append(p)
-    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-
-
-def warmup_cosine(step: int, total: int, warmup: int, min_ratio: float = 0.0) -> float:
-    """LR factor at ``step``: linear warm-up over ``warmup`` steps, then cosine to ``min_ratio``."""
-    if warmup > 0 and step < warmup:
-        return (step + 1) / warmup
-    progress = min(1.0, (step - warmup) / max(1, total - warmup))
-    return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-
-
 def _use_bf16(precision: str, trainable_encoder: bool) -> bool:
     if precision == "fp32" or (precision == "auto" and not trainable_encoder):
         return False
@@ -113,25 +96,10 @@ def _use_bf16(precision: str, trainable_encoder: bool) -> bool:
     return precision == "bf16" or cpu_has_bf16()
 
 
-@contextlib.contextmanager
 def flush_denormal():
-    """Flush denormal floats to zero inside the block (CPU maths on denormals is ~100x slower)."""
-    torch.set_flush_denormal(True)
-    try:
-        yield
-    finally:
-        torch.set_flush_denormal(False)
-
-
-@contextlib.contextmanager
-def _threads(n: int | None):
-    before = torch.get_num_threads()
-    if n is not None:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
+    """Flush denormal floats to zero inside the block (CPU maths on denormals is ~100x slower); the
+    previous mode is back after it. Example: ``with flush_denormal(): policy(td)``."""
+    return torch_state(flush_denormal=True)
 
 
 def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, *,
@@ -178,7 +146,6 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
                feature_key is not None and feature_key in policy.in_keys else None)
     controller.set_statistics(torch.as_tensor(data[keys.STATE]), torch.as_tensor(data[keys.ACTION]), feature=feature)
 
-    torch.manual_seed(cfg.seed)
     own = {id(p) for p in controller.parameters()}
     trainable_encoder = any(p.requires_grad and id(p) not in own for p in policy.parameters())
     controller_only = all(id(p) in own for p in policy.parameters())
@@ -189,16 +156,15 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
                                 batch_size=min(cfg.batch_size, data.shape[0]))
     steps_per_epoch = math.ceil(data.shape[0] / rb.batch_size)
     total = cfg.epochs * steps_per_epoch
-    warmup = int(cfg.warmup_epochs * steps_per_epoch)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        optim, lambda s: warmup_cosine(s, total, warmup, cfg.min_lr_ratio))
+    sched = warmup_cosine(optim, total, int(cfg.warmup_epochs * steps_per_epoch), cfg.min_lr_ratio)
 
     device = next(policy.parameters()).device
     # Delta-joint actions are ~1e-2 rad, so Adam's second moments reach the denormal range,
     # where CPU float maths is ~100x slower: flush denormals to zero while training.
     # The controller alone is tiny: one thread beats a team (OpenMP sync costs more than the maths,
-    # ~10x more on a loaded 2-core machine). End-to-end training keeps all threads.
-    with flush_denormal(), _threads(1 if controller_only else None):
+    # ~10x more on a loaded 2-core machine). End-to-end training keeps all threads. All three
+    # settings, and the seeded RNG, are the caller's again when training returns or raises.
+    with torch_state(seed=cfg.seed, flush_denormal=True, threads=1 if controller_only else None):
         result = _fit(policy, rb, loss_fn, optim, sched, cfg, device, bf16, progress)
     if out_dir is not None:
         result.checkpoint = save_policy(Path(out_dir) / "policy.pt", policy, bc=asdict(cfg),

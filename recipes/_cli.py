@@ -7,23 +7,27 @@ import os
 import sys
 
 from mvp_tr.core.checkpoint import CheckpointError
+from mvp_tr.core.errors import UserError
 
-USER_ERRORS = (ValueError, KeyError, FileNotFoundError, CheckpointError)
+# Only errors that are the user's to fix. A CheckpointError always names a file the user gave or must
+# place (a local weights path, a published download, a corrupt cache entry) and how to fix it. Any
+# other exception, a ValueError or KeyError of our own included, is a bug: it keeps its traceback.
+USER_ERRORS = (UserError, CheckpointError)
 
 
 @contextlib.contextmanager
 def user_errors():
-    """Turn the errors a user can cause into ``error: <message>`` and exit code 2.
+    """Turn :class:`~mvp_tr.core.errors.UserError` and ``CheckpointError`` into ``error: <message>``
+    and exit code 2; every other exception propagates with its traceback.
 
-    Set ``MVP_TR_DEBUG=1`` to see the full traceback instead.
+    Set ``MVP_TR_DEBUG=1`` to see the full traceback of a user error too.
     """
     try:
         yield
     except USER_ERRORS as e:
         if os.environ.get("MVP_TR_DEBUG"):
             raise
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
-        print(f"error: {msg}", file=sys.stderr)
+        print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
 
 

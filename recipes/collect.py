@@ -12,15 +12,22 @@ from omegaconf import DictConfig, OmegaConf
 
 
 def run(cfg: DictConfig):
-    """Collect (or reuse) the demos described by ``cfg``; returns the EpisodeDataset."""
+    """Check ``cfg`` (a mistake is a :class:`~mvp_tr.core.errors.UserError` before the simulator is
+    built), then collect (or reuse) the demos it describes; returns the EpisodeDataset."""
     from mvp_tr.data import collect_task_demos
+    from mvp_tr.pipeline import check_count, check_env_inputs
 
     cameras = OmegaConf.to_container(cfg.cameras) if OmegaConf.is_config(cfg.cameras) else cfg.cameras
+    env_cfg = check_env_inputs(cfg.task, cameras=cameras, image_size=cfg.image_size, seed=cfg.seed,
+                               max_steps=cfg.max_steps, env_cfg={"robot": cfg.robot,
+                                                                 "menagerie_path": cfg.menagerie_path})
+    check_count("demos", cfg.demos, example="demos=20")
+    if cfg.max_attempts is not None:
+        check_count("max_attempts", cfg.max_attempts, example="max_attempts=100 (or null)")
     return collect_task_demos(
         cfg.task, cfg.demos, cameras=cameras, image_size=cfg.image_size, seed=cfg.seed,
         data_root=cfg.data_root, max_steps=cfg.max_steps, only_success=cfg.only_success,
-        max_attempts=cfg.max_attempts, progress=cfg.progress,
-        env_cfg={"robot": cfg.robot, "menagerie_path": cfg.menagerie_path})
+        max_attempts=cfg.max_attempts, progress=cfg.progress, env_cfg=env_cfg)
 
 
 @hydra.main(version_base=None, config_path="conf", config_name="collect")

@@ -1,10 +1,15 @@
 """Compare encoders on one task under the paper's protocol.
 
-    python -m recipes.compare                                  # embedded default
-    python -m recipes.compare task=reach_block 'encoders=[mae,scratch]' demos=20 variations=16 seed=0
+    python -m recipes.compare                                  # embedded default: [mae_sim, mae_sim_random, scratch]
+    python -m recipes.compare task=reach_block 'encoders=[mae_sim,scratch]' demos=20 variations=16 seed=0
+    python -m recipes.compare 'encoders=[mae,clip,r3m]'        # the paper's published encoders
 
-Writes results.json, report.md, success.png and policies/<alias>/policy.pt into the Hydra run dir
-(``hydra.run.dir=...``) and prints that dir as its last line.
+``mae`` is MVP's published ViT-B, as in ``encoders.create_encoder("mae")``; ``mae_sim`` is the
+project's own ViT-tiny MAE, pre-trained here on sim frames on first use. Every input and every
+contender's weights are checked before any work: a mistake, or missing weights (all of them named
+in one message, each with its URL and the path to place it at), is one ``error: ...`` line and
+exit code 2. Writes results.json, report.md, success.png and policies/<alias>/policy.pt into the
+Hydra run dir (``hydra.run.dir=...``) and prints that dir as its last line.
 """
 
 from __future__ import annotations

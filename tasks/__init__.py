@@ -15,11 +15,13 @@ Example:
 from __future__ import annotations
 
 import mvp_tr.core  # noqa: F401  (first: the project's MUJOCO_GL default, before mujoco loads)
-from tasks.base import Task, TaskConfig
+from tasks.sim import TaskConfig, TaskSim
+from tasks.sim.random_scene import SCENE_VERSION as RANDOM_SCENE_VERSION
 
-__all__ = ["register_task", "list_tasks", "task_class", "make_env", "make_parallel_env", "make_vector_env", "make_core", "expert", "gym_id", "Task", "TaskConfig"]
+__all__ = ["register_task", "list_tasks", "task_class", "make_env", "make_sim", "expert", "gym_id", "TaskSim",
+           "TaskConfig", "random_scene_renderer", "RANDOM_SCENE_VERSION"]
 
-_TASKS: dict[str, type[Task]] = {}
+_TASKS: dict[str, type[TaskSim]] = {}
 _GYM_IDS: dict[str, str] = {}
 
 
@@ -28,7 +30,7 @@ def _camel(name: str) -> str:
 
 
 def register_task(name: str, *, gym_id: str | None = None):
-    """Class decorator registering a :class:`tasks.base.Task` subclass under ``name``.
+    """Class decorator registering a :class:`tasks.sim.TaskSim` subclass under ``name``.
 
     Args:
         name: registry name (snake_case), e.g. ``"reach_block"``.
@@ -36,12 +38,12 @@ def register_task(name: str, *, gym_id: str | None = None):
 
     Example:
         >>> @register_task("my_task")          # doctest: +SKIP
-        ... class MyTask(Task): ...
+        ... class MyTask(TaskSim): ...
     """
 
-    def deco(cls: type[Task]) -> type[Task]:
-        if not (isinstance(cls, type) and issubclass(cls, Task)):
-            raise TypeError(f"register_task({name!r}) decorates a tasks.base.Task subclass, got {cls!r}")
+    def deco(cls: type[TaskSim]) -> type[TaskSim]:
+        if not (isinstance(cls, type) and issubclass(cls, TaskSim)):
+            raise TypeError(f"register_task({name!r}) decorates a tasks.sim.TaskSim subclass, got {cls!r}")
         if name in _TASKS and _TASKS[name] is not cls:
             raise ValueError(f"task {name!r} is already registered by {_TASKS[name].__module__}")
         cls.name = name
@@ -51,7 +53,7 @@ def register_task(name: str, *, gym_id: str | None = None):
         import gymnasium
 
         if gid not in gymnasium.registry:
-            gymnasium.register(id=gid, entry_point="tasks.gym_env:TaskGymEnv", kwargs={"task": name})
+            gymnasium.register(id=gid, entry_point="tasks.envs.gym_env:TaskGymEnv", kwargs={"task": name})
         return cls
 
     return deco
@@ -67,8 +69,8 @@ def list_tasks() -> list[str]:
     return sorted(_TASKS)
 
 
-def task_class(name: str) -> type[Task]:
-    """The registered :class:`tasks.base.Task` subclass of ``name`` (its class attributes without building it).
+def task_class(name: str) -> type[TaskSim]:
+    """The registered :class:`tasks.sim.TaskSim` subclass of ``name`` (its class attributes without building it).
 
     Example:
         >>> task_class("pick_sink").controller_hidden
@@ -85,16 +87,16 @@ def gym_id(name: str) -> str:
     return _GYM_IDS[name]
 
 
-def make_core(name: str, *, seed: int | None = None, **cfg) -> Task:
+def make_sim(name: str, *, seed: int | None = None, **cfg) -> TaskSim:
     """The bare MuJoCo/numpy task (no torch), shared by the torchrl and gymnasium adapters.
 
     Args:
         name: task name from :func:`list_tasks`.
         seed: seed of the random resets.
-        **cfg: fields of :class:`tasks.base.TaskConfig` (cameras, image_size, max_steps, max_delta, ...).
+        **cfg: fields of :class:`tasks.sim.TaskConfig` (cameras, image_size, max_steps, max_delta, ...).
 
     Example:
-        >>> core = make_core("reach_block", cameras=("table",), image_size=64)
+        >>> core = make_sim("reach_block", cameras=("table",), image_size=64)
         >>> core.reset()["image"]["table"].shape
         (3, 64, 64)
     """
@@ -102,19 +104,24 @@ def make_core(name: str, *, seed: int | None = None, **cfg) -> Task:
     return cls(TaskConfig.from_kwargs(name, **cfg), seed=seed)
 
 
-def make_env(name: str, *, cameras=("wrist",), image_size: int = 224, max_steps: int | None = None,
-             seed: int | None = None, render_quality: str = "fast", device="cpu", **cfg):
-    """Build a task as a torchrl ``EnvBase`` (:class:`tasks.torchrl_env.TaskEnv`, batch size ``[]``).
+def make_env(name: str, *, num_envs: int | None = None, cameras=("wrist",), image_size: int = 224,
+             max_steps: int | None = None, seed: int | None = None, render_quality: str = "fast", device="cpu",
+             **cfg):
+    """Build a task as a torchrl env: one :class:`tasks.envs.torchrl_env.TaskEnv` (batch size ``[]``),
+    or ``num_envs`` copies in spawned worker processes (torchrl's ``ParallelEnv``, batch size
+    ``[num_envs]``; scripts that use it need an ``if __name__ == "__main__":`` guard).
 
     Args:
         name: task name from :func:`list_tasks`.
+        num_envs: ``None`` for one env in this process; N >= 1 for N worker processes.
         cameras: cameras to render, any of ``("wrist", "table")``.
         image_size: square image side (pixels).
         max_steps: episode step limit (``None``: the task's default, 50 for reach_block).
-        seed: seed for random resets (also ``env.set_seed``).
+        seed: seed for random resets (``env.set_seed``; the workers of a ParallelEnv get distinct seeds
+            derived from it, torchrl's seed chain).
         render_quality: ``"fast"`` (no shadows/multisampling/reflections/skybox) or ``"high"``.
         device: torch device of the output tensors.
-        **cfg: further :class:`tasks.base.TaskConfig` fields: ``max_delta`` (0.1 rad/step),
+        **cfg: further :class:`tasks.sim.TaskConfig` fields: ``max_delta`` (0.1 rad/step),
             ``gripper_max_delta`` (0.25/step), ``joint_margin`` (0.05 rad), ``joint_table`` ("X4"),
             ``control_dt`` (0.2 s), ``timestep`` (0.004 s), ``robot_noise`` (0.1 rad).
 
@@ -123,36 +130,38 @@ def make_env(name: str, *, cameras=("wrist",), image_size: int = 224, max_steps:
         >>> env.reset()["observation", "image", "table"].shape
         torch.Size([3, 128, 128])
     """
-    from tasks.torchrl_env import TaskEnv
+    kwargs = dict(cameras=tuple(cameras), image_size=image_size, max_steps=max_steps, render_quality=render_quality,
+                  device=device, **cfg)
+    if num_envs is not None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs={num_envs!r} must be None or a positive int")
+        import functools
 
-    core = make_core(name, cameras=cameras, image_size=image_size, max_steps=max_steps,
-                     render_quality=render_quality, **cfg)
-    env = TaskEnv(core, device=device)
+        from torchrl.envs import ParallelEnv
+
+        make_sim(name, **{k: v for k, v in kwargs.items() if k != "device"}).close()  # config errors here, not in a worker
+        env = ParallelEnv(num_envs, functools.partial(_make_single_env, name, **kwargs), mp_start_method="spawn")
+    else:
+        env = _make_single_env(name, **kwargs)
     if seed is not None:
         env.set_seed(seed)
     return env
 
 
-def make_parallel_env(name: str, num_workers: int = 2, *, seed: int | None = None, **make_env_kwargs):
-    """``num_workers`` copies of a task in spawned worker processes: a torchrl ``ParallelEnv``
-    (:class:`tasks.parallel.TaskParallelEnv`, whose parent sleeps instead of spinning while the
-    workers step), batch size ``[num_workers]``; ``make_env_kwargs`` go to :func:`make_env`.
-    Scripts that use it need an ``if __name__ == "__main__":`` guard (spawn).
-    """
-    from tasks.parallel import make_parallel_env as _make
+def _make_single_env(name: str, *, device="cpu", **cfg):
+    """One :class:`TaskEnv` (module level, so spawned ParallelEnv workers can pickle it)."""
+    from tasks.envs.torchrl_env import TaskEnv
 
-    return _make(name, num_workers, seed=seed, **make_env_kwargs)
+    return TaskEnv(make_sim(name, **cfg), device=device)
 
 
-def make_vector_env(name: str, num_workers: int = 2, *, seed: int | None = None, **make_env_kwargs):
-    """``num_workers`` copies of a task in gymnasium ``AsyncVectorEnv`` worker processes, as a torchrl
-    env with :func:`make_env`'s keys and specs stacked to ``[num_workers]``
-    (:class:`tasks.vector.TaskVectorEnv`; lighter per step than :func:`make_parallel_env`).
-    Scripts that use it need an ``if __name__ == "__main__":`` guard (spawn).
-    """
-    from tasks.vector import make_vector_env as _make
+def random_scene_renderer(size: int = 112, seed: int = 0):
+    """A :class:`tasks.sim.random_scene.RandomSceneRenderer`: random table-top scenes around the
+    project's xArm7, ``frame(i) -> uint8 [size, size, 3]`` (the embedded MAE's pre-training frames);
+    frames of a seed change only with :data:`RANDOM_SCENE_VERSION`."""
+    from tasks.sim.random_scene import RandomSceneRenderer
 
-    return _make(name, num_workers, seed=seed, **make_env_kwargs)
+    return RandomSceneRenderer(size=size, seed=seed)
 
 
 def expert(name: str) -> type:

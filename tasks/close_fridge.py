@@ -31,7 +31,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.base import Task
+from tasks.sim import TaskSim
 from tasks.experts import IKExpert
 
 WIDTH, DEPTH, HEIGHT = 0.18, 0.16, 0.26  # carcass outer size, m
@@ -124,12 +124,12 @@ class CloseFridgeExpert(IKExpert):
 
 
 @register_task("close_fridge")
-class CloseFridge(Task):
+class CloseFridge(TaskSim):
     """Close a toy fridge's door: success when the hinge angle is <= 3 deg (see the module docstring).
 
     Example:
-        >>> from tasks import make_core
-        >>> core = make_core("close_fridge", image_size=32)
+        >>> from tasks import make_sim
+        >>> core = make_sim("close_fridge", image_size=32)
         >>> core.set_variation(0)
         >>> _ = core.reset()
         >>> core.side, round(math.degrees(core.door_angle())), core.is_success()
@@ -202,8 +202,8 @@ class CloseFridge(Task):
             angle: door opening (rad), clipped to [0, 100 deg].
 
         Example:
-            >>> from tasks import make_core
-            >>> core = make_core("close_fridge", image_size=32)
+            >>> from tasks import make_sim
+            >>> core = make_sim("close_fridge", image_size=32)
             >>> core.set_fridge([0.5, 0.0], 0.0, "left", 0.5)
             >>> round(core.door_angle(), 3)
             0.5

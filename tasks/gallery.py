@@ -56,12 +56,12 @@ def task_grid(name: str, *, variations=(0, 5, 10, 15), resets: int = 4, size: in
     """
     import cv2
 
-    from tasks import make_core
+    from tasks import make_sim
 
     if not variations and resets < 1:
         raise ValueError("the gallery needs at least one variation or one random reset")
     cameras = ("wrist", "table")
-    core = make_core(name, cameras=cameras, image_size=size, seed=seed, render_quality=render_quality)
+    core = make_sim(name, cameras=cameras, image_size=size, seed=seed, render_quality=render_quality)
     columns = []
     try:
         starts = [(f"var {k}", k) for k in variations] + [(f"reset {i}", None) for i in range(resets)]

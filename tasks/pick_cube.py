@@ -23,7 +23,8 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.base import GRIP_CONTACT, Task, body_yaw, fingers_touch, grasp_height, grid_point
+from tasks.sim import TaskSim, grid_point
+from tasks.sim.grasp import GRIP_CONTACT, body_yaw, fingers_touch, grasp_height
 from tasks.experts import PickExpert
 
 __all__ = ["PickCube"]
@@ -33,7 +34,7 @@ AREA_HIGH = np.array([0.55, 0.10])
 HALF = 0.025  # cube half size, m
 LIFT = 0.05  # success height above rest, m
 @register_task("pick_cube")
-class PickCube(Task):
+class PickCube(TaskSim):
     """Pick a yellow cube: success when it is held with both fingers >= 5 cm above its rest height."""
 
     default_max_steps = 60

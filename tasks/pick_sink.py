@@ -9,7 +9,7 @@
   many of each (1-2 plates, 1-2 mugs, 2-3 pieces of silverware) and where they lie (uniform
   positions and yaws, no two overlapping, none over the bottle): the arrangement varies without
   bound. Unused pieces wait under the table, out of view, parked
-  (:meth:`tasks.base.Task.park_body`). Clutter collides through hidden boxes
+  (:meth:`tasks.sim.TaskSim.park_body`). Clutter collides through hidden boxes
   (box-box contacts rest flat), drawn as cylinders/ellipsoids.
 * Random resets: bottle uniformly in x in [0.37, 0.55] m, y in [-0.14, 0.14] m with yaw in
   [-90, 90] deg; a fresh clutter seed from the task RNG; robot joints within ``robot_noise`` of home.
@@ -33,7 +33,8 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.base import GRIP_CONTACT, Task, body_yaw, fingers_touch, grid_point
+from tasks.sim import TaskSim, grid_point
+from tasks.sim.grasp import GRIP_CONTACT, body_yaw, fingers_touch
 from tasks.experts import PickExpert
 
 __all__ = ["PickSink", "clutter_layout"]
@@ -98,7 +99,7 @@ def _park(i: int) -> list[float]:
 
 
 @register_task("pick_sink")
-class PickSink(Task):
+class PickSink(TaskSim):
     """Lift a detergent bottle clear of a cluttered sink: success when its bottom is above the rim."""
 
     default_max_steps = 60

@@ -28,7 +28,8 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.base import Task, body_yaw, grid_point
+from tasks.sim import TaskSim, grid_point
+from tasks.sim.grasp import body_yaw
 from tasks.experts import PushExpert
 
 __all__ = ["PushCube"]
@@ -43,7 +44,7 @@ PUSH_Z = 0.015  # TCP height while pushing
 
 
 @register_task("push_cube")
-class PushCube(Task):
+class PushCube(TaskSim):
     """Push a wooden cube into a green target patch: success when the cube centre is inside it."""
 
     default_max_steps = 60

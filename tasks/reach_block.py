@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.base import Task, grid_point
+from tasks.sim import TaskSim, grid_point
 from tasks.experts import IKExpert
 
 AREA_LOW = np.array([0.35, -0.10])
@@ -39,7 +39,7 @@ class ReachBlockExpert(IKExpert):
 
 
 @register_task("reach_block")
-class ReachBlock(Task):
+class ReachBlock(TaskSim):
     """Reach a red block: success when the TCP is within 3 cm of the block's top-face centre."""
 
     default_max_steps = 50

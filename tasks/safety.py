@@ -4,13 +4,13 @@ Every action goes through :meth:`SafetyLayer.apply` before it reaches the servos
 
 1. **rejects** an action that is not a finite 8-vector (wrong shape, NaN, inf, not numeric): the joint
    target is held unchanged and the episode is flagged (``SafetyLayer.episode_flagged``; the torchrl env
-   reports it as ``("next", "safety_violation")``, sticky until the next reset) — matrix R6;
+   reports it as ``("next", "safety_violation")``, sticky until the next reset);
 2. **clips the per-step delta** to ``max_delta`` rad for each arm joint and ``gripper_max_delta`` for the
-   normalised gripper command — matrix R2 (0.1 rad per 200 ms = 0.5 rad/s, far under the servo
+   normalised gripper command (0.1 rad per 200 ms = 0.5 rad/s, far under the servo
    mode's 180 deg/s);
 3. **clips the new target** to the xArm7 joint table minus ``margin`` rad (``table="X4"`` standard,
    ``"X4_1305"`` for serial numbers 1305-8499, from xarm-python-sdk ``XCONF.Robot.JOINT_LIMITS``;
-   see ``../shared/reference/safety.md``) and the gripper to [0, 1] — matrix R1.
+   see ``../shared/reference/safety.md``) and the gripper to [0, 1].
 
 Each intervention is counted by kind in ``SafetyLayer.counts`` (one count per step and kind) and
 logged once per kind at WARNING level.

@@ -37,7 +37,7 @@ def expert_success(name: str, *, variations: bool = True, resets: int = 100, see
     """
     import tasks
 
-    core = tasks.make_core(name, image_size=image_size, seed=seed)
+    core = tasks.make_sim(name, image_size=image_size, seed=seed)
     policy = tasks.expert(name)(core)
     lengths: list[int] = []
 

@@ -4,7 +4,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # the suite spawns workers and subprocesses beside
-# its own threads; the recipes keep libgomp's spinning default instead (mvp_tr/runtime.py)
+# its own threads; the recipes keep libgomp's spinning default instead (mvp_tr/core/runtime.py)
 os.environ["HF_HUB_OFFLINE"] = "1"
 
 import pytest  # noqa: E402

@@ -7,9 +7,10 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from mvp_tr.core import keys
-from mvp_tr.bc import BCConfig, load_policy, load_policy_weights, param_groups, train_bc, warmup_cosine
+from mvp_tr.bc import BCConfig, flush_denormal, load_policy, load_policy_weights, train_bc
 from mvp_tr.core.checkpoint import CheckpointError, atomic_save
 from mvp_tr.evaluate import Contender, evaluate_protocol
+from mvp_tr.optim import param_groups
 from mvp_tr.policy import ControllerConfig, MVPController, controller_of, make_policy
 from mvp_tr.report import build_results, plot_success, write_report, write_results
 from mvp_tr.stats import mcnemar_exact, wilson_interval
@@ -39,21 +40,72 @@ def test_controller_architecture_is_the_papers():
     assert (c.state_proj.in_features, c.state_proj.out_features) == (8, 128)
 
 
-def test_param_groups_skip_norm_bias_tokens():
-    m = torch.nn.Module()
-    m.lin = torch.nn.Linear(4, 4)
-    m.norm = torch.nn.LayerNorm(4)
-    m.cls_token = torch.nn.Parameter(torch.zeros(1, 1, 4))
-    decay, no_decay = param_groups(m, 0.05)
-    assert [p.shape for p in decay["params"]] == [torch.Size([4, 4])]
-    assert len(no_decay["params"]) == 4 and no_decay["weight_decay"] == 0.0
+def test_bc_optimizer_decays_only_the_controllers_weight_matrices():
+    policy = make_policy(ControllerConfig(feature_dim=16))
+    decay, no_decay = param_groups(policy, 0.01)  # the rule train_bc uses (mvp_tr.optim)
+    names = {id(p): n for n, p in policy.named_parameters()}
+    assert {names[id(p)].rsplit(".", 1)[-1] for p in decay["params"]} == {"weight"}
+    assert all(p.ndim == 2 for p in decay["params"]) and len(decay["params"]) == 6  # 2 projections + 4 MLP layers
+    assert all(names[id(p)].endswith("bias") for p in no_decay["params"]) and no_decay["weight_decay"] == 0.0
 
 
-def test_warmup_cosine_shape():
-    f = [warmup_cosine(s, 100, 10) for s in range(100)]
-    assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)
-    assert f[10] == pytest.approx(1.0) and f[-1] < 0.01
-    assert all(a >= b for a, b in zip(f[10:], f[11:]))
+def _flushing() -> bool:
+    return torch.tensor([1e-40]).mul(1.0).item() == 0.0  # a float32 denormal reads as 0 when flushed
+
+
+@pytest.mark.parametrize("flush_before", [False, True])
+def test_flush_denormal_gives_the_previous_mode_back(flush_before):
+    if not torch.set_flush_denormal(flush_before):
+        pytest.skip("this CPU cannot flush denormals (no SSE3)")
+    try:
+        with flush_denormal():
+            assert _flushing()
+        assert _flushing() is flush_before
+        with pytest.raises(RuntimeError, match="inside"), flush_denormal():
+            raise RuntimeError("inside")
+        assert _flushing() is flush_before
+    finally:
+        torch.set_flush_denormal(False)
+
+
+@pytest.mark.parametrize("flush_before", [False, True])
+def test_train_bc_leaves_threads_denormal_mode_and_rng_as_it_found_them(demo_frames, flush_before):
+    """One thread, flushed denormals and the seed hold while BC trains, and are undone when it returns or raises."""
+    frames = demo_frames.select(keys.feature_key("wrist"), keys.STATE, keys.ACTION)[:128].contiguous()
+    threads = torch.get_num_threads()
+    inside = []
+    policy = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim))
+    controller_of(policy).register_forward_hook(
+        lambda *_: inside.append((torch.get_num_threads(), _flushing(), torch.initial_seed())))
+    try:
+        torch.set_num_threads(2)
+        torch.set_flush_denormal(flush_before)
+        torch.manual_seed(123)
+        rng = torch.get_rng_state()
+        train_bc(policy, frames, BCConfig(epochs=2, batch_size=64, seed=7), progress=False)
+        assert set(inside) == {(1, True, 7)}
+        assert torch.get_num_threads() == 2 and _flushing() is flush_before and torch.equal(torch.get_rng_state(), rng)
+        huge = frames.clone()
+        huge["action"][0] = 1e30
+        with pytest.raises(FloatingPointError, match="nothing was saved"):
+            train_bc(policy, huge, BCConfig(epochs=3, lr=1e3, batch_size=len(huge), seed=7), progress=False)
+        assert torch.get_num_threads() == 2 and _flushing() is flush_before and torch.equal(torch.get_rng_state(), rng)
+    finally:
+        torch.set_num_threads(threads)
+        torch.set_flush_denormal(False)
+
+
+def test_train_bc_same_seed_same_policy(demo_frames):
+    frames = demo_frames.select(keys.feature_key("wrist"), keys.STATE, keys.ACTION)[:128].contiguous()
+    runs = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        policy = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim))
+        torch.manual_seed(99)  # the caller's RNG state does not matter: train_bc seeds its own batch order
+        runs.append((train_bc(policy, frames, BCConfig(epochs=3, batch_size=32, seed=1), progress=False).epoch_losses,
+                     policy.state_dict()))
+    (la, a), (lb, b) = runs
+    assert la == lb and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_bc_loss_falls_tenfold_and_policy_succeeds(demo_frames, tmp_path):

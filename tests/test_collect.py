@@ -51,14 +51,19 @@ def test_collect_command_writes_reusable_demos(tmp_path):
 
 
 @pytest.mark.parametrize("override, message", [
-    ("demos=0", "demos must be a positive number of episodes, got 0"),
-    ("image_size=-4", "image_size must be a positive int"),
+    ("demos=0", "demos must be a positive integer, got 0"),
+    ("image_size=-4", r"image_size=-4 must be an int in \[16, 1024\]"),
     ("cameras=[]", "cameras must be a non-empty list"),
+    ("cameras=[head]", "unknown camera 'head'"),
+    ("seed=0.5", "seed must be an integer"),
+    ("max_attempts=0", "max_attempts must be a positive integer"),
+    ("robot=ur5", "robot='ur5' is unknown"),
 ])
 def test_bad_config_fails_before_the_simulator(tmp_path, override, message):
+    from mvp_tr.core.errors import UserError
     from recipes.collect import run
 
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(UserError, match=message):
         run(cfg(override, f"data_root={tmp_path}"))
     assert not any(tmp_path.iterdir())
 

@@ -1,4 +1,4 @@
-"""recipes.compare end to end on a tiny config, and one clear error for each bad input."""
+"""recipes.compare end to end on a tiny config, one clear error for each bad input, weights checked before any work."""
 
 import json
 import os
@@ -8,13 +8,14 @@ from pathlib import Path
 
 import pytest
 
-from mvp_tr.pipeline import resolve_encoders, run_compare
+from mvp_tr.core.errors import UserError
+from mvp_tr.pipeline import preflight, resolve_encoders, run_compare
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _compare(*overrides, cwd):
-    env = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
+def _compare(*overrides, cwd, env=None):
+    env = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", **(env or {})}
     return subprocess.run([sys.executable, "-m", "recipes.compare", *overrides], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=600)
 
@@ -23,7 +24,7 @@ def _compare(*overrides, cwd):
 def tiny_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("compare")
     run_dir = tmp / "run"
-    out = _compare("task=reach_block", "encoders=[mae_vit_tiny:random,scratch]", "demos=2", "variations=3",
+    out = _compare("task=reach_block", "encoders=[mae_vit_tiny:random,scratch_convnet]", "demos=2", "variations=3",
                    "seed=1", "bc.epochs=150", "bc.warmup_epochs=10", "bc_end_to_end.epochs=1", "progress=false",
                    f"data_root={tmp / 'data'}", f"hydra.run.dir={run_dir}", cwd=ROOT)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -35,7 +36,7 @@ def test_compare_writes_results_report_and_plot(tiny_run):
     assert out.stdout.strip().splitlines()[-1] == str(run_dir)
     res = json.loads((run_dir / "results.json").read_text())
     assert res["task"] == "reach_block" and res["demos"] == 2 and res["variations"] == 3 and res["seed"] == 1
-    assert set(res["encoders"]) == {"mae_vit_tiny:random", "scratch"}
+    assert set(res["encoders"]) == {"mae_vit_tiny:random", "scratch_convnet"}
     for alias, e in res["encoders"].items():
         assert len(e["successes"]) == 3 and all(isinstance(s, bool) for s in e["successes"])
         assert e["success_rate"] == pytest.approx(sum(e["successes"]) / 3)
@@ -45,7 +46,8 @@ def test_compare_writes_results_report_and_plot(tiny_run):
     mae = res["encoders"]["mae_vit_tiny:random"]
     assert mae["bc_final_loss"] < mae["bc_first_loss"] / 10  # BC on real ReachBlock expert demos
     assert mae["name"] == "mae_vit_tiny" and "random" in mae["weights"] and "pretrained" not in mae["weights"]
-    assert "random" in res["encoders"]["scratch"]["weights"]
+    assert "random" in res["encoders"]["scratch_convnet"]["weights"]
+    assert mae["weights_file"] is None and res["notes"]["scratch_convnet weights file"] == "none (random init)"
     assert "| mae_vit_tiny:random |" in (run_dir / "report.md").read_text()
     assert (run_dir / "success.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -70,28 +72,186 @@ def test_cli_error_is_one_line(tmp_path):
     assert err == [err[-1]] and err[-1].startswith("error: unknown task 'reach_blok'"), err[-5:]
 
 
+def test_only_user_mistakes_become_one_line(capsys):
+    from mvp_tr.core.checkpoint import CheckpointError
+    from recipes._cli import user_errors
+
+    for err in (UserError("demos must be a positive integer, got 0"), CheckpointError("/x.pth is truncated")):
+        with pytest.raises(SystemExit) as exit_info, user_errors():
+            raise err
+        assert exit_info.value.code == 2 and capsys.readouterr().err == f"error: {err}\n"
+    for bug in (ValueError("internal"), KeyError("internal"), FileNotFoundError("internal")):
+        with pytest.raises(type(bug)), user_errors():  # a bug keeps its traceback
+            raise bug
+    assert capsys.readouterr().err == ""
+
+
+def test_an_internal_value_error_keeps_its_traceback(tmp_path):
+    code = ("import sys\nimport mvp_tr.pipeline as p\n"
+            "def bug(**kw):\n    raise ValueError('internal bug')\n"
+            f"p.run_compare = bug\nsys.argv = ['compare', 'hydra.run.dir={tmp_path / 'run'}']\n"
+            "from recipes.compare import main\nmain()\n")
+    env = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "HYDRA_FULL_ERROR": "1"}
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1, (out.stdout[-2000:], out.stderr[-2000:])
+    assert "Traceback" in out.stderr and "ValueError: internal bug" in out.stderr
+    assert "error: internal" not in out.stderr
+
+
 @pytest.mark.parametrize("change, message", [
     ({"task": "reach_blok"}, "unknown task 'reach_blok'"),
     ({"encoders": ["mae_vit_tinny"]}, "unknown encoder 'mae_vit_tinny'"),
     ({"demos": 0}, "demos must be a positive integer"),
     ({"variations": 17}, r"variations must be an integer in \[1, 16\]"),
     ({"camera": "head"}, "unknown camera 'head'"),
+    ({"seed": "0"}, "seed must be an integer"),
+    ({"image_size": 8}, r"image_size=8 must be an int in \[16, 1024\]"),
+    ({"bc": {"epoch": 3}}, r"bc has unknown option\(s\) \['epoch'\]"),
+    ({"bc": {"lr": 0.0}}, "bc: bc.lr must be > 0"),
+    ({"encoder_defs": {"x": {"name": "mae_vit_tiny", "weights": "random", "pool": 1}}, "encoders": ["x"]},
+     r"x: unknown option\(s\) \['pool'\]"),
+    ({"encoders": ["scratch_convnet:published"]}, "scratch_convnet has no published weights"),
+    ({"encoders": ["mae_vit_tiny:/nowhere/enc.pth"]}, "weights file /nowhere/enc.pth does not exist"),
+    ({"env_cfg": {"robot": "menagerie", "menagerie_path": "/nowhere"}}, "robot='menagerie' found no"),
 ])
 def test_bad_input_gets_one_clear_error_before_any_work(change, message, tmp_path):
     args = dict(task="reach_block", encoders=["mae_vit_tiny:random"], demos=1, variations=1, seed=0,
                 camera="wrist", image_size=64, run_dir=tmp_path / "run", data_root=str(tmp_path), progress=False)
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(UserError, match=message):
         run_compare(**{**args, **change})
     assert not any(tmp_path.rglob("episode_*")) and not any(tmp_path.rglob("*.pt"))
 
 
 def test_encoders_must_be_a_list():
-    with pytest.raises(ValueError, match="must be a list"):
+    with pytest.raises(UserError, match="must be a list"):
         resolve_encoders("m")  # what an unquoted, shell-globbed 'encoders=[...]' turns into
     assert [c.weights for c in resolve_encoders(["scratch_resnet18", "mae_vit_small", "mae_vit_tiny:/x.pth"])] \
         == ["random", "published", "/x.pth"]
-    with pytest.raises(ValueError, match="twice"):
+    with pytest.raises(UserError, match="twice"):
         resolve_encoders(["mae", "mae"])
+
+
+def _compare_yaml():
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(OmegaConf.load(ROOT / "recipes" / "conf" / "compare.yaml"))
+
+
+def test_recipe_aliases_mean_what_the_registry_means():
+    """``mae`` is MVP's published encoder in the recipes as in create_encoder; the embedded one is ``mae_sim``."""
+    from encoders import resolve_name
+
+    conf = _compare_yaml()
+    assert conf["encoders"] == ["mae_sim", "mae_sim_random", "scratch_convnet"]
+    defs = conf["encoder_defs"]
+    for alias in ("mae", "mvp", "clip", "imagenet", "r3m"):
+        (c,) = resolve_encoders([alias], defs)
+        assert resolve_name(c.name) == resolve_name(alias) and c.weights == "published", alias
+    assert resolve_name("mae") == resolve_name("mvp") == "mae_vit_base.mvp_ego"
+    sim, sim_random = resolve_encoders(["mae_sim", "mae_sim_random"], defs)
+    assert (sim.name, sim.weights) == ("mae_vit_tiny_112", "embedded")
+    assert (sim_random.name, sim_random.weights) == ("mae_vit_tiny_112", "random")
+    for alias in ("mae_sim", "mae_sim_random"):  # no second meaning in the registry
+        with pytest.raises(ValueError, match="unknown encoder"):
+            resolve_name(alias)
+
+
+def test_missing_weights_fail_at_once_naming_every_file(tmp_path):
+    """Offline on a fresh machine: one line naming each missing file, its URL and where to place it;
+    the embedded MAE is not missing (it is built later), and nothing was collected or pre-trained."""
+    from encoders import get_cfg
+
+    home, data = tmp_path / "home", tmp_path / "data"
+    out = _compare("encoders=[mae_sim,mvp,clip,r3m]", f"data_root={data}",
+                   f"hydra.run.dir={tmp_path / 'run'}", "progress=false", cwd=ROOT, env={"MVP_TR_HOME": str(home)})
+    assert out.returncode == 2, (out.stdout[-2000:], out.stderr[-2000:])
+    err = out.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: 3 weight file(s) missing and downloads are off"), err[-5:]
+    for alias, name in (("mvp", "mae"), ("clip", "clip"), ("r3m", "r3m")):
+        cfg = get_cfg(name)
+        assert f"{alias} ({cfg.name}): {cfg.url} -> {home / 'weights' / cfg.file}" in err[0]
+    assert "mae_sim" not in err[0]
+    assert not data.exists()  # no demos, no feature cache
+    assert not any(p.is_file() for p in (home / "pretrained").rglob("*"))  # no pre-training started
+
+
+def test_preflight_says_the_embedded_mae_will_be_built_and_trusts_only_a_finished_one(tmp_path, monkeypatch):
+    import json
+
+    import torch
+
+    import mvp_tr.mae.engine as engine
+    from mvp_tr.core.checkpoint import atomic_save, save_state_dict_file
+    from mvp_tr.mae import embedded_encoder_file
+
+    monkeypatch.setenv("MVP_TR_HOME", str(tmp_path))
+    monkeypatch.setattr(engine, "pretrain", lambda *a, **k: pytest.fail("the preflight must not pre-train"))
+    choices = resolve_encoders(["mae_sim"], _compare_yaml()["encoder_defs"])
+    dest = embedded_encoder_file()
+    assert dest.parent == tmp_path / "pretrained"
+    (note,) = preflight(choices)
+    assert "not built yet" in note and "4 epochs" in note and str(dest) in note
+
+    def export(epochs):  # an export's header as engine.export_encoder writes it
+        meta = {"description": f"pretrained here on 12,000 sim frames, {epochs:g} epochs", "epochs": epochs,
+                "steps": int(93 * epochs), "frames": 12000}
+        save_state_dict_file({"w": torch.zeros(1)}, dest.with_suffix(".safetensors"),
+                             metadata={"meta": json.dumps(meta)})
+        atomic_save({"model": {"w": torch.zeros(1)}, "meta": meta}, dest)
+
+    export(2.41)  # cut short by a time limit (an older version cached such runs)
+    assert "not built yet" in preflight(choices)[0]
+    export(4.0)
+    assert preflight(choices) == [f"mae_sim (mae_vit_tiny_112): embedded MAE, cached at {dest} "
+                                  "(pretrained here on 12,000 sim frames, 4 epochs)"]
+    bad = resolve_encoders(["x"], {"x": {"name": "mae_vit_small", "weights": "embedded"}})
+    with pytest.raises(UserError, match="do not fit mae_vit_small.mvp_hoi; use them with name mae_vit_tiny_112"):
+        preflight(bad)
+
+
+def _tiny_embedded(time_limit_min=None):
+    from mvp_tr.mae.data import DataConfig
+    from mvp_tr.mae.engine import PretrainConfig, embedded_model_config
+
+    # the embedded architecture (so it loads into mae_vit_tiny_112) on 8 rendered frames, 2 steps per epoch
+    return PretrainConfig(model=embedded_model_config(), data=DataConfig(sim_frames=8, sim_size=112, num_workers=0),
+                          epochs=2, batch_size=4, amp="fp32", logger="none", progress=False, vis_images=0,
+                          time_limit_min=time_limit_min)
+
+
+def test_a_time_limited_embedded_build_is_resumed_to_the_end_before_it_is_cached(tmp_path, monkeypatch):
+    import mvp_tr.mae as mae_pkg
+    from mvp_tr.mae.engine import pretrain
+
+    monkeypatch.setenv("MVP_TR_HOME", str(tmp_path))
+    monkeypatch.setattr(mae_pkg, "_embedded_config", lambda: _tiny_embedded(time_limit_min=0.0))
+    dest = mae_pkg.embedded_encoder_file()
+    # an older version cached a run its time limit cut short: one step of four
+    cut = pretrain(_tiny_embedded(time_limit_min=0.0), dest.parent / f"run_{dest.stem}", echo=lambda *_: None)
+    assert cut["steps"] == 1
+    for src, dst in ((Path(cut["encoder"]), dest), (Path(cut["encoder"]).with_suffix(".safetensors"),
+                                                    dest.with_suffix(".safetensors"))):
+        dst.write_bytes(src.read_bytes())
+    assert not mae_pkg.embedded_encoder_info()["finished"]
+    assert mae_pkg.embedded_encoder_path(progress=False) == dest
+    info = mae_pkg.embedded_encoder_info()
+    assert info["finished"] and info["steps"] == 4 and info["epochs"] == 2.0  # resumed past the time limit
+
+
+def test_report_names_the_embedded_file_and_that_it_finished(tiny_run, tmp_path, monkeypatch):
+    import mvp_tr.mae as mae_pkg
+
+    monkeypatch.setattr(mae_pkg, "_embedded_config", _tiny_embedded)
+    data = tiny_run[0].parent / "data"
+    res = run_compare(task="reach_block", encoders=["mae_sim"], encoder_defs=_compare_yaml()["encoder_defs"], demos=2,
+                      variations=1, seed=1, camera="wrist", image_size=224, run_dir=tmp_path / "run",
+                      bc={"epochs": 2, "warmup_epochs": 0}, data_root=str(data), progress=False, echo=lambda *_: None)
+    e = res["encoders"]["mae_sim"]
+    dest = str(mae_pkg.embedded_encoder_file())
+    assert e["name"] == "mae_vit_tiny_112" and e["weights_file"] == dest
+    assert e["pretraining"] == {"frames": 8, "epochs": 2.0, "schedule_epochs": 2, "finished": True}
+    report = (tmp_path / "run" / "report.md").read_text()
+    assert "embedded MAE, full schedule (2 of 2 epochs): local file" in report and dest in report
 
 
 def test_controller_init_depends_on_the_seed_not_on_the_process_history(tiny_run, tmp_path):

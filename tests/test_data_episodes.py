@@ -1,4 +1,4 @@
-"""Episodes on disk: round trip, dedup of next images, rejection (D7), verification (I3, I7), collect."""
+"""Episodes on disk: round trip, dedup of next images, rejection, verification, collect."""
 
 from __future__ import annotations
 

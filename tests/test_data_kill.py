@@ -1,4 +1,4 @@
-"""Matrix I1/I4: a recorder SIGKILLed mid-episode leaves k readable episodes and a resumable folder."""
+"""A recorder SIGKILLed mid-episode leaves k readable episodes and a resumable folder."""
 
 from __future__ import annotations
 

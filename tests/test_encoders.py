@@ -46,7 +46,8 @@ def test_registry_names_aliases_and_unknown():
     assert {"mae_vit_tiny", "mae_vit_small.mvp_hoi", "mae_vit_base.mvp_ego", "mae_vit_large_256.mvp_ego",
             "scratch_convnet", "scratch_vit_base", "scratch_resnet18", "scratch_resnet50"} <= set(names)
     assert list_encoders("scratch") == sorted(n for n in names if n.startswith("scratch_"))
-    assert list_aliases()["mae"] == "mae_vit_base.mvp_ego" and list_aliases()["scratch"] == "scratch_vit_base"
+    assert list_aliases()["mae"] == list_aliases()["mvp"] == "mae_vit_base.mvp_ego"  # MVP ViT-B, as in recipes.compare
+    assert list_aliases()["scratch"] == "scratch_vit_base"
     assert get_cfg("mae_vit_small").name == "mae_vit_small.mvp_hoi"  # untagged -> default tag, like timm
     c = get_cfg("mae_vit_small.mvp_hoi")
     assert (c.params["num_heads"], c.embed_dim, c.input_size) == (12, 384, 224)
@@ -333,7 +334,7 @@ def test_mae_export_at_declared_112px_builds_at_that_size(tmp_path):
 
 
 def test_non_allowlisted_global_is_refused_without_unsafe_retry(tmp_path, monkeypatch):
-    """A MAE *training* checkpoint keeps an argparse.Namespace: refused (matrix S2), never retried unsafely."""
+    """A MAE *training* checkpoint keeps an argparse.Namespace: refused, never retried unsafely."""
     import argparse
 
     calls = []
@@ -361,5 +362,5 @@ def test_list_command_prints_the_table(capsys):
     assert set(rows) == set(list_encoders("mae"))
     assert rows["mae_vit_small.mvp_hoi"][2:5] == ["21.7M", "384", "224"]
     assert rows["mae_vit_large_256.mvp_ego"][2:5] == ["303.4M", "1024", "256"]
-    assert "missing" in rows["mae_vit_base.mvp_ego"] and "mae,mvp_vitb" in rows["mae_vit_base.mvp_ego"]
+    assert "missing" in rows["mae_vit_base.mvp_ego"] and "mae,mvp,mvp_vitb" in rows["mae_vit_base.mvp_ego"]
     assert main(["list", "--family", "nope"]) == 2

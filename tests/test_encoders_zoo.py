@@ -1,4 +1,4 @@
-"""The encoder zoo (issue 3): every entry builds; each container format loads exactly; every loader is safe."""
+"""The encoder zoo: every entry builds; each container format loads exactly; every loader is safe."""
 
 from __future__ import annotations
 
@@ -277,7 +277,7 @@ def test_download_records_sha256_on_first_use_and_rejects_altered_file(tmp_path,
     assert not dest.exists()
 
 
-# ----------------------------------------------------------------------------- S8: Hub revisions pinned
+# ----------------------------------------------------------------------------- Hub revisions pinned
 _COMMIT_A, _COMMIT_B = "a" * 40, "b" * 40
 
 

@@ -17,8 +17,8 @@ from PIL import Image
 
 from mvp_tr.mae.data import (BadDataError, DataConfig, MAEImageDataset, ResumableDistributedSampler, SourceConfig,
                              build_mixture, decode_image, extract_video_frames, list_images)
-from mvp_tr.mae.engine import lr_at, param_groups
 from mvp_tr.mae.model import MAEConfig, MaskedAutoencoder, patchify, sincos_pos_embed_2d, unpatchify
+from mvp_tr.optim import lr_at, param_groups
 
 TINY = dict(arch="custom", img_size=32, patch_size=8, embed_dim=32, depth=2, num_heads=2,
             decoder_embed_dim=32, decoder_depth=1, decoder_num_heads=2)
@@ -294,9 +294,10 @@ def test_sampler_resume_yields_same_items_as_uninterrupted(tmp_path):
 
 
 def test_sim_frames_are_varied_deterministic_and_cached(tmp_path):
-    from mvp_tr.mae.sim_frames import SimFrameRenderer, render_sim_frames
+    import tasks
+    from mvp_tr.mae.sim_frames import render_sim_frames
 
-    r = SimFrameRenderer(size=48, seed=1)
+    r = tasks.random_scene_renderer(size=48, seed=1)
     try:
         a, b = r.frame(0), r.frame(1)
         again = r.frame(0)

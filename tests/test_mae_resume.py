@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -45,10 +46,21 @@ def tiny_cfg(data_root: Path, **kw) -> PretrainConfig:
 
 @pytest.fixture()
 def det_torch():
-    threads = torch.get_num_threads()
+    """tiny_cfg's deterministic mode and single thread hold only while pretrain runs: the test leaves them as found."""
+    before = (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled())
     yield
-    torch.use_deterministic_algorithms(False)
-    torch.set_num_threads(threads)
+    assert (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()) == before
+
+
+def process_state() -> dict:
+    return {"threads": torch.get_num_threads(), "deterministic": torch.are_deterministic_algorithms_enabled(),
+            "torch": torch.get_rng_state(), "numpy": np.random.get_state()[1].copy(), "python": random.getstate()}
+
+
+def assert_same_state(got: dict, want: dict) -> None:
+    assert (got["threads"], got["deterministic"], got["python"]) == (want["threads"], want["deterministic"],
+                                                                      want["python"])
+    assert torch.equal(got["torch"], want["torch"]) and np.array_equal(got["numpy"], want["numpy"])
 
 
 def quiet(*_):
@@ -113,6 +125,42 @@ def test_c1_sigkill_then_resume_equals_uninterrupted(tmp_path, det_torch, checkp
     torch.manual_seed(0)  # pretrain's own init seed: training did move the weights away from it
     fresh = MaskedAutoencoder(MAEConfig(**TINY)).state_dict()
     assert max((a[k] - fresh[k]).abs().max().item() for k in a) > 1e-3
+
+
+def test_pretrain_gives_back_threads_determinism_and_rng(tmp_path, monkeypatch):
+    """No hidden process state: one thread, deterministic algorithms and the seeded RNGs last only while
+    pretrain runs (fresh, resumed or failing); glibc's allocator setting is the recipes' entry points' job."""
+    import mvp_tr.core.runtime as runtime
+
+    monkeypatch.setattr(runtime, "_kept", None)  # keep_freed_memory() not applied in this process
+    data = image_folder(tmp_path / "imgs")
+    inside = set()
+
+    def record(ev):
+        inside.add((torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()))
+
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        torch.manual_seed(321), np.random.seed(321), random.seed(321)
+        before = process_state()
+        pretrain(tiny_cfg(data, max_steps=2), tmp_path / "run", callbacks=[record], echo=quiet)  # seeds init, masking
+        assert_same_state(process_state(), before)
+        res = pretrain(tiny_cfg(data, max_steps=4), tmp_path / "run", callbacks=[record], echo=quiet)
+        assert res["resumed_from"] is not None  # resuming set every RNG from the checkpoint
+        assert_same_state(process_state(), before)
+        assert inside == {(1, True)}
+        real = MaskedAutoencoder.forward_loss
+        monkeypatch.setattr(MaskedAutoencoder, "forward_loss", lambda self, *a: real(self, *a) * float("nan"))
+        with pytest.raises(NonFiniteLossError):
+            pretrain(tiny_cfg(data), tmp_path / "nan", echo=quiet)
+        assert_same_state(process_state(), before)
+        with pytest.raises(ValueError, match="do not fill one step"):
+            pretrain(tiny_cfg(data, batch_size=64), tmp_path / "big", echo=quiet)  # fails in setup
+        assert_same_state(process_state(), before)
+        assert runtime._kept is None
+    finally:
+        torch.set_num_threads(threads)
 
 
 SLOW_SAVE = textwrap.dedent("""

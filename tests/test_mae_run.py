@@ -14,8 +14,9 @@ from PIL import Image
 
 from mvp_tr.core.checkpoint import load_state_dict_file, safe_load
 from mvp_tr.mae.data import DataConfig
-from mvp_tr.mae.engine import PretrainConfig, _normalise, pretrain, resolve_amp
+from mvp_tr.mae.engine import PretrainConfig, pretrain, resolve_amp
 from mvp_tr.mae.model import MAEConfig
+from mvp_tr.mae.recon import normalise
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "recipes" / "conf"
@@ -100,7 +101,7 @@ def test_recipe_with_required_overrides_exports_loadable_encoder(tmp_path):
     mae.eval()
     x = torch.from_numpy(np.random.default_rng(2).integers(0, 255, (3, 3, 224, 224), dtype=np.uint8))
     with torch.no_grad():
-        want = mae.encoder(_normalise(x))  # [3, 192] CLS after the final LayerNorm
+        want = mae.encoder(normalise(x))  # [3, 192] CLS after the final LayerNorm
     for path in (enc_path, enc_path.with_suffix(".safetensors")):
         enc = create_encoder("mae_vit_tiny", weights=path, precision="fp32")
         got = enc(x)
@@ -112,7 +113,7 @@ def test_recipe_with_required_overrides_exports_loadable_encoder(tmp_path):
     vit = timm.create_model("vit_tiny_patch16_224", pretrained=False, num_classes=0)
     vit.load_state_dict(load_state_dict_file(enc_path), strict=True)  # timm loads it 1:1
     with torch.no_grad():
-        torch.testing.assert_close(vit.eval()(_normalise(x)), want, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(vit.eval()(normalise(x)), want, atol=1e-5, rtol=1e-5)
 
 
 def test_small_input_export_records_img_size_and_pos_embed(tmp_path):
@@ -127,6 +128,27 @@ def test_small_input_export_records_img_size_and_pos_embed(tmp_path):
     assert meta["description"] == "pretrained here on 8 frames (folder 8), 2 epochs"
     sd = load_state_dict_file(res["encoder"])
     assert tuple(sd["pos_embed"].shape) == (1, 17, 32) and not any(k.startswith("decoder") for k in sd)
+
+
+def test_reconstruction_picture_is_seeded_and_leaves_the_rng_alone(tmp_path):
+    from mvp_tr.mae.model import MaskedAutoencoder
+    from mvp_tr.mae.recon import save_reconstruction
+
+    torch.manual_seed(0)
+    mae = MaskedAutoencoder(MAEConfig(arch="custom", img_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2,
+                                      decoder_embed_dim=32, decoder_depth=1, decoder_num_heads=2))
+    imgs = torch.from_numpy(np.random.default_rng(4).integers(0, 255, (3, 3, 32, 32), dtype=np.uint8))
+    rng = torch.get_rng_state()
+    a, b, c = (save_reconstruction(mae, imgs, tmp_path / f"{n}.png", seed=s) for n, s in (("a", 1), ("b", 1), ("c", 2)))
+    assert a.read_bytes() == b.read_bytes() != c.read_bytes()  # the seed alone picks the mask
+    assert torch.equal(torch.get_rng_state(), rng) and mae.training
+    grid = np.asarray(Image.open(a).convert("RGB"))  # rows: originals / masked / reconstructions, 2 px padding
+    assert grid.shape == (3 * 34 + 2, 3 * 34 + 2, 3)
+    tile = lambda r, i: grid[2 + 34 * r: 34 * (r + 1), 2 + 34 * i: 34 * (i + 1)]  # noqa: E731  [32, 32, 3]
+    for i in range(3):
+        np.testing.assert_array_equal(tile(0, i), imgs[i].permute(1, 2, 0).numpy())
+        grey = (tile(1, i).reshape(4, 8, 4, 8, 3) == 128).all(axis=(1, 3, 4))  # masked 8x8 patches are flat grey
+        assert grey.sum() == 12  # mask_ratio 0.75 of 16 patches
 
 
 def test_ddp_two_cpu_processes(tmp_path):
@@ -191,7 +213,7 @@ def test_small_input_vit_tiny_export_loads_into_mae_vit_tiny_at_its_size(tmp_pat
     mae.load_state_dict(state["model"])
     x = torch.from_numpy(np.random.default_rng(3).integers(0, 255, (2, 3, 112, 112), dtype=np.uint8))
     with torch.no_grad():
-        want = mae.eval().encoder(_normalise(x))
+        want = mae.eval().encoder(normalise(x))
     enc = create_encoder("mae_vit_tiny", weights=res["encoder"], precision="fp32")
     assert enc.cfg.input_size == 112
     torch.testing.assert_close(enc(x), want, atol=1e-5, rtol=1e-5)

@@ -1,4 +1,4 @@
-"""The action safety layer (issue 4 item 5; reliability matrix R1, R2, R6, R13)."""
+"""The action safety layer."""
 
 from __future__ import annotations
 
@@ -122,7 +122,7 @@ def _adversarial_action(rng, kind, step, cap):
 @pytest.mark.parametrize("table", ["X4", "X4_1305"])
 def test_r13_fuzz_no_joint_limit_violation_and_no_nan(table):
     """Random and adversarial actions through the env's own safety path, many episodes."""
-    core = tasks.make_core("reach_block", image_size=16, joint_table=table, seed=0)
+    core = tasks.make_sim("reach_block", image_size=16, joint_table=table, seed=0)
     limits = joint_table(table)
     rng = np.random.default_rng(0)
     kinds = ("random", "huge", "push", "nan", "shape")
@@ -137,7 +137,7 @@ def test_r13_fuzz_no_joint_limit_violation_and_no_nan(table):
             q = core.data.qpos[core.arm_qpos]
             assert np.all(np.isfinite(core.data.qpos)) and np.all(np.isfinite(core.data.qvel))
             worst = max(worst, np.max(limits[:, 0] - q), np.max(q - limits[:, 1]))
-            assert np.all(np.abs(core.target - prev) <= core.safety.cap + 1e-9)  # R2 on the command stream
+            assert np.all(np.abs(core.target - prev) <= core.safety.cap + 1e-9)  # the per-step cap on the command stream
             assert np.all(core.target >= core.safety.lower) and np.all(core.target <= core.safety.upper)
             prev = core.target.copy()
     assert worst < -0.02, f"joint came within {-worst:.4f} rad of (or past) its table limit; margin is 0.05"

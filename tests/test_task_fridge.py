@@ -1,4 +1,4 @@
-"""close_fridge: scene, randomisation, the 16 variations, the success threshold and the expert (issue 4 item 1)."""
+"""close_fridge: scene, randomisation, the 16 variations, the success threshold and the expert."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def zero_policy(tensordict):  # torchrl reads a policy's argument names: keep "t
 
 
 def _core(**kw):
-    return tasks.make_core("close_fridge", cameras=("wrist",), image_size=24, **kw)
+    return tasks.make_sim("close_fridge", cameras=("wrist",), image_size=24, **kw)
 
 
 def _free_edge(core) -> np.ndarray:
@@ -62,7 +62,7 @@ def test_variations_cover_both_hinges_two_angles_and_four_locations():
         p = params[k]
         assert core.side == p["side"] and abs(core.door_angle() - p["angle"]) < 1e-9
         assert np.allclose(core.data.xpos[core.model.body("fridge").id][:2], p["xy"])
-        assert np.allclose(core.data.qpos[core.arm_qpos], tasks.base.HOME)
+        assert np.allclose(core.data.qpos[core.arm_qpos], tasks.robots.HOME)
 
 
 @pytest.mark.parametrize("side", ["right", "left"])
@@ -103,7 +103,7 @@ def test_random_resets_randomise_location_side_angle_and_robot():
     assert {s[1] for s in seen} == {"left", "right"}
     assert 30 <= angles.min() and angles.max() <= 75 and angles.std() > 5
     assert 35 <= yaws.min() and yaws.max() <= 55 and yaws.std() > 2
-    assert np.abs(np.array([s[4] for s in seen]) - tasks.base.HOME).max() <= 0.1 + 1e-9
+    assert np.abs(np.array([s[4] for s in seen]) - tasks.robots.HOME).max() <= 0.1 + 1e-9
     again = _core(seed=7)
     again.reset()
     assert again.door_angle() == seen[0][2] and again.side == seen[0][1]

@@ -1,4 +1,4 @@
-"""Manipulation tasks of issue 4: push_cube, pick_cube, pick_fruit, pick_sink.
+"""Manipulation tasks: push_cube, pick_cube, pick_fruit, pick_sink.
 
 Experts (16 variations + 10 random resets here; 100 resets behind ``-m slow``), success criteria
 that can fail, wrist-camera visibility, pick_fruit's balance and pick_sink's clutter.
@@ -43,9 +43,9 @@ def _wins(env, policy, n: int) -> tuple[int, list[int]]:
 def test_all_manip_tasks_registered():
     assert set(MANIP) <= set(tasks.list_tasks())
     assert tasks.gym_id("pick_sink") == "mvp_tr/PickSink-v0"
-    assert tasks.make_core("pick_sink", image_size=16).controller_hidden == (512, 256, 128)
+    assert tasks.make_sim("pick_sink", image_size=16).controller_hidden == (512, 256, 128)
     for name in ("push_cube", "pick_cube", "pick_fruit"):
-        assert tasks.make_core(name, image_size=16).controller_hidden == (256, 128, 64)
+        assert tasks.make_sim(name, image_size=16).controller_hidden == (256, 128, 64)
 
 
 @pytest.mark.parametrize("name", MANIP)
@@ -80,7 +80,7 @@ def test_zero_policy_never_succeeds(name):
 @pytest.mark.parametrize("name", MANIP)
 def test_wrist_camera_sees_the_object(name):
     """Segmentation render of the wrist camera: the task object covers >= 0.3 % of the frame (12 px at 64²)."""
-    core = tasks.make_core(name, image_size=64, seed=2)
+    core = tasks.make_sim(name, image_size=64, seed=2)
     renderer = mujoco.Renderer(core.model, 64, 64)
     renderer.enable_segmentation_rendering()
     try:
@@ -97,7 +97,7 @@ def test_wrist_camera_sees_the_object(name):
 
 
 def test_pick_cube_success_needs_lift_and_grip():
-    core = tasks.make_core("pick_cube", image_size=16)
+    core = tasks.make_sim("pick_cube", image_size=16)
     core.set_variation(0)
     core.reset()
     assert not core.is_success()
@@ -108,7 +108,7 @@ def test_pick_cube_success_needs_lift_and_grip():
 
 
 def test_push_cube_success_is_inside_the_patch():
-    core = tasks.make_core("push_cube", image_size=16)
+    core = tasks.make_sim("push_cube", image_size=16)
     for k in range(16):
         core.set_variation(k)
         core.reset()
@@ -131,7 +131,7 @@ def test_push_cube_success_is_inside_the_patch():
 
 
 def test_pick_fruit_variations_cover_every_fruit_twice():
-    core = tasks.make_core("pick_fruit", image_size=32)
+    core = tasks.make_sim("pick_fruit", image_size=32)
     seen, colours = [], {}
     for k in range(16):
         core.set_variation(k)
@@ -150,9 +150,9 @@ def test_pick_fruit_variations_cover_every_fruit_twice():
 
 def test_parked_bodies_are_out_of_play_and_come_back_whole():
     """Unused fruit wait parked: no contacts, no fall, not drawn; placed again they collide as built."""
-    from tasks.base import PARKED_GROUP
+    from tasks.sim import PARKED_GROUP
 
-    core = tasks.make_core("pick_fruit", image_size=32, seed=0)
+    core = tasks.make_sim("pick_fruit", image_size=32, seed=0)
     built = core.model.__copy__()  # collision and group settings as compiled
     m = core.model
 
@@ -174,7 +174,7 @@ def test_parked_bodies_are_out_of_play_and_come_back_whole():
         assert (m.geom_contype[geoms(f)] == 0).all() and (m.geom_group[geoms(f)] == PARKED_GROUP).all()
         assert m.body_gravcomp[m.body(f).id] == 1.0
     # the renderer's scene holds only the drawn geoms: none of a parked fruit's
-    r = core._renderer
+    r = core.renderer.mujoco_renderer
     drawn = {int(r.scene.geoms[i].objid) for i in range(r.scene.ngeom)
              if r.scene.geoms[i].objtype == mujoco.mjtObj.mjOBJ_GEOM}
     assert not drawn & {g for f in parked for g in range(m.ngeom)[geoms(f)]}
@@ -240,7 +240,7 @@ def test_pick_sink_clutter_varies_and_never_overlaps():
 
 
 def test_pick_sink_scene_rests_and_success_needs_bottle_above_rim():
-    core = tasks.make_core("pick_sink", image_size=16, seed=0)
+    core = tasks.make_sim("pick_sink", image_size=16, seed=0)
     core.set_variation(3)
     core.reset()
     assert core.clutter_seed == 1003
@@ -279,7 +279,7 @@ def _run_core(core, expert, disturb=None) -> tuple[bool, list[str]]:
 
 
 def test_pick_expert_regrasps_after_a_slip():
-    core = tasks.make_core("pick_cube", image_size=16)
+    core = tasks.make_sim("pick_cube", image_size=16)
     core.set_variation(5)
     core.reset()
     expert = tasks.expert("pick_cube")(core)
@@ -297,7 +297,7 @@ def test_pick_expert_regrasps_after_a_slip():
 
 
 def test_push_expert_lines_up_again_after_the_cube_is_knocked_aside():
-    core = tasks.make_core("push_cube", image_size=16)
+    core = tasks.make_sim("push_cube", image_size=16)
     core.set_variation(2)
     core.reset()
     expert = tasks.expert("push_cube")(core)

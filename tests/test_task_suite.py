@@ -1,4 +1,4 @@
-"""The task suite as a whole (issue 4 items 2, 3, 6, 7): every registered task through torchrl and
+"""The task suite as a whole: every registered task through torchrl and
 gymnasium, both cameras, the gallery, the fast render readout, and the Menagerie robot switch.
 
 Tests loop over ``tasks.list_tasks()``, so a new task file is covered without edits here. The
@@ -12,6 +12,7 @@ import struct
 from pathlib import Path
 
 import gymnasium
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -19,7 +20,7 @@ from torchrl.envs.utils import check_env_specs
 
 import tasks
 from mvp_tr.core import keys
-from tasks import menagerie
+from tasks.robots import menagerie
 
 CAMERA_SETS = [("wrist",), ("table",), ("wrist", "table")]
 ALL_TASKS = tasks.list_tasks()
@@ -207,26 +208,8 @@ def test_gymnasium_id_every_task(name):
     env.close()
 
 
-def _make_fridge_env():  # module level: ParallelEnv workers are spawned
-    import tasks as t
-
-    return t.make_env("close_fridge", cameras=("wrist", "table"), image_size=24, seed=0)
-
-
-class _MakeEnv:
-    def __init__(self, name):
-        self.name = name
-
-    def __call__(self):
-        import tasks as t
-
-        return t.make_env(self.name, image_size=24, seed=0)
-
-
-def _parallel_run(make=None, vector_task=None):
-    from torchrl.envs import ParallelEnv
-
-    env = ParallelEnv(2, make) if vector_task is None else tasks.make_vector_env(vector_task, 2, image_size=24)
+def _parallel_run(name, **kwargs):
+    env = tasks.make_env(name, num_envs=2, image_size=24, seed=0, **kwargs)
     try:
         check_env_specs(env, seed=0)
         td = env.rollout(4)
@@ -238,45 +221,38 @@ def _parallel_run(make=None, vector_task=None):
         env.close()
 
 
-def test_parallel_env_two_workers_close_fridge():  # ~10 s: two spawned workers
-    _parallel_run(_make_fridge_env)
+def test_make_env_num_envs_two_workers_close_fridge():  # ~10 s: two spawned workers
+    _parallel_run("close_fridge", cameras=("wrist", "table"))
+
+
+def test_make_env_num_envs_rejects_bad_counts_and_options_before_spawning():
+    with pytest.raises(ValueError, match="num_envs"):
+        tasks.make_env("reach_block", num_envs=0)
+    with pytest.raises(ValueError, match="unknown option"):
+        tasks.make_env("reach_block", num_envs=2, no_such_option=1)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ALL_TASKS)
-def test_parallel_env_two_workers_every_task(name):  # ~10 s per task
-    _parallel_run(_MakeEnv(name))
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name", ALL_TASKS)
-def test_vector_env_two_workers_every_task(name):  # ~8 s per task
-    _parallel_run(vector_task=name)
+def test_make_env_num_envs_two_workers_every_task(name):  # ~10 s per task
+    _parallel_run(name)
 
 
 # ---- rendering ------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("name", ALL_TASKS)
-def test_fast_readout_matches_mujoco_renderer(name):
-    """The fused flip + CHW readout gives exactly the pixels of mujoco.Renderer.render()."""
-    core = tasks.make_core(name, cameras=("wrist", "table"), image_size=40, seed=0)
-    core.set_variation(4)
-    fast = core.reset()["image"]
-    assert core._fast_readout
-    for cam in ("wrist", "table"):
-        core._renderer.update_scene(core.data, camera=cam)
-        reference = core._renderer.render().transpose(2, 0, 1)
-        assert np.array_equal(fast[cam], reference), cam
-        assert fast[cam].flags.c_contiguous and fast[cam].shape == (3, 40, 40)
-    core.close()
-
-
-def test_fast_readout_matches_mujoco_renderer_high_quality():  # multisampling, shadows, reflections on
-    core = tasks.make_core("close_fridge", cameras=("table",), image_size=40, seed=0, render_quality="high")
+def test_rendered_frames_are_mujoco_renderer_frames_in_chw():
+    """High quality keeps MuJoCo's own render settings: core.render() is a stock Renderer's frame, CHW."""
+    core = tasks.make_sim("close_fridge", cameras=("table", "wrist"), image_size=40, seed=0, render_quality="high")
     core.set_variation(1)
-    fast = core.reset()["image"]["table"]
-    core._renderer.update_scene(core.data, camera="table")
-    assert np.array_equal(fast, core._renderer.render().transpose(2, 0, 1))
-    core.close()
+    frames = core.reset()["image"]
+    reference = mujoco.Renderer(core.model, 40, 40)
+    try:
+        for cam in ("table", "wrist"):
+            reference.update_scene(core.data, camera=cam)
+            assert frames[cam].shape == (3, 40, 40)
+            assert np.array_equal(frames[cam], reference.render().transpose(2, 0, 1))
+    finally:
+        reference.close()
+        core.close()
 
 
 def test_gallery_writes_one_labelled_grid_per_task(tmp_path):
@@ -304,15 +280,15 @@ def test_menagerie_missing_copy_is_one_clear_error(monkeypatch, tmp_path):
         tasks.make_env("reach_block", robot="menagerie", menagerie_path=str(tmp_path))
     monkeypatch.setenv(menagerie.ENV_VAR, str(tmp_path / "missing"))
     with pytest.raises(ValueError, match="no ufactory_xarm7/xarm7.xml under"):
-        tasks.make_core("close_fridge", robot="menagerie")
+        tasks.make_sim("close_fridge", robot="menagerie")
     with pytest.raises(ValueError, match="robot='kuka'"):
         tasks.make_env("reach_block", robot="kuka")
 
 
 def test_menagerie_fake_copy_loads_through_the_switch(monkeypatch, tmp_path):
     folder = make_fake_menagerie(tmp_path / "mujoco_menagerie")
-    embedded = tasks.make_core("reach_block", image_size=24)
-    core = tasks.make_core("reach_block", image_size=24, robot="menagerie", menagerie_path=str(folder.parent))
+    embedded = tasks.make_sim("reach_block", image_size=24)
+    core = tasks.make_sim("reach_block", image_size=24, robot="menagerie", menagerie_path=str(folder.parent))
     m = core.model
     assert core.robot is menagerie.MENAGERIE and m.nmesh == 1 and m.nu == 8
     assert [m.actuator(i).name for i in range(m.nu)] == [f"act{i}" for i in range(1, 8)] + ["gripper"]
@@ -339,10 +315,37 @@ def test_menagerie_fake_copy_loads_through_the_switch(monkeypatch, tmp_path):
 @pytest.mark.parametrize("name", ALL_TASKS)
 def test_menagerie_switch_builds_every_task(name, tmp_path):
     folder = make_fake_menagerie(tmp_path)
-    core = tasks.make_core(name, cameras=("wrist",), image_size=24, robot="menagerie", menagerie_path=str(folder))
+    core = tasks.make_sim(name, cameras=("wrist",), image_size=24, robot="menagerie", menagerie_path=str(folder))
     core.set_variation(0)
     obs = core.reset()
     obs, *_ = core.step(np.zeros(8, dtype=np.float32))
     assert obs["image"]["wrist"].std() > 5 and np.isfinite(core.data.qpos).all()
-    assert np.abs(obs["state"][:7] - tasks.base.HOME).max() < 0.05  # the servos hold the home pose
+    assert np.abs(obs["state"][:7] - tasks.robots.HOME).max() < 0.05  # the servos hold the home pose
     core.close()
+
+
+# ---- the random scenes of the embedded MAE's pre-training frames ---------------------------------------
+def test_random_scenes_draw_the_projects_xarm7_and_are_deterministic():
+    """Segmentation of random-scene frames: the embedded xArm7 (its link geoms) is drawn in most frames."""
+    from tasks.sim.random_scene import RandomSceneRenderer, _in_subtree
+
+    r = RandomSceneRenderer(size=48, seed=3)
+    seg = mujoco.Renderer(r.model, 48, 48)
+    seg.enable_segmentation_rendering()
+    try:
+        m = r.model
+        assert m.nu == 8 and m.body("link7") is not None  # the project's own arm, actuators and all
+        arm = m.body("link_base").id
+        arm_geoms = {g for g in range(m.ngeom) if _in_subtree(m, int(m.geom_bodyid[g]), arm)}
+        shown = 0
+        for i in range(12):
+            frame = r.frame(i)
+            seg.update_scene(r.data, r.cam)
+            ids = seg.render()[..., 0]
+            shown += bool(set(np.unique(ids)) & arm_geoms)
+        assert shown >= 6, f"the arm is drawn in only {shown}/12 frames"
+        assert np.array_equal(r.frame(5), r.frame(5)) and not np.array_equal(r.frame(5), r.frame(6))
+        assert frame.shape == (48, 48, 3) and frame.dtype == np.uint8
+    finally:
+        seg.close()
+        r.close()

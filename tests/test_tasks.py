@@ -1,4 +1,4 @@
-"""Task registry, torchrl/gymnasium adapters, variations and the scripted experts (issue 2 item 2)."""
+"""Task registry, torchrl/gymnasium adapters, variations and the scripted experts."""
 
 from __future__ import annotations
 
@@ -64,7 +64,7 @@ def test_action_spec_is_the_per_step_cap_and_state_is_joints_plus_gripper():
     assert torch.allclose(env.action_spec.space.high, torch.tensor([0.05] * 7 + [0.2]))
     env.set_variation(0)
     state = env.reset()[keys.STATE]
-    assert torch.allclose(state[:7], torch.as_tensor(tasks.base.HOME, dtype=torch.float32), atol=1e-6)
+    assert torch.allclose(state[:7], torch.as_tensor(tasks.robots.HOME, dtype=torch.float32), atol=1e-6)
     assert state[7] == 0.0  # gripper open at reset
     td = env.reset()
     for _ in range(4):  # close the gripper: +0.2 per step
@@ -94,7 +94,7 @@ def test_random_resets_are_seeded_and_vary_robot_and_object():
     env.reset()
     blocks.append(env.core.data.body("block").xpos.copy())
     assert not torch.equal(states[0], states[1])
-    assert np.abs(states[0][:7].numpy() - tasks.base.HOME).max() <= 0.1 + 1e-6
+    assert np.abs(states[0][:7].numpy() - tasks.robots.HOME).max() <= 0.1 + 1e-6
     assert np.linalg.norm(blocks[0] - blocks[1]) > 1e-3
     env2 = tasks.make_env("reach_block", image_size=32, seed=3)
     assert torch.equal(env2.reset()[keys.STATE], states[0])
@@ -155,7 +155,7 @@ def test_expert_success_is_measured_not_assumed():
 
 
 def test_reach_block_success_radius():
-    core = tasks.make_core("reach_block", image_size=32)
+    core = tasks.make_sim("reach_block", image_size=32)
     core.set_variation(0)
     core.reset()
     assert not core.is_success()  # home pose: the TCP is ~30 cm above the block

@@ -121,6 +121,7 @@ def test_parallel_trans_env_check():
         env.close()
 
 
+@pytest.mark.slow
 def test_trans_parallel_env_check(frozen):
     env = TransformedEnv(ParallelEnv(2, ImageEnv, mp_start_method="spawn"), EncoderTransform(frozen))
     try:
@@ -214,4 +215,25 @@ def test_transform_bad_arguments(frozen):
     with pytest.raises(ValueError, match="create_encoder"):
         EncoderTransform(torch.nn.Linear(2, 2))
     with pytest.raises(ValueError, match="uint8"):
-        EncoderTransform(frozen)(TensorDict({IMG: torch.rand(2, 3, H, W)}, [2]))
+        EncoderTransform(frozen)(TensorDict({IMG: torch.ones(2, 3, H, W, dtype=torch.bool)}, [2]))
+    with pytest.raises(ValueError, match=r"RGB frames"):
+        EncoderTransform(frozen)(TensorDict({IMG: torch.zeros(2, 4, H, W, dtype=torch.uint8)}, [2]))
+
+
+def test_transform_float_frames(frozen):
+    """Float frames in [0, 1] (torchrl's ToTensorImage output) give the features of the uint8 frames."""
+    imgs = _images(3)
+    out = EncoderTransform(frozen)(TensorDict({IMG: imgs.float() / 255}, [3]))[FEAT]
+    torch.testing.assert_close(out, frozen(imgs), rtol=0, atol=0)
+
+
+def test_transform_del_keys_in_place(frozen):
+    """del_keys=True edits the given TensorDict, as torchrl's transforms do, and drops the emptied image group."""
+    td = TensorDict({IMG: _images(2), STATE: torch.zeros(2, 8)}, [2])
+    out = EncoderTransform(frozen, del_keys=True)(td)
+    assert out is td
+    assert set(td.keys(True)) == {"observation", STATE, ("observation", "feature"), FEAT}
+    torch.testing.assert_close(td[FEAT], frozen(_images(2)), rtol=0, atol=0)
+    two = TensorDict({image_key("wrist"): _images(2), image_key("table"): _images(2)}, [2])
+    EncoderTransform(frozen, del_keys=True)(two)  # the other camera keeps its group
+    assert image_key("table") in two.keys(True) and IMG not in two.keys(True)

@@ -2,12 +2,12 @@
 
 Rules kept here once so no other module re-invents them:
 
-* every ``torch.load`` is ``weights_only=True`` and is never retried unsafely (matrix S1, S2);
+* every ``torch.load`` is ``weights_only=True`` and is never retried unsafely;
 * every write goes to a temporary file in the same folder, is fsynced, then ``os.replace``-d
-  into place, so a process killed mid-write leaves the previous file intact (C2, I4);
-* a truncated, zero-length or wrong-format file raises :class:`CheckpointError` naming the file (C8);
-* ``.safetensors`` is preferred when it sits beside a ``.pth`` (S6);
-* downloads land in a temporary file, are verified against a sha256 and only then renamed (S5).
+  into place, so a process killed mid-write leaves the previous file intact;
+* a truncated, zero-length or wrong-format file raises :class:`CheckpointError` naming the file;
+* ``.safetensors`` is preferred when it sits beside a ``.pth``;
+* downloads land in a temporary file, are verified against a sha256 and only then renamed.
 
 This module imports nothing of ours outside :mod:`mvp_tr.core`.
 """
@@ -191,7 +191,7 @@ def strict_load(module: torch.nn.Module, state_dict: Mapping[str, torch.Tensor],
     """Load ``state_dict`` into ``module``; missing/unexpected keys raise unless allow-listed.
 
     Allow-list entries are key prefixes (``"decoder"`` allows ``decoder_embed.weight``), so the
-    list stays explicit and short (matrix S7). Shape mismatches always raise.
+    list stays explicit and short. Shape mismatches always raise.
     """
     def allowed(k: str, prefixes: Iterable[str]) -> bool:
         return any(k == p or k.startswith(p) for p in prefixes)

@@ -15,6 +15,9 @@ Imports nothing heavy (no torch), so the recipes can apply it before torch loads
   is harmful only when other busy processes of the same job share the cores (a spinning pool
   starves a DataLoader worker: the embedded pre-training with one worker dropped to 23–34 img/s),
   so the engine warns about that combination (see :func:`oversubscribed`).
+* :func:`torch_state` — torch's own process-wide settings (threads, deterministic algorithms,
+  denormal flushing, RNG seeding) for the length of a block: library functions that need them
+  use it, so the previous values are back when they return or raise.
 
 Example:
     >>> from mvp_tr.core.runtime import keep_freed_memory
@@ -24,11 +27,13 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import sys
 
-__all__ = ["apply_process_settings", "keep_freed_memory", "openmp_spins", "oversubscribed", "usable_cpus"]
+__all__ = ["apply_process_settings", "keep_freed_memory", "openmp_spins", "oversubscribed", "torch_state",
+           "usable_cpus"]
 
 # glibc <malloc.h>
 _M_TRIM_THRESHOLD = -1
@@ -102,3 +107,66 @@ def apply_process_settings() -> dict:
     """
     return {"keep_freed_memory": keep_freed_memory(), "openmp_spins": openmp_spins(), "cpus": usable_cpus(),
             "MUJOCO_GL": os.environ.get("MUJOCO_GL")}
+
+
+@contextlib.contextmanager
+def torch_state(*, threads: int | None = None, deterministic: bool | None = None,
+                flush_denormal: bool | None = None, seed: int | None = None):
+    """Change torch's process-wide settings inside the block; the previous ones are back on exit,
+    after an exception too. ``None`` leaves a setting as it is (and does not restore it).
+
+    Args:
+        threads: ``torch.set_num_threads``.
+        deterministic: ``torch.use_deterministic_algorithms`` (its ``warn_only`` flag is restored too).
+        flush_denormal: ``torch.set_flush_denormal`` for the calling thread.
+        seed: ``torch.manual_seed(seed)``; on exit the torch CPU, CUDA (where initialised), Python
+            ``random`` and numpy RNG states are put back, so the block may reseed any of them.
+
+    Example:
+        >>> import torch
+        >>> before = torch.get_num_threads()
+        >>> with torch_state(threads=1, seed=0):
+        ...     x = torch.rand(2)
+        >>> torch.get_num_threads() == before
+        True
+    """
+    import random
+
+    import numpy as np
+    import torch
+
+    with contextlib.ExitStack() as undo:
+        if threads is not None:
+            undo.callback(torch.set_num_threads, torch.get_num_threads())
+            torch.set_num_threads(threads)
+        if deterministic is not None:
+            undo.callback(torch.use_deterministic_algorithms, torch.are_deterministic_algorithms_enabled(),
+                          warn_only=torch.is_deterministic_algorithms_warn_only_enabled())
+            torch.use_deterministic_algorithms(deterministic)
+        if flush_denormal is not None:
+            undo.callback(torch.set_flush_denormal, _flushes_denormals())
+            torch.set_flush_denormal(flush_denormal)
+        if seed is not None:
+            undo.callback(random.setstate, random.getstate())
+            undo.callback(np.random.set_state, np.random.get_state())
+            undo.callback(torch.set_rng_state, torch.get_rng_state())
+            if torch.cuda.is_initialized():
+                undo.callback(torch.cuda.set_rng_state_all, torch.cuda.get_rng_state_all())
+            else:  # CUDA seeds itself on first use from the CPU seed: the next user finds it so again
+                undo.callback(_reseed_cuda_if_initialised, torch.initial_seed())
+            torch.manual_seed(seed)
+        yield
+
+
+def _flushes_denormals() -> bool:
+    """Whether this thread flushes denormal floats to zero (torch can set the mode, not read it)."""
+    import torch
+
+    return bool(torch.tensor([1e-40]).mul(1.0).item() == 0.0)  # 1e-40 is denormal in float32
+
+
+def _reseed_cuda_if_initialised(seed: int) -> None:
+    import torch
+
+    if torch.cuda.is_initialized():
+        torch.cuda.manual_seed_all(seed)

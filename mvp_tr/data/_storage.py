@@ -1,4 +1,4 @@
-"""Storage internals of the episode dataset: validation (D7), manifests, copy-on-write mapping.
+"""Storage internals of the episode dataset: validation, manifests, copy-on-write mapping.
 
 Kept apart from :mod:`mvp_tr.data.episodes` (the public classes) so each file reads top to bottom.
 """
@@ -37,7 +37,7 @@ _IMAGE_ROOT = (K.OBSERVATION, "image")
 
 
 class EpisodeRejected(ValueError):
-    """An episode was refused at write time; ``reason`` says why (matrix D7)."""
+    """An episode was refused at write time; ``reason`` says why."""
 
     def __init__(self, reason: str):
         super().__init__(f"episode rejected: {reason}")
@@ -103,7 +103,7 @@ def _normalise(v):
     return json.loads(json.dumps(v, default=str))
 
 
-# ----------------------------------------------------------------------------- validation (D7)
+# ----------------------------------------------------------------------------- validation
 def _leading_lengths(td: TensorDictBase) -> dict[str, int]:
     return {_kstr(k): (v.shape[0] if v.ndim else -1)
             for k, v in td.items(include_nested=True, leaves_only=True) if isinstance(v, torch.Tensor)}

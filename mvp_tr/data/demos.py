@@ -33,7 +33,7 @@ def _cameras(cameras) -> list[str]:
 
 def env_options(env_cfg: Mapping | None) -> dict:
     """The ``tasks.make_env`` options of ``env_cfg`` that change the env: ``None`` values and values
-    equal to the :class:`tasks.base.TaskConfig` default dropped, sorted by name.
+    equal to the :class:`tasks.sim.TaskConfig` default dropped, sorted by name.
 
     Example:
         >>> env_options({"robot": "embedded", "menagerie_path": None, "max_delta": 0.05})
@@ -41,7 +41,7 @@ def env_options(env_cfg: Mapping | None) -> dict:
     """
     import dataclasses
 
-    from tasks.base import TaskConfig  # the task layer's config schema (no simulator is built)
+    from tasks.sim import TaskConfig  # the task layer's config schema (no simulator is built)
 
     defaults = {f.name: f.default for f in dataclasses.fields(TaskConfig) if f.default is not dataclasses.MISSING}
     return {k: v for k, v in sorted((env_cfg or {}).items()) if v is not None and not (k in defaults and v == defaults[k])}

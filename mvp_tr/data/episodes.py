@@ -1,6 +1,6 @@
 """Demonstrations on disk: one memmap TensorDict per episode, published atomically.
 
-Layout of a dataset folder (details and guarantees in ``docs/readme_data.md``)::
+Layout of a dataset folder (details and guarantees in ``docs/data.md``)::
 
     root/
       meta.json                  dataset metadata + counts, rewritten atomically after every episode
@@ -15,7 +15,7 @@ Layout of a dataset folder (details and guarantees in ``docs/readme_data.md``)::
 Images are stored once: ``("observation","image",c)`` of an episode is ``frames[:-1]`` and
 ``("next","observation","image",c)`` is ``frames[1:]`` (two views of one memmap, no copy).
 Loading maps every file copy-on-write (``torch.from_file(shared=False)``) from the manifest,
-so reading never changes the dataset and never unpickles anything (matrix I7).
+so reading never changes the dataset and never unpickles anything.
 """
 
 from __future__ import annotations
@@ -25,195 +25,23 @@ import hashlib
 import json
 import logging
 import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from mvp_tr.core import keys as K
 from mvp_tr.core.checkpoint import atomic_write_text
 
-from ._storage import (_COMPUTED_META, EPISODE_FORMAT, FORMAT, LOCK, MANIFEST, META, PARTIAL_PREFIX, EpisodeRejected,
-                       _check_episode_dir, _fsync_dir, _hash_tree, _kfrom, _leaf_entries, _map, _meta_counts,
-                       _normalise, _published, _quarantine, _read_json, _split_episode, _write_manifest,
-                       episode_name)
+from ._storage import (FORMAT, LOCK, MANIFEST, META, EpisodeRejected, _check_episode_dir, _kfrom, _map, _meta_counts,
+                       _published, _quarantine, _read_json, episode_name)
+
+from .writer import EpisodeWriter
 
 __all__ = ["EpisodeWriter", "EpisodeDataset", "EpisodeRejected", "collect_demos", "check_demos"]
 
 log = logging.getLogger(__name__)
-
-
-# ----------------------------------------------------------------------------- writer
-class EpisodeWriter:
-    """Append episodes to a dataset folder; each one becomes visible only once complete (I1, I4).
-
-    Opening takes an exclusive ``flock`` on ``root/.writer.lock`` (released by the OS even on
-    SIGKILL), deletes partial episodes a killed writer left behind, rewrites ``meta.json`` from the
-    episodes on disk and resumes numbering at the lowest free index (``len(self)`` for an intact
-    dataset). ``add`` validates the rollout (D7), writes it into a temporary folder inside root,
-    hashes every file into ``manifest.json`` and publishes it with one ``os.rename``.
-
-    A SIGKILL at any point leaves only complete episodes visible (the page cache outlives the
-    process). Surviving a *power loss* needs ``fsync=True``, which fsyncs every file before the
-    rename (~5 ms per file here, ~25 files per episode); without it, an episode whose bytes
-    were lost fails its sha256/size check at open and is quarantined rather than read.
-
-    Args:
-        root: dataset folder (created if missing).
-        meta: dataset metadata (``task``, ``cameras``, ``image_size``, ``fps`` ...). Values must
-            match those already stored in ``root/meta.json``; ``cameras``/``image_size`` are
-            inferred from the first episode when absent; ``fps`` defaults to 5 (the control rate).
-        fsync: make every published episode durable against power loss (real-robot data).
-
-    Example:
-        >>> import tempfile
-        >>> from mvp_tr.data.testing import FakeReachEnv, fake_expert
-        >>> env = FakeReachEnv(image_size=8)
-        >>> with EpisodeWriter(tempfile.mkdtemp(), meta={"task": "fake"}) as w:
-        ...     w.add(env.rollout(10, fake_expert(env), break_when_any_done=True)), len(w)
-        (0, 1)
-    """
-
-    def __init__(self, root: str | os.PathLike, *, meta: dict | None = None, fsync: bool = False):
-        self.root = Path(root)
-        self.fsync = bool(fsync)
-        self.root.mkdir(parents=True, exist_ok=True)
-        self._lock_fd = os.open(self.root / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(self._lock_fd)
-            self._lock_fd = None
-            raise RuntimeError(f"another process is writing to {self.root}; wait for it or use another folder") from None
-        try:
-            self._open(dict(meta or {}))
-        except BaseException:
-            self.close()
-            raise
-
-    def _open(self, meta: dict) -> None:
-        for p in self.root.glob(f"{PARTIAL_PREFIX}*"):
-            log.warning("removing partial episode %s left by an interrupted writer", p)
-            shutil.rmtree(p, ignore_errors=True)
-        bad = [k for k in meta if k in _COMPUTED_META]
-        if bad:
-            raise ValueError(f"meta keys {bad} are computed by the writer; leave them out")
-        stored = {}
-        if (self.root / META).exists():
-            stored = _read_json(self.root / META)
-            if stored.get("format") != FORMAT:
-                raise ValueError(f"{self.root / META} is not an mvp_tr episode dataset (format "
-                                 f"{stored.get('format')!r}, expected {FORMAT!r}); use another folder")
-        for k, v in meta.items():
-            if k in stored and stored[k] != _normalise(v):
-                raise ValueError(f"{self.root} holds a dataset with {k}={stored[k]!r}, not {v!r}: "
-                                 "use another data folder or delete this one")
-        self._meta = {"format": FORMAT, "fps": 5, **stored, **_normalise(meta)}
-        self._lengths: dict[int, int] = {}
-        self._refresh()
-
-    def _refresh(self) -> None:
-        """Sync the index -> length table with the published episodes and rewrite meta.json."""
-        on_disk = _published(self.root)
-        self._lengths = {i: n for i, n in self._lengths.items() if i in on_disk}
-        for i, p in on_disk.items():
-            if i not in self._lengths:
-                try:
-                    manifest = _read_json(p / MANIFEST)
-                    self._lengths[i] = int(manifest["length"])
-                except (OSError, ValueError, KeyError, TypeError) as e:
-                    _quarantine(self.root, p, f"unreadable manifest ({type(e).__name__}: {e})")
-                    continue
-                if "schema" not in self._meta and "schema" in manifest:   # killed before meta.json caught up
-                    self._meta["schema"] = manifest["schema"]
-        self._meta.update(_meta_counts(self._lengths))
-        atomic_write_text(json.dumps(self._meta, indent=1, sort_keys=True), self.root / META)
-
-    @property
-    def meta(self) -> dict:
-        """A copy of the dataset metadata as last written to ``meta.json``."""
-        return dict(self._meta)
-
-    def update_meta(self, **values) -> None:
-        """Set free-form metadata entries (``attempts=12``) and rewrite ``meta.json`` atomically."""
-        bad = [k for k in values if k in _COMPUTED_META]
-        if bad:
-            raise ValueError(f"meta keys {bad} are computed by the writer; leave them out")
-        self._meta.update(_normalise(values))
-        self._refresh()
-
-    def _next_index(self) -> int:
-        return next(i for i in range(len(self._lengths) + 1) if i not in self._lengths)
-
-    def add(self, episode: TensorDictBase) -> int:
-        """Validate, write and publish one episode; returns its index.
-
-        Args:
-            episode: a TED rollout ``[T]`` as ``env.rollout(..., break_when_any_done=True)`` returns it.
-
-        Raises:
-            EpisodeRejected: NaN/inf, length or shape mismatch, missing keys or cameras, or next
-                images that do not follow the root images; nothing is written then.
-        """
-        if self._lock_fd is None:
-            raise RuntimeError(f"EpisodeWriter on {self.root} is closed")
-        data, frames, schema = _split_episode(episode, self._meta)
-        index = self._next_index()
-        name = episode_name(index)
-        tmp = Path(tempfile.mkdtemp(prefix=f"{PARTIAL_PREFIX}{name}-", dir=self.root))
-        try:
-            data.memmap_(tmp / "data")
-            frames.memmap_(tmp / "frames")
-            leaves = {**_leaf_entries(data, "data"), **_leaf_entries(frames, "frames")}
-            files = _hash_tree(tmp, fsync=self.fsync)
-            unmatched = sorted(set(leaves) - set(files))
-            if unmatched:
-                raise RuntimeError(f"tensordict wrote {unmatched[0]} under another file name; "
-                                   "rename the key to plain [A-Za-z0-9_] parts")
-            for rel, entry in leaves.items():
-                files[rel].update(entry)
-            success = episode.get(K.NEXT_SUCCESS, None)
-            manifest = {"format": EPISODE_FORMAT, "index": index, "length": data.batch_size[0],
-                        "cameras": sorted(k[-1] for k in frames.keys(True, True)),
-                        "success": None if success is None else bool(success.any()),
-                        "schema": schema, "files": files}
-            _write_manifest(tmp, manifest)
-            os.rename(tmp, self.root / name)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        _fsync_dir(self.root)
-        if "schema" not in self._meta:
-            self._meta["schema"] = schema
-            self._meta.setdefault("cameras", manifest["cameras"])
-            if manifest["cameras"]:
-                h, w = frames[K.image_key(manifest["cameras"][0])].shape[-2:]
-                self._meta.setdefault("image_size", h if h == w else [h, w])
-        self._lengths[index] = data.batch_size[0]
-        self._refresh()
-        return index
-
-    def __len__(self) -> int:
-        return len(self._lengths)
-
-    def close(self) -> None:
-        """Release the writer lock (also released when the process dies)."""
-        if getattr(self, "_lock_fd", None) is not None:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            os.close(self._lock_fd)
-            self._lock_fd = None
-
-    def __enter__(self) -> EpisodeWriter:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __del__(self) -> None:
-        self.close()
 
 
 # ----------------------------------------------------------------------------- reader
@@ -223,7 +51,7 @@ class EpisodeDataset:
     Every complete episode is checked against its manifest at open: file list, sizes and, with
     ``verify=True`` (default), the sha256 of every file (~2 ms/MB here: 20 demos of 50 steps of
     224² wrist frames take ~0.3 s); dtypes and shapes must fit the episode length. A failing episode is moved to ``root/quarantine/`` with a log line and
-    the others load (I3). Tensors are copy-on-write memmaps: in-place edits never reach the disk.
+    the others load. Tensors are copy-on-write memmaps: in-place edits never reach the disk.
 
     Args:
         root: dataset folder.

@@ -5,7 +5,9 @@ Public API::
     MAEConfig, MaskedAutoencoder                     # mvp_tr.mae.model
     DataConfig, build_dataset, extract_video_frames  # mvp_tr.mae.data
     PretrainConfig, pretrain, export_encoder         # mvp_tr.mae.engine
-    embedded_encoder_path(progress=True) -> Path     # the project's own pre-trained ViT-tiny
+    embedded_encoder_path(progress=True) -> Path     # the project's own pre-trained ViT-tiny (built once)
+    embedded_encoder_file() -> Path                  # where it is cached (nothing built)
+    embedded_encoder_info(path=None) -> dict         # its schedule, and whether the cached file finished it
 
 Importing this package is light; the submodules load torch / timm when used.
 """
@@ -19,7 +21,7 @@ import os
 import shutil
 from pathlib import Path
 
-__all__ = ["embedded_encoder_path"]
+__all__ = ["embedded_encoder_file", "embedded_encoder_info", "embedded_encoder_path"]
 
 
 def _embedded_config():
@@ -28,19 +30,89 @@ def _embedded_config():
     return embedded_config()
 
 
+def embedded_encoder_file() -> Path:
+    """Where the embedded encoder is cached: ``<cache>/pretrained/mae_<arch>_sim<px>_<hash>.pth``.
+
+    Nothing is built. :func:`embedded_encoder_path` writes it only after a build ran its whole
+    schedule (an unfinished file left by an older version is resumed to the end and replaced; see
+    :func:`embedded_encoder_info`). The name carries a hash of the embedded configuration, so a
+    changed default names a new file.
+
+    Example:
+        >>> from mvp_tr.mae import embedded_encoder_file
+        >>> embedded_encoder_file().name  # doctest: +SKIP
+        'mae_vit_tiny_sim112_3f2a9c1b0d.pth'
+    """
+    from mvp_tr.core.paths import cache_dir
+
+    cfg = _embedded_config()
+    # progress/resume/logger never change the weights. time_limit_min does not change a finished
+    # run either (the schedule is in epochs) but stays in the hash: caches made before builds always
+    # ran to the end keep their name, so an unfinished one is found and resumed, not orphaned
+    spec = {k: v for k, v in cfg.to_dict().items() if k not in ("progress", "resume", "logger")}
+    spec["data"] = {k: v for k, v in spec["data"].items() if k != "num_workers"}
+    blob = json.dumps(spec, sort_keys=True, default=str)
+    tag = hashlib.sha256(blob.encode()).hexdigest()[:10]
+    return cache_dir("pretrained") / f"mae_{cfg.model.arch}_sim{cfg.model.img_size}_{tag}.pth"
+
+
+def _finished(epochs: float, steps: int, cfg) -> bool:
+    return epochs >= cfg.epochs or (cfg.max_steps is not None and steps >= cfg.max_steps)
+
+
+def embedded_encoder_info(path: str | os.PathLike | None = None) -> dict:
+    """The embedded default's schedule and what an export of it holds, from its ``.safetensors``
+    header (no weights loaded, nothing built).
+
+    Args:
+        path: an export (default: :func:`embedded_encoder_file`, the cached default).
+
+    Returns:
+        ``{"file", "arch", "img_size", "schedule_epochs", "exists", "finished", "description",
+        "frames", "epochs", "steps"}``: ``arch`` is the registry family arch (``mae_vit_tiny``)
+        at ``img_size`` px; ``exists`` is False (and the last four None) when the file or its
+        ``.safetensors`` twin is missing or unreadable; ``finished`` says whether the export ran
+        the schedule to its end.
+
+    Example:
+        >>> from mvp_tr.mae import embedded_encoder_info
+        >>> embedded_encoder_info()["finished"]  # doctest: +SKIP
+        True
+    """
+    from safetensors import SafetensorError, safe_open
+
+    cfg = _embedded_config()
+    path = Path(path) if path is not None else embedded_encoder_file()
+    out = {"file": str(path), "arch": f"mae_{cfg.model.arch}", "img_size": cfg.model.img_size,
+           "schedule_epochs": cfg.epochs, "exists": False, "finished": False, "description": None, "frames": None,
+           "epochs": None, "steps": None}
+    twin = path.with_suffix(".safetensors")
+    if not path.exists() or not twin.exists():
+        return out
+    try:
+        with safe_open(str(twin), framework="pt") as f:
+            meta = json.loads((f.metadata() or {}).get("meta", "{}"))
+        epochs, steps = float(meta["epochs"]), int(meta["steps"])
+    except (SafetensorError, OSError, ValueError, KeyError, TypeError):
+        return out
+    return {**out, "exists": True, "finished": _finished(epochs, steps, cfg), "description": meta.get("description"),
+            "frames": meta.get("frames"), "epochs": epochs, "steps": steps}
+
+
 def embedded_encoder_path(progress: bool = True) -> Path:
     """The project's own MAE encoder (ViT-tiny/16, pre-trained on rendered sim frames), built once.
 
     On first use this renders the sim frames and runs the embedded default pre-training
-    (``python -m recipes.pretrain`` with no arguments; ≤ 10 minutes on 2 cores) with a
-    progress bar, then caches ``encoder.pth`` (+ ``.safetensors``) under
-    ``mvp_tr.core.paths.cache_dir("pretrained")``. The cache name carries a hash of the
-    configuration, so a changed default builds a new file. An interrupted build resumes from
-    its last checkpoint; concurrent callers wait on a file lock. The checkpoint's
-    ``meta["description"]`` reads "pretrained here on N sim frames, E epochs";
+    (``mvp_tr.mae.engine.embedded_config``) **to the end of its schedule** with a progress bar,
+    then caches ``encoder.pth`` (+ ``.safetensors``) at :func:`embedded_encoder_file`. The
+    configuration's ``time_limit_min`` is not applied here: a run cut short would make the default
+    depend on how fast the machine was, so only a finished run is ever cached (a cached file that
+    is not finished, left by an older version, is resumed to the end and replaced). An interrupted
+    build resumes from its last checkpoint; concurrent callers wait on a file lock. The
+    checkpoint's ``meta["description"]`` reads "pretrained here on N sim frames, E epochs";
     ``meta["img_size"]`` (112) and ``meta["pos_embed_shape"]`` (``[1, 50, 192]``) record its
-    input size; ``encoders.create_encoder("mae_vit_tiny", weights=path)`` builds the ViT at the
-    declared 112 px and resizes frames to it.
+    input size; ``encoders.create_encoder("mae_vit_tiny_112", weights=path)`` builds the ViT at
+    the declared 112 px and resizes frames to it.
 
     Args:
         progress: show progress bars while building.
@@ -54,29 +126,27 @@ def embedded_encoder_path(progress: bool = True) -> Path:
         >>> path.name  # doctest: +SKIP
         'mae_vit_tiny_sim112_3f2a9c1b0d.pth'
     """
-    from mvp_tr.core.paths import cache_dir
-
-    cfg = _embedded_config()
-    spec = {k: v for k, v in cfg.to_dict().items() if k not in ("progress", "resume", "logger")}
-    spec["data"] = {k: v for k, v in spec["data"].items() if k != "num_workers"}
-    blob = json.dumps(spec, sort_keys=True, default=str)
-    tag = hashlib.sha256(blob.encode()).hexdigest()[:10]
-    root = cache_dir("pretrained")
-    dest = root / f"mae_{cfg.model.arch}_sim{cfg.model.img_size}_{tag}.pth"
-    if dest.exists() and dest.with_suffix(".safetensors").exists():
+    dest = embedded_encoder_file()
+    if embedded_encoder_info(dest)["finished"]:
         return dest
-    with open(root / f".{dest.stem}.lock", "w") as lock:
+    with open(dest.parent / f".{dest.stem}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        if dest.exists() and dest.with_suffix(".safetensors").exists():
+        if embedded_encoder_info(dest)["finished"]:
             return dest
         from mvp_tr.mae.engine import pretrain
 
+        cfg = _embedded_config()
         cfg.progress = progress
+        cfg.time_limit_min = None  # the whole schedule, on any machine (see above)
+        cfg.resume = "auto"        # an interrupted (or time-limited) build continues where it stopped
         # no DataLoader worker: spawned workers re-import the caller's __main__, which breaks scripts
         # without a main guard; crops are seeded per sample, so the result does not depend on it
         cfg.data.num_workers = 0
-        run_dir = root / f"run_{dest.stem}"
+        run_dir = dest.parent / f"run_{dest.stem}"
         summary = pretrain(cfg, run_dir)
+        if not _finished(summary["epochs"], summary["steps"], cfg):
+            raise RuntimeError(f"the embedded MAE build in {run_dir} stopped at {summary['epochs']} of {cfg.epochs} "
+                               "epochs without an error; it was not cached")
         src = Path(summary["encoder"])
         for a, b in ((src.with_suffix(".safetensors"), dest.with_suffix(".safetensors")), (src, dest)):
             tmp = b.with_name(f".{b.name}.tmp")

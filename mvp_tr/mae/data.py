@@ -4,18 +4,17 @@
   extraction step (:func:`extract_video_frames`, opencv) writes JPEG frames at a per-source rate
   plus a ``manifest.json`` with per-video counts, sizes and status.
 * A mixture (:func:`build_mixture`, the paper's "Ego" recipe) concatenates sources and prints
-  per-source frame counts; an empty source is an error (matrix D6).
+  per-source frame counts; an empty source is an error.
 * Bad files (truncated or empty JPEGs, HTML saved as .jpg, decompression bombs, broken PNGs) are
   skipped with a counted, rate-limited log line naming the path; the next file takes their place so
-  every batch stays full (D1, D2). More than ``max_consecutive_failures`` in a row aborts with a
-  summary (D4). CMYK, 16-bit, palette, grayscale and RGBA images become ``uint8 [3, H, W]``.
+  every batch stays full. More than ``max_consecutive_failures`` in a row aborts with a
+  summary. CMYK, 16-bit, palette, grayscale and RGBA images become ``uint8 [3, H, W]``.
 * Augmentation (RandomResizedCrop scale (0.2, 1), horizontal flip) draws from a per-sample seed
   the sampler hands out, so crops do not depend on worker count and resume reproduces them.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -30,7 +29,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, DistributedSampler
 
-from mvp_tr.core.checkpoint import atomic_write_text
+from mvp_tr.mae.video import VIDEO_EXTS, extract_video_frames  # noqa: F401  (public here too)
 from mvp_tr.core.paths import cache_dir
 
 __all__ = ["IMAGE_EXTS", "VIDEO_EXTS", "BadDataError", "SourceConfig", "DataConfig", "list_images",
@@ -40,7 +39,6 @@ __all__ = ["IMAGE_EXTS", "VIDEO_EXTS", "BadDataError", "SourceConfig", "DataConf
 log = logging.getLogger(__name__)
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
-VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 _LOG_FIRST = 20      # log every bad file up to this many, then one line per _LOG_EVERY
 _LOG_EVERY = 100
 
@@ -69,6 +67,8 @@ class DataConfig:
         sources: a named mixture of :class:`SourceConfig` (``recipes/conf/data/ego.yaml``).
         frames_dir: where extracted video frames go (default: the user cache).
         sim_frames, sim_size, sim_seed: size of the rendered default set.
+        sim_scene: the random-scene version those frames come from (``tasks.RANDOM_SCENE_VERSION``);
+            part of the embedded encoder's cache key, so new scenes never reuse an old encoder.
         scale_min, scale_max, hflip: MAE augmentation.
         num_workers: DataLoader workers per process.
         max_pixels: images declaring more pixels are rejected from the header (decompression bombs).
@@ -83,6 +83,7 @@ class DataConfig:
     sim_frames: int = 12000
     sim_size: int = 112
     sim_seed: int = 0
+    sim_scene: str = "xarm7-v1"
     scale_min: float = 0.2
     scale_max: float = 1.0
     hflip: bool = True
@@ -279,98 +280,6 @@ class ResumableDistributedSampler(DistributedSampler):
 
 
 # ----------------------------------------------------------------------------- videos
-def _video_files(root: Path) -> list[Path]:
-    if not root.is_dir():
-        raise ValueError(f"video folder {root} does not exist; fix the source's root")
-    return sorted(p for p in root.rglob("*") if p.suffix.lower() in VIDEO_EXTS and p.is_file())
-
-
-def extract_video_frames(root: str | os.PathLike, out_dir: str | os.PathLike, fps: float, *,
-                         source: str = "video", jpeg_quality: int = 90, progress: bool = True) -> dict:
-    """Turn every video under ``root`` into JPEG frames at ``fps``; resumable through a manifest.
-
-    Frames of ``<root>/a/b.mp4`` go to ``<out_dir>/a/b/000000.jpg`` … ; ``<out_dir>/manifest.json``
-    records per video its status (``ok`` / ``failed`` + reason), frame count, frame size and
-    native fps, and the source name and totals. A video listed in the manifest is not decoded
-    again, so a killed extraction resumes where it stopped (an unfinished video is redone).
-    Unreadable or truncated videos are recorded as failed and logged; they never yield frames.
-
-    Args:
-        root: folder of videos (recursive; ``.mp4 .avi .mov .mkv .webm``).
-        out_dir: where frames and the manifest go.
-        fps: frames kept per second of video (paper: Ego4D 0.2, Epic Kitchens 1, Sth-Sth 0.3).
-        source: name recorded in the manifest.
-        jpeg_quality: JPEG quality of the written frames.
-        progress: show a tqdm bar.
-
-    Returns:
-        The manifest dict.
-
-    Example:
-        >>> m = extract_video_frames("videos/", "frames/", fps=1.0)  # doctest: +SKIP
-        >>> m["total_frames"]  # doctest: +SKIP
-        120
-    """
-    import cv2
-    from tqdm.auto import tqdm
-
-    if fps is None or fps <= 0:
-        raise ValueError(f"source {source!r}: fps must be > 0 for video extraction, got {fps}")
-    root, out_dir = Path(root).expanduser(), Path(out_dir).expanduser()
-    videos = _video_files(root)
-    mpath = out_dir / "manifest.json"
-    manifest = {"source": source, "root": str(root), "fps": fps, "videos": {}}
-    if mpath.exists():
-        old = json.loads(mpath.read_text())
-        if old.get("fps") == fps:
-            manifest["videos"] = old.get("videos", {})
-    out_dir.mkdir(parents=True, exist_ok=True)
-    todo = [v for v in videos if str(v.relative_to(root)) not in manifest["videos"]]
-    for v in tqdm(todo, desc=f"extract {source} @ {fps} fps", disable=not progress, unit="video"):
-        rel = str(v.relative_to(root))
-        dest = out_dir / v.relative_to(root).with_suffix("")
-        entry = _extract_one(cv2, v, dest, fps, jpeg_quality)
-        if entry["status"] != "ok":
-            log.warning("skipping bad video %s: %s", v, entry["reason"])
-        manifest["videos"][rel] = entry
-        manifest["total_frames"] = sum(e.get("frames", 0) for e in manifest["videos"].values())
-        atomic_write_text(json.dumps(manifest, indent=1, sort_keys=True), mpath)
-    manifest["total_frames"] = sum(e.get("frames", 0) for e in manifest["videos"].values())
-    manifest["failed"] = sum(e["status"] != "ok" for e in manifest["videos"].values())
-    atomic_write_text(json.dumps(manifest, indent=1, sort_keys=True), mpath)
-    return manifest
-
-
-def _extract_one(cv2, video: Path, dest: Path, fps: float, quality: int) -> dict:
-    cap = cv2.VideoCapture(str(video))
-    try:
-        if not cap.isOpened():
-            return {"status": "failed", "reason": "cannot open (truncated, missing moov atom or unknown codec)"}
-        native = cap.get(cv2.CAP_PROP_FPS)
-        if not native or not math.isfinite(native) or native <= 0:
-            return {"status": "failed", "reason": f"unknown native fps ({native})"}
-        dest.mkdir(parents=True, exist_ok=True)
-        step, nxt, idx, kept, size = native / fps, 0.0, 0, 0, None
-        while cap.grab():
-            if idx >= round(nxt):
-                ok, frame = cap.retrieve()
-                if not ok or frame is None:
-                    break
-                size = list(frame.shape[:2])
-                tmp = dest / f".{kept:06d}.tmp.jpg"
-                cv2.imwrite(str(tmp), frame, [cv2.IMWRITE_JPEG_QUALITY, quality])
-                os.replace(tmp, dest / f"{kept:06d}.jpg")
-                kept += 1
-                nxt += step
-            idx += 1
-    finally:
-        cap.release()
-    if kept == 0:
-        return {"status": "failed", "reason": f"no frames decoded ({idx} read)"}
-    return {"status": "ok", "frames": kept, "size_hw": size, "native_fps": native, "read": idx}
-
-
-# ----------------------------------------------------------------------------- mixtures
 def _frames_dir(data: DataConfig, name: str, src: SourceConfig) -> Path:
     if data.frames_dir:
         return Path(data.frames_dir).expanduser() / name
@@ -434,8 +343,12 @@ def build_dataset(data: DataConfig, img_size: int, *, progress: bool = True, ech
     if data.root:
         files, name = list_images(data.root), "folder"
     else:
+        import tasks
         from mvp_tr.mae.sim_frames import render_sim_frames
 
+        if data.sim_scene != tasks.RANDOM_SCENE_VERSION:
+            raise ValueError(f"data.sim_scene={data.sim_scene!r}, but this version renders "
+                             f"{tasks.RANDOM_SCENE_VERSION!r} scenes; set data.sim_scene={tasks.RANDOM_SCENE_VERSION}")
         root = render_sim_frames(n=data.sim_frames, size=data.sim_size, seed=data.sim_seed, progress=progress)
         files, name = list_images(root), "sim"
     ds = MAEImageDataset(files, img_size, (data.scale_min, data.scale_max), data.hflip, data.max_pixels,

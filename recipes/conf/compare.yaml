@@ -1,9 +1,12 @@
-# python -m recipes.compare [task=...] ['encoders=[mae,scratch]'] [demos=20] [variations=16] [seed=0]
+# python -m recipes.compare [task=...] ['encoders=[mae_sim,scratch_convnet]'] [demos=20] [variations=16] [seed=0]
 # Collects (or reuses) expert demos, caches frozen-encoder features, trains one BC policy per
-# encoder and evaluates all of them under the fixed-variation protocol.
+# encoder and evaluates all of them under the fixed-variation protocol. Every contender's weights
+# are checked before any of that (a missing file fails at once, naming every missing file).
 task: reach_block
-# aliases from encoder_defs below, or registry names with optional weights: mae_vit_small:random
-encoders: [mae, mae_random, scratch]
+# aliases from encoder_defs below, or any registry name or alias, which means here what it means to
+# encoders.create_encoder (published weights; weights after a colon: mae_vit_small:random):
+# mae (= mvp, MVP's ViT-B), clip, imagenet, r3m, vip, vc1, dinov2 ... (python -m encoders list)
+encoders: [mae_sim, mae_sim_random, scratch_convnet]
 demos: 80               # the paper collects 80 per task (20-80 in its sample-complexity study)
 variations: 16
 seed: 0
@@ -16,19 +19,11 @@ robot: embedded          # embedded | menagerie (MuJoCo Menagerie's ufactory_xar
 menagerie_path: null     # folder of a mujoco_menagerie checkout (or set MVP_TR_MENAGERIE)
 
 encoder_defs:
-  # the project's own MAE: ViT-tiny/16 at 112 px pre-trained on rendered sim frames, built on
-  # first use (~10 min on 2 cores) and cached (mvp_tr.mae.embedded_encoder_path)
-  mae: {name: mae_vit_tiny_112, weights: embedded}
+  # the project's own MAE: ViT-tiny/16 at 112 px pre-trained here on rendered sim frames, built on
+  # first use (its full schedule, minutes on a CPU) and cached (mvp_tr.mae.embedded_encoder_path)
+  mae_sim: {name: mae_vit_tiny_112, weights: embedded}
   # the same architecture and input size with random weights: what pre-training adds
-  mae_random: {name: mae_vit_tiny_112, weights: random}
-  # end-to-end from scratch; a small CNN so the default fits 2 CPU cores (the paper's is ViT-B:
-  # use scratch_vit_base)
-  scratch: {name: scratch_convnet, weights: random}
-  # published weights (download once, or place the file in $MVP_TR_HOME/weights by hand)
-  mvp: {name: mae_vit_base, weights: published}
-  clip: {name: clip, weights: published}
-  imagenet: {name: imagenet, weights: published}
-  r3m: {name: r3m, weights: published}
+  mae_sim_random: {name: mae_vit_tiny_112, weights: random}
 
 controller:
   hidden: null               # null = the task's: [256,128,64]; [512,256,128] for pick_sink

@@ -1,7 +1,7 @@
 <!--
   Table-top scene shared by every task: the xArm7 (xarm7.xml) on a 12 cm pedestal standing on a
   table whose top is at z = 0, one light without shadows, and the third-person "table" camera.
-  Tasks add their objects to this scene through mujoco.MjSpec (tasks/base.py).
+  Tasks add their objects to this scene through mujoco.MjSpec (tasks/sim/core.py).
 -->
 <mujoco model="mvp_tr_scene">
   <include file="xarm7.xml"/>

@@ -123,7 +123,7 @@
              gaintype="fixed" biastype="affine" gainprm="2000" biasprm="0 -2000 -60"/>
   </actuator>
 
-  <!-- No keyframe: the home pose (0 -0.247 0 0.909 0 1.15644 0, fingers open) is tasks/base.py's HOME,
+  <!-- No keyframe: the home pose (0 -0.247 0 0.909 0 1.15644 0, fingers open) is tasks/robots/__init__.py's HOME,
        set by every reset. A keyframe sized for the arm alone fails to compile on MuJoCo 3.3 once a
        task adds its objects' joints (4.x pads a short keyframe, 3.3 refuses it). -->
 </mujoco>

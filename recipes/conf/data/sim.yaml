@@ -1,5 +1,5 @@
 # @package _global_
-# The embedded default: frames rendered from the project's simulated scenes (mvp_tr.mae.sim_frames),
+# The embedded default: random scenes around the project's xArm7 (tasks.random_scene_renderer),
 # cached in the user cache, and the short-run schedule that fits in 10 minutes on 2 CPU cores
 # (mvp_tr.mae.engine.embedded_config). data.root=<folder> keeps this schedule but reads the folder;
 # data=folder / data=ego use the general schedule of pretrain.yaml instead.

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import mujoco
 
-from tasks.base import GRIPPER_TRAVEL, ROBOTS, SCENE_XML
+from tasks.robots import GRIPPER_TRAVEL, ROBOTS, SCENE_XML
 
 __all__ = ["ENV_VAR", "ROBOTS", "RobotSpec", "EMBEDDED", "MENAGERIE", "build_scene", "find_menagerie_xml"]
 
@@ -103,7 +103,7 @@ def find_menagerie_xml(path: str | os.PathLike | None = None) -> Path:
 def _table_scene() -> mujoco.MjSpec:
     text = SCENE_XML.read_text()
     if ROBOT_INCLUDE not in text:
-        raise RuntimeError(f"{SCENE_XML} no longer includes the robot as {ROBOT_INCLUDE!r}; update tasks/menagerie.py")
+        raise RuntimeError(f"{SCENE_XML} no longer includes the robot as {ROBOT_INCLUDE!r}; update tasks/robots/menagerie.py")
     spec = mujoco.MjSpec.from_string(text.replace(ROBOT_INCLUDE, ""))
     spec.compiler.degree = False  # task files give angles in radians, as under xarm7.xml's compiler
     spec.compiler.autolimits = True

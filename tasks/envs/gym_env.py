@@ -1,4 +1,4 @@
-"""gymnasium adapter: :class:`TaskGymEnv` over the same :class:`tasks.base.Task` core.
+"""gymnasium adapter: :class:`TaskGymEnv` over the same :class:`tasks.sim.TaskSim` core.
 
 Every registered task is a gymnasium id ``mvp_tr/<CamelName>-v0`` whose entry point is this class.
 """
@@ -25,7 +25,7 @@ class TaskGymEnv(gymnasium.Env):
     Args:
         task: task name from ``tasks.list_tasks()``.
         render_mode: ``None`` or ``"rgb_array"`` (``render()`` returns the first camera, ``[H, W, 3]``).
-        **cfg: as for ``tasks.make_core`` (cameras, image_size, max_steps, render_quality, max_delta, ...).
+        **cfg: as for ``tasks.make_sim`` (cameras, image_size, max_steps, render_quality, max_delta, ...).
 
     Example:
         >>> import gymnasium, tasks
@@ -38,11 +38,11 @@ class TaskGymEnv(gymnasium.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
 
     def __init__(self, task: str = "reach_block", render_mode: str | None = None, **cfg):
-        from tasks import make_core
+        from tasks import make_sim
 
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r}; use None or 'rgb_array'")
-        self.core = make_core(task, **cfg)
+        self.core = make_sim(task, **cfg)
         self.render_mode = render_mode
         size = self.core.config.image_size
         self.observation_space = spaces.Dict({

@@ -1,48 +1,19 @@
-"""torchrl adapter: :class:`TaskEnv`, an ``EnvBase`` (batch size ``[]``) over a :class:`tasks.base.Task`."""
+"""torchrl adapter: :class:`TaskEnv`, an ``EnvBase`` (batch size ``[]``) over a :class:`tasks.sim.TaskSim`."""
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from mvp_tr.core.keys import (ACTION, DONE, OBSERVATION, RANDOM_VARIATION, REWARD, SAFETY_VIOLATION, STATE, SUCCESS,
-                         TERMINATED, TRUNCATED, VARIATION, image_key)
-from tasks.base import Task
+                              TERMINATED, TRUNCATED, VARIATION, image_key)
+from tasks.sim import TaskSim
 
-__all__ = ["TaskEnv", "output_td", "skip_step_proc_data"]
+__all__ = ["TaskEnv"]
 
 _IMAGE, _STATE = image_key()[1], STATE[1]  # the nested names under "observation"
-
-
-def output_td(env: EnvBase, images: dict, state: torch.Tensor, variation: torch.Tensor, **entries) -> TensorDict:
-    """An env's output TensorDict in the TaskEnv layout, built nested and unvalidated (every entry
-    already has its spec's dtype and shape), on ``env.device``.
-
-    Args:
-        env: the env (its ``batch_size`` and ``device``).
-        images: camera name -> uint8 ``[*batch, 3, H, W]``.
-        state, variation: ``("observation", "state")`` and ``"variation"``.
-        **entries: the other root entries (``success``, ``safety_violation``, reward, done keys).
-    """
-    on_cpu = env.device is None or env.device.type == "cpu"
-    new, size, dev = TensorDict._new_unsafe, env.batch_size, env.device if on_cpu else torch.device("cpu")
-    observation = new({_IMAGE: new(images, batch_size=size, device=dev), _STATE: state}, batch_size=size, device=dev)
-    td = new({OBSERVATION: observation, VARIATION: variation, **entries}, batch_size=size, device=dev)
-    return td if on_cpu else td.to(env.device)  # built on CPU, then one move
-
-
-def skip_step_proc_data(self, next_tensordict_out):
-    """``EnvBase._step_proc_data`` only when ``run_type_checks`` is on.
-
-    EnvBase reshapes rewards/dones that do not match their specs and fills missing done keys; an
-    env whose ``_step`` always writes all of them at the spec's shape makes that a no-op (~25 us).
-    """
-    if self.run_type_checks:
-        return EnvBase._step_proc_data(self, next_tensordict_out)
-    return next_tensordict_out
 
 
 class TaskEnv(EnvBase):
@@ -68,10 +39,9 @@ class TaskEnv(EnvBase):
 
     batch_locked = True
 
-    def __init__(self, core: Task, device="cpu"):
+    def __init__(self, core: TaskSim, device="cpu"):
         super().__init__(device=device, batch_size=torch.Size([]))
         self.core = core
-        self._true, self._false = torch.ones(1, dtype=torch.bool), torch.zeros(1, dtype=torch.bool)
         size, dev = core.config.image_size, self.device
         flag = lambda: Binary(n=1, shape=(1,), dtype=torch.bool, device=dev)  # noqa: E731
         obs = Composite(device=dev)
@@ -131,30 +101,27 @@ class TaskEnv(EnvBase):
         self.core.set_variation(k)
 
     # ---- EnvBase -------------------------------------------------------------------------------
-    # Per step this builds the output TensorDict directly (nested, unvalidated: every entry has the
-    # spec's dtype and shape by construction) from preallocated flag tensors, and skips EnvBase's
-    # per-step shape fix-ups (see _step_proc_data). Same keys, values and dtypes as the generic path.
     def _flag(self, value: bool) -> torch.Tensor:
-        return (self._true if value else self._false).clone()
+        return torch.tensor([value], dtype=torch.bool, device=self.device)  # [1]
 
     def _obs_td(self, obs: dict, success: bool, violation: bool, **extra) -> TensorDict:
-        images = {cam: torch.from_numpy(img) for cam, img in obs["image"].items()}
-        return output_td(self, images, torch.from_numpy(obs["state"]),
-                         torch.from_numpy(np.array([obs["variation"]], dtype=np.int64)),
-                         **{SUCCESS: self._flag(success), SAFETY_VIOLATION: self._flag(violation)}, **extra)
+        images = {cam: torch.from_numpy(img) for cam, img in obs["image"].items()}  # uint8 [3, H, W]
+        return TensorDict({
+            OBSERVATION: {_IMAGE: images, _STATE: torch.from_numpy(obs["state"])},
+            VARIATION: torch.tensor([obs["variation"]], dtype=torch.int64),
+            SUCCESS: self._flag(success), SAFETY_VIOLATION: self._flag(violation), **extra,
+        }, batch_size=self.batch_size, device=self.device)
 
     def _reset(self, tensordict=None, **kwargs) -> TensorDict:
         return self._obs_td(self.core.reset(), False, False,
                             **{DONE: self._flag(False), TERMINATED: self._flag(False), TRUNCATED: self._flag(False)})
 
     def _step(self, tensordict: TensorDict) -> TensorDict:
-        obs, reward, terminated, truncated, info = self.core.step(tensordict.get(ACTION))
+        obs, reward, terminated, truncated, info = self.core.step(tensordict.get(ACTION).detach().cpu().numpy())
         return self._obs_td(obs, info["success"], info["safety_violation"],
-                            **{REWARD: torch.from_numpy(np.array([reward], dtype=np.float32)),
+                            **{REWARD: torch.tensor([reward], dtype=torch.float32),
                                TERMINATED: self._flag(terminated), TRUNCATED: self._flag(truncated),
                                DONE: self._flag(terminated or truncated)})
-
-    _step_proc_data = skip_step_proc_data
 
     def _set_seed(self, seed: int | None):
         self.core.seed(None if seed is None else int(seed))

@@ -1,37 +1,31 @@
-"""The MuJoCo/numpy core shared by every task and by both adapters (torchrl and gymnasium).
+"""The simulation core shared by every task and by both env adapters (torchrl and gymnasium).
 
-A task is one subclass of :class:`Task` that adds its objects to the table-top scene, places them
-for random resets and for the 16 evaluation variations, and says when the episode succeeded.
-Everything else lives here once: the xArm7 scene (``tasks/robots/scene.xml``), the 5 Hz
-delta-joint control through :class:`tasks.safety.SafetyLayer`, the PD servos' physics sub-steps,
-robot initial-pose randomisation, and rendering of the requested cameras with one reused
-``mujoco.Renderer``.
+A task is one subclass of :class:`TaskSim` that adds its objects to the table-top scene, places
+them for random resets and for the evaluation variations, and says when the episode succeeded.
+Everything else lives here once: the xArm7 scene (``tasks/robots``), the 5 Hz delta-joint control
+through :class:`tasks.safety.SafetyLayer`, the PD servos' physics sub-steps, robot initial-pose
+randomisation, object placement and parking, and rendering through
+:class:`tasks.sim.render.CameraRenderer`. No torch here.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from pathlib import Path
 
-import cv2  # opencv-python-headless (a dependency): splits HWC frames into CHW planes fastest
 import mujoco
 import numpy as np
 
 from mvp_tr.core.keys import CAMERAS, NUM_VARIATIONS, RANDOM_VARIATION
+from tasks.robots import HOME, ROBOTS, build_scene, empty_prefix_quiet
 from tasks.safety import SafetyLayer
+from tasks.sim.grasp import add_grip_pairs
+from tasks.sim.render import RENDER_QUALITIES, CameraRenderer
 
-__all__ = ["HOME", "GRIPPER_TRAVEL", "Task", "TaskConfig", "grid_point", "ROBOTS_DIR", "GRIP_CONTACT", "GRIP_PRIORITY", "add_grip_pairs",
-           "fingers_touch", "body_yaw", "grasp_height", "check_variation"]
+__all__ = ["TaskSim", "TaskConfig", "grid_point", "check_variation", "ARM_JOINTS", "PARKED_GROUP"]
 
-ROBOTS_DIR = Path(__file__).resolve().parent / "robots"
-SCENE_XML = ROBOTS_DIR / "scene.xml"
-HOME = np.array([0.0, -0.247, 0.0, 0.909, 0.0, 1.15644, 0.0])  # the home pose, rad (every reset starts from it)
-GRIPPER_TRAVEL = 0.0425  # m each finger moves from open (85 mm gap) to closed
-ROBOTS = ("embedded", "menagerie")  # robot models a task can be built with (tasks/menagerie.py)
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
-RENDER_QUALITIES = ("fast", "high")
-PARKED_GROUP = 5  # geom group of parked bodies (Task.park_body): not drawn by MuJoCo's default scene option
+PARKED_GROUP = 5  # geom group of parked bodies (TaskSim.park_body): not drawn by MuJoCo's default scene option
 
 
 def check_variation(k, num_variations: int) -> int | None:
@@ -60,7 +54,7 @@ class TaskConfig:
         robot_noise: half-width (rad) of the uniform noise on each joint around the centre pose
             for random training resets.
         robot: ``"embedded"`` (the package's own xArm7 model) or ``"menagerie"`` (MuJoCo Menagerie's
-            ``ufactory_xarm7`` from a local copy; see :mod:`tasks.menagerie`).
+            ``ufactory_xarm7`` from a local copy; see :mod:`tasks.robots.menagerie`).
         menagerie_path: the Menagerie checkout (or its ``ufactory_xarm7`` folder) for
             ``robot="menagerie"``; ``None`` reads ``$MVP_TR_MENAGERIE``.
     """
@@ -113,92 +107,6 @@ class TaskConfig:
         return int(round(self.control_dt / self.timestep))
 
 
-# ---- grasping helpers shared by the pick and push tasks --------------------------------------------
-# Grasped objects' contact parameters win over the fingers' defaults. MuJoCo's default solref
-# (0.02 s) lets the light fingers sink ~1 cm into an object at 40 N and the grip creep; 0.008 s
-# (2 physics steps) and dmax 0.99 keep it to a few mm. Written with ``priority`` (MuJoCo >= 2.3, kept
-# in 4.1, which dropped ``solmix``): against the table, the robot's links and other objects a grasped
-# geom's own solref / solimp / friction / condim are used, and :func:`add_grip_pairs` gives every
-# finger-object pair an explicit contact with the friction and condim the two geoms mix to (their
-# element-wise maximum, MuJoCo's rule for equal priority) and the object's solref / solimp.
-GRIP_PRIORITY = 1
-GRIP_CONTACT = dict(solref=[0.008, 1.0], solimp=[0.95, 0.99, 0.001, 0.5, 2.0], priority=GRIP_PRIORITY)
-
-
-def _collides(geom) -> bool:
-    return bool(geom.contype or geom.conaffinity)
-
-
-def add_grip_pairs(spec: mujoco.MjSpec, finger_bodies=("left_finger", "right_finger")) -> int:
-    """Add an explicit contact pair between each finger geom and each grasped-object geom
-    (``priority == GRIP_PRIORITY``) of a scene spec; returns the number of pairs added.
-
-    Each pair has the two geoms' element-wise maximum friction and condim (what MuJoCo mixes for
-    geoms of equal priority) and the object's solref / solimp; MuJoCo then skips the dynamic contact
-    of those two geoms. Unnamed finger geoms are named ``<finger body>_geom<i>``.
-    """
-    fingers = []
-    for body_name in finger_bodies:
-        for i, geom in enumerate(spec.body(body_name).find_all(mujoco.mjtObj.mjOBJ_GEOM)):
-            if _collides(geom):
-                geom.name = geom.name or f"{body_name}_geom{i}"
-                fingers.append(geom)
-    finger_names = {g.name for g in fingers}
-    objects = [g for g in spec.geoms if g.priority == GRIP_PRIORITY and _collides(g) and g.name not in finger_names]
-    pairs = 0
-    for obj in objects:
-        if not obj.name:
-            raise ValueError("a grasped-object geom (GRIP_CONTACT) needs a name for its finger contact pairs")
-        for finger in fingers:
-            if not (obj.contype & finger.conaffinity or finger.contype & obj.conaffinity):
-                continue
-            slide, spin, roll = np.maximum(obj.friction, finger.friction)
-            spec.add_pair(geomname1=obj.name, geomname2=finger.name, condim=max(obj.condim, finger.condim),
-                          friction=[slide, slide, spin, roll, roll], solref=obj.solref, solimp=obj.solimp,
-                          margin=max(obj.margin, finger.margin), gap=max(obj.gap, finger.gap))
-            pairs += 1
-    return pairs
-
-
-GRASP_DEPTH = 0.005  # TCP this far below the object's centre (never below 8 mm above the table)
-
-
-def fingers_touch(core: Task, body: str) -> bool:
-    """Whether both gripper fingers are in contact with ``body`` (any of its geoms) right now.
-
-    Example:
-        >>> from tasks import make_core
-        >>> core = make_core("pick_cube", image_size=32)
-        >>> _ = core.reset()
-        >>> fingers_touch(core, "cube")
-        False
-    """
-    m, d = core.model, core.data
-    if d.ncon == 0:
-        return False
-    bodies = m.geom_bodyid[d.contact.geom[: d.ncon]]  # [ncon, 2]
-    target = m.body(body).id
-    left, right = core.finger_bodies
-    touched = set()
-    for b1, b2 in bodies:
-        if b1 == target:
-            touched.add(b2)
-        elif b2 == target:
-            touched.add(b1)
-    return left in touched and right in touched
-
-
-def body_yaw(core: Task, body: str) -> float:
-    """Yaw (rad, about world z) of a body's x axis."""
-    rot = core.data.body(body).xmat.reshape(3, 3)
-    return math.atan2(rot[1, 0], rot[0, 0])
-
-
-def grasp_height(centre_z: float) -> float:
-    """TCP height for a side grasp of an object whose centre is at ``centre_z`` (m)."""
-    return max(centre_z - GRASP_DEPTH, 0.008)
-
-
 def grid_point(k: int, low, high, n: int = 4) -> np.ndarray:
     """Centre of cell ``k`` of an ``n x n`` grid over the box ``[low, high]`` (row-major, x first).
 
@@ -211,23 +119,7 @@ def grid_point(k: int, low, high, n: int = 4) -> np.ndarray:
     return low + (np.array([ix, iy]) + 0.5) * (high - low) / n
 
 
-def _preload_triton() -> None:
-    """Import triton (if installed) before the first EGL context exists.
-
-    Loading triton's bundled LLVM after Mesa's llvmpipe has created an EGL context segfaults the
-    process (seen here with torch 2.14 / triton and Mesa 22.3); torch._dynamo, and so tensordict and
-    torchrl, import triton lazily. Importing it first (~0.3 s) makes any later import order safe.
-    """
-    import importlib.util
-
-    if importlib.util.find_spec("triton") is not None:
-        try:
-            import triton  # noqa: F401
-        except ImportError:
-            pass
-
-
-class Task:
+class TaskSim:
     """Base class of a table-top xArm7 task (the simulator core, no torch).
 
     Subclasses set ``name`` (done by ``register_task``), ``default_max_steps``, ``expert_class`` and
@@ -238,8 +130,8 @@ class Task:
         seed: seed of the random resets (``None``: fresh entropy).
 
     Example:
-        >>> from tasks import make_core
-        >>> core = make_core("reach_block")
+        >>> from tasks import make_sim
+        >>> core = make_sim("reach_block")
         >>> obs = core.reset()
         >>> obs["state"].shape, obs["image"]["wrist"].shape
         ((8,), (3, 224, 224))
@@ -259,8 +151,6 @@ class Task:
         self.max_steps = self.config.max_steps or self.default_max_steps
         self.safety = SafetyLayer(max_delta=self.config.max_delta, gripper_max_delta=self.config.gripper_max_delta,
                                   margin=self.config.joint_margin, table=self.config.joint_table)
-        from tasks.menagerie import build_scene, empty_prefix_quiet  # robot=embedded (tasks/robots/scene.xml) or menagerie
-
         spec, self.robot = build_scene(self.config.robot, self.config.menagerie_path)
         self.add_objects(spec)
         add_grip_pairs(spec)
@@ -279,7 +169,7 @@ class Task:
         self.current_variation = RANDOM_VARIATION
         self.target = np.append(HOME, 0.0)  # [8] absolute joint targets (rad) + gripper (0..1)
         self.steps = 0
-        self._renderer: mujoco.Renderer | None = None
+        self._renderer: CameraRenderer | None = None
         self._parked: dict[int, tuple] = {}  # body id -> its own collision, group and gravcomp settings
 
     # ---- to implement by each task -------------------------------------------------------------
@@ -372,57 +262,17 @@ class Task:
         """World position ``[3]`` of the gripper's TCP site."""
         return self.data.site_xpos[self.tcp_site].copy()
 
+    @property
+    def renderer(self) -> CameraRenderer:
+        """The task's :class:`~tasks.sim.render.CameraRenderer` (made on first use)."""
+        if self._renderer is None:
+            self._renderer = CameraRenderer(self.model, self.config.cameras, self.config.image_size,
+                                            self.config.render_quality)
+        return self._renderer
+
     def render(self) -> dict[str, np.ndarray]:
         """Render every requested camera: ``{camera: uint8 [3, H, W]}``."""
-        if self._renderer is None:
-            self._make_renderer()
-        images = {}
-        for cam in self.config.cameras:
-            chw = np.empty((3, *self._hwc.shape[:2]), dtype=np.uint8)  # [3, H, W], fresh array per frame
-            r = self._renderer
-            if self._fast_readout:
-                # = Renderer.update_scene + render, without the per-call camera lookup and flag
-                # save/restore, and with the vertical flip (two full-image copies there) fused into
-                # the one CHW copy; the pixels are identical (tests/test_task_suite.py)
-                mujoco.mjv_updateScene(self.model, self.data, r._scene_option, None, self._cameras[cam],
-                                       mujoco.mjtCatBit.mjCAT_ALL.value, r._scene)
-                r._gl_context.make_current()
-                mujoco.mjr_render(r._rect, r._scene, r._mjr_context)
-                mujoco.mjr_readPixels(self._hwc, None, r._rect, r._mjr_context)  # [H, W, 3], bottom row first
-                # ~45 us at 224^2 vs ~90 us for numpy's strided copy
-                cv2.split(cv2.flip(self._hwc, 0, dst=self._flipped), [chw[0], chw[1], chw[2]])
-            else:
-                r.update_scene(self.data, camera=cam)
-                r.render(out=self._hwc)  # [H, W, 3], reused buffer
-                np.copyto(chw, self._hwc.transpose(2, 0, 1))  # 2x faster than ascontiguousarray
-            images[cam] = chw
-        return images
-
-    def _make_renderer(self) -> None:
-        _preload_triton()
-        size = self.config.image_size
-        vis = self.model.vis
-        vis.global_.offwidth = max(vis.global_.offwidth, size)
-        vis.global_.offheight = max(vis.global_.offheight, size)
-        fast = self.config.render_quality == "fast"
-        if fast:
-            vis.quality.offsamples = 0
-            vis.quality.shadowsize = 0
-        self._renderer = mujoco.Renderer(self.model, size, size)
-        self._hwc = np.empty((size, size, 3), dtype=np.uint8)
-        self._flipped = np.empty_like(self._hwc)
-        flags = self._renderer.scene.flags
-        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
-                     mujoco.mjtRndFlag.mjRND_SKYBOX):
-            flags[flag] = 0 if fast else 1
-        self._cameras = {}
-        for cam in self.config.cameras:
-            self._cameras[cam] = mujoco.MjvCamera()
-            self._cameras[cam].type = mujoco.mjtCamera.mjCAMERA_FIXED
-            self._cameras[cam].fixedcamid = self.model.camera(cam).id
-        r = self._renderer  # the fast readout uses mujoco.Renderer's internals where they are as expected
-        self._fast_readout = (all(hasattr(r, a) for a in ("_scene_option", "_scene", "_rect", "_mjr_context"))
-                              and getattr(r, "_gl_context", None) is not None)
+        return self.renderer.render(self.data)
 
     def close(self) -> None:
         """Release the renderer's GL context."""

@@ -1,0 +1,143 @@
+"""What a pre-training run is: :class:`PretrainConfig` (the schema of ``recipes/conf/pretrain.yaml``),
+the embedded default run, and how ``amp=auto`` resolves on a device."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+from mvp_tr.mae.data import DataConfig
+from mvp_tr.mae.model import MAEConfig
+
+__all__ = ["PretrainConfig", "embedded_config", "embedded_model_config", "resolve_amp"]
+
+AMP = ("auto", "bf16", "fp16", "fp32")
+
+
+def embedded_model_config() -> MAEConfig:
+    """The embedded default's model: ViT-tiny/16 at 112 px with a 256-d, 2-block decoder."""
+    return MAEConfig(arch="vit_tiny", img_size=112, decoder_embed_dim=256, decoder_depth=2, decoder_num_heads=8)
+
+
+@dataclass
+class PretrainConfig:
+    """Everything :func:`mvp_tr.mae.engine.pretrain` needs. The defaults are ``recipes/conf/pretrain.yaml``'s top level
+    (epochs 6, batch 64, blr 1.5e-4); the embedded default run is :func:`embedded_config`.
+
+    Args:
+        model: :class:`~mvp_tr.mae.model.MAEConfig`.
+        data: :class:`~mvp_tr.mae.data.DataConfig`.
+        epochs: passes over the data (the schedule is defined in epochs, MAE-style).
+        max_steps: stop after this many optimizer steps (None = all epochs).
+        batch_size: images per process per micro-batch.
+        accum_iter: micro-batches per optimizer step (effective batch = batch × accum × world).
+        blr: base lr; lr = blr × effective batch / 256 unless ``lr`` is set.
+        lr, min_lr: absolute peak lr (overrides blr) and the cosine floor.
+        warmup_epochs: linear warm-up length in (fractional) epochs.
+        weight_decay, beta1, beta2: AdamW (MAE: 0.05, 0.9, 0.95).
+        clip_grad: gradient-norm clip (None = off; the norm is still checked for finite values).
+        amp: ``auto`` (bf16 where the hardware has it), ``bf16``, ``fp16`` (CUDA, GradScaler) or ``fp32``.
+        attention: ``auto`` (fused SDPA on CUDA, explicit matmuls on CPU, where the fused
+            backward is slow), ``sdpa`` or ``math``; same function, different kernels.
+        seed: seeds init, masking (per rank) and the sampler.
+        deterministic: ``torch.use_deterministic_algorithms(True)`` (exact-resume tests).
+        threads: torch intra-op threads (None = leave as is). This, ``deterministic`` and the
+            seeding hold while ``pretrain`` runs; the caller's settings are back when it returns.
+        device: ``auto`` (``cuda:<local rank>`` if available, else cpu), ``cpu`` or ``cuda``.
+        checkpoint_every: optimizer steps between checkpoints (a final one is always written).
+        keep_checkpoints: how many to retain (>= 2).
+        resume: ``auto`` (latest valid checkpoint of this run dir, else fresh), ``none``, or a path.
+        log_every: steps between scalar log lines; logger: ``csv``, ``tensorboard`` or ``none``.
+        vis_every: steps between reconstruction pictures (0 = only at the end); vis_images: how many.
+        nonfinite_tolerance: non-finite steps skipped before stopping (0 = stop at the first).
+        time_limit_min: stop this many minutes after ``pretrain`` started, frame rendering and
+            extraction included (at a step boundary, with a checkpoint and the export); None = no
+            limit. The embedded default sets 9 so that it keeps its 10-minute promise on a busy
+            machine; the export's meta records the epochs actually done.
+        progress: tqdm bar on rank 0.
+        export: write ``encoder.pth`` / ``encoder.safetensors`` at the end.
+    """
+
+    model: MAEConfig = field(default_factory=embedded_model_config)
+    data: DataConfig = field(default_factory=DataConfig)
+    epochs: int = 6
+    max_steps: Optional[int] = None
+    batch_size: int = 64
+    accum_iter: int = 1
+    blr: float = 1.5e-4
+    lr: Optional[float] = None
+    min_lr: float = 0.0
+    warmup_epochs: float = 1.0
+    weight_decay: float = 0.05
+    beta1: float = 0.9
+    beta2: float = 0.95
+    clip_grad: Optional[float] = None
+    amp: str = "auto"
+    attention: str = "auto"
+    seed: int = 0
+    deterministic: bool = False
+    threads: Optional[int] = None
+    device: str = "auto"
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 3
+    resume: str = "auto"
+    log_every: int = 10
+    logger: str = "csv"
+    vis_every: int = 0
+    vis_images: int = 8
+    nonfinite_tolerance: int = 0
+    time_limit_min: Optional[float] = None
+    progress: bool = True
+    export: bool = True
+
+    def __post_init__(self):
+        if isinstance(self.model, dict):
+            self.model = MAEConfig(**self.model)
+        if isinstance(self.data, dict):
+            self.data = DataConfig(**self.data)
+        if self.amp not in AMP:
+            raise ValueError(f"amp={self.amp!r} must be one of {AMP}")
+        if self.attention not in ("auto", "sdpa", "math"):
+            raise ValueError(f"attention={self.attention!r} must be auto, sdpa or math")
+        if self.logger not in ("csv", "tensorboard", "none"):
+            raise ValueError(f"logger={self.logger!r} must be csv, tensorboard or none")
+        for name in ("epochs", "batch_size", "accum_iter", "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if self.keep_checkpoints < 2:
+            raise ValueError(f"keep_checkpoints={self.keep_checkpoints} must be >= 2 (a failed save must "
+                             "leave an older one)")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def embedded_config() -> PretrainConfig:
+    """The embedded default run (``python -m recipes.pretrain`` with no arguments).
+
+    ViT-tiny/16 at 112 px with a 256-d × 2 decoder on 12,000 rendered sim frames, batch 128,
+    4 epochs, base lr 1.5e-3 (10× MAE's: a short run needs a larger step), capped at 9 minutes
+    (rendering included) so the whole run stays within 10 minutes on 2 cores. The frames are in
+    memory, so they are cropped in-process (``num_workers=0``): a loader worker beside spinning
+    OpenMP threads made this run 3-5x slower on 2 cores (see :mod:`mvp_tr.core.runtime`).
+    """
+    return PretrainConfig(data=DataConfig(num_workers=0), epochs=4, batch_size=128, blr=1.5e-3, warmup_epochs=0.5,
+                          time_limit_min=9.0)
+
+
+def resolve_amp(amp: str, device: torch.device) -> str:
+    """``auto`` -> ``bf16`` on CUDA with bf16 or on an AMX / AVX512-BF16 CPU, else ``fp32``."""
+    if amp != "auto":
+        if amp == "fp16" and device.type != "cuda":
+            raise ValueError("amp=fp16 needs a CUDA device; use amp=bf16 or amp=fp32 on CPU")
+        return amp
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        flags = ""
+    return "bf16" if ("amx_bf16" in flags or "avx512_bf16" in flags) else "fp32"

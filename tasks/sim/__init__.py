@@ -1,0 +1,9 @@
+"""The simulation core: :class:`TaskSim` (MuJoCo + numpy, no torch), rendering, grasp helpers.
+
+``tasks.make_sim(name)`` builds a registered task's core; the env adapters in :mod:`tasks.envs`
+wrap it for torchrl and gymnasium.
+"""
+
+from tasks.sim.core import PARKED_GROUP, TaskConfig, TaskSim, check_variation, grid_point  # noqa: F401
+
+__all__ = ["TaskSim", "TaskConfig", "check_variation", "grid_point", "PARKED_GROUP"]

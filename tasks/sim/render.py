@@ -1,0 +1,91 @@
+"""Offscreen rendering of a task's cameras: one reused ``mujoco.Renderer``, uint8 ``[3, H, W]`` frames.
+
+``quality="fast"`` turns off shadows, reflections, the skybox and multisampling: on Mesa's
+software rasteriser a 224² frame then renders ~20x faster than with MuJoCo's defaults.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+__all__ = ["RENDER_QUALITIES", "CameraRenderer"]
+
+RENDER_QUALITIES = ("fast", "high")
+
+
+def _preload_triton() -> None:
+    """Import triton (if installed) before the first EGL context exists.
+
+    Loading triton's bundled LLVM after Mesa's llvmpipe has created an EGL context segfaults the
+    process (seen here with torch 2.14 / triton and Mesa 22.3); torch._dynamo, and so tensordict and
+    torchrl, import triton lazily. Importing it first (~0.3 s) makes any later import order safe.
+    """
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        try:
+            import triton  # noqa: F401
+        except ImportError:
+            pass
+
+
+class CameraRenderer:
+    """Render the named fixed cameras of ``model`` at ``size`` x ``size`` pixels.
+
+    Args:
+        model: the compiled ``mujoco.MjModel`` (its offscreen buffer is enlarged to ``size`` if needed).
+        cameras: names of fixed cameras in the model.
+        size: square image side in pixels.
+        quality: ``"fast"`` (no shadows, reflections, skybox; ``offsamples=0``) or ``"high"``.
+
+    Example:
+        >>> import mujoco
+        >>> xml = '<mujoco><worldbody><camera name="c" pos="0 0 1"/><geom size=".1"/></worldbody></mujoco>'
+        >>> model = mujoco.MjModel.from_xml_string(xml)
+        >>> r = CameraRenderer(model, ("c",), 32)
+        >>> r.render(mujoco.MjData(model))["c"].shape
+        (3, 32, 32)
+        >>> r.close()
+    """
+
+    def __init__(self, model: mujoco.MjModel, cameras: tuple[str, ...], size: int, quality: str = "fast"):
+        if quality not in RENDER_QUALITIES:
+            raise ValueError(f"render quality {quality!r}; choose one of {RENDER_QUALITIES}")
+        _preload_triton()
+        vis = model.vis
+        vis.global_.offwidth = max(vis.global_.offwidth, size)
+        vis.global_.offheight = max(vis.global_.offheight, size)
+        fast = quality == "fast"
+        if fast:
+            vis.quality.offsamples = 0
+            vis.quality.shadowsize = 0
+        self.cameras = tuple(cameras)
+        self._renderer = mujoco.Renderer(model, size, size)
+        self._hwc = np.empty((size, size, 3), dtype=np.uint8)  # [H, W, 3], reused
+        flags = self._renderer.scene.flags
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                     mujoco.mjtRndFlag.mjRND_SKYBOX):
+            flags[flag] = 0 if fast else 1
+
+    @property
+    def mujoco_renderer(self) -> mujoco.Renderer:
+        """The underlying ``mujoco.Renderer`` (its ``scene`` holds what the last frame drew)."""
+        return self._renderer
+
+    def render(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        """Every camera of this renderer: ``{camera: uint8 [3, H, W]}``, a fresh array per frame."""
+        images = {}
+        for cam in self.cameras:
+            self._renderer.update_scene(data, camera=cam)
+            self._renderer.render(out=self._hwc)  # [H, W, 3]
+            chw = np.empty((3, *self._hwc.shape[:2]), dtype=np.uint8)  # [3, H, W]
+            np.copyto(chw, self._hwc.transpose(2, 0, 1))  # 2x faster than ascontiguousarray
+            images[cam] = chw
+        return images
+
+    def close(self) -> None:
+        """Release the GL context."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
