@@ -34,7 +34,7 @@ import torch
 
 from benchmarks import in_fresh_process
 
-REF_BF16 = {"vit_small": 11.0, "vit_tiny": 11.6}  # MAE repo on an idle machine of this kind (issue 5)
+REF_BF16 = {"vit_small": 11.0, "vit_tiny": 11.6}  # MAE repo on an idle machine of this kind
 REF_FP32 = {"vit_small": 4.8, "vit_tiny": 5.4}
 WAYS = ("mae_repo", "ours")
 
@@ -47,7 +47,7 @@ def _model(arch: str, img: int, decoder=(512, 8, 16), way: str = "ours", attenti
     from mvp_tr.mae.model import MAEConfig, MaskedAutoencoder, set_attention
 
     if way == "ours":
-        from mvp_tr.runtime import keep_freed_memory
+        from mvp_tr.core.runtime import keep_freed_memory
 
         keep_freed_memory()
     torch.manual_seed(0)

@@ -1,4 +1,4 @@
-"""The encoder zoo (issue 3): every entry builds; each container format loads exactly; every loader is safe."""
+"""The encoder zoo: every entry builds; each container format loads exactly; every loader is safe."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import torch.nn as nn
 from encoders import Encoder, create_encoder, get_cfg, list_encoders
 from encoders.registry import get_entry
 from encoders.weights import fetch_published, published_cache_path
-from mvp_tr.checkpoint import CheckpointError, atomic_save, save_state_dict_file, sha256_file
+from mvp_tr.core.checkpoint import CheckpointError, atomic_save, save_state_dict_file, sha256_file
 
 MEAN = torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1)
 STD = torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1)
@@ -277,7 +277,7 @@ def test_download_records_sha256_on_first_use_and_rejects_altered_file(tmp_path,
     assert not dest.exists()
 
 
-# ----------------------------------------------------------------------------- S8: Hub revisions pinned
+# ----------------------------------------------------------------------------- Hub revisions pinned
 _COMMIT_A, _COMMIT_B = "a" * 40, "b" * 40
 
 
