@@ -14,7 +14,12 @@ Tables:
    process with glibc as it comes (as a user runs timm); plus achieved GFLOP/s as a fraction of the
    bf16 matmul peak measured here;
 3. p50/p99 latency of one wrist frame through frozen ViT-B (precision auto) + the MVP controller
-   (target p99 <= 100 ms, half the 5 Hz control period).
+   (target p99 <= 100 ms, half the 5 Hz control period);
+4. ``--sections 4`` (not in the default run): frozen timm ViT-S/B forward, img/s of (a) bf16
+   Linears prepacked for oneDNN with GELU fused (torch-private ``torch.ops.mkldnn`` kernels, the
+   path ``encoders._bf16`` used to take), (b) bf16 autocast, (c) fp32, with the CPU model and the
+   measured fp32 / bf16 matmul peaks; the gain of (a) over the better of (b) and (c) decides
+   whether a private-op path earns its place in product code (keep it only if >= 1.2x).
 
 Random weights throughout (speed does not depend on them). The ratio is printed last.
 """
@@ -28,6 +33,7 @@ import sys
 import time
 
 import torch
+import torch.nn as nn
 
 from benchmarks import in_fresh_process
 
@@ -48,6 +54,19 @@ def _paired(fa, fb, n_img: int, repeats: int) -> tuple[float, float]:
             fn()
             acc.append(time.perf_counter() - t)
     return n_img / statistics.median(ta), n_img / statistics.median(tb)
+
+
+def _interleaved(fns, n_img: int, repeats: int) -> list[float]:
+    """Images/s of each of ``fns``, called round-robin after one warm-up each, median of ``repeats``."""
+    for fn in fns:
+        fn()
+    times = [[] for _ in fns]
+    for _ in range(repeats):
+        for fn, acc in zip(fns, times):
+            t = time.perf_counter()
+            fn()
+            acc.append(time.perf_counter() - t)
+    return [n_img / statistics.median(acc) for acc in times]
 
 
 def _sync(device: str) -> None:
@@ -194,6 +213,90 @@ def latency(frames: int, device: str):
     return statistics.median(times), p99, enc.precision
 
 
+def cpu_model() -> str:
+    """``model name`` from /proc/cpuinfo, plus whether it has native bf16 (AMX / AVX512-BF16)."""
+    import platform
+
+    from encoders import cpu_has_bf16
+
+    name = platform.processor() or "unknown CPU"
+    try:
+        name = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"{name} ({torch.backends.cpu.get_cpu_capability()}, native bf16: {cpu_has_bf16()})"
+
+
+class _PrepackedLinear(nn.Module):
+    """A frozen Linear (+ exact GELU) on torch's private oneDNN kernels, bf16 weights reordered once:
+    what ``encoders._bf16.BF16Linear`` did on CPU before it was removed (kept here to re-measure)."""
+
+    def __init__(self, linear: nn.Linear, act: str):
+        super().__init__()
+        self.out_features, self.act, self.packed = linear.out_features, act, None
+        self.weight = linear.weight.detach().to(torch.bfloat16).contiguous()
+        self.bias = None if linear.bias is None else linear.bias.detach().to(torch.bfloat16)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        ops = torch.ops.mkldnn
+        flat = x.to(torch.bfloat16).reshape(-1, x.shape[-1])  # [N*L, in]
+        if self.packed is None:
+            self.packed = ops._reorder_linear_weight(self.weight, flat.shape[0])
+        y = ops._linear_pointwise(flat, self.packed, self.bias, self.act, [], "none" if self.act == "gelu" else "")
+        return y.reshape(*x.shape[:-1], self.out_features)  # [..., out] bf16
+
+
+def prepack_linears(module: nn.Module) -> nn.Module:
+    """Swap every ``nn.Linear`` of a timm ViT for a :class:`_PrepackedLinear`, exact GELU fused into ``fc1``."""
+    from timm.layers import Mlp
+
+    for parent in list(module.modules()):
+        fuse = type(parent) is Mlp and isinstance(parent.act, nn.GELU) and parent.act.approximate == "none"
+        for name, child in list(parent.named_children()):
+            if type(child) is nn.Linear:
+                setattr(parent, name, _PrepackedLinear(child, "gelu" if fuse and name == "fc1" else "none"))
+        if fuse:
+            parent.act = nn.Identity()
+    return module
+
+
+def precision_table(labels, batches, repeats):
+    """Section 4: img/s of a frozen timm ViT forward, (a) prepacked oneDNN bf16 / (b) autocast / (c) fp32."""
+    import copy
+
+    import timm
+
+    arch = {"ViT-S": "vit_small_patch16_224", "ViT-B": "vit_base_patch16_224", "ViT-L": "vit_large_patch16_224"}
+    rows = []
+    for label in labels:
+        model = timm.create_model(arch[label], pretrained=False, num_classes=0).eval().requires_grad_(False)
+        packed = prepack_linears(copy.deepcopy(model))
+        for bs in batches:
+            x = torch.randn(bs, 3, 224, 224)
+            packed_fresh = copy.deepcopy(packed)  # packed for this batch's row count on its first call
+
+            def a():
+                with torch.no_grad():
+                    packed_fresh(x)
+
+            def b():
+                with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+                    model(x)
+
+            def c():
+                with torch.no_grad():
+                    model(x)
+
+            with torch.no_grad():
+                ref, out = model(x[:2]), packed_fresh(x[:2]).float()
+            err = float((out - ref).norm() / ref.norm())
+            r_a, r_b, r_c = _interleaved([a, b, c], bs, repeats)
+            rows.append((label, bs, r_a, r_b, r_c, r_a / max(r_b, r_c), err))
+            print(f"  {label} bs {bs}: prepacked bf16 {r_a:.2f}, autocast {r_b:.2f}, fp32 {r_c:.2f} img/s",
+                  file=sys.stderr)
+    return rows
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.encoders", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="batch 8 only, no ViT-L, fewer latency frames")
@@ -202,7 +305,8 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3, help="timed calls per measurement (median)")
     p.add_argument("--frames", type=int, default=100, help="latency samples")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--sections", default="1,2,3", help="which tables to run (1 fp32, 2 bf16, 3 latency)")
+    p.add_argument("--sections", default="1,2,3",
+                   help="which tables to run (1 fp32, 2 bf16, 3 latency, 4 precision: private-op bf16 vs public)")
     args = p.parse_args(argv)
     labels = list(MODELS) if args.models is None else [m.strip() for m in args.models.split(",")]
     unknown = [m for m in labels if m not in MODELS]
@@ -246,9 +350,23 @@ def main(argv=None) -> int:
         print(f"\n3. one wrist frame through frozen ViT-B ({prec}) + MVP controller: p50 {p50:.1f} ms, p99 {p99:.1f} ms "
               f"(target p99 <= 100 ms) [{args.frames} frames]")
         summary.append(f"p99 {p99:.1f} ms (target <= 100 ms)")
+    gain = None
+    if 4 in sections:
+        plabels = [m for m in labels if m.startswith("ViT")]
+        peaks = (matmul_peak(torch.float32, args.device), matmul_peak(torch.bfloat16, args.device, repeats=2))
+        p_rows = precision_table(plabels, batches, args.repeats)
+        print(f"\n4. frozen timm ViT forward on {cpu_model()}; matmul peaks (2048²) fp32 {peaks[0]:.0f}, "
+              f"bf16 {peaks[1]:.0f} GFLOP/s; img/s of (a) bf16 prepacked oneDNN Linears, (b) bf16 autocast, (c) fp32")
+        print(f"{'model':<6} {'batch':>5} {'(a)':>8} {'(b)':>8} {'(c)':>8} {'(a)/best':>9} {'(a) err':>8}")
+        for label, bs, r_a, r_b, r_c, g, err in p_rows:
+            print(f"{label:<6} {bs:>5} {r_a:>8.2f} {r_b:>8.2f} {r_c:>8.2f} {g:>8.2f}x {err:>8.4f}")
+        gain = (min(r[5] for r in p_rows), max(r[5] for r in p_rows))
+        summary.append(f"prepacked bf16 / best public precision {gain[0]:.2f}-{gain[1]:.2f}x (keep only if >= 1.2x)")
     print("\nsummary: " + "; ".join(summary))
     if ratio is not None:
         print(f"ratio (EncoderTransform / bare forward, fp32, worst case): {ratio:.2f}x")
+    if gain is not None:
+        print(f"ratio (prepacked oneDNN bf16 / better of autocast and fp32, worst-best): {gain[0]:.2f}-{gain[1]:.2f}x")
     return 0
 
 

@@ -23,7 +23,7 @@ need two idle cores.
 
 Usage:
     python -m benchmarks.sim_step [--tasks reach_block close_fridge] [--rounds 20] [--block 25]
-                                  [--parallel-rounds 8] [--no-parallel]
+                                  [--parallel-rounds 8] [--no-parallel] [--readout]
 """
 
 from __future__ import annotations
@@ -202,6 +202,45 @@ def bench_independent(task: str, rounds: int, block: int, tries: int = 2) -> tup
     return best[1], best[2]
 
 
+def _fused_readout(core) -> dict:
+    """The removed fast readout (kept here only to re-measure it): ``mjv_updateScene`` + ``mjr_render``
+    + ``mjr_readPixels`` on ``mujoco.Renderer``'s private fields, the vertical flip fused into one
+    CHW split with opencv. Product code renders through the public ``Renderer`` API."""
+    import cv2
+
+    r = core.renderer.mujoco_renderer
+    cam = mujoco.MjvCamera()
+    cam.type, cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, core.model.camera("wrist").id
+    hwc = np.empty((SIZE, SIZE, 3), dtype=np.uint8)
+    flipped = np.empty_like(hwc)
+    mujoco.mjv_updateScene(core.model, core.data, r._scene_option, None, cam, mujoco.mjtCatBit.mjCAT_ALL.value,
+                           r._scene)
+    r._gl_context.make_current()
+    mujoco.mjr_render(r._rect, r._scene, r._mjr_context)
+    mujoco.mjr_readPixels(hwc, None, r._rect, r._mjr_context)
+    chw = np.empty((3, SIZE, SIZE), dtype=np.uint8)
+    cv2.split(cv2.flip(hwc, 0, dst=flipped), [chw[0], chw[1], chw[2]])
+    return {"wrist": chw}
+
+
+def bench_readout(task: str, rounds: int, block: int) -> tuple[float, float]:
+    """Frames/s (thread CPU time, best block) of the public render path vs the removed fused readout."""
+    core = tasks.make_sim(task, seed=0, **ENV_KW)
+    core.set_variation(0)
+    core.reset()
+    stock = core.render()["wrist"]
+    assert np.array_equal(stock, _fused_readout(core)["wrist"]), "the two readouts disagree"
+    best = {"public": 0.0, "fused": 0.0}
+    for _ in range(rounds):
+        for name, fn in (("public", core.render), ("fused", lambda: _fused_readout(core))):
+            c0 = time.thread_time()
+            for _ in range(block):
+                fn()
+            best[name] = max(best[name], block / max(time.thread_time() - c0, 1e-9))
+    core.close()
+    return best["public"], best["fused"]
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", nargs="+", default=None, help="default: every registered task")
@@ -209,6 +248,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--block", type=int, default=25)
     parser.add_argument("--parallel-rounds", type=int, default=8,
                         help="alternating blocks of --block steps per batched env and worker count")
+    parser.add_argument("--readout", action="store_true",
+                        help="only time the public render path against the removed fused readout")
     parser.add_argument("--no-parallel", action="store_true",
                         help="skip the batched envs and independent processes (the 2 vs 1 timings)")
     args = parser.parse_args(argv)
@@ -217,6 +258,18 @@ def main(argv=None) -> dict:
     if unknown:
         raise SystemExit(f"unknown task(s) {unknown}; choose from {tasks.list_tasks()}")
     torch.set_num_threads(1)
+    if args.readout:
+        print(f"frames/s of one {SIZE}x{SIZE} wrist frame (thread CPU time, best of {args.rounds} blocks)")
+        print(f"{'task':<13} {'public':>9} {'fused':>9}")
+        gains = {}
+        for name in names:
+            public, fused = bench_readout(name, args.rounds, args.block)
+            gains[name] = fused / public
+            print(f"{name:<13} {public:>9.1f} {fused:>9.1f}")
+        ratios = sorted(gains.values())
+        print(f"fused readout / public render over {len(ratios)} task(s): median {ratios[len(ratios) // 2]:.2f}x, "
+              f"range {ratios[0]:.2f}-{ratios[-1]:.2f}x (a private API stays only at >= 1.2x)")
+        return gains
     results = {}
     for name in names:
         r = bench_single(name, args.rounds, args.block)

@@ -18,7 +18,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ._bf16 import convert_linears
 from .registry import EncoderCfg, get_entry
 from .weights import apply_weights, fetch_published, read_weights
 
@@ -27,14 +26,11 @@ PRECISIONS = ("auto", "fp32", "bf16")
 
 @functools.lru_cache(maxsize=1)
 def cpu_has_bf16() -> bool:
-    """True when this CPU has native bf16 matmuls (AMX or AVX512-BF16)."""
-    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
-        fn = getattr(torch.cpu, probe, None)
-        try:
-            if fn is not None and fn():
-                return True
-        except RuntimeError:
-            continue
+    """True when this CPU has native bf16 matmuls (AMX or AVX512-BF16), read from ``/proc/cpuinfo``.
+
+    torch has no public probe for these; without ``/proc/cpuinfo`` (not Linux) the answer is False,
+    so ``precision="auto"`` stays fp32 (emulated bf16 matmuls run ~5x slower than fp32).
+    """
     try:
         flags = Path("/proc/cpuinfo").read_text()
     except OSError:
@@ -56,11 +52,14 @@ def resolve_precision(precision: str, *, trainable: bool) -> str:
     return "bf16" if (torch.cuda.is_available() or cpu_has_bf16()) else "fp32"
 
 
-def bf16_mode(cfg: EncoderCfg, backbone: nn.Module) -> str:
-    """The entry's ``bf16`` mode, ``"auto"`` resolved: ``"linear"`` for backbones declaring ``bf16_linear`` (timm ViTs)."""
-    if cfg.bf16 != "auto":
-        return cfg.bf16
-    return "linear" if getattr(backbone, "bf16_linear", False) else "autocast"
+def bf16_mode(cfg: EncoderCfg) -> str:
+    """How a frozen encoder runs at ``precision="bf16"``: ``"cast"`` (all weights bf16) where the
+    entry asks for it (open_clip ViTs), else ``"autocast"``.
+
+    ``"auto"`` runs as autocast. (A bf16 Linear path on torch-private oneDNN kernels was removed:
+    on this project's CPU it ran at 0.33-0.41x the better public precision, benchmarks/README.md.)
+    """
+    return "cast" if cfg.bf16 == "cast" else "autocast"
 
 
 class Encoder(nn.Module):
@@ -108,18 +107,12 @@ class Encoder(nn.Module):
         self.precision = precision
         self.chunk_size = 64
         # On CPU smaller micro-batches are faster per image (activations stay in cache): ViT-B bf16
-        # 27.8 img/s at batch 8 vs 18.8 at 32 (benchmarks.encoders); frozen forward uses this there.
+        # autocast 22.1 img/s at batch 8 vs 10.4 at 32 on an AMX CPU; frozen forward uses this there.
         self.cpu_chunk_size = 8
         # How a frozen bf16 encoder runs (None: fp32, or trainable under autocast).
-        self.bf16_mode = bf16_mode(cfg, backbone) if precision == "bf16" and not trainable else None
+        self.bf16_mode = bf16_mode(cfg) if precision == "bf16" and not trainable else None
         if self.bf16_mode == "cast":
             self.backbone.to(torch.bfloat16)
-        elif self.bf16_mode is not None:
-            # Autocast re-casts frozen weights (and GELU runs apart) on every call: bf16 Linears
-            # prepacked for oneDNN instead (encoders._bf16); norms, tokens and the residual
-            # stream stay fp32. "linear" then runs without autocast (ViTs: every matmul is a
-            # Linear or SDPA on bf16 q/k/v); "autocast" keeps it for the convolutions.
-            convert_linears(self.backbone)
         mean = torch.tensor(cfg.mean if cfg.mean is not None else (0.0, 0.0, 0.0)).view(1, 3, 1, 1)
         std = torch.tensor(cfg.std if cfg.std is not None else (1.0, 1.0, 1.0)).view(1, 3, 1, 1)
         # Folded so that normalise = x * scale + shift on 0..255 input.
@@ -192,7 +185,7 @@ class Encoder(nn.Module):
         """The backbone on already preprocessed float ``[N, 3, S, S]`` -> float32 ``[N, *feature_shape]``, at this encoder's precision."""
         if self.bf16_mode == "cast":
             return self.backbone(x.to(torch.bfloat16)).float()
-        if self.precision == "bf16" and self.bf16_mode != "linear":
+        if self.precision == "bf16":
             with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16):
                 return self.backbone(x).float()
         return self.backbone(x).float()

@@ -103,10 +103,6 @@ def checkpoint_meta(arch: str, **extra) -> dict:
 class ViTFeatures(nn.Module):
     """A timm ViT plus a feature mode: float ``[N, 3, S, S]`` -> ``[N, D]`` (``[N, L, D]`` for patch)."""
 
-    # frozen bf16 runs without autocast: every matmul is a Linear (bf16, oneDNN-packed) or SDPA
-    # on the bf16 q/k/v those Linears give; see encoders._bf16
-    bf16_linear = True
-
     def __init__(self, vit: nn.Module, feature: str = "cls"):
         super().__init__()
         if feature not in FEATURES:

@@ -30,7 +30,7 @@ CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 RESIZE_RULES = ("resize", "shortest")
 INTERPOLATIONS = ("bilinear", "bicubic")
 INPUT_RANGES = ("unit", "0-255")
-BF16_MODES = ("auto", "linear", "autocast", "cast")
+BF16_MODES = ("auto", "autocast", "cast")
 
 
 @dataclass(frozen=True)
@@ -61,11 +61,9 @@ class EncoderCfg:
         allow_unexpected: key prefixes dropped from a checkpoint (decoder, mask_token, heads).
         licence, source: where the weights come from and under which licence.
         trainable: True for the scratch family (trains end to end with the policy).
-        bf16: how the frozen encoder runs at ``precision="bf16"``: ``"linear"`` (bf16 oneDNN-packed
-            Linears, the rest fp32, no autocast: timm ViTs), ``"autocast"`` (the same Linears
-            inside bf16 autocast, for the convolutions: ResNets), ``"cast"`` (everything cast to
-            bf16: open_clip ViTs, stack notes §5) or ``"auto"`` (``linear`` for backbones that
-            declare ``bf16_linear``, else ``autocast``).
+        bf16: how the frozen encoder runs at ``precision="bf16"``: ``"autocast"`` (fp32 weights
+            under bf16 autocast), ``"cast"`` (everything cast to bf16: open_clip ViTs, whose CPU
+            autocast is 5-7x slower) or ``"auto"`` (= ``autocast``).
         paper: False for the "beyond the paper" entries.
         params: architecture hyper-parameters the loader checks a checkpoint's metadata against.
     """

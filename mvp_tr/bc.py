@@ -26,12 +26,13 @@ from tqdm.auto import tqdm
 
 from mvp_tr.core import keys
 from mvp_tr.core.checkpoint import CheckpointError, atomic_save, safe_load, strict_load
+from mvp_tr.core.errors import UserError
 from mvp_tr.core.runtime import torch_state
 from mvp_tr.optim import param_groups, warmup_cosine
 from mvp_tr.policy import ControllerConfig, controller_of, make_policy
 
-__all__ = ["BCConfig", "BCResult", "train_bc", "save_policy", "load_policy", "load_policy_weights",
-           "checkpoint_meta", "flush_denormal"]
+__all__ = ["BCConfig", "BCResult", "train_bc", "refuse_evaluation_frames", "save_policy", "load_policy",
+           "load_policy_weights", "checkpoint_meta", "flush_denormal"]
 
 
 @dataclass
@@ -102,8 +103,36 @@ def flush_denormal():
     return torch_state(flush_denormal=True)
 
 
+def refuse_evaluation_frames(data: TensorDictBase, source: str = "the BC data") -> None:
+    """Refuse training frames recorded at a fixed evaluation variation (test or val).
+
+    Training data comes from random resets (``"variation"`` = -1); a frame with a variation id
+    >= 0 (test 0..15, val 16..24, :func:`mvp_tr.core.keys.variation_id`) would leak the variations
+    a model is judged or tuned on. Data without a ``"variation"`` key (imported datasets) passes.
+
+    Raises:
+        UserError: naming ``source`` and how many frames, at which variation ids.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> refuse_evaluation_frames(TensorDict({"variation": torch.full((4, 1), -1)}, [4]))
+    """
+    if keys.VARIATION not in data.keys():
+        return
+    var = torch.as_tensor(data.get(keys.VARIATION)).reshape(data.shape[0], -1)[:, 0]  # [N]
+    bad = var >= 0
+    if bad.any():
+        ids = sorted(set(var[bad].tolist()))
+        shown = ", ".join(map(str, ids[:8])) + (", ..." if len(ids) > 8 else "")
+        raise UserError(f"{source} holds {int(bad.sum())} of {len(var)} frames recorded at evaluation variations "
+                        f"(ids {shown}; test 0-{keys.NUM_VARIATIONS - 1}, val {keys.NUM_VARIATIONS}-"
+                        f"{keys.NUM_VARIATIONS + keys.NUM_VAL_VARIATIONS - 1}): train only on random resets "
+                        "(variation -1, set_variation(None)); re-collect or drop those episodes")
+
+
 def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, *,
-             out_dir: str | Path | None = None, progress: bool = True, meta: dict | None = None) -> BCResult:
+             out_dir: str | Path | None = None, progress: bool = True, meta: dict | None = None,
+             source: str = "the BC data") -> BCResult:
     """Train ``policy`` (from :func:`mvp_tr.policy.make_policy`) by BC on ``data``.
 
     Args:
@@ -113,9 +142,14 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
         cfg: hyper-parameters.
         out_dir: if given, the trained policy is written atomically to ``out_dir/policy.pt``.
         meta: extra plain data stored in the checkpoint (encoder name, weights id, ...).
+        source: what ``data`` is (a dataset folder), named in errors.
 
     Returns:
         :class:`BCResult` with the mean loss of every epoch.
+
+    Raises:
+        UserError: ``data`` holds frames recorded at an evaluation variation
+            (:func:`refuse_evaluation_frames`).
 
     Example:
         >>> from tensordict import TensorDict
@@ -126,6 +160,7 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
         >>> len(r.epoch_losses)
         2
     """
+    refuse_evaluation_frames(data, source)
     needed = [*policy.in_keys, keys.ACTION]
     missing = [k for k in needed if k not in data.keys(include_nested=True)]
     if missing:

@@ -5,6 +5,10 @@ K fixed variations per task (16 by default), identical for every model. At each 
 next variation, so slow drifts (robot wear, lighting, on a real robot) hit every model alike.
 Per-trial success is recorded; nothing is selected over evaluations.
 
+Two splits of fixed variations (``split=``): ``"test"`` (default), the 16 variations that are only
+ever reported, and ``"val"``, 9 fixed positions off the test grid where defaults and
+hyper-parameters are chosen (``env.set_variation(k, split="val")``; docs/compare.md).
+
 Rollouts use torchrl's ``EnvBase.rollout``; frozen encoders run as an ``EncoderTransform`` on
 the environment (``("observation","image",cam)`` -> ``("observation","feature",cam)``), end-to-end
 policies read the image themselves.
@@ -36,11 +40,12 @@ class Contender:
 
 @dataclass
 class Trial:
-    variation: int
+    variation: int  # index within the split
     success: bool
     steps: int
     seconds: float
     safety: dict = field(default_factory=dict)
+    split: str = "test"
 
 
 def _safety_counts(env: EnvBase) -> dict:
@@ -49,17 +54,21 @@ def _safety_counts(env: EnvBase) -> dict:
     return dict(counts) if isinstance(counts, Mapping) else {}
 
 
-def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, variations: int = keys.NUM_VARIATIONS,
-                      seed: int = 0, max_steps: int | None = None, progress: bool = True) -> dict[str, list[Trial]]:
-    """Run every contender at each of the first ``variations`` fixed variations, in turn.
+def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, variations: int | None = None,
+                      seed: int = 0, max_steps: int | None = None, progress: bool = True,
+                      split: str = "test") -> dict[str, list[Trial]]:
+    """Run every contender at each of the first ``variations`` fixed variations of ``split``, in turn.
 
     Args:
         env: a task env from ``tasks.make_env`` (must provide ``set_variation`` and
-            ``num_variations``).
+            ``num_variations``; for ``split="val"`` also ``num_val_variations`` and
+            ``set_variation(k, split="val")``).
         contenders: alias -> :class:`Contender`; the order is the order within each variation.
-        variations: how many of the fixed variations to use (1 ..= env.num_variations).
+        variations: how many of the split's fixed variations to use (1 ..= its count; default all:
+            16 test, 9 val).
         seed: env seed; trial k of every model uses ``seed + k``.
         max_steps: step limit per trial (default: the env's own ``max_steps``).
+        split: ``"test"`` (the reported variations) or ``"val"`` (where defaults are chosen).
 
     Returns:
         alias -> list of :class:`Trial`, one per variation, in variation order.
@@ -67,21 +76,28 @@ def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, vari
     Example:
         >>> # results = evaluate_protocol(tasks.make_env("reach_block"), {"mae": Contender(policy, t)})
     """
-    n_var = getattr(env, "num_variations", None)
+    if split not in keys.SPLITS:
+        raise ValueError(f"split={split!r} is unknown; use one of {keys.SPLITS}")
+    n_var = getattr(env, "num_variations" if split == "test" else "num_val_variations", None)
     if n_var is None or not hasattr(env, "set_variation"):
-        raise TypeError(f"{type(env).__name__} has no fixed variations (set_variation / num_variations)")
-    if not isinstance(variations, int) or not 1 <= variations <= n_var:
-        raise ValueError(f"variations must be an integer in [1, {n_var}], got {variations!r}")
+        what = "fixed variations (set_variation / num_variations)" if split == "test" else \
+            "validation split (set_variation(k, split='val') / num_val_variations)"
+        raise TypeError(f"{type(env).__name__} has no {what}")
+    variations = n_var if variations is None else variations
+    if isinstance(variations, bool) or not isinstance(variations, int) or not 1 <= variations <= n_var:
+        raise ValueError(f"variations must be an integer in [1, {n_var}] for the {split} split, got {variations!r}")
+    # the test split keeps the one-argument call, so any env with set_variation(k) can be evaluated
+    set_variation = env.set_variation if split == "test" else (lambda k: env.set_variation(k, split=split))
     if not contenders:
         raise ValueError("no models to evaluate")
     max_steps = int(max_steps or env.max_steps)
     wrapped = {a: (TransformedEnv(env, c.transform) if c.transform is not None else env) for a, c in contenders.items()}
     results: dict[str, list[Trial]] = {a: [] for a in contenders}
-    bar = tqdm(total=variations * len(contenders), desc="evaluate", unit="trial", disable=not progress)
+    bar = tqdm(total=variations * len(contenders), desc=f"evaluate ({split})", unit="trial", disable=not progress)
     try:
         for k in range(variations):
             for alias, c in contenders.items():
-                env.set_variation(k)
+                set_variation(k)
                 env.set_seed(seed + k)
                 before = _safety_counts(env)
                 c.policy.eval()
@@ -92,7 +108,7 @@ def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, vari
                 after = _safety_counts(env)
                 results[alias].append(Trial(variation=k, success=success, steps=int(td.shape[-1]),
                                             seconds=time.perf_counter() - t0,
-                                            safety={n: after[n] - before.get(n, 0) for n in after}))
+                                            safety={n: after[n] - before.get(n, 0) for n in after}, split=split))
                 bar.update()
                 bar.set_postfix(var=k, **{a: sum(t.success for t in r) for a, r in results.items()})
     finally:

@@ -9,162 +9,21 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
 from mvp_tr.core import keys
-from mvp_tr.core.checkpoint import CheckpointError
+from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.errors import UserError
-from mvp_tr.bc import BCConfig, train_bc
+from mvp_tr.bc import BCConfig, refuse_evaluation_frames, train_bc
 from mvp_tr.evaluate import Contender, evaluate_protocol
 from mvp_tr.policy import ControllerConfig, make_policy
+from mvp_tr.contenders import ENCODER_OPTIONS, EncoderChoice, preflight, resolve_encoders  # noqa: F401  (API)
 from mvp_tr.report import build_results, plot_success, write_report, write_results
 
 __all__ = ["EncoderChoice", "resolve_encoders", "preflight", "check_env_inputs", "check_count", "build_encoder",
            "prepare_demos", "train_contender", "run_compare"]
-
-ENCODER_OPTIONS = ("finetune", "seed", "precision", "feature")  # what an encoder_defs entry may add to create_encoder
-
-
-@dataclass
-class EncoderChoice:
-    """One entry of ``encoders=[...]``: the alias shown in reports, a registry name and weights.
-
-    ``weights`` is ``published``, ``random``, a file path, or ``embedded`` (the project's own
-    MAE, pre-trained on sim frames on first use: :func:`mvp_tr.mae.embedded_encoder_path`).
-    """
-
-    alias: str
-    name: str
-    weights: str = "published"
-    options: dict = field(default_factory=dict)
-
-
-def resolve_encoders(spec: Sequence[str] | str, defs: Mapping[str, Mapping] | None = None) -> list[EncoderChoice]:
-    """Turn ``encoders=[...]`` into choices.
-
-    Each item is an alias defined in ``defs`` (the config's ``encoder_defs``), or a registry name
-    or alias (``mae``, ``clip``, ``r3m`` ... mean what they mean to ``encoders.create_encoder``),
-    optionally with weights after a colon: ``mae_vit_small:random``, ``mae_vit_tiny:/path/encoder.pth``.
-    Registry names default to ``published`` weights, ``scratch*`` to ``random``.
-
-    Raises:
-        UserError: not a list, empty, an item listed twice, or a ``defs`` entry without ``name``.
-
-    Example:
-        >>> [(c.name, c.weights) for c in resolve_encoders(["clip", "mae_vit_tiny:random"])]
-        [('clip', 'published'), ('mae_vit_tiny', 'random')]
-    """
-    if isinstance(spec, str) or not isinstance(spec, Sequence):
-        raise UserError(f"encoders must be a list such as 'encoders=[mae_sim,scratch_convnet]' (quote it in the shell), "
-                        f"got {spec!r}")
-    if len(spec) == 0:
-        raise UserError("encoders is empty: name at least one, e.g. 'encoders=[mae_sim]'")
-    defs = defs or {}
-    out, seen = [], set()
-    for item in spec:
-        item = str(item)
-        if item in seen:
-            raise UserError(f"encoder {item!r} is listed twice in encoders")
-        seen.add(item)
-        if item in defs:
-            d = dict(defs[item] or {})
-            if "name" not in d:
-                raise UserError(f"encoder_defs.{item} needs a 'name' (a registry name, see python -m encoders list)")
-            out.append(EncoderChoice(alias=item, name=str(d.pop("name")), weights=str(d.pop("weights", "published")),
-                                     options=d))
-            continue
-        name, _, weights = item.partition(":")
-        out.append(EncoderChoice(alias=item, name=name,
-                                 weights=weights or ("random" if name.startswith("scratch") else "published")))
-    return out
-
-
-def _check_choice(c: EncoderChoice, missing: list[str]) -> str:
-    """One contender's preflight: its note, or UserError; an offline missing published file goes to ``missing``."""
-    from encoders import fetch_published
-    from encoders.registry import get_entry
-    from encoders.weights import offline, pinned_revision, published_cache_path, published_url, read_weights
-
-    try:
-        entry = get_entry(c.name)
-    except ValueError as e:  # the registry's message: close matches and the known names
-        raise UserError(str(e)) from None
-    cfg = entry.cfg
-    label = f"{c.alias} ({cfg.name})"
-    unknown = sorted(set(c.options) - set(ENCODER_OPTIONS))
-    if unknown:
-        raise UserError(f"unknown option(s) {unknown} in its encoder_defs entry; valid: {list(ENCODER_OPTIONS)}")
-    if c.options.get("feature") not in (None, *cfg.feature_dims):
-        raise UserError(f"{cfg.name} has no feature mode {c.options['feature']!r}; "
-                        f"choose one of {sorted(cfg.feature_dims)}")
-    if c.weights == "random":
-        return f"{label}: random init"
-    if c.weights == "embedded":
-        from mvp_tr.mae import embedded_encoder_info
-
-        info = embedded_encoder_info()
-        if cfg.family != "mae" or cfg.arch != info["arch"].removeprefix("mae_"):
-            raise UserError(f"weights 'embedded' are the project's {info['arch']} MAE and do not fit {cfg.name}; "
-                            f"use them with name {info['arch']}_{info['img_size']}")
-        if info["finished"]:
-            return f"{label}: embedded MAE, cached at {info['file']} ({info['description']})"
-        return (f"{label}: the embedded MAE is not built yet: it is pre-trained (its full schedule, "
-                f"{info['schedule_epochs']} epochs on rendered sim frames; minutes on a CPU) before {c.alias} "
-                f"trains, then cached at {info['file']}")
-    if c.weights == "published":
-        if not cfg.has_published:
-            raise UserError(f"{cfg.name} has no published weights: use '{cfg.name}:random' or '{cfg.name}:<file path>'")
-        try:
-            return f"{label}: published weights verified at {fetch_published(cfg)}"
-        except CheckpointError:
-            dest = published_cache_path(cfg)
-            if not (offline() and not dest.exists()):
-                raise  # downloads are on and failed, or the cached file failed verification (and was deleted)
-            missing.append(f"{label}: {published_url(cfg, pinned_revision(cfg))} -> {dest}")
-            return ""
-    w = read_weights(entry, Path(c.weights).expanduser())  # exists, is safe to read, declares a fitting arch
-    return f"{label}: {w.description}"
-
-
-def preflight(choices: Sequence[EncoderChoice]) -> list[str]:
-    """Resolve every contender and check its weights before any work (demos, pre-training, training).
-
-    Published files must be in the verified cache (or the Hugging Face cache); online a missing one
-    is downloaded and verified now. Local files must exist, be safe to read and declare a fitting
-    architecture. The embedded MAE is not missing when it is not built yet: the note says it will
-    be pre-trained, and where it will be cached.
-
-    Returns:
-        One line per contender saying what it will use.
-
-    Raises:
-        UserError: one message listing every problem, each missing published file with its URL
-            and the path under ``$MVP_TR_HOME/weights`` to place it at.
-
-    Example:
-        >>> preflight(resolve_encoders(["mae_vit_tiny:random"]))
-        ['mae_vit_tiny:random (mae_vit_tiny): random init']
-    """
-    notes, missing, problems = [], [], []
-    for c in choices:
-        try:
-            note = _check_choice(c, missing)
-        except (UserError, CheckpointError) as e:
-            problems.append(f"{c.alias}: {e}")
-            continue
-        if note:
-            notes.append(note)
-    if missing:
-        problems.insert(0, f"{len(missing)} weight file(s) missing and downloads are off (HF_HUB_OFFLINE/"
-                           "MVP_TR_OFFLINE), so nothing was run; download each elsewhere and place it at the path "
-                           "shown: " + "; ".join(missing))
-    if problems:
-        raise UserError(" | ".join(problems))
-    return notes
-
 
 def check_count(name: str, value, *, low: int = 1, high: int | None = None, example: str = "") -> int:
     """``value`` as an int in ``[low, high]``, else a UserError naming the option (bools are refused).
@@ -281,10 +140,16 @@ def prepare_demos(task: str, demos: int, *, camera: str, image_size: int, seed: 
 def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: Mapping, bc: Mapping,
                     bc_end_to_end: Mapping, out_dir: Path, cache_root: str | None = None,
                     progress: bool = True) -> tuple[Contender, dict]:
-    """Build the encoder, train a BC policy on top (cached features or pixels), return it for evaluation."""
+    """Build the encoder, train a BC policy on top (cached features or pixels), return it for evaluation.
+
+    Raises:
+        UserError: ``dataset`` holds frames recorded at an evaluation variation (test or val),
+            checked before the encoder is built.
+    """
     from encoders import EncoderTransform
     from mvp_tr.data import cached_features
 
+    refuse_evaluation_frames(dataset.frames(), source=f"dataset {dataset.root}")  # non-image keys: cheap
     t0 = time.perf_counter()
     encoder = build_encoder(choice, progress=progress)  # the embedded MAE is pre-trained here on first use
     t_built = time.perf_counter()
@@ -307,7 +172,7 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     else:                  # frozen: features computed once, cached on disk
         data = cached_features(dataset, encoder, camera=camera, cache_root=cache_root, progress=progress)
     t1 = time.perf_counter()
-    result = train_bc(policy, data, bcfg, out_dir=out_dir, progress=progress,
+    result = train_bc(policy, data, bcfg, out_dir=out_dir, progress=progress, source=f"dataset {dataset.root}",
                       meta={"encoder": encoder.name, "weights_id": encoder.weights_id})
     # frozen encoders run as a transform on the eval env; end-to-end policies read the image themselves
     contender = Contender(policy) if encoder.trainable else Contender(
@@ -317,12 +182,16 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     return contender, info
 
 
-def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: int, seed: int, camera: str,
+def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: int | None, seed: int, camera: str,
                 image_size: int, run_dir: str | Path, encoder_defs: Mapping | None = None,
                 controller: Mapping | None = None, bc: Mapping | None = None, bc_end_to_end: Mapping | None = None,
                 data_root: str | None = None, progress: bool = True, env_cfg: Mapping | None = None,
-                echo: Callable[[str], None] = print) -> dict:
+                split: str = "test", echo: Callable[[str], None] = print) -> dict:
     """Collect or reuse demos, train one policy per encoder, evaluate all under the protocol, report.
+
+    ``split="val"`` evaluates on the validation split (9 positions off the test grid, where defaults
+    are chosen; results.json records the split, report.md says so in a banner) instead of the 16
+    test variations; ``variations=None`` runs all of the split's.
 
     Every input is checked first, and every contender's weights by :func:`preflight` (whose notes
     go to ``echo``), so a mistake or a missing file fails in seconds, before any demo, pre-training
@@ -337,7 +206,13 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
 
     env_cfg = check_env_inputs(task, cameras=[camera], image_size=image_size, seed=seed, env_cfg=env_cfg)
     check_count("demos", demos, example="demos=20")
-    check_count("variations", variations, high=keys.NUM_VARIATIONS, example=f"variations={keys.NUM_VARIATIONS}")
+    if split not in keys.SPLITS:
+        raise UserError(f"split must be one of {list(keys.SPLITS)} (test: the reported variations, val: where "
+                        f"defaults are chosen), got {split!r}")
+    n_split = keys.num_variations(split)
+    variations = n_split if variations is None else variations
+    check_count("variations", variations, high=n_split,
+                example=f"variations={n_split} (the {split} split has {n_split}) or variations=null")
     controller = dict(controller or {})
     if controller.get("hidden") is None:  # the task's own width (PickSink: [512, 256, 128])
         controller["hidden"] = list(tasks.task_class(task).controller_hidden)
@@ -362,19 +237,27 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     timings["train_s"] = round(time.perf_counter() - t0 - timings["demos_s"], 1)
     env = tasks.make_env(task, cameras=(camera,), image_size=image_size, seed=seed, **env_cfg)
     try:
-        trials = evaluate_protocol(env, contenders, variations=variations, seed=seed, progress=progress)
+        trials = evaluate_protocol(env, contenders, variations=variations, seed=seed, progress=progress, split=split)
     finally:
         env.close()
     timings["evaluate_s"] = round(time.perf_counter() - t0 - timings["demos_s"] - timings["train_s"], 1)
     timings["total_s"] = round(time.perf_counter() - t0, 1)
     results = build_results(task=task, demos=demos, seed=seed,
                             outcomes={a: [t.success for t in ts] for a, ts in trials.items()},
-                            encoders=infos, extra={"camera": camera, "image_size": image_size, "timings": timings,
+                            encoders=infos, extra={"split": split, "camera": camera, "image_size": image_size,
+                                                   "timings": timings,
                                                    "notes": {f"{a} weights file": i["weights_file"] or "none (random "
                                                              "init)" for a, i in infos.items()}})
     for alias, ts in trials.items():
         results["encoders"][alias]["steps"] = [t.steps for t in ts]
     write_results(results, run_dir)
-    write_report(results, run_dir)
+    report = write_report(results, run_dir)
+    if split == "val":  # nobody may mistake these for test numbers
+        title, _, rest = report.read_text().partition("\n")
+        lo = keys.variation_id(0, "val")
+        banner = (f"> **VALIDATION SPLIT** ({n_split} fixed positions off the test grid, variation ids "
+                  f"{lo}-{lo + n_split - 1}): these numbers are for choosing defaults and hyper-parameters. "
+                  "They are **not test results**; report the 16 test variations (`split=test`).")
+        atomic_write_text(f"{title}\n\n{banner}\n{rest}", report)
     plot_success(results, run_dir)
     return results

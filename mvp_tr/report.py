@@ -72,18 +72,20 @@ def write_report(results: dict, run_dir: str | Path, *, plot_name: str = "succes
 
 
 def plot_success(results: dict, run_dir: str | Path, name: str = "success.png") -> Path:
-    """Bar chart of success rates with Wilson 95% error bars."""
-    import matplotlib
+    """Bar chart of success rates with Wilson 95% error bars.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    Drawn on a ``matplotlib.figure.Figure`` with its own Agg canvas: neither pyplot's figure list
+    nor the process's matplotlib backend is touched.
+    """
+    from matplotlib.figure import Figure
 
     enc = results["encoders"]
     aliases = list(enc)
     rates = [100 * enc[a]["success_rate"] for a in aliases]
     err = [[r - 100 * enc[a]["ci95"][0] for a, r in zip(aliases, rates)],  # Wilson: exact at 0 and K (stats)
            [100 * enc[a]["ci95"][1] - r for a, r in zip(aliases, rates)]]
-    fig, ax = plt.subplots(figsize=(max(3.0, 1.2 * len(aliases) + 1), 3.2), dpi=120)
+    fig = Figure(figsize=(max(3.0, 1.2 * len(aliases) + 1), 3.2), dpi=120)
+    ax = fig.subplots()
     ax.bar(aliases, rates, yerr=err, capsize=4, color="tab:blue", alpha=0.85)
     for i, (r, up) in enumerate(zip(rates, err[1])):
         ax.text(i + 0.08, r + up + 1.5, f"{r:.0f}%", ha="left", va="bottom", fontsize=8)
@@ -93,6 +95,5 @@ def plot_success(results: dict, run_dir: str | Path, name: str = "success.png") 
     ax.tick_params(axis="x", labelsize=8)
     fig.tight_layout()
     path = Path(run_dir) / name
-    fig.savefig(path)
-    plt.close(fig)
+    fig.savefig(path)  # Figure's default canvas is Agg
     return path

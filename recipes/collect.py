@@ -1,7 +1,7 @@
 """Record expert demonstrations for a task: ``python -m recipes.collect task=reach_block demos=20``.
 
 Overrides: ``task=``, ``demos=``, ``seed=``, ``'cameras=[wrist,table]'``, ``image_size=``,
-``max_steps=``, ``data_root=``, ``hydra.run.dir=``. The dataset goes to
+``max_steps=``, ``num_envs=`` (N simulator processes), ``data_root=``, ``hydra.run.dir=``. The dataset goes to
 ``mvp_tr.data.demo_dir(...)`` (reused by ``recipes.compare``); its path is printed last.
 """
 
@@ -24,19 +24,19 @@ def run(cfg: DictConfig):
     check_count("demos", cfg.demos, example="demos=20")
     if cfg.max_attempts is not None:
         check_count("max_attempts", cfg.max_attempts, example="max_attempts=100 (or null)")
+    if cfg.num_envs is not None:
+        check_count("num_envs", cfg.num_envs, example="num_envs=4 (or null: one env in this process)")
     return collect_task_demos(
         cfg.task, cfg.demos, cameras=cameras, image_size=cfg.image_size, seed=cfg.seed,
         data_root=cfg.data_root, max_steps=cfg.max_steps, only_success=cfg.only_success,
-        max_attempts=cfg.max_attempts, progress=cfg.progress, env_cfg=env_cfg)
+        max_attempts=cfg.max_attempts, progress=cfg.progress, env_cfg=env_cfg, num_envs=cfg.num_envs)
 
 
 @hydra.main(version_base=None, config_path="conf", config_name="collect")
 def main(cfg: DictConfig) -> None:
-    from recipes._cli import setup_process
+    from recipes._cli import setup_process, user_errors
 
     setup_process("collect")
-    from recipes._cli import user_errors
-
     with user_errors():
         ds = run(cfg)
     print(f"{len(ds)} episodes, {ds.num_frames} frames, cameras {ds.cameras}, {ds.meta.get('image_size')} px")

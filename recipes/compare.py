@@ -3,6 +3,10 @@
     python -m recipes.compare                                  # embedded default: [mae_sim, mae_sim_random, scratch]
     python -m recipes.compare task=reach_block 'encoders=[mae_sim,scratch]' demos=20 variations=16 seed=0
     python -m recipes.compare 'encoders=[mae,clip,r3m]'        # the paper's published encoders
+    python -m recipes.compare split=val -m seed=0,1,2 controller.normalize_features=true,false   # choose a default
+
+``split=val`` evaluates on the validation split (9 positions off the test grid) where defaults are
+chosen; ``split=test`` (default) on the 16 reported variations.
 
 ``mae`` is MVP's published ViT-B, as in ``encoders.create_encoder("mae")``; ``mae_sim`` is the
 project's own ViT-tiny MAE, pre-trained here on sim frames on first use. Every input and every
@@ -34,6 +38,7 @@ def main(cfg: DictConfig) -> None:
     with user_errors():
         results = run_compare(task=c["task"], encoders=c["encoders"], demos=c["demos"], variations=c["variations"],
                               seed=c["seed"], camera=c["camera"], image_size=c["image_size"], run_dir=run_dir,
+                              split=c["split"],
                               encoder_defs=c["encoder_defs"], controller=c["controller"], bc=c["bc"],
                               bc_end_to_end=c["bc_end_to_end"], data_root=c["data_root"], progress=c["progress"],
                               env_cfg={"robot": c["robot"], "menagerie_path": c["menagerie_path"]})

@@ -106,7 +106,7 @@ def make_sim(name: str, *, seed: int | None = None, **cfg) -> TaskSim:
 
 def make_env(name: str, *, num_envs: int | None = None, cameras=("wrist",), image_size: int = 224,
              max_steps: int | None = None, seed: int | None = None, render_quality: str = "fast", device="cpu",
-             **cfg):
+             expert_actions: bool = False, **cfg):
     """Build a task as a torchrl env: one :class:`tasks.envs.torchrl_env.TaskEnv` (batch size ``[]``),
     or ``num_envs`` copies in spawned worker processes (torchrl's ``ParallelEnv``, batch size
     ``[num_envs]``; scripts that use it need an ``if __name__ == "__main__":`` guard).
@@ -121,6 +121,9 @@ def make_env(name: str, *, num_envs: int | None = None, cameras=("wrist",), imag
             derived from it, torchrl's seed chain).
         render_quality: ``"fast"`` (no shadows/multisampling/reflections/skybox) or ``"high"``.
         device: torch device of the output tensors.
+        expert_actions: also emit the scripted expert's next action as ``"expert_action"``
+            (:class:`tasks.envs.expert_actions.ExpertActions`, computed where the simulator runs, so
+            it works in ParallelEnv workers); the policy is then ``copy_expert_action``.
         **cfg: further :class:`tasks.sim.TaskConfig` fields: ``max_delta`` (0.1 rad/step),
             ``gripper_max_delta`` (0.25/step), ``joint_margin`` (0.05 rad), ``joint_table`` ("X4"),
             ``control_dt`` (0.2 s), ``timestep`` (0.004 s), ``robot_noise`` (0.1 rad).
@@ -131,7 +134,7 @@ def make_env(name: str, *, num_envs: int | None = None, cameras=("wrist",), imag
         torch.Size([3, 128, 128])
     """
     kwargs = dict(cameras=tuple(cameras), image_size=image_size, max_steps=max_steps, render_quality=render_quality,
-                  device=device, **cfg)
+                  device=device, expert_actions=bool(expert_actions), **cfg)
     if num_envs is not None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs={num_envs!r} must be None or a positive int")
@@ -139,7 +142,7 @@ def make_env(name: str, *, num_envs: int | None = None, cameras=("wrist",), imag
 
         from torchrl.envs import ParallelEnv
 
-        make_sim(name, **{k: v for k, v in kwargs.items() if k != "device"}).close()  # config errors here, not in a worker
+        make_sim(name, **{k: v for k, v in kwargs.items() if k not in ("device", "expert_actions")}).close()  # errors here, not in a worker
         env = ParallelEnv(num_envs, functools.partial(_make_single_env, name, **kwargs), mp_start_method="spawn")
     else:
         env = _make_single_env(name, **kwargs)
@@ -148,11 +151,18 @@ def make_env(name: str, *, num_envs: int | None = None, cameras=("wrist",), imag
     return env
 
 
-def _make_single_env(name: str, *, device="cpu", **cfg):
+def _make_single_env(name: str, *, device="cpu", expert_actions: bool = False, **cfg):
     """One :class:`TaskEnv` (module level, so spawned ParallelEnv workers can pickle it)."""
     from tasks.envs.torchrl_env import TaskEnv
 
-    return TaskEnv(make_sim(name, **cfg), device=device)
+    env = TaskEnv(make_sim(name, **cfg), device=device)
+    if expert_actions:
+        from torchrl.envs import TransformedEnv
+
+        from tasks.envs.expert_actions import ExpertActions
+
+        env = TransformedEnv(env, ExpertActions(expert(name)))
+    return env
 
 
 def random_scene_renderer(size: int = 112, seed: int = 0):

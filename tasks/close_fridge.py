@@ -14,6 +14,10 @@
   "left"``; door angle ``40 deg if (k // 2) % 2 == 0 else 65 deg``; fridge front centre at corner
   ``c = k // 4`` of the location box, x in {0.40, 0.44} (``c // 2``), y in {0.14, 0.20} (``c % 2``).
   So every location sees both hinge sides at a small and a large opening angle.
+* Validation variations j = 0..8: robot at home, yaw 45 deg; front centre on a 3 x 3 grid off the
+  test corners, x in {0.39, 0.42, 0.45} (``j // 3``), y in {0.13, 0.17, 0.21} (``j % 3``); hinge
+  ``"right" if j % 2 == 0 else "left"``; door ``50 deg if (j // 2) % 2 == 0 else 70 deg`` (test
+  variations use 40 and 65 deg).
 * Success: the door hinge angle is at most ``CLOSED_DEG`` = 3 deg (about 9 mm gap at the handle).
   The episode terminates on success; the step limit is 60 steps (12 s at 5 Hz).
 * Expert (:class:`CloseFridgeExpert`): gripper closed into a compact pusher; DLS IK moves the TCP
@@ -46,6 +50,8 @@ YAW_RANGE = math.radians(10.0)
 ANGLE_RANGE = (math.radians(30.0), math.radians(75.0))
 VAR_X, VAR_Y = (0.40, 0.44), (0.14, 0.20)
 VAR_ANGLES = (math.radians(40.0), math.radians(65.0))
+VAL_X, VAL_Y = (0.39, 0.42, 0.45), (0.13, 0.17, 0.21)  # validation split: off the test corners
+VAL_ANGLES = (math.radians(50.0), math.radians(70.0))
 SIDES = ("right", "left")
 
 # expert geometry (m, rad)
@@ -57,11 +63,12 @@ STAGE_OUT = 0.07  # staging point distance from the outer face
 LEAD = math.radians(15.0)  # the sweep target leads the door by this angle
 
 
-def variation_params(k: int) -> dict:
-    """Fridge placement of evaluation variation ``k`` (robot at home).
+def variation_params(k: int, split: str = "test") -> dict:
+    """Fridge placement of fixed variation ``k`` of ``split`` (robot at home).
 
     Args:
-        k: variation index in [0, 16).
+        k: variation index in [0, 16) for ``"test"``, [0, 9) for ``"val"``.
+        split: ``"test"`` or ``"val"``.
 
     Returns:
         ``{"xy": [2] front centre (m), "yaw": 45 deg in rad, "side": "right"|"left", "angle": door angle (rad)}``.
@@ -71,6 +78,9 @@ def variation_params(k: int) -> dict:
         >>> p["side"], round(math.degrees(p["angle"])), p["xy"].tolist()
         ('left', 65, [0.4, 0.14])
     """
+    if split == "val":
+        return {"xy": np.array([VAL_X[k // 3], VAL_Y[k % 3]]), "yaw": YAW0,
+                "side": SIDES[k % 2], "angle": VAL_ANGLES[(k // 2) % 2]}
     corner = k // 4
     return {"xy": np.array([VAR_X[corner // 2], VAR_Y[corner % 2]]), "yaw": YAW0,
             "side": SIDES[k % 2], "angle": VAR_ANGLES[(k // 2) % 2]}
@@ -177,14 +187,14 @@ class CloseFridge(TaskSim):
         self._handle_geom = m.geom("fridge_handle").id
         self.side, self.hinge_sign, self.fridge_yaw = "right", 1.0, 0.0
 
-    def place_objects(self, variation: int | None) -> None:
+    def place_objects(self, variation: int | None, split: str = "test") -> None:
         if variation is None:
             xy = self.rng.uniform(LOC_LOW, LOC_HIGH)
             yaw = YAW0 + self.rng.uniform(-YAW_RANGE, YAW_RANGE)
             side = SIDES[int(self.rng.integers(2))]
             angle = self.rng.uniform(*ANGLE_RANGE)
         else:
-            p = variation_params(variation)
+            p = variation_params(variation, split)
             xy, yaw, side, angle = p["xy"], p["yaw"], p["side"], p["angle"]
         self.set_fridge(xy, yaw, side, angle)
 

@@ -8,6 +8,9 @@
   that area (x index ``k // 4`` from the robot outwards, y index ``k % 4`` from -y, i.e.
   x in {0.375, 0.425, 0.475, 0.525}, y in {-0.075, -0.025, 0.025, 0.075}) with yaw
   ``(k % 3 - 1) * 20`` deg (-20, 0 or 20: the grasp must turn the wrist).
+* Validation variations j = 0..8: robot at home, cube at interior corner j of that grid
+  (:func:`tasks.sim.core.val_point`: x in {0.40, 0.45, 0.50} by ``j // 3``, y in
+  {-0.05, 0.0, 0.05} by ``j % 3``), yaw ``(j % 3 - 1) * 20`` deg.
 * Success: the cube's centre is at least 5 cm above its resting height (z >= 7.5 cm) while both
   fingers touch it (held, not thrown). The episode terminates on success; step limit 60 (12 s).
 * Expert (:class:`tasks.experts.PickExpert`): approach 10 cm above the cube with the jaw axis
@@ -23,7 +26,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.sim import TaskSim, grid_point
+from tasks.sim import TaskSim, grid_point, val_point
 from tasks.sim.grasp import GRIP_CONTACT, body_yaw, fingers_touch, grasp_height
 from tasks.experts import PickExpert
 
@@ -44,12 +47,13 @@ class PickCube(TaskSim):
         self.add_free_box(spec, "cube", HALF, mass=0.08, rgba=[0.95, 0.78, 0.08, 1.0], friction=[1.0, 0.01, 0.001],
                           **GRIP_CONTACT)
 
-    def place_objects(self, variation: int | None) -> None:
+    def place_objects(self, variation: int | None, split: str = "test") -> None:
         if variation is None:
             xy = self.rng.uniform(AREA_LOW, AREA_HIGH)
             yaw = self.rng.uniform(-np.pi / 4, np.pi / 4)
         else:
-            xy, yaw = grid_point(variation, AREA_LOW, AREA_HIGH), math.radians((variation % 3 - 1) * 20)
+            point = grid_point if split == "test" else val_point
+            xy, yaw = point(variation, AREA_LOW, AREA_HIGH), math.radians((variation % 3 - 1) * 20)
         self.set_free_body("cube", [xy[0], xy[1], HALF], yaw)
 
     # ---- privileged state for the expert ---------------------------------------------------------

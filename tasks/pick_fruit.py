@@ -29,6 +29,10 @@
 * Variations k = 0..15: robot at home, fruit ``FRUITS[k % 8]`` (every fruit twice) at the centre
   of cell k of a 4 x 4 grid over the same area (x index ``k // 4``, y index ``k % 4``), yaw
   ``(k % 4) * 45 - 45`` deg.
+* Validation variations j = 0..8: robot at home, fruit ``FRUITS[j % 8]`` (the apple twice) at
+  interior corner j of that grid (:func:`tasks.sim.core.val_point`: x in {0.40, 0.45, 0.50} by
+  ``j // 3``, y in {-0.05, 0.0, 0.05} by ``j % 3``), yaw ``(j % 4) * 45 - 45`` deg. Like the test
+  variations they are stateless: neither reads nor counts ``fruit_successes``.
 * Success: the fruit's centre is at least 5 cm above its resting height while both fingers touch
   it. The episode terminates on success; step limit 60 (12 s).
 * Expert (:class:`tasks.experts.PickExpert`): approach above the fruit (jaws across the
@@ -43,7 +47,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.sim import TaskSim, grid_point
+from tasks.sim import TaskSim, grid_point, val_point
 from tasks.sim.grasp import GRIP_CONTACT, body_yaw, fingers_touch, grasp_height
 from tasks.experts import PickExpert
 
@@ -135,7 +139,7 @@ class PickFruit(TaskSim):
                 if axis_yaw is not None:  # local z (the capsule axis) -> (cos a, sin a, 0)
                     geom.quat = _horizontal_axis_quat(axis_yaw)
 
-    def place_objects(self, variation: int | None) -> None:
+    def place_objects(self, variation: int | None, split: str = "test") -> None:
         if variation is None:
             fewest = np.flatnonzero(self.fruit_successes == self.fruit_successes.min())
             index = int(self.rng.choice(fewest))
@@ -143,7 +147,8 @@ class PickFruit(TaskSim):
             yaw = self.rng.uniform(-np.pi / 2, np.pi / 2)
         else:
             index = variation % len(FRUITS)
-            xy, yaw = grid_point(variation, AREA_LOW, AREA_HIGH), math.radians((variation % 4) * 45 - 45)
+            point = grid_point if split == "test" else val_point
+            xy, yaw = point(variation, AREA_LOW, AREA_HIGH), math.radians((variation % 4) * 45 - 45)
         for i, (name, spec) in enumerate(FRUIT_SPECS.items()):
             if i != index:
                 self.park_body(name, _park(i, spec[0]))

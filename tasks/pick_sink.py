@@ -16,6 +16,9 @@
 * Variations k = 0..15: robot at home, bottle at the centre of cell k of a 4 x 4 grid over the
   bottle area (x index ``k // 4``, y index ``k % 4``), yaw ``(k % 4) * 30 - 45`` deg, clutter seed
   ``1000 + k``.
+* Validation variations j = 0..8: robot at home, bottle at interior corner j of that grid
+  (:func:`tasks.sim.core.val_point`: x in {0.415, 0.46, 0.505} by ``j // 3``, y in
+  {-0.07, 0.0, 0.07} by ``j % 3``), yaw ``(j % 4) * 30 - 45`` deg, clutter seed ``2000 + j``.
 * Success: the bottle's lowest point is above the sink rim (z > 11 cm) while both fingers touch
   it. The episode terminates on success; step limit 60 (12 s).
 * Expert (:class:`tasks.experts.PickExpert`): approach above the bottle with the jaws across its
@@ -33,7 +36,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.sim import TaskSim, grid_point
+from tasks.sim import TaskSim, grid_point, val_point
 from tasks.sim.grasp import GRIP_CONTACT, body_yaw, fingers_touch
 from tasks.experts import PickExpert
 
@@ -169,15 +172,15 @@ class PickSink(TaskSim):
                 body.add_geom(name="knife_blade", type=BOX, size=[0.04, 0.009, 0.0012], pos=[0.045, 0.002, 0],
                               rgba=[0.82, 0.83, 0.86, 1], **vis)
 
-    def place_objects(self, variation: int | None) -> None:
+    def place_objects(self, variation: int | None, split: str = "test") -> None:
         if variation is None:
             xy = self.rng.uniform(AREA_LOW, AREA_HIGH)
             yaw = self.rng.uniform(-np.pi / 2, np.pi / 2)
             self.clutter_seed = int(self.rng.integers(2**31))
         else:
-            xy = grid_point(variation, AREA_LOW, AREA_HIGH)
+            xy = (grid_point if split == "test" else val_point)(variation, AREA_LOW, AREA_HIGH)
             yaw = math.radians((variation % 4) * 30 - 45)
-            self.clutter_seed = 1000 + variation
+            self.clutter_seed = (1000 if split == "test" else 2000) + variation
         self.set_free_body("bottle", [xy[0], xy[1], FLOOR + BOTTLE[2]], yaw)
         for i, (name, pose) in enumerate(clutter_layout(self.clutter_seed, xy).items()):
             z = REST_Z[_kind(name)]

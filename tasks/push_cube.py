@@ -12,6 +12,11 @@
   {0.40, 0.44, 0.48, 0.52}, y in {-0.09, -0.03, 0.03, 0.09}); target 12 cm away in direction
   ``theta = s * (90 - 20 * (ix - 1.5))`` deg with ``s = +1`` for ``iy < 2`` and -1 otherwise
   (across the table towards the other side, slanting away from the robot for near cubes).
+* Validation variations j = 0..8: robot at home, cube (yaw 0) at interior corner j of that grid
+  (:func:`tasks.sim.core.val_point`: x in {0.42, 0.46, 0.50} by ``ix = j // 3``, y in
+  {-0.06, 0.0, 0.06} by ``iy = j % 3``); target 12 cm away in direction
+  ``theta = s * (90 - 20 * (ix - 1))`` deg, ``s = +1`` for ``iy == 0``, -1 for ``iy == 2`` and, on
+  the centre line ``iy == 1``, +1 for even ``ix`` and -1 for odd.
 * Success: the cube's centre (x, y) is inside the patch (within 5 cm of its centre along both
   table axes). The episode terminates on success; step limit 60 (12 s).
 * Expert (:class:`tasks.experts.PushExpert`): closed gripper as the pusher; line up 2 cm behind
@@ -28,7 +33,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.sim import TaskSim, grid_point
+from tasks.sim import TaskSim, grid_point, val_point
 from tasks.sim.grasp import body_yaw
 from tasks.experts import PushExpert
 
@@ -56,7 +61,7 @@ class PushCube(TaskSim):
                         pos=[0, 0, 0.0005], rgba=[0.15, 0.62, 0.3, 1.0], contype=0, conaffinity=0)
         self.add_free_box(spec, "cube", HALF, mass=0.06, rgba=[0.55, 0.36, 0.18, 1.0], friction=[0.6, 0.01, 0.001])
 
-    def place_objects(self, variation: int | None) -> None:
+    def place_objects(self, variation: int | None, split: str = "test") -> None:
         if variation is None:
             xy = self.rng.uniform(AREA_LOW, AREA_HIGH)
             yaw = self.rng.uniform(-np.pi / 4, np.pi / 4)
@@ -65,10 +70,16 @@ class PushCube(TaskSim):
                 tgt = xy + dist * np.array([math.cos(theta), math.sin(theta)])
                 if np.all(tgt >= TABLE_LOW) and np.all(tgt <= TABLE_HIGH):
                     break
-        else:
+        elif split == "test":
             xy, yaw = grid_point(variation, AREA_LOW, AREA_HIGH), 0.0
             ix, iy = variation // 4, variation % 4
             theta = math.radians((1 if iy < 2 else -1) * (90 - 20 * (ix - 1.5)))
+            tgt = xy + 0.12 * np.array([math.cos(theta), math.sin(theta)])
+        else:
+            xy, yaw = val_point(variation, AREA_LOW, AREA_HIGH), 0.0
+            ix, iy = variation // 3, variation % 3
+            s = 1 if iy == 0 or (iy == 1 and ix % 2 == 0) else -1
+            theta = math.radians(s * (90 - 20 * (ix - 1)))
             tgt = xy + 0.12 * np.array([math.cos(theta), math.sin(theta)])
         self.set_free_body("cube", [xy[0], xy[1], HALF], yaw)
         self.data.mocap_pos[self._target_mocap] = [tgt[0], tgt[1], 0.0]

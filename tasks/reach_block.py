@@ -7,6 +7,9 @@
 * Variations k = 0..15: robot at the home pose, block (yaw 0) at the centre of cell k of a 4 x 4
   grid over that area: x index ``k // 4`` (0: nearest the robot), y index ``k % 4`` (0: y most
   negative), i.e. x in {0.375, 0.425, 0.475, 0.525}, y in {-0.075, -0.025, 0.025, 0.075}.
+* Validation variations j = 0..8: robot at home, block (yaw 0) at interior corner j of that grid
+  (:func:`tasks.sim.core.val_point`: x index ``j // 3``, y index ``j % 3``), i.e. x in
+  {0.40, 0.45, 0.50}, y in {-0.05, 0.0, 0.05}: 3.5 cm from the nearest test positions.
 * Success: the TCP site (between the finger tips, 0.172 m from the gripper base) is within 3 cm
   of the centre of the block's top face. The episode terminates on success; the step limit is
   50 steps (10 s at 5 Hz).
@@ -19,7 +22,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.sim import TaskSim, grid_point
+from tasks.sim import TaskSim, grid_point, val_point
 from tasks.experts import IKExpert
 
 AREA_LOW = np.array([0.35, -0.10])
@@ -48,12 +51,13 @@ class ReachBlock(TaskSim):
     def add_objects(self, spec: mujoco.MjSpec) -> None:
         self.add_free_box(spec, "block", HALF, mass=0.1, rgba=[0.85, 0.08, 0.08, 1.0], friction=[1.0, 0.01, 0.001])
 
-    def place_objects(self, variation: int | None) -> None:
+    def place_objects(self, variation: int | None, split: str = "test") -> None:
         if variation is None:
             xy = self.rng.uniform(AREA_LOW, AREA_HIGH)
             yaw = self.rng.uniform(-np.pi / 4, np.pi / 4)
         else:
-            xy, yaw = grid_point(variation, AREA_LOW, AREA_HIGH), 0.0
+            point = grid_point if split == "test" else val_point
+            xy, yaw = point(variation, AREA_LOW, AREA_HIGH), 0.0
         self.set_free_body("block", [xy[0], xy[1], HALF], yaw)
 
     def block_top(self) -> np.ndarray:

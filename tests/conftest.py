@@ -20,3 +20,24 @@ def _isolated_cache(tmp_path_factory):
         os.environ.pop("MVP_TR_HOME", None)
     else:
         os.environ["MVP_TR_HOME"] = old
+
+
+@pytest.fixture
+def no_network(monkeypatch):
+    """Record (and refuse) every outgoing connection: a test asserts the list stays empty."""
+    import socket
+
+    attempts = []
+
+    def refuse(self, address, *args, **kwargs):
+        attempts.append(address)
+        raise OSError(f"test: network disabled (connect to {address!r})")
+
+    def resolve(host, *args, **kwargs):
+        attempts.append(host)
+        raise socket.gaierror(f"test: network disabled (resolve {host!r})")
+
+    monkeypatch.setattr(socket.socket, "connect", refuse)
+    monkeypatch.setattr(socket.socket, "connect_ex", refuse)
+    monkeypatch.setattr(socket, "getaddrinfo", resolve)
+    return attempts

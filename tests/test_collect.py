@@ -88,3 +88,42 @@ def test_demo_dir_is_keyed_by_task_cameras_size_seed(tmp_path):
               demo_dir("pick_sink", ["wrist", "table"], 224, 0, data_root=tmp_path)}
     assert a not in others and len(others) == 4
     assert demo_dir("reach_block", "wrist", 224, 0).parent.name == "demos"   # default: the user cache
+
+
+# ---- batched collection: make_env(num_envs=N) with the expert inside each worker ---------------------
+def test_expert_actions_env_passes_specs_and_solves_the_task():
+    from torchrl.envs.utils import check_env_specs
+
+    import tasks
+    from tasks.envs.expert_actions import EXPERT_ACTION, copy_expert_action
+
+    env = tasks.make_env("reach_block", image_size=32, seed=0, expert_actions=True)
+    check_env_specs(env, seed=0)
+    env.set_variation(2)
+    td = env.rollout(env.max_steps, policy=copy_expert_action)
+    assert td[K.NEXT_SUCCESS].any() and td[EXPERT_ACTION].shape == (td.shape[0], 8)
+    assert (td["action"] == td[EXPERT_ACTION]).all()
+    env.close()
+
+
+def _states(ds):
+    return [ds.episode(i)[K.STATE] for i in range(len(ds))]
+
+
+@pytest.mark.parametrize("twice", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_collect_with_two_worker_processes(tmp_path, twice):
+    from mvp_tr.data import collect_task_demos
+
+    ds = collect_task_demos("reach_block", 3, image_size=32, seed=5, data_root=tmp_path / "a", num_envs=2,
+                            progress=False)
+    assert len(ds) == 3 and ds.meta["num_envs"] == 2 and ds.root.name.endswith("-envs2")
+    for i in range(len(ds)):
+        episode = ds.episode(i)
+        assert episode[K.NEXT_SUCCESS][-1].item() and not episode["next", K.DONE][:-1].any()  # one episode each
+    states = _states(ds)
+    assert not all(s.shape == states[0].shape and (s == states[0]).all() for s in states[1:])  # distinct resets
+    if twice:  # the same seed and num_envs give the same dataset
+        again = collect_task_demos("reach_block", 3, image_size=32, seed=5, data_root=tmp_path / "b", num_envs=2,
+                                   progress=False)
+        for a, b in zip(states, _states(again)):
+            assert a.shape == b.shape and (a == b).all()

@@ -65,6 +65,23 @@ def test_compare_reuses_demos_and_feature_cache(tiny_run, tmp_path):
     assert not changed, changed  # demos and cached features were reused, not rewritten
 
 
+def test_compare_val_split_is_recorded_and_says_so(tiny_run, tmp_path):
+    run_dir, _ = tiny_run
+    run = tmp_path / "val"
+    out = _compare("task=reach_block", "encoders=[mae_vit_tiny:random]", "demos=2", "split=val", "seed=1",
+                   "bc.epochs=2", "progress=false", f"data_root={run_dir.parent / 'data'}", f"hydra.run.dir={run}",
+                   cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads((run / "results.json").read_text())
+    assert res["split"] == "val" and res["variations"] == 9  # variations=null: all of the split
+    assert len(res["encoders"]["mae_vit_tiny:random"]["successes"]) == 9
+    report = (run / "report.md").read_text().splitlines()
+    assert report[2].startswith("> **VALIDATION SPLIT** (9 fixed positions off the test grid, variation ids 16-24)")
+    assert "VALIDATION SPLIT" in out.stdout and "not test results" in out.stdout
+    assert json.loads((run_dir / "results.json").read_text())["split"] == "test"
+    assert "VALIDATION" not in (run_dir / "report.md").read_text()
+
+
 def test_cli_error_is_one_line(tmp_path):
     out = _compare("task=reach_blok", f"data_root={tmp_path}", f"hydra.run.dir={tmp_path / 'run'}", cwd=ROOT)
     assert out.returncode == 2, (out.stdout[-2000:], out.stderr[-2000:])
@@ -103,6 +120,8 @@ def test_an_internal_value_error_keeps_its_traceback(tmp_path):
     ({"encoders": ["mae_vit_tinny"]}, "unknown encoder 'mae_vit_tinny'"),
     ({"demos": 0}, "demos must be a positive integer"),
     ({"variations": 17}, r"variations must be an integer in \[1, 16\]"),
+    ({"split": "val", "variations": 10}, r"variations must be an integer in \[1, 9\]"),
+    ({"split": "train"}, r"split must be one of \['test', 'val'\]"),
     ({"camera": "head"}, "unknown camera 'head'"),
     ({"seed": "0"}, "seed must be an integer"),
     ({"image_size": 8}, r"image_size=8 must be an int in \[16, 1024\]"),

@@ -27,19 +27,19 @@ K_DONE = 2
 RECORDER = textwrap.dedent("""
     import sys, time
     from pathlib import Path
-    from mvp_tr.data import episodes
+    from mvp_tr.data import episodes, writer
     from mvp_tr.data.testing import FakeReachEnv, fake_expert
     root, marker, k, phase = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
     env = FakeReachEnv(image_size=8, marker=marker if phase == "rollout" else None)
     if phase == "write":
-        real, calls = episodes._write_manifest, [0]
+        real, calls = writer._write_manifest, [0]
         def stalled(folder, manifest):
             if calls[0] == k:
                 marker.write_text(f"writing {folder}")
                 time.sleep(120)
             calls[0] += 1
             real(folder, manifest)
-        episodes._write_manifest = stalled
+        writer._write_manifest = stalled
     w = episodes.EpisodeWriter(root, meta={"task": "fake"})
     for i in range(k + 1):
         if phase == "rollout" and i == k:

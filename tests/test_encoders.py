@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import pickle
-import time
 
 import pytest
 import timm
@@ -284,12 +283,11 @@ def test_truncated_zero_length_and_wrong_hash_rejected(tmp_path, monkeypatch):
     assert fetch_published(ok) == dest and sha256_file(dest) == sha256_file(good)
 
 
-def test_published_offline_fails_at_once_with_file_url_and_cache_path():
+def test_published_offline_fails_at_once_with_file_url_and_cache_path(no_network):
     cfg = get_cfg("mae_vit_base.mvp_ego")
-    t = time.perf_counter()
     with pytest.raises(CheckpointError) as e:
         create_encoder("mae", weights="published")
-    assert time.perf_counter() - t < 5
+    assert no_network == []  # failed at once: no connection was even attempted
     msg = str(e.value)
     assert cfg.file in msg and cfg.url in msg and os.environ["MVP_TR_HOME"] in msg
     with pytest.raises(ValueError, match="no published weights"):

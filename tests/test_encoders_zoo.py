@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import pytest
 import timm
@@ -249,12 +248,11 @@ def test_every_loader_refuses_malicious_pickle_and_corrupt_files(tmp_path, name)
 
 
 @pytest.mark.parametrize("name", ["clip", "imagenet", "r3m", "vip", "vc1", "dinov2", "sup_vit_small.mvp_in"])
-def test_published_offline_fails_at_once(name):
+def test_published_offline_fails_at_once(name, no_network):
     cfg = get_cfg(name)
-    t = time.perf_counter()
     with pytest.raises(CheckpointError) as e:
         create_encoder(name, weights="published")
-    assert time.perf_counter() - t < 2
+    assert no_network == []  # failed at once: no connection was even attempted
     assert cfg.file in str(e.value) and cfg.url in str(e.value) and str(published_cache_path(cfg)) in str(e.value)
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import json
 import logging
-import resource
 import struct
 import zlib
 from pathlib import Path
@@ -184,16 +183,24 @@ def test_d1_bad_files_skipped_with_logged_path_and_odd_modes_converted(tmp_path,
             assert any(name in r.getMessage() for r in caplog.records), name
 
 
-def test_d2_decompression_bomb_rejected_from_header(tmp_path):
+def test_d2_decompression_bomb_rejected_from_header(tmp_path, monkeypatch):
+    from PIL import ImageFile
+
+    decoded = []
+    real_load = ImageFile.ImageFile.load
+    monkeypatch.setattr(ImageFile.ImageFile, "load", lambda self: decoded.append(self) or real_load(self))
     p = tmp_path / "bomb.png"
     p.write_bytes(_bomb_png())
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB
     with pytest.raises(ValueError, match="decompression bomb|rejected before decoding"):
         decode_image(p)
     mid = _write(tmp_path / "mid.png", _bomb_png(400, 400))
     with pytest.raises(ValueError, match="rejected before decoding"):
         decode_image(mid, max_pixels=100)
-    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100 * 1024
+    assert decoded == []  # refused from the header: no pixel was ever decoded
+    ok = tmp_path / "ok.png"  # a real image decodes, through the patched load: the check can fail
+    ok.write_bytes(_png_bytes(np.zeros((8, 8, 3), np.uint8)))
+    decode_image(ok)
+    assert len(decoded) == 1
     assert Image.MAX_IMAGE_PIXELS is not None
 
 

@@ -9,8 +9,13 @@ The layout is torchrl's TED / VLA layout so that OpenX and LeRobot data map 1:1:
 | ("observation", "feature", <camera>)  | float32 [..., D]        | frozen encoder output                   |
 | "action"                              | float32 [..., n+1]      | delta joint-position target, gripper last |
 | ("next", "success"), ("next", "done") | bool [..., 1]           | task success; episode end               |
-| "variation"                           | int64 [..., 1]          | evaluation variation, -1 for random resets |
+| "variation"                           | int64 [..., 1]          | evaluation variation id, -1 for random resets |
 | "episode"                             | int64 [...]             | episode index inside a dataset          |
+
+The ``"variation"`` id says where an episode started: ``-1`` a random training reset, ``0..15`` test
+variation k (the 16 reported ones), ``16..24`` validation variation j = id - 16 (fixed positions
+off the test grid, where defaults and hyper-parameters are chosen). :func:`variation_id` and
+:func:`split_of` convert; any id >= 0 is an evaluation variation, never training data.
 """
 
 from __future__ import annotations
@@ -33,8 +38,53 @@ VARIATION = "variation"
 EPISODE = "episode"
 STEP = "step"
 
-NUM_VARIATIONS = 16
+NUM_VARIATIONS = 16      # test variations, ids 0..15: only ever reported
+NUM_VAL_VARIATIONS = 9   # validation variations, ids 16..24: defaults and hyper-parameters are chosen here
 RANDOM_VARIATION = -1
+SPLITS = ("test", "val")
+_NUM = {"test": NUM_VARIATIONS, "val": NUM_VAL_VARIATIONS}
+_FIRST_ID = {"test": 0, "val": NUM_VARIATIONS}
+
+
+def num_variations(split: str = "test") -> int:
+    """How many fixed variations a split has: 16 for ``"test"``, 9 for ``"val"``.
+
+    Example:
+        >>> num_variations("val")
+        9
+    """
+    if split not in _NUM:
+        raise ValueError(f"split={split!r} is unknown; use one of {SPLITS}")
+    return _NUM[split]
+
+
+def variation_id(k: int, split: str = "test") -> int:
+    """The ``"variation"`` id of fixed variation ``k`` of ``split``: k for test, 16 + k for val.
+
+    Example:
+        >>> variation_id(3), variation_id(3, "val")
+        (3, 19)
+    """
+    if isinstance(k, bool) or not isinstance(k, int) or not 0 <= k < num_variations(split):
+        raise ValueError(f"{split} variation {k!r} is out of range; use an int in [0, {num_variations(split)})")
+    return _FIRST_ID[split] + k
+
+
+def split_of(vid: int) -> tuple[str, int] | None:
+    """``(split, k)`` of a ``"variation"`` id, or None for a random reset (-1).
+
+    Example:
+        >>> split_of(19), split_of(-1)
+        (('val', 3), None)
+    """
+    vid = int(vid)
+    if vid == RANDOM_VARIATION:
+        return None
+    for split in SPLITS:
+        if 0 <= vid - _FIRST_ID[split] < _NUM[split]:
+            return split, vid - _FIRST_ID[split]
+    raise ValueError(f"variation id {vid} is neither -1 (random reset) nor in "
+                     f"[0, {NUM_VARIATIONS + NUM_VAL_VARIATIONS})")
 
 
 def image_key(camera: str = DEFAULT_CAMERA) -> tuple[str, str, str]:

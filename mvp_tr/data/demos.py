@@ -86,7 +86,8 @@ def demo_dir(task: str, cameras: Sequence[str], image_size: int, seed: int,
 def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wrist",), image_size: int = 224,
                        seed: int = 0, data_root: str | os.PathLike | None = None, max_steps: int | None = None,
                        only_success: bool = True, max_attempts: int | None = None,
-                       progress: bool = True, env_cfg: Mapping | None = None) -> EpisodeDataset:
+                       progress: bool = True, env_cfg: Mapping | None = None,
+                       num_envs: int | None = None) -> EpisodeDataset:
     """Make ``tasks.make_env(task)``, run its expert and fill :func:`demo_dir` up to ``demos`` episodes.
 
     Arguments are checked before the simulator is built; a dataset already holding ``demos``
@@ -104,6 +105,10 @@ def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wris
         progress: tqdm bar.
         env_cfg: extra ``tasks.make_env`` options, e.g. ``{"robot": "menagerie",
             "menagerie_path": "/src/mujoco_menagerie"}``.
+        num_envs: ``None`` or 1: one env in this process (the reference dataset); N > 1: N
+            simulator worker processes (``tasks.make_env(num_envs=N, expert_actions=True)``), N
+            episodes per round. The episodes then depend on N (see :func:`collect_demos`), so
+            they go to their own folder, :func:`demo_dir` + ``-envs<N>``.
 
     Example:
         >>> ds = collect_task_demos("reach_block", 20)          # doctest: +SKIP
@@ -113,7 +118,10 @@ def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wris
     demos = check_demos(demos)
     cams = _cameras(cameras)
     env_cfg = env_options(env_cfg)
+    batched = num_envs is not None and num_envs != 1
     root = demo_dir(task, cams, image_size, seed, data_root, env_cfg)
+    if batched:  # its episodes depend on N: never mixed with the reference (serial) dataset
+        root = root.with_name(f"{root.name}-envs{num_envs}")
     meta = {"task": task, "cameras": cams, "image_size": image_size, "source": "scripted expert"}
     if env_cfg:
         meta["env_cfg"] = {k: str(v) for k, v in env_cfg.items()}
@@ -130,11 +138,15 @@ def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wris
     import tasks  # the task layer, reached through its registry only
 
     env = tasks.make_env(task, cameras=tuple(cams), image_size=image_size, max_steps=max_steps, seed=seed,
-                         **env_cfg)
+                         num_envs=num_envs if batched else None, expert_actions=batched, **env_cfg)
     try:
-        if hasattr(env, "set_variation"):
-            env.set_variation(None)
-        policy = tasks.expert(task)(env)
+        env.set_variation(None)
+        if batched:  # a ParallelEnv dispatches attributes to its workers: the step limit comes from the task
+            from tasks.envs.expert_actions import copy_expert_action as policy
+
+            max_steps = max_steps or tasks.task_class(task).default_max_steps
+        else:
+            policy = tasks.expert(task)(env)
         return collect_demos(env, policy, root, demos, max_steps=max_steps, only_success=only_success,
                              progress=progress, max_attempts=max_attempts, seed=seed, meta=meta)
     finally:

@@ -28,7 +28,7 @@ import os
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from mvp_tr.core import keys as K
@@ -240,6 +240,26 @@ def check_demos(n) -> int:
     return n
 
 
+def _num_envs(env) -> int:
+    """1 for an unbatched env, N for a batch ``[N]``; other batch shapes are refused."""
+    shape = tuple(env.batch_size)
+    if len(shape) > 1:
+        raise ValueError(f"collect_demos needs an env with batch size [] or [N], got {list(shape)}")
+    return shape[0] if shape else 1
+
+
+def _round(env, policy, max_steps: int) -> list[TensorDictBase]:
+    """One rollout of every copy of ``env`` from a reset: each copy's episode, cut at its first done."""
+    with torch.no_grad():
+        if not env.batch_size:
+            return [env.rollout(max_steps, policy, break_when_any_done=True, auto_reset=True)]
+        td = env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True,
+                         auto_reset=True)  # [N, T]; a copy done early is reset and its later steps dropped
+    done = td["next", K.DONE].reshape(td.shape[0], td.shape[1])  # [N, T]
+    ends = [int(d.nonzero()[0]) + 1 if d.any() else td.shape[1] for d in done]
+    return [td[i, :end].clone() for i, end in enumerate(ends)]
+
+
 def collect_demos(env, policy, root: str | os.PathLike, n: int, *, max_steps: int | None = None,
                   only_success: bool = True, progress: bool = True, max_attempts: int | None = None,
                   seed: int | None = None, meta: dict | None = None) -> EpisodeDataset:
@@ -248,6 +268,12 @@ def collect_demos(env, policy, root: str | os.PathLike, n: int, *, max_steps: in
     Existing episodes are reused; a killed run resumes where it stopped. With ``seed``, attempt
     ``a`` (counted across runs in ``meta.json``) runs after ``env.set_seed(seed + a)``, so the
     dataset is the same whether it was collected in one go or in several interrupted runs.
+
+    A batched env (batch size ``[N]``, e.g. ``tasks.make_env(name, num_envs=N, expert_actions=True)``
+    with ``policy=copy_expert_action``) records N episodes per round: the round starting at
+    attempt ``a`` runs after ``env.set_seed(seed + a)`` (torchrl seeds the workers from it in turn)
+    until every worker is done; each worker's episode ends at its first done step. Its dataset is
+    reproducible for the same N (kept in ``meta.json`` as ``num_envs``), not equal to the serial one.
 
     Args:
         env: a torchrl env with the task keys (``tasks.make_env(...)``).
@@ -278,7 +304,10 @@ def collect_demos(env, policy, root: str | os.PathLike, n: int, *, max_steps: in
     if max_attempts is not None and (isinstance(max_attempts, bool) or not isinstance(max_attempts, int)
                                      or max_attempts <= 0):
         raise ValueError(f"max_attempts must be a positive int or None, got {max_attempts!r}")
+    num_envs = _num_envs(env)
     meta = {"only_success": only_success, "max_steps": max_steps, **(meta or {})}
+    if num_envs > 1:
+        meta["num_envs"] = num_envs
     if seed is not None:
         meta["seed"] = seed
     with EpisodeWriter(root, meta=meta) as writer:
@@ -295,24 +324,25 @@ def collect_demos(env, policy, root: str | os.PathLike, n: int, *, max_steps: in
                         "unsuccessful or rejected): check the expert/task or raise max_attempts")
                 if seed is not None:
                     env.set_seed(seed + attempt)
-                with torch.no_grad():
-                    td = env.rollout(max_steps, policy, break_when_any_done=True, auto_reset=True)
-                tries += 1
-                attempt += 1
-                ok = True
-                if only_success:
-                    if K.NEXT_SUCCESS not in td.keys(True, True):
-                        raise ValueError("only_success=True needs ('next', 'success') in the rollout; "
-                                         "the env does not write it (pass only_success=False)")
-                    ok = bool(td[K.NEXT_SUCCESS].any())
-                if ok:
-                    try:
-                        writer.add(td)
-                        bar.update(1)
-                    except EpisodeRejected as e:
-                        log.warning("attempt %d: %s", attempt - 1, e.reason)
-                        ok = False
-                rejected += not ok
+                for td in _round(env, policy, max_steps):
+                    if len(writer) >= n:
+                        break
+                    tries += 1
+                    attempt += 1
+                    ok = True
+                    if only_success:
+                        if K.NEXT_SUCCESS not in td.keys(True, True):
+                            raise ValueError("only_success=True needs ('next', 'success') in the rollout; "
+                                             "the env does not write it (pass only_success=False)")
+                        ok = bool(td[K.NEXT_SUCCESS].any())
+                    if ok:
+                        try:
+                            writer.add(td)
+                            bar.update(1)
+                        except EpisodeRejected as e:
+                            log.warning("attempt %d: %s", attempt - 1, e.reason)
+                            ok = False
+                    rejected += not ok
                 writer.update_meta(attempts=attempt)
                 bar.set_postfix(rollouts=tries, kept=f"{(tries - rejected) / tries:.0%}")
     return EpisodeDataset(root, num_episodes=n)

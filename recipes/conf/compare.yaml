@@ -1,4 +1,4 @@
-# python -m recipes.compare [task=...] ['encoders=[mae_sim,scratch_convnet]'] [demos=20] [variations=16] [seed=0]
+# python -m recipes.compare [task=...] ['encoders=[mae_sim,scratch_convnet]'] [demos=20] [seed=0] [split=val]
 # Collects (or reuses) expert demos, caches frozen-encoder features, trains one BC policy per
 # encoder and evaluates all of them under the fixed-variation protocol. Every contender's weights
 # are checked before any of that (a missing file fails at once, naming every missing file).
@@ -8,7 +8,10 @@ task: reach_block
 # mae (= mvp, MVP's ViT-B), clip, imagenet, r3m, vip, vc1, dinov2 ... (python -m encoders list)
 encoders: [mae_sim, mae_sim_random, scratch_convnet]
 demos: 80               # the paper collects 80 per task (20-80 in its sample-complexity study)
-variations: 16
+# test: the 16 reported variations; val: the validation split (9 fixed positions off the test grid),
+# where defaults and hyper-parameters are chosen; its report says so in a banner
+split: test
+variations: null        # how many of the split's variations; null = all (16 test, 9 val)
 seed: 0
 camera: wrist
 image_size: 224

@@ -9,7 +9,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from mvp_tr.core.keys import RANDOM_VARIATION
+from mvp_tr.core.keys import RANDOM_VARIATION, variation_id
 
 __all__ = ["TaskGymEnv"]
 
@@ -20,7 +20,9 @@ class TaskGymEnv(gymnasium.Env):
     Observation: ``{"image": {cam: uint8 [3, H, W]}, "state": float32 [8], "variation": int64 [1]}``.
     Action: float32 ``[8]`` delta joint target (rad) + gripper delta, bounded by the per-step cap.
     ``info`` carries ``success`` and ``safety_violation``. ``reset(options={"variation": k})`` sets the
-    evaluation variation (``None`` for random resets) like ``set_variation``.
+    test variation (``None`` for random resets) like ``set_variation``;
+    ``options={"variation": k, "split": "val"}`` a validation one. ``"variation"`` is the id of
+    :func:`mvp_tr.core.keys.variation_id` (val k -> 16 + k).
 
     Args:
         task: task name from ``tasks.list_tasks()``.
@@ -48,16 +50,17 @@ class TaskGymEnv(gymnasium.Env):
         self.observation_space = spaces.Dict({
             "image": spaces.Dict({cam: spaces.Box(0, 255, (3, size, size), np.uint8) for cam in self.core.config.cameras}),
             "state": spaces.Box(-np.inf, np.inf, (self.core.state_dim,), np.float32),
-            "variation": spaces.Box(RANDOM_VARIATION, self.core.num_variations - 1, (1,), np.int64),
+            "variation": spaces.Box(RANDOM_VARIATION, variation_id(self.core.num_val_variations - 1, "val"), (1,),
+                                    np.int64),
         })
         cap = self.core.safety.cap.astype(np.float32)
         self.action_space = spaces.Box(-cap, cap, (self.core.action_dim,), np.float32)
         self._last_obs = None
         self._core_seed = None
 
-    def set_variation(self, k: int | None) -> None:
-        """Fix the next resets to evaluation variation ``k`` in [0, 16) (``None``: random resets)."""
-        self.core.set_variation(k)
+    def set_variation(self, k: int | None, split: str = "test") -> None:
+        """Fix the next resets to variation ``k`` of ``split`` (test [0, 16), val [0, 9); ``None``: random)."""
+        self.core.set_variation(k, split)
 
     @property
     def core_seed(self) -> int | None:
@@ -85,7 +88,7 @@ class TaskGymEnv(gymnasium.Env):
         if seed is not None:
             self.core_seed = seed
         if options and "variation" in options:
-            self.core.set_variation(options["variation"])
+            self.core.set_variation(options["variation"], options.get("split", "test"))
         return self._obs(self.core.reset()), {"success": False, "safety_violation": False}
 
     def step(self, action):

@@ -8,7 +8,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from mvp_tr.core.keys import (ACTION, DONE, OBSERVATION, RANDOM_VARIATION, REWARD, SAFETY_VIOLATION, STATE, SUCCESS,
-                              TERMINATED, TRUNCATED, VARIATION, image_key)
+                              TERMINATED, TRUNCATED, VARIATION, image_key, variation_id)
 from tasks.sim import TaskSim
 
 __all__ = ["TaskEnv"]
@@ -21,7 +21,8 @@ class TaskEnv(EnvBase):
 
     Keys (DESIGN.md): ``("observation", "image", cam)`` uint8 ``[3, H, W]`` per camera,
     ``("observation", "state")`` float32 ``[8]`` (7 joint positions in rad + gripper 0 open .. 1 closed),
-    ``"variation"`` int64 ``[1]`` (-1 for random resets), ``"action"`` float32 ``[8]`` delta target bounded
+    ``"variation"`` int64 ``[1]`` (-1 for random resets, k for test variation k, 16 + k for val
+    variation k: :func:`mvp_tr.core.keys.variation_id`), ``"action"`` float32 ``[8]`` delta target bounded
     by the per-step cap, ``"reward"`` float32 ``[1]`` (1 on success), ``"done"/"terminated"/"truncated"``,
     ``"success"`` and ``"safety_violation"`` bool ``[1]``.
 
@@ -48,8 +49,8 @@ class TaskEnv(EnvBase):
         for cam in core.config.cameras:
             obs[image_key(cam)] = Bounded(low=0, high=255, shape=(3, size, size), dtype=torch.uint8, device=dev)
         obs[STATE] = Unbounded(shape=(core.state_dim,), dtype=torch.float32, device=dev)
-        obs[VARIATION] = Bounded(low=RANDOM_VARIATION, high=core.num_variations - 1, shape=(1,), dtype=torch.int64,
-                                 device=dev)
+        obs[VARIATION] = Bounded(low=RANDOM_VARIATION, high=variation_id(core.num_val_variations - 1, "val"),
+                                 shape=(1,), dtype=torch.int64, device=dev)
         obs[SUCCESS] = flag()
         obs[SAFETY_VIOLATION] = flag()
         self.observation_spec = obs
@@ -88,17 +89,26 @@ class TaskEnv(EnvBase):
         return self.core.num_variations
 
     @property
+    def num_val_variations(self) -> int:
+        return self.core.num_val_variations
+
+    @property
     def safety(self):
         """The :class:`tasks.safety.SafetyLayer` every action goes through (``.counts`` per kind)."""
         return self.core.safety
 
-    def set_variation(self, k: int | None) -> None:
-        """Fix the next resets to evaluation variation ``k`` in [0, 16); ``None`` restores random resets.
+    def set_variation(self, k: int | None, split: str = "test") -> None:
+        """Fix the next resets to variation ``k`` of ``split``; ``None`` restores random resets.
+
+        Args:
+            k: test variation in [0, 16) (reported), val variation in [0, 9) (where defaults are
+                chosen), or None.
+            split: ``"test"`` or ``"val"``.
 
         Raises:
-            ValueError: ``k`` is not an int in [0, 16) or None.
+            ValueError: an unknown split, or ``k`` not an int in the split's range or None.
         """
-        self.core.set_variation(k)
+        self.core.set_variation(k, split)
 
     # ---- EnvBase -------------------------------------------------------------------------------
     def _flag(self, value: bool) -> torch.Tensor:
@@ -133,5 +143,5 @@ class TaskEnv(EnvBase):
 
     def __repr__(self) -> str:
         return (f"TaskEnv(task={self.task_name!r}, cameras={self.cameras}, image_size={self.image_size}, "
-                f"max_steps={self.max_steps}, variation={self.core.variation})")
+                f"max_steps={self.max_steps}, variation={self.core.variation}, split={self.core.split!r})")
 

@@ -4,6 +4,6 @@
 wrap it for torchrl and gymnasium.
 """
 
-from tasks.sim.core import PARKED_GROUP, TaskConfig, TaskSim, check_variation, grid_point  # noqa: F401
+from tasks.sim.core import PARKED_GROUP, TaskConfig, TaskSim, check_variation, grid_point, val_point  # noqa: F401
 
-__all__ = ["TaskSim", "TaskConfig", "check_variation", "grid_point", "PARKED_GROUP"]
+__all__ = ["TaskSim", "TaskConfig", "check_variation", "grid_point", "val_point", "PARKED_GROUP"]

@@ -1,7 +1,9 @@
 """The simulation core shared by every task and by both env adapters (torchrl and gymnasium).
 
 A task is one subclass of :class:`TaskSim` that adds its objects to the table-top scene, places
-them for random resets and for the evaluation variations, and says when the episode succeeded.
+them for random resets and for the fixed variations of both splits (16 ``"test"`` variations,
+only ever reported, and 9 ``"val"`` ones off the test grid, where defaults are chosen; see
+:func:`grid_point` and :func:`val_point`), and says when the episode succeeded.
 Everything else lives here once: the xArm7 scene (``tasks/robots``), the 5 Hz delta-joint control
 through :class:`tasks.safety.SafetyLayer`, the PD servos' physics sub-steps, robot initial-pose
 randomisation, object placement and parking, and rendering through
@@ -16,23 +18,23 @@ from dataclasses import dataclass, fields
 import mujoco
 import numpy as np
 
-from mvp_tr.core.keys import CAMERAS, NUM_VARIATIONS, RANDOM_VARIATION
+from mvp_tr.core.keys import CAMERAS, NUM_VAL_VARIATIONS, NUM_VARIATIONS, RANDOM_VARIATION, SPLITS, variation_id
 from tasks.robots import HOME, ROBOTS, build_scene, empty_prefix_quiet
 from tasks.safety import SafetyLayer
 from tasks.sim.grasp import add_grip_pairs
 from tasks.sim.render import RENDER_QUALITIES, CameraRenderer
 
-__all__ = ["TaskSim", "TaskConfig", "grid_point", "check_variation", "ARM_JOINTS", "PARKED_GROUP"]
+__all__ = ["TaskSim", "TaskConfig", "grid_point", "val_point", "check_variation", "ARM_JOINTS", "PARKED_GROUP"]
 
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 PARKED_GROUP = 5  # geom group of parked bodies (TaskSim.park_body): not drawn by MuJoCo's default scene option
 
 
-def check_variation(k, num_variations: int) -> int | None:
+def check_variation(k, num_variations: int, split: str = "test") -> int | None:
     """``k`` as an int in [0, num_variations), or None; anything else raises ``ValueError``."""
     if k is not None and (isinstance(k, bool) or not isinstance(k, (int, np.integer))
                           or not 0 <= int(k) < num_variations):
-        raise ValueError(f"variation {k!r} is out of range; use an int in [0, {num_variations}) or None")
+        raise ValueError(f"{split} variation {k!r} is out of range; use an int in [0, {num_variations}) or None")
     return None if k is None else int(k)
 
 
@@ -119,11 +121,32 @@ def grid_point(k: int, low, high, n: int = 4) -> np.ndarray:
     return low + (np.array([ix, iy]) + 0.5) * (high - low) / n
 
 
+def val_point(j: int, low, high, n: int = 4) -> np.ndarray:
+    """Validation point ``j``: interior corner ``j`` of the ``n x n`` grid of :func:`grid_point`.
+
+    The ``(n - 1)^2`` corners where four cells meet (row-major, x first) lie half a cell from every
+    test point along both axes, inside the same box: never on the test grid.
+
+    Example:
+        >>> val_point(0, (0.0, 0.0), (0.4, 0.4))
+        array([0.1, 0.1])
+    """
+    low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+    ix, iy = j // (n - 1), j % (n - 1)
+    return low + (np.array([ix, iy]) + 1.0) * (high - low) / n
+
+
 class TaskSim:
     """Base class of a table-top xArm7 task (the simulator core, no torch).
 
     Subclasses set ``name`` (done by ``register_task``), ``default_max_steps``, ``expert_class`` and
     implement :meth:`add_objects`, :meth:`place_objects` and :meth:`is_success`.
+
+    Fixed variations come in two splits (``set_variation(k, split=...)``): ``"test"``, k in
+    [0, 16), the reported evaluation variations; ``"val"``, k in [0, 9), fixed positions off the
+    test grid where defaults and hyper-parameters are chosen. Both start the robot at its centre
+    pose and are stateless (the same k gives the same scene whatever ran before). The
+    ``"variation"`` observation is the id of :func:`mvp_tr.core.keys.variation_id` (val k -> 16 + k).
 
     Args:
         config: a :class:`TaskConfig`.
@@ -141,6 +164,7 @@ class TaskSim:
     default_max_steps: int = 50
     expert_class: type | None = None
     num_variations: int = NUM_VARIATIONS
+    num_val_variations: int = NUM_VAL_VARIATIONS
     state_dim = 8
     action_dim = 8
     #: hidden sizes of the BC controller MLP the paper uses for this task (recipes read it)
@@ -165,7 +189,8 @@ class TaskSim:
         self.tcp_site = m.site("tcp").id
         self.finger_bodies = (m.body("left_finger").id, m.body("right_finger").id)  # for fingers_touch
         self.rng = np.random.default_rng(seed)
-        self.variation: int | None = None
+        self.variation: int | None = None  # index within self.split, None = random resets
+        self.split = "test"
         self.current_variation = RANDOM_VARIATION
         self.target = np.append(HOME, 0.0)  # [8] absolute joint targets (rad) + gripper (0..1)
         self.steps = 0
@@ -177,8 +202,9 @@ class TaskSim:
         """Add the task's bodies to the scene spec (``spec.worldbody.add_body(...)``)."""
         raise NotImplementedError
 
-    def place_objects(self, variation: int | None) -> None:
-        """Set the objects' poses in ``self.data`` for variation k, or at random (``self.rng``) for None."""
+    def place_objects(self, variation: int | None, split: str = "test") -> None:
+        """Set the objects' poses in ``self.data`` for variation k of ``split`` (``"test"``: the 4 x 4
+        grid; ``"val"``: off it, deterministically), or at random (``self.rng``) for None."""
         raise NotImplementedError
 
     def is_success(self) -> bool:
@@ -190,9 +216,18 @@ class TaskSim:
         """Reseed the random training resets."""
         self.rng = np.random.default_rng(seed)
 
-    def set_variation(self, k: int | None) -> None:
-        """Fix the next resets to evaluation variation ``k`` in [0, 16), or ``None`` for random resets."""
-        self.variation = check_variation(k, self.num_variations)
+    def set_variation(self, k: int | None, split: str = "test") -> None:
+        """Fix the next resets to variation ``k`` of ``split``, or ``None`` for random resets.
+
+        Args:
+            k: test variation in [0, 16), val variation in [0, 9), or None.
+            split: ``"test"`` (reported) or ``"val"`` (where defaults are chosen).
+        """
+        if split not in SPLITS:
+            raise ValueError(f"split={split!r} is unknown; use one of {SPLITS}")
+        n = self.num_variations if split == "test" else self.num_val_variations
+        self.variation = check_variation(k, n, split)
+        self.split = split
 
     def centre_pose(self) -> np.ndarray:
         """Robot joint positions ``[7]`` at the centre of the initial-pose randomisation (home)."""
@@ -208,12 +243,13 @@ class TaskSim:
         q = self.safety.clip_target(np.append(q, 0.0))[:7]
         d.qpos[self.arm_qpos] = q
         d.qpos[self.finger_qpos] = 0.0
-        self.place_objects(self.variation)
+        self.place_objects(self.variation, split=self.split)
         self.target = np.append(q, 0.0)
         self._apply_ctrl()
         mujoco.mj_forward(m, d)
         self.steps = 0
-        self.current_variation = RANDOM_VARIATION if self.variation is None else self.variation
+        self.current_variation = (RANDOM_VARIATION if self.variation is None
+                                  else variation_id(self.variation, self.split))
         self.safety.reset()
         return self.observation()
 
