@@ -142,7 +142,9 @@ def make_env(name: str, *, num_envs: int | None = None, cameras=("wrist",), imag
 
         from torchrl.envs import ParallelEnv
 
-        make_sim(name, **{k: v for k, v in kwargs.items() if k not in ("device", "expert_actions")}).close()  # errors here, not in a worker
+        # config errors here, not in a worker: the options are validated without building a simulator
+        task_class(name)
+        TaskConfig.from_kwargs(name, **{k: v for k, v in kwargs.items() if k not in ("device", "expert_actions")})
         env = ParallelEnv(num_envs, functools.partial(_make_single_env, name, **kwargs), mp_start_method="spawn")
     else:
         env = _make_single_env(name, **kwargs)

@@ -56,7 +56,7 @@ def _flushing() -> bool:
 @pytest.mark.parametrize("flush_before", [False, True])
 def test_flush_denormal_gives_the_previous_mode_back(flush_before):
     if not torch.set_flush_denormal(flush_before):
-        pytest.skip("this CPU cannot flush denormals (no SSE3)")
+        pytest.skip("this CPU cannot flush denormals (no SSE3): runs on any x86-64 or ARM CPU where torch.set_flush_denormal returns True")
     try:
         with flush_denormal():
             assert _flushing()

@@ -106,7 +106,7 @@ def known_state():
 
 def test_torch_state_sets_each_setting_inside_and_restores_it(known_state):
     if not torch.set_flush_denormal(False):
-        pytest.skip("this CPU cannot flush denormals (no SSE3)")
+        pytest.skip("this CPU cannot flush denormals (no SSE3): runs on any x86-64 or ARM CPU where torch.set_flush_denormal returns True")
     with torch_state(threads=1, deterministic=False, flush_denormal=True, seed=3):
         assert torch.get_num_threads() == 1 and not torch.are_deterministic_algorithms_enabled() and _flushing()
         assert torch.equal(torch.rand(3), torch.rand(3, generator=torch.Generator().manual_seed(3)))  # seeded
