@@ -13,7 +13,7 @@ a few minutes of device time:
    tensors, img/s and achieved TFLOP/s.
 
 ``--smoke`` shrinks every size (ViT-tiny MAE at 64 px, ViT-S encoder, tiny batches) so the whole
-path runs on a CPU in seconds; ``tests/test_benchmarks.py`` runs it that way. The MFU of the
+path runs on a CPU in seconds; ``tests/benchmarks/test_gpu_smoke.py`` runs it that way. The MFU of the
 ViT-B MAE row is printed last.
 """
 

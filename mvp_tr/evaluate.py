@@ -48,10 +48,36 @@ class Trial:
     split: str = "test"
 
 
-def _safety_counts(env: EnvBase) -> dict:
-    safety = getattr(env, "safety", None)
-    counts = getattr(safety, "counts", None)
-    return dict(counts) if isinstance(counts, Mapping) else {}
+def _safety(env: EnvBase, batched: bool) -> list[dict]:
+    """The safety layer's counts per env (one dict; one per worker of a batched env; ``{}`` without one)."""
+    if batched:
+        counts = getattr(env, "safety_counts", None)
+        return [dict(c) for c in counts()] if counts is not None else [{}] * env.batch_size[0]
+    counts = getattr(getattr(env, "safety", None), "counts", None)
+    return [dict(counts) if isinstance(counts, Mapping) else {}]
+
+
+def _task_attr(env: EnvBase, name: str, batched: bool):
+    """``env.<name>``; on a batched env, the value every worker agrees on (``ParallelEnv`` asks them all)."""
+    value = getattr(env, name, None)
+    if batched and value is not None:
+        values = list(value)
+        if len(set(map(repr, values))) != 1:
+            raise ValueError(f"the workers of {type(env).__name__} disagree on {name}: {values}")
+        value = values[0]
+    return value
+
+
+def _outcomes(td, batched: bool) -> tuple[list[bool], list[int]]:
+    """Per env of a rollout (``[T]`` or ``[N, T]``): success before the episode's end, and its length."""
+    done = td.get(keys.NEXT_DONE).reshape(*td.shape, -1).any(-1)
+    success = td.get(keys.NEXT_SUCCESS).reshape(*td.shape, -1).any(-1)
+    if not batched:
+        done, success = done[None], success[None]
+    t = done.shape[-1]
+    steps = torch.where(done.any(-1), done.float().argmax(-1) + 1, torch.full_like(done[:, 0], t, dtype=torch.long))
+    # after its end an env of a batch is no longer stepped (torchrl repeats its last entry)
+    return success.any(-1).tolist(), steps.tolist()
 
 
 def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, variations: int | None = None,
@@ -59,14 +85,21 @@ def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, vari
                       split: str = "test") -> dict[str, list[Trial]]:
     """Run every contender at each of the first ``variations`` fixed variations of ``split``, in turn.
 
+    On a batched env (``tasks.make_env(name, num_envs=N)``, batch size ``[N]``) the variations are
+    run N at a time: variations k .. k+N-1 go to the N workers (``reset(list_of_kwargs=...)``), every
+    contender runs on that block in turn, then the next block. Fixed variations are deterministic, so
+    the trials are the same as on one env; the order "all models at a variation before the next"
+    holds per block. ``Trial.seconds`` is then the block's time divided by its trials.
+
     Args:
         env: a task env from ``tasks.make_env`` (must provide ``set_variation`` and
             ``num_variations``; for ``split="val"`` also ``num_val_variations`` and
-            ``set_variation(k, split="val")``).
+            ``set_variation(k, split="val")``), or N of them (``num_envs=N``; their ``reset`` takes
+            ``variation=`` and ``split=``).
         contenders: alias -> :class:`Contender`; the order is the order within each variation.
         variations: how many of the split's fixed variations to use (1 ..= its count; default all:
             16 test, 9 val).
-        seed: env seed; trial k of every model uses ``seed + k``.
+        seed: env seed; trial k of every model uses ``seed + k`` (a block: ``seed`` + its first k).
         max_steps: step limit per trial (default: the env's own ``max_steps``).
         split: ``"test"`` (the reported variations) or ``"val"`` (where defaults are chosen).
 
@@ -78,7 +111,12 @@ def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, vari
     """
     if split not in keys.SPLITS:
         raise ValueError(f"split={split!r} is unknown; use one of {keys.SPLITS}")
-    n_var = getattr(env, "num_variations" if split == "test" else "num_val_variations", None)
+    if len(env.batch_size) > 1:
+        raise ValueError(f"evaluate_protocol takes one env or a batch of envs (batch size [N]), got {env.batch_size}")
+    batched = len(env.batch_size) == 1
+    if batched and getattr(env, "is_closed", False):
+        env.start()  # a batched env answers attribute queries once its workers run
+    n_var = _task_attr(env, "num_variations" if split == "test" else "num_val_variations", batched)
     if n_var is None or not hasattr(env, "set_variation"):
         what = "fixed variations (set_variation / num_variations)" if split == "test" else \
             "validation split (set_variation(k, split='val') / num_val_variations)"
@@ -86,32 +124,40 @@ def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, vari
     variations = n_var if variations is None else variations
     if isinstance(variations, bool) or not isinstance(variations, int) or not 1 <= variations <= n_var:
         raise ValueError(f"variations must be an integer in [1, {n_var}] for the {split} split, got {variations!r}")
-    # the test split keeps the one-argument call, so any env with set_variation(k) can be evaluated
-    set_variation = env.set_variation if split == "test" else (lambda k: env.set_variation(k, split=split))
     if not contenders:
         raise ValueError("no models to evaluate")
-    max_steps = int(max_steps or env.max_steps)
+    max_steps = int(max_steps or _task_attr(env, "max_steps", batched))
     wrapped = {a: (TransformedEnv(env, c.transform) if c.transform is not None else env) for a, c in contenders.items()}
+    width = env.batch_size[0] if batched else 1
+    blocks = [list(range(k, min(k + width, variations))) for k in range(0, variations, width)]
     results: dict[str, list[Trial]] = {a: [] for a in contenders}
     bar = tqdm(total=variations * len(contenders), desc=f"evaluate ({split})", unit="trial", disable=not progress)
     try:
-        for k in range(variations):
+        for block in blocks:
             for alias, c in contenders.items():
-                set_variation(k)
-                env.set_seed(seed + k)
-                before = _safety_counts(env)
+                env.set_seed(seed + block[0])
+                before = _safety(env, batched)
                 c.policy.eval()
                 t0 = time.perf_counter()
                 with torch.no_grad(), flush_denormal():
-                    td = wrapped[alias].rollout(max_steps, c.policy, break_when_any_done=True)
-                success = bool(td.get(keys.NEXT_SUCCESS).any())
-                after = _safety_counts(env)
-                results[alias].append(Trial(variation=k, success=success, steps=int(td.shape[-1]),
-                                            seconds=time.perf_counter() - t0,
-                                            safety={n: after[n] - before.get(n, 0) for n in after}, split=split))
-                bar.update()
-                bar.set_postfix(var=k, **{a: sum(t.success for t in r) for a, r in results.items()})
+                    if batched:  # a short last block repeats its last variation on the idle workers
+                        ks = block + block[-1:] * (width - len(block))
+                        td = wrapped[alias].reset(list_of_kwargs=[{"variation": k, "split": split} for k in ks])
+                        td = wrapped[alias].rollout(max_steps, c.policy, auto_reset=False, tensordict=td,
+                                                    break_when_any_done=False, break_when_all_done=True)
+                    else:
+                        env.set_variation(block[0]) if split == "test" else env.set_variation(block[0], split=split)
+                        td = wrapped[alias].rollout(max_steps, c.policy, break_when_any_done=True)
+                seconds = (time.perf_counter() - t0) / len(block)
+                success, steps = _outcomes(td, batched)
+                after = _safety(env, batched)
+                for i, k in enumerate(block):
+                    results[alias].append(Trial(variation=k, success=bool(success[i]), steps=int(steps[i]),
+                                                seconds=seconds, split=split,
+                                                safety={n: after[i][n] - before[i].get(n, 0) for n in after[i]}))
+                bar.update(len(block))
+                bar.set_postfix(var=block[-1], **{a: sum(t.success for t in r) for a, r in results.items()})
     finally:
         bar.close()
-        env.set_variation(None)
+        env.set_variation(None)  # on a ParallelEnv: on every worker
     return results

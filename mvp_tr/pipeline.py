@@ -125,16 +125,18 @@ def _provenance(choice: EncoderChoice, encoder) -> dict:
 
 
 def prepare_demos(task: str, demos: int, *, camera: str, image_size: int, seed: int,
-                  data_root: str | None = None, progress: bool = True, env_cfg: Mapping | None = None):
+                  data_root: str | None = None, progress: bool = True, env_cfg: Mapping | None = None,
+                  num_envs: int | None = None):
     """Collect (or reuse) ``demos`` successful expert episodes; returns the ``EpisodeDataset``.
 
     Demos live under ``<data_root>/demos`` (default: the user cache), keyed by task, camera,
-    image size and seed, so every compare run with the same settings reuses them.
+    image size and seed (and ``num_envs`` when > 1: N workers give other, equally valid demos),
+    so every compare run with the same settings reuses them.
     """
     from mvp_tr.data import collect_task_demos
 
     return collect_task_demos(task, demos, cameras=(camera,), image_size=image_size, seed=seed,
-                              data_root=data_root, progress=progress, env_cfg=env_cfg)
+                              data_root=data_root, progress=progress, env_cfg=env_cfg, num_envs=num_envs)
 
 
 def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: Mapping, bc: Mapping,
@@ -186,7 +188,8 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
                 image_size: int, run_dir: str | Path, encoder_defs: Mapping | None = None,
                 controller: Mapping | None = None, bc: Mapping | None = None, bc_end_to_end: Mapping | None = None,
                 data_root: str | None = None, progress: bool = True, env_cfg: Mapping | None = None,
-                split: str = "test", echo: Callable[[str], None] = print) -> dict:
+                split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
+                echo: Callable[[str], None] = print) -> dict:
     """Collect or reuse demos, train one policy per encoder, evaluate all under the protocol, report.
 
     ``split="val"`` evaluates on the validation split (9 positions off the test grid, where defaults
@@ -198,6 +201,9 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     or training. Writes ``results.json``, ``report.md``, ``success.png`` and one
     ``policies/<alias>/policy.pt`` per model into ``run_dir``; returns the results dict.
     ``env_cfg`` holds extra ``tasks.make_env`` options (``robot="menagerie"``, ``menagerie_path=...``).
+    ``collect_envs`` / ``eval_envs``: ``None`` for one env in this process, N for N simulator worker
+    processes (``tasks.make_env(num_envs=N)``) for demo collection / evaluation. The evaluation's
+    trials are the same either way; N-worker demos are another dataset (its folder says so).
 
     Raises:
         UserError: a bad input or missing weights (one message listing every missing file).
@@ -206,6 +212,9 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
 
     env_cfg = check_env_inputs(task, cameras=[camera], image_size=image_size, seed=seed, env_cfg=env_cfg)
     check_count("demos", demos, example="demos=20")
+    for name, value in (("collect_envs", collect_envs), ("eval_envs", eval_envs)):
+        if value is not None:
+            check_count(name, value, example=f"{name}=2 (simulator processes) or {name}=null (one env, in this process)")
     if split not in keys.SPLITS:
         raise UserError(f"split must be one of {list(keys.SPLITS)} (test: the reported variations, val: where "
                         f"defaults are chosen), got {split!r}")
@@ -226,7 +235,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     run_dir.mkdir(parents=True, exist_ok=True)
     timings, t0 = {}, time.perf_counter()
     dataset = prepare_demos(task, demos, camera=camera, image_size=image_size, seed=seed,
-                            data_root=data_root, progress=progress, env_cfg=env_cfg)
+                            data_root=data_root, progress=progress, env_cfg=env_cfg, num_envs=collect_envs)
     timings["demos_s"] = round(time.perf_counter() - t0, 1)
     cache_root = str(Path(data_root) / "features") if data_root else None
     contenders, infos = {}, {}
@@ -235,7 +244,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
             c, dataset, camera=camera, controller=controller, bc=bc or {}, bc_end_to_end=bc_end_to_end or {},
             out_dir=run_dir / "policies" / c.alias, cache_root=cache_root, progress=progress)
     timings["train_s"] = round(time.perf_counter() - t0 - timings["demos_s"], 1)
-    env = tasks.make_env(task, cameras=(camera,), image_size=image_size, seed=seed, **env_cfg)
+    env = tasks.make_env(task, cameras=(camera,), image_size=image_size, seed=seed, num_envs=eval_envs, **env_cfg)
     try:
         trials = evaluate_protocol(env, contenders, variations=variations, seed=seed, progress=progress, split=split)
     finally:
@@ -245,6 +254,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     results = build_results(task=task, demos=demos, seed=seed,
                             outcomes={a: [t.success for t in ts] for a, ts in trials.items()},
                             encoders=infos, extra={"split": split, "camera": camera, "image_size": image_size,
+                                                   "eval_envs": eval_envs, "collect_envs": collect_envs,
                                                    "timings": timings,
                                                    "notes": {f"{a} weights file": i["weights_file"] or "none (random "
                                                              "init)" for a, i in infos.items()}})

@@ -23,6 +23,14 @@ def _isolated_cache(tmp_path_factory):
 
 
 @pytest.fixture
+def private_cache(tmp_path, monkeypatch):
+    """A fresh MVP_TR_HOME for one test (nothing cached: published weights are absent), hubs offline."""
+    monkeypatch.setenv("MVP_TR_HOME", str(tmp_path / "cache"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    return tmp_path / "cache"
+
+
+@pytest.fixture
 def no_network(monkeypatch):
     """Record (and refuse) every outgoing connection: a test asserts the list stays empty."""
     import socket
@@ -41,3 +49,49 @@ def no_network(monkeypatch):
     monkeypatch.setattr(socket.socket, "connect_ex", refuse)
     monkeypatch.setattr(socket, "getaddrinfo", resolve)
     return attempts
+
+
+class _OpensAFile:
+    """Unpickling this object calls ``open(marker, "w")``: proof that a loader ran pickle code."""
+
+    def __init__(self, marker: str):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+class Malicious:
+    """A malicious pickle payload for loader tests: embed ``payload`` in any pickle or torch file;
+    ``fired`` says whether a loader executed it (it creates ``marker`` when unpickled)."""
+
+    def __init__(self, marker):
+        self.marker = marker
+        self.payload = _OpensAFile(str(marker))
+
+    @property
+    def fired(self) -> bool:
+        return self.marker.exists()
+
+
+@pytest.fixture
+def malicious(tmp_path) -> Malicious:
+    """The suite's one malicious-pickle payload (:class:`Malicious`), its marker under ``tmp_path``."""
+    return Malicious(tmp_path / "pwned")
+
+
+@pytest.fixture
+def image_folder():
+    """The suite's one image-folder maker: ``image_folder(root, n=24, size=(40, 44), ext="png")``
+    writes n random RGB images (fixed seed) into ``root`` and returns it."""
+    import numpy as np
+    from PIL import Image
+
+    def make(root, n: int = 24, size=(40, 44), ext: str = "png"):
+        rng = np.random.default_rng(0)
+        root.mkdir(parents=True, exist_ok=True)
+        for i in range(n):
+            Image.fromarray(rng.integers(0, 255, (*size, 3), dtype=np.uint8)).save(root / f"{i:03d}.{ext}")
+        return root
+
+    return make

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 import mvp_tr
+from tests import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("mvp_tr", "encoders", "tasks", "recipes")
 LINT = Path(sys.executable).with_name("lint-imports")
 pytestmark = pytest.mark.skipif(not LINT.exists(), reason="import-linter is not installed (pip install -e '.[dev]')")

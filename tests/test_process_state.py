@@ -8,9 +8,8 @@ import os
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
+from tests import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 
 _IMPORT_ALL = textwrap.dedent("""
     import importlib, json, os, pkgutil, sys

@@ -7,7 +7,7 @@
 * :func:`cached_features` — features of a frozen encoder, computed once per
   (dataset, encoder, camera) and memmapped (``features.py``).
 
-Test doubles of an env and an encoder live in :mod:`mvp_tr.data.testing` (not imported here).
+Test doubles of an env and an encoder live in :mod:`mvp_tr.testing` (not imported here).
 """
 
 from .demos import collect_task_demos, demo_dir, env_options

@@ -64,7 +64,7 @@ class EpisodeDataset:
 
     Example:
         >>> import tempfile
-        >>> from mvp_tr.data.testing import FakeReachEnv, fake_expert
+        >>> from mvp_tr.testing import FakeReachEnv, fake_expert
         >>> env, root = FakeReachEnv(image_size=8), tempfile.mkdtemp()
         >>> with EpisodeWriter(root) as w:
         ...     _ = [w.add(env.rollout(10, fake_expert(env), break_when_any_done=True)) for _ in range(2)]
@@ -292,7 +292,7 @@ def collect_demos(env, policy, root: str | os.PathLike, n: int, *, max_steps: in
 
     Example:
         >>> import tempfile
-        >>> from mvp_tr.data.testing import FakeReachEnv, fake_expert
+        >>> from mvp_tr.testing import FakeReachEnv, fake_expert
         >>> env = FakeReachEnv(image_size=8)
         >>> len(collect_demos(env, fake_expert(env), tempfile.mkdtemp(), 3, progress=False))
         3

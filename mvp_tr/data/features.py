@@ -177,7 +177,7 @@ def cached_features(dataset: EpisodeDataset, encoder, *, camera: str = K.DEFAULT
     Example:
         >>> import tempfile
         >>> from mvp_tr.data import EpisodeDataset, collect_demos
-        >>> from mvp_tr.data.testing import FakeReachEnv, fake_expert, FakeEncoder
+        >>> from mvp_tr.testing import FakeReachEnv, fake_expert, FakeEncoder
         >>> env = FakeReachEnv(image_size=8)
         >>> ds = collect_demos(env, fake_expert(env), tempfile.mkdtemp(), 2, progress=False)
         >>> enc = FakeEncoder(embed_dim=4)

@@ -51,7 +51,7 @@ class EpisodeWriter:
 
     Example:
         >>> import tempfile
-        >>> from mvp_tr.data.testing import FakeReachEnv, fake_expert
+        >>> from mvp_tr.testing import FakeReachEnv, fake_expert
         >>> env = FakeReachEnv(image_size=8)
         >>> with EpisodeWriter(tempfile.mkdtemp(), meta={"task": "fake"}) as w:
         ...     w.add(env.rollout(10, fake_expert(env), break_when_any_done=True)), len(w)

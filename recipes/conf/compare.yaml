@@ -18,6 +18,11 @@ image_size: 224
 # demos and the feature cache live here (default: $MVP_TR_HOME or ~/.cache/mvp_tr)
 data_root: null
 progress: true
+# simulator worker processes (tasks.make_env(num_envs=N), torchrl's ParallelEnv); null = one env in
+# this process. Evaluation gives the same trials either way (N variations at a time, every model on
+# each block in turn); N-worker demos are another, equally valid dataset (folder suffix -envsN).
+collect_envs: null
+eval_envs: null
 robot: embedded          # embedded | menagerie (MuJoCo Menagerie's ufactory_xarm7 from a local copy)
 menagerie_path: null     # folder of a mujoco_menagerie checkout (or set MVP_TR_MENAGERIE)
 

@@ -36,6 +36,10 @@ class TaskEnv(EnvBase):
         >>> env.set_variation(0)
         >>> env.reset()["variation"]
         tensor([0])
+
+    ``reset(variation=k, split="val")`` does the same as ``set_variation(k, split="val")`` followed
+    by ``reset()``; through torchrl's ``ParallelEnv.reset(list_of_kwargs=[...])`` it gives each
+    worker its own variation (how :func:`mvp_tr.evaluate.evaluate_protocol` runs N trials at once).
     """
 
     batch_locked = True
@@ -122,7 +126,16 @@ class TaskEnv(EnvBase):
             SUCCESS: self._flag(success), SAFETY_VIOLATION: self._flag(violation), **extra,
         }, batch_size=self.batch_size, device=self.device)
 
+    def safety_counts(self) -> dict[str, int]:
+        """A copy of the safety layer's intervention counts (a method, so ``ParallelEnv`` workers answer it)."""
+        return dict(self.core.safety.counts)
+
     def _reset(self, tensordict=None, **kwargs) -> TensorDict:
+        if "variation" in kwargs:  # reset(variation=k[, split=...]): set_variation, then reset
+            self.core.set_variation(kwargs.pop("variation"), kwargs.pop("split", "test"))
+        if kwargs:
+            raise TypeError(f"TaskEnv.reset() got unexpected keyword arguments {sorted(kwargs)}; it takes "
+                            "variation= and split=")
         return self._obs_td(self.core.reset(), False, False,
                             **{DONE: self._flag(False), TERMINATED: self._flag(False), TRUNCATED: self._flag(False)})
 

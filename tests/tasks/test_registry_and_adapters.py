@@ -128,8 +128,9 @@ def _expert_success(env, policy, n):
     return wins, lengths
 
 
+@pytest.mark.parametrize("resets", [20, pytest.param(100, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("name", tasks.list_tasks())
-def test_expert_variations_and_random_resets(name):
+def test_expert_variations_and_random_resets(name, resets):  # python -m tasks.verify: 3 seeds x 100 resets
     env = tasks.make_env(name, image_size=32, seed=0)
     policy = tasks.expert(name)(env)
     per_variation = []
@@ -141,8 +142,8 @@ def test_expert_variations_and_random_resets(name):
             assert td["next", "terminated"][-1].item() and td["next", "reward"][-1].item() == 1.0
     assert sum(per_variation) >= 15, per_variation
     env.set_variation(None)
-    wins, _ = _expert_success(env, policy, 100)
-    assert wins >= 95, f"{name} expert: {wins}/100 random resets"
+    wins, _ = _expert_success(env, policy, resets)
+    assert wins >= 0.95 * resets, f"{name} expert: {wins}/{resets} random resets"
     # the expert acts only through the capped interface: the safety layer never had to intervene
     assert env.safety.counts["delta_clipped"] == 0 and env.safety.counts["bad_shape"] == 0
 
@@ -192,22 +193,3 @@ def test_render_quality_high_differs_from_fast():
     assert (a.float() - b.float()).abs().mean() > 1.0  # shadows/skybox/multisampling changed the frame
     with pytest.raises(ValueError, match="render_quality"):
         tasks.make_env("reach_block", render_quality="ultra")
-
-
-def _make_small_env():
-    import tasks as t
-
-    return t.make_env("reach_block", image_size=32, seed=0)
-
-
-def test_parallel_env_two_workers():  # ~10 s: two spawned workers
-    from torchrl.envs import ParallelEnv
-
-    env = ParallelEnv(2, _make_small_env)
-    try:
-        check_env_specs(env, seed=0)
-        td = env.rollout(5)
-        assert td.shape == (2, 5)
-        assert td["next", keys.image_key("wrist")].dtype == torch.uint8
-    finally:
-        env.close()

@@ -17,7 +17,9 @@ MEAN = torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1)
 STD = torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1)
 
 
-from tests.test_encoders import _imgs, _private_cache  # noqa: F401  (autouse fixture shared with test_encoders)
+from tests.encoders.test_encoders import _imgs
+
+pytestmark = pytest.mark.usefixtures("private_cache")
 
 
 def test_every_entry_builds_random_and_maps_uint8_to_features():
@@ -32,12 +34,12 @@ def test_every_entry_builds_random_and_maps_uint8_to_features():
         cfg = entry.cfg
         key = (entry.build, cfg.arch, cfg.input_size, cfg.feature, str(cfg.params.get("timm_name")), cfg.trainable)
         if key not in shared:
-            enc = create_encoder(name, precision="fp32" if cfg.trainable else "bf16")
+            enc = create_encoder(name, precision="fp32")  # bf16 is tests/encoders/test_bf16.py's (emulated here: slow)
             shared[key] = enc.backbone
         else:
             enc = Encoder(shared[key], cfg, feature=cfg.feature, weights="random", weights_id="random-seed0",
                           weights_description="random init (seed 0)", trainable=cfg.trainable,
-                          precision="fp32" if cfg.trainable else "bf16", feature_shape=(cfg.embed_dim,))
+                          precision="fp32", feature_shape=(cfg.embed_dim,))
         x = _imgs(1, 40, 56)
         assert enc.preprocess(x).shape == (1, 3, cfg.input_size, cfg.input_size), name
         out = enc(x)
@@ -217,27 +219,18 @@ def test_vc1_entries_use_the_mae_container_and_eai_vc_preprocessing():
 
 
 # ------------------------------------------------------------------ safety of every loader
-class _Evil:
-    def __init__(self, marker):
-        self.marker = marker
-
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
-
-
 LOADERS = ["mae_vit_tiny", "sup_vit_small.mvp_in", "clip_rn50.openai", "sup_resnet50.tv_in1k", "r3m_resnet18",
            "vip_resnet50", "vc1_vit_base", "dinov2_vits14.lvd142m", "scratch_convnet"]
 
 
 @pytest.mark.parametrize("name", LOADERS)
-def test_every_loader_refuses_malicious_pickle_and_corrupt_files(tmp_path, name):
-    marker = tmp_path / "pwned"
+def test_every_loader_refuses_malicious_pickle_and_corrupt_files(tmp_path, name, malicious):
     key = get_cfg(name).container_key or "model"
     evil = tmp_path / "evil.pth"
-    torch.save({key: {"w": _Evil(str(marker))}}, evil)
+    torch.save({key: {"w": malicious.payload}}, evil)
     with pytest.raises(CheckpointError, match=r"evil\.pth.*refused for safety"):
         create_encoder(name, weights=evil)
-    assert not marker.exists()
+    assert not malicious.fired
     good = tmp_path / "good.pth"
     atomic_save({key: {"w": torch.zeros(3)}}, good)
     (tmp_path / "trunc.pth").write_bytes(good.read_bytes()[:-1])

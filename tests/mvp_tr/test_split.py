@@ -13,11 +13,10 @@ from mvp_tr.bc import BCConfig, refuse_evaluation_frames, train_bc
 from mvp_tr.core import keys
 from mvp_tr.core.errors import UserError
 from mvp_tr.data import EpisodeDataset, EpisodeWriter
-from mvp_tr.data.testing import FakeReachEnv, fake_expert
+from mvp_tr.testing import FakeReachEnv, fake_expert
 from mvp_tr.evaluate import Contender, evaluate_protocol
 from mvp_tr.pipeline import EncoderChoice, train_contender
 from mvp_tr.policy import ControllerConfig, make_policy
-from tests.fake_task import PointReachEnv
 
 
 def test_variation_ids_of_both_splits():
@@ -114,10 +113,8 @@ def test_split_api_of_the_adapters():
     genv.close()
 
 
-class _SplitPointEnv(PointReachEnv):
-    """PointReachEnv with a validation split (targets between its test grid points)."""
-
-    num_val_variations = 9
+class _RecordingEnv(FakeReachEnv):
+    """FakeReachEnv that records every set_variation call."""
 
     def __init__(self, **kw):
         super().__init__(**kw)
@@ -125,7 +122,16 @@ class _SplitPointEnv(PointReachEnv):
 
     def set_variation(self, k, split="test"):
         self.calls.append((k, split))
-        super().set_variation(k if k is None or split == "test" else k % 16)
+        super().set_variation(k, split)
+
+
+class _TestOnlyEnv(FakeReachEnv):
+    """A task with fixed test variations but no validation split."""
+
+    num_val_variations = None
+
+    def set_variation(self, k):
+        super().set_variation(k)
 
 
 class _Zero(torch.nn.Module):
@@ -134,24 +140,24 @@ class _Zero(torch.nn.Module):
 
 
 def test_protocol_runs_the_val_split_and_records_it():
-    env, zero = _SplitPointEnv(max_steps=2), _Zero()
+    env, zero = _RecordingEnv(max_steps=2), _Zero()
     out = evaluate_protocol(env, {"a": Contender(zero), "b": Contender(zero)}, split="val", progress=False)
     assert [t.variation for t in out["a"]] == list(range(9)) and {t.split for t in out["b"]} == {"val"}
     assert env.calls[:-1] == [(k, "val") for k in range(9) for _ in "ab"] and env.calls[-1] == (None, "test")
     with pytest.raises(ValueError, match=r"variations must be an integer in \[1, 9\] for the val split"):
         evaluate_protocol(env, {"a": Contender(zero)}, split="val", variations=10, progress=False)
     with pytest.raises(TypeError, match="has no validation split"):
-        evaluate_protocol(PointReachEnv(), {"a": Contender(zero)}, split="val", progress=False)
+        evaluate_protocol(_TestOnlyEnv(), {"a": Contender(zero)}, split="val", progress=False)
     with pytest.raises(ValueError, match="split='train' is unknown"):
         evaluate_protocol(env, {"a": Contender(zero)}, split="train", progress=False)
 
 
 def _dataset(root, variations):
-    """Episodes of the fake reach task, one per entry: None = a random reset, k = variation id k."""
+    """Episodes of the fake reach task, one per entry: None = a random reset, id k = variation id k."""
     env = FakeReachEnv(image_size=8, max_steps=6)
     with EpisodeWriter(root) as w:
         for v in variations:
-            env.set_variation(v)
+            env.set_variation(*((None,) if v is None else (v, "test") if v < 16 else (v - 16, "val")))
             w.add(env.rollout(6, fake_expert(env), break_when_any_done=True))
     return EpisodeDataset(root)
 

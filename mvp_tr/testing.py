@@ -1,14 +1,18 @@
-"""Tiny in-process doubles of a task env and a frozen encoder, for tests of the data layer.
+"""Test doubles of the task and encoder layers: a torchrl env and frozen encoders, in-process.
 
-They speak the same keys as the real layers (``mvp_tr.core.keys``) so that tests of episodes, the
-feature cache, BC or evaluation need neither MuJoCo nor a ViT:
+They speak the same keys as the real layers (``mvp_tr.core.keys``), so tests of episodes, the
+feature cache, BC, evaluation or encoder transforms (and a user's own tests) need neither MuJoCo
+nor a ViT. The project's tests use these and no other fake env.
 
-* :class:`FakeReachEnv` — a torchrl ``EnvBase`` whose 8-d "joint" state walks towards a hidden
-  target; images are rendered from the state, so consecutive frames differ. It can sleep per
-  step and write a progress marker (for kill tests) and inject a NaN into the state.
+* :class:`FakeReachEnv` — a torchrl ``EnvBase`` with the task keys: an 8-d "joint" state walks
+  towards a target whose position is drawn into the image (so a policy needs image and state);
+  16 test and 9 validation variations, ``set_variation(k, split=)`` and ``reset(variation=k)``
+  as on the real tasks; it can sleep per step, write a progress marker (for kill tests), inject a
+  NaN into the state and fail chosen episodes.
 * :func:`fake_expert` — the scripted policy for it (reads the privileged target).
 * :class:`FakeEncoder` — an ``nn.Module`` with ``name``, ``embed_dim``, ``fingerprint`` and
-  ``trainable`` that mean-pools pixels and applies a fixed Linear; it counts its forward calls.
+  ``trainable``: a fixed Linear on mean-pooled pixels, or (``spatial=True``) the row and column
+  profiles of the target channel; it counts its forward calls.
 """
 
 from __future__ import annotations
@@ -24,15 +28,29 @@ from torch import nn
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from mvp_tr.core.keys import NUM_VAL_VARIATIONS, NUM_VARIATIONS, RANDOM_VARIATION, SPLITS, variation_id
 
 __all__ = ["FakeReachEnv", "fake_expert", "FakeEncoder"]
 
 _DIM = 8
 _CAP = 0.2  # per-step delta cap: episodes last ~4-7 steps
+_REACH = 0.8  # the target's first two coordinates lie in [-_REACH, _REACH]
+
+
+def _grid(k: int, split: str) -> tuple[float, float]:
+    """Target (x, y) of variation k: a 4 x 4 grid (test), or the 3 x 3 points between (val)."""
+    n, off = (4, 0.0) if split == "test" else (3, 0.2)
+    i, j = divmod(k, n)
+    return -0.6 + off + 0.4 * j, -0.6 + off + 0.4 * i
 
 
 class FakeReachEnv(EnvBase):
     """A ReachBlock stand-in with the task layer's keys; no physics, no rendering library.
+
+    The target is ``(x, y, 0, ..., 0)``; the state starts within 0.2 of zero and moves by the
+    action (capped at 0.2 per step); success when every coordinate is within 0.08 of the target.
+    Image channel 0 is black but for the target's pixel (255); channels 1 and 2 are shaded from
+    the state, so consecutive frames differ.
 
     Args:
         cameras: camera names; each yields ``("observation","image",cam)`` uint8 ``[3,H,W]``.
@@ -47,11 +65,14 @@ class FakeReachEnv(EnvBase):
             so the episode ends unsuccessful.
 
     Example:
-        >>> env = FakeReachEnv(image_size=8, max_steps=5)
-        >>> td = env.rollout(5, fake_expert(env), break_when_any_done=True)
+        >>> env = FakeReachEnv(image_size=8, max_steps=10)
+        >>> td = env.rollout(10, fake_expert(env), break_when_any_done=True)
         >>> td["observation", "image", "wrist"].dtype, td["next", "success"][-1].item()
         (torch.uint8, True)
     """
+
+    num_variations = NUM_VARIATIONS
+    num_val_variations = NUM_VAL_VARIATIONS
 
     def __init__(self, *, cameras=("wrist",), image_size: int = 16, max_steps: int = 10, seed: int = 0,
                  step_delay: float = 0.0, marker: str | os.PathLike | None = None,
@@ -64,10 +85,11 @@ class FakeReachEnv(EnvBase):
         self.marker = Path(marker) if marker is not None else None
         self.nan_at = nan_at
         self.fail_episodes = set(fail_episodes)
-        self._variation: int | None = None
+        self.variation: int | None = None
+        self.split = "test"
         self._gen = torch.Generator().manual_seed(seed)
         self.resets = 0
-        self._t = 0
+        self.t = 0
         self._state = torch.zeros(_DIM)
         self.target = torch.zeros(_DIM)
         h = self.image_size
@@ -83,9 +105,14 @@ class FakeReachEnv(EnvBase):
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32)
 
     # ------------------------------------------------------------------ task-layer surface
-    def set_variation(self, k: int | None) -> None:
-        """Fix the next resets to variation ``k`` (target on a grid), or ``None`` for random."""
-        self._variation = None if k is None else int(k)
+    def set_variation(self, k: int | None, split: str = "test") -> None:
+        """Fix the next resets to variation ``k`` of ``split`` (a target on its grid), or ``None`` for random."""
+        if split not in SPLITS:
+            raise ValueError(f"split={split!r} is unknown; use one of {SPLITS}")
+        n = self.num_variations if split == "test" else self.num_val_variations
+        if k is not None and (isinstance(k, bool) or not isinstance(k, int) or not 0 <= k < n):
+            raise ValueError(f"{split} variation {k!r} is out of range; use an int in [0, {n}) or None")
+        self.variation, self.split = k, split
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
@@ -95,14 +122,17 @@ class FakeReachEnv(EnvBase):
     def _render(self, state: torch.Tensor, cam_i: int) -> torch.Tensor:
         h = self.image_size
         ramp = torch.linspace(0, 1, h)
-        base = (state[:3, None, None] * 40 + 128 + 20 * cam_i)          # [3,1,1]
-        img = base + 30 * ramp[None, :, None] * torch.cos(state[3:6, None, None])  # [3,H,1]
-        img = img + 30 * ramp[None, None, :] * torch.sin(state[5:8, None, None])   # [3,H,W]
-        return img.nan_to_num(0).clamp(0, 255).to(torch.uint8)
+        img = (state[1:3, None, None] * 40 + 128 + 20 * cam_i).expand(2, h, h).clone()  # [2,H,W]
+        img = img + 30 * ramp[None, :, None] * torch.cos(state[3:5, None, None])
+        img = img + 30 * ramp[None, None, :] * torch.sin(state[5:7, None, None])
+        target = torch.zeros(1, h, h)
+        ij = ((self.target[:2] + 1) / 2 * (h - 1)).round().long().clamp(0, h - 1)
+        target[0, ij[1], ij[0]] = 255
+        return torch.cat([target, img]).nan_to_num(0).clamp(0, 255).to(torch.uint8)
 
     def _obs(self, success: bool) -> TensorDict:
         images = {c: self._render(self._state, i) for i, c in enumerate(self.cameras)}
-        var = -1 if self._variation is None else self._variation
+        var = RANDOM_VARIATION if self.variation is None else variation_id(self.variation, self.split)
         return TensorDict({
             "observation": {"image": images, "state": self._state.clone()},
             "variation": torch.tensor([var], dtype=torch.int64),
@@ -112,18 +142,20 @@ class FakeReachEnv(EnvBase):
     def _mark(self) -> None:
         if self.marker is not None:
             tmp = self.marker.with_suffix(".tmp")
-            tmp.write_text(f"{self.resets} {self._t}")
+            tmp.write_text(f"{self.resets} {self.t}")
             os.replace(tmp, self.marker)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if "variation" in kwargs:  # reset(variation=k[, split=...]), as on the real tasks
+            self.set_variation(kwargs.pop("variation"), kwargs.pop("split", "test"))
         self.resets += 1
-        self._t = 0
-        if self._variation is None:
-            self.target = torch.rand(_DIM, generator=self._gen) * 2 - 1
+        self.t = 0
+        self.target = torch.zeros(_DIM)
+        if self.variation is None:
+            self.target[:2] = (torch.rand(2, generator=self._gen) * 2 - 1) * _REACH
             self._state = (torch.rand(_DIM, generator=self._gen) * 2 - 1) * 0.2
         else:
-            self.target = torch.full((_DIM,), (self._variation % 4) / 3 - 0.5)
-            self.target[0] = (self._variation // 4) / 3 - 0.5
+            self.target[:2] = torch.tensor(_grid(self.variation, self.split))
             self._state = torch.zeros(_DIM)
         if self.resets in self.fail_episodes:
             self.target = self.target + 100.0
@@ -135,14 +167,15 @@ class FakeReachEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.step_delay:
             time.sleep(self.step_delay)
-        self._t += 1
-        action = tensordict["action"].clamp(-_CAP, _CAP)
+        self.t += 1
+        action = tensordict["action"]
+        action = torch.where(action.isfinite(), action, torch.zeros_like(action)).clamp(-_CAP, _CAP)
         self._state = self._state + action
-        if self.nan_at is not None and (self.resets, self._t) == tuple(self.nan_at):
+        if self.nan_at is not None and (self.resets, self.t) == tuple(self.nan_at):
             self._state[2] = float("nan")
         dist = (self._state - self.target).abs().max()
-        success = bool(dist < 0.05)
-        done = success or self._t >= self.max_steps
+        success = bool(dist < 0.08)
+        done = success or self.t >= self.max_steps
         out = self._obs(success)
         out.update({"reward": torch.tensor([float(success)]), "done": torch.tensor([done]),
                     "terminated": torch.tensor([success])})
@@ -176,6 +209,9 @@ class FakeEncoder(nn.Module):
         name: encoder name (part of the fingerprint).
         delay: seconds to sleep per forward call (for kill tests).
         marker: file touched with the call count after every forward call.
+        spatial: instead of mean-pooling, return image channel 0's column and row means
+            (``embed_dim`` = 2 H; :class:`FakeReachEnv` draws its target there), so a policy on
+            these features can find the target.
 
     Attributes:
         calls: number of forward calls; frames: number of images encoded.
@@ -189,9 +225,10 @@ class FakeEncoder(nn.Module):
     trainable = False
 
     def __init__(self, embed_dim: int = 6, *, seed: int = 0, name: str = "fake_pool", delay: float = 0.0,
-                 marker: str | os.PathLike | None = None):
+                 marker: str | os.PathLike | None = None, spatial: bool = False):
         super().__init__()
         self.name = name
+        self.spatial = bool(spatial)
         self.embed_dim = int(embed_dim)
         self.proj = nn.Linear(3, self.embed_dim)
         with torch.no_grad():
@@ -199,7 +236,7 @@ class FakeEncoder(nn.Module):
             self.proj.weight.copy_(torch.randn(self.embed_dim, 3, generator=g))
             self.proj.bias.copy_(torch.randn(self.embed_dim, generator=g))
         self.requires_grad_(False)
-        self.fingerprint = hashlib.sha256(f"{name}|seed={seed}|mean-pool/255|D={embed_dim}".encode()).hexdigest()
+        self.fingerprint = hashlib.sha256(f"{name}|seed={seed}|{'profiles' if spatial else 'mean-pool'}/255|D={embed_dim}".encode()).hexdigest()
         self.delay = float(delay)
         self.marker = Path(marker) if marker is not None else None
         self.calls = 0
@@ -214,5 +251,11 @@ class FakeEncoder(nn.Module):
             time.sleep(self.delay)
         if self.marker is not None:
             self.marker.write_text(str(self.calls))
+        if self.spatial:
+            x = images[..., 0, :, :].float() / 255.0             # [...,H,W]
+            if 2 * x.shape[-1] != self.embed_dim:
+                raise ValueError(f"FakeEncoder(spatial=True, embed_dim={self.embed_dim}) needs {self.embed_dim // 2} px "
+                                 f"images, got {x.shape[-1]}")
+            return torch.cat([x.mean(-2), x.mean(-1)], dim=-1)    # [...,2H]
         pooled = images.float().mean(dim=(-1, -2)) / 255.0   # [...,3]
         return self.proj(pooled)                               # [...,D]

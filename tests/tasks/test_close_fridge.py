@@ -131,7 +131,7 @@ def test_door_stays_open_without_the_expert():
 
 
 def test_expert_16_variations_and_100_random_resets():  # ~6 s at 24 px: fast enough to always run
-    """The issue's thresholds: >= 15/16 variations and >= 90 of 100 random resets (seed 1; tests/test_tasks.py
+    """The issue's thresholds: >= 15/16 variations and >= 90 of 100 random resets (seed 1; tests/tasks/test_registry_and_adapters.py
     runs seed 0 through the torchrl env)."""
     core = _core(seed=0)
     policy = tasks.expert("close_fridge")(core)

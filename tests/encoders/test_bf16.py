@@ -12,10 +12,7 @@ import encoders.base as base
 from encoders import create_encoder, resolve_precision
 
 
-@pytest.fixture(autouse=True)
-def _offline(tmp_path, monkeypatch):
-    monkeypatch.setenv("MVP_TR_HOME", str(tmp_path / "cache"))
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+pytestmark = pytest.mark.usefixtures("private_cache")
 
 
 def _rel(a, b):

@@ -1,10 +1,12 @@
 """Policy, BC trainer, checkpoints, the evaluation protocol and the report, on a fast fake task."""
 
+import functools
 import json
 
 import pytest
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.envs import SerialEnv
 
 from mvp_tr.core import keys
 from mvp_tr.bc import BCConfig, flush_denormal, load_policy, load_policy_weights, train_bc
@@ -14,19 +16,27 @@ from mvp_tr.optim import param_groups
 from mvp_tr.policy import ControllerConfig, MVPController, controller_of, make_policy
 from mvp_tr.report import build_results, plot_success, write_report, write_results
 from mvp_tr.stats import mcnemar_exact, wilson_interval
-from tests.fake_task import PixelEncoder, PointExpert, PointReachEnv
+from mvp_tr.testing import FakeEncoder, FakeReachEnv, fake_expert
+
+
+SIZE = 16
+DIM = 2 * SIZE  # the spatial FakeEncoder's feature width
+
+
+def _encoder():
+    return FakeEncoder(embed_dim=DIM, spatial=True)
 
 
 def _demos(n=80, seed=0):
-    env = PointReachEnv(seed=seed)
-    eps = [env.rollout(env.max_steps, PointExpert(env), break_when_any_done=True) for _ in range(n)]
+    env = FakeReachEnv(image_size=SIZE, seed=seed)
+    eps = [env.rollout(env.max_steps, fake_expert(env), break_when_any_done=True) for _ in range(n)]
     return torch.cat(eps, 0)
 
 
 @pytest.fixture(scope="module")
 def demo_frames():
     frames = _demos()
-    enc = PixelEncoder()
+    enc = _encoder()
     frames[keys.feature_key("wrist")] = enc(frames[keys.image_key("wrist")])
     return frames
 
@@ -74,7 +84,7 @@ def test_train_bc_leaves_threads_denormal_mode_and_rng_as_it_found_them(demo_fra
     frames = demo_frames.select(keys.feature_key("wrist"), keys.STATE, keys.ACTION)[:128].contiguous()
     threads = torch.get_num_threads()
     inside = []
-    policy = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim))
+    policy = make_policy(ControllerConfig(feature_dim=DIM))
     controller_of(policy).register_forward_hook(
         lambda *_: inside.append((torch.get_num_threads(), _flushing(), torch.initial_seed())))
     try:
@@ -100,7 +110,7 @@ def test_train_bc_same_seed_same_policy(demo_frames):
     runs = []
     for _ in range(2):
         torch.manual_seed(0)
-        policy = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim))
+        policy = make_policy(ControllerConfig(feature_dim=DIM))
         torch.manual_seed(99)  # the caller's RNG state does not matter: train_bc seeds its own batch order
         runs.append((train_bc(policy, frames, BCConfig(epochs=3, batch_size=32, seed=1), progress=False).epoch_losses,
                      policy.state_dict()))
@@ -110,17 +120,31 @@ def test_train_bc_same_seed_same_policy(demo_frames):
 
 def test_bc_loss_falls_tenfold_and_policy_succeeds(demo_frames, tmp_path):
     torch.manual_seed(0)
-    policy = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim))
+    policy = make_policy(ControllerConfig(feature_dim=DIM))
     res = train_bc(policy, demo_frames, BCConfig(epochs=300, batch_size=64, warmup_epochs=10), out_dir=tmp_path,
                    progress=False)
     assert res.final_loss < res.first_loss / 10, res.epoch_losses[::10]
     assert (tmp_path / "policy.pt").exists()
     # evaluate: the frozen encoder runs in front of the trained controller
-    enc = TensorDictModule(PixelEncoder(), in_keys=[keys.image_key("wrist")], out_keys=[keys.feature_key("wrist")])
-    trials = evaluate_protocol(PointReachEnv(seed=1), {"bc": Contender(TensorDictSequential(enc, policy))},
-                               variations=16, seed=3, progress=False)
+    enc = TensorDictModule(_encoder(), in_keys=[keys.image_key("wrist")], out_keys=[keys.feature_key("wrist")])
+    contenders = {"bc": Contender(TensorDictSequential(enc, policy)), "zero": Contender(_Zero())}
+    trials = evaluate_protocol(FakeReachEnv(image_size=SIZE, seed=1), contenders, variations=16, seed=3, progress=False)
     assert [t.variation for t in trials["bc"]] == list(range(16))
     assert sum(t.success for t in trials["bc"]) >= 13
+    # N envs at once (3 workers: blocks of 3, a short last one) give the same trials, model by model per block
+    batched = SerialEnv(3, functools.partial(FakeReachEnv, image_size=SIZE, seed=1))
+    again = evaluate_protocol(batched, contenders, variations=16, seed=3, progress=False)
+    for alias in contenders:
+        assert [(t.variation, t.success, t.steps) for t in again[alias]] == \
+            [(t.variation, t.success, t.steps) for t in trials[alias]]
+    assert not any(t.success for t in again["zero"]) and {t.steps for t in again["zero"]} == {10}
+    assert all(v is None for v in batched.variation)  # training resets restored on every worker
+
+
+class _Zero(torch.nn.Module):
+    def forward(self, td):
+        td["action"] = torch.zeros(td.batch_size + (8,))
+        return td
 
 
 class _Recorder(torch.nn.Module):
@@ -138,7 +162,7 @@ class _Recorder(torch.nn.Module):
 
 
 def test_protocol_runs_all_models_per_variation_from_the_same_start():
-    env, log = PointReachEnv(max_steps=3), []
+    env, log = FakeReachEnv(max_steps=3), []
     contenders = {n: Contender(_Recorder(n, log, env)) for n in ("a", "b", "c")}
     out = evaluate_protocol(env, contenders, variations=4, seed=7, progress=False)
     assert [(n, v) for n, v, _, _ in log] == [(n, k) for k in range(4) for n in ("a", "b", "c")]
@@ -146,7 +170,7 @@ def test_protocol_runs_all_models_per_variation_from_the_same_start():
         same = [e for e in log if e[1] == k]
         assert all(torch.equal(same[0][2], e[2]) and torch.equal(same[0][3], e[3]) for e in same)
     assert all(len(v) == 4 and not any(t.success for t in v) for v in out.values())
-    assert env._variation is None  # training resets restored afterwards
+    assert env.variation is None  # training resets restored afterwards
     with pytest.raises(ValueError, match="variations must be an integer in \\[1, 16\\]"):
         evaluate_protocol(env, contenders, variations=17, progress=False)
     with pytest.raises(ValueError, match="variations"):
@@ -174,12 +198,12 @@ def test_report_files(tmp_path):
 
 
 def test_checkpoint_round_trip_and_wrong_architecture(demo_frames, tmp_path):
-    policy = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim))
+    policy = make_policy(ControllerConfig(feature_dim=DIM))
     train_bc(policy, demo_frames, BCConfig(epochs=2), out_dir=tmp_path, progress=False)
     again = load_policy(tmp_path / "policy.pt")
     td = demo_frames[:5].select(keys.feature_key("wrist"), keys.STATE)
     torch.testing.assert_close(again(td.clone())["action"], policy(td.clone())["action"])
-    other = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim, hidden=[512, 256, 128]))
+    other = make_policy(ControllerConfig(feature_dim=DIM, hidden=[512, 256, 128]))
     with pytest.raises(CheckpointError, match="another architecture"):
         load_policy_weights(other, tmp_path / "policy.pt")
     atomic_save({"model": {}}, tmp_path / "junk.pt")
@@ -191,7 +215,7 @@ def test_feature_standardisation_statistics_switch_and_old_checkpoints(demo_fram
     fk = keys.feature_key("wrist")
     frames = demo_frames.clone()
     frames[fk] = 50.0 + 0.01 * frames[fk]  # a large shared offset, small frame-to-frame variation
-    policy = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim))  # on by default
+    policy = make_policy(ControllerConfig(feature_dim=DIM))  # on by default
     c = policy.module
     assert c.cfg.normalize_features
     res = train_bc(policy, frames, BCConfig(epochs=30, batch_size=64, warmup_epochs=2), out_dir=tmp_path,
@@ -207,7 +231,7 @@ def test_feature_standardisation_statistics_switch_and_old_checkpoints(demo_fram
     torch.testing.assert_close(policy(td.clone())["action"], manual * c.action_scale + c.action_loc)
     torch.testing.assert_close(load_policy(tmp_path / "policy.pt")(td.clone())["action"], policy(td.clone())["action"])
     # the same data with raw features (MVP) learns far less in the same epochs
-    raw = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim, normalize_features=False))
+    raw = make_policy(ControllerConfig(feature_dim=DIM, normalize_features=False))
     assert "feature_loc" not in raw.module.state_dict()
     res_raw = train_bc(raw, frames, BCConfig(epochs=30, batch_size=64, warmup_epochs=2), progress=False)
     assert res.final_loss < 0.3 * res_raw.final_loss, (res.final_loss, res_raw.final_loss)  # measured 0.05x
@@ -218,10 +242,10 @@ def test_feature_standardisation_statistics_switch_and_old_checkpoints(demo_fram
     atomic_save(ck, tmp_path / "old.pt")
     old = load_policy(tmp_path / "old.pt")
     assert not old.module.cfg.normalize_features
-    load_policy_weights(make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim, normalize_features=False)),
+    load_policy_weights(make_policy(ControllerConfig(feature_dim=DIM, normalize_features=False)),
                         tmp_path / "old.pt")
     # an encoder inside the policy (end to end) has no fixed features: make_policy turns it off
-    e2e = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim), encoder=PixelEncoder())
+    e2e = make_policy(ControllerConfig(feature_dim=DIM), encoder=_encoder())
     assert not controller_of(e2e).cfg.normalize_features
     with pytest.raises(ValueError, match="needs the training features"):
         c.set_statistics(frames[keys.STATE], frames[keys.ACTION])
@@ -235,7 +259,7 @@ def test_feature_standardisation_statistics_switch_and_old_checkpoints(demo_fram
 
 
 def test_bc_rejects_nan_and_missing_keys(demo_frames):
-    policy = make_policy(ControllerConfig(feature_dim=PixelEncoder.embed_dim))
+    policy = make_policy(ControllerConfig(feature_dim=DIM))
     with pytest.raises(KeyError, match="lacks"):
         train_bc(policy, demo_frames.exclude(keys.feature_key("wrist")), BCConfig(epochs=1), progress=False)
     bad = demo_frames.select(keys.feature_key("wrist"), keys.STATE, keys.ACTION).contiguous()

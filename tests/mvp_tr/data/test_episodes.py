@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import pickle
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -14,7 +15,7 @@ from tensordict import MemoryMappedTensor, TensorDict
 
 from mvp_tr.core import keys as K
 from mvp_tr.data import EpisodeDataset, EpisodeRejected, EpisodeWriter, collect_demos
-from mvp_tr.data.testing import FakeReachEnv, fake_expert
+from mvp_tr.testing import FakeReachEnv, fake_expert
 
 CAMS = ("wrist", "table")
 
@@ -79,7 +80,7 @@ def test_frames_gather_and_fingerprint(tmp_path):
     assert f[K.EPISODE].tolist() == [0] * lengths[0] + [1] * lengths[1]
     assert f[K.STEP].tolist() == list(range(lengths[0])) + list(range(lengths[1]))
     assert torch.equal(f[K.ACTION], torch.cat([e[K.ACTION] for e in eps[:2]]))
-    idx = torch.tensor([lengths[0] + 1, 0, lengths[0] - 1, 2])
+    idx = torch.tensor([sum(lengths) - 1, 0, lengths[0] - 1, lengths[0]])  # any order, across episodes
     g = ds.gather(idx, keys=[K.image_key("wrist"), K.ACTION])
     assert torch.equal(g[K.ACTION], f[K.ACTION][idx]) and torch.equal(g[K.EPISODE], f[K.EPISODE][idx])
     assert torch.equal(g[K.image_key("wrist")], ds.frames(keys=[K.image_key("wrist")])[K.image_key("wrist")][idx])
@@ -142,13 +143,12 @@ def test_bit_flip_quarantines_that_episode_only(tmp_path, caplog):
     assert EpisodeDataset(tmp_path).episode_ids == [0, 1, 2]
 
 
-def test_pickle_or_unknown_files_are_refused(tmp_path, caplog):
+def test_pickle_or_unknown_files_are_refused(tmp_path, caplog, malicious):
     write(tmp_path, rollouts(2))
-    marker = tmp_path / "pwned"
-    (tmp_path / "episode_000000" / "data" / "evil.pkl").write_bytes(b"not even opened")
+    (tmp_path / "episode_000000" / "data" / "evil.pkl").write_bytes(pickle.dumps(malicious.payload))
     with caplog.at_level(logging.WARNING, logger="mvp_tr.data.episodes"):
         ds = EpisodeDataset(tmp_path, verify=False)
-    assert len(ds) == 1 and not marker.exists()
+    assert len(ds) == 1 and not malicious.fired
     assert any("evil.pkl" in r.message and "no pickle" in r.message for r in caplog.records)
 
 

@@ -3,12 +3,7 @@
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
-import sys
 import textwrap
-import time
-from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -17,9 +12,9 @@ import torch
 
 from mvp_tr.core import keys as K
 from mvp_tr.data import EpisodeWriter, cached_features, collect_demos
-from mvp_tr.data.testing import FakeEncoder, FakeReachEnv, fake_expert
+from mvp_tr.testing import FakeEncoder, FakeReachEnv, fake_expert
+from tests import sigkill_when
 
-REPO = Path(__file__).resolve().parents[1]
 FK = K.feature_key("wrist")
 
 
@@ -106,7 +101,7 @@ def test_failed_computation_leaves_nothing(dataset, tmp_path):
 KILLED = textwrap.dedent("""
     import sys
     from mvp_tr.data import EpisodeDataset, cached_features
-    from mvp_tr.data.testing import FakeEncoder
+    from mvp_tr.testing import FakeEncoder
     enc = FakeEncoder(embed_dim=5, delay=0.5, marker=sys.argv[3])
     cached_features(EpisodeDataset(sys.argv[1]), enc, cache_root=sys.argv[2], batch_size=2, progress=False)
 """)
@@ -114,23 +109,8 @@ KILLED = textwrap.dedent("""
 
 def test_killed_cache_write_is_never_reused(dataset, tmp_path):
     cache, marker = tmp_path / "cache", tmp_path / "calls"
-    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-    proc = subprocess.Popen([sys.executable, "-c", KILLED, str(dataset.root), str(cache), str(marker)],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + 90
-        while not (marker.exists() and marker.read_text().strip() not in ("", "1")):
-            if proc.poll() is not None:
-                pytest.fail(f"worker exited early ({proc.returncode}): {proc.stdout.read().decode()[-2000:]}")
-            if time.monotonic() > deadline:
-                pytest.fail("worker never started encoding")
-            time.sleep(0.01)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    sigkill_when(KILLED, dataset.root, cache, marker, what="encoding",
+                 ready=lambda: marker.exists() and marker.read_text().strip() not in ("", "1"))
     leftovers = [p for p in cache.iterdir() if p.is_dir()]
     assert len(leftovers) == 1 and leftovers[0].name.startswith(".tmp-")   # only the unpublished one
     enc = FakeEncoder(embed_dim=5)

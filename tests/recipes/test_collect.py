@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -14,8 +13,8 @@ from hydra import compose, initialize_config_dir
 
 from mvp_tr.core import keys as K
 from mvp_tr.data import EpisodeDataset, demo_dir
+from tests import ROOT as REPO
 
-REPO = Path(__file__).resolve().parents[1]
 CONF = str(REPO / "recipes" / "conf")
 
 

@@ -10,8 +10,8 @@ import pytest
 
 from mvp_tr.core.errors import UserError
 from mvp_tr.pipeline import preflight, resolve_encoders, run_compare
+from tests import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _compare(*overrides, cwd, env=None):
@@ -68,13 +68,14 @@ def test_compare_reuses_demos_and_feature_cache(tiny_run, tmp_path):
 def test_compare_val_split_is_recorded_and_says_so(tiny_run, tmp_path):
     run_dir, _ = tiny_run
     run = tmp_path / "val"
-    out = _compare("task=reach_block", "encoders=[mae_vit_tiny:random]", "demos=2", "split=val", "seed=1",
-                   "bc.epochs=2", "progress=false", f"data_root={run_dir.parent / 'data'}", f"hydra.run.dir={run}",
-                   cwd=ROOT)
+    # two simulator workers (eval_envs=2): variations 0-1, then 2 alone
+    out = _compare("task=reach_block", "encoders=[mae_vit_tiny:random]", "demos=2", "split=val", "variations=3",
+                   "eval_envs=2", "seed=1", "bc.epochs=2", "progress=false", f"data_root={run_dir.parent / 'data'}",
+                   f"hydra.run.dir={run}", cwd=ROOT)
     assert out.returncode == 0, out.stderr[-3000:]
     res = json.loads((run / "results.json").read_text())
-    assert res["split"] == "val" and res["variations"] == 9  # variations=null: all of the split
-    assert len(res["encoders"]["mae_vit_tiny:random"]["successes"]) == 9
+    assert res["split"] == "val" and res["variations"] == 3 and res["eval_envs"] == 2
+    assert len(res["encoders"]["mae_vit_tiny:random"]["successes"]) == 3
     report = (run / "report.md").read_text().splitlines()
     assert report[2].startswith("> **VALIDATION SPLIT** (9 fixed positions off the test grid, variation ids 16-24)")
     assert "VALIDATION SPLIT" in out.stdout and "not test results" in out.stdout

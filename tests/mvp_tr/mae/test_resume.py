@@ -8,31 +8,21 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from PIL import Image
 
 from mvp_tr.core.checkpoint import CheckpointError, safe_load
 from mvp_tr.mae.checkpoints import CheckpointManager, ResumeConfigWarning
 from mvp_tr.mae.data import DataConfig
 from mvp_tr.mae.engine import NonFiniteLossError, PretrainConfig, pretrain
 from mvp_tr.mae.model import MAEConfig, MaskedAutoencoder
+from tests import ROOT as REPO, sigkill_when
 
-REPO = Path(__file__).resolve().parents[1]
 TINY = dict(arch="custom", img_size=32, patch_size=8, embed_dim=32, depth=2, num_heads=2,
             decoder_embed_dim=32, decoder_depth=1, decoder_num_heads=2)
-
-
-def image_folder(root: Path, n: int = 24) -> Path:
-    rng = np.random.default_rng(0)
-    root.mkdir(parents=True, exist_ok=True)
-    for i in range(n):
-        Image.fromarray(rng.integers(0, 255, (40, 44, 3), dtype=np.uint8)).save(root / f"{i:03d}.png")
-    return root
 
 
 def tiny_cfg(data_root: Path, **kw) -> PretrainConfig:
@@ -95,7 +85,7 @@ def run_child_killed(data: Path, run: Path, cfg_kw: dict, kill_at: int) -> None:
 @pytest.mark.parametrize("checkpoint_every,kill_at,num_workers,amp", [(2, 5, 0, "fp32"), (3, 5, 1, "fp32"),
                                                                       (2, 5, 0, "auto")],
                          ids=["mid_epoch", "epoch_boundary", "mid_epoch_amp_auto"])
-def test_c1_sigkill_then_resume_equals_uninterrupted(tmp_path, det_torch, checkpoint_every, kill_at, num_workers, amp):
+def test_c1_sigkill_then_resume_equals_uninterrupted(tmp_path, det_torch, checkpoint_every, kill_at, num_workers, amp, image_folder):
     # amp=auto is bf16 autocast on a CPU with AMX / AVX512-BF16 (the recipe's default there), else fp32
     data = image_folder(tmp_path / "imgs")
     kw = dict(checkpoint_every=checkpoint_every, amp=amp)
@@ -127,7 +117,7 @@ def test_c1_sigkill_then_resume_equals_uninterrupted(tmp_path, det_torch, checkp
     assert max((a[k] - fresh[k]).abs().max().item() for k in a) > 1e-3
 
 
-def test_pretrain_gives_back_threads_determinism_and_rng(tmp_path, monkeypatch):
+def test_pretrain_gives_back_threads_determinism_and_rng(tmp_path, monkeypatch, image_folder):
     """No hidden process state: one thread, deterministic algorithms and the seeded RNGs last only while
     pretrain runs (fresh, resumed or failing); glibc's allocator setting is the recipes' entry points' job."""
     import mvp_tr.core.runtime as runtime
@@ -182,24 +172,13 @@ SLOW_SAVE = textwrap.dedent("""
 """)
 
 
-def test_c2_sigkill_during_checkpoint_write_keeps_previous(tmp_path, det_torch):
+def test_c2_sigkill_during_checkpoint_write_keeps_previous(tmp_path, det_torch, image_folder):
     data = image_folder(tmp_path / "imgs")
     run = tmp_path / "run"
     pretrain(tiny_cfg(data, max_steps=4), run, echo=quiet)
     before = CheckpointManager(run / "checkpoints").list()
     assert [p.name for p in before] == ["checkpoint-00000002.pth", "checkpoint-00000004.pth"]
-    child = subprocess.Popen([sys.executable, "-c", SLOW_SAVE, str(run)], env={**os.environ, "PYTHONPATH": str(REPO)},
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
-        deadline = time.time() + 120
-        while not (run / "writing").exists():
-            assert child.poll() is None and time.time() < deadline, child.stderr.read().decode()[-2000:]
-            time.sleep(0.1)
-        child.send_signal(signal.SIGKILL)
-        child.wait(30)
-    finally:
-        if child.poll() is None:
-            child.kill()
+    sigkill_when(SLOW_SAVE, run, ready=(run / "writing").exists, what="the checkpoint write", timeout=120)
     tmp_files = [p.name for p in (run / "checkpoints").iterdir() if p.name.endswith(".tmp")]
     assert tmp_files, "the interrupted write should have left its temporary file"
     manager = CheckpointManager(run / "checkpoints")
@@ -210,7 +189,7 @@ def test_c2_sigkill_during_checkpoint_write_keeps_previous(tmp_path, det_torch):
     assert res["resumed_from"] == before[-1] and res["steps"] == 9 and len(manager.list()) >= 2
 
 
-def test_c6_nonfinite_loss_skips_step_and_stops_without_nan_checkpoint(tmp_path, det_torch, monkeypatch):
+def test_c6_nonfinite_loss_skips_step_and_stops_without_nan_checkpoint(tmp_path, det_torch, monkeypatch, image_folder):
     data = image_folder(tmp_path / "imgs")
     real = MaskedAutoencoder.forward_loss
     calls = {"n": 0}
@@ -245,7 +224,7 @@ def test_c6_nonfinite_loss_skips_step_and_stops_without_nan_checkpoint(tmp_path,
     assert not all(torch.equal(snaps[3][0][k], snaps[4][0][k]) for k in snaps[3][0])
 
 
-def test_c8_corrupt_checkpoints_named_and_refused(tmp_path, det_torch):
+def test_c8_corrupt_checkpoints_named_and_refused(tmp_path, det_torch, image_folder):
     data = image_folder(tmp_path / "imgs")
     run = tmp_path / "run"
     pretrain(tiny_cfg(data, max_steps=6, keep_checkpoints=3), run, echo=quiet)
@@ -268,7 +247,7 @@ def test_c8_corrupt_checkpoints_named_and_refused(tmp_path, det_torch):
         m.resolve(str(safe))
 
 
-def test_c9_resume_with_changed_batch_size_warns_and_lists_changes(tmp_path, det_torch):
+def test_c9_resume_with_changed_batch_size_warns_and_lists_changes(tmp_path, det_torch, image_folder):
     data = image_folder(tmp_path / "imgs")
     run = tmp_path / "run"
     pretrain(tiny_cfg(data, max_steps=2), run, echo=quiet)
@@ -304,7 +283,7 @@ def test_c10_failed_save_does_not_prune(tmp_path, monkeypatch):
         m.save({**state, "model": {"w": torch.tensor([float("nan")])}}, 4)
 
 
-def test_d4_skip_fraction_aborts_training_with_summary(tmp_path):
+def test_d4_skip_fraction_aborts_training_with_summary(tmp_path, image_folder):
     from mvp_tr.mae.data import BadDataError
 
     data = image_folder(tmp_path / "imgs", n=20)

@@ -17,20 +17,12 @@ from mvp_tr.mae.data import DataConfig
 from mvp_tr.mae.engine import PretrainConfig, pretrain, resolve_amp
 from mvp_tr.mae.model import MAEConfig
 from mvp_tr.mae.recon import normalise
+from tests import ROOT as REPO
 
-REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "recipes" / "conf"
 TINY_OVERRIDES = ["model.arch=custom", "model.img_size=32", "model.patch_size=8", "model.embed_dim=32",
                   "model.depth=2", "model.num_heads=2", "model.decoder_embed_dim=32", "model.decoder_depth=1",
                   "model.decoder_num_heads=2"]
-
-
-def image_folder(root: Path, n: int, size=(40, 44)) -> Path:
-    rng = np.random.default_rng(1)
-    root.mkdir(parents=True, exist_ok=True)
-    for i in range(n):
-        Image.fromarray(rng.integers(0, 255, (*size, 3), dtype=np.uint8)).save(root / f"{i:03d}.jpg")
-    return root
 
 
 def run_env() -> dict:
@@ -71,12 +63,12 @@ def test_embedded_default_is_small_and_recorded():
     assert cfg.time_limit_min == 9.0 and general.time_limit_min is None and general.blr == 1.5e-4
 
 
-def test_recipe_with_required_overrides_exports_loadable_encoder(tmp_path):
+def test_recipe_with_required_overrides_exports_loadable_encoder(tmp_path, image_folder):
     """The issue's override set on a ViT-tiny at 224 px, then create_encoder / timm load it strictly."""
     pytest.importorskip("encoders.mae", reason="encoders/ (the mae family) is not in this tree yet")
     from encoders import create_encoder
 
-    data = image_folder(tmp_path / "imgs", 4, size=(230, 240))
+    data = image_folder(tmp_path / "imgs", 4, size=(230, 240), ext="jpg")
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "recipes.pretrain", "model=vit_tiny", f"data.root={data}", "epochs=1", "batch_size=2",
            "seed=0", "checkpoint_every=1", "resume=auto", f"hydra.run.dir={run}", "data.num_workers=0",
@@ -116,8 +108,8 @@ def test_recipe_with_required_overrides_exports_loadable_encoder(tmp_path):
         torch.testing.assert_close(vit.eval()(normalise(x)), want, atol=1e-5, rtol=1e-5)
 
 
-def test_small_input_export_records_img_size_and_pos_embed(tmp_path):
-    data = image_folder(tmp_path / "imgs", 8)
+def test_small_input_export_records_img_size_and_pos_embed(tmp_path, image_folder):
+    data = image_folder(tmp_path / "imgs", 8, ext="jpg")
     cfg = PretrainConfig(model=MAEConfig(arch="custom", img_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2,
                                          decoder_embed_dim=32, decoder_depth=1, decoder_num_heads=2),
                          data=DataConfig(root=str(data), num_workers=0), epochs=2, batch_size=4, amp="fp32",
@@ -151,8 +143,8 @@ def test_reconstruction_picture_is_seeded_and_leaves_the_rng_alone(tmp_path):
         assert grey.sum() == 12  # mask_ratio 0.75 of 16 patches
 
 
-def test_ddp_two_cpu_processes(tmp_path):
-    data = image_folder(tmp_path / "imgs", 16)
+def test_ddp_two_cpu_processes(tmp_path, image_folder):
+    data = image_folder(tmp_path / "imgs", 16, ext="jpg")
     run = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m",
            "recipes.pretrain", *TINY_OVERRIDES, f"data.root={data}", "data.num_workers=0", "epochs=2",
@@ -196,14 +188,14 @@ def test_embedded_encoder_path_builds_once_and_caches(monkeypatch):
     assert mae_pkg.embedded_encoder_path(progress=False) == path
 
 
-def test_small_input_vit_tiny_export_loads_into_mae_vit_tiny_at_its_size(tmp_path):
+def test_small_input_vit_tiny_export_loads_into_mae_vit_tiny_at_its_size(tmp_path, image_folder):
     """The embedded default's shape (ViT-tiny/16 at 112 px): create_encoder builds it at the declared size."""
     pytest.importorskip("encoders.mae", reason="encoders/ (the mae family) is not in this tree yet")
     from encoders import create_encoder
     from mvp_tr.mae.engine import embedded_model_config
     from mvp_tr.mae.model import MaskedAutoencoder
 
-    data = image_folder(tmp_path / "imgs", 8, size=(120, 128))
+    data = image_folder(tmp_path / "imgs", 8, size=(120, 128), ext="jpg")
     model = embedded_model_config()
     cfg = PretrainConfig(model=model, data=DataConfig(root=str(data), num_workers=0), epochs=1, batch_size=4,
                          amp="fp32", logger="none", progress=False, vis_images=0)
@@ -219,9 +211,9 @@ def test_small_input_vit_tiny_export_loads_into_mae_vit_tiny_at_its_size(tmp_pat
     torch.testing.assert_close(enc(x), want, atol=1e-5, rtol=1e-5)
 
 
-def test_bf16_loss_curve_follows_fp32(tmp_path):
+def test_bf16_loss_curve_follows_fp32(tmp_path, image_folder):
     # "the loss curve matching fp32 within noise": bf16 autocast against fp32, same seed, data and schedule
-    data = image_folder(tmp_path / "imgs", 64, size=(32, 32))
+    data = image_folder(tmp_path / "imgs", 64, size=(32, 32), ext="jpg")
     curves = {}
     for amp in ("fp32", "bf16"):
         cfg = PretrainConfig(model=MAEConfig(arch="custom", img_size=32, patch_size=8, embed_dim=64, depth=2,

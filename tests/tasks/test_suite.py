@@ -20,6 +20,8 @@ from torchrl.envs.utils import check_env_specs
 
 import tasks
 from mvp_tr.core import keys
+from mvp_tr.evaluate import Contender, evaluate_protocol
+from tasks.envs.expert_actions import copy_expert_action
 from tasks.robots import menagerie
 
 CAMERA_SETS = [("wrist",), ("table",), ("wrist", "table")]
@@ -221,8 +223,37 @@ def _parallel_run(name, **kwargs):
         env.close()
 
 
-def test_make_env_num_envs_two_workers_close_fridge():  # ~10 s: two spawned workers
+class _CopyExpert(torch.nn.Module):
+    def forward(self, td):
+        return copy_expert_action(td)
+
+
+def test_make_env_num_envs_two_workers_and_batched_evaluation():  # ~20 s: two spawned workers
+    """make_env(num_envs=2) passes check_env_specs; evaluate_protocol on it runs blocks of 2 variations per
+    model (reset(variation=k) per worker) with the same successes and episode lengths as one env, on both
+    splits; the workers' variations persist until evaluation restores random resets."""
     _parallel_run("close_fridge", cameras=("wrist", "table"))
+    single = tasks.make_env("reach_block", image_size=24, seed=0, expert_actions=True)
+    batched = tasks.make_env("reach_block", num_envs=2, image_size=24, seed=0, expert_actions=True)
+    try:
+        models = {"expert": Contender(_CopyExpert()), "again": Contender(_CopyExpert())}
+        for split, n in (("test", 5), ("val", 3)):
+            ref = evaluate_protocol(single, models, variations=n, split=split, progress=False)
+            got = evaluate_protocol(batched, models, variations=n, split=split, progress=False)
+            for alias in models:
+                assert [(t.variation, t.success, t.steps) for t in got[alias]] == \
+                    [(t.variation, t.success, t.steps) for t in ref[alias]]
+                assert all(t.success for t in got[alias]) and {t.split for t in got[alias]} == {split}
+        td = batched.reset(list_of_kwargs=[{"variation": 3}, {"variation": 1, "split": "val"}])
+        assert td["variation"].flatten().tolist() == [3, keys.variation_id(1, "val")]
+        assert batched.reset()["variation"].flatten().tolist() == [3, keys.variation_id(1, "val")]  # it persists
+        evaluate_protocol(batched, models, variations=1, progress=False)
+        assert batched.reset()["variation"].flatten().tolist() == [keys.RANDOM_VARIATION] * 2
+        with pytest.raises(TypeError, match="unexpected keyword arguments \\['colour'\\]"):
+            single.reset(colour="red")
+    finally:
+        single.close()
+        batched.close()
 
 
 def test_make_env_num_envs_rejects_bad_counts_and_options_before_spawning():

@@ -1,7 +1,7 @@
 """EncoderTransform against torchrl's transform test contract (TransformBase), on CPU.
 
-A tiny torchrl-native env of our own emits random uint8 frames at ("observation", "image",
-"wrist"), so these tests depend on nothing but encoders/ and the base keys.
+The project's fake task (``mvp_tr.testing.FakeReachEnv``) emits uint8 frames at ("observation",
+"image", "wrist"), so these tests need no simulator.
 """
 
 from __future__ import annotations
@@ -10,57 +10,21 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torchrl.data import Bounded, Categorical, Composite, LazyTensorStorage, ReplayBuffer, Unbounded
-from torchrl.envs import Compose, EnvBase, ParallelEnv, SerialEnv, TransformedEnv, UnsqueezeTransform
+from torchrl.data import LazyTensorStorage, ReplayBuffer, Unbounded
+from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv, UnsqueezeTransform
 from torchrl.envs.utils import check_env_specs
 
 from encoders import EncoderTransform, create_encoder
 from mvp_tr.core.keys import STATE, feature_key, image_key, next_key
+from mvp_tr.testing import FakeReachEnv
 
 IMG, FEAT = image_key("wrist"), feature_key("wrist")
-H, W = 24, 32
+H, W = 24, 32  # the env's frames are H x H; direct calls also use H x W
 
 
-class ImageEnv(EnvBase):
-    """Random uint8 wrist frames [3, H, W] and an 8-d state; episodes end after ``max_steps``."""
-
-    def __init__(self, max_steps: int = 4, seed: int = 0):
-        super().__init__(batch_size=torch.Size([]))
-        obs = Composite()
-        obs[IMG] = Bounded(0, 255, (3, H, W), dtype=torch.uint8)
-        obs[STATE] = Unbounded((8,))
-        obs["steps"] = Unbounded((1,), dtype=torch.int64)
-        self.observation_spec = obs
-        self.action_spec = Bounded(-1.0, 1.0, (8,))
-        self.reward_spec = Unbounded((1,))
-        self.full_done_spec = Composite(done=Categorical(2, (1,), dtype=torch.bool),
-                                        terminated=Categorical(2, (1,), dtype=torch.bool))
-        self.max_steps = max_steps
-        self._set_seed(seed)
-
-    def _obs(self, steps: int) -> TensorDict:
-        td = TensorDict({"steps": torch.tensor([steps])}, [])
-        td[IMG] = torch.randint(0, 256, (3, H, W), dtype=torch.uint8, generator=self.rng)
-        td[STATE] = torch.randn(8, generator=self.rng)
-        return td
-
-    def _reset(self, tensordict=None, **kwargs):
-        td = self._obs(0)
-        td["done"] = torch.zeros(1, dtype=torch.bool)
-        td["terminated"] = torch.zeros(1, dtype=torch.bool)
-        return td
-
-    def _step(self, tensordict):
-        steps = int(tensordict["steps"].item()) + 1
-        td = self._obs(steps)
-        done = torch.tensor([steps >= self.max_steps])
-        td["done"], td["terminated"] = done, done.clone()
-        td["reward"] = torch.zeros(1)
-        return td
-
-    def _set_seed(self, seed):
-        self.rng = torch.Generator().manual_seed(int(seed or 0))
-        return seed
+def ImageEnv():
+    """The project's fake task (uint8 frames at ("observation", "image", "wrist"), an 8-d state), H px."""
+    return FakeReachEnv(image_size=H, max_steps=4)
 
 
 def _encoder(name="scratch_convnet", **kw):

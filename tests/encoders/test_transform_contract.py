@@ -138,12 +138,15 @@ def test_serial_trans_env_check(enc):
 
 @pytest.mark.slow
 def test_parallel_trans_env_check(enc):
-    env = ParallelEnv(2, _mock_env_transformed, mp_start_method="spawn")
+    _check_two_env_batch(ParallelEnv(2, _mock_env_transformed, mp_start_method="spawn"), enc)
+
+
+def _check_two_env_batch(env, enc):
+    """specs, the image key gone, and (the workers' encoders come from the same seed) the features of here."""
     try:
         check_env_specs(env)
         r = env.rollout(2)
         assert r["vec"].shape == (2, 2, D) and "pixels" not in r.keys()
-        # the workers' encoders are built from the same seed: the same features as here
         torch.testing.assert_close(r["next", "vec"], enc(_uint8_chw(r["next", "pixels_orig"])), rtol=0, atol=1e-5)
     finally:
         env.close()
@@ -160,14 +163,8 @@ def test_trans_serial_env_check(enc):
 @CLIPPED
 @pytest.mark.slow
 def test_trans_parallel_env_check(enc):
-    env = TransformedEnv(ParallelEnv(2, DiscreteActionConvMockEnvNumpy, mp_start_method="spawn"), _transform(enc))
-    try:
-        check_env_specs(env)
-        r = env.rollout(2)
-        assert r["vec"].shape == (2, 2, D) and "pixels" not in r.keys()
-        torch.testing.assert_close(r["next", "vec"], enc(_uint8_chw(r["next", "pixels_orig"])), rtol=0, atol=1e-5)
-    finally:
-        env.close()
+    _check_two_env_batch(TransformedEnv(ParallelEnv(2, DiscreteActionConvMockEnvNumpy, mp_start_method="spawn"),
+                                        _transform(enc)), enc)
 
 
 @CLIPPED

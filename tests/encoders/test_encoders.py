@@ -18,10 +18,7 @@ def _imgs(n=2, h=60, w=80, seed=0):
     return torch.randint(0, 256, (n, 3, h, w), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed))
 
 
-@pytest.fixture(autouse=True)
-def _private_cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("MVP_TR_HOME", str(tmp_path / "cache"))
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+pytestmark = pytest.mark.usefixtures("private_cache")
 
 
 def _timm_ref(name, seed=0, **kw):
@@ -221,25 +218,16 @@ def test_12_vs_6_heads_trap_is_caught(tmp_path):
     assert "my 12-head ViT-S" in enc.weights_description
 
 
-class _Evil:
-    def __init__(self, marker):
-        self.marker = marker
-
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
-
-
-def test_malicious_pickle_refused_and_side_effect_never_happens(tmp_path):
-    marker = tmp_path / "pwned"
+def test_malicious_pickle_refused_and_side_effect_never_happens(tmp_path, malicious):
     path = tmp_path / "evil.pth"
     with open(path, "wb") as f:
-        pickle.dump({"model": _Evil(str(marker))}, f)
+        pickle.dump({"model": malicious.payload}, f)
     torch_path = tmp_path / "evil_torch.pth"
-    torch.save({"model": {"w": _Evil(str(marker))}}, torch_path)
+    torch.save({"model": {"w": malicious.payload}}, torch_path)
     for p in (path, torch_path):
         with pytest.raises(CheckpointError, match=rf"{p.name}.*refused for safety|{p.name}.*not a torch"):
             create_encoder("mae_vit_tiny", weights=p)
-    assert not marker.exists()
+    assert not malicious.fired
     # through the published path too: a recorded hash does not make it loadable
     from encoders.weights import published_cache_path
 
@@ -249,7 +237,7 @@ def test_malicious_pickle_refused_and_side_effect_never_happens(tmp_path):
     record_sha256(cfg.file, sha256_file(dest))
     with pytest.raises(CheckpointError, match="refused for safety"):
         create_encoder("mae_vit_small.mvp_hoi", weights="published")
-    assert not marker.exists()
+    assert not malicious.fired
 
 
 def test_truncated_zero_length_and_wrong_hash_rejected(tmp_path, monkeypatch):

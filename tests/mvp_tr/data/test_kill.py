@@ -5,10 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import textwrap
-import time
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -17,9 +14,9 @@ import pytest
 import torch
 
 from mvp_tr.data import EpisodeDataset, EpisodeWriter
-from mvp_tr.data.testing import FakeReachEnv, fake_expert
+from mvp_tr.testing import FakeReachEnv, fake_expert
+from tests import sigkill_when
 
-REPO = Path(__file__).resolve().parents[1]
 K_DONE = 2
 
 # The recorder writes K_DONE episodes, then starts episode K_DONE and stalls in it: either in the
@@ -28,7 +25,7 @@ RECORDER = textwrap.dedent("""
     import sys, time
     from pathlib import Path
     from mvp_tr.data import episodes, writer
-    from mvp_tr.data.testing import FakeReachEnv, fake_expert
+    from mvp_tr.testing import FakeReachEnv, fake_expert
     root, marker, k, phase = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
     env = FakeReachEnv(image_size=8, marker=marker if phase == "rollout" else None)
     if phase == "write":
@@ -61,24 +58,9 @@ def _mid_episode(marker: Path, phase: str) -> bool:
 @pytest.mark.parametrize("phase", ["rollout", "write"])
 def test_sigkill_mid_episode_leaves_k_readable_episodes(tmp_path, phase):
     root, marker = tmp_path / "demos", tmp_path / "marker"
-    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-    proc = subprocess.Popen([sys.executable, "-c", RECORDER, str(root), str(marker), str(K_DONE), phase],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + 90
-        while not _mid_episode(marker, phase):
-            if proc.poll() is not None:
-                pytest.fail(f"recorder exited early ({proc.returncode}): {proc.stdout.read().decode()[-2000:]}")
-            if time.monotonic() > deadline:
-                pytest.fail("recorder never reached the episode to kill")
-            time.sleep(0.01)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    rc = sigkill_when(RECORDER, root, marker, K_DONE, phase, ready=lambda: _mid_episode(marker, phase),
+                      what="the episode to kill")
+    assert rc == -signal.SIGKILL
 
     partial = list(root.glob(".partial-*"))
     assert len(partial) == (1 if phase == "write" else 0)          # the half-written episode is on disk
