@@ -23,7 +23,7 @@ from mvp_tr.contenders import ENCODER_OPTIONS, EncoderChoice, preflight, resolve
 from mvp_tr.report import build_results, plot_success, write_report, write_results
 
 __all__ = ["EncoderChoice", "resolve_encoders", "preflight", "check_env_inputs", "check_count", "build_encoder",
-           "prepare_demos", "train_contender", "run_compare"]
+           "prepare_demos", "train_contender", "check_compare", "run_compare"]
 
 def check_count(name: str, value, *, low: int = 1, high: int | None = None, example: str = "") -> int:
     """``value`` as an int in ``[low, high]``, else a UserError naming the option (bools are refused).
@@ -184,29 +184,21 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     return contender, info
 
 
-def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: int | None, seed: int, camera: str,
-                image_size: int, run_dir: str | Path, encoder_defs: Mapping | None = None,
-                controller: Mapping | None = None, bc: Mapping | None = None, bc_end_to_end: Mapping | None = None,
-                data_root: str | None = None, progress: bool = True, env_cfg: Mapping | None = None,
-                split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
-                echo: Callable[[str], None] = print) -> dict:
-    """Collect or reuse demos, train one policy per encoder, evaluate all under the protocol, report.
+def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations: int | None, seed: int, camera: str,
+                  image_size: int, encoder_defs: Mapping | None = None, controller: Mapping | None = None,
+                  bc: Mapping | None = None, bc_end_to_end: Mapping | None = None, env_cfg: Mapping | None = None,
+                  split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
+                  echo: Callable[[str], None] = print):
+    """Every check :func:`run_compare` makes before any work (inputs, then each contender's weights:
+    :func:`preflight`, notes to ``echo``); a study calls it once before its first cell.
 
-    ``split="val"`` evaluates on the validation split (9 positions off the test grid, where defaults
-    are chosen; results.json records the split, report.md says so in a banner) instead of the 16
-    test variations; ``variations=None`` runs all of the split's.
-
-    Every input is checked first, and every contender's weights by :func:`preflight` (whose notes
-    go to ``echo``), so a mistake or a missing file fails in seconds, before any demo, pre-training
-    or training. Writes ``results.json``, ``report.md``, ``success.png`` and one
-    ``policies/<alias>/policy.pt`` per model into ``run_dir``; returns the results dict.
-    ``env_cfg`` holds extra ``tasks.make_env`` options (``robot="menagerie"``, ``menagerie_path=...``).
-    ``collect_envs`` / ``eval_envs``: ``None`` for one env in this process, N for N simulator worker
-    processes (``tasks.make_env(num_envs=N)``) for demo collection / evaluation. The evaluation's
-    trials are the same either way; N-worker demos are another dataset (its folder says so).
+    Returns:
+        ``(env_cfg, variations, controller, choices)``: the checked env options, the variation
+        count (``None`` resolved to the split's), the controller section with the task's width, the
+        resolved :class:`EncoderChoice` list.
 
     Raises:
-        UserError: a bad input or missing weights (one message listing every missing file).
+        UserError: the first bad input, or every missing weight file in one message.
     """
     import tasks
 
@@ -231,6 +223,41 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     choices = resolve_encoders(encoders, encoder_defs)
     for note in preflight(choices):
         echo(f"[preflight] {note}")
+    return env_cfg, variations, controller, choices
+
+
+def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: int | None, seed: int, camera: str,
+                image_size: int, run_dir: str | Path, encoder_defs: Mapping | None = None,
+                controller: Mapping | None = None, bc: Mapping | None = None, bc_end_to_end: Mapping | None = None,
+                data_root: str | None = None, progress: bool = True, env_cfg: Mapping | None = None,
+                split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
+                echo: Callable[[str], None] = print, extra: Mapping | None = None) -> dict:
+    """Collect or reuse demos, train one policy per encoder, evaluate all under the protocol, report.
+
+    ``split="val"`` evaluates on the validation split (9 positions off the test grid, where defaults
+    are chosen; results.json records the split, report.md says so in a banner) instead of the 16
+    test variations; ``variations=None`` runs all of the split's.
+
+    Every input is checked first, and every contender's weights by :func:`preflight` (whose notes
+    go to ``echo``), so a mistake or a missing file fails in seconds, before any demo, pre-training
+    or training. Writes ``results.json``, ``report.md``, ``success.png`` and one
+    ``policies/<alias>/policy.pt`` per model into ``run_dir``; returns the results dict.
+    ``env_cfg`` holds extra ``tasks.make_env`` options (``robot="menagerie"``, ``menagerie_path=...``).
+    ``collect_envs`` / ``eval_envs``: ``None`` for one env in this process, N for N simulator worker
+    processes (``tasks.make_env(num_envs=N)``) for demo collection / evaluation. The evaluation's
+    trials are the same either way; N-worker demos are another dataset (its folder says so).
+    ``results.json`` records the run's ``config`` (what a study pools over seeds by) and ``extra``.
+
+    Raises:
+        UserError: a bad input or missing weights (one message listing every missing file).
+    """
+    env_cfg, variations, controller, choices = check_compare(
+        task=task, encoders=encoders, demos=demos, variations=variations, seed=seed, camera=camera,
+        image_size=image_size, encoder_defs=encoder_defs, controller=controller, bc=bc, bc_end_to_end=bc_end_to_end,
+        env_cfg=env_cfg, split=split, collect_envs=collect_envs, eval_envs=eval_envs, echo=echo)
+    n_split = keys.num_variations(split)
+    import tasks
+
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     timings, t0 = {}, time.perf_counter()
@@ -251,13 +278,16 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
         env.close()
     timings["evaluate_s"] = round(time.perf_counter() - t0 - timings["demos_s"] - timings["train_s"], 1)
     timings["total_s"] = round(time.perf_counter() - t0, 1)
+    # what the result depends on besides task / demos / seed / split: a study pools seeds by it
+    config = {"encoders": list(encoders), "controller": controller, "bc": dict(bc or {}),
+              "bc_end_to_end": dict(bc_end_to_end or {}), "env_cfg": dict(env_cfg),
+              "encoder_defs": {c.alias: dict((encoder_defs or {}).get(c.alias) or {}) for c in choices}}
+    notes = {f"{a} weights file": i["weights_file"] or "none (random init)" for a, i in infos.items()}
     results = build_results(task=task, demos=demos, seed=seed,
-                            outcomes={a: [t.success for t in ts] for a, ts in trials.items()},
-                            encoders=infos, extra={"split": split, "camera": camera, "image_size": image_size,
-                                                   "eval_envs": eval_envs, "collect_envs": collect_envs,
-                                                   "timings": timings,
-                                                   "notes": {f"{a} weights file": i["weights_file"] or "none (random "
-                                                             "init)" for a, i in infos.items()}})
+                            outcomes={a: [t.success for t in ts] for a, ts in trials.items()}, encoders=infos,
+                            extra={"split": split, "camera": camera, "image_size": image_size, "eval_envs": eval_envs,
+                                   "collect_envs": collect_envs, "config": config, **dict(extra or {}),
+                                   "timings": timings, "notes": notes})
     for alias, ts in trials.items():
         results["encoders"][alias]["steps"] = [t.steps for t in ts]
     write_results(results, run_dir)

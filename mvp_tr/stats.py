@@ -1,9 +1,14 @@
 """Success-rate intervals and paired comparisons for the fixed-variation protocol.
 
 With K = 16 trials per model a success rate is coarse; the Wilson score interval behaves well at
-0 and K (unlike the normal approximation) and is what the reports show. Because every model runs
-at the same variations, two models are compared with the exact McNemar test on the discordant
+0 and K (unlike the normal approximation) and is what a one-seed report shows. Because every model
+runs at the same variations, two models are compared with the exact McNemar test on the discordant
 variations (paired), not with two independent intervals.
+
+Over several seeds the trials are not independent: the trials of one seed share a policy, those
+of one variation share a start state. :func:`cluster_bootstrap` gives the pooled rate's interval
+by resampling seeds and variations (a two-way cluster bootstrap), and :func:`paired_difference`
+the paired difference of two models over the same (seed, variation) cells, resampled the same way.
 """
 
 from __future__ import annotations
@@ -11,7 +16,9 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-__all__ = ["wilson_interval", "success_summary", "mcnemar_exact"]
+import numpy as np
+
+__all__ = ["wilson_interval", "success_summary", "mcnemar_exact", "cluster_bootstrap", "paired_difference"]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -61,3 +68,85 @@ def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> float:
     k = min(only_a, only_b)
     tail = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
     return min(1.0, 2 * tail)
+
+
+def _grid(outcomes) -> np.ndarray:
+    """``[seeds][variations]`` booleans as a float array ``[S, K]`` (every seed the same K)."""
+    rows = [list(map(bool, r)) for r in outcomes]
+    if not rows or not rows[0]:
+        raise ValueError("need at least one seed with at least one trial")
+    if len({len(r) for r in rows}) != 1:
+        raise ValueError(f"every seed must have the same variations, got lengths {sorted({len(r) for r in rows})}")
+    return np.asarray(rows, dtype=np.float64)
+
+
+def _resampled_means(grids: Sequence[np.ndarray], draws: int, seed: int) -> np.ndarray:
+    """Means of each grid over ``draws`` two-way resamples (seeds and variations with replacement),
+    the same resampled cells for every grid (paired). Returns ``[len(grids), draws]``."""
+    s, k = grids[0].shape
+    rng = np.random.default_rng(seed)
+    out = np.empty((len(grids), draws))
+    for start in range(0, draws, 1000):  # blocks bound the memory: [block, S, K] per grid
+        n = min(1000, draws - start)
+        rows = rng.integers(0, s, size=(n, s)) if s > 1 else np.zeros((n, 1), dtype=np.int64)
+        cols = rng.integers(0, k, size=(n, k))
+        for g, grid in enumerate(grids):
+            out[g, start:start + n] = grid[rows[:, :, None], cols[:, None, :]].mean(axis=(1, 2))
+    return out
+
+
+def cluster_bootstrap(outcomes, *, draws: int = 10000, seed: int = 0, level: float = 0.95) -> dict:
+    """Pooled success over seeds x variations with an interval that respects the clustering.
+
+    With one seed this is the Wilson interval over the variations (the trials are independent
+    given the policy); with two or more, the percentile interval of a two-way cluster bootstrap
+    that resamples seeds and variations independently with replacement.
+
+    Args:
+        outcomes: ``[seeds][variations]`` per-trial success (the same variations for every seed).
+
+    Returns:
+        ``{"success_rate", "ci95": [lo, hi], "per_seed": [...], "n_seeds", "n_variations", "method"}``.
+
+    Example:
+        >>> r = cluster_bootstrap([[True] * 12 + [False] * 4, [True] * 8 + [False] * 8])
+        >>> r["success_rate"], r["n_seeds"], r["method"]
+        (0.625, 2, 'two-way cluster bootstrap over seeds and variations')
+    """
+    grid = _grid(outcomes)
+    s, k = grid.shape
+    out = {"success_rate": float(grid.mean()), "per_seed": [float(r) for r in grid.mean(axis=1)],
+           "n_seeds": s, "n_variations": k}
+    if s == 1:
+        return {**out, "ci95": list(wilson_interval(int(grid.sum()), k)), "method": "Wilson over variations"}
+    means = _resampled_means([grid], draws, seed)[0]
+    tail = (1 - level) / 2
+    lo, hi = np.quantile(means, [tail, 1 - tail])
+    return {**out, "ci95": [float(lo), float(hi)], "method": "two-way cluster bootstrap over seeds and variations"}
+
+
+def paired_difference(a, b, *, draws: int = 10000, seed: int = 0, level: float = 0.95) -> dict:
+    """Paired comparison of two models over the same (seed, variation) cells.
+
+    The difference of pooled rates ``a - b`` with the percentile interval of the same two-way
+    cluster bootstrap (both models resampled on the same cells), and the exact McNemar p-value over
+    all cells (which treats cells as independent). ``distinguishable`` is whether the interval
+    excludes 0.
+
+    Example:
+        >>> d = paired_difference([[True] * 16] * 3, [[False] * 16] * 3)
+        >>> d["difference"], d["distinguishable"]
+        (1.0, True)
+    """
+    ga, gb = _grid(a), _grid(b)
+    if ga.shape != gb.shape:
+        raise ValueError(f"paired outcomes need the same seeds x variations, got {ga.shape} and {gb.shape}")
+    diff = float(ga.mean() - gb.mean())
+    if ga.shape[0] == 1 and (ga == gb).all():
+        lo = hi = 0.0
+    else:
+        ma, mb = _resampled_means([ga, gb], draws, seed)
+        tail = (1 - level) / 2
+        lo, hi = (float(v) for v in np.quantile(ma - mb, [tail, 1 - tail]))
+    p = mcnemar_exact(ga.ravel().astype(bool).tolist(), gb.ravel().astype(bool).tolist())
+    return {"difference": diff, "ci95": [lo, hi], "mcnemar_p": p, "distinguishable": bool(lo > 0 or hi < 0)}

@@ -25,6 +25,16 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 
+def compare_kwargs(c: dict) -> dict:
+    """``mvp_tr.pipeline.run_compare`` keyword arguments from a resolved compare config (also the
+    base of every study recipe, which then sets ``demos`` / ``seed`` per cell)."""
+    return dict(task=c["task"], encoders=c["encoders"], demos=c["demos"], variations=c["variations"], seed=c["seed"],
+                camera=c["camera"], image_size=c["image_size"], split=c["split"], collect_envs=c["collect_envs"],
+                eval_envs=c["eval_envs"], encoder_defs=c["encoder_defs"], controller=c["controller"], bc=c["bc"],
+                bc_end_to_end=c["bc_end_to_end"], data_root=c["data_root"], progress=c["progress"],
+                env_cfg={"robot": c["robot"], "menagerie_path": c["menagerie_path"]})
+
+
 @hydra.main(version_base=None, config_path="conf", config_name="compare")
 def main(cfg: DictConfig) -> None:
     from recipes._cli import setup_process
@@ -34,14 +44,8 @@ def main(cfg: DictConfig) -> None:
     from recipes._cli import user_errors
 
     run_dir = HydraConfig.get().runtime.output_dir
-    c = OmegaConf.to_container(cfg, resolve=True)
     with user_errors():
-        results = run_compare(task=c["task"], encoders=c["encoders"], demos=c["demos"], variations=c["variations"],
-                              seed=c["seed"], camera=c["camera"], image_size=c["image_size"], run_dir=run_dir,
-                              split=c["split"], collect_envs=c["collect_envs"], eval_envs=c["eval_envs"],
-                              encoder_defs=c["encoder_defs"], controller=c["controller"], bc=c["bc"],
-                              bc_end_to_end=c["bc_end_to_end"], data_root=c["data_root"], progress=c["progress"],
-                              env_cfg={"robot": c["robot"], "menagerie_path": c["menagerie_path"]})
+        results = run_compare(**compare_kwargs(OmegaConf.to_container(cfg, resolve=True)), run_dir=run_dir)
     print(Path(run_dir, "report.md").read_text().split("\n\nPer variation")[0])
     print(f"total {results['timings']['total_s']} s")
     print(run_dir)

@@ -1,0 +1,199 @@
+"""Studies: many compare runs (cells), resumable, and their pooled statistics.
+
+A study is a grid of cells; each cell is one :func:`mvp_tr.pipeline.run_compare` call (one task,
+demo count and seed, every encoder evaluated at each variation in turn) that writes its own
+``results.json``. :func:`run_cells` runs a grid resumably: a cell whose ``results.json`` carries
+the same ``config_hash`` is not recomputed, a cell that raises is recorded and the others go on.
+:func:`aggregate` pools any set of ``results.json`` over seeds: the cells that differ only in
+their seed form one group, and within it each encoder gets the pooled rate over seeds x
+variations with a two-way cluster-bootstrap interval, per-seed rates, and a paired comparison
+with the group's best encoder over the same (seed, variation) cells (:mod:`mvp_tr.stats`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+import traceback
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mvp_tr.core.errors import UserError
+from mvp_tr.stats import cluster_bootstrap, paired_difference
+
+__all__ = ["Cell", "config_hash", "run_cells", "load_results", "Group", "aggregate", "group_key"]
+
+
+def config_hash(config: Mapping) -> str:
+    """A short stable hash of a JSON-able config (key order does not matter)."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+@dataclass
+class Cell:
+    """One run of a study: its folder and the full config that determines its result."""
+
+    name: str
+    run_dir: Path
+    config: dict
+
+    @property
+    def hash(self) -> str:
+        """Of the config without ``progress`` (a progress bar does not change a result)."""
+        return config_hash({k: v for k, v in self.config.items() if k != "progress"})
+
+    def is_done(self) -> bool:
+        """True if ``run_dir/results.json`` exists and was made from this very config."""
+        path = Path(self.run_dir) / "results.json"
+        try:
+            return json.loads(path.read_text()).get("config_hash") == self.hash
+        except (OSError, ValueError):
+            return False
+
+
+def run_cells(cells: Sequence[Cell], run: Callable[[Cell], object], *,
+              echo: Callable[[str], None] = print) -> dict[str, list]:
+    """Run every cell not already done; a cell that raises is recorded, the others still run.
+
+    ``run(cell)`` must write ``cell.run_dir/results.json`` with ``"config_hash": cell.hash``.
+    ``KeyboardInterrupt`` stops the study (what finished stays finished; rerun to resume).
+
+    Returns:
+        ``{"done": [names], "skipped": [names already done], "failed": [(name, message)]}``.
+    """
+    out: dict[str, list] = {"done": [], "skipped": [], "failed": []}
+    for i, cell in enumerate(cells, 1):
+        if cell.is_done():
+            echo(f"[study] {i}/{len(cells)} {cell.name}: done before (same config), skipped")
+            out["skipped"].append(cell.name)
+            continue
+        echo(f"[study] {i}/{len(cells)} {cell.name}: running in {cell.run_dir}")
+        t0 = time.perf_counter()
+        try:
+            run(cell)
+        except Exception as e:  # noqa: BLE001  (one crashed cell must not stop the sweep)
+            msg = f"{type(e).__name__}: {e}"
+            Path(cell.run_dir).mkdir(parents=True, exist_ok=True)
+            (Path(cell.run_dir) / "error.txt").write_text(traceback.format_exc())
+            echo(f"[study] {cell.name} FAILED ({msg}); traceback in {Path(cell.run_dir) / 'error.txt'}")
+            out["failed"].append((cell.name, msg))
+            continue
+        if not cell.is_done():
+            out["failed"].append((cell.name, "finished without a results.json of its config"))
+            continue
+        echo(f"[study] {cell.name}: {time.perf_counter() - t0:.0f} s")
+        out["done"].append(cell.name)
+    if out["failed"]:
+        echo(f"[study] {len(out['failed'])} of {len(cells)} cells failed:")
+        for name, msg in out["failed"]:
+            echo(f"  - {name}: {msg}")
+    return out
+
+
+def load_results(paths: str | Path | Iterable[str | Path]) -> list[dict]:
+    """Every ``results.json`` under the given folders (recursively) or files, each with ``"_path"``.
+
+    Raises:
+        UserError: a path that does not exist, or no ``results.json`` at all.
+    """
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if not p.exists():
+            raise UserError(f"{p} does not exist; give a folder of runs (e.g. multirun/compare/...) or results.json files")
+        files += sorted(p.rglob("results.json")) if p.is_dir() else [p]
+    out = []
+    for f in files:
+        try:
+            doc = json.loads(f.read_text())
+        except (OSError, ValueError) as e:
+            raise UserError(f"{f} is not a readable results.json ({e})") from None
+        if not isinstance(doc, dict) or "encoders" not in doc or "task" not in doc:
+            raise UserError(f"{f} is not a mvp_tr results.json (no task / encoders)")
+        doc["_path"] = str(f)
+        out.append(doc)
+    if not out:
+        raise UserError(f"no results.json under {', '.join(map(str, paths))}; run a recipe first "
+                        "(python -m recipes.compare ... hydra.run.dir=<folder>)")
+    return out
+
+
+def _without_seed(config: Mapping) -> dict:
+    """The config with every seed removed: cells equal up to their seed pool together."""
+    drop = {"seed", "seeds"}
+    return {k: (_without_seed(v) if isinstance(v, Mapping) else v) for k, v in config.items() if k not in drop}
+
+
+def group_key(doc: Mapping) -> tuple:
+    """(task, split, variations, demos, condition hash): what must agree for seeds to pool."""
+    if "config" not in doc:  # a run from before configs were recorded: it cannot be pooled safely
+        return (doc["task"], doc.get("split", "test"), int(doc["variations"]), int(doc["demos"]),
+                "unrecorded-" + config_hash({"path": doc.get("_path")}))
+    condition = config_hash(_without_seed({**dict(doc["config"]), "camera": doc.get("camera"),
+                                           "image_size": doc.get("image_size")}))
+    return (doc["task"], doc.get("split", "test"), int(doc["variations"]), int(doc["demos"]), condition)
+
+
+@dataclass
+class Group:
+    """Runs that differ only in their seed, pooled per encoder."""
+
+    task: str
+    split: str
+    variations: int
+    demos: int
+    condition: str
+    config: dict
+    seeds: list[int] = field(default_factory=list)
+    outcomes: dict[str, dict[int, list[bool]]] = field(default_factory=dict)  # alias -> seed -> successes
+    encoders: dict[str, dict] = field(default_factory=dict)  # alias -> name / weights of the first run
+    paths: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    def aliases(self) -> list[str]:
+        """Encoders evaluated at every seed of the group (only those are pooled and compared)."""
+        return [a for a, per in self.outcomes.items() if set(per) == set(self.seeds)]
+
+    def pooled(self, alias: str) -> dict:
+        return cluster_bootstrap([self.outcomes[alias][s] for s in self.seeds])
+
+    def best(self) -> str:
+        return max(self.aliases(), key=lambda a: self.pooled(a)["success_rate"])
+
+    def compare(self, a: str, b: str) -> dict:
+        return paired_difference([self.outcomes[a][s] for s in self.seeds], [self.outcomes[b][s] for s in self.seeds])
+
+
+def aggregate(results: Sequence[Mapping]) -> list[Group]:
+    """Pool ``results.json`` documents into :class:`Group` s, sorted by task, split, condition, demos.
+
+    Two runs of the same group and seed: the later file (by name order of its folder) wins and a
+    note says so. An encoder missing at some seed of its group is left out of that group's pooling
+    (noted).
+    """
+    groups: dict[tuple, Group] = {}
+    for doc in results:
+        key = group_key(doc)
+        g = groups.get(key)
+        if g is None:
+            g = groups[key] = Group(task=key[0], split=key[1], variations=key[2], demos=key[3], condition=key[4],
+                                    config=_without_seed(dict(doc.get("config") or {})))
+        if "config" not in doc:
+            g.notes.append(f"{doc['_path']} records no config (an older run): reported alone, not pooled")
+        seed = int(doc.get("seed", 0))
+        if seed in g.seeds:
+            g.notes.append(f"seed {seed} appears twice; {doc['_path']} replaces the earlier run")
+        else:
+            g.seeds.append(seed)
+        g.paths.append(doc["_path"])
+        for alias, e in doc["encoders"].items():
+            g.outcomes.setdefault(alias, {})[seed] = [bool(x) for x in e["successes"]]
+            g.encoders.setdefault(alias, {"name": e.get("name"), "weights": e.get("weights")})
+    for g in groups.values():
+        g.seeds.sort()
+        for alias, per in g.outcomes.items():
+            if set(per) != set(g.seeds):
+                g.notes.append(f"{alias} ran at seeds {sorted(per)} only, not pooled")
+    return sorted(groups.values(), key=lambda g: (g.task, g.split, g.condition, g.demos))

@@ -1,0 +1,198 @@
+"""A study's ``report.md`` and figures from pooled groups (:func:`mvp_tr.study.aggregate`).
+
+* a table per task: every (condition, demo count, encoder) with the pooled success over seeds x
+  variations, its 95% interval (two-way cluster bootstrap; Wilson with one seed), per-seed rates;
+* paired comparisons against each group's best encoder over the same (seed, variation) cells,
+  saying when two encoders cannot be told apart;
+* ``success.png``: bars with intervals per task and encoder (the paper's basic-tasks figure);
+* ``sample_complexity_<task>.png`` and the line "demos needed to reach the best other encoder's
+  largest-demo success" wherever a condition was run at several demo counts.
+
+Figures are drawn on ``matplotlib.figure.Figure`` (Agg canvas; no pyplot state, no backend change).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from mvp_tr.core.checkpoint import atomic_write_text
+from mvp_tr.study import Group
+
+__all__ = ["condition_labels", "series", "demos_to_reach", "write_study_report"]
+
+
+def _flat(d: Mapping, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def condition_labels(groups: Sequence[Group]) -> dict[str, str]:
+    """condition hash -> a readable label: the config entries in which it differs from the other
+    conditions of its task (``"default"`` where a task has one condition)."""
+    labels: dict[str, str] = {}
+    by_task: dict[tuple, dict[str, dict]] = {}
+    for g in groups:
+        by_task.setdefault((g.task, g.split), {})[g.condition] = _flat(g.config)
+    for conds in by_task.values():
+        keys = set().union(*conds.values())
+        varying = sorted(k for k in keys if len({repr(c.get(k)) for c in conds.values()}) > 1 and k != "encoders")
+        for i, (h, flat) in enumerate(conds.items()):
+            label = "unrecorded config" if h.startswith("unrecorded-") else \
+                ", ".join(f"{k}={flat.get(k)}" for k in varying) or "default"
+            labels.setdefault(h, label if list(labels.values()).count(label) == 0 else f"{label} #{i}")
+    return labels
+
+
+def series(groups: Sequence[Group]) -> dict[tuple, list[Group]]:
+    """(task, split, variations, condition) -> its groups in increasing demo count."""
+    out: dict[tuple, list[Group]] = {}
+    for g in groups:
+        out.setdefault((g.task, g.split, g.variations, g.condition), []).append(g)
+    return {k: sorted(v, key=lambda g: g.demos) for k, v in out.items()}
+
+
+def demos_to_reach(curve: Sequence[Group], alias: str) -> tuple[float, int | None]:
+    """(target, demos): the best *other* encoder's success at the largest demo count, and the
+    fewest demos at which ``alias`` reaches it (None: not within the curve)."""
+    last = curve[-1]
+    others = [a for a in last.aliases() if a != alias]
+    if not others:
+        return float("nan"), None
+    target = max(last.pooled(a)["success_rate"] for a in others)
+    for g in curve:
+        if alias in g.aliases() and g.pooled(alias)["success_rate"] >= target - 1e-12:
+            return target, g.demos
+    return target, None
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def _group_table(g: Group, label: str) -> list[str]:
+    lines = []
+    for alias in g.aliases():
+        p = g.pooled(alias)
+        per_seed = ", ".join(f"{100 * r:.0f}" for r in p["per_seed"])
+        k = sum(sum(g.outcomes[alias][s]) for s in g.seeds)
+        lines.append(f"| {label} | {g.demos} | {alias} | {_pct(p['success_rate'])}% ({k}/{g.variations * len(g.seeds)}) "
+                     f"| [{_pct(p['ci95'][0])}, {_pct(p['ci95'][1])}] | {per_seed} |")
+    return lines
+
+
+def _comparisons(g: Group, label: str) -> list[str]:
+    if len(g.aliases()) < 2:
+        return []
+    best = g.best()
+    lines = [f"- {g.task} · {label} · {g.demos} demos · best {best}:"]
+    for alias in g.aliases():
+        if alias == best:
+            continue
+        d = g.compare(best, alias)
+        verdict = "better" if d["distinguishable"] else "cannot be told apart"
+        lines.append(f"  - {best} − {alias}: {100 * d['difference']:+.1f} points, 95% CI "
+                     f"[{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}], McNemar p = {d['mcnemar_p']:.3g}: {verdict}")
+    return lines
+
+
+def _bars(groups: Sequence[Group], labels: Mapping[str, str], path: Path) -> Path:
+    from matplotlib.figure import Figure
+
+    curves = series(groups)
+    panels = [(k, c[-1]) for k, c in curves.items()]  # each series at its largest demo count
+    aliases = list(dict.fromkeys(a for _, g in panels for a in g.aliases()))
+    fig = Figure(figsize=(max(4.0, 1.1 * len(panels) * max(1, len(aliases)) * 0.5 + 2), 3.6), dpi=120)
+    ax = fig.subplots()
+    width = 0.8 / max(1, len(aliases))
+    for j, alias in enumerate(aliases):
+        xs, ys, lo, hi = [], [], [], []
+        for i, (_, g) in enumerate(panels):
+            if alias in g.aliases():
+                p = g.pooled(alias)
+                xs.append(i + (j - (len(aliases) - 1) / 2) * width)
+                ys.append(100 * p["success_rate"])
+                lo.append(100 * (p["success_rate"] - p["ci95"][0]))
+                hi.append(100 * (p["ci95"][1] - p["success_rate"]))
+        ax.bar(xs, ys, width=width, yerr=[lo, hi], capsize=3, label=alias, alpha=0.85)
+    names = []
+    for (task, split, _, cond), g in panels:
+        lab = labels.get(cond, "default")
+        names.append(f"{task}\n{g.demos} demos · {len(g.seeds)} seeds" + ("" if lab == "default" else f"\n{lab}")
+                     + ("" if split == "test" else " · VAL"))
+    ax.set_xticks(range(len(panels)), names, fontsize=7)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success (%)")
+    ax.legend(fontsize=7, ncols=min(4, len(aliases)))
+    ax.set_title("pooled success over seeds × variations, 95% interval", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def _curve(curve: Sequence[Group], label: str, path: Path) -> Path:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(4.6, 3.4), dpi=120)
+    ax = fig.subplots()
+    for alias in dict.fromkeys(a for g in curve for a in g.aliases()):
+        pts = [(g.demos, g.pooled(alias)) for g in curve if alias in g.aliases()]
+        xs = [d for d, _ in pts]
+        ax.plot(xs, [100 * p["success_rate"] for _, p in pts], marker="o", label=alias)
+        ax.fill_between(xs, [100 * p["ci95"][0] for _, p in pts], [100 * p["ci95"][1] for _, p in pts], alpha=0.15)
+    g = curve[-1]
+    ax.set_xticks([c.demos for c in curve])
+    ax.set_xlabel("demonstrations")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(f"{g.task} · {len(g.seeds)} seeds × {g.variations} variations" + ("" if label == "default" else f"\n{label}"),
+                 fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def write_study_report(groups: Sequence[Group], out_dir: str | Path, *, title: str = "Study") -> Path:
+    """``report.md``, ``success.png`` and one ``sample_complexity_<task>[_k].png`` per multi-demo
+    series into ``out_dir``; returns the report's path."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    labels = condition_labels(groups)
+    n_runs = sum(len(g.paths) for g in groups)
+    lines = [f"# {title}", "", f"{n_runs} runs in {len(groups)} groups (runs that differ only in their seed pool "
+             "together). Success is pooled over seeds × variations; the 95% interval is a two-way cluster "
+             "bootstrap over seeds and variations (Wilson over variations for one seed).", ""]
+    if any(g.split == "val" for g in groups):
+        lines += ["> Groups marked VAL are on the **validation split**: for choosing defaults, not test results.", ""]
+    for task in dict.fromkeys(g.task for g in groups):
+        lines += [f"## {task}", "", "| condition | demos | model | success | 95% CI | per seed (%) |", "|---|---|---|---|---|---|"]
+        for g in (g for g in groups if g.task == task):
+            lab = labels[g.condition] + ("" if g.split == "test" else " (VAL)")
+            lines += _group_table(g, lab)
+        lines += ["", "Paired comparisons over the same (seed, variation) cells:", ""]
+        for g in (g for g in groups if g.task == task):
+            lines += _comparisons(g, labels[g.condition])
+        lines.append("")
+    figures = [_bars(groups, labels, out_dir / "success.png")]
+    lines += ["![success](success.png)", ""]
+    for i, ((task, split, _, cond), curve) in enumerate(c for c in series(groups).items() if len(c[1]) > 1):
+        name = f"sample_complexity_{task}{'' if i == 0 else f'_{i}'}.png"
+        figures.append(_curve(curve, labels[cond], out_dir / name))
+        lines += [f"## Sample complexity: {task} · {labels[cond]}", ""]
+        for alias in curve[-1].aliases() if len(curve[-1].aliases()) > 1 else ():
+            target, n = demos_to_reach(curve, alias)
+            reach = f"{n} demos" if n is not None else f"not within {curve[-1].demos} demos"
+            lines.append(f"- {alias}: reaches the best other encoder's {curve[-1].demos}-demo success "
+                         f"({_pct(target)}%) at {reach}")
+        lines += ["", f"![sample complexity]({name})", ""]
+    notes = [n for g in groups for n in g.notes]
+    if notes:
+        lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
+    lines += ["## Sources", ""] + [f"- {p}" for g in groups for p in g.paths] + [""]
+    return atomic_write_text("\n".join(lines), out_dir / "report.md")

@@ -1,0 +1,67 @@
+"""The plumbing every study recipe shares: check the axes, preflight once, collect the largest
+demo sets first, run the cells resumably (``mvp_tr.study.run_cells``), pool and report them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from mvp_tr.core.errors import UserError
+
+
+def check_demo_list(demos) -> list[int]:
+    """``demos`` as a strictly increasing list of positive ints (one int is a list of one)."""
+    values = [demos] if isinstance(demos, int) and not isinstance(demos, bool) else demos
+    if not isinstance(values, (list, tuple)) or not values or \
+            any(isinstance(d, bool) or not isinstance(d, int) or d < 1 for d in values):
+        raise UserError(f"demos must be a non-empty list of positive integers, e.g. 'demos=[20,40,60,80]', got {demos!r}")
+    if any(b <= a for a, b in zip(values, values[1:])):
+        raise UserError(f"demos must be strictly increasing (smaller sets are the first episodes of larger ones), "
+                        f"got {list(values)}; e.g. 'demos=[20,40,60,80]'")
+    return list(values)
+
+
+def check_seed_list(seeds) -> list[int]:
+    """``seeds`` as a non-empty list of distinct non-negative ints."""
+    if not isinstance(seeds, (list, tuple)) or not seeds or \
+            any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds):
+        raise UserError(f"seeds must be a non-empty list of non-negative integers, e.g. 'seeds=[0,1,2]', got {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        raise UserError(f"seeds must be distinct, got {list(seeds)}")
+    return list(seeds)
+
+
+def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, echo=print):
+    """Cells (seed x demos) of ``recipes.compare`` with config ``c`` under ``run_dir/cells``, then
+    ``report.md`` and figures in ``run_dir``. Every input and every contender's weights are checked
+    before any work. Returns the report's path; exits with code 1 after the report if a cell failed.
+    """
+    from mvp_tr.pipeline import check_compare, prepare_demos, run_compare
+    from mvp_tr.study import Cell, aggregate, load_results, run_cells
+    from mvp_tr.study_report import write_study_report
+    from recipes.compare import compare_kwargs
+
+    demos, seeds = check_demo_list(demos), check_seed_list(seeds)
+    base = compare_kwargs(c)
+    checked = {k: v for k, v in base.items() if k not in ("data_root", "progress")}  # where, not what
+    env_cfg, *_ = check_compare(**{**checked, "demos": demos[-1], "seed": seeds[0]}, echo=echo)
+    cells = []
+    for s in seeds:
+        for n in demos:
+            cfg = {**base, "demos": n, "seed": s, "bc": {**base["bc"], "seed": s},
+                   "bc_end_to_end": {**base["bc_end_to_end"], "seed": s}}
+            cells.append(Cell(f"demos{n:03d}-seed{s}", run_dir / "cells" / f"demos{n:03d}-seed{s}", cfg))
+    todo = [cell for cell in cells if not cell.is_done()]
+    for s in sorted({cell.config["seed"] for cell in todo}):  # the largest set first: nested subsets
+        prepare_demos(base["task"], demos[-1], camera=base["camera"], image_size=base["image_size"], seed=s,
+                      data_root=base["data_root"], progress=base["progress"], env_cfg=env_cfg,
+                      num_envs=base["collect_envs"])
+    outcome = run_cells(cells, lambda cell: run_compare(**cell.config, run_dir=cell.run_dir, echo=echo,
+                                                        extra={"config_hash": cell.hash, "study": study}), echo=echo)
+    finished = [cell.run_dir for cell in cells if cell.is_done()]
+    if not finished:
+        raise UserError(f"every cell of the study failed ({outcome['failed'][0][1]}); see the error.txt in {run_dir / 'cells'}")
+    report = write_study_report(aggregate(load_results(finished)), run_dir, title=title)
+    if outcome["failed"]:
+        echo(f"[{study}] report written from {len(finished)} of {len(cells)} cells: {report}")
+        raise SystemExit(1)
+    return report

@@ -1,0 +1,41 @@
+"""Pool any mix of ``results.json`` into one report: tables with intervals over seeds, paired
+comparisons, bars per task and encoder, sample-complexity curves.
+
+    python -m recipes.report multirun/compare/2026-12-17_10-00-00          # a Hydra multirun over seeds / tasks
+    python -m recipes.report outputs/sample_complexity/reach_block/... runs/other --out reports/all
+
+Runs that differ only in their seed are pooled (success over seeds x variations, a two-way
+cluster-bootstrap 95% interval); different tasks, demo counts, splits or configs stay apart.
+Writes ``report.md``, ``success.png`` and ``sample_complexity_<task>.png`` (where a config was run
+at several demo counts) into ``--out`` (default: the first folder) and prints the report's path.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m recipes.report", description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", help="folders searched recursively for results.json, or results.json files")
+    parser.add_argument("--out", default=None, help="output folder (default: the first folder given)")
+    parser.add_argument("--title", default="Study report")
+    args = parser.parse_args(argv)
+
+    from recipes._cli import user_errors
+
+    with user_errors():
+        from mvp_tr.study import aggregate, load_results
+        from mvp_tr.study_report import write_study_report
+
+        docs = load_results(args.runs)
+        first = Path(args.runs[0])
+        out = Path(args.out) if args.out else (first if first.is_dir() else first.parent)
+        report = write_study_report(aggregate(docs), out, title=args.title)
+    print(f"{len(docs)} runs pooled")
+    print(report)
+
+
+if __name__ == "__main__":
+    main()

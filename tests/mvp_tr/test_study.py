@@ -1,0 +1,130 @@
+"""Studies: clustered intervals and paired comparisons over seeds, pooling results.json, resumable cells, the report."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mvp_tr.core.errors import UserError
+from mvp_tr.stats import cluster_bootstrap, paired_difference, wilson_interval
+from mvp_tr.study import Cell, aggregate, load_results, run_cells
+from mvp_tr.study_report import demos_to_reach, series, write_study_report
+
+
+def _succ(k, n=16, shift=0):
+    """k successes out of n, rotated by ``shift`` (which variations succeed)."""
+    return [bool(x) for x in np.roll([True] * k + [False] * (n - k), shift)]
+
+
+# ------------------------------------------------------------------ statistics
+def test_one_seed_is_wilson_and_several_seeds_widen_with_seed_spread():
+    one = cluster_bootstrap([_succ(12)])
+    assert one["ci95"] == list(wilson_interval(12, 16)) and one["method"].startswith("Wilson")
+    steady = cluster_bootstrap([_succ(8, shift=s) for s in range(3)])
+    spread = cluster_bootstrap([_succ(2), _succ(8, shift=3), _succ(14, shift=5)])
+    assert steady["success_rate"] == spread["success_rate"] == 0.5
+    assert spread["per_seed"] == [2 / 16, 0.5, 14 / 16] and spread["n_seeds"] == 3
+    width = lambda r: r["ci95"][1] - r["ci95"][0]  # noqa: E731
+    assert width(spread) > width(steady)  # seeds that disagree are less certain than one pooled binomial says
+    assert spread["ci95"][0] < 0.5 < spread["ci95"][1]
+    assert cluster_bootstrap([_succ(2), _succ(8), _succ(14)], seed=3) == cluster_bootstrap([_succ(2), _succ(8), _succ(14)], seed=3)
+    with pytest.raises(ValueError, match="same variations"):
+        cluster_bootstrap([_succ(2), _succ(2, n=8)])
+
+
+def test_paired_difference_tells_apart_only_what_differs():
+    a = [_succ(15, shift=s) for s in range(3)]
+    same = paired_difference(a, a)
+    assert same["difference"] == 0.0 and same["ci95"] == [0.0, 0.0] and not same["distinguishable"]
+    assert same["mcnemar_p"] == 1.0
+    far = paired_difference(a, [_succ(3, shift=s) for s in range(3)])
+    assert far["distinguishable"] and far["ci95"][0] > 0 and far["difference"] == pytest.approx(0.75)
+    close = paired_difference(a, [_succ(14, shift=s) for s in range(3)])
+    assert not close["distinguishable"] and close["ci95"][0] <= 0 <= close["ci95"][1]
+    with pytest.raises(ValueError, match="same seeds x variations"):
+        paired_difference(a, a[:2])
+
+
+# ------------------------------------------------------------------ pooling results.json
+def _doc(task="reach_block", demos=80, seed=0, config=None, split="test", **outcomes):
+    return {"task": task, "demos": demos, "seed": seed, "variations": 16, "split": split, "camera": "wrist",
+            "image_size": 224, "config": config if config is not None else {"controller": {"normalize_features": True},
+                                                                          "bc": {"seed": seed}},
+            "encoders": {a: {"name": a, "weights": "w", "successes": s} for a, s in outcomes.items()}}
+
+
+def _write(root, name, doc):
+    (root / name).mkdir(parents=True)
+    (root / name / "results.json").write_text(json.dumps(doc))
+
+
+def test_runs_that_differ_only_in_their_seed_pool_together(tmp_path):
+    for s in range(3):
+        _write(tmp_path, f"a{s}", _doc(seed=s, mae=_succ(14, shift=s), scratch=_succ(6, shift=s)))
+    raw = {"controller": {"normalize_features": False}, "bc": {"seed": 0}}
+    _write(tmp_path, "raw0", _doc(seed=0, config=raw, mae=_succ(1), scratch=_succ(6)))
+    _write(tmp_path, "d20", _doc(demos=20, seed=0, mae=_succ(9), scratch=_succ(2)))
+    _write(tmp_path, "val", _doc(seed=0, split="val", mae=_succ(5), scratch=_succ(5)))
+    _write(tmp_path, "partial", _doc(seed=3, mae=_succ(10)))  # scratch missing at seed 3
+    groups = aggregate(load_results(tmp_path))
+    assert len(groups) == 4
+    main = next(g for g in groups if g.demos == 80 and g.split == "test" and g.config["controller"]["normalize_features"])
+    assert main.seeds == [0, 1, 2, 3] and main.aliases() == ["mae"]
+    assert any("scratch ran at seeds [0, 1, 2] only" in n for n in main.notes)
+    assert main.pooled("mae")["success_rate"] == pytest.approx((14 * 3 + 10) / 64)
+    assert {g.split for g in groups} == {"test", "val"}
+
+
+def test_load_results_errors_are_one_clear_line(tmp_path):
+    with pytest.raises(UserError, match="no results.json under"):
+        load_results(tmp_path)
+    with pytest.raises(UserError, match="does not exist"):
+        load_results(tmp_path / "nope")
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "results.json").write_text("{not json")
+    with pytest.raises(UserError, match="not a readable results.json"):
+        load_results(tmp_path)
+
+
+# ------------------------------------------------------------------ resumable cells
+def test_cells_are_resumable_and_a_crash_does_not_stop_the_sweep(tmp_path):
+    calls = []
+
+    def run(cell):
+        calls.append(cell.name)
+        if cell.config["demos"] == 2 and cell.config.get("crash"):
+            raise RuntimeError("simulated crash")
+        cell.run_dir.mkdir(parents=True, exist_ok=True)
+        (cell.run_dir / "results.json").write_text(json.dumps({"config_hash": cell.hash}))
+
+    cells = [Cell(f"d{n}", tmp_path / f"d{n}", {"demos": n, "crash": True, "progress": True}) for n in (1, 2, 3)]
+    out = run_cells(cells, run, echo=lambda *_: None)
+    assert out["done"] == ["d1", "d3"] and out["failed"] == [("d2", "RuntimeError: simulated crash")]
+    assert "simulated crash" in (tmp_path / "d2" / "error.txt").read_text()
+    calls.clear()
+    again = [Cell(c.name, c.run_dir, {**c.config, "crash": False, "progress": False}) for c in cells]
+    again[0] = Cell("d1", tmp_path / "d1", {"demos": 1, "crash": True, "progress": False})  # progress: same hash
+    out = run_cells(again, run, echo=lambda *_: None)
+    assert calls == ["d2", "d3"] and out["skipped"] == ["d1"]  # d3's config changed: recomputed
+
+
+# ------------------------------------------------------------------ report
+def test_report_tables_curves_and_demos_needed(tmp_path):
+    docs = []
+    for s in range(3):
+        for n, (m, b) in {20: (6, 4), 40: (10, 8), 80: (15, 9)}.items():
+            docs.append({**_doc(demos=n, seed=s, mae=_succ(m, shift=s), base=_succ(b, shift=s + 5)), "_path": f"{n}/{s}"})
+    groups = aggregate(docs)
+    (curve,) = series(groups).values()
+    assert [g.demos for g in curve] == [20, 40, 80]
+    assert demos_to_reach(curve, "mae") == (pytest.approx(9 / 16), 40)  # base's 80-demo success, reached at 40
+    assert demos_to_reach(curve, "base")[1] is None
+    report = write_study_report(groups, tmp_path, title="t").read_text()
+    assert "- mae: reaches the best other encoder's 80-demo success (56.2%) at 40 demos" in report
+    assert "- base: reaches the best other encoder's 80-demo success (93.8%) at not within 80 demos" in report
+    assert "| default | 80 | mae | 93.8% (45/48) |" in report
+    assert "cannot be told apart" in report  # at 20 demos 6/16 vs 4/16 per seed, on other variations
+    for png in ("success.png", "sample_complexity_reach_block.png"):
+        assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"

@@ -1,0 +1,77 @@
+"""recipes.sample_complexity (cells, nested demo subsets, resume, report) and recipes.report, on tiny configs."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from mvp_tr.core.errors import UserError
+from recipes import report as report_recipe
+from recipes._study import run_study
+from tests import ROOT
+
+TINY = ["task=reach_block", "encoders=[scratch_convnet]", "variations=1", "image_size=64", "bc_end_to_end.epochs=1",
+        "bc_end_to_end.warmup_epochs=0", "progress=false"]
+
+
+def _cfg(*overrides):
+    with initialize_config_dir(version_base=None, config_dir=str(ROOT / "recipes" / "conf")):
+        return OmegaConf.to_container(compose("sample_complexity", overrides=[*TINY, *overrides]), resolve=True)
+
+
+def test_sample_complexity_cells_nested_demos_resume_and_report(tmp_path):  # 4 tiny compare cells
+    c = _cfg("demos=[1,2]", "seeds=[0,1]", f"data_root={tmp_path / 'data'}")
+    assert c["eval_envs"] is None and c["split"] == "test"  # the compare config is the base
+    log = []
+    report = run_study("sample_complexity", c, tmp_path / "run", demos=c["demos"], seeds=c["seeds"], title="t",
+                       echo=log.append)
+    cells = sorted(p.name for p in (tmp_path / "run" / "cells").iterdir())
+    assert cells == ["demos001-seed0", "demos001-seed1", "demos002-seed0", "demos002-seed1"]
+    res = {n: json.loads((tmp_path / "run" / "cells" / n / "results.json").read_text()) for n in cells}
+    assert {r["study"] for r in res.values()} == {"sample_complexity"}
+    assert [res[n]["seed"] for n in cells] == [0, 1, 0, 1] and res["demos001-seed1"]["config"]["bc"]["seed"] == 1
+    # nested subsets: the 1-demo cell trained on the first episode of the seed's 2-demo set (one folder per seed)
+    demos = sorted(p.name for p in (tmp_path / "data" / "demos").iterdir())
+    assert demos == ["reach_block-wrist-64px-seed0", "reach_block-wrist-64px-seed1"]
+    text = report.read_text()
+    assert "| default | 2 | scratch_convnet |" in text and "/2) |" in text  # 2 seeds x 1 variation
+    assert (tmp_path / "run" / "sample_complexity_reach_block.png").exists()
+    assert "reaches the best other encoder" not in text  # one encoder: nothing to reach
+    # resume: the same command again recomputes nothing
+    log.clear()
+    run_study("sample_complexity", c, tmp_path / "run", demos=c["demos"], seeds=c["seeds"], title="t", echo=log.append)
+    assert sum("skipped" in line for line in log) == 4 and not any("running" in line for line in log)
+
+
+@pytest.mark.parametrize("override,message", [
+    ("demos=[40,20]", "strictly increasing"),
+    ("demos=[]", "non-empty list of positive integers"),
+    ("seeds=[]", "seeds must be a non-empty list"),
+    ("seeds=[0,0]", "seeds must be distinct"),
+    ("encoders=[no_such_encoder]", "no_such_encoder"),
+])
+def test_sample_complexity_bad_input_fails_before_any_work(tmp_path, override, message):
+    c = _cfg(override, f"data_root={tmp_path / 'data'}")
+    with pytest.raises(UserError, match=message):
+        run_study("sample_complexity", c, tmp_path / "run", demos=c["demos"], seeds=c["seeds"], title="t",
+                  echo=lambda *_: None)
+    assert not (tmp_path / "data").exists() and not (tmp_path / "run").exists()
+
+
+def test_report_command_pools_runs_and_errors_in_one_line(tmp_path, capsys):
+    for s in range(2):
+        (tmp_path / f"r{s}").mkdir()
+        (tmp_path / f"r{s}" / "results.json").write_text(json.dumps({
+            "task": "pick_cube", "demos": 80, "seed": s, "variations": 4, "config": {"bc": {"seed": s}},
+            "encoders": {"a": {"name": "x", "weights": "w", "successes": [True, True, False, s == 0]}}}))
+    report_recipe.main([str(tmp_path), "--out", str(tmp_path / "out")])
+    assert "2 runs pooled" in capsys.readouterr().out
+    assert "| default | 80 | a | 62.5% (5/8) |" in (tmp_path / "out" / "report.md").read_text()
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit) as exit_info:
+        report_recipe.main([str(tmp_path / "empty")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(err) == 1 and err[0].startswith("error: no results.json under")
