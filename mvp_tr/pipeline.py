@@ -7,6 +7,7 @@ or one layer further down (``mvp_tr.data``, ``mvp_tr.bc``, ``mvp_tr.evaluate``).
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -23,7 +24,7 @@ from mvp_tr.contenders import ENCODER_OPTIONS, EncoderChoice, preflight, resolve
 from mvp_tr.report import build_results, plot_success, write_report, write_results
 
 __all__ = ["EncoderChoice", "resolve_encoders", "preflight", "check_env_inputs", "check_count", "build_encoder",
-           "prepare_demos", "train_contender", "check_compare", "run_compare"]
+           "prepare_demos", "train_contender", "check_compare", "compare_hash", "run_compare"]
 
 def check_count(name: str, value, *, low: int = 1, high: int | None = None, example: str = "") -> int:
     """``value`` as an int in ``[low, high]``, else a UserError naming the option (bools are refused).
@@ -184,6 +185,15 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     return contender, info
 
 
+def compare_hash(kwargs: Mapping) -> str:
+    """The hash of :func:`run_compare` arguments that decide its result (not ``run_dir``,
+    ``progress``, ``echo``, ``extra`` or ``resume``): a study's cell and a resumed run use it."""
+    from mvp_tr.study import config_hash
+
+    skip = {"run_dir", "progress", "echo", "extra", "resume"}
+    return config_hash({k: v for k, v in kwargs.items() if k not in skip})
+
+
 def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations: int | None, seed: int, camera: str,
                   image_size: int, encoder_defs: Mapping | None = None, controller: Mapping | None = None,
                   bc: Mapping | None = None, bc_end_to_end: Mapping | None = None, env_cfg: Mapping | None = None,
@@ -231,7 +241,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
                 controller: Mapping | None = None, bc: Mapping | None = None, bc_end_to_end: Mapping | None = None,
                 data_root: str | None = None, progress: bool = True, env_cfg: Mapping | None = None,
                 split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
-                echo: Callable[[str], None] = print, extra: Mapping | None = None) -> dict:
+                echo: Callable[[str], None] = print, extra: Mapping | None = None, resume: bool = False) -> dict:
     """Collect or reuse demos, train one policy per encoder, evaluate all under the protocol, report.
 
     ``split="val"`` evaluates on the validation split (9 positions off the test grid, where defaults
@@ -246,11 +256,26 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     ``collect_envs`` / ``eval_envs``: ``None`` for one env in this process, N for N simulator worker
     processes (``tasks.make_env(num_envs=N)``) for demo collection / evaluation. The evaluation's
     trials are the same either way; N-worker demos are another dataset (its folder says so).
-    ``results.json`` records the run's ``config`` (what a study pools over seeds by) and ``extra``.
+    ``results.json`` records the run's ``config`` (what a study pools over seeds by), ``extra`` and
+    ``config_hash`` (:func:`compare_hash` of these arguments); with ``resume=True`` a ``run_dir``
+    whose ``results.json`` has the same hash is not recomputed: its results are returned.
 
     Raises:
         UserError: a bad input or missing weights (one message listing every missing file).
     """
+    run_hash = compare_hash(dict(task=task, encoders=encoders, demos=demos, variations=variations, seed=seed,
+                                 camera=camera, image_size=image_size, encoder_defs=encoder_defs, controller=controller,
+                                 bc=bc, bc_end_to_end=bc_end_to_end, data_root=data_root, env_cfg=env_cfg, split=split,
+                                 collect_envs=collect_envs, eval_envs=eval_envs))
+    done = Path(run_dir) / "results.json"
+    if resume and done.exists():
+        try:
+            previous = json.loads(done.read_text())
+        except ValueError:
+            previous = {}
+        if previous.get("config_hash") == run_hash:
+            echo(f"[compare] {run_dir} already holds the results of this config: not recomputed")
+            return previous
     env_cfg, variations, controller, choices = check_compare(
         task=task, encoders=encoders, demos=demos, variations=variations, seed=seed, camera=camera,
         image_size=image_size, encoder_defs=encoder_defs, controller=controller, bc=bc, bc_end_to_end=bc_end_to_end,
@@ -286,7 +311,8 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     results = build_results(task=task, demos=demos, seed=seed,
                             outcomes={a: [t.success for t in ts] for a, ts in trials.items()}, encoders=infos,
                             extra={"split": split, "camera": camera, "image_size": image_size, "eval_envs": eval_envs,
-                                   "collect_envs": collect_envs, "config": config, **dict(extra or {}),
+                                   "collect_envs": collect_envs, "config": config, "config_hash": run_hash,
+                                   **dict(extra or {}),
                                    "timings": timings, "notes": notes})
     for alias, ts in trials.items():
         results["encoders"][alias]["steps"] = [t.steps for t in ts]

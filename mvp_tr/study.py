@@ -41,7 +41,8 @@ class Cell:
 
     @property
     def hash(self) -> str:
-        """Of the config without ``progress`` (a progress bar does not change a result)."""
+        """Of the config without ``progress`` (a progress bar does not change a result); for a
+        compare cell this is ``mvp_tr.pipeline.compare_hash``, which ``results.json`` records."""
         return config_hash({k: v for k, v in self.config.items() if k != "progress"})
 
     def is_done(self) -> bool:

@@ -56,7 +56,7 @@ def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, e
                       data_root=base["data_root"], progress=base["progress"], env_cfg=env_cfg,
                       num_envs=base["collect_envs"])
     outcome = run_cells(cells, lambda cell: run_compare(**cell.config, run_dir=cell.run_dir, echo=echo,
-                                                        extra={"config_hash": cell.hash, "study": study}), echo=echo)
+                                                        extra={"study": study}), echo=echo)
     finished = [cell.run_dir for cell in cells if cell.is_done()]
     if not finished:
         raise UserError(f"every cell of the study failed ({outcome['failed'][0][1]}); see the error.txt in {run_dir / 'cells'}")

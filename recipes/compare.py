@@ -45,7 +45,8 @@ def main(cfg: DictConfig) -> None:
 
     run_dir = HydraConfig.get().runtime.output_dir
     with user_errors():
-        results = run_compare(**compare_kwargs(OmegaConf.to_container(cfg, resolve=True)), run_dir=run_dir)
+        c = OmegaConf.to_container(cfg, resolve=True)
+        results = run_compare(**compare_kwargs(c), run_dir=run_dir, resume=c["resume"])
     print(Path(run_dir, "report.md").read_text().split("\n\nPer variation")[0])
     print(f"total {results['timings']['total_s']} s")
     print(run_dir)

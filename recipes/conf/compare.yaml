@@ -23,6 +23,9 @@ progress: true
 # each block in turn); N-worker demos are another, equally valid dataset (folder suffix -envsN).
 collect_envs: null
 eval_envs: null
+# a run dir whose results.json was made from this same config is not recomputed (a multirun rerun
+# with the same hydra.sweep.dir resumes: finished jobs return at once)
+resume: true
 robot: embedded          # embedded | menagerie (MuJoCo Menagerie's ufactory_xarm7 from a local copy)
 menagerie_path: null     # folder of a mujoco_menagerie checkout (or set MVP_TR_MENAGERIE)
 

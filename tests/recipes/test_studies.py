@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import pytest
 from hydra import compose, initialize_config_dir
@@ -44,6 +47,16 @@ def test_sample_complexity_cells_nested_demos_resume_and_report(tmp_path):  # 4 
     log.clear()
     run_study("sample_complexity", c, tmp_path / "run", demos=c["demos"], seeds=c["seeds"], title="t", echo=log.append)
     assert sum("skipped" in line for line in log) == 4 and not any("running" in line for line in log)
+    # a compare run (e.g. a Hydra multirun job rerun in the same sweep dir) resumes the same way
+    from mvp_tr.pipeline import run_compare
+    from recipes.compare import compare_kwargs
+
+    cell = tmp_path / "run" / "cells" / "demos002-seed1"
+    kwargs = {**compare_kwargs(c), "demos": 2, "seed": 1, "bc": {**c["bc"], "seed": 1},
+              "bc_end_to_end": {**c["bc_end_to_end"], "seed": 1}}
+    log.clear()
+    assert run_compare(**kwargs, run_dir=cell, resume=True, echo=log.append) == res["demos002-seed1"]
+    assert log == [f"[compare] {cell} already holds the results of this config: not recomputed"]
 
 
 @pytest.mark.parametrize("override,message", [
@@ -75,3 +88,21 @@ def test_report_command_pools_runs_and_errors_in_one_line(tmp_path, capsys):
         report_recipe.main([str(tmp_path / "empty")])
     err = capsys.readouterr().err.strip().splitlines()
     assert exit_info.value.code == 2 and len(err) == 1 and err[0].startswith("error: no results.json under")
+
+
+@pytest.mark.slow
+def test_multirun_on_the_joblib_launcher_then_one_report(tmp_path):  # ~60 s: two parallel compare jobs, twice
+    """hydra/launcher=local (recipes/conf/hydra/launcher/local.yaml) runs a seed sweep in parallel processes;
+    recipes.report pools the jobs over seeds; a rerun in the same sweep dir recomputes nothing."""
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    sweep = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "recipes.compare", "-m", "hydra/launcher=local", "hydra.launcher.n_jobs=2",
+           "seed=0,1", "demos=1", *TINY, f"data_root={tmp_path / 'data'}", f"hydra.sweep.dir={sweep}"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert sorted(p.parent.name for p in sweep.rglob("results.json")) == ["0", "1"]
+    report_recipe.main([str(sweep)])
+    assert "| default | 1 | scratch_convnet |" in (sweep / "report.md").read_text()
+    again = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and again.stdout.count("not recomputed") == 2, again.stdout[-2000:]

@@ -210,15 +210,19 @@ def test_gymnasium_id_every_task(name):
     env.close()
 
 
+def _check_parallel(env):
+    check_env_specs(env, seed=0)
+    td = env.rollout(4)
+    assert td.shape == (2, 4)
+    imgs = td["next", keys.image_key("wrist")]
+    assert imgs.dtype == torch.uint8 and imgs.float().std() > 5
+    assert not torch.equal(td["observation", "state"][0], td["observation", "state"][1])  # two workers, two seeds
+
+
 def _parallel_run(name, **kwargs):
     env = tasks.make_env(name, num_envs=2, image_size=24, seed=0, **kwargs)
     try:
-        check_env_specs(env, seed=0)
-        td = env.rollout(4)
-        assert td.shape == (2, 4)
-        imgs = td["next", keys.image_key("wrist")]
-        assert imgs.dtype == torch.uint8 and imgs.float().std() > 5
-        assert not torch.equal(td["observation", "state"][0], td["observation", "state"][1])  # two workers, two seeds
+        _check_parallel(env)
     finally:
         env.close()
 
@@ -229,13 +233,14 @@ class _CopyExpert(torch.nn.Module):
 
 
 def test_make_env_num_envs_two_workers_and_batched_evaluation():  # ~20 s: two spawned workers
-    """make_env(num_envs=2) passes check_env_specs; evaluate_protocol on it runs blocks of 2 variations per
+    """make_env(num_envs=2) (both cameras, the expert in each worker) passes check_env_specs; evaluate_protocol on it runs blocks of 2 variations per
     model (reset(variation=k) per worker) with the same successes and episode lengths as one env, on both
     splits; the workers' variations persist until evaluation restores random resets."""
-    _parallel_run("close_fridge", cameras=("wrist", "table"))
     single = tasks.make_env("reach_block", image_size=24, seed=0, expert_actions=True)
-    batched = tasks.make_env("reach_block", num_envs=2, image_size=24, seed=0, expert_actions=True)
+    batched = tasks.make_env("reach_block", num_envs=2, cameras=("wrist", "table"), image_size=24, seed=0,
+                             expert_actions=True)
     try:
+        _check_parallel(batched)
         models = {"expert": Contender(_CopyExpert()), "again": Contender(_CopyExpert())}
         for split, n in (("test", 5), ("val", 3)):
             ref = evaluate_protocol(single, models, variations=n, split=split, progress=False)
