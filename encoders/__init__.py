@@ -23,7 +23,7 @@ Example:
 import mvp_tr.core  # noqa: F401,I001  (first: the MUJOCO_GL default, before torchrl imports mujoco)
 from .registry import (EncoderCfg, get_cfg, list_aliases, list_encoders, register_encoder,  # noqa: F401
                        resolve_name)
-from .base import Encoder, create_encoder, cpu_has_bf16, resolve_precision  # noqa: F401
+from .base import Encoder, create_encoder, cpu_has_bf16, has_fast_bf16, resolve_precision  # noqa: F401
 from .weights import declare_checkpoint, fetch_published  # noqa: F401
 from .transform import EncoderTransform  # noqa: F401
 

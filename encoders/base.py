@@ -38,8 +38,18 @@ def cpu_has_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
-def resolve_precision(precision: str, *, trainable: bool) -> str:
-    """``"auto"`` -> ``"bf16"`` for a frozen encoder on bf16 hardware (CUDA or AMX/AVX512-BF16 CPU), else ``"fp32"``.
+def has_fast_bf16(device: str | torch.device = "cpu") -> bool:
+    """Whether ``device`` runs bf16 matmuls natively: a CUDA device that supports bf16, or a CPU
+    with AMX / AVX512-BF16 (:func:`cpu_has_bf16`). Where the model is decides, not what is visible."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    return device.type == "cpu" and cpu_has_bf16()
+
+
+def resolve_precision(precision: str, *, trainable: bool, device: str | torch.device = "cpu") -> str:
+    """``"auto"`` -> ``"bf16"`` for a frozen encoder on a device with fast bf16 (:func:`has_fast_bf16`:
+    CUDA, or an AMX/AVX512-BF16 CPU), else ``"fp32"``.
 
     Trainable encoders stay fp32 under ``"auto"``; ask for ``"bf16"`` explicitly to train under autocast.
     """
@@ -49,7 +59,7 @@ def resolve_precision(precision: str, *, trainable: bool) -> str:
         return precision
     if trainable:
         return "fp32"
-    return "bf16" if (torch.cuda.is_available() or cpu_has_bf16()) else "fp32"
+    return "bf16" if has_fast_bf16(device) else "fp32"
 
 
 def bf16_mode(cfg: EncoderCfg) -> str:
@@ -218,7 +228,7 @@ class Encoder(nn.Module):
 
 
 def create_encoder(name_or_alias: str, *, weights: str | Path = "random", finetune: bool = False, seed: int = 0,
-                   precision: str = "auto", feature: str | None = None) -> Encoder:
+                   precision: str = "auto", feature: str | None = None, device: str | torch.device = "cpu") -> Encoder:
     """Build a registered encoder with random, published or local weights.
 
     Args:
@@ -235,6 +245,8 @@ def create_encoder(name_or_alias: str, *, weights: str | Path = "random", finetu
             or ``"bf16"``. Output is always float32.
         feature: feature mode (``cls``, ``mean``, ``patch`` for ViTs; ``proj``/``pre`` for CLIP);
             None = the entry's default.
+        device: where the encoder runs (``"cpu"``, ``"cuda"``, ``"cuda:1"``); ``precision="auto"``
+            follows it. Frames may come from any device; features return on the frames' device.
 
     Returns:
         An :class:`Encoder`.
@@ -259,7 +271,8 @@ def create_encoder(name_or_alias: str, *, weights: str | Path = "random", finetu
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise ValueError(f"seed must be an int, got {seed!r}")
     trainable = bool(cfg.trainable or finetune)
-    precision = resolve_precision(precision, trainable=trainable)
+    device = torch.device(device)
+    precision = resolve_precision(precision, trainable=trainable, device=device)
     if isinstance(weights, Path):
         weights = str(weights)
     if not isinstance(weights, str) or not weights:
@@ -283,4 +296,4 @@ def create_encoder(name_or_alias: str, *, weights: str | Path = "random", finetu
     dim = cfg.feature_dims[feature]
     shape = ((cfg.input_size // cfg.params["patch_size"]) ** 2, dim) if feature == "patch" else (dim,)
     return Encoder(backbone, cfg, feature=feature, weights=weights, weights_id=weights_id, weights_description=desc,
-                   trainable=trainable, precision=precision, feature_shape=shape)
+                   trainable=trainable, precision=precision, feature_shape=shape).to(device)

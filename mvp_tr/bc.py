@@ -87,14 +87,16 @@ class BCResult:
         return self.epoch_losses[-1]
 
 
-def _use_bf16(precision: str, trainable_encoder: bool) -> bool:
+def _use_bf16(precision: str, trainable_encoder: bool, device: torch.device) -> bool:
+    """bf16 autocast for BC: never for the controller alone under ``"auto"``; otherwise where the
+    policy is (``precision="bf16"`` on a CPU, or fast bf16 on its device: ``encoders.has_fast_bf16``)."""
     if precision == "fp32" or (precision == "auto" and not trainable_encoder):
         return False
-    if torch.cuda.is_available():
-        return torch.cuda.is_bf16_supported()
-    from encoders import cpu_has_bf16  # one definition of "this CPU has fast bf16" (AMX / AVX512-BF16)
+    from encoders import has_fast_bf16  # one definition of fast bf16 (a bf16 CUDA device, AMX / AVX512-BF16)
 
-    return precision == "bf16" or cpu_has_bf16()
+    if device.type == "cuda":
+        return has_fast_bf16(device)
+    return precision == "bf16" or has_fast_bf16(device)
 
 
 def flush_denormal():
@@ -184,7 +186,8 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
     own = {id(p) for p in controller.parameters()}
     trainable_encoder = any(p.requires_grad and id(p) not in own for p in policy.parameters())
     controller_only = all(id(p) in own for p in policy.parameters())
-    bf16 = _use_bf16(cfg.precision, trainable_encoder)
+    device = next(policy.parameters()).device
+    bf16 = _use_bf16(cfg.precision, trainable_encoder, device)
     loss_fn = BCLoss(policy, loss_function="mse")
     optim = torch.optim.AdamW(param_groups(policy, cfg.weight_decay), lr=cfg.lr)
     rb = TensorDictReplayBuffer(storage=TensorStorage(data), sampler=SamplerWithoutReplacement(shuffle=True),
@@ -192,8 +195,6 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
     steps_per_epoch = math.ceil(data.shape[0] / rb.batch_size)
     total = cfg.epochs * steps_per_epoch
     sched = warmup_cosine(optim, total, int(cfg.warmup_epochs * steps_per_epoch), cfg.min_lr_ratio)
-
-    device = next(policy.parameters()).device
     # Delta-joint actions are ~1e-2 rad, so Adam's second moments reach the denormal range,
     # where CPU float maths is ~100x slower: flush denormals to zero while training.
     # The controller alone is tiny: one thread beats a team (OpenMP sync costs more than the maths,

@@ -68,6 +68,14 @@ def _task_attr(env: EnvBase, name: str, batched: bool):
     return value
 
 
+def _device_of(policy) -> torch.device | None:
+    """The device of a policy's first parameter (None for a parameter-free policy)."""
+    try:
+        return next(policy.parameters()).device
+    except (StopIteration, AttributeError):
+        return None
+
+
 def _outcomes(td, batched: bool) -> tuple[list[bool], list[int]]:
     """Per env of a rollout (``[T]`` or ``[N, T]``): success before the episode's end, and its length."""
     done = td.get(keys.NEXT_DONE).reshape(*td.shape, -1).any(-1)
@@ -138,16 +146,21 @@ def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, vari
                 env.set_seed(seed + block[0])
                 before = _safety(env, batched)
                 c.policy.eval()
+                # a policy on another device (cuda) than the env (the simulator, cpu): torchrl moves the
+                # data to it and back every step
+                cast = _device_of(c.policy) not in (None, env.device or torch.device("cpu"))
                 t0 = time.perf_counter()
                 with torch.no_grad(), flush_denormal():
                     if batched:  # a short last block repeats its last variation on the idle workers
                         ks = block + block[-1:] * (width - len(block))
                         td = wrapped[alias].reset(list_of_kwargs=[{"variation": k, "split": split} for k in ks])
                         td = wrapped[alias].rollout(max_steps, c.policy, auto_reset=False, tensordict=td,
-                                                    break_when_any_done=False, break_when_all_done=True)
+                                                    break_when_any_done=False, break_when_all_done=True,
+                                                    auto_cast_to_device=cast)
                     else:
                         env.set_variation(block[0]) if split == "test" else env.set_variation(block[0], split=split)
-                        td = wrapped[alias].rollout(max_steps, c.policy, break_when_any_done=True)
+                        td = wrapped[alias].rollout(max_steps, c.policy, break_when_any_done=True,
+                                                    auto_cast_to_device=cast)
                 seconds = (time.perf_counter() - t0) / len(block)
                 success, steps = _outcomes(td, batched)
                 after = _safety(env, batched)

@@ -17,6 +17,7 @@ import torch
 from mvp_tr.core import keys
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.errors import UserError
+from mvp_tr.core.runtime import resolve_device
 from mvp_tr.bc import BCConfig, refuse_evaluation_frames, train_bc
 from mvp_tr.evaluate import Contender, evaluate_protocol
 from mvp_tr.policy import ControllerConfig, make_policy
@@ -95,8 +96,9 @@ def _check_section(section: str, cls, values: Mapping, **fixed) -> None:
         raise UserError(f"{section}: {e}") from None
 
 
-def build_encoder(choice: EncoderChoice, *, progress: bool = True):
-    """``create_encoder`` for a choice; ``weights: embedded`` is the project's own sim-pretrained MAE."""
+def build_encoder(choice: EncoderChoice, *, progress: bool = True, device="cpu"):
+    """``create_encoder`` for a choice, on ``device``; ``weights: embedded`` is the project's own
+    sim-pretrained MAE."""
     from encoders import create_encoder
 
     weights = choice.weights
@@ -104,7 +106,7 @@ def build_encoder(choice: EncoderChoice, *, progress: bool = True):
         from mvp_tr.mae import embedded_encoder_path
 
         weights = str(embedded_encoder_path(progress=progress))
-    return create_encoder(choice.name, weights=weights, **choice.options)
+    return create_encoder(choice.name, weights=weights, device=device, **choice.options)
 
 
 def _provenance(choice: EncoderChoice, encoder) -> dict:
@@ -142,8 +144,10 @@ def prepare_demos(task: str, demos: int, *, camera: str, image_size: int, seed: 
 
 def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: Mapping, bc: Mapping,
                     bc_end_to_end: Mapping, out_dir: Path, cache_root: str | None = None,
-                    progress: bool = True) -> tuple[Contender, dict]:
+                    progress: bool = True, device="cpu") -> tuple[Contender, dict]:
     """Build the encoder, train a BC policy on top (cached features or pixels), return it for evaluation.
+
+    Encoder, feature caching, BC and the returned policy are on ``device``; the env stays on the CPU.
 
     Raises:
         UserError: ``dataset`` holds frames recorded at an evaluation variation (test or val),
@@ -154,7 +158,7 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
 
     refuse_evaluation_frames(dataset.frames(), source=f"dataset {dataset.root}")  # non-image keys: cheap
     t0 = time.perf_counter()
-    encoder = build_encoder(choice, progress=progress)  # the embedded MAE is pre-trained here on first use
+    encoder = build_encoder(choice, progress=progress, device=device)  # the embedded MAE: pre-trained on first use
     t_built = time.perf_counter()
     ccfg = ControllerConfig(feature_dim=encoder.embed_dim, **dict(controller))
     info = {"name": encoder.name, "weights": encoder.weights_description, "weights_id": encoder.weights_id,
@@ -169,7 +173,7 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     # contender, a weights file read, a cache hit), so reruns and reorderings train the same policies
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(bcfg.seed)
-        policy = make_policy(ccfg, camera=camera, encoder=encoder if encoder.trainable else None)
+        policy = make_policy(ccfg, camera=camera, encoder=encoder if encoder.trainable else None).to(device)
     if encoder.trainable:  # scratch / finetune: end to end on pixels
         data = dataset.frames(keys=[keys.image_key(camera), keys.STATE, keys.ACTION])
     else:                  # frozen: features computed once, cached on disk
@@ -198,14 +202,14 @@ def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations:
                   image_size: int, encoder_defs: Mapping | None = None, controller: Mapping | None = None,
                   bc: Mapping | None = None, bc_end_to_end: Mapping | None = None, env_cfg: Mapping | None = None,
                   split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
-                  echo: Callable[[str], None] = print):
+                  device: str = "auto", echo: Callable[[str], None] = print):
     """Every check :func:`run_compare` makes before any work (inputs, then each contender's weights:
     :func:`preflight`, notes to ``echo``); a study calls it once before its first cell.
 
     Returns:
-        ``(env_cfg, variations, controller, choices)``: the checked env options, the variation
-        count (``None`` resolved to the split's), the controller section with the task's width, the
-        resolved :class:`EncoderChoice` list.
+        ``(env_cfg, variations, controller, choices, device)``: the checked env options, the
+        variation count (``None`` resolved to the split's), the controller section with the task's
+        width, the resolved :class:`EncoderChoice` list, the torch device (``auto`` resolved).
 
     Raises:
         UserError: the first bad input, or every missing weight file in one message.
@@ -230,10 +234,11 @@ def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations:
     _check_section("controller", ControllerConfig, controller, feature_dim=1)
     _check_section("bc", BCConfig, bc or {})
     _check_section("bc_end_to_end", BCConfig, bc_end_to_end or {})
+    device = resolve_device(device)
     choices = resolve_encoders(encoders, encoder_defs)
     for note in preflight(choices):
         echo(f"[preflight] {note}")
-    return env_cfg, variations, controller, choices
+    return env_cfg, variations, controller, choices, device
 
 
 def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: int | None, seed: int, camera: str,
@@ -241,7 +246,8 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
                 controller: Mapping | None = None, bc: Mapping | None = None, bc_end_to_end: Mapping | None = None,
                 data_root: str | None = None, progress: bool = True, env_cfg: Mapping | None = None,
                 split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
-                echo: Callable[[str], None] = print, extra: Mapping | None = None, resume: bool = False) -> dict:
+                device: str = "auto", echo: Callable[[str], None] = print, extra: Mapping | None = None,
+                resume: bool = False) -> dict:
     """Collect or reuse demos, train one policy per encoder, evaluate all under the protocol, report.
 
     ``split="val"`` evaluates on the validation split (9 positions off the test grid, where defaults
@@ -256,6 +262,8 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     ``collect_envs`` / ``eval_envs``: ``None`` for one env in this process, N for N simulator worker
     processes (``tasks.make_env(num_envs=N)``) for demo collection / evaluation. The evaluation's
     trials are the same either way; N-worker demos are another dataset (its folder says so).
+    ``device``: ``auto`` (CUDA if visible), ``cpu``, ``cuda[:k]``: where encoders, feature caching,
+    BC and the policies run (the simulator stays on the CPU; precision follows the device).
     ``results.json`` records the run's ``config`` (what a study pools over seeds by), ``extra`` and
     ``config_hash`` (:func:`compare_hash` of these arguments); with ``resume=True`` a ``run_dir``
     whose ``results.json`` has the same hash is not recomputed: its results are returned.
@@ -266,7 +274,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     run_hash = compare_hash(dict(task=task, encoders=encoders, demos=demos, variations=variations, seed=seed,
                                  camera=camera, image_size=image_size, encoder_defs=encoder_defs, controller=controller,
                                  bc=bc, bc_end_to_end=bc_end_to_end, data_root=data_root, env_cfg=env_cfg, split=split,
-                                 collect_envs=collect_envs, eval_envs=eval_envs))
+                                 collect_envs=collect_envs, eval_envs=eval_envs, device=device))
     done = Path(run_dir) / "results.json"
     if resume and done.exists():
         try:
@@ -276,10 +284,10 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
         if previous.get("config_hash") == run_hash:
             echo(f"[compare] {run_dir} already holds the results of this config: not recomputed")
             return previous
-    env_cfg, variations, controller, choices = check_compare(
+    env_cfg, variations, controller, choices, dev = check_compare(
         task=task, encoders=encoders, demos=demos, variations=variations, seed=seed, camera=camera,
         image_size=image_size, encoder_defs=encoder_defs, controller=controller, bc=bc, bc_end_to_end=bc_end_to_end,
-        env_cfg=env_cfg, split=split, collect_envs=collect_envs, eval_envs=eval_envs, echo=echo)
+        env_cfg=env_cfg, split=split, collect_envs=collect_envs, eval_envs=eval_envs, device=device, echo=echo)
     n_split = keys.num_variations(split)
     import tasks
 
@@ -294,7 +302,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     for c in choices:
         contenders[c.alias], infos[c.alias] = train_contender(
             c, dataset, camera=camera, controller=controller, bc=bc or {}, bc_end_to_end=bc_end_to_end or {},
-            out_dir=run_dir / "policies" / c.alias, cache_root=cache_root, progress=progress)
+            out_dir=run_dir / "policies" / c.alias, cache_root=cache_root, progress=progress, device=dev)
     timings["train_s"] = round(time.perf_counter() - t0 - timings["demos_s"], 1)
     env = tasks.make_env(task, cameras=(camera,), image_size=image_size, seed=seed, num_envs=eval_envs, **env_cfg)
     try:
@@ -310,7 +318,8 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     notes = {f"{a} weights file": i["weights_file"] or "none (random init)" for a, i in infos.items()}
     results = build_results(task=task, demos=demos, seed=seed,
                             outcomes={a: [t.success for t in ts] for a, ts in trials.items()}, encoders=infos,
-                            extra={"split": split, "camera": camera, "image_size": image_size, "eval_envs": eval_envs,
+                            extra={"split": split, "camera": camera, "image_size": image_size, "device": str(dev),
+                                   "eval_envs": eval_envs,
                                    "collect_envs": collect_envs, "config": config, "config_hash": run_hash,
                                    **dict(extra or {}),
                                    "timings": timings, "notes": notes})

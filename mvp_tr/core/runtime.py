@@ -32,7 +32,7 @@ import ctypes
 import os
 import sys
 
-__all__ = ["apply_process_settings", "keep_freed_memory", "openmp_spins", "oversubscribed", "torch_state",
+__all__ = ["resolve_device", "apply_process_settings", "keep_freed_memory", "openmp_spins", "oversubscribed", "torch_state",
            "usable_cpus"]
 
 # glibc <malloc.h>
@@ -40,6 +40,38 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
 
 _kept: bool | None = None
+
+
+def resolve_device(device: str = "auto"):
+    """``"auto"`` -> ``cuda`` when a CUDA device is visible, else ``cpu``; ``"cpu"``, ``"cuda"`` and
+    ``"cuda:k"`` as given, checked. The one place the recipes' ``device=`` option is read.
+
+    Raises:
+        UserError: an unknown device, or CUDA asked for where none is visible (before any work).
+
+    Example:
+        >>> resolve_device("cpu")
+        device(type='cpu')
+    """
+    import torch
+
+    from mvp_tr.core.errors import UserError
+
+    text = str(device)
+    if text == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, ValueError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
+        raise UserError(f"device={device!r} is unknown; use auto, cpu, cuda or cuda:<index>")
+    if dev.type == "cuda":
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if n == 0 or (dev.index is not None and dev.index >= n):
+            raise UserError(f"device={device!r} asked for, but this machine has {n} visible CUDA device(s); "
+                            "use device=cpu (or device=auto)")
+    return dev
 
 
 def keep_freed_memory(trim_threshold: int = 1 << 30) -> bool:

@@ -23,6 +23,9 @@ progress: true
 # each block in turn); N-worker demos are another, equally valid dataset (folder suffix -envsN).
 collect_envs: null
 eval_envs: null
+# where encoders, feature caching, BC and the policies run: auto (CUDA if visible) | cpu | cuda | cuda:1;
+# the simulator stays on the CPU; precision=auto follows the device (bf16 where it is native)
+device: auto
 # a run dir whose results.json was made from this same config is not recomputed (a multirun rerun
 # with the same hydra.sweep.dir resumes: finished jobs return at once)
 resume: true

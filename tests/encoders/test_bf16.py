@@ -42,11 +42,14 @@ def test_autocast_mode_keeps_fp32_weights_and_modules():
     assert all(p.dtype == torch.float32 for p in b16.parameters())
 
 
-@pytest.mark.parametrize("cuda,native,want", [(False, False, "fp32"), (False, True, "bf16"), (True, False, "bf16")])
-def test_auto_picks_bf16_only_on_fast_bf16_hardware(monkeypatch, cuda, native, want):
+@pytest.mark.parametrize("cuda,native,want", [(False, False, "fp32"), (False, True, "bf16"), (True, False, "fp32")])
+def test_auto_picks_bf16_only_where_the_model_runs_on_fast_bf16_hardware(monkeypatch, cuda, native, want):
+    """A visible GPU does not make a CPU model bf16: precision follows the model's device."""
     monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: cuda)
     monkeypatch.setattr(base, "cpu_has_bf16", lambda: native)
     assert resolve_precision("auto", trainable=False) == want
+    assert resolve_precision("auto", trainable=False, device="cuda:0") == ("bf16" if cuda else "fp32")
     assert resolve_precision("auto", trainable=True) == "fp32"
     assert resolve_precision("bf16", trainable=False) == "bf16"
     if not cuda:

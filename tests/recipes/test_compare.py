@@ -133,6 +133,9 @@ def test_an_internal_value_error_keeps_its_traceback(tmp_path):
     ({"encoders": ["scratch_convnet:published"]}, "scratch_convnet has no published weights"),
     ({"encoders": ["mae_vit_tiny:/nowhere/enc.pth"]}, "weights file /nowhere/enc.pth does not exist"),
     ({"env_cfg": {"robot": "menagerie", "menagerie_path": "/nowhere"}}, "robot='menagerie' found no"),
+    ({"device": "gpu"}, "device='gpu' is unknown"),
+    pytest.param({"device": "cuda"}, "visible CUDA device", marks=pytest.mark.skipif(
+        __import__("torch").cuda.is_available(), reason="CUDA is visible here")),
 ])
 def test_bad_input_gets_one_clear_error_before_any_work(change, message, tmp_path):
     args = dict(task="reach_block", encoders=["mae_vit_tiny:random"], demos=1, variations=1, seed=0,
@@ -293,3 +296,34 @@ def test_controller_init_depends_on_the_seed_not_on_the_process_history(tiny_run
         states.append({k: v.clone() for k, v in contender.policy.state_dict().items()})
     assert states[0].keys() == states[1].keys()
     assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+
+
+def test_device_reaches_encoder_policy_and_rollout_with_cuda_patched_away(tiny_run, tmp_path, monkeypatch):
+    """device=cuda with CUDA patched away (its device is the CPU here): the resolved device reaches the
+    encoder build, results.json records it, and evaluation asks torchrl to cast each step's data to a
+    policy that sits on another device than the env."""
+    import torch
+    from torchrl.envs import EnvBase
+
+    import mvp_tr.evaluate as evaluate
+    import mvp_tr.pipeline as pipeline
+
+    seen = {}
+    monkeypatch.setattr(pipeline, "resolve_device", lambda d: (seen.setdefault("asked", d), torch.device("cpu"))[1])
+    real_build = pipeline.build_encoder
+    monkeypatch.setattr(pipeline, "build_encoder",
+                        lambda c, **kw: (seen.setdefault("encoder_device", kw["device"]), real_build(c, **kw))[1])
+    monkeypatch.setattr(evaluate, "_device_of", lambda policy: torch.device("cuda"))  # "the policy is on the GPU"
+    casts, real_rollout = [], EnvBase.rollout
+
+    def rollout(self, *a, **kw):
+        casts.append(kw.get("auto_cast_to_device"))
+        return real_rollout(self, *a, **{**kw, "auto_cast_to_device": False})
+
+    monkeypatch.setattr(EnvBase, "rollout", rollout)
+    data = tiny_run[0].parent / "data"
+    res = run_compare(task="reach_block", encoders=["mae_vit_tiny:random"], demos=2, variations=1, seed=1,
+                      camera="wrist", image_size=224, run_dir=tmp_path / "run", data_root=str(data), progress=False,
+                      bc={"epochs": 1}, device="cuda")
+    assert seen == {"asked": "cuda", "encoder_device": torch.device("cpu")} and res["device"] == "cpu"
+    assert casts == [True]
