@@ -10,7 +10,10 @@ a few minutes of device time:
    utilisation (FLOPs of the step from ``torch.utils.flop_counter`` × img/s over the measured peak);
 3. frozen-encoder inference: the paper's ViT-L at 256 px (``mae_vit_large_256``) and ViT-B through
    ``EncoderTransform`` (uint8 frames in, bf16) vs bare timm under bf16 autocast on preprocessed
-   tensors, img/s and achieved TFLOP/s.
+   tensors, img/s and achieved TFLOP/s;
+4. ``recipes.compare`` end to end on the device at a reduced size (ReachBlock, 8 demos, 4
+   variations, a frozen random ViT-S and the scratch ConvNet, 100 + 10 BC epochs; demos collected
+   into a temporary folder): its wall time and the share of each step (demos, train, evaluate).
 
 ``--smoke`` shrinks every size (ViT-tiny MAE at 64 px, ViT-S encoder, tiny batches) so the whole
 path runs on a CPU in seconds; ``tests/benchmarks/test_gpu_smoke.py`` runs it that way. The MFU of the
@@ -81,6 +84,24 @@ def encoder_row(name: str, timm_name: str, img: int, batch: int, repeats: int, d
     return {"name": name, "img": img, "batch": batch, "ours": r_ours, "timm": r_timm, "gflop_per_img": gflop}
 
 
+def compare_row(device: torch.device, smoke: bool) -> dict:
+    """``mvp_tr.pipeline.run_compare`` end to end on ``device`` at a reduced size; its timings."""
+    import tempfile
+
+    from mvp_tr.pipeline import run_compare
+
+    size = dict(demos=1, variations=1, image_size=64, encoders=["mae_vit_tiny:random", "scratch_convnet"],
+                bc={"epochs": 2}, bc_end_to_end={"epochs": 1}) if smoke else \
+        dict(demos=8, variations=4, image_size=224, encoders=["mae_vit_small:random", "scratch_convnet"],
+             bc={"epochs": 100}, bc_end_to_end={"epochs": 10})
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        res = run_compare(task="reach_block", seed=0, camera="wrist", run_dir=f"{tmp}/run", data_root=tmp,
+                          progress=False, device=str(device), echo=lambda *_: None, **size)
+        wall = time.perf_counter() - t
+    return {"wall_s": wall, **res["timings"], "size": size, "device": res["device"]}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.gpu", description=__doc__.split("\n")[0])
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -123,6 +144,10 @@ def main(argv=None) -> int:
     for r in erows:
         print(f"{r['name']:<20}{r['img']:>5}{r['batch']:>7}{r['ours']:>12.1f}{r['timm']:>12.1f}"
               f"{r['ours'] / r['timm']:>6.2f}x{r['gflop_per_img'] * r['ours'] / 1e3:>9.2f}")
+    c = compare_row(device, args.smoke)
+    print(f"\nrecipes.compare end to end on {c['device']} (reach_block, {c['size']['demos']} demos, "
+          f"{c['size']['variations']} variations, {' + '.join(c['size']['encoders'])}):")
+    print(f"  total {c['wall_s']:.1f} s: demos {c['demos_s']} s, train {c['train_s']} s, evaluate {c['evaluate_s']} s")
     first = rows[0]
     print(f"\nMFU of MAE {first['arch']} bf16 on {card(device).split(',')[0]}: {first['mfu']:.1%} "
           f"({first['ips']:.1f} img/s)")

@@ -18,6 +18,9 @@ def test_gpu_benchmark_smoke_runs_every_row(capsys):
     enc = re.search(r"^mae_vit_small\s+224\s+2\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)x", out, re.M)
     assert enc and float(enc.group(1)) > 0 and float(enc.group(2)) > 0
     assert re.search(r"^MFU of MAE vit_tiny bf16 on cpu \(no accelerator\): [\d.]+% \([\d.]+ img/s\)$", out.strip(), re.M)
+    row = re.search(r"^recipes.compare end to end on cpu .*\n  total ([\d.]+) s: demos [\d.]+ s, train [\d.]+ s, "
+                    r"evaluate [\d.]+ s$", out, re.M)
+    assert row and float(row.group(1)) > 0
 
 
 def test_gpu_benchmark_refuses_cuda_without_a_card(monkeypatch):
