@@ -39,11 +39,13 @@ def cpu_has_bf16() -> bool:
 
 
 def has_fast_bf16(device: str | torch.device = "cpu") -> bool:
-    """Whether ``device`` runs bf16 matmuls natively: a CUDA device that supports bf16, or a CPU
-    with AMX / AVX512-BF16 (:func:`cpu_has_bf16`). Where the model is decides, not what is visible."""
+    """Whether ``device`` runs bf16 matmuls natively: a CUDA device with native bf16 (Ampere or
+    newer; emulated bf16, e.g. on a V100 or T4, does not count; checked on the current CUDA device),
+    or a CPU with AMX / AVX512-BF16 (:func:`cpu_has_bf16`). Where the model is decides, not what is
+    visible."""
     device = torch.device(device)
     if device.type == "cuda":
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported(including_emulation=False)
     return device.type == "cpu" and cpu_has_bf16()
 
 

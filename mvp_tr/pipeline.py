@@ -271,10 +271,8 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     Raises:
         UserError: a bad input or missing weights (one message listing every missing file).
     """
-    run_hash = compare_hash(dict(task=task, encoders=encoders, demos=demos, variations=variations, seed=seed,
-                                 camera=camera, image_size=image_size, encoder_defs=encoder_defs, controller=controller,
-                                 bc=bc, bc_end_to_end=bc_end_to_end, data_root=data_root, env_cfg=env_cfg, split=split,
-                                 collect_envs=collect_envs, eval_envs=eval_envs, device=device))
+    arguments = dict(locals())
+    run_hash = compare_hash(arguments)  # every argument that decides the result, from the signature
     done = Path(run_dir) / "results.json"
     if resume and done.exists():
         try:
@@ -313,16 +311,15 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     timings["total_s"] = round(time.perf_counter() - t0, 1)
     # what the result depends on besides task / demos / seed / split: a study pools seeds by it
     config = {"encoders": list(encoders), "controller": controller, "bc": dict(bc or {}),
-              "bc_end_to_end": dict(bc_end_to_end or {}), "env_cfg": dict(env_cfg),
+              "bc_end_to_end": dict(bc_end_to_end or {}), "env_cfg": dict(env_cfg), "device": str(dev),
+              "collect_envs": None if collect_envs in (None, 1) else collect_envs,  # another dataset; eval_envs is not
               "encoder_defs": {c.alias: dict((encoder_defs or {}).get(c.alias) or {}) for c in choices}}
     notes = {f"{a} weights file": i["weights_file"] or "none (random init)" for a, i in infos.items()}
     results = build_results(task=task, demos=demos, seed=seed,
                             outcomes={a: [t.success for t in ts] for a, ts in trials.items()}, encoders=infos,
-                            extra={"split": split, "camera": camera, "image_size": image_size, "device": str(dev),
-                                   "eval_envs": eval_envs,
-                                   "collect_envs": collect_envs, "config": config, "config_hash": run_hash,
-                                   **dict(extra or {}),
-                                   "timings": timings, "notes": notes})
+                            extra={**dict(extra or {}), "split": split, "camera": camera, "image_size": image_size,
+                                   "device": str(dev), "eval_envs": eval_envs, "collect_envs": collect_envs,
+                                   "config": config, "config_hash": run_hash, "timings": timings, "notes": notes})
     for alias, ts in trials.items():
         results["encoders"][alias]["steps"] = [t.steps for t in ts]
     write_results(results, run_dir)

@@ -100,7 +100,9 @@ def cluster_bootstrap(outcomes, *, draws: int = 10000, seed: int = 0, level: flo
 
     With one seed this is the Wilson interval over the variations (the trials are independent
     given the policy); with two or more, the percentile interval of a two-way cluster bootstrap
-    that resamples seeds and variations independently with replacement.
+    that resamples seeds and variations independently with replacement, widened where needed to
+    contain the Wilson interval of all pooled trials: clustering can only add uncertainty, and a
+    percentile bootstrap collapses to a point when every trial agrees (27 of 27 is not certainty).
 
     Args:
         outcomes: ``[seeds][variations]`` per-trial success (the same variations for every seed).
@@ -122,7 +124,9 @@ def cluster_bootstrap(outcomes, *, draws: int = 10000, seed: int = 0, level: flo
     means = _resampled_means([grid], draws, seed)[0]
     tail = (1 - level) / 2
     lo, hi = np.quantile(means, [tail, 1 - tail])
-    return {**out, "ci95": [float(lo), float(hi)], "method": "two-way cluster bootstrap over seeds and variations"}
+    w_lo, w_hi = wilson_interval(int(grid.sum()), grid.size)
+    return {**out, "ci95": [min(float(lo), w_lo), max(float(hi), w_hi)],
+            "method": "two-way cluster bootstrap over seeds and variations"}
 
 
 def paired_difference(a, b, *, draws: int = 10000, seed: int = 0, level: float = 0.95) -> dict:

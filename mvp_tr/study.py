@@ -175,6 +175,7 @@ def aggregate(results: Sequence[Mapping]) -> list[Group]:
     (noted).
     """
     groups: dict[tuple, Group] = {}
+    by_seed: dict[tuple, dict[int, Mapping]] = {}
     for doc in results:
         key = group_key(doc)
         g = groups.get(key)
@@ -184,14 +185,17 @@ def aggregate(results: Sequence[Mapping]) -> list[Group]:
         if "config" not in doc:
             g.notes.append(f"{doc['_path']} records no config (an older run): reported alone, not pooled")
         seed = int(doc.get("seed", 0))
-        if seed in g.seeds:
-            g.notes.append(f"seed {seed} appears twice; {doc['_path']} replaces the earlier run")
-        else:
+        runs = by_seed.setdefault(key, {})
+        if seed in runs:  # the later run replaces the earlier one entirely (paths and outcomes)
+            g.notes.append(f"seed {seed} appears twice; {doc['_path']} replaces {runs[seed]['_path']}")
+        runs[seed] = doc
+    for key, g in groups.items():
+        for seed, doc in by_seed[key].items():
             g.seeds.append(seed)
-        g.paths.append(doc["_path"])
-        for alias, e in doc["encoders"].items():
-            g.outcomes.setdefault(alias, {})[seed] = [bool(x) for x in e["successes"]]
-            g.encoders.setdefault(alias, {"name": e.get("name"), "weights": e.get("weights")})
+            g.paths.append(doc["_path"])
+            for alias, e in doc["encoders"].items():
+                g.outcomes.setdefault(alias, {})[seed] = [bool(x) for x in e["successes"]]
+                g.encoders.setdefault(alias, {"name": e.get("name"), "weights": e.get("weights")})
     for g in groups.values():
         g.seeds.sort()
         for alias, per in g.outcomes.items():

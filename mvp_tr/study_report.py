@@ -39,13 +39,16 @@ def condition_labels(groups: Sequence[Group]) -> dict[str, str]:
     by_task: dict[tuple, dict[str, dict]] = {}
     for g in groups:
         by_task.setdefault((g.task, g.split), {})[g.condition] = _flat(g.config)
-    for conds in by_task.values():
+    for conds in by_task.values():  # labels are unique within a task and split
         keys = set().union(*conds.values())
         varying = sorted(k for k in keys if len({repr(c.get(k)) for c in conds.values()}) > 1 and k != "encoders")
+        used: list[str] = []
         for i, (h, flat) in enumerate(conds.items()):
             label = "unrecorded config" if h.startswith("unrecorded-") else \
                 ", ".join(f"{k}={flat.get(k)}" for k in varying) or "default"
-            labels.setdefault(h, label if list(labels.values()).count(label) == 0 else f"{label} #{i}")
+            label = label if label not in used else f"{label} #{i}"
+            used.append(label)
+            labels.setdefault(h, label)
     return labels
 
 
@@ -181,7 +184,9 @@ def write_study_report(groups: Sequence[Group], out_dir: str | Path, *, title: s
         lines.append("")
     figures = [_bars(groups, labels, out_dir / "success.png")]
     lines += ["![success](success.png)", ""]
-    for i, ((task, split, _, cond), curve) in enumerate(c for c in series(groups).items() if len(c[1]) > 1):
+    per_task: dict[str, int] = {}
+    for (task, split, _, cond), curve in ((k, c) for k, c in series(groups).items() if len(c) > 1):
+        i = per_task[task] = per_task.get(task, -1) + 1  # the first curve of a task: sample_complexity_<task>.png
         name = f"sample_complexity_{task}{'' if i == 0 else f'_{i}'}.png"
         figures.append(_curve(curve, labels[cond], out_dir / name))
         lines += [f"## Sample complexity: {task} · {labels[cond]}", ""]

@@ -118,6 +118,10 @@ class FakeReachEnv(EnvBase):
         if seed is not None:
             self._gen.manual_seed(int(seed))
 
+    def safety_counts(self) -> dict[str, int]:
+        """No safety layer here: no interventions (the task envs' method, so batched evaluation works)."""
+        return {}
+
     # ------------------------------------------------------------------ internals
     def _render(self, state: torch.Tensor, cam_i: int) -> torch.Tensor:
         h = self.image_size

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from mvp_tr.core.paths import cache_dir
 
-from .episodes import EpisodeDataset, check_demos, collect_demos
+from .episodes import ATTEMPT_SEEDS, EpisodeDataset, check_demos, collect_demos
 
 __all__ = ["demo_dir", "collect_task_demos"]
 
@@ -98,7 +98,7 @@ def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wris
         task: registered task name.
         demos: number of successful episodes wanted (> 0).
         cameras, image_size: rendering of the recorded frames.
-        seed: env seed; attempt ``a`` runs after ``env.set_seed(seed + a)``.
+        seed: env seed; attempt ``a`` runs after ``env.set_seed(attempt_seed(seed, a))`` (``seed * 10**6 + a``).
         data_root: parent of the dataset folder (see :func:`demo_dir`).
         max_steps: episode step limit (default: the task's).
         only_success, max_attempts: as in :func:`collect_demos`.
@@ -131,6 +131,8 @@ def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wris
         except ValueError:
             ds = None
         want = {**meta, "only_success": only_success, "seed": seed}
+        if seed:  # seed 0's attempt seeds are the same in both schemes; others were shared with seed +- 1
+            want["attempt_seeds"] = ATTEMPT_SEEDS
         if max_steps is not None:
             want["max_steps"] = max_steps
         if ds is not None and len(ds) >= demos and all(ds.meta.get(k) == v for k, v in want.items()):

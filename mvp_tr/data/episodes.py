@@ -260,18 +260,42 @@ def _round(env, policy, max_steps: int) -> list[TensorDictBase]:
     return [td[i, :end].clone() for i, end in enumerate(ends)]
 
 
+ATTEMPTS_PER_SEED = 1_000_000
+ATTEMPT_SEEDS = f"seed*{ATTEMPTS_PER_SEED}+attempt"  # recorded in meta.json
+
+
+def attempt_seed(seed: int, attempt: int) -> int:
+    """The env seed of attempt ``attempt`` of a collection seeded with ``seed``.
+
+    Seeds ``seed + attempt`` would make seed 1's demos seed 0's shifted by one episode (79 of 80
+    shared); spacing the seeds keeps every seed's demos its own while seed 0 keeps 0, 1, 2, ...
+    """
+    if not 0 <= attempt < ATTEMPTS_PER_SEED:
+        raise ValueError(f"attempt {attempt} is outside [0, {ATTEMPTS_PER_SEED}) for one seed")
+    return seed * ATTEMPTS_PER_SEED + attempt
+
+
+def _existing_meta(root) -> dict:
+    path = Path(root) / "meta.json"
+    try:
+        return json.loads(path.read_text()) if path.exists() else {}
+    except ValueError:
+        return {}
+
+
 def collect_demos(env, policy, root: str | os.PathLike, n: int, *, max_steps: int | None = None,
                   only_success: bool = True, progress: bool = True, max_attempts: int | None = None,
                   seed: int | None = None, meta: dict | None = None) -> EpisodeDataset:
     """Record expert episodes into ``root`` until it holds ``n`` complete (successful) episodes.
 
     Existing episodes are reused; a killed run resumes where it stopped. With ``seed``, attempt
-    ``a`` (counted across runs in ``meta.json``) runs after ``env.set_seed(seed + a)``, so the
-    dataset is the same whether it was collected in one go or in several interrupted runs.
+    ``a`` (counted across runs in ``meta.json``) runs after ``env.set_seed(attempt_seed(seed, a))``
+    (``seed * 1_000_000 + a``: two seeds never share an attempt, and seed 0's attempts are 0, 1, ...),
+    so the dataset is the same whether it was collected in one go or in several interrupted runs.
 
     A batched env (batch size ``[N]``, e.g. ``tasks.make_env(name, num_envs=N, expert_actions=True)``
     with ``policy=copy_expert_action``) records N episodes per round: the round starting at
-    attempt ``a`` runs after ``env.set_seed(seed + a)`` (torchrl seeds the workers from it in turn)
+    attempt ``a`` runs after ``env.set_seed(attempt_seed(seed, a))`` (torchrl seeds the workers from it in turn)
     until every worker is done; each worker's episode ends at its first done step. Its dataset is
     reproducible for the same N (kept in ``meta.json`` as ``num_envs``), not equal to the serial one.
 
@@ -310,6 +334,11 @@ def collect_demos(env, policy, root: str | os.PathLike, n: int, *, max_steps: in
         meta["num_envs"] = num_envs
     if seed is not None:
         meta["seed"] = seed
+        meta["attempt_seeds"] = ATTEMPT_SEEDS
+        stored = _existing_meta(root)
+        if stored.get("seed") not in (None, 0) and stored.get("num_episodes") and "attempt_seeds" not in stored:
+            raise ValueError(f"{root} was collected with per-attempt seeds seed + attempt, so seed {stored['seed']} "
+                             "shares its episodes with the neighbouring seeds: delete the folder and run again")
     with EpisodeWriter(root, meta=meta) as writer:
         missing = n - len(writer)
         budget = max_attempts if max_attempts is not None else 3 * missing + 10
@@ -323,7 +352,7 @@ def collect_demos(env, policy, root: str | os.PathLike, n: int, *, max_steps: in
                         f"only {len(writer)} of {n} demos in {root} after {tries} rollouts ({rejected} "
                         "unsuccessful or rejected): check the expert/task or raise max_attempts")
                 if seed is not None:
-                    env.set_seed(seed + attempt)
+                    env.set_seed(attempt_seed(seed, attempt))
                 for td in _round(env, policy, max_steps):
                     if len(writer) >= n:
                         break

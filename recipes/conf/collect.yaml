@@ -3,7 +3,7 @@
 # so recipes.compare reuses them. Re-running with a larger `demos` only records the missing ones.
 task: reach_block        # a name from tasks.list_tasks()
 demos: 20                # successful expert episodes wanted (> 0)
-seed: 0                  # env seed; attempt a runs after env.set_seed(seed + a)
+seed: 0                  # env seed; attempt a runs after env.set_seed(seed * 1000000 + a): seeds share no episode
 cameras: [wrist]         # recorded cameras (wrist, table); quote lists in a shell: 'cameras=[wrist,table]'
 image_size: 224          # frame height = width (px)
 max_steps: null          # episode step limit; null = the task's own

@@ -134,8 +134,8 @@ class TaskEnv(EnvBase):
         if "variation" in kwargs:  # reset(variation=k[, split=...]): set_variation, then reset
             self.core.set_variation(kwargs.pop("variation"), kwargs.pop("split", "test"))
         if kwargs:
-            raise TypeError(f"TaskEnv.reset() got unexpected keyword arguments {sorted(kwargs)}; it takes "
-                            "variation= and split=")
+            hint = "split= needs variation=" if set(kwargs) == {"split"} else "it takes variation= and split="
+            raise TypeError(f"TaskEnv.reset() got unexpected keyword arguments {sorted(kwargs)}; {hint}")
         return self._obs_td(self.core.reset(), False, False,
                             **{DONE: self._flag(False), TERMINATED: self._flag(False), TRUNCATED: self._flag(False)})
 

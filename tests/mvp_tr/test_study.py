@@ -29,6 +29,8 @@ def test_one_seed_is_wilson_and_several_seeds_widen_with_seed_spread():
     width = lambda r: r["ci95"][1] - r["ci95"][0]  # noqa: E731
     assert width(spread) > width(steady)  # seeds that disagree are less certain than one pooled binomial says
     assert spread["ci95"][0] < 0.5 < spread["ci95"][1]
+    every = cluster_bootstrap([[True] * 9] * 3)  # 27 of 27: the bootstrap alone would say [1, 1]
+    assert every["ci95"] == [pytest.approx(wilson_interval(27, 27)[0]), 1.0] and every["ci95"][0] < 0.9
     assert cluster_bootstrap([_succ(2), _succ(8), _succ(14)], seed=3) == cluster_bootstrap([_succ(2), _succ(8), _succ(14)], seed=3)
     with pytest.raises(ValueError, match="same variations"):
         cluster_bootstrap([_succ(2), _succ(2, n=8)])
@@ -68,11 +70,14 @@ def test_runs_that_differ_only_in_their_seed_pool_together(tmp_path):
     _write(tmp_path, "d20", _doc(demos=20, seed=0, mae=_succ(9), scratch=_succ(2)))
     _write(tmp_path, "val", _doc(seed=0, split="val", mae=_succ(5), scratch=_succ(5)))
     _write(tmp_path, "partial", _doc(seed=3, mae=_succ(10)))  # scratch missing at seed 3
+    _write(tmp_path, "a0b", _doc(seed=0, mae=_succ(14), other=_succ(1)))  # seed 0 again: replaces a0 whole
     groups = aggregate(load_results(tmp_path))
     assert len(groups) == 4
     main = next(g for g in groups if g.demos == 80 and g.split == "test" and g.config["controller"]["normalize_features"])
     assert main.seeds == [0, 1, 2, 3] and main.aliases() == ["mae"]
-    assert any("scratch ran at seeds [0, 1, 2] only" in n for n in main.notes)
+    assert any("scratch ran at seeds [1, 2] only" in n for n in main.notes)  # a0b has none at seed 0
+    assert any("seed 0 appears twice" in n and "a0b" in n for n in main.notes)
+    assert len(main.paths) == 4 and not any(p.endswith("a0/results.json") for p in main.paths)  # seeds 0-3
     assert main.pooled("mae")["success_rate"] == pytest.approx((14 * 3 + 10) / 64)
     assert {g.split for g in groups} == {"test", "val"}
 

@@ -231,3 +231,26 @@ def test_tampered_manifest_is_quarantined(tmp_path):
     assert len(ds) == 1 and ds.episode_ids == [0]
     reason = next((tmp_path / "quarantine").iterdir()) / "REASON.txt"
     assert "bad dtype/shape 'load'" in reason.read_text()
+
+
+def test_seeds_share_no_episode_and_old_overlapping_folders_are_refused(tmp_path):
+    """attempt a of seed s runs from seed s * 10**6 + a: seed 1's demos are not seed 0's shifted by one."""
+    import json
+
+    from mvp_tr.data.episodes import attempt_seed
+
+    firsts = {}
+    for s in (0, 1):
+        env = FakeReachEnv(image_size=8)
+        ds = collect_demos(env, fake_expert(env), tmp_path / f"s{s}", 4, seed=s, progress=False)
+        assert ds.meta["attempt_seeds"] == "seed*1000000+attempt"
+        firsts[s] = [tuple(ds.episode(i)[K.STATE][0].tolist()) for i in range(4)]
+    assert not set(firsts[0]) & set(firsts[1])
+    assert attempt_seed(0, 5) == 5 and attempt_seed(2, 5) == 2_000_005
+    old = tmp_path / "s1"  # what a seed-1 folder of the old scheme looks like
+    meta = json.loads((old / "meta.json").read_text())
+    del meta["attempt_seeds"]
+    (old / "meta.json").write_text(json.dumps(meta))
+    env = FakeReachEnv(image_size=8)
+    with pytest.raises(ValueError, match="shares its episodes with the neighbouring seeds: delete the folder"):
+        collect_demos(env, fake_expert(env), old, 6, seed=1, progress=False)

@@ -1,5 +1,6 @@
 # hydra/launcher=slurm: each job of a multirun as a SLURM job (hydra-submitit-launcher).
-#   python -m recipes.sample_complexity -m hydra/launcher=slurm hydra.launcher.partition=gpu seed=0,1,2 task=pick_cube,pick_fruit
+#   python -m recipes.compare -m hydra/launcher=slurm hydra.launcher.partition=gpu seed=0,1,2 task=pick_cube,pick_fruit
+#   python -m recipes.sample_complexity -m hydra/launcher=slurm 'seeds=[0,1,2]' task=pick_cube,pick_fruit
 # Set the partition / account of your cluster on the command line or in a copy of this file.
 defaults:
   - submitit_slurm
