@@ -161,7 +161,8 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     encoder = build_encoder(choice, progress=progress, device=device)  # the embedded MAE: pre-trained on first use
     t_built = time.perf_counter()
     ccfg = ControllerConfig(feature_dim=encoder.embed_dim, **dict(controller))
-    info = {"name": encoder.name, "weights": encoder.weights_description, "weights_id": encoder.weights_id,
+    info = {"name": encoder.name, "family": encoder.cfg.family, "params_m": round(encoder.num_parameters() / 1e6, 1),
+            "weights": encoder.weights_description, "weights_id": encoder.weights_id,
             "trainable": bool(encoder.trainable), **_provenance(choice, encoder)}
     if "pretraining" in info:  # the report's weights column says which embedded model this was
         pt = info["pretraining"]

@@ -195,7 +195,7 @@ def aggregate(results: Sequence[Mapping]) -> list[Group]:
             g.paths.append(doc["_path"])
             for alias, e in doc["encoders"].items():
                 g.outcomes.setdefault(alias, {})[seed] = [bool(x) for x in e["successes"]]
-                g.encoders.setdefault(alias, {"name": e.get("name"), "weights": e.get("weights")})
+                g.encoders.setdefault(alias, {k: e.get(k) for k in ("name", "weights", "family", "params_m", "trainable")})
     for g in groups.values():
         g.seeds.sort()
         for alias, per in g.outcomes.items():

@@ -19,7 +19,12 @@ from pathlib import Path
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.study import Group
 
-__all__ = ["condition_labels", "series", "demos_to_reach", "write_study_report"]
+__all__ = ["condition_labels", "series", "demos_to_reach", "models_table", "write_study_report"]
+
+# what each encoder family learned from (the "supervision" column of the paper's table of concurrent work)
+SUPERVISION = {"mae": "image-only (MAE)", "vc1": "image-only (MAE)", "dinov2": "image-only (self-distillation)",
+               "clip": "image-text", "r3m": "video-text", "vip": "video (value-implicit)",
+               "imagenet": "image labels", "scratch": "none (trained on the demos)"}
 
 
 def _flat(d: Mapping, prefix: str = "") -> dict:
@@ -86,6 +91,20 @@ def _group_table(g: Group, label: str) -> list[str]:
         k = sum(sum(g.outcomes[alias][s]) for s in g.seeds)
         lines.append(f"| {label} | {g.demos} | {alias} | {_pct(p['success_rate'])}% ({k}/{g.variations * len(g.seeds)}) "
                      f"| [{_pct(p['ci95'][0])}, {_pct(p['ci95'][1])}] | {per_seed} |")
+    return lines
+
+
+def models_table(g: Group) -> list[str]:
+    """One group in the layout of the paper's table of concurrent work: model, supervision,
+    parameters (M), success (%). ``random init`` weights are named as such (no pre-training)."""
+    lines = ["| model | supervision | params (M) | success (%) |", "|---|---|---|---|"]
+    for alias in sorted(g.aliases(), key=lambda a: (g.encoders[a].get("params_m") or 0, a)):
+        e = g.encoders[alias]
+        sup = SUPERVISION.get(e.get("family") or "", "?")
+        if "random init" in str(e.get("weights")) and e.get("family") != "scratch":
+            sup = "none (random weights)"
+        params = "?" if e.get("params_m") is None else f"{e['params_m']:g}"
+        lines.append(f"| {alias} | {sup} | {params} | {100 * g.pooled(alias)['success_rate']:.1f} |")
     return lines
 
 
@@ -181,6 +200,9 @@ def write_study_report(groups: Sequence[Group], out_dir: str | Path, *, title: s
         lines += ["", "Paired comparisons over the same (seed, variation) cells:", ""]
         for g in (g for g in groups if g.task == task):
             lines += _comparisons(g, labels[g.condition])
+        largest = max((g for g in groups if g.task == task), key=lambda g: (g.split == "test", g.demos))
+        lines += ["", f"Models at {largest.demos} demos ({labels[largest.condition]}), in the layout of the paper's "
+                  "table of concurrent work:", ""] + models_table(largest)
         lines.append("")
     figures = [_bars(groups, labels, out_dir / "success.png")]
     lines += ["![success](success.png)", ""]

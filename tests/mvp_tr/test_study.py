@@ -10,7 +10,7 @@ import pytest
 from mvp_tr.core.errors import UserError
 from mvp_tr.stats import cluster_bootstrap, paired_difference, wilson_interval
 from mvp_tr.study import Cell, aggregate, load_results, run_cells
-from mvp_tr.study_report import demos_to_reach, series, write_study_report
+from mvp_tr.study_report import demos_to_reach, models_table, series, write_study_report
 
 
 def _succ(k, n=16, shift=0):
@@ -82,6 +82,19 @@ def test_runs_that_differ_only_in_their_seed_pool_together(tmp_path):
     assert {g.split for g in groups} == {"test", "val"}
 
 
+def test_models_table_has_the_layout_of_the_papers_concurrent_work_table():
+    docs = []
+    for alias, fam, params, k in (("r3m", "r3m", 23.5, 5), ("mae_b", "mae", 85.8, 15), ("mae_s", "mae", 21.7, 11)):
+        docs.append({"task": "pick_fruit", "demos": 80, "seed": 0, "variations": 16, "config": {},
+                     "encoders": {alias: {"name": alias, "family": fam, "params_m": params, "weights": "w",
+                                          "successes": _succ(k)}}, "_path": alias})
+    merged = {**docs[0], "encoders": {a: e for d in docs for a, e in d["encoders"].items()}}
+    (g,) = aggregate([merged])
+    assert models_table(g) == ["| model | supervision | params (M) | success (%) |", "|---|---|---|---|",
+                               "| mae_s | image-only (MAE) | 21.7 | 68.8 |", "| r3m | video-text | 23.5 | 31.2 |",
+                               "| mae_b | image-only (MAE) | 85.8 | 93.8 |"]
+
+
 def test_load_results_errors_are_one_clear_line(tmp_path):
     with pytest.raises(UserError, match="no results.json under"):
         load_results(tmp_path)
@@ -130,6 +143,7 @@ def test_report_tables_curves_and_demos_needed(tmp_path):
     assert "- mae: reaches the best other encoder's 80-demo success (56.2%) at 40 demos" in report
     assert "- base: reaches the best other encoder's 80-demo success (93.8%) at not within 80 demos" in report
     assert "| default | 80 | mae | 93.8% (45/48) |" in report
+    assert "| mae | ? | ? | 93.8 |" in report  # these docs record no family / params: shown as unknown
     assert "cannot be told apart" in report  # at 20 demos 6/16 vs 4/16 per seed, on other variations
     for png in ("success.png", "sample_complexity_reach_block.png"):
         assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"

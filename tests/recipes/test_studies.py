@@ -36,6 +36,8 @@ def test_sample_complexity_cells_nested_demos_resume_and_report(tmp_path):  # 4 
     res = {n: json.loads((tmp_path / "run" / "cells" / n / "results.json").read_text()) for n in cells}
     assert {r["study"] for r in res.values()} == {"sample_complexity"}
     assert [res[n]["seed"] for n in cells] == [0, 1, 0, 1] and res["demos001-seed1"]["config"]["bc"]["seed"] == 1
+    enc = res["demos001-seed0"]["encoders"]["scratch_convnet"]
+    assert enc["family"] == "scratch" and enc["params_m"] > 0  # the models table's columns
     # nested subsets: the 1-demo cell trained on the first episode of the seed's 2-demo set (one folder per seed)
     demos = sorted(p.name for p in (tmp_path / "data" / "demos").iterdir())
     assert demos == ["reach_block-wrist-64px-seed0", "reach_block-wrist-64px-seed1"]
