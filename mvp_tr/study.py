@@ -181,7 +181,8 @@ def aggregate(results: Sequence[Mapping]) -> list[Group]:
         g = groups.get(key)
         if g is None:
             g = groups[key] = Group(task=key[0], split=key[1], variations=key[2], demos=key[3], condition=key[4],
-                                    config=_without_seed(dict(doc.get("config") or {})))
+                                    config=_without_seed({**dict(doc.get("config") or {}), "camera": doc.get("camera"),
+                                                          "image_size": doc.get("image_size")}))
         if "config" not in doc:
             g.notes.append(f"{doc['_path']} records no config (an older run): reported alone, not pooled")
         seed = int(doc.get("seed", 0))

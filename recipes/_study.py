@@ -30,10 +30,30 @@ def check_seed_list(seeds) -> list[int]:
     return list(seeds)
 
 
-def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, echo=print):
-    """Cells (seed x demos) of ``recipes.compare`` with config ``c`` under ``run_dir/cells``, then
-    ``report.md`` and figures in ``run_dir``. Every input and every contender's weights are checked
-    before any work. Returns the report's path; exits with code 1 after the report if a cell failed.
+def apply_overrides(c: dict, overrides: dict, *, where: str) -> dict:
+    """A copy of the resolved config ``c`` with dotted ``key: value`` overrides (``controller.use_state:
+    false``); a key that is not in the config is a :class:`UserError` naming ``where`` it came from."""
+    import copy
+
+    out = copy.deepcopy(c)
+    for key, value in (overrides or {}).items():
+        node, parts = out, str(key).split(".")
+        for part in parts[:-1]:
+            if not isinstance(node.get(part), dict):
+                raise UserError(f"{where}: {key!r} is not a key of the compare config")
+            node = node[part]
+        if parts[-1] not in node:
+            raise UserError(f"{where}: {key!r} is not a key of the compare config")
+        node[parts[-1]] = value
+    return out
+
+
+def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, echo=print,
+              conditions: dict | None = None):
+    """Cells (condition x seed x demos) of ``recipes.compare`` with config ``c`` (each condition's
+    dotted overrides applied) under ``run_dir/cells``, then ``report.md`` and figures in ``run_dir``.
+    Every input and every contender's weights are checked before any work. Returns the report's
+    path; exits with code 1 after the report if a cell failed.
     """
     from mvp_tr.pipeline import check_compare, prepare_demos, run_compare
     from mvp_tr.study import Cell, aggregate, load_results, run_cells
@@ -41,18 +61,28 @@ def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, e
     from recipes.compare import compare_kwargs
 
     demos, seeds = check_demo_list(demos), check_seed_list(seeds)
-    base = compare_kwargs(c)
-    checked = {k: v for k, v in base.items() if k not in ("data_root", "progress")}  # where, not what
-    env_cfg, *_ = check_compare(**{**checked, "demos": demos[-1], "seed": seeds[0]}, echo=echo)
+    conditions = conditions or {"": {}}
+    bases = {label: compare_kwargs(apply_overrides(c, o, where=f"{study} condition {label!r}"))
+             for label, o in conditions.items()}
+    for base in bases.values():  # every condition's inputs and weights, before any work
+        checked = {k: v for k, v in base.items() if k not in ("data_root", "progress")}  # where, not what
+        check_compare(**{**checked, "demos": demos[-1], "seed": seeds[0]}, echo=echo)
     cells = []
-    for s in seeds:
-        for n in demos:
-            cfg = {**base, "demos": n, "seed": s, "bc": {**base["bc"], "seed": s},
-                   "bc_end_to_end": {**base["bc_end_to_end"], "seed": s}}
-            cells.append(Cell(f"demos{n:03d}-seed{s}", run_dir / "cells" / f"demos{n:03d}-seed{s}", cfg))
+    for label, base in bases.items():
+        for s in seeds:
+            for n in demos:
+                cfg = {**base, "demos": n, "seed": s, "bc": {**base["bc"], "seed": s},
+                       "bc_end_to_end": {**base["bc_end_to_end"], "seed": s}}
+                name = f"{label + '-' if label else ''}demos{n:03d}-seed{s}"
+                cells.append(Cell(name, run_dir / "cells" / name, cfg))
     todo = [cell for cell in cells if not cell.is_done()]
-    for s in sorted({cell.config["seed"] for cell in todo}):  # the largest set first: nested subsets
-        prepare_demos(base["task"], demos[-1], camera=base["camera"], image_size=base["image_size"], seed=s,
+    # the largest set first (nested subsets), once per dataset a condition uses
+    for key in sorted({(cell.config["seed"], cell.config["camera"], cell.config["image_size"]) for cell in todo}):
+        base = next(cell.config for cell in todo if (cell.config["seed"], cell.config["camera"],
+                                                     cell.config["image_size"]) == key)
+        env_cfg, *_ = check_compare(**{k: v for k, v in base.items() if k not in ("data_root", "progress")},
+                                    echo=lambda *_: None)
+        prepare_demos(base["task"], demos[-1], camera=base["camera"], image_size=base["image_size"], seed=key[0],
                       data_root=base["data_root"], progress=base["progress"], env_cfg=env_cfg,
                       num_envs=base["collect_envs"])
     outcome = run_cells(cells, lambda cell: run_compare(**cell.config, run_dir=cell.run_dir, echo=echo,

@@ -44,6 +44,8 @@ controller:
   proj_dim: 128
   normalize: true            # state and action; false (with normalize_features: false) = MVP's raw units
   normalize_features: true   # standardise frozen features per dimension too; false = MVP's raw features
+  use_image: true            # the modality ablation (recipes.ablate study=modality): drop the image ...
+  use_state: true            # ... or the proprio input
 
 bc:                          # frozen encoders, cached features (MVP: 400 epochs, 40 warm-up)
   epochs: 400

@@ -108,3 +108,34 @@ def test_multirun_on_the_joblib_launcher_then_one_report(tmp_path):  # ~60 s: tw
     assert "| default | 1 | scratch_convnet |" in (sweep / "report.md").read_text()
     again = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and again.stdout.count("not recomputed") == 2, again.stdout[-2000:]
+
+
+def _ablate_cfg(*overrides):
+    with initialize_config_dir(version_base=None, config_dir=str(ROOT / "recipes" / "conf")):
+        return OmegaConf.to_container(compose("ablate", overrides=[*TINY, "demos=1", *overrides]), resolve=True)
+
+
+def test_ablate_modality_runs_one_cell_per_condition_and_labels_them(tmp_path):  # 3 tiny compare cells
+    c = _ablate_cfg("study=modality", f"data_root={tmp_path / 'data'}")
+    report = run_study("ablate/modality", c, tmp_path / "run", demos=c["demos"], seeds=c["seeds"], title="t",
+                       conditions=c["studies"]["modality"], echo=lambda *_: None)
+    cells = sorted(p.name for p in (tmp_path / "run" / "cells").iterdir())
+    assert cells == ["image_and_proprio-demos001-seed0", "image_only-demos001-seed0", "proprio_only-demos001-seed0"]
+    only = json.loads((tmp_path / "run" / "cells" / cells[1] / "results.json").read_text())
+    assert only["config"]["controller"]["use_state"] is False and only["config"]["controller"]["use_image"] is True
+    text = report.read_text()
+    for label in ("controller.use_image=False, controller.use_state=True",
+                  "controller.use_image=True, controller.use_state=False"):
+        assert f"| {label} | 1 | scratch_convnet |" in text
+    assert len(list((tmp_path / "data" / "demos").iterdir())) == 1  # one dataset serves every condition
+
+
+def test_ablate_bad_overrides_and_missing_weights_fail_before_any_work(tmp_path):
+    c = _ablate_cfg(f"data_root={tmp_path / 'data'}")
+    with pytest.raises(UserError, match="'controller.no_such' is not a key of the compare config"):
+        run_study("ablate/x", c, tmp_path / "run", demos=1, seeds=[0], title="t",
+                  conditions={"a": {"controller.no_such": 1}}, echo=lambda *_: None)
+    with pytest.raises(UserError, match=r"(?s)mae_vit_small.*clip_rn50|clip_rn50.*mae_vit_small"):
+        run_study("ablate/finetune", c, tmp_path / "run", demos=1, seeds=[0], title="t",
+                  conditions=c["studies"]["finetune"], echo=lambda *_: None)
+    assert not (tmp_path / "data").exists() and not (tmp_path / "run").exists()

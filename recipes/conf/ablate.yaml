@@ -1,0 +1,41 @@
+# python -m recipes.ablate study=modality task=reach_block 'seeds=[0,1,2]'
+# The paper's ablations, each one study: a grid of conditions (dotted overrides of the compare
+# config) x seeds, one compare cell each, every encoder of a cell evaluated at each variation in
+# turn; then one report (bars per condition and encoder). Every other key is recipes.compare's.
+defaults:
+  - compare
+  - _self_
+
+study: null              # a name from `studies` below (required)
+seeds: [0]
+demos: 80               # one count (a sample-complexity study is recipes.sample_complexity)
+
+studies:
+  camera:               # wrist vs table camera, the same encoders
+    wrist: {camera: wrist}
+    table: {camera: table}
+  modality:             # the controller's inputs
+    image_and_proprio: {}
+    image_only: {controller.use_state: false}
+    proprio_only: {controller.use_image: false}
+  features:             # standardised frozen features (default) vs MVP's raw features
+    standardised: {}
+    raw: {controller.normalize_features: false, controller.normalize: false}
+  scratch_arch:         # from-scratch architectures, end to end on pixels, in one cell
+    all: {encoders: [scratch_convnet, scratch_resnet18, scratch_resnet50, scratch_vit_base]}
+  clip_arch:            # CLIP RN50 vs ViT-B/16 (published weights: place them first, python -m encoders list)
+    all: {encoders: [clip_rn50, clip_vit_b16]}
+  finetune:             # the paper fine-tunes ViT-S HoI and CLIP RN50: frozen vs fine-tuned, in one cell
+    all: {encoders: [vits_frozen, vits_finetuned, rn50_frozen, rn50_finetuned]}
+
+encoder_defs:
+  vits_frozen: {name: mae_vit_small, weights: published}
+  vits_finetuned: {name: mae_vit_small, weights: published, finetune: true}
+  rn50_frozen: {name: clip_rn50, weights: published}
+  rn50_finetuned: {name: clip_rn50, weights: published, finetune: true}
+
+hydra:
+  run:
+    dir: outputs/ablate/${task}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/ablate/${now:%Y-%m-%d_%H-%M-%S}
