@@ -152,13 +152,17 @@ class Group:
     encoders: dict[str, dict] = field(default_factory=dict)  # alias -> name / weights of the first run
     paths: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    _pooled: dict[str, dict] = field(default_factory=dict, repr=False, compare=False)
 
     def aliases(self) -> list[str]:
         """Encoders evaluated at every seed of the group (only those are pooled and compared)."""
         return [a for a, per in self.outcomes.items() if set(per) == set(self.seeds)]
 
     def pooled(self, alias: str) -> dict:
-        return cluster_bootstrap([self.outcomes[alias][s] for s in self.seeds])
+        """Pooled rate and interval of one encoder (computed once: the report asks many times)."""
+        if alias not in self._pooled:
+            self._pooled[alias] = cluster_bootstrap([self.outcomes[alias][s] for s in self.seeds])
+        return self._pooled[alias]
 
     def best(self) -> str:
         return max(self.aliases(), key=lambda a: self.pooled(a)["success_rate"])

@@ -64,10 +64,11 @@ def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, e
     conditions = conditions or {"": {}}
     bases = {label: compare_kwargs(apply_overrides(c, o, where=f"{study} condition {label!r}"))
              for label, o in conditions.items()}
-    for base in bases.values():  # every condition's inputs and weights, before any work
+    env_cfgs = {}  # every condition's inputs and weights, once, before any work
+    for label, base in bases.items():
         checked = {k: v for k, v in base.items() if k not in ("data_root", "progress")}  # where, not what
-        check_compare(**{**checked, "demos": demos[-1], "seed": seeds[0]}, echo=echo)
-    cells = []
+        env_cfgs[label], *_ = check_compare(**{**checked, "demos": demos[-1], "seed": seeds[0]}, echo=echo)
+    cells, labels = [], {}
     for label, base in bases.items():
         for s in seeds:
             for n in demos:
@@ -75,15 +76,14 @@ def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, e
                        "bc_end_to_end": {**base["bc_end_to_end"], "seed": s}}
                 name = f"{label + '-' if label else ''}demos{n:03d}-seed{s}"
                 cells.append(Cell(name, run_dir / "cells" / name, cfg))
+                labels[name] = label
     todo = [cell for cell in cells if not cell.is_done()]
     # the largest set first (nested subsets), once per dataset a condition uses
-    for key in sorted({(cell.config["seed"], cell.config["camera"], cell.config["image_size"]) for cell in todo}):
-        base = next(cell.config for cell in todo if (cell.config["seed"], cell.config["camera"],
-                                                     cell.config["image_size"]) == key)
-        env_cfg, *_ = check_compare(**{k: v for k, v in base.items() if k not in ("data_root", "progress")},
-                                    echo=lambda *_: None)
+    datasets = {(c.config["seed"], c.config["camera"], c.config["image_size"]): c for c in todo}
+    for key, cell in sorted(datasets.items()):
+        base = cell.config
         prepare_demos(base["task"], demos[-1], camera=base["camera"], image_size=base["image_size"], seed=key[0],
-                      data_root=base["data_root"], progress=base["progress"], env_cfg=env_cfg,
+                      data_root=base["data_root"], progress=base["progress"], env_cfg=env_cfgs[labels[cell.name]],
                       num_envs=base["collect_envs"])
     outcome = run_cells(cells, lambda cell: run_compare(**cell.config, run_dir=cell.run_dir, echo=echo,
                                                         extra={"study": study}), echo=echo)
