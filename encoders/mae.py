@@ -147,6 +147,11 @@ _tiny112 = _vit_fields("vit_tiny", licence="n/a", allow_unexpected=MAE_DROP)
 _tiny112.update(input_size=112, params={**_tiny112["params"], "img_size": 112})
 register_encoder("mae_vit_tiny_112", build=build_mae, load=load_vit, paper=False,
                  source="no published weights; the embedded MAE's input size (112 px)", **_tiny112)
+# ViT-S at 112 px: the larger model of the embedded scale grid (recipes.scale preset=embedded)
+_small112 = _vit_fields("vit_small", licence="n/a", allow_unexpected=MAE_DROP)
+_small112.update(input_size=112, params={**_small112["params"], "img_size": 112})
+register_encoder("mae_vit_small_112", build=build_mae, load=load_vit, paper=False,
+                 source="no published weights; ViT-S at the embedded MAE's input size (112 px)", **_small112)
 register_encoder("mae_vit_small.mvp_hoi", aliases=("mvp_vits",), build=build_mae, load=load_vit,
                  file="mae_pretrain_hoi_vit_small.pth", url=_BOX + "m93ynem558jo8vltlads5rcmnahgsyzr.pth",
                  md5_prefix="fe6e30", source="MVP (Xiao et al. 2022), MAE on HOI frames", **_vit_fields("vit_small", **_MVP))

@@ -152,6 +152,7 @@ class Group:
     encoders: dict[str, dict] = field(default_factory=dict)  # alias -> name / weights of the first run
     paths: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    scale: dict[str, dict] = field(default_factory=dict)  # alias -> {model, data, ranks}: a recipes.scale grid
     _pooled: dict[str, dict] = field(default_factory=dict, repr=False, compare=False)
 
     def aliases(self) -> list[str]:
@@ -198,6 +199,7 @@ def aggregate(results: Sequence[Mapping]) -> list[Group]:
         for seed, doc in by_seed[key].items():
             g.seeds.append(seed)
             g.paths.append(doc["_path"])
+            g.scale.update(doc.get("scale") or {})
             for alias, e in doc["encoders"].items():
                 g.outcomes.setdefault(alias, {})[seed] = [bool(x) for x in e["successes"]]
                 g.encoders.setdefault(alias, {k: e.get(k) for k in ("name", "weights", "family", "params_m", "trainable")})

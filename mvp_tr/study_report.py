@@ -6,7 +6,10 @@
   saying when two encoders cannot be told apart;
 * ``success.png``: bars with intervals per task and encoder (the paper's basic-tasks figure);
 * ``sample_complexity_<task>.png`` and the line "demos needed to reach the best other encoder's
-  largest-demo success" wherever a condition was run at several demo counts.
+  largest-demo success" wherever a condition was run at several demo counts;
+* for a ``recipes.scale`` grid: the (model x data) table, ``scale_<task>.png`` (success per model,
+  a line per data, with intervals) and the paired steps along each axis (the paper's "scale model
+  and data together").
 
 Figures are drawn on ``matplotlib.figure.Figure`` (Agg canvas; no pyplot state, no backend change).
 """
@@ -19,7 +22,7 @@ from pathlib import Path
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.study import Group
 
-__all__ = ["condition_labels", "series", "demos_to_reach", "models_table", "write_study_report"]
+__all__ = ["condition_labels", "series", "demos_to_reach", "models_table", "scale_section", "write_study_report"]
 
 # what each encoder family learned from (the "supervision" column of the paper's table of concurrent work)
 SUPERVISION = {"mae": "image-only (MAE)", "vc1": "image-only (MAE)", "dinov2": "image-only (self-distillation)",
@@ -180,6 +183,70 @@ def _curve(curve: Sequence[Group], label: str, path: Path) -> Path:
     return path
 
 
+def _axes(g: Group) -> tuple[list[str], list[str], dict[tuple[str, str], str]]:
+    """(models, data, (model, data) -> alias) of a scale group, each axis in its grid order."""
+    cells = {a: g.scale[a] for a in g.aliases() if a in g.scale}
+    models = sorted({c["model"]: c["model_rank"] for c in cells.values()}.items(), key=lambda kv: kv[1])
+    data = sorted({c["data"]: c["data_rank"] for c in cells.values()}.items(), key=lambda kv: kv[1])
+    return [m for m, _ in models], [d for d, _ in data], {(c["model"], c["data"]): a for a, c in cells.items()}
+
+
+def _step(g: Group, big: str, small: str, what: str) -> str:
+    d = g.compare(big, small)
+    verdict = ("higher" if d["difference"] > 0 else "lower") if d["distinguishable"] else "cannot be told apart"
+    return (f"- {what}: {small} {_pct(g.pooled(small)['success_rate'])}% → {big} {_pct(g.pooled(big)['success_rate'])}%: "
+            f"{100 * d['difference']:+.1f} points, 95% CI [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}], "
+            f"McNemar p = {d['mcnemar_p']:.3g}: {verdict}")
+
+
+def scale_section(g: Group, path: Path) -> list[str]:
+    """The scale grid of one group: a (model x data) table of pooled success with intervals, the
+    figure at ``path``, and every one-step move along an axis plus the diagonal (smallest model on
+    the smallest data vs the largest on the largest), each as a paired difference."""
+    from matplotlib.figure import Figure
+
+    models, data, at = _axes(g)
+    lines = [f"## Scale grid: {g.task} · {g.demos} demos · {len(g.seeds)} seeds × {g.variations} variations", "",
+             "| model \\ data | " + " | ".join(data) + " |", "|---" * (len(data) + 1) + "|"]
+    for m in models:
+        row = []
+        for d in data:
+            a = at.get((m, d))
+            p = g.pooled(a) if a else None
+            row.append("—" if p is None else f"{_pct(p['success_rate'])}% [{_pct(p['ci95'][0])}, {_pct(p['ci95'][1])}]")
+        params = next((g.encoders[at[(m, d)]].get("params_m") for d in data if (m, d) in at), None)
+        lines.append(f"| {m} ({params:g}M) | " + " | ".join(row) + " |" if params is not None else
+                     f"| {m} | " + " | ".join(row) + " |")
+    lines += ["", "Each step along one axis, and both together (paired over the same seed × variation cells):", ""]
+    for d in data:
+        for small, big in zip(models, models[1:]):
+            if (small, d) in at and (big, d) in at:
+                lines.append(_step(g, at[(big, d)], at[(small, d)], f"model {small} → {big} on {d}"))
+    for m in models:
+        for small, big in zip(data, data[1:]):
+            if (m, small) in at and (m, big) in at:
+                lines.append(_step(g, at[(m, big)], at[(m, small)], f"data {small} → {big} with {m}"))
+    lo, hi = (models[0], data[0]), (models[-1], data[-1])
+    if lo in at and hi in at and lo != hi:
+        lines.append(_step(g, at[hi], at[lo], "model and data together"))
+    fig = Figure(figsize=(4.6, 3.4), dpi=120)
+    ax = fig.subplots()
+    for d in data:
+        pts = [(i, g.pooled(at[(m, d)])) for i, m in enumerate(models) if (m, d) in at]
+        xs = [i for i, _ in pts]
+        ax.plot(xs, [100 * p["success_rate"] for _, p in pts], marker="o", label=f"data {d}")
+        ax.fill_between(xs, [100 * p["ci95"][0] for _, p in pts], [100 * p["ci95"][1] for _, p in pts], alpha=0.15)
+    ax.set_xticks(range(len(models)), models)
+    ax.set_xlabel("model")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(f"{g.task} · {len(g.seeds)} seeds × {g.variations} variations, 95% interval", fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    return lines + ["", f"![scale]({path.name})", ""]
+
+
 def write_study_report(groups: Sequence[Group], out_dir: str | Path, *, title: str = "Study") -> Path:
     """``report.md``, ``success.png`` and one ``sample_complexity_<task>[_k].png`` per multi-demo
     series into ``out_dir``; returns the report's path."""
@@ -218,6 +285,10 @@ def write_study_report(groups: Sequence[Group], out_dir: str | Path, *, title: s
             lines.append(f"- {alias}: reaches the best other encoder's {curve[-1].demos}-demo success "
                          f"({_pct(target)}%) at {reach}")
         lines += ["", f"![sample complexity]({name})", ""]
+    for task in dict.fromkeys(g.task for g in groups):
+        grids = [g for g in groups if g.task == task and len([a for a in g.aliases() if a in g.scale]) > 1]
+        for i, g in enumerate(grids):
+            lines += scale_section(g, out_dir / f"scale_{task}{'' if i == 0 else f'_{i}'}.png")
     notes = [n for g in groups for n in g.notes]
     if notes:
         lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]

@@ -49,11 +49,12 @@ def apply_overrides(c: dict, overrides: dict, *, where: str) -> dict:
 
 
 def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, echo=print,
-              conditions: dict | None = None):
+              conditions: dict | None = None, extra: dict | None = None):
     """Cells (condition x seed x demos) of ``recipes.compare`` with config ``c`` (each condition's
     dotted overrides applied) under ``run_dir/cells``, then ``report.md`` and figures in ``run_dir``.
-    Every input and every contender's weights are checked before any work. Returns the report's
-    path; exits with code 1 after the report if a cell failed.
+    Every input and every contender's weights are checked before any work. ``extra`` goes into
+    every cell's ``results.json`` (the scale grid). Returns the report's path; exits with code 1
+    after the report if a cell failed.
     """
     from mvp_tr.pipeline import check_compare, prepare_demos, run_compare
     from mvp_tr.study import Cell, aggregate, load_results, run_cells
@@ -86,7 +87,7 @@ def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, e
                       data_root=base["data_root"], progress=base["progress"], env_cfg=env_cfgs[labels[cell.name]],
                       num_envs=base["collect_envs"])
     outcome = run_cells(cells, lambda cell: run_compare(**cell.config, run_dir=cell.run_dir, echo=echo,
-                                                        extra={"study": study}), echo=echo)
+                                                        extra={"study": study, **(extra or {})}), echo=echo)
     finished = [cell.run_dir for cell in cells if cell.is_done()]
     if not finished:
         raise UserError(f"every cell of the study failed ({outcome['failed'][0][1]}); see the error.txt in {run_dir / 'cells'}")

@@ -8,6 +8,7 @@ Public API::
     embedded_encoder_path(progress=True) -> Path     # the project's own pre-trained ViT-tiny (built once)
     embedded_encoder_file() -> Path                  # where it is cached (nothing built)
     embedded_encoder_info(path=None) -> dict         # its schedule, and whether the cached file finished it
+    embedded_config_equal(cfg) -> bool               # whether a config makes exactly the default's weights
 
 Importing this package is light; the submodules load torch / timm when used.
 """
@@ -21,7 +22,7 @@ import os
 import shutil
 from pathlib import Path
 
-__all__ = ["embedded_encoder_file", "embedded_encoder_info", "embedded_encoder_path"]
+__all__ = ["embedded_config_equal", "embedded_encoder_file", "embedded_encoder_info", "embedded_encoder_path"]
 
 
 def _embedded_config():
@@ -30,8 +31,11 @@ def _embedded_config():
     return embedded_config()
 
 
-def embedded_encoder_file() -> Path:
+def embedded_encoder_file(cfg=None) -> Path:
     """Where the embedded encoder is cached: ``<cache>/pretrained/mae_<arch>_sim<px>_<hash>.pth``.
+
+    ``cfg``: another :class:`~mvp_tr.mae.engine.PretrainConfig` on rendered sim frames (a cell of
+    ``recipes.scale preset=embedded``); default the embedded default's. Equal configs share a file.
 
     Nothing is built. :func:`embedded_encoder_path` writes it only after a build ran its whole
     schedule (an unfinished file left by an older version is resumed to the end and replaced; see
@@ -45,7 +49,7 @@ def embedded_encoder_file() -> Path:
     """
     from mvp_tr.core.paths import cache_dir
 
-    cfg = _embedded_config()
+    cfg = cfg if cfg is not None else _embedded_config()
     # progress/resume/logger never change the weights. time_limit_min does not change a finished
     # run either (the schedule is in epochs) but stays in the hash: caches made before builds always
     # ran to the end keep their name, so an unfinished one is found and resumed, not orphaned
@@ -56,16 +60,22 @@ def embedded_encoder_file() -> Path:
     return cache_dir("pretrained") / f"mae_{cfg.model.arch}_sim{cfg.model.img_size}_{tag}.pth"
 
 
+def embedded_config_equal(cfg) -> bool:
+    """Whether pre-training config ``cfg`` makes the embedded default's weights (the same cache file)."""
+    return embedded_encoder_file(cfg) == embedded_encoder_file()
+
+
 def _finished(epochs: float, steps: int, cfg) -> bool:
     return epochs >= cfg.epochs or (cfg.max_steps is not None and steps >= cfg.max_steps)
 
 
-def embedded_encoder_info(path: str | os.PathLike | None = None) -> dict:
+def embedded_encoder_info(path: str | os.PathLike | None = None, cfg=None) -> dict:
     """The embedded default's schedule and what an export of it holds, from its ``.safetensors``
     header (no weights loaded, nothing built).
 
     Args:
-        path: an export (default: :func:`embedded_encoder_file`, the cached default).
+        path: an export (default: :func:`embedded_encoder_file` of ``cfg``, the cached default).
+        cfg: the schedule it is judged against (default: the embedded default's).
 
     Returns:
         ``{"file", "arch", "img_size", "schedule_epochs", "exists", "finished", "description",
@@ -81,8 +91,8 @@ def embedded_encoder_info(path: str | os.PathLike | None = None) -> dict:
     """
     from safetensors import SafetensorError, safe_open
 
-    cfg = _embedded_config()
-    path = Path(path) if path is not None else embedded_encoder_file()
+    cfg = cfg if cfg is not None else _embedded_config()
+    path = Path(path) if path is not None else embedded_encoder_file(cfg)
     out = {"file": str(path), "arch": f"mae_{cfg.model.arch}", "img_size": cfg.model.img_size,
            "schedule_epochs": cfg.epochs, "exists": False, "finished": False, "description": None, "frames": None,
            "epochs": None, "steps": None}
@@ -99,7 +109,7 @@ def embedded_encoder_info(path: str | os.PathLike | None = None) -> dict:
             "frames": meta.get("frames"), "epochs": epochs, "steps": steps}
 
 
-def embedded_encoder_path(progress: bool = True) -> Path:
+def embedded_encoder_path(progress: bool = True, cfg=None) -> Path:
     """The project's own MAE encoder (ViT-tiny/16, pre-trained on rendered sim frames), built once.
 
     On first use this renders the sim frames and runs the embedded default pre-training
@@ -116,6 +126,8 @@ def embedded_encoder_path(progress: bool = True) -> Path:
 
     Args:
         progress: show progress bars while building.
+        cfg: another pre-training config on sim frames, built and cached the same way (default:
+            the embedded default's; ``recipes.scale preset=embedded`` passes its cells').
 
     Returns:
         Path of the cached ``encoder.pth``.
@@ -126,16 +138,18 @@ def embedded_encoder_path(progress: bool = True) -> Path:
         >>> path.name  # doctest: +SKIP
         'mae_vit_tiny_sim112_3f2a9c1b0d.pth'
     """
-    dest = embedded_encoder_file()
-    if embedded_encoder_info(dest)["finished"]:
+    import copy
+
+    cfg = copy.deepcopy(cfg) if cfg is not None else _embedded_config()
+    dest = embedded_encoder_file(cfg)
+    if embedded_encoder_info(dest, cfg)["finished"]:
         return dest
     with open(dest.parent / f".{dest.stem}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        if embedded_encoder_info(dest)["finished"]:
+        if embedded_encoder_info(dest, cfg)["finished"]:
             return dest
         from mvp_tr.mae.engine import pretrain
 
-        cfg = _embedded_config()
         cfg.progress = progress
         cfg.time_limit_min = None  # the whole schedule, on any machine (see above)
         cfg.resume = "auto"        # an interrupted (or time-limited) build continues where it stopped

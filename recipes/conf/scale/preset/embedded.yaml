@@ -1,0 +1,17 @@
+# @package _global_
+# The embedded scale grid: ViT-tiny and ViT-S (both 112 px, the embedded decoder and schedule:
+# 4 epochs, batch 128) x 3,000 and 12,000 rendered sim frames, on reach_block, 3 seeds.
+# tiny_sim12k is exactly the embedded default, so it is the default's cached MAE; the other three
+# are pre-trained once and cached by config. python -m recipes.scale preset=embedded
+task: reach_block
+model: [tiny, small]
+data: [sim3k, sim12k]
+pretrain: true
+seeds: [0, 1, 2]
+weights: {tiny_sim3k: null, tiny_sim12k: null, small_sim3k: null, small_sim12k: null}
+models:
+  tiny: {encoder: mae_vit_tiny_112, pretrain_model: vit_tiny_sim}
+  small: {encoder: mae_vit_small_112, pretrain_model: vit_small_sim}
+datasets:
+  sim3k: {pretrain_data: sim, pretrain_overrides: [data.sim_frames=3000], published: {}}
+  sim12k: {pretrain_data: sim, pretrain_overrides: [data.sim_frames=12000], published: {}}
