@@ -132,9 +132,31 @@ def refuse_evaluation_frames(data: TensorDictBase, source: str = "the BC data") 
                         "(variation -1, set_variation(None)); re-collect or drop those episodes")
 
 
+def _augmenter(augment, feature_key, image_key, copies: bool):
+    """The per-batch augmentation of BC (None when nothing is on): a random cached copy per sample
+    (frozen features), pixel augmentation on the fly (end to end), noise on the proprio input."""
+    if augment is None or not (augment.pixels or augment.joint_noise):
+        return None
+    from mvp_tr.data.augment import augment_images
+
+    def apply(batch: TensorDictBase) -> TensorDictBase:
+        if copies:                                       # [B, K, ...] -> one of the K copies per sample
+            f = batch.get(feature_key)
+            pick = torch.randint(f.shape[1], (f.shape[0],))
+            batch.set(feature_key, f[torch.arange(f.shape[0]), pick])
+        elif augment.pixels and image_key is not None:   # end to end: augment the sampled frames
+            batch.set(image_key, augment_images(batch.get(image_key), augment))
+        if augment.joint_noise and keys.STATE in batch.keys(True):
+            state = batch.get(keys.STATE)
+            batch.set(keys.STATE, state + augment.joint_noise * torch.randn_like(state))
+        return batch
+
+    return apply
+
+
 def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, *,
              out_dir: str | Path | None = None, progress: bool = True, meta: dict | None = None,
-             source: str = "the BC data") -> BCResult:
+             source: str = "the BC data", augment=None) -> BCResult:
     """Train ``policy`` (from :func:`mvp_tr.policy.make_policy`) by BC on ``data``.
 
     Args:
@@ -145,6 +167,11 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
         out_dir: if given, the trained policy is written atomically to ``out_dir/policy.pt``.
         meta: extra plain data stored in the checkpoint (encoder name, weights id, ...).
         source: what ``data`` is (a dataset folder), named in errors.
+        augment: an :class:`mvp_tr.data.augment.AugmentConfig`, or None. For a policy on fixed
+            features with pixel augmentation on, ``data``'s feature holds K copies per frame
+            (``[N, K, D]``, from ``cached_features(augment=...)``) and each sample draws one; an
+            end-to-end policy's frames are augmented per batch; ``joint_noise`` perturbs the
+            proprio input. The draws follow ``cfg.seed``.
 
     Returns:
         :class:`BCResult` with the mean loss of every epoch.
@@ -179,8 +206,14 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
     # an end-to-end policy computes it from pixels inside
     feature_key = next((m.in_keys[0] for m in policy.modules()
                         if isinstance(m, TensorDictModule) and m.module is controller), None)
+    copies = bool(augment is not None and augment.pixels and feature_key is not None and feature_key in policy.in_keys)
+    if copies and data[feature_key].ndim < 3:
+        raise ValueError(f"pixel augmentation on fixed features needs K cached copies per frame ([N, K, D] at "
+                         f"{feature_key}, from cached_features(augment=...)), got {list(data[feature_key].shape)}")
     feature = (torch.as_tensor(data[feature_key]) if controller.cfg.normalize_features and
                feature_key is not None and feature_key in policy.in_keys else None)
+    if feature is not None and copies:  # statistics over every copy of every frame
+        feature = feature.flatten(0, 1)
     controller.set_statistics(torch.as_tensor(data[keys.STATE]), torch.as_tensor(data[keys.ACTION]), feature=feature)
 
     own = {id(p) for p in controller.parameters()}
@@ -201,20 +234,25 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
     # ~10x more on a loaded 2-core machine). End-to-end training keeps all threads. All three
     # settings, and the seeded RNG, are the caller's again when training returns or raises.
     with torch_state(seed=cfg.seed, flush_denormal=True, threads=1 if controller_only else None):
-        result = _fit(policy, rb, loss_fn, optim, sched, cfg, device, bf16, progress)
+        image_key = next((k for k in policy.in_keys if isinstance(k, tuple) and k[:2] == ("observation", "image")), None)
+        result = _fit(policy, rb, loss_fn, optim, sched, cfg, device, bf16, progress,
+                      _augmenter(augment, feature_key, image_key, copies))
     if out_dir is not None:
         result.checkpoint = save_policy(Path(out_dir) / "policy.pt", policy, bc=asdict(cfg),
                                         losses=result.epoch_losses, **(meta or {}))
     return result
 
 
-def _fit(policy, rb, loss_fn, optim, sched, cfg: BCConfig, device, bf16: bool, progress: bool) -> BCResult:
+def _fit(policy, rb, loss_fn, optim, sched, cfg: BCConfig, device, bf16: bool, progress: bool,
+         augment=None) -> BCResult:
     result, t0 = BCResult(), time.perf_counter()
     policy.train()
     bar = tqdm(range(cfg.epochs), desc="BC", unit="ep", disable=not progress, leave=False)
     for epoch in bar:
         running, n = 0.0, 0
         for batch in rb:
+            if augment is not None:
+                batch = augment(batch)
             batch = batch.to(device)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 loss = loss_fn(batch)["loss_bc"]

@@ -129,14 +129,40 @@ def _provenance(choice: EncoderChoice, encoder) -> dict:
 
 def prepare_demos(task: str, demos: int, *, camera: str, image_size: int, seed: int,
                   data_root: str | None = None, progress: bool = True, env_cfg: Mapping | None = None,
-                  num_envs: int | None = None):
+                  num_envs: int | None = None, ray: Mapping | None = None):
     """Collect (or reuse) ``demos`` successful expert episodes; returns the ``EpisodeDataset``.
 
     Demos live under ``<data_root>/demos`` (default: the user cache), keyed by task, camera,
-    image size and seed (and ``num_envs`` when > 1: N workers give other, equally valid demos),
-    so every compare run with the same settings reuses them.
+    image size and seed (and ``num_envs`` when > 1: N workers give other, equally valid demos;
+    ``ray={"workers": N, "address": ...}``: N Ray workers, folder suffix ``-rayN``), so every
+    compare run with the same settings reuses them.
     """
     from mvp_tr.data import collect_task_demos
+    from mvp_tr.data.demos import demo_dir, env_options
+
+    if (ray or {}).get("workers"):
+        import functools
+
+        import tasks
+        from mvp_tr.data import EpisodeDataset
+        from mvp_tr.distributed import ray_collect_demos, task_env
+
+        n = ray["workers"]
+        opts = env_options(env_cfg)
+        root = demo_dir(task, [camera], image_size, seed, data_root, opts)
+        root = root.with_name(f"{root.name}-ray{n}")
+        if (root / "meta.json").exists():
+            try:
+                ds = EpisodeDataset(root, verify=False)
+                if len(ds) >= demos:
+                    return EpisodeDataset(root, num_episodes=demos, verify=False)
+            except ValueError:
+                pass
+        make = functools.partial(task_env, task, (camera,), image_size, opts, None, True)
+        return ray_collect_demos(make, root, demos, num_workers=n, seed=seed, address=ray.get("address"),
+                                 max_steps=tasks.task_class(task).default_max_steps, progress=progress,
+                                 meta={"task": task, "cameras": [camera], "image_size": image_size,
+                                       "source": "scripted expert"})
 
     return collect_task_demos(task, demos, cameras=(camera,), image_size=image_size, seed=seed,
                               data_root=data_root, progress=progress, env_cfg=env_cfg, num_envs=num_envs)
@@ -144,10 +170,12 @@ def prepare_demos(task: str, demos: int, *, camera: str, image_size: int, seed: 
 
 def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: Mapping, bc: Mapping,
                     bc_end_to_end: Mapping, out_dir: Path, cache_root: str | None = None,
-                    progress: bool = True, device="cpu") -> tuple[Contender, dict]:
+                    progress: bool = True, device="cpu", augment: Mapping | None = None) -> tuple[Contender, dict]:
     """Build the encoder, train a BC policy on top (cached features or pixels), return it for evaluation.
 
     Encoder, feature caching, BC and the returned policy are on ``device``; the env stays on the CPU.
+    ``augment``: the ``augment`` section (:class:`mvp_tr.data.augment.AugmentConfig` fields): BC
+    augmentation, through K cached copies for a frozen encoder and per batch end to end.
 
     Raises:
         UserError: ``dataset`` holds frames recorded at an evaluation variation (test or val),
@@ -155,8 +183,10 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     """
     from encoders import EncoderTransform
     from mvp_tr.data import cached_features
+    from mvp_tr.data.augment import AugmentConfig
 
     refuse_evaluation_frames(dataset.frames(), source=f"dataset {dataset.root}")  # non-image keys: cheap
+    aug = AugmentConfig(**dict(augment or {}))
     t0 = time.perf_counter()
     encoder = build_encoder(choice, progress=progress, device=device)  # the embedded MAE: pre-trained on first use
     t_built = time.perf_counter()
@@ -178,10 +208,11 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     if encoder.trainable:  # scratch / finetune: end to end on pixels
         data = dataset.frames(keys=[keys.image_key(camera), keys.STATE, keys.ACTION])
     else:                  # frozen: features computed once, cached on disk
-        data = cached_features(dataset, encoder, camera=camera, cache_root=cache_root, progress=progress)
+        data = cached_features(dataset, encoder, camera=camera, cache_root=cache_root, progress=progress, augment=aug)
     t1 = time.perf_counter()
     result = train_bc(policy, data, bcfg, out_dir=out_dir, progress=progress, source=f"dataset {dataset.root}",
-                      meta={"encoder": encoder.name, "weights_id": encoder.weights_id})
+                      meta={"encoder": encoder.name, "weights_id": encoder.weights_id, "augment": dict(augment or {})},
+                      augment=aug)
     # frozen encoders run as a transform on the eval env; end-to-end policies read the image themselves
     contender = Contender(policy) if encoder.trainable else Contender(
         policy, EncoderTransform(encoder, in_keys=[keys.image_key(camera)], out_keys=[keys.feature_key(camera)]))
@@ -190,20 +221,28 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     return contender, info
 
 
+def _augments(augment: Mapping | None) -> bool:
+    """Whether an ``augment`` section turns anything on (``copies`` alone changes nothing)."""
+    return any(v for k, v in dict(augment or {}).items() if k not in ("copies", "seed"))
+
+
 def compare_hash(kwargs: Mapping) -> str:
     """The hash of :func:`run_compare` arguments that decide its result (not ``run_dir``,
     ``progress``, ``echo``, ``extra`` or ``resume``): a study's cell and a resumed run use it."""
     from mvp_tr.study import config_hash
 
-    skip = {"run_dir", "progress", "echo", "extra", "resume"}
-    return config_hash({k: v for k, v in kwargs.items() if k not in skip})
+    skip = {"run_dir", "progress", "echo", "extra", "resume", "ray"}
+    ray_workers = (kwargs.get("ray") or {}).get("workers")  # where Ray runs does not decide the result; N does
+    return config_hash({**{k: v for k, v in kwargs.items() if k not in skip},
+                        **({"ray_workers": ray_workers} if ray_workers else {})})
 
 
 def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations: int | None, seed: int, camera: str,
                   image_size: int, encoder_defs: Mapping | None = None, controller: Mapping | None = None,
                   bc: Mapping | None = None, bc_end_to_end: Mapping | None = None, env_cfg: Mapping | None = None,
                   split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
-                  device: str = "auto", echo: Callable[[str], None] = print):
+                  device: str = "auto", augment: Mapping | None = None, ray: Mapping | None = None,
+                  echo: Callable[[str], None] = print):
     """Every check :func:`run_compare` makes before any work (inputs, then each contender's weights:
     :func:`preflight`, notes to ``echo``); a study calls it once before its first cell.
 
@@ -222,6 +261,17 @@ def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations:
     for name, value in (("collect_envs", collect_envs), ("eval_envs", eval_envs)):
         if value is not None:
             check_count(name, value, example=f"{name}=2 (simulator processes) or {name}=null (one env, in this process)")
+    ray = dict(ray or {})
+    if set(ray) - {"workers", "address"}:
+        raise UserError(f"ray has unknown option(s) {sorted(set(ray) - {'workers', 'address'})}; valid: address, workers")
+    if ray.get("workers") is not None:
+        check_count("ray.workers", ray["workers"], example="ray.workers=4 (Ray workers) or ray.workers=null")
+        if collect_envs is not None or eval_envs is not None:
+            raise UserError("ray.workers runs demos and evaluation on Ray workers: leave collect_envs and eval_envs null")
+        try:
+            import ray as _ray  # noqa: F401
+        except ImportError:
+            raise UserError("ray.workers needs Ray: pip install -e '.[ray]' -c constraints.txt") from None
     if split not in keys.SPLITS:
         raise UserError(f"split must be one of {list(keys.SPLITS)} (test: the reported variations, val: where "
                         f"defaults are chosen), got {split!r}")
@@ -235,6 +285,9 @@ def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations:
     _check_section("controller", ControllerConfig, controller, feature_dim=1)
     _check_section("bc", BCConfig, bc or {})
     _check_section("bc_end_to_end", BCConfig, bc_end_to_end or {})
+    from mvp_tr.data.augment import AugmentConfig
+
+    _check_section("augment", AugmentConfig, augment or {})
     device = resolve_device(device)
     choices = resolve_encoders(encoders, encoder_defs)
     for note in preflight(choices):
@@ -247,8 +300,8 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
                 controller: Mapping | None = None, bc: Mapping | None = None, bc_end_to_end: Mapping | None = None,
                 data_root: str | None = None, progress: bool = True, env_cfg: Mapping | None = None,
                 split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
-                device: str = "auto", echo: Callable[[str], None] = print, extra: Mapping | None = None,
-                resume: bool = False) -> dict:
+                device: str = "auto", augment: Mapping | None = None, ray: Mapping | None = None,
+                echo: Callable[[str], None] = print, extra: Mapping | None = None, resume: bool = False) -> dict:
     """Collect or reuse demos, train one policy per encoder, evaluate all under the protocol, report.
 
     ``split="val"`` evaluates on the validation split (9 positions off the test grid, where defaults
@@ -260,6 +313,8 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     or training. Writes ``results.json``, ``report.md``, ``success.png`` and one
     ``policies/<alias>/policy.pt`` per model into ``run_dir``; returns the results dict.
     ``env_cfg`` holds extra ``tasks.make_env`` options (``robot="menagerie"``, ``menagerie_path=...``).
+    ``ray``: ``{"workers": N, "address": None | "auto" | "<host>:<port>"}``: demos and evaluation
+    rollouts on N Ray workers (:mod:`mvp_tr.distributed`; the same trials; another dataset).
     ``collect_envs`` / ``eval_envs``: ``None`` for one env in this process, N for N simulator worker
     processes (``tasks.make_env(num_envs=N)``) for demo collection / evaluation. The evaluation's
     trials are the same either way; N-worker demos are another dataset (its folder says so).
@@ -286,7 +341,8 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     env_cfg, variations, controller, choices, dev = check_compare(
         task=task, encoders=encoders, demos=demos, variations=variations, seed=seed, camera=camera,
         image_size=image_size, encoder_defs=encoder_defs, controller=controller, bc=bc, bc_end_to_end=bc_end_to_end,
-        env_cfg=env_cfg, split=split, collect_envs=collect_envs, eval_envs=eval_envs, device=device, echo=echo)
+        env_cfg=env_cfg, split=split, collect_envs=collect_envs, eval_envs=eval_envs, device=device, augment=augment,
+        ray=ray, echo=echo)
     n_split = keys.num_variations(split)
     import tasks
 
@@ -294,26 +350,41 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     run_dir.mkdir(parents=True, exist_ok=True)
     timings, t0 = {}, time.perf_counter()
     dataset = prepare_demos(task, demos, camera=camera, image_size=image_size, seed=seed,
-                            data_root=data_root, progress=progress, env_cfg=env_cfg, num_envs=collect_envs)
+                            data_root=data_root, progress=progress, env_cfg=env_cfg, num_envs=collect_envs, ray=ray)
     timings["demos_s"] = round(time.perf_counter() - t0, 1)
     cache_root = str(Path(data_root) / "features") if data_root else None
     contenders, infos = {}, {}
     for c in choices:
         contenders[c.alias], infos[c.alias] = train_contender(
             c, dataset, camera=camera, controller=controller, bc=bc or {}, bc_end_to_end=bc_end_to_end or {},
-            out_dir=run_dir / "policies" / c.alias, cache_root=cache_root, progress=progress, device=dev)
+            out_dir=run_dir / "policies" / c.alias, cache_root=cache_root, progress=progress, device=dev,
+            augment=augment)
     timings["train_s"] = round(time.perf_counter() - t0 - timings["demos_s"], 1)
-    env = tasks.make_env(task, cameras=(camera,), image_size=image_size, seed=seed, num_envs=eval_envs, **env_cfg)
-    try:
-        trials = evaluate_protocol(env, contenders, variations=variations, seed=seed, progress=progress, split=split)
-    finally:
-        env.close()
+    if (ray or {}).get("workers"):  # rollouts on Ray workers (other machines); the same trials
+        import functools
+
+        from mvp_tr.distributed import ray_evaluate, task_env
+
+        trials = ray_evaluate(functools.partial(task_env, task, (camera,), image_size, env_cfg), contenders,
+                              variations=variations, split=split, seed=seed, num_workers=ray["workers"],
+                              max_steps=tasks.task_class(task).default_max_steps, progress=progress,
+                              address=ray.get("address"))
+    else:
+        env = tasks.make_env(task, cameras=(camera,), image_size=image_size, seed=seed, num_envs=eval_envs,
+                             **env_cfg)
+        try:
+            trials = evaluate_protocol(env, contenders, variations=variations, seed=seed, progress=progress,
+                                       split=split)
+        finally:
+            env.close()
     timings["evaluate_s"] = round(time.perf_counter() - t0 - timings["demos_s"] - timings["train_s"], 1)
     timings["total_s"] = round(time.perf_counter() - t0, 1)
     # what the result depends on besides task / demos / seed / split: a study pools seeds by it
     config = {"encoders": list(encoders), "controller": controller, "bc": dict(bc or {}),
               "bc_end_to_end": dict(bc_end_to_end or {}), "env_cfg": dict(env_cfg), "device": str(dev),
+              **({"augment": dict(augment)} if _augments(augment) else {}),  # off: the config of runs made before it
               "collect_envs": None if collect_envs in (None, 1) else collect_envs,  # another dataset; eval_envs is not
+              **({"ray_demos": ray["workers"]} if (ray or {}).get("workers") else {}),  # so is a Ray-collected one
               "encoder_defs": {c.alias: dict((encoder_defs or {}).get(c.alias) or {}) for c in choices}}
     notes = {f"{a} weights file": i["weights_file"] or "none (random init)" for a, i in infos.items()}
     results = build_results(task=task, demos=demos, seed=seed,

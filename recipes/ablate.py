@@ -2,12 +2,14 @@
 
     python -m recipes.ablate study=modality task=reach_block 'seeds=[0,1,2]'
     python -m recipes.ablate study=camera task=pick_cube
+    python -m recipes.ablate study=augmentation task=reach_block 'encoders=[mae_sim]' augment.copies=4
     python -m recipes.ablate study=scratch_arch task=reach_block demos=40
     python -m recipes.ablate study=finetune            # needs the published ViT-S HoI and CLIP RN50 files
 
 Studies (``recipes/conf/ablate.yaml``, ``studies:``; add your own there): ``camera`` (wrist vs
 table), ``modality`` (image and proprio, image only, proprio only), ``features`` (standardised vs
-MVP's raw units), ``scratch_arch`` (ConvNet, ResNet-18/50, ViT-B from scratch), ``clip_arch`` (RN50
+MVP's raw units), ``augmentation`` (none, colour jitter, shift, blur, grayscale, joint noise, all;
+K = ``augment.copies`` cached copies per frame for frozen encoders), ``scratch_arch`` (ConvNet, ResNet-18/50, ViT-B from scratch), ``clip_arch`` (RN50
 vs ViT-B/16), ``finetune`` (frozen vs fine-tuned ViT-S HoI and CLIP RN50). Each condition x seed is
 one ``recipes.compare`` cell under ``<run dir>/cells/`` (resumable); then ``report.md`` and
 ``success.png`` (bars per condition and encoder with intervals over seeds) in the run dir. An

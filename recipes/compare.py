@@ -31,7 +31,8 @@ def compare_kwargs(c: dict) -> dict:
     return dict(task=c["task"], encoders=c["encoders"], demos=c["demos"], variations=c["variations"], seed=c["seed"],
                 camera=c["camera"], image_size=c["image_size"], split=c["split"], collect_envs=c["collect_envs"],
                 eval_envs=c["eval_envs"], device=c["device"], encoder_defs=c["encoder_defs"], controller=c["controller"], bc=c["bc"],
-                bc_end_to_end=c["bc_end_to_end"], data_root=c["data_root"], progress=c["progress"],
+                bc_end_to_end=c["bc_end_to_end"], augment=c["augment"], ray=c["ray"], data_root=c["data_root"],
+                progress=c["progress"],
                 env_cfg={"robot": c["robot"], "menagerie_path": c["menagerie_path"]})
 
 

@@ -86,22 +86,30 @@ def main(cfg: DictConfig) -> None:
 
     setup_process("scale")
     from mvp_tr import scale
+    from mvp_tr.pipeline import check_compare
     from recipes._cli import user_errors
-    from recipes._study import run_study
+    from recipes._study import check_demo_list, check_seed_list, run_study
+    from recipes.compare import compare_kwargs
 
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     with user_errors():
         c = OmegaConf.to_container(cfg, resolve=True)
         cells = scale.plan(c["model"], c["data"], model_defs=c["models"], data_defs=c["datasets"],
                            weights=c["weights"], pretrain=c["pretrain"], pretrain_config=pretrain_config_maker(c))
+        demos = check_demo_list(c["demos"])
+        seeds = check_seed_list(c["seeds"])
+        # every other input (task, split, variations, controller, BC, augment) before any pre-training;
+        # the grid's weights were checked by plan(), so an untrained twin stands in for them here
+        base = {k: v for k, v in compare_kwargs(c).items() if k not in ("data_root", "progress")}
+        check_compare(**{**base, "encoders": [f"{cells[0].encoder}:random"], "demos": demos[-1], "seed": seeds[0]},
+                      echo=lambda *_: None)
         for cell in cells:
             print(f"[scale] {cell.alias}: {cell.encoder}, weights from {cell.source}"
                   + (f" ({cell.weights})" if cell.weights else ""))
         defs = scale.build(cells, run_dir, progress=c["progress"])
         c["encoders"] = [cell.alias for cell in cells]
         c["encoder_defs"] = {**c["encoder_defs"], **defs}
-        demos = c["demos"] if isinstance(c["demos"], list) else [c["demos"]]
-        report = run_study("scale", c, run_dir, demos=demos, seeds=c["seeds"], title=f"Scale: {c['task']}",
+        report = run_study("scale", c, run_dir, demos=demos, seeds=seeds, title=f"Scale: {c['task']}",
                            extra={"scale": scale.grid_of(cells)})
     print(report.read_text().split("## Sources")[0])
     print(run_dir)

@@ -60,7 +60,8 @@ class EpisodeDataset:
 
     Attributes:
         root, meta (counts from disk), num_frames, fingerprint (sha256 over the manifests, so it
-        covers every byte without re-hashing pixels), episode_ids (on-disk indices).
+        covers every byte without re-hashing pixels), episode_fingerprints (one sha256 per
+        episode manifest), episode_ids (on-disk indices).
 
     Example:
         >>> import tempfile
@@ -113,9 +114,12 @@ class EpisodeDataset:
         self.episode_ids = [i for i, _, _ in self._manifests]
         self.lengths = [int(m["length"]) for _, m, _ in self._manifests]
         self.num_frames = int(sum(self.lengths))
+        # one episode's fingerprint covers its bytes (its manifest hashes every file), whatever else
+        # the folder holds: the feature cache keys its per-episode entries by it
+        self.episode_fingerprints = [hashlib.sha256(raw).hexdigest() for _, _, raw in self._manifests]
         h = hashlib.sha256(FORMAT.encode())
-        for _, _, raw in self._manifests:
-            h.update(hashlib.sha256(raw).digest())
+        for fp in self.episode_fingerprints:
+            h.update(bytes.fromhex(fp))
         self.fingerprint = h.hexdigest()
         self._cache: dict[int, tuple[TensorDict, TensorDict]] = {}
 

@@ -1,15 +1,21 @@
-"""Feature cache: run a frozen encoder once over a dataset and keep the features in memmap.
+"""Feature cache: run a frozen encoder once over every episode and keep the features on disk.
 
-A cache entry is keyed by ``sha256(format, dataset.fingerprint, encoder.fingerprint, camera)``:
-the dataset fingerprint covers every stored byte (it hashes the episode manifests) and the
-encoder fingerprint covers name, weights and preprocessing, so any change to either gives a new
-entry and an unchanged pair is never recomputed. Layout under ``cache_root``::
+Entries are **per episode**, so every dataset that holds an episode shares its features: the
+nested demo subsets of a sample-complexity study (the first N episodes of a larger set), a grown
+dataset, and every study cell with the same encoder and frames. Each episode is encoded on its own
+(batches restart at its first frame), so its features are the same bits whatever dataset or cache
+history it is read through. Layout under ``cache_root``::
 
-    <encoder>-<camera>-<key[:16]>/     complete entry, made visible by one os.rename
-      cache.json                        the full key and what went into it
-      td/...                            td.memmap_ of the [N] TensorDict
-    .tmp-<encoder>-<camera>-<key[:16]>-*   an entry being computed (never read; cleaned next time)
-    .<entry>.lock                       flock: one process computes an entry, the others wait
+    <encoder>-<camera>-<key[:16]>/     one folder per (encoder fingerprint, camera, pixel augmentation)
+      cache.json                        what the key covers
+      ep-<episode fingerprint[:32]>.safetensors   float32 [K, T+1, *feature_shape]: every frame, K copies
+      .tmp-*                            an episode being written (never read; cleaned next time)
+    .<folder>.lock                      flock: one process encodes, the others wait and then read
+
+An episode's fingerprint is the sha256 of its manifest, which hashes every stored file; the encoder
+fingerprint covers name, weights and preprocessing. Without pixel augmentation K = 1; with it
+(:class:`~mvp_tr.data.augment.AugmentConfig`) the K copies are augmented frames, each drawn from
+a generator of (augmentation seed, episode, copy).
 """
 
 from __future__ import annotations
@@ -21,9 +27,7 @@ import json
 import logging
 import os
 import re
-import shutil
 import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -34,21 +38,22 @@ from mvp_tr.core import keys as K
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.paths import cache_dir
 
-from ._storage import _kfrom, _kstr, _map
+from .augment import AugmentConfig, augment_images, episode_generator
 from .episodes import EpisodeDataset
 
 __all__ = ["cached_features", "feature_cache_key"]
 
 log = logging.getLogger(__name__)
 
-FORMAT = "mvp_tr.features/1"
+FORMAT = "mvp_tr.features/2"
 _INFO = "cache.json"
 
 
-def feature_cache_key(dataset: EpisodeDataset, encoder, camera: str) -> str:
-    """The sha256 that names the cache entry of (dataset, encoder, camera)."""
-    blob = json.dumps({"format": FORMAT, "dataset": dataset.fingerprint,
-                       "encoder": encoder.fingerprint, "camera": camera}, sort_keys=True)
+def feature_cache_key(encoder, camera: str, augment: AugmentConfig | None = None) -> str:
+    """The sha256 that names the cache folder of (encoder, camera, pixel augmentation)."""
+    spec = augment.pixel_spec() if augment is not None else None
+    blob = json.dumps({"format": FORMAT, "encoder": encoder.fingerprint, "camera": camera, "augment": spec},
+                      sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -73,90 +78,82 @@ def _flock(path: Path):
         os.close(fd)
 
 
-def _frame_batches(dataset: EpisodeDataset, camera: str, batch_size: int) -> Iterator[torch.Tensor]:
-    """uint8 batches [<=B,3,H,W] over the T+1 frames of every episode, in order, across episodes."""
-    buf, n = [], 0
-    for pos in range(len(dataset)):
-        frames = dataset.images(pos, camera)                     # [T+1,3,H,W] memmap
-        s = 0
-        while s < len(frames):
-            take = min(batch_size - n, len(frames) - s)
-            buf.append(frames[s:s + take])
-            n, s = n + take, s + take
-            if n == batch_size:
-                yield torch.cat(buf)
-                buf, n = [], 0
-    if buf:
-        yield torch.cat(buf)
-
-
 def _device(encoder) -> torch.device:
     p = next(iter(encoder.parameters()), None) if hasattr(encoder, "parameters") else None
     return p.device if p is not None else torch.device("cpu")
 
 
-def _encode_into(dataset: EpisodeDataset, encoder, camera: str, batch_size: int, progress: bool,
-                 feat: torch.Tensor, next_feat: torch.Tensor) -> None:
-    """Encode every stored frame once and write it to its root row and/or next row ([N,D] memmaps).
+def _shape(encoder) -> tuple[int, ...]:
+    return tuple(getattr(encoder, "feature_shape", None) or (int(encoder.embed_dim),))   # (D,) or (L, D)
 
-    Frame s of an episode of T steps starting at row r is the root image of row r+s (s < T) and
-    the next image of row r+s-1 (s > 0); T+1 frames per episode, so no image is encoded twice.
-    """
-    lengths = torch.tensor(dataset.lengths)                                       # [E]
-    starts = torch.cat([torch.zeros(1, dtype=torch.int64), lengths.cumsum(0)[:-1]])
-    step = torch.cat([torch.arange(t + 1) for t in dataset.lengths])             # [N+E]
-    ep = torch.repeat_interleave(torch.arange(len(dataset)), lengths + 1)        # [N+E]
-    row = starts[ep] + step                                                      # [N+E]
-    root_row = torch.where(step < lengths[ep], row, -1)
-    next_row = torch.where(step > 0, row - 1, -1)
-    shape = tuple(getattr(encoder, "feature_shape", None) or (int(encoder.embed_dim),))   # (D,) or (L, D)
-    device = _device(encoder)
-    was_training = getattr(encoder, "training", False)
-    if hasattr(encoder, "eval"):
-        encoder.eval()
+
+def _encode_episode(frames: torch.Tensor, encoder, copies: int, augment: AugmentConfig | None, fingerprint: str,
+                    batch_size: int, device) -> torch.Tensor:
+    """float32 ``[K, T+1, *shape]`` of one episode's frames, in batches that start at its first frame."""
+    out = []
+    for k in range(copies):
+        g = episode_generator(augment, fingerprint, k) if augment is not None and augment.pixels else None
+        parts = []
+        for s in range(0, len(frames), batch_size):
+            batch = torch.as_tensor(frames[s:s + batch_size])
+            if g is not None:
+                batch = augment_images(batch, augment, g)
+            f = encoder(batch.to(device))
+            if tuple(f.shape) != (len(batch), *_shape(encoder)):
+                raise ValueError(f"encoder {encoder.name!r} returned {list(f.shape)} for {len(batch)} images, "
+                                 f"expected {[len(batch), *_shape(encoder)]} (its feature_shape)")
+            parts.append(f.float().cpu())
+        out.append(torch.cat(parts))
+    feats = torch.stack(out)
+    if not bool(torch.isfinite(feats).all()):
+        raise ValueError(f"encoder {encoder.name!r} produced NaN/inf features")
+    return feats
+
+
+def _read_episode(path: Path, copies: int, length: int, shape: tuple[int, ...]) -> torch.Tensor | None:
+    """The stored ``[K, T+1, *shape]`` of one episode, or None (with a warning) when it is unusable."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
     try:
-        with torch.no_grad(), tqdm(total=len(step), disable=not progress, unit="frame",
-                                   desc=f"features {encoder.name}/{camera}") as bar:
-            i = 0
-            for batch in _frame_batches(dataset, camera, batch_size):                # [B,3,H,W]
-                f = encoder(batch.to(device))
-                if tuple(f.shape) != (len(batch), *shape):
-                    raise ValueError(f"encoder {encoder.name!r} returned {list(f.shape)} for {len(batch)} images, "
-                                     f"expected {[len(batch), *shape]} (its feature_shape)")
-                f = f.float().cpu()
-                if not bool(torch.isfinite(f).all()):
-                    raise ValueError(f"encoder {encoder.name!r} produced NaN/inf features on {dataset.root}")
-                r, nx = root_row[i:i + len(batch)], next_row[i:i + len(batch)]
-                feat[r[r >= 0]] = f[r >= 0]
-                next_feat[nx[nx >= 0]] = f[nx >= 0]
-                i += len(batch)
-                bar.update(len(batch))
-    finally:
-        if was_training and hasattr(encoder, "train"):
-            encoder.train(True)
+        t = load_file(str(path))["features"]
+    except (OSError, SafetensorError, KeyError, RuntimeError, ValueError) as e:
+        log.warning("feature cache %s is unusable (%s); recomputing it", path, e)
+        return None
+    if tuple(t.shape) != (copies, length + 1, *shape) or t.dtype != torch.float32:
+        log.warning("feature cache %s holds %s %s, expected float32 %s; recomputing it", path, t.dtype,
+                    list(t.shape), [copies, length + 1, *shape])
+        return None
+    return t
 
 
-def _load(entry: Path, key: str, num_frames: int) -> TensorDict:
-    """Map a complete entry copy-on-write; raises ValueError when it is not the entry for ``key``."""
-    info = json.loads((entry / _INFO).read_text())
-    if info.get("key") != key or info.get("num_frames") != num_frames:
-        raise ValueError(f"{entry / _INFO} does not describe this (dataset, encoder, camera)")
-    td = TensorDict({}, [num_frames])
-    for rel, leaf in info["files"].items():
-        td.set(_kfrom(leaf["key"]), _map(entry / rel, leaf))
-    return td
+def _write_episode(folder: Path, name: str, feats: torch.Tensor) -> None:
+    from safetensors.torch import save_file
+
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".safetensors", dir=folder)
+    os.close(fd)
+    try:
+        save_file({"features": feats.contiguous()}, tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, folder / name)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def cached_features(dataset: EpisodeDataset, encoder, *, camera: str = K.DEFAULT_CAMERA,
                     cache_root: str | os.PathLike | None = None, batch_size: int = 32,
-                    progress: bool = True) -> TensorDict:
-    """Frozen-encoder features of every frame of ``dataset``, computed once and memmapped.
+                    progress: bool = True, augment: AugmentConfig | None = None) -> TensorDict:
+    """Frozen-encoder features of every frame of ``dataset``, each episode computed once and cached.
 
-    The entry is keyed by (``dataset.fingerprint``, ``encoder.fingerprint``, ``camera``); a second
-    call with the same triple maps the stored entry and never runs the encoder. A new entry is
-    computed into a temporary folder and published with ``os.rename`` only when complete, so a
-    killed run leaves nothing that is ever reused; an flock makes concurrent callers wait for
-    the one computing it.
+    Entries are per episode (keyed by its fingerprint) inside a folder keyed by (``encoder.fingerprint``,
+    ``camera``, pixel augmentation): any dataset holding an episode reads the same stored features
+    (a subset of the first N episodes, a grown dataset, another study cell), and an episode is
+    never encoded twice. Each episode is encoded alone, so its features do not depend on which
+    other episodes were encoded with it. An episode file is written to a temporary name and
+    published with ``os.replace`` when complete, so a killed run leaves nothing that is ever read;
+    an flock makes concurrent callers wait for the one encoding.
 
     Args:
         dataset: the episodes.
@@ -164,15 +161,16 @@ def cached_features(dataset: EpisodeDataset, encoder, *, camera: str = K.DEFAULT
             float32 ``[B,D]``) with ``name``, ``embed_dim``, ``fingerprint``, ``trainable``.
         camera: which camera's frames to encode.
         cache_root: folder of cache entries; default ``mvp_tr.core.paths.cache_dir("features")``.
-        batch_size: images per encoder call (batches run across episode boundaries).
-        progress: tqdm bar over frames.
+        batch_size: images per encoder call (within one episode).
+        progress: tqdm bar over the frames still to encode.
+        augment: with pixel augmentation on, ``augment.copies`` augmented copies of every frame.
 
     Returns:
         TensorDict ``[N]``: ``("observation","feature",camera)`` and its ``("next", ...)`` twin
-        float32 ``[N,D]`` (``[N,L,D]`` for an encoder whose ``feature_shape`` is ``(L, D)``), plus
-        every non-pixel key of :meth:`EpisodeDataset.frames`
-        (state, action, episode, step, variation, ``("next","done")``, ``("next","success")`` ...).
-        Tensors are copy-on-write memmaps of the cache entry.
+        float32 ``[N,D]`` (``[N,L,D]`` for an encoder whose ``feature_shape`` is ``(L, D)``; with
+        pixel augmentation ``[N,K,D]``: K copies per frame), plus every non-pixel key of
+        :meth:`EpisodeDataset.frames` (state, action, episode, step, variation, ``("next","done")``,
+        ``("next","success")`` ...).
 
     Example:
         >>> import tempfile
@@ -192,45 +190,53 @@ def cached_features(dataset: EpisodeDataset, encoder, *, camera: str = K.DEFAULT
         raise ValueError(f"{dataset.root} holds no episodes to encode")
     if camera not in dataset.cameras:
         raise KeyError(f"camera {camera!r} is not in {dataset.root} (cameras: {dataset.cameras})")
+    pixels = augment is not None and augment.pixels
+    copies = augment.copies if pixels else 1
     root = Path(cache_root) if cache_root is not None else cache_dir("features")
     root.mkdir(parents=True, exist_ok=True)
-    key = feature_cache_key(dataset, encoder, camera)
+    key = feature_cache_key(encoder, camera, augment)
     name = f"{re.sub(r'[^A-Za-z0-9_.+-]', '_', str(encoder.name))}-{camera}-{key[:16]}"
-    entry = root / name
+    folder, shape = root / name, _shape(encoder)
+    files = [f"ep-{fp[:32]}.safetensors" for fp in dataset.episode_fingerprints]
+    feats: list[torch.Tensor | None] = [None] * len(dataset)
     with _flock(root / f".{name}.lock"):
-        if entry.exists():
+        folder.mkdir(exist_ok=True)
+        for stale in folder.glob(".tmp-*"):
+            log.info("removing feature cache file %s left by an interrupted run", stale)
+            stale.unlink(missing_ok=True)
+        info = {"format": FORMAT, "key": key, "encoder": str(encoder.name), "encoder_fingerprint": encoder.fingerprint,
+                "camera": camera, "feature_shape": list(shape), "copies": copies,
+                "augment": augment.pixel_spec() if augment is not None else None}
+        if not (folder / _INFO).is_file():
+            atomic_write_text(json.dumps(info, indent=1, sort_keys=True), folder / _INFO)
+        for i, f in enumerate(files):
+            if (folder / f).is_file():
+                feats[i] = _read_episode(folder / f, copies, dataset.lengths[i], shape)
+        todo = [i for i, t in enumerate(feats) if t is None]
+        if todo:
+            device = _device(encoder)
+            was_training = getattr(encoder, "training", False)
+            if hasattr(encoder, "eval"):
+                encoder.eval()
+            total = sum(dataset.lengths[i] + 1 for i in todo) * copies
             try:
-                return _load(entry, key, dataset.num_frames)
-            except (OSError, ValueError, KeyError, TypeError, RuntimeError) as e:
-                log.warning("feature cache %s is unusable (%s); recomputing it", entry, e)
-                shutil.rmtree(entry, ignore_errors=True)
-        for stale in root.glob(f".tmp-{name}-*"):
-            log.info("removing feature cache %s left by an interrupted run", stale)
-            shutil.rmtree(stale, ignore_errors=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=root))
-        try:
-            td = dataset.frames().memmap_(tmp / "td")              # non-pixel keys [N]
-            fk = K.feature_key(camera)
-            shape = (dataset.num_frames, *(getattr(encoder, "feature_shape", None) or (int(encoder.embed_dim),)))
-            _encode_into(dataset, encoder, camera, batch_size, progress,
-                         td.make_memmap(fk, shape, dtype=torch.float32),
-                         td.make_memmap(K.next_key(fk), shape, dtype=torch.float32))
-            files = {f"td/{_kstr(k)}.memmap": {"key": _kstr(k), "dtype": str(v.dtype).removeprefix("torch."),
-                                               "shape": list(v.shape)}
-                     for k, v in td.items(True, True)}
-            missing = [rel for rel in files if not (tmp / rel).is_file()]
-            if missing:
-                raise RuntimeError(f"tensordict wrote {missing[0]} under another file name")
-            for p in tmp.rglob("*.memmap"):
-                with open(p, "rb") as f:
-                    os.fsync(f.fileno())
-            info = {"format": FORMAT, "key": key, "dataset": str(dataset.root),
-                    "dataset_fingerprint": dataset.fingerprint, "encoder": str(encoder.name),
-                    "encoder_fingerprint": encoder.fingerprint, "camera": camera,
-                    "num_frames": dataset.num_frames, "embed_dim": int(encoder.embed_dim), "files": files}
-            atomic_write_text(json.dumps(info, indent=1, sort_keys=True), tmp / _INFO)
-            os.rename(tmp, entry)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-    return _load(entry, key, dataset.num_frames)
+                with torch.no_grad(), tqdm(total=total, disable=not progress, unit="frame",
+                                           desc=f"features {encoder.name}/{camera}" + (f" x{copies}" if pixels else "")) as bar:
+                    for i in todo:
+                        try:
+                            feats[i] = _encode_episode(dataset.images(i, camera), encoder, copies, augment if pixels
+                                                       else None, dataset.episode_fingerprints[i], batch_size, device)
+                        except ValueError as e:
+                            raise ValueError(f"{e} on episode {i} of {dataset.root}") from None
+                        _write_episode(folder, files[i], feats[i])
+                        bar.update((dataset.lengths[i] + 1) * copies)
+            finally:
+                if was_training and hasattr(encoder, "train"):
+                    encoder.train(True)
+    td = dataset.frames()                                                   # non-pixel keys [N]
+    root_f = torch.cat([t[:, :-1] for t in feats], dim=1)                   # [K, N, *shape]
+    next_f = torch.cat([t[:, 1:] for t in feats], dim=1)
+    fk = K.feature_key(camera)
+    td.set(fk, root_f.movedim(0, 1) if pixels else root_f[0])
+    td.set(K.next_key(fk), next_f.movedim(0, 1) if pixels else next_f[0])
+    return td

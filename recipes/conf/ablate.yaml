@@ -21,6 +21,14 @@ studies:
   features:             # standardised frozen features (default) vs MVP's raw features
     standardised: {}
     raw: {controller.normalize_features: false, controller.normalize: false}
+  augmentation:         # BC augmentation (none exists in MVP): each kind alone, then all together
+    none: {}
+    color_jitter: {augment.color_jitter: 0.4}
+    shift: {augment.shift: 8}
+    blur: {augment.blur: 0.5}
+    grayscale: {augment.grayscale: 0.2}
+    joint_noise: {augment.joint_noise: 0.01}
+    all: {augment.color_jitter: 0.4, augment.shift: 8, augment.blur: 0.5, augment.grayscale: 0.2, augment.joint_noise: 0.01}
   scratch_arch:         # from-scratch architectures, end to end on pixels, in one cell
     all: {encoders: [scratch_convnet, scratch_resnet18, scratch_resnet50, scratch_vit_base]}
   clip_arch:            # CLIP RN50 vs ViT-B/16 (published weights: place them first, python -m encoders list)

@@ -23,6 +23,12 @@ progress: true
 # each block in turn); N-worker demos are another, equally valid dataset (folder suffix -envsN).
 collect_envs: null
 eval_envs: null
+# demos and evaluation rollouts on Ray workers, for when one machine is not enough (the [ray] extra;
+# mvp_tr.distributed): workers=N, address=null (a local cluster) | auto | <head>:<port>. The trials are
+# the same; Ray-collected demos are another dataset (folder suffix -rayN)
+ray:
+  workers: null
+  address: null
 # where encoders, feature caching, BC and the policies run: auto (CUDA if visible) | cpu | cuda | cuda:1;
 # the simulator stays on the CPU; precision=auto follows the device (bf16 where it is native)
 device: auto
@@ -62,6 +68,15 @@ bc_end_to_end:               # scratch / finetune on pixels: fewer epochs to fit
   weight_decay: 0.01
   warmup_epochs: 4
   seed: ${seed}
+
+augment:                     # BC augmentation, off by default (recipes.ablate study=augmentation). Frozen
+  copies: 4                  #   encoders: the feature cache holds `copies` augmented copies per frame and
+  color_jitter: 0.0          #   each BC sample draws one; end to end: each batch is augmented on the fly.
+  shift: 0                   # random shift, pixels (pad + crop back)
+  blur: 0.0                  # probability of a gaussian blur
+  grayscale: 0.0             # probability of grayscale
+  joint_noise: 0.0           # std (rad) of gaussian noise on the proprio input
+  seed: ${seed}              # seeds the cached copies
 
 hydra:
   run:

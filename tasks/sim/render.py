@@ -6,12 +6,15 @@ software rasteriser a 224² frame then renders ~20x faster than with MuJoCo's de
 
 from __future__ import annotations
 
+import threading
+
 import mujoco
 import numpy as np
 
 __all__ = ["RENDER_QUALITIES", "CameraRenderer"]
 
 RENDER_QUALITIES = ("fast", "high")
+_ORPHANS: list = []  # renderers whose GL context belongs to another thread (see CameraRenderer.render)
 
 
 def _preload_triton() -> None:
@@ -61,12 +64,19 @@ class CameraRenderer:
             vis.quality.offsamples = 0
             vis.quality.shadowsize = 0
         self.cameras = tuple(cameras)
-        self._renderer = mujoco.Renderer(model, size, size)
+        self._model, self._size, self._fast = model, size, fast
         self._hwc = np.empty((size, size, 3), dtype=np.uint8)  # [H, W, 3], reused
+        self._renderer = None
+        self._make()
+
+    def _make(self) -> None:
+        """A ``mujoco.Renderer`` whose GL context belongs to the calling thread."""
+        self._renderer = mujoco.Renderer(self._model, self._size, self._size)
+        self._thread = threading.get_ident()
         flags = self._renderer.scene.flags
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
                      mujoco.mjtRndFlag.mjRND_SKYBOX):
-            flags[flag] = 0 if fast else 1
+            flags[flag] = 0 if self._fast else 1
 
     @property
     def mujoco_renderer(self) -> mujoco.Renderer:
@@ -74,7 +84,18 @@ class CameraRenderer:
         return self._renderer
 
     def render(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
-        """Every camera of this renderer: ``{camera: uint8 [3, H, W]}``, a fresh array per frame."""
+        """Every camera of this renderer: ``{camera: uint8 [3, H, W]}``, a fresh array per frame.
+
+        An EGL context is current to one thread at a time, and MuJoCo's renderer never releases
+        it; called from another thread than the one that built it (a Ray actor, a thread pool),
+        the renderer is rebuilt in the calling thread once, instead of failing with EGL_BAD_ACCESS
+        (a ~0.1 s one-off: the same frames, from a context this thread owns).
+        """
+        if threading.get_ident() != self._thread:
+            # the old context is current to its thread, so it cannot be closed from this one; it
+            # is kept (never used again) rather than freed, which would fail the same way
+            _ORPHANS.append(self._renderer)
+            self._make()
         images = {}
         for cam in self.cameras:
             self._renderer.update_scene(data, camera=cam)
@@ -85,7 +106,10 @@ class CameraRenderer:
         return images
 
     def close(self) -> None:
-        """Release the GL context."""
+        """Release the GL context (kept unused instead, when it belongs to another thread)."""
         if self._renderer is not None:
-            self._renderer.close()
+            if threading.get_ident() == self._thread:
+                self._renderer.close()
+            else:
+                _ORPHANS.append(self._renderer)
             self._renderer = None

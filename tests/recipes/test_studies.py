@@ -139,3 +139,20 @@ def test_ablate_bad_overrides_and_missing_weights_fail_before_any_work(tmp_path)
         run_study("ablate/finetune", c, tmp_path / "run", demos=1, seeds=[0], title="t",
                   conditions=c["studies"]["finetune"], echo=lambda *_: None)
     assert not (tmp_path / "data").exists() and not (tmp_path / "run").exists()
+
+
+def test_ablate_augmentation_caches_k_copies_per_pixel_condition(tmp_path):  # 3 tiny frozen-encoder cells
+    c = _ablate_cfg("study=augmentation", "encoders=[mae_sim_random]", "bc.epochs=2", "bc.warmup_epochs=0",
+                    "augment.copies=2", f"data_root={tmp_path / 'data'}")
+    conditions = {k: c["studies"]["augmentation"][k] for k in ("none", "shift", "joint_noise")}
+    report = run_study("ablate/augmentation", c, tmp_path / "run", demos=c["demos"], seeds=c["seeds"], title="t",
+                       conditions=conditions, echo=lambda *_: None)
+    cells = {p.name.split("-")[0]: json.loads((p / "results.json").read_text())
+             for p in (tmp_path / "run" / "cells").iterdir()}
+    assert "augment" not in cells["none"]["config"]                 # off: the config of runs made before it
+    assert cells["shift"]["config"]["augment"]["shift"] == 8
+    folders = sorted(json.loads((p / "cache.json").read_text())["copies"]
+                     for p in (tmp_path / "data" / "features").iterdir() if p.is_dir())
+    assert folders == [1, 2]                                          # plain (none + joint noise) and 2 shifted copies
+    text = report.read_text()
+    assert "augment.shift=8" in text and "augment.joint_noise=0.01" in text

@@ -385,3 +385,27 @@ def test_random_scenes_draw_the_projects_xarm7_and_are_deterministic():
     finally:
         seg.close()
         r.close()
+
+
+def test_renderer_called_from_another_thread_renders_the_same_frame():
+    """MuJoCo's EGL context belongs to the thread that made it (a Ray actor may step the env from
+    another): the renderer rebuilds itself in the calling thread instead of failing."""
+    import threading
+
+    import mujoco
+
+    from tasks.sim.render import CameraRenderer
+
+    xml = ('<mujoco><worldbody><light pos="0 0 2"/><camera name="c" pos="0 0 1"/>'
+           '<geom size=".1" rgba="1 0 0 1"/></worldbody></mujoco>')
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    r = CameraRenderer(model, ("c",), 32)
+    here = r.render(data)["c"]
+    there = {}
+    t = threading.Thread(target=lambda: there.update(frame=r.render(data)["c"]))
+    t.start()
+    t.join()
+    assert "frame" in there and (there["frame"] == here).all() and here.any()
+    r.close()

@@ -1,4 +1,5 @@
-"""Feature cache: computed once, reused without running the encoder, keyed by fingerprints, atomic."""
+"""Feature cache: per episode, computed once, shared by every dataset holding the episode, keyed by
+fingerprints, atomic; K augmented copies keyed by the augmentation."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import pytest
 import torch
 
 from mvp_tr.core import keys as K
-from mvp_tr.data import EpisodeWriter, cached_features, collect_demos
+from mvp_tr.data import EpisodeDataset, EpisodeWriter, cached_features, collect_demos
+from mvp_tr.data.augment import AugmentConfig
 from mvp_tr.testing import FakeEncoder, FakeReachEnv, fake_expert
 from tests import sigkill_when
 
@@ -40,7 +42,7 @@ def test_computed_once_then_reused_without_the_encoder(dataset, tmp_path):
     td = cached_features(dataset, enc, cache_root=tmp_path / "cache", batch_size=4, progress=False)
     frames = dataset.num_frames + len(dataset)
     assert enc.frames == frames                                # every stored frame encoded exactly once
-    assert enc.calls == -(-frames // 4)                        # batches run across episode boundaries
+    assert enc.calls == sum(-(-(t + 1) // 4) for t in dataset.lengths)   # batches restart at each episode
     ref_root, ref_next = reference(dataset, FakeEncoder(embed_dim=5))
     assert td.batch_size == (dataset.num_frames,)
     assert torch.allclose(td[FK], ref_root, atol=1e-6) and torch.allclose(td[K.next_key(FK)], ref_next, atol=1e-6)
@@ -65,12 +67,56 @@ def test_key_changes_with_encoder_camera_and_dataset(dataset, tmp_path):
     env = FakeReachEnv(cameras=("wrist", "table"), image_size=8, seed=3)
     with EpisodeWriter(dataset.root) as w:
         w.add(env.rollout(env.max_steps, fake_expert(env), break_when_any_done=True))
-    from mvp_tr.data import EpisodeDataset
     grown = EpisodeDataset(dataset.root)
     enc = FakeEncoder(embed_dim=5)
     td = cached_features(grown, enc, cache_root=cache, progress=False)
-    assert enc.calls > 0 and td.batch_size == (grown.num_frames,)
+    assert enc.frames == grown.lengths[-1] + 1                 # only the new episode is encoded
+    assert td.batch_size == (grown.num_frames,)
     assert torch.equal(td[FK][: dataset.num_frames], base[FK])
+
+
+def test_nested_subsets_share_the_entries_bit_for_bit(dataset, tmp_path):
+    """The first N episodes of a set (a sample-complexity cell) read the larger set's features, and
+    an episode's features do not depend on which episodes were encoded with it."""
+    cache = tmp_path / "cache"
+    full = cached_features(dataset, FakeEncoder(embed_dim=5), cache_root=cache, batch_size=4, progress=False)
+    first = EpisodeDataset(dataset.root, num_episodes=1)
+    enc = FakeEncoder(embed_dim=5)
+    sub = cached_features(first, enc, cache_root=cache, batch_size=4, progress=False)
+    assert enc.calls == 0 and torch.equal(sub[FK], full[FK][: first.num_frames])
+    alone = cached_features(first, FakeEncoder(embed_dim=5), cache_root=tmp_path / "fresh", batch_size=4, progress=False)
+    assert torch.equal(alone[FK], sub[FK])                     # computed alone: the same bits
+
+
+def test_augmented_copies(dataset, tmp_path):
+    cache = tmp_path / "cache"
+    aug = AugmentConfig(copies=3, shift=2, color_jitter=0.3, seed=0)
+    enc = FakeEncoder(embed_dim=5)
+    td = cached_features(dataset, enc, cache_root=cache, augment=aug, progress=False)
+    assert td[FK].shape == (dataset.num_frames, 3, 5) and td[K.next_key(FK)].shape == (dataset.num_frames, 3, 5)
+    assert enc.frames == 3 * (dataset.num_frames + len(dataset))
+    assert not torch.allclose(td[FK][:, 0], td[FK][:, 1])     # the copies differ
+    plain = cached_features(dataset, FakeEncoder(embed_dim=5), cache_root=cache, progress=False)
+    assert not torch.allclose(td[FK][:, 0], plain[FK])        # and differ from the plain frames
+    again = cached_features(dataset, FakeEncoder(embed_dim=5), cache_root=tmp_path / "fresh", augment=aug, progress=False)
+    assert torch.equal(again[FK], td[FK])                     # a function of (augmentation, episode, copy) only
+    other = FakeEncoder(embed_dim=5)
+    cached_features(dataset, other, cache_root=cache, augment=AugmentConfig(copies=3, shift=2, seed=1), progress=False)
+    assert other.calls > 0                                    # another augmentation: another entry
+    noise_only = FakeEncoder(embed_dim=5)
+    td2 = cached_features(dataset, noise_only, cache_root=cache, augment=AugmentConfig(joint_noise=0.01), progress=False)
+    assert noise_only.calls == 0 and torch.equal(td2[FK], plain[FK])   # no pixel augmentation: the plain entry
+
+
+def test_unusable_episode_file_is_recomputed(dataset, tmp_path, caplog):
+    cache = tmp_path / "cache"
+    base = cached_features(dataset, FakeEncoder(embed_dim=5), cache_root=cache, progress=False)
+    victim = sorted(cache.glob("*/ep-*.safetensors"))[0]
+    victim.write_bytes(victim.read_bytes()[:40])              # truncated
+    enc = FakeEncoder(embed_dim=5)
+    td = cached_features(dataset, enc, cache_root=cache, progress=False)
+    assert 0 < enc.frames < dataset.num_frames + len(dataset)  # that episode only
+    assert torch.equal(td[FK], base[FK]) and "unusable" in caplog.text
 
 
 def test_bad_inputs_are_clear_errors(dataset, tmp_path):
@@ -86,16 +132,21 @@ def test_bad_inputs_are_clear_errors(dataset, tmp_path):
         cached_features(dataset, nameless, cache_root=tmp_path, progress=False)
 
 
-def test_failed_computation_leaves_nothing(dataset, tmp_path):
+def test_failed_computation_leaves_only_complete_episodes(dataset, tmp_path):
     class Broken(FakeEncoder):
         def forward(self, images):
             if self.calls == 2:
                 raise RuntimeError("out of memory")
             return super().forward(images)
 
+    cache = tmp_path / "cache"
     with pytest.raises(RuntimeError, match="out of memory"):
-        cached_features(dataset, Broken(), cache_root=tmp_path / "cache", batch_size=2, progress=False)
-    assert not [p for p in (tmp_path / "cache").iterdir() if p.is_dir()]
+        cached_features(dataset, Broken(embed_dim=5), cache_root=cache, batch_size=2, progress=False)
+    assert not list(cache.glob("*/.tmp-*"))
+    enc = FakeEncoder(embed_dim=5)
+    td = cached_features(dataset, enc, cache_root=cache, progress=False)
+    assert 0 < enc.frames                                       # the rest is computed now
+    assert torch.allclose(td[FK], reference(dataset, FakeEncoder(embed_dim=5))[0], atol=1e-6)
 
 
 KILLED = textwrap.dedent("""
@@ -111,10 +162,9 @@ def test_killed_cache_write_is_never_reused(dataset, tmp_path):
     cache, marker = tmp_path / "cache", tmp_path / "calls"
     sigkill_when(KILLED, dataset.root, cache, marker, what="encoding",
                  ready=lambda: marker.exists() and marker.read_text().strip() not in ("", "1"))
-    leftovers = [p for p in cache.iterdir() if p.is_dir()]
-    assert len(leftovers) == 1 and leftovers[0].name.startswith(".tmp-")   # only the unpublished one
+    assert len(list(cache.glob("*/ep-*.safetensors"))) < len(dataset)   # killed before the last episode
     enc = FakeEncoder(embed_dim=5)
     td = cached_features(dataset, enc, cache_root=cache, progress=False)
-    assert enc.calls > 0                                        # recomputed, not the half cache
+    assert enc.calls > 0                                        # the unfinished episodes are computed
     assert torch.allclose(td[FK], reference(dataset, FakeEncoder(embed_dim=5))[0], atol=1e-6)
-    assert [p.name.startswith(".tmp-") for p in cache.iterdir() if p.is_dir()] == [False]
+    assert not list(cache.glob("*/.tmp-*"))
