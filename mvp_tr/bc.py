@@ -207,9 +207,10 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
     feature_key = next((m.in_keys[0] for m in policy.modules()
                         if isinstance(m, TensorDictModule) and m.module is controller), None)
     copies = bool(augment is not None and augment.pixels and feature_key is not None and feature_key in policy.in_keys)
-    if copies and data[feature_key].ndim < 3:
-        raise ValueError(f"pixel augmentation on fixed features needs K cached copies per frame ([N, K, D] at "
-                         f"{feature_key}, from cached_features(augment=...)), got {list(data[feature_key].shape)}")
+    if copies and (data[feature_key].ndim < 3 or data[feature_key].shape[1] != augment.copies):
+        raise ValueError(f"pixel augmentation on fixed features needs augment.copies={augment.copies} cached copies "
+                         f"per frame ([N, K, D] at {feature_key}, from cached_features(augment=...)), got "
+                         f"{list(data[feature_key].shape)}")
     feature = (torch.as_tensor(data[feature_key]) if controller.cfg.normalize_features and
                feature_key is not None and feature_key in policy.in_keys else None)
     if feature is not None and copies:  # statistics over every copy of every frame

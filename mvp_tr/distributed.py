@@ -7,13 +7,15 @@ holding one simulator; the policy (and a frozen encoder's transform) travel to t
 * :func:`ray_collect_demos`: N workers run the expert from their own random resets (worker w
   seeded with ``attempt_seed(seed, w)``); the batches are read in order (``sync=True``) and every
   successful episode is written, so the dataset is reproducible for the same N (its folder says
-  ``-rayN``), like the N-worker datasets of ``collect_envs=N``.
+  ``-rayN``), like the N-worker datasets of ``collect_envs=N``; growing a folder skips the
+  successes it already holds, so it equals a fresh collection of the larger count.
 * :func:`ray_evaluate`: the fixed-variation protocol. Variation k goes to worker ``k % N``, whose
   env, before each reset, takes the next variation of its list with env seed ``seed + k``
   (:class:`VariationSchedule`), so every trial starts from the state it starts from in
   :func:`mvp_tr.evaluate.evaluate_protocol`. Every model runs all variations in turn, one
   collector per model; fixed variations are deterministic, so the trials equal the in-process
-  ones (tested), though their order in time is model by model.
+  ones (tested), though their order in time is model by model. Workers get CPU copies of the
+  policy and transform (they see no GPU; the caller's stay on their device).
 """
 
 from __future__ import annotations
@@ -120,8 +122,18 @@ def _strip(td: TensorDictBase) -> TensorDictBase:
 def _collector(makers: list[Callable[[], EnvBase]], policy, frames_per_worker: int):
     from torchrl.collectors.distributed import RayCollector
 
-    return RayCollector(makers, policy=policy, frames_per_batch=frames_per_worker * len(makers), total_frames=10 ** 12,  # until we stop
-                        sync=True, remote_configs={"num_cpus": 1, "num_gpus": 0, "memory": 2 * 1024 ** 3})
+    # one CPU per worker and no memory reservation (a reservation the cluster cannot grant would
+    # leave the actors unscheduled, waiting silently); total_frames: until we stop iterating
+    return RayCollector(makers, policy=policy, frames_per_batch=frames_per_worker * len(makers), total_frames=10 ** 12,
+                        sync=True, remote_configs={"num_cpus": 1, "num_gpus": 0})
+
+
+def _on_cpu(module):
+    """A CPU copy of a policy or transform for the workers (they see no GPU; the simulator is on
+    the CPU), leaving the caller's where it is."""
+    import copy
+
+    return copy.deepcopy(module).cpu() if module is not None else None
 
 
 def _worker_env(make_env: Callable[[], EnvBase], transforms: tuple = ()) -> EnvBase:
@@ -152,21 +164,33 @@ def ray_collect_demos(make_env: Callable[[int], EnvBase], writer_root, n: int, *
     meta = {**dict(meta or {}), "seed": seed, "ray_workers": num_workers, "only_success": True,
             "max_steps": max_steps}
     with EpisodeWriter(writer_root, meta=meta) as writer:
-        if len(writer) < n:
+        have = len(writer)
+        if have < n:
+            # the workers replay the same episodes from the start, so the first `have` successes
+            # are the ones already stored: skipped, the dataset grows as a fresh run would make it
+            skip, tries, budget = have, 0, 3 * (n - have) + 10 + have
             collector = _collector(makers, expert_policy(), max_steps)
             pending: list[list[TensorDictBase]] = [[] for _ in makers]
             try:
-                with tqdm(total=n, initial=len(writer), disable=not progress, unit="ep", desc="demos (ray)") as bar:
+                with tqdm(total=n, initial=have, disable=not progress, unit="ep", desc="demos (ray)") as bar:
                     for batch in collector:                                   # [W, F], workers in order
                         for w in range(num_workers):
                             done, rest = _episodes([*pending[w], batch[w]])
                             pending[w] = [rest] if len(rest) else []
                             for ep in done:
-                                if len(writer) < n and bool(ep.get(keys.NEXT_SUCCESS).any()):
-                                    writer.add(_strip(ep))
-                                    bar.update(1)
+                                tries += 1
+                                if len(writer) >= n or not bool(ep.get(keys.NEXT_SUCCESS).any()):
+                                    continue
+                                if skip:
+                                    skip -= 1
+                                    continue
+                                writer.add(_strip(ep))
+                                bar.update(1)
                         if len(writer) >= n:
                             break
+                        if tries >= budget:
+                            raise RuntimeError(f"only {len(writer)} of {n} demos in {writer_root} after {tries} "
+                                               "episodes on Ray workers: check the expert/task")
             finally:
                 collector.shutdown()
     return EpisodeDataset(writer_root, num_episodes=n)
@@ -191,14 +215,14 @@ def ray_evaluate(make_env: Callable[[], EnvBase], contenders: Mapping, *, variat
     first = {variation: k for k, variation in enumerate(keys.variation_id(k, split) for k in range(variations))}
     results = {}
     for alias, c in contenders.items():
+        transform = _on_cpu(c.transform.clone() if c.transform is not None else None)
         makers = [functools.partial(_worker_env, make_env, (VariationSchedule(ks, split=split, seed=seed),
-                                                              *((c.transform.clone(),) if c.transform is not None
-                                                                else ())))
+                                                              *((transform,) if transform is not None else ())))
                   for ks in lists]
-        c.policy.eval()
+        policy = _on_cpu(c.policy).eval()
         t0 = time.perf_counter()
         found: dict[int, Trial] = {}
-        collector = _collector(makers, c.policy, max_steps)
+        collector = _collector(makers, policy, max_steps)
         pending: list[list[TensorDictBase]] = [[] for _ in makers]
         try:
             for batch in collector:

@@ -154,10 +154,13 @@ def prepare_demos(task: str, demos: int, *, camera: str, image_size: int, seed: 
         if (root / "meta.json").exists():
             try:
                 ds = EpisodeDataset(root, verify=False)
-                if len(ds) >= demos:
-                    return EpisodeDataset(root, num_episodes=demos, verify=False)
             except ValueError:
-                pass
+                ds = None
+            if ds is not None and (ds.meta.get("seed"), ds.meta.get("ray_workers")) != (seed, n):
+                raise UserError(f"{root} holds demos of seed {ds.meta.get('seed')} on {ds.meta.get('ray_workers')} "
+                                f"Ray workers, not seed {seed} on {n}: move it away or pass another data_root")
+            if ds is not None and len(ds) >= demos:
+                return EpisodeDataset(root, num_episodes=demos, verify=False)
         make = functools.partial(task_env, task, (camera,), image_size, opts, None, True)
         return ray_collect_demos(make, root, demos, num_workers=n, seed=seed, address=ray.get("address"),
                                  max_steps=tasks.task_class(task).default_max_steps, progress=progress,
@@ -221,6 +224,12 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     return contender, info
 
 
+def _recorded_augment(augment: Mapping) -> dict:
+    """What of ``augment`` a result depends on: ``copies`` only where pixels are augmented."""
+    pixels = any(augment.get(k) for k in ("color_jitter", "shift", "blur", "grayscale"))
+    return {k: v for k, v in augment.items() if pixels or k != "copies"}
+
+
 def _augments(augment: Mapping | None) -> bool:
     """Whether an ``augment`` section turns anything on (``copies`` alone changes nothing)."""
     return any(v for k, v in dict(augment or {}).items() if k not in ("copies", "seed"))
@@ -228,13 +237,11 @@ def _augments(augment: Mapping | None) -> bool:
 
 def compare_hash(kwargs: Mapping) -> str:
     """The hash of :func:`run_compare` arguments that decide its result (not ``run_dir``,
-    ``progress``, ``echo``, ``extra`` or ``resume``): a study's cell and a resumed run use it."""
-    from mvp_tr.study import config_hash
+    ``progress``, ``echo``, ``extra``, ``resume`` or Ray's address): a study's cell and a resumed
+    run use it (:func:`mvp_tr.study.run_hash`)."""
+    from mvp_tr.study import run_hash
 
-    skip = {"run_dir", "progress", "echo", "extra", "resume", "ray"}
-    ray_workers = (kwargs.get("ray") or {}).get("workers")  # where Ray runs does not decide the result; N does
-    return config_hash({**{k: v for k, v in kwargs.items() if k not in skip},
-                        **({"ray_workers": ray_workers} if ray_workers else {})})
+    return run_hash(kwargs)
 
 
 def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations: int | None, seed: int, camera: str,
@@ -382,7 +389,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     # what the result depends on besides task / demos / seed / split: a study pools seeds by it
     config = {"encoders": list(encoders), "controller": controller, "bc": dict(bc or {}),
               "bc_end_to_end": dict(bc_end_to_end or {}), "env_cfg": dict(env_cfg), "device": str(dev),
-              **({"augment": dict(augment)} if _augments(augment) else {}),  # off: the config of runs made before it
+              **({"augment": _recorded_augment(augment)} if _augments(augment) else {}),  # off: as before it existed
               "collect_envs": None if collect_envs in (None, 1) else collect_envs,  # another dataset; eval_envs is not
               **({"ray_demos": ray["workers"]} if (ray or {}).get("workers") else {}),  # so is a Ray-collected one
               "encoder_defs": {c.alias: dict((encoder_defs or {}).get(c.alias) or {}) for c in choices}}

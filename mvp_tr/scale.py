@@ -61,8 +61,9 @@ def _names(kind: str, values, known: Mapping) -> list[str]:
         raise UserError(f"{kind} must be a non-empty list, e.g. '{kind}=[{','.join(list(known)[:2])}]', got {values!r}")
     unknown = [v for v in values if v not in known]
     if unknown:
+        section = "models" if kind == "model" else "datasets"
         raise UserError(f"unknown {kind} {unknown[0]!r}; available: {sorted(known)} "
-                        f"(add one under `{kind}s:` in recipes/conf/scale/scale.yaml)")
+                        f"(add one under `{section}:` in recipes/conf/scale/scale.yaml)")
     if len(set(values)) != len(values):
         raise UserError(f"{kind} must not repeat, got {list(values)}")
     return list(values)
@@ -98,7 +99,7 @@ def plan(models: Sequence[str], data: Sequence[str], *, model_defs: Mapping, dat
 
     Args:
         models, data: the grid's axes, smallest first (names of ``model_defs`` / ``data_defs``).
-        model_defs: ``name -> {encoder: registry name}`` (``recipes/conf/scale.yaml``, ``models:``).
+        model_defs: ``name -> {encoder: registry name}`` (``recipes/conf/scale/scale.yaml``, ``models:``).
         data_defs: ``name -> {published: {model: registry name}, ...}`` (``datasets:``).
         weights: ``<model>_<data> -> PATH`` given by the user.
         pretrain: pre-train the cells that have neither a path nor published weights.
@@ -143,8 +144,9 @@ def plan(models: Sequence[str], data: Sequence[str], *, model_defs: Mapping, dat
                 lack = _missing_data(cell.pretrain_cfg)
                 cell.source = "pretrain" if lack is None else "missing"
                 if lack:
+                    group = (data_defs[d] or {}).get("pretrain_data", d)
                     cell.problem = (f"{cell.alias}: pretrain=true needs its data={d} on this machine: {lack}; "
-                                    "set data_base=<folder holding them> (recipes/conf/data/" f"{d}.yaml)")
+                                    f"set data_base=<folder holding them> (recipes/conf/data/{group}.yaml)")
             else:
                 cell.problem = (f"{cell.alias}: no published checkpoint for {m} on {d}; give weights.{cell.alias}=PATH "
                                 "(an encoder.pth or a recipes.pretrain run dir) or pretrain=true (pre-trains it on "

@@ -23,12 +23,25 @@ from pathlib import Path
 from mvp_tr.core.errors import UserError
 from mvp_tr.stats import cluster_bootstrap, paired_difference
 
-__all__ = ["Cell", "config_hash", "run_cells", "load_results", "Group", "aggregate", "group_key"]
+__all__ = ["Cell", "config_hash", "run_hash", "run_cells", "load_results", "Group", "aggregate", "group_key"]
 
 
 def config_hash(config: Mapping) -> str:
     """A short stable hash of a JSON-able config (key order does not matter)."""
     return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+# arguments of a compare run that never change its result (where it runs, how it reports)
+_NOT_RESULT = {"run_dir", "progress", "echo", "extra", "resume", "ray"}
+
+
+def run_hash(config: Mapping) -> str:
+    """The hash of a compare run's arguments that decide its result: ``Cell.hash`` and
+    ``mvp_tr.pipeline.compare_hash`` (recorded in results.json) are both this. Ray's address is
+    not a result; its worker count is (Ray-collected demos are another dataset)."""
+    ray_workers = (config.get("ray") or {}).get("workers")
+    return config_hash({**{k: v for k, v in config.items() if k not in _NOT_RESULT},
+                        **({"ray_workers": ray_workers} if ray_workers else {})})
 
 
 @dataclass
@@ -41,9 +54,8 @@ class Cell:
 
     @property
     def hash(self) -> str:
-        """Of the config without ``progress`` (a progress bar does not change a result); for a
-        compare cell this is ``mvp_tr.pipeline.compare_hash``, which ``results.json`` records."""
-        return config_hash({k: v for k, v in self.config.items() if k != "progress"})
+        """:func:`run_hash` of the config: for a compare cell, what ``results.json`` records."""
+        return run_hash(self.config)
 
     def is_done(self) -> bool:
         """True if ``run_dir/results.json`` exists and was made from this very config."""

@@ -227,7 +227,7 @@ def scale_section(g: Group, path: Path) -> list[str]:
             if (m, small) in at and (m, big) in at:
                 lines.append(_step(g, at[(m, big)], at[(m, small)], f"data {small} → {big} with {m}"))
     lo, hi = (models[0], data[0]), (models[-1], data[-1])
-    if lo in at and hi in at and lo != hi:
+    if len(models) > 1 and len(data) > 1 and lo in at and hi in at:  # a 1-row grid: the step above already
         lines.append(_step(g, at[hi], at[lo], "model and data together"))
     fig = Figure(figsize=(4.6, 3.4), dpi=120)
     ax = fig.subplots()

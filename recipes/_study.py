@@ -74,7 +74,8 @@ def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, e
         for s in seeds:
             for n in demos:
                 cfg = {**base, "demos": n, "seed": s, "bc": {**base["bc"], "seed": s},
-                       "bc_end_to_end": {**base["bc_end_to_end"], "seed": s}}
+                       "bc_end_to_end": {**base["bc_end_to_end"], "seed": s},
+                       "augment": {**(base.get("augment") or {}), "seed": s}}  # as compare seed=s resolves it
                 name = f"{label + '-' if label else ''}demos{n:03d}-seed{s}"
                 cells.append(Cell(name, run_dir / "cells" / name, cfg))
                 labels[name] = label
@@ -85,7 +86,7 @@ def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, e
         base = cell.config
         prepare_demos(base["task"], demos[-1], camera=base["camera"], image_size=base["image_size"], seed=key[0],
                       data_root=base["data_root"], progress=base["progress"], env_cfg=env_cfgs[labels[cell.name]],
-                      num_envs=base["collect_envs"])
+                      num_envs=base["collect_envs"], ray=base.get("ray"))
     outcome = run_cells(cells, lambda cell: run_compare(**cell.config, run_dir=cell.run_dir, echo=echo,
                                                         extra={"study": study, **(extra or {})}), echo=echo)
     finished = [cell.run_dir for cell in cells if cell.is_done()]

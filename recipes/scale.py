@@ -33,10 +33,12 @@ CONF = Path(__file__).parent / "conf"
 ConfigStore.instance().store(name="compare", node=OmegaConf.load(CONF / "compare.yaml"))
 
 
-def compose_pretrain(model: str, data: str, overrides=()):
+def compose_pretrain(model: str, data: str, overrides=(), *, base: str | None = None):
     """recipes.pretrain's config for ``model=<model> data=<data> <overrides>``, as Hydra composes it
     (``recipes/conf/pretrain.yaml``: schema, body, model group, data group; a ``@package _global_``
-    data file merges at the root), validated into a :class:`PretrainConfig`.
+    data file merges at the root), validated into a :class:`PretrainConfig`. ``base`` sets
+    ``data.base`` where the data group has one (sim frames read no folder, so their config, and the
+    cache key of their weights, do not depend on it).
     ``tests/recipes/test_scale.py`` checks it against Hydra's own ``compose``."""
     from omegaconf.errors import MissingMandatoryValue
 
@@ -49,6 +51,9 @@ def compose_pretrain(model: str, data: str, overrides=()):
     node = OmegaConf.merge(node, {"model": OmegaConf.load(CONF / "model" / f"{model}.yaml")})
     path = CONF / "data" / f"{data}.yaml"
     group = OmegaConf.load(path)
+    overrides = list(overrides)
+    if "base" in group.keys() and base is not None:
+        overrides.append(f"data.base={base}")
     if "base" in group.keys() and OmegaConf.is_missing(group, "base") and not any(o.startswith("data.base=") for o in overrides):
         raise MissingMandatoryValue("data.base is not set")
     node = OmegaConf.merge(node, group if "@package _global_" in path.read_text().split("\n", 1)[0] else {"data": group})
@@ -64,18 +69,20 @@ def pretrain_config_maker(c: dict):
     from mvp_tr.core.errors import UserError
 
     def make(m: str, d: str):
-        entry = c["datasets"][d]
+        entry, model = c["datasets"][d], c["models"][m]
+        group, arch = entry.get("pretrain_data"), model.get("pretrain_model")
+        if group is None or arch is None:
+            raise UserError(f"{m}_{d}: pretrain=true needs models.{m}.pretrain_model and datasets.{d}.pretrain_data "
+                            "(recipes/conf/scale/scale.yaml)")
         overrides = [*entry.get("pretrain_overrides", []), *c["pretrain_overrides"]]
-        if c["data_base"] is not None:
-            overrides.append(f"data.base={c['data_base']}")
         try:
-            return compose_pretrain(c["models"][m]["pretrain_model"], entry["pretrain_data"], overrides)
-        except MissingMandatoryValue as e:
+            return compose_pretrain(arch, group, overrides, base=c["data_base"])
+        except MissingMandatoryValue:
             raise UserError(f"{m}_{d}: pretrain=true on data={d} needs data_base=<folder holding its datasets> "
-                            f"(recipes/conf/data/{entry['pretrain_data']}.yaml)") from None
+                            f"(recipes/conf/data/{group}.yaml)") from None
         except (OSError, ValueError, TypeError, KeyError) as e:
-            raise UserError(f"{m}_{d}: its pre-training config (model={c['models'][m]['pretrain_model']}, "
-                            f"data={entry['pretrain_data']}, {overrides}) is invalid: {e}") from None
+            raise UserError(f"{m}_{d}: its pre-training config (model={arch}, data={group}, {overrides}) "
+                            f"is invalid: {e}") from None
 
     return make
 

@@ -9,8 +9,11 @@ history it is read through. Layout under ``cache_root``::
     <encoder>-<camera>-<key[:16]>/     one folder per (encoder fingerprint, camera, pixel augmentation)
       cache.json                        what the key covers
       ep-<episode fingerprint[:32]>.safetensors   float32 [K, T+1, *feature_shape]: every frame, K copies
-      .tmp-*                            an episode being written (never read; cleaned next time)
-    .<folder>.lock                      flock: one process encodes, the others wait and then read
+      .tmp-<host>-<pid>-*               an episode being written (never read; removed once its writer is gone)
+    .<folder>.lock                      flock while a folder is set up
+
+Entries of the earlier format (``mvp_tr.features/1``: one ``td/`` memmap folder per dataset) are
+no longer read; delete them from the cache to reclaim their space.
 
 An episode's fingerprint is the sha256 of its manifest, which hashes every stored file; the encoder
 fingerprint covers name, weights and preprocessing. Without pixel augmentation K = 1; with it
@@ -27,6 +30,7 @@ import json
 import logging
 import os
 import re
+import socket
 import tempfile
 from pathlib import Path
 
@@ -130,7 +134,9 @@ def _read_episode(path: Path, copies: int, length: int, shape: tuple[int, ...]) 
 def _write_episode(folder: Path, name: str, feats: torch.Tensor) -> None:
     from safetensors.torch import save_file
 
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".safetensors", dir=folder)
+    # .tmp-<host>-<pid>-...: a later call removes it only once that process is gone
+    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{socket.gethostname().replace('-', '_')}-{os.getpid()}-",
+                               suffix=".safetensors", dir=folder)
     os.close(fd)
     try:
         save_file({"features": feats.contiguous()}, tmp)
@@ -150,10 +156,11 @@ def cached_features(dataset: EpisodeDataset, encoder, *, camera: str = K.DEFAULT
     Entries are per episode (keyed by its fingerprint) inside a folder keyed by (``encoder.fingerprint``,
     ``camera``, pixel augmentation): any dataset holding an episode reads the same stored features
     (a subset of the first N episodes, a grown dataset, another study cell), and an episode is
-    never encoded twice. Each episode is encoded alone, so its features do not depend on which
+    not encoded again. Each episode is encoded alone, so its features do not depend on which
     other episodes were encoded with it. An episode file is written to a temporary name and
     published with ``os.replace`` when complete, so a killed run leaves nothing that is ever read;
-    an flock makes concurrent callers wait for the one encoding.
+    concurrent callers never wait on each other's pass (the same episode encoded twice at once
+    gives the same file).
 
     Args:
         dataset: the episodes.
@@ -198,45 +205,71 @@ def cached_features(dataset: EpisodeDataset, encoder, *, camera: str = K.DEFAULT
     name = f"{re.sub(r'[^A-Za-z0-9_.+-]', '_', str(encoder.name))}-{camera}-{key[:16]}"
     folder, shape = root / name, _shape(encoder)
     files = [f"ep-{fp[:32]}.safetensors" for fp in dataset.episode_fingerprints]
-    feats: list[torch.Tensor | None] = [None] * len(dataset)
-    with _flock(root / f".{name}.lock"):
+    lock = root / f".{name}.lock"
+    with _flock(lock):  # held only to set the folder up; encoding runs without it
         folder.mkdir(exist_ok=True)
-        for stale in folder.glob(".tmp-*"):
-            log.info("removing feature cache file %s left by an interrupted run", stale)
-            stale.unlink(missing_ok=True)
+        _clean_stale(folder)
         info = {"format": FORMAT, "key": key, "encoder": str(encoder.name), "encoder_fingerprint": encoder.fingerprint,
                 "camera": camera, "feature_shape": list(shape), "copies": copies,
                 "augment": augment.pixel_spec() if augment is not None else None}
         if not (folder / _INFO).is_file():
             atomic_write_text(json.dumps(info, indent=1, sort_keys=True), folder / _INFO)
-        for i, f in enumerate(files):
-            if (folder / f).is_file():
-                feats[i] = _read_episode(folder / f, copies, dataset.lengths[i], shape)
-        todo = [i for i, t in enumerate(feats) if t is None]
-        if todo:
-            device = _device(encoder)
-            was_training = getattr(encoder, "training", False)
-            if hasattr(encoder, "eval"):
-                encoder.eval()
-            total = sum(dataset.lengths[i] + 1 for i in todo) * copies
-            try:
-                with torch.no_grad(), tqdm(total=total, disable=not progress, unit="frame",
-                                           desc=f"features {encoder.name}/{camera}" + (f" x{copies}" if pixels else "")) as bar:
-                    for i in todo:
-                        try:
-                            feats[i] = _encode_episode(dataset.images(i, camera), encoder, copies, augment if pixels
-                                                       else None, dataset.episode_fingerprints[i], batch_size, device)
-                        except ValueError as e:
-                            raise ValueError(f"{e} on episode {i} of {dataset.root}") from None
-                        _write_episode(folder, files[i], feats[i])
-                        bar.update((dataset.lengths[i] + 1) * copies)
-            finally:
-                if was_training and hasattr(encoder, "train"):
-                    encoder.train(True)
+    todo = [i for i, f in enumerate(files)
+            if not (folder / f).is_file() or _read_episode(folder / f, copies, dataset.lengths[i], shape) is None]
+    if todo:
+        # two processes may encode the same episode at once (the same bits): each publishes its
+        # file with os.replace, so neither waits on the other's whole pass
+        device = _device(encoder)
+        was_training = getattr(encoder, "training", False)
+        if hasattr(encoder, "eval"):
+            encoder.eval()
+        total = sum(dataset.lengths[i] + 1 for i in todo) * copies
+        try:
+            with torch.no_grad(), tqdm(total=total, disable=not progress, unit="frame",
+                                       desc=f"features {encoder.name}/{camera}" + (f" x{copies}" if pixels else "")) as bar:
+                for i in todo:
+                    try:
+                        feats = _encode_episode(dataset.images(i, camera), encoder, copies, augment if pixels else None,
+                                                dataset.episode_fingerprints[i], batch_size, device)
+                    except ValueError as e:
+                        raise ValueError(f"{e} on episode {i} of {dataset.root}") from None
+                    _write_episode(folder, files[i], feats)
+                    bar.update((dataset.lengths[i] + 1) * copies)
+        finally:
+            if was_training and hasattr(encoder, "train"):
+                encoder.train(True)
     td = dataset.frames()                                                   # non-pixel keys [N]
-    root_f = torch.cat([t[:, :-1] for t in feats], dim=1)                   # [K, N, *shape]
-    next_f = torch.cat([t[:, 1:] for t in feats], dim=1)
+    n = dataset.num_frames
+    root_f = torch.empty((n, copies, *shape) if pixels else (n, *shape))   # filled episode by episode:
+    next_f = torch.empty_like(root_f)                                       # one episode in memory at a time
+    row = 0
+    for i, f in enumerate(files):
+        t = _read_episode(folder / f, copies, dataset.lengths[i], shape)    # [K, T+1, *shape]
+        if t is None:
+            raise RuntimeError(f"feature cache file {folder / f} vanished or broke while in use")
+        t = t.movedim(0, 1) if pixels else t[0]                             # [T+1, K, *shape] or [T+1, *shape]
+        T = dataset.lengths[i]
+        root_f[row:row + T], next_f[row:row + T] = t[:-1], t[1:]
+        row += T
     fk = K.feature_key(camera)
-    td.set(fk, root_f.movedim(0, 1) if pixels else root_f[0])
-    td.set(K.next_key(fk), next_f.movedim(0, 1) if pixels else next_f[0])
+    td.set(fk, root_f)
+    td.set(K.next_key(fk), next_f)
     return td
+
+
+def _clean_stale(folder: Path) -> None:
+    """Remove ``.tmp-*`` files of writers on this host that no longer run (killed mid-episode)."""
+    host = socket.gethostname().replace("-", "_")
+    for stale in folder.glob(".tmp-*"):
+        parts = stale.name.split("-")
+        if len(parts) < 4 or parts[1] != host:
+            continue
+        try:
+            os.kill(int(parts[2]), 0)
+            continue                                                          # its writer is alive
+        except (ProcessLookupError, ValueError):
+            pass
+        except PermissionError:
+            continue
+        log.info("removing feature cache file %s left by an interrupted run", stale)
+        stale.unlink(missing_ok=True)

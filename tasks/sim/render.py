@@ -66,50 +66,48 @@ class CameraRenderer:
         self.cameras = tuple(cameras)
         self._model, self._size, self._fast = model, size, fast
         self._hwc = np.empty((size, size, 3), dtype=np.uint8)  # [H, W, 3], reused
-        self._renderer = None
+        self._renderers: dict[int, mujoco.Renderer] = {}  # thread id -> its renderer (see render)
+        self._thread = threading.get_ident()
         self._make()
 
-    def _make(self) -> None:
+    def _make(self) -> mujoco.Renderer:
         """A ``mujoco.Renderer`` whose GL context belongs to the calling thread."""
-        self._renderer = mujoco.Renderer(self._model, self._size, self._size)
-        self._thread = threading.get_ident()
-        flags = self._renderer.scene.flags
+        r = mujoco.Renderer(self._model, self._size, self._size)
+        flags = r.scene.flags
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
                      mujoco.mjtRndFlag.mjRND_SKYBOX):
             flags[flag] = 0 if self._fast else 1
+        self._renderers[threading.get_ident()] = r
+        return r
 
     @property
     def mujoco_renderer(self) -> mujoco.Renderer:
-        """The underlying ``mujoco.Renderer`` (its ``scene`` holds what the last frame drew)."""
-        return self._renderer
+        """This thread's ``mujoco.Renderer`` (its ``scene`` holds what the last frame drew)."""
+        return self._renderers.get(threading.get_ident()) or self._make()
 
     def render(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """Every camera of this renderer: ``{camera: uint8 [3, H, W]}``, a fresh array per frame.
 
         An EGL context is current to one thread at a time, and MuJoCo's renderer never releases
-        it; called from another thread than the one that built it (a Ray actor, a thread pool),
-        the renderer is rebuilt in the calling thread once, instead of failing with EGL_BAD_ACCESS
-        (a ~0.1 s one-off: the same frames, from a context this thread owns).
+        it; so each calling thread gets its own renderer, made on its first call (a Ray actor or a
+        thread pool calling from another thread than the one that built it; a ~0.1 s one-off per
+        thread: the same frames), instead of failing with EGL_BAD_ACCESS.
         """
-        if threading.get_ident() != self._thread:
-            # the old context is current to its thread, so it cannot be closed from this one; it
-            # is kept (never used again) rather than freed, which would fail the same way
-            _ORPHANS.append(self._renderer)
-            self._make()
+        r = self._renderers.get(threading.get_ident()) or self._make()
         images = {}
         for cam in self.cameras:
-            self._renderer.update_scene(data, camera=cam)
-            self._renderer.render(out=self._hwc)  # [H, W, 3]
+            r.update_scene(data, camera=cam)
+            r.render(out=self._hwc)  # [H, W, 3]
             chw = np.empty((3, *self._hwc.shape[:2]), dtype=np.uint8)  # [3, H, W]
             np.copyto(chw, self._hwc.transpose(2, 0, 1))  # 2x faster than ascontiguousarray
             images[cam] = chw
         return images
 
     def close(self) -> None:
-        """Release the GL context (kept unused instead, when it belongs to another thread)."""
-        if self._renderer is not None:
-            if threading.get_ident() == self._thread:
-                self._renderer.close()
-            else:
-                _ORPHANS.append(self._renderer)
-            self._renderer = None
+        """Release this thread's GL context; those of other threads are kept unused (a context
+        current to another thread cannot be freed from this one)."""
+        mine = self._renderers.pop(threading.get_ident(), None)
+        if mine is not None:
+            mine.close()
+        _ORPHANS.extend(self._renderers.values())
+        self._renderers.clear()

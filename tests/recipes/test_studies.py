@@ -55,7 +55,7 @@ def test_sample_complexity_cells_nested_demos_resume_and_report(tmp_path):  # 4 
 
     cell = tmp_path / "run" / "cells" / "demos002-seed1"
     kwargs = {**compare_kwargs(c), "demos": 2, "seed": 1, "bc": {**c["bc"], "seed": 1},
-              "bc_end_to_end": {**c["bc_end_to_end"], "seed": 1}}
+              "bc_end_to_end": {**c["bc_end_to_end"], "seed": 1}, "augment": {**c["augment"], "seed": 1}}
     log.clear()
     assert run_compare(**kwargs, run_dir=cell, resume=True, echo=log.append) == res["demos002-seed1"]
     assert log == [f"[compare] {cell} already holds the results of this config: not recomputed"]
@@ -156,3 +156,19 @@ def test_ablate_augmentation_caches_k_copies_per_pixel_condition(tmp_path):  # 3
     assert folders == [1, 2]                                          # plain (none + joint noise) and 2 shifted copies
     text = report.read_text()
     assert "augment.shift=8" in text and "augment.joint_noise=0.01" in text
+
+
+def test_a_cell_and_its_compare_run_hash_alike(tmp_path):
+    """What a study cell checks (``Cell.hash``) is what its compare run records (``compare_hash``),
+    with every option of the real compare config, Ray's included."""
+    from mvp_tr.pipeline import compare_hash
+    from mvp_tr.study import Cell
+    from recipes.compare import compare_kwargs
+
+    for extra in ([], ["ray.workers=2", "ray.address=auto"], ["augment.shift=4"]):
+        cfg = compare_kwargs(_cfg(f"data_root={tmp_path}", *extra))
+        assert Cell("c", tmp_path, cfg).hash == compare_hash({**cfg, "run_dir": tmp_path, "resume": True})
+    base = compare_kwargs(_cfg(f"data_root={tmp_path}", "ray.workers=2"))
+    moved = compare_kwargs(_cfg(f"data_root={tmp_path}", "ray.workers=2", "ray.address=head:6379"))
+    assert compare_hash(base) == compare_hash(moved)                     # where Ray runs is not a result
+    assert compare_hash(base) != compare_hash(compare_kwargs(_cfg(f"data_root={tmp_path}")))   # N is (the demos)
