@@ -9,7 +9,7 @@ variations). The same work both ways:
   (encoder, demos, seed), one after another, each with its own feature cache (no cell reuses
   another's features); demos are collected once per seed, as every compare run reuses them.
 * **study**: ``python -m recipes.sample_complexity -m hydra/launcher=local`` with one job per seed
-  (``--jobs`` processes, one torch thread each), every cell of a seed in one process, both
+  (``--jobs`` processes, one torch thread each when more than one), every cell of a seed in one process, both
   encoders of a cell evaluated per variation in turn, the per-episode feature cache shared by the
   nested demo subsets.
 
@@ -96,7 +96,8 @@ def main(argv=None) -> float:
     study_s = _run([sys.executable, "-m", "recipes.sample_complexity", "-m", "hydra/launcher=local",
                     f"hydra.launcher.n_jobs={args.jobs}", *common, f"encoders=[{','.join(ENCODERS)}]",
                     f"demos=[{args.demos[0]},{args.demos[1]}]", "seeds=[0],[1]", f"data_root={study_data}",
-                    f"hydra.sweep.dir={tmp / 'study' / 'sweep'}"], {**env, "OMP_NUM_THREADS": "1"})
+                    f"hydra.sweep.dir={tmp / 'study' / 'sweep'}"],
+                   {**env, "OMP_NUM_THREADS": "1"} if args.jobs > 1 else env)  # jobs x 1 thread: no oversubscription
 
     a, b = _successes(tmp / "serial"), _successes(tmp / "study" / "sweep")
     print(f"cpu: {cpu_model()}, {os.cpu_count()} cores; grid {len(ENCODERS)} encoders x demos {args.demos} x "
@@ -106,6 +107,9 @@ def main(argv=None) -> float:
     print(f"{'study: sample_complexity, joblib x' + str(args.jobs) + ', shared cache':<44} {len(b):>5} {study_s:>8.1f}")
     same = a == b
     print(f"same successes in every (encoder, demos, seed): {same}" + ("" if same else f"\n  serial {a}\n  study  {b}"))
+    if not same and args.jobs > 1:
+        print("  (the study's jobs run one torch thread each, the serial runs all cores: float sums differ in their "
+              "last bits, which moves BC at the margins; --jobs 1 runs both with the same threads)")
     ratio = serial_s / study_s
     print(f"study / serial speed: {ratio:.2f}x (target >= 1.6x)")
     shutil.rmtree(tmp, ignore_errors=True)
