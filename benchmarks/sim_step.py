@@ -3,7 +3,8 @@
 For each task both loops use the same compiled scene, the same physics sub-steps per 200 ms
 control step and the same renderer settings (224 x 224 wrist camera, fast quality), and follow the
 same periodic joint motion from the same start state (variation 0). The bare loop is what a user
-of plain ``mujoco`` writes: ``data.ctrl[:7] = target; mj_step(nstep=50); renderer.update_scene;
+of plain ``mujoco`` writes: ``data.ctrl[:7] = target`` (the hand's 16 actuators for the Allegro
+tasks); ``mj_step(nstep=50); renderer.update_scene;
 renderer.render()``. The env loop is the full torchrl path: safety layer, success check, proprio,
 CHW image, output TensorDict, ``EnvBase.step``.
 
@@ -20,6 +21,13 @@ fastest block). Beside it, 1 and 2 independent processes each step their own
 started together and timed over one common window): what two free-running simulators get from the
 machine at that moment, against which the lock-step batched envs can be read. The 2-vs-1 ratios
 need two idle cores.
+
+With the ``[metaworld]`` extra importable (its own venv, docs/external.md) it also measures
+``metaworld/drawer-open`` the same way: the bare loop is what a MetaWorld user writes,
+``env.step(action); renderer.update_scene(data, camera="gripperPOV"); renderer.render()`` on the
+task's own env and renderer settings, against ``TaskEnv.step``; both follow the same periodic hand
+motion from test variation 0 and restart it (outside the clock) before MetaWorld's 500-step limit.
+Without the extra that row prints "skipped: needs the [metaworld] venv".
 
 Usage:
     python -m benchmarks.sim_step [--tasks reach_block close_fridge] [--rounds 20] [--block 25]
@@ -50,14 +58,22 @@ def _make_env(task: str):
     return tasks.make_env(task, seed=0, **ENV_KW)
 
 
-def _targets(steps: int, start: int) -> np.ndarray:
-    """Joint targets ``[steps, 7]``: every joint swings 0.15 rad around home with a 40-step period.
+def _targets(centre: np.ndarray, steps: int, start: int) -> np.ndarray:
+    """Joint targets ``[steps, n]``: every joint swings around the task's centre pose (0.15 rad for
+    the arm, 0.1 rad for the hand, inside its limits) with a 40-step period.
 
     Both loops follow this same bounded, periodic motion from the same start state, so they render
     the same frames (llvmpipe's cost depends on what is on screen) and simulate the same contacts.
     """
     t = np.arange(start, start + steps)[:, None]
-    return tasks.robots.HOME + 0.15 * np.sin(2 * np.pi * t / 40 + np.arange(7))
+    amplitude = 0.15 if len(centre) == 7 else 0.1
+    return centre + amplitude * np.sin(2 * np.pi * t / 40 + np.arange(len(centre)))
+
+
+def _joints(core) -> tuple[np.ndarray, object]:
+    """The centre pose of a task's robot and the actuators its joints drive (the arm's 7, the hand's 16)."""
+    centre = core.centre_pose()
+    return centre, getattr(core, "hand_ctrl", slice(0, len(centre)))
 
 
 class BareLoop:
@@ -73,11 +89,12 @@ class BareLoop:
     def run(self, steps: int) -> tuple[float, float]:
         model, data, renderer = self.core.model, self.core.data, self.core.renderer.mujoco_renderer
         substeps = self.core.config.substeps
-        targets = _targets(steps, self.t + 1)
+        centre, ctrl = _joints(self.core)
+        targets = _targets(centre, steps, self.t + 1)
         self.t += steps
         t0, c0 = time.perf_counter(), time.thread_time()
         for i in range(steps):
-            data.ctrl[:7] = targets[i]
+            data.ctrl[ctrl] = targets[i]
             mujoco.mj_step(model, data, nstep=substeps)
             renderer.update_scene(data, camera="wrist")
             renderer.render()
@@ -105,9 +122,10 @@ class EnvLoop:
         self.t = 0
 
     def run(self, steps: int) -> tuple[float, float]:
-        targets = _targets(steps + 1, self.t)
-        actions = torch.zeros(steps, 8)
-        actions[:, :7] = torch.as_tensor(np.diff(targets, axis=0), dtype=torch.float32)  # deltas, within the cap
+        centre, _ = _joints(self.env.core)
+        targets = _targets(centre, steps + 1, self.t)
+        actions = torch.zeros(steps, self.env.action_dim)
+        actions[:, :len(centre)] = torch.as_tensor(np.diff(targets, axis=0), dtype=torch.float32)  # deltas, within the cap
         self.t += steps
         t0, c0 = time.perf_counter(), time.thread_time()
         self.td = _run(self.env, self.td, actions)
@@ -117,9 +135,74 @@ class EnvLoop:
         self.env.close()
 
 
+MW_TASK = "metaworld/drawer-open"
+MW_KW = dict(cameras=("wrist",), image_size=SIZE, max_steps=500)  # 500: MetaWorld's own episode limit
+MW_EPISODE = 400  # both MetaWorld loops restart variation 0 before that limit, outside the clock
+
+
+def _env_kw(task: str) -> dict:
+    return MW_KW if task.startswith("metaworld/") else ENV_KW
+
+
+def _mw_actions(steps: int, start: int) -> np.ndarray:
+    """MetaWorld commands ``[steps, 4]`` float32: the hand circles (+-5 mm per step) and the gripper
+    opens and closes with a 40-step period, the same in both loops."""
+    t = np.arange(start, start + steps)[:, None]
+    return (0.5 * np.sin(2 * np.pi * t / 40 + np.arange(4))).astype(np.float32)
+
+
+class MetaWorldEnvLoop:
+    """The MetaWorld commands through the torchrl TaskEnv, restarted at variation 0 (off the clock)."""
+
+    def __init__(self, task: str):
+        self.env = tasks.make_env(task, seed=0, **MW_KW)
+        self.t = MW_EPISODE
+
+    def _restart(self, steps: int) -> np.ndarray:
+        if self.t + steps > MW_EPISODE:
+            self.env.set_variation(0)
+            self.td, self.t = self.env.reset(), 0
+        self.t += steps
+        return _mw_actions(steps, self.t - steps)
+
+    def run(self, steps: int) -> tuple[float, float]:
+        actions = torch.as_tensor(self._restart(steps))
+        t0, c0 = time.perf_counter(), time.thread_time()
+        self.td = _run(self.env, self.td, actions)
+        return time.perf_counter() - t0, time.thread_time() - c0
+
+    def close(self):
+        self.env.close()
+
+
+class MetaWorldBareLoop(MetaWorldEnvLoop):
+    """``env.step`` + update_scene + render on the same MetaWorld env, model and renderer settings."""
+
+    def run(self, steps: int) -> tuple[float, float]:
+        actions = self._restart(steps)  # the reset renders once: the renderer has the task's settings
+        env, renderer = self.env.core.env, self.env.core.renderer.mujoco_renderer
+        t0, c0 = time.perf_counter(), time.thread_time()
+        for a in actions:
+            env.step(a)
+            renderer.update_scene(env.data, camera="gripperPOV")  # the pipeline's wrist camera
+            renderer.render()
+        return time.perf_counter() - t0, time.thread_time() - c0
+
+
+def _metaworld_tasks(requested: list[str]) -> list[str]:
+    """``requested`` if MetaWorld is importable here, else ``[]`` after one line saying so."""
+    import importlib.util
+
+    if requested and importlib.util.find_spec("metaworld") is None:
+        print(f"{requested[0]}: skipped: needs the [metaworld] venv (docs/external.md)")
+        return []
+    return requested
+
+
 def bench_single(task: str, rounds: int, block: int) -> dict:
     """CPU-time and wall-clock steps/s of the bare loop and the env loop (fastest of ``rounds`` blocks)."""
-    bare, env = BareLoop(task), EnvLoop(task)
+    mw = task.startswith("metaworld/")
+    bare, env = (MetaWorldBareLoop(task), MetaWorldEnvLoop(task)) if mw else (BareLoop(task), EnvLoop(task))
     bare.run(10), env.run(10)  # warm-up
     wall_bare, wall_env, cpu_bare, cpu_env = [], [], [], []
     for _ in range(rounds):
@@ -136,7 +219,7 @@ COLUMNS = PARALLEL_KINDS + ("indep",)  # + free-running independent processes
 
 
 def _batched_env(task: str, workers: int, kind: str):
-    return tasks.make_env(task, num_envs=workers, seed=0, **ENV_KW)
+    return tasks.make_env(task, num_envs=workers, seed=0, **_env_kw(task))
 
 
 def bench_parallel(task: str, kind: str, rounds: int, block: int) -> tuple[float, float]:
@@ -165,7 +248,7 @@ def bench_parallel(task: str, kind: str, rounds: int, block: int) -> tuple[float
 
 def _independent_worker(task: str, seed: int, steps: int, start, out) -> None:
     torch.set_num_threads(1)
-    env = tasks.make_env(task, seed=seed, **ENV_KW)
+    env = tasks.make_env(task, seed=seed, **_env_kw(task))
     actions = [env.action_spec.rand() for _ in range(steps + 5)]
     td = _run(env, env.reset(), actions[:5])  # warm-up
     start.wait()  # every process is built and warm: all start together
@@ -243,7 +326,8 @@ def bench_readout(task: str, rounds: int, block: int) -> tuple[float, float]:
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--tasks", nargs="+", default=None, help="default: every registered task")
+    parser.add_argument("--tasks", nargs="+", default=None,
+                        help=f"default: every registered task and {MW_TASK} (with the [metaworld] extra)")
     parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--block", type=int, default=25)
     parser.add_argument("--parallel-rounds", type=int, default=8,
@@ -253,7 +337,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--no-parallel", action="store_true",
                         help="skip the batched envs and independent processes (the 2 vs 1 timings)")
     args = parser.parse_args(argv)
-    names = args.tasks or tasks.list_tasks()
+    mw_names = [n for n in (args.tasks or [MW_TASK]) if n.startswith("metaworld/")]
+    names = [n for n in (args.tasks or tasks.list_tasks()) if not n.startswith("metaworld/")]
     unknown = sorted(set(names) - set(tasks.list_tasks()))
     if unknown:
         raise SystemExit(f"unknown task(s) {unknown}; choose from {tasks.list_tasks()}")
@@ -271,7 +356,7 @@ def main(argv=None) -> dict:
               f"range {ratios[0]:.2f}-{ratios[-1]:.2f}x (a private API stays only at >= 1.2x)")
         return gains
     results = {}
-    for name in names:
+    for name in names + _metaworld_tasks(mw_names):
         r = bench_single(name, args.rounds, args.block)
         r["ratio"] = r["env_cpu"] / r["bare_cpu"]
         if not args.no_parallel:
@@ -279,6 +364,8 @@ def main(argv=None) -> dict:
                 r[f"{kind}1"], r[f"{kind}2"] = bench_parallel(name, kind, args.parallel_rounds, args.block)
             r["indep1"], r["indep2"] = bench_independent(name, args.parallel_rounds, args.block)
         results[name] = r
+    if not results:
+        return results
     head = f"{'task':<13} {'bare CPU':>9} {'env CPU':>9} {'bare wall':>9} {'env wall':>9}"
     if not args.no_parallel:
         head += "".join(f" {f'{kind} {n}':>9}" for kind in COLUMNS for n in (1, 2))

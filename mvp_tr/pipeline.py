@@ -23,6 +23,7 @@ from mvp_tr.evaluate import Contender, evaluate_protocol
 from mvp_tr.policy import ControllerConfig, make_policy
 from mvp_tr.contenders import ENCODER_OPTIONS, EncoderChoice, preflight, resolve_encoders  # noqa: F401  (API)
 from mvp_tr.report import build_results, plot_success, write_report, write_results
+from mvp_tr.stats import success_summary
 
 __all__ = ["EncoderChoice", "resolve_encoders", "preflight", "check_env_inputs", "check_count", "build_encoder",
            "prepare_demos", "train_contender", "check_compare", "compare_hash", "run_compare"]
@@ -60,8 +61,12 @@ def check_env_inputs(task: str, *, cameras, image_size: int, seed: int, max_step
 
     from mvp_tr.data import env_options
 
-    if not isinstance(task, str) or task not in tasks.list_tasks():
+    if not isinstance(task, str):
         raise UserError(f"unknown task {task!r}; available: {tasks.list_tasks()}")
+    try:  # registered tasks, and external ones by prefix (metaworld/<name>: a clear error without the extra)
+        tasks.task_class(task)
+    except ValueError as e:
+        raise UserError(str(e)) from None
     cams = [cameras] if isinstance(cameras, str) else list(cameras) if isinstance(cameras, Sequence) else None
     if not cams:
         raise UserError(f"cameras must be a non-empty list of camera names, got {cameras!r}: pass e.g. cameras=[wrist]")
@@ -70,16 +75,14 @@ def check_env_inputs(task: str, *, cameras, image_size: int, seed: int, max_step
             raise UserError(f"unknown camera {cam!r}; available: {list(keys.CAMERAS)}")
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise UserError(f"seed must be an integer, got {seed!r}")
-    env = env_options(env_cfg)
+    env = env_options(env_cfg, task)
     try:  # the task layer's config schema: pure validation of these values, no simulator is built
-        tasks.TaskConfig.from_kwargs(task, cameras=tuple(cams), image_size=image_size, max_steps=max_steps, **env)
+        tasks.config_class(task).from_kwargs(task, cameras=tuple(cams), image_size=image_size, max_steps=max_steps, **env)
     except ValueError as e:
         raise UserError(str(e)) from None
     if env.get("robot") == "menagerie":
-        from tasks.robots import find_menagerie_xml
-
-        try:
-            find_menagerie_xml(env.get("menagerie_path"))
+        try:  # the robot's own Menagerie file (ufactory_xarm7 or wonik_allegro) is there
+            tasks.task_class(task).menagerie_xml(env.get("menagerie_path"))
         except ValueError as e:
             raise UserError(str(e)) from None
     return env
@@ -148,7 +151,7 @@ def prepare_demos(task: str, demos: int, *, camera: str, image_size: int, seed: 
         from mvp_tr.distributed import ray_collect_demos, task_env
 
         n = ray["workers"]
-        opts = env_options(env_cfg)
+        opts = env_options(env_cfg, task)
         root = demo_dir(task, [camera], image_size, seed, data_root, opts)
         root = root.with_name(f"{root.name}-ray{n}")
         if (root / "meta.json").exists():
@@ -244,6 +247,48 @@ def compare_hash(kwargs: Mapping) -> str:
     return run_hash(kwargs)
 
 
+def resolve_eval_sets(task: str, eval_sets: Mapping | None, *, env_cfg: Mapping, camera: str, image_size: int,
+                      seed: int) -> dict[str, list[dict]]:
+    """The held-out evaluation conditions of a compare run, checked: name -> the env options of each
+    block of the protocol's variations (each block runs every model on the split's variations of the
+    env built with ``env_cfg`` updated by the block; a set's success pools its blocks).
+
+    ``None`` takes the task's own (``tasks.task_class(task).eval_sets``: allegro_reach's ``unseen``,
+    three blocks over its 45 unseen objects); ``{}`` none; otherwise ``{name: options}`` or
+    ``{name: [options, ...]}``, e.g. ``{"wood_cube": {"objects": "wood_cube"}}``.
+
+    Example:
+        >>> resolve_eval_sets("reach_block", None, env_cfg={}, camera="wrist", image_size=64, seed=0)
+        {}
+        >>> sorted(resolve_eval_sets("allegro_reach", None, env_cfg={}, camera="wrist", image_size=64, seed=0))
+        ['unseen']
+
+    Raises:
+        UserError: a set that is not a mapping of env options or a non-empty list of them, or an
+            option the task does not take (checked as ``make_env`` would, before any work).
+    """
+    import tasks
+
+    if eval_sets is None:
+        raw = {name: list(blocks) for name, blocks in tasks.task_class(task).eval_sets.items()}
+    elif isinstance(eval_sets, Mapping):
+        raw = dict(eval_sets)
+    else:
+        raise UserError(f"eval_sets must be a mapping name -> env options (e.g. {{wood_cube: {{objects: wood_cube}}}}), "
+                        f"got {eval_sets!r}")
+    sets = {}
+    for name, blocks in raw.items():
+        blocks = [blocks] if isinstance(blocks, Mapping) else blocks
+        if (isinstance(blocks, (str, bytes)) or not isinstance(blocks, Sequence) or not blocks
+                or not all(isinstance(b, Mapping) for b in blocks)):
+            raise UserError(f"eval_sets.{name} must be env options like {{objects: unseen}} or a non-empty list of "
+                            f"them, got {blocks!r}")
+        sets[str(name)] = [dict(b) for b in blocks]
+        for block in sets[str(name)]:
+            check_env_inputs(task, cameras=[camera], image_size=image_size, seed=seed, env_cfg={**env_cfg, **block})
+    return sets
+
+
 def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations: int | None, seed: int, camera: str,
                   image_size: int, encoder_defs: Mapping | None = None, controller: Mapping | None = None,
                   bc: Mapping | None = None, bc_end_to_end: Mapping | None = None, env_cfg: Mapping | None = None,
@@ -289,6 +334,9 @@ def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations:
     controller = dict(controller or {})
     if controller.get("hidden") is None:  # the task's own width (PickSink: [512, 256, 128])
         controller["hidden"] = list(tasks.task_class(task).controller_hidden)
+    for dim in ("state_dim", "action_dim"):  # the task's sizes; the xArm7's 8 is the default, so its configs stay as they were
+        if controller.get(dim) is None and getattr(tasks.task_class(task), dim) != getattr(ControllerConfig, dim):
+            controller[dim] = getattr(tasks.task_class(task), dim)
     _check_section("controller", ControllerConfig, controller, feature_dim=1)
     _check_section("bc", BCConfig, bc or {})
     _check_section("bc_end_to_end", BCConfig, bc_end_to_end or {})
@@ -308,7 +356,8 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
                 data_root: str | None = None, progress: bool = True, env_cfg: Mapping | None = None,
                 split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
                 device: str = "auto", augment: Mapping | None = None, ray: Mapping | None = None,
-                echo: Callable[[str], None] = print, extra: Mapping | None = None, resume: bool = False) -> dict:
+                echo: Callable[[str], None] = print, extra: Mapping | None = None, resume: bool = False,
+                eval_sets: Mapping | None = None) -> dict:
     """Collect or reuse demos, train one policy per encoder, evaluate all under the protocol, report.
 
     ``split="val"`` evaluates on the validation split (9 positions off the test grid, where defaults
@@ -327,6 +376,9 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     trials are the same either way; N-worker demos are another dataset (its folder says so).
     ``device``: ``auto`` (CUDA if visible), ``cpu``, ``cuda[:k]``: where encoders, feature caching,
     BC and the policies run (the simulator stays on the CPU; precision follows the device).
+    ``eval_sets``: held-out evaluation conditions run after the task's own variations, every model
+    on each (:func:`resolve_eval_sets`; ``None``: the task's own, e.g. allegro_reach's unseen objects;
+    ``{}``: none); results.json's ``eval_sets`` and a report section give them apart.
     ``results.json`` records the run's ``config`` (what a study pools over seeds by), ``extra`` and
     ``config_hash`` (:func:`compare_hash` of these arguments); with ``resume=True`` a ``run_dir``
     whose ``results.json`` has the same hash is not recomputed: its results are returned.
@@ -350,6 +402,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
         image_size=image_size, encoder_defs=encoder_defs, controller=controller, bc=bc, bc_end_to_end=bc_end_to_end,
         env_cfg=env_cfg, split=split, collect_envs=collect_envs, eval_envs=eval_envs, device=device, augment=augment,
         ray=ray, echo=echo)
+    sets = resolve_eval_sets(task, eval_sets, env_cfg=env_cfg, camera=camera, image_size=image_size, seed=seed)
     n_split = keys.num_variations(split)
     import tasks
 
@@ -367,23 +420,31 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
             out_dir=run_dir / "policies" / c.alias, cache_root=cache_root, progress=progress, device=dev,
             augment=augment)
     timings["train_s"] = round(time.perf_counter() - t0 - timings["demos_s"], 1)
-    if (ray or {}).get("workers"):  # rollouts on Ray workers (other machines); the same trials
-        import functools
+    def evaluate(options: Mapping) -> dict:
+        """Every contender on the split's variations of the env with these options."""
+        if (ray or {}).get("workers"):  # rollouts on Ray workers (other machines); the same trials
+            import functools
 
-        from mvp_tr.distributed import ray_evaluate, task_env
+            from mvp_tr.distributed import ray_evaluate, task_env
 
-        trials = ray_evaluate(functools.partial(task_env, task, (camera,), image_size, env_cfg), contenders,
-                              variations=variations, split=split, seed=seed, num_workers=ray["workers"],
-                              max_steps=tasks.task_class(task).default_max_steps, progress=progress,
-                              address=ray.get("address"))
-    else:
-        env = tasks.make_env(task, cameras=(camera,), image_size=image_size, seed=seed, num_envs=eval_envs,
-                             **env_cfg)
+            return ray_evaluate(functools.partial(task_env, task, (camera,), image_size, dict(options)), contenders,
+                                variations=variations, split=split, seed=seed, num_workers=ray["workers"],
+                                max_steps=tasks.task_class(task).default_max_steps, progress=progress,
+                                address=ray.get("address"))
+        env = tasks.make_env(task, cameras=(camera,), image_size=image_size, seed=seed, num_envs=eval_envs, **options)
         try:
-            trials = evaluate_protocol(env, contenders, variations=variations, seed=seed, progress=progress,
-                                       split=split)
+            return evaluate_protocol(env, contenders, variations=variations, seed=seed, progress=progress, split=split)
         finally:
             env.close()
+
+    trials = evaluate(env_cfg)
+    set_outcomes = {}
+    for name, blocks in sets.items():
+        outcomes = {alias: [] for alias in contenders}
+        for block in blocks:
+            for alias, ts in evaluate({**env_cfg, **block}).items():
+                outcomes[alias] += [t.success for t in ts]
+        set_outcomes[name] = {"env": blocks, "outcomes": outcomes}
     timings["evaluate_s"] = round(time.perf_counter() - t0 - timings["demos_s"] - timings["train_s"], 1)
     timings["total_s"] = round(time.perf_counter() - t0, 1)
     # what the result depends on besides task / demos / seed / split: a study pools seeds by it
@@ -401,6 +462,9 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
                                    "config": config, "config_hash": run_hash, "timings": timings, "notes": notes})
     for alias, ts in trials.items():
         results["encoders"][alias]["steps"] = [t.steps for t in ts]
+    if set_outcomes:
+        results["eval_sets"] = {name: {"env": s["env"], "encoders": {a: success_summary(o) for a, o in s["outcomes"].items()}}
+                                for name, s in set_outcomes.items()}
     write_results(results, run_dir)
     report = write_report(results, run_dir)
     if split == "val":  # nobody may mistake these for test numbers

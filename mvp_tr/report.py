@@ -64,11 +64,36 @@ def write_report(results: dict, run_dir: str | Path, *, plot_name: str = "succes
             if alias != best:
                 p = mcnemar_exact(enc[best]["successes"], e["successes"])
                 lines.append(f"- {best} vs {alias}: p = {p:.3g}")
+    if results.get("eval_sets"):
+        lines += _eval_sets_section(results)
     for key in ("timings", "notes"):
         if key in results:
             lines += ["", f"## {key}", ""] + [f"- {k}: {v}" for k, v in results[key].items()]
     lines += ["", f"![success rates]({plot_name})", ""]
     return atomic_write_text("\n".join(lines), Path(run_dir) / "report.md")
+
+
+def _rate(summary: Mapping) -> str:
+    succ = summary["successes"]
+    lo, hi = summary["ci95"]
+    return f"{100 * summary['success_rate']:.1f}% ({sum(succ)}/{len(succ)}) [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def _eval_sets_section(results: dict) -> list[str]:
+    """Success on the task's own variations beside each held-out evaluation set (Wilson 95% intervals)."""
+    sets = results["eval_sets"]
+    enc = results["encoders"]
+    lines = ["", "## Evaluation sets", "",
+             "Every model was also run on these held-out conditions (each block: the same variations with "
+             "other env options); success, (successes/trials), 95% CI (Wilson):", "",
+             "| model | the task's variations | " + " | ".join(sets) + " |", "|---|---|" + "---|" * len(sets)]
+    for alias, e in enc.items():
+        lines.append(f"| {alias} | {_rate(e)} | " + " | ".join(_rate(s["encoders"][alias]) for s in sets.values()) + " |")
+    lines.append("")
+    for name, s in sets.items():
+        lines.append(f"- {name}: " + "; ".join(", ".join(f"{k}={v}" for k, v in block.items()) or "as trained"
+                                              for block in s["env"]))
+    return lines
 
 
 def plot_success(results: dict, run_dir: str | Path, name: str = "success.png") -> Path:

@@ -281,9 +281,9 @@ def write_study_report(groups: Sequence[Group], out_dir: str | Path, *, title: s
         lines += [f"## Sample complexity: {task} · {labels[cond]}", ""]
         for alias in curve[-1].aliases() if len(curve[-1].aliases()) > 1 else ():
             target, n = demos_to_reach(curve, alias)
-            reach = f"{n} demos" if n is not None else f"not within {curve[-1].demos} demos"
-            lines.append(f"- {alias}: reaches the best other encoder's {curve[-1].demos}-demo success "
-                         f"({_pct(target)}%) at {reach}")
+            what = f"the best other encoder's {curve[-1].demos}-demo success ({_pct(target)}%)"
+            lines.append(f"- {alias}: reaches {what} at {n} demos" if n is not None else
+                         f"- {alias}: does not reach {what} within {curve[-1].demos} demos")
         lines += ["", f"![sample complexity]({name})", ""]
     for task in dict.fromkeys(g.task for g in groups):
         grids = [g for g in groups if g.task == task and len([a for a in g.aliases() if a in g.scale]) > 1]

@@ -32,8 +32,8 @@ def compare_kwargs(c: dict) -> dict:
                 camera=c["camera"], image_size=c["image_size"], split=c["split"], collect_envs=c["collect_envs"],
                 eval_envs=c["eval_envs"], device=c["device"], encoder_defs=c["encoder_defs"], controller=c["controller"], bc=c["bc"],
                 bc_end_to_end=c["bc_end_to_end"], augment=c["augment"], ray=c["ray"], data_root=c["data_root"],
-                progress=c["progress"],
-                env_cfg={"robot": c["robot"], "menagerie_path": c["menagerie_path"]})
+                progress=c["progress"], eval_sets=c.get("eval_sets"),
+                env_cfg={"robot": c["robot"], "menagerie_path": c["menagerie_path"], **(c.get("env") or {})})
 
 
 @hydra.main(version_base=None, config_path="conf", config_name="compare")

@@ -15,14 +15,17 @@ Example:
 from __future__ import annotations
 
 import mvp_tr.core  # noqa: F401  (first: the project's MUJOCO_GL default, before mujoco loads)
-from tasks.sim import TaskConfig, TaskSim
+from tasks.sim import SimConfig, SimTask, TaskConfig, TaskSim
 from tasks.sim.random_scene import SCENE_VERSION as RANDOM_SCENE_VERSION
 
 __all__ = ["register_task", "list_tasks", "task_class", "make_env", "make_sim", "expert", "gym_id", "TaskSim",
-           "TaskConfig", "random_scene_renderer", "RANDOM_SCENE_VERSION"]
+           "SimTask", "SimConfig", "TaskConfig", "config_class", "random_scene_renderer", "RANDOM_SCENE_VERSION"]
 
-_TASKS: dict[str, type[TaskSim]] = {}
+_TASKS: dict[str, type[SimTask]] = {}
 _GYM_IDS: dict[str, str] = {}
+# external benchmarks, resolved lazily by name prefix ("metaworld/drawer-open"): the adapter module's
+# task_class(name) builds the class (and says which extra to install when the benchmark is missing)
+_EXTERNAL = {"metaworld": "tasks.envs.metaworld"}
 
 
 def _camel(name: str) -> str:
@@ -30,7 +33,8 @@ def _camel(name: str) -> str:
 
 
 def register_task(name: str, *, gym_id: str | None = None):
-    """Class decorator registering a :class:`tasks.sim.TaskSim` subclass under ``name``.
+    """Class decorator registering a :class:`tasks.sim.SimTask` subclass (an xArm7 :class:`TaskSim`,
+    an Allegro :class:`tasks.sim.hand.HandSim` ...) under ``name``.
 
     Args:
         name: registry name (snake_case), e.g. ``"reach_block"``.
@@ -41,9 +45,9 @@ def register_task(name: str, *, gym_id: str | None = None):
         ... class MyTask(TaskSim): ...
     """
 
-    def deco(cls: type[TaskSim]) -> type[TaskSim]:
-        if not (isinstance(cls, type) and issubclass(cls, TaskSim)):
-            raise TypeError(f"register_task({name!r}) decorates a tasks.sim.TaskSim subclass, got {cls!r}")
+    def deco(cls: type[SimTask]) -> type[SimTask]:
+        if not (isinstance(cls, type) and issubclass(cls, SimTask)):
+            raise TypeError(f"register_task({name!r}) decorates a tasks.sim.SimTask subclass, got {cls!r}")
         if name in _TASKS and _TASKS[name] is not cls:
             raise ValueError(f"task {name!r} is already registered by {_TASKS[name].__module__}")
         cls.name = name
@@ -69,31 +73,48 @@ def list_tasks() -> list[str]:
     return sorted(_TASKS)
 
 
-def task_class(name: str) -> type[TaskSim]:
-    """The registered :class:`tasks.sim.TaskSim` subclass of ``name`` (its class attributes without building it).
+def task_class(name: str) -> type[SimTask]:
+    """The registered :class:`tasks.sim.SimTask` subclass of ``name`` (its class attributes without building it).
 
     Example:
         >>> task_class("pick_sink").controller_hidden
         (512, 256, 128)
     """
+    if isinstance(name, str) and "/" in name and name.partition("/")[0] in _EXTERNAL:
+        import importlib
+
+        return importlib.import_module(_EXTERNAL[name.partition("/")[0]]).task_class(name)
     if name not in _TASKS:
-        raise ValueError(f"unknown task {name!r}; available tasks: {list_tasks()}")
+        raise ValueError(f"unknown task {name!r}; available tasks: {list_tasks()} "
+                         f"(and {', '.join(p + '/<name>' for p in _EXTERNAL)}: docs/external.md)")
     return _TASKS[name]
+
+
+def config_class(name: str) -> type[SimConfig]:
+    """The config dataclass of a task's embodiment (:class:`tasks.sim.TaskConfig` for the xArm7
+    tasks, :class:`tasks.sim.hand.HandConfig` for the hand): what ``make_env(name, **cfg)`` accepts.
+
+    Example:
+        >>> config_class("reach_block").__name__
+        'TaskConfig'
+    """
+    return task_class(name).config_class
 
 
 def gym_id(name: str) -> str:
     """Gymnasium id of a task, e.g. ``gym_id("reach_block") == "mvp_tr/ReachBlock-v0"``."""
-    task_class(name)
-    return _GYM_IDS[name]
+    cls = task_class(name)
+    return _GYM_IDS.get(name) or cls.gym_id  # external tasks carry their own id
 
 
-def make_sim(name: str, *, seed: int | None = None, **cfg) -> TaskSim:
+def make_sim(name: str, *, seed: int | None = None, **cfg) -> SimTask:
     """The bare MuJoCo/numpy task (no torch), shared by the torchrl and gymnasium adapters.
 
     Args:
         name: task name from :func:`list_tasks`.
         seed: seed of the random resets.
-        **cfg: fields of :class:`tasks.sim.TaskConfig` (cameras, image_size, max_steps, max_delta, ...).
+        **cfg: fields of the task's config class (:func:`config_class`; :class:`tasks.sim.TaskConfig`
+            for the xArm7 tasks: cameras, image_size, max_steps, max_delta, ...).
 
     Example:
         >>> core = make_sim("reach_block", cameras=("table",), image_size=64)
@@ -101,7 +122,7 @@ def make_sim(name: str, *, seed: int | None = None, **cfg) -> TaskSim:
         (3, 64, 64)
     """
     cls = task_class(name)
-    return cls(TaskConfig.from_kwargs(name, **cfg), seed=seed)
+    return cls(cls.config_class.from_kwargs(name, **cfg), seed=seed)
 
 
 def make_env(name: str, *, num_envs: int | None = None, cameras=("wrist",), image_size: int = 224,
@@ -144,7 +165,7 @@ def make_env(name: str, *, num_envs: int | None = None, cameras=("wrist",), imag
 
         # config errors here, not in a worker: the options are validated without building a simulator
         task_class(name)
-        TaskConfig.from_kwargs(name, **{k: v for k, v in kwargs.items() if k not in ("device", "expert_actions")})
+        config_class(name).from_kwargs(name, **{k: v for k, v in kwargs.items() if k not in ("device", "expert_actions")})
         env = ParallelEnv(num_envs, functools.partial(_make_single_env, name, **kwargs), mp_start_method="spawn")
     else:
         env = _make_single_env(name, **kwargs)
@@ -194,7 +215,8 @@ def expert(name: str) -> type:
 
 
 # Each task file registers itself on import; a new task is one file plus its name here.
-_TASK_MODULES = ("reach_block", "close_fridge", "pick_cube", "push_cube", "pick_fruit", "pick_sink")
+_TASK_MODULES = ("reach_block", "close_fridge", "pick_cube", "push_cube", "pick_fruit", "pick_sink",
+                 "allegro_reach", "allegro_flip")
 
 
 def _import_tasks() -> None:

@@ -12,7 +12,7 @@ import math
 import mujoco
 import numpy as np
 
-__all__ = ["IKExpert", "dls_step", "nearest_yaw", "PickExpert", "PushExpert"]
+__all__ = ["IKExpert", "FingerIKExpert", "dls_step", "nearest_yaw", "PickExpert", "PushExpert"]
 
 
 def dls_step(jac: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
@@ -95,6 +95,65 @@ class IKExpert:
         gcap = core.safety.gripper_max_delta
         grip_delta = np.clip(grip - core.target[7], -gcap, gcap)
         return np.append(joint_delta, grip_delta).astype(np.float32)
+
+    def __call__(self, tensordict):
+        """torchrl policy: writes ``"action"`` into ``tensordict`` and returns it."""
+        import torch
+
+        tensordict.set("action", torch.as_tensor(self.act(), device=tensordict.device))
+        return tensordict
+
+
+class FingerIKExpert:
+    """Base scripted expert of the hand: per-finger DLS IK on MuJoCo's Jacobian.
+
+    Moves one fingertip (:attr:`finger`) toward :meth:`goal` through its 4 joints (position rows
+    only: a fingertip has no orientation to hold), each step at most the per-step cap with the
+    direction kept; the other fingers hold the targets of :meth:`hold` (default: the reset pose).
+
+    Subclasses set :attr:`finger` and implement ``goal(core) -> tip_target [3]``; a subclass may
+    override :meth:`act` to move several fingers (:meth:`finger_step`).
+
+    Args:
+        env: the env to act on (``TaskEnv``, the gymnasium env or a ``HandSim`` core).
+        damping: DLS damping (m).
+
+    Example:
+        >>> from tasks import make_env, expert
+        >>> env = make_env("allegro_reach", image_size=32, seed=0)
+        >>> td = env.rollout(env.max_steps, policy=expert("allegro_reach")(env))
+        >>> bool(td["next", "success"].any())
+        True
+    """
+
+    finger: str = "ff"
+
+    def __init__(self, env, *, damping: float = 0.01):
+        self.core = _core_of(env)
+        self.damping = damping
+        self._jacp = np.zeros((3, self.core.model.nv))
+
+    def goal(self, core) -> np.ndarray:
+        raise NotImplementedError
+
+    def finger_step(self, core, finger: str, goal: np.ndarray) -> np.ndarray:
+        """Joint deltas ``[4]`` moving ``finger``'s tip toward ``goal`` [3] (capped, direction kept)."""
+        m, d = core.model, core.data
+        mujoco.mj_jacSite(m, d, self._jacp, None, core.tip_sites[finger])
+        dofs = core.finger_dofs(finger)
+        dq = dls_step(self._jacp[:, dofs], goal - core.tip_pos(finger), self.damping)  # [4]
+        cap = core.safety.cap[0]
+        return dq * min(1.0, cap / max(np.abs(dq).max(), 1e-12))
+
+    def act(self) -> np.ndarray:
+        """The next delta action ``[16]`` (float32)."""
+        core = self.core
+        q = core.joint_state().astype(np.float64)
+        want = core.target.copy()
+        i = ("ff", "mf", "rf", "th").index(self.finger)
+        want[4 * i:4 * i + 4] = q[4 * i:4 * i + 4] + self.finger_step(core, self.finger, self.goal(core))
+        cap = core.safety.cap
+        return np.clip(want - core.target, -cap, cap).astype(np.float32)
 
     def __call__(self, tensordict):
         """torchrl policy: writes ``"action"`` into ``tensordict`` and returns it."""

@@ -1,4 +1,4 @@
-"""The action safety layer: one code path for the simulator and, later, the real xArm7.
+"""The action safety layer: one code path for every simulated embodiment and, later, the real robots.
 
 Every action goes through :meth:`SafetyLayer.apply` before it reaches the servos. The layer
 
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["JOINT_TABLES", "SafetyLayer", "StepReport", "joint_table"]
+__all__ = ["JOINT_TABLES", "JointSafetyLayer", "SafetyLayer", "StepReport", "joint_table"]
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +78,110 @@ class StepReport:
     limit_clipped: bool = False
 
 
-class SafetyLayer:
+class JointSafetyLayer:
+    """Validates and clips delta joint-position actions for any robot with box-bounded joint targets.
+
+    The one code path every embodiment shares (the xArm7 through :class:`SafetyLayer`, the Allegro
+    hand, external benchmarks' command vectors): reject a non-finite or mis-shaped action (hold the
+    target, flag the episode), cap each component's per-step change, clip the new target into
+    ``[lower, upper]``.
+
+    Args:
+        lower, upper: float ``[n]`` bounds of the absolute target (limits already minus any margin).
+        cap: float ``[n]`` (or a scalar) per-step cap on each component's change.
+        label: what the bounds are, for the log line (``"the Allegro joint limits minus 0.02 rad"``).
+
+    Attributes:
+        lower, upper, cap: float64 ``[n]``; ``action_dim`` = n.
+        counts: interventions so far by kind: ``bad_shape``, ``nonfinite``, ``delta_clipped``, ``limit_clipped``.
+        episode_flagged: True once an action was rejected since the last :meth:`reset`.
+
+    Example:
+        >>> layer = JointSafetyLayer(lower=[-1.0, 0.0], upper=[1.0, 0.5], cap=0.2)
+        >>> new, report = layer.apply([0.5, float("nan")], np.zeros(2))
+        >>> new.tolist(), report.rejected, layer.episode_flagged
+        ([0.0, 0.0], True, True)
+    """
+
+    def __init__(self, *, lower, upper, cap, label: str = "the joint limits"):
+        lower, upper = np.asarray(lower, dtype=np.float64).reshape(-1), np.asarray(upper, dtype=np.float64).reshape(-1)
+        if lower.shape != upper.shape or not lower.size or not (lower <= upper).all():
+            raise ValueError(f"lower {lower.tolist()} and upper {upper.tolist()} must be equal-length bounds, lower <= upper")
+        cap = np.broadcast_to(np.asarray(cap, dtype=np.float64), lower.shape).copy()
+        if not (np.isfinite(cap).all() and (cap > 0).all()):
+            raise ValueError(f"cap {cap.tolist()} must be positive and finite")
+        self.lower, self.upper, self.cap = lower, upper, cap
+        self.action_dim = int(lower.size)
+        self.label = label
+        self.counts = {kind: 0 for kind in KINDS}
+        self.episode_flagged = False
+        self._warned: set[str] = set()
+
+    def reset(self) -> None:
+        """Start a new episode: clears ``episode_flagged`` (the counters keep running)."""
+        self.episode_flagged = False
+
+    def clip_target(self, target: np.ndarray) -> np.ndarray:
+        """Clip an absolute target ``[n]`` into ``[lower, upper]`` (no counting)."""
+        return np.clip(np.asarray(target, dtype=np.float64), self.lower, self.upper)
+
+    def apply(self, action, target: np.ndarray) -> tuple[np.ndarray, StepReport]:
+        """Turn a delta action into the next safe absolute target.
+
+        Args:
+            action: anything array-like; valid only as ``action_dim`` finite numbers.
+            target: current absolute target ``[n]``, assumed already safe.
+
+        Returns:
+            ``(new_target [n] float64, StepReport)``; on rejection ``new_target`` equals ``target``.
+        """
+        target = np.asarray(target, dtype=np.float64)
+        report = StepReport()
+        try:
+            if hasattr(action, "detach"):  # torch tensor, without importing torch here
+                action = action.detach().cpu().numpy()
+            delta = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            delta = None
+        if delta is None or delta.shape != (self.action_dim,):
+            got = "non-numeric" if delta is None else f"shape {tuple(delta.shape)}"
+            return target.copy(), self._reject("bad_shape", f"action of {got}, expected ({self.action_dim},)", report)
+        if not np.isfinite(delta).all():
+            return target.copy(), self._reject("nonfinite", "action contains NaN or inf", report)
+        # np.minimum/np.maximum: same result as np.clip, a few microseconds cheaper on small vectors
+        clipped = np.minimum(np.maximum(delta, -self.cap), self.cap)
+        # float32 actions at the cap (e.g. float32(0.1) > 0.1) are clipped but not counted as interventions
+        if (np.abs(delta) > self.cap * (1.0 + 1e-6)).any():
+            report.delta_clipped = True
+            self._count("delta_clipped", f"per-step delta clipped to the cap {self._cap_text()}")
+        raw = target + clipped
+        new = np.minimum(np.maximum(raw, self.lower), self.upper)
+        if ((raw < self.lower - 1e-9) | (raw > self.upper + 1e-9)).any():
+            report.limit_clipped = True
+            self._count("limit_clipped", f"target clipped to {self.label}")
+        return new, report
+
+    def _cap_text(self) -> str:
+        values = sorted(set(self.cap.tolist()))
+        return " / ".join(f"{v:g}" for v in values)
+
+    def _reject(self, kind: str, why: str, report: StepReport) -> StepReport:
+        report.rejected = True
+        self.episode_flagged = True
+        self._count(kind, f"{why}: holding the current target and flagging the episode")
+        return report
+
+    def _count(self, kind: str, message: str) -> None:
+        self.counts[kind] += 1
+        if kind not in self._warned:
+            self._warned.add(kind)
+            log.warning("safety layer: %s (further %s events are only counted)", message, kind)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(n={self.action_dim}, label={self.label!r}, counts={self.counts})"
+
+
+class SafetyLayer(JointSafetyLayer):
     """Clips and validates delta joint-position actions for the xArm7 + gripper.
 
     Args:
@@ -100,8 +203,6 @@ class SafetyLayer:
         (0.1, True)
     """
 
-    action_dim = 8
-
     def __init__(self, *, max_delta: float = 0.1, gripper_max_delta: float = 0.25, margin: float = 0.05,
                  table: str = "X4"):
         if not (0.0 < max_delta <= 0.5):
@@ -116,68 +217,9 @@ class SafetyLayer:
         self.gripper_max_delta = float(gripper_max_delta)
         self.margin = float(margin)
         self.joint_limits = limits  # [7, 2] the controller's own table (no margin)
-        self.lower = np.append(limits[:, 0] + margin, 0.0)  # [8]
-        self.upper = np.append(limits[:, 1] - margin, 1.0)  # [8]
-        self.cap = np.append(np.full(7, self.max_delta), self.gripper_max_delta)  # [8]
-        self.counts = {kind: 0 for kind in KINDS}
-        self.episode_flagged = False
-        self._warned: set[str] = set()
-
-    def reset(self) -> None:
-        """Start a new episode: clears ``episode_flagged`` (the counters keep running)."""
-        self.episode_flagged = False
-
-    def clip_target(self, target: np.ndarray) -> np.ndarray:
-        """Clip an absolute target ``[8]`` to the joint table minus the margin (no counting)."""
-        return np.clip(np.asarray(target, dtype=np.float64), self.lower, self.upper)
-
-    def apply(self, action, target: np.ndarray) -> tuple[np.ndarray, StepReport]:
-        """Turn a delta action into the next safe absolute target.
-
-        Args:
-            action: anything array-like; valid only as 8 finite numbers (7 joint deltas in rad, gripper last).
-            target: current absolute target ``[8]`` (joints rad, gripper 0..1), assumed already safe.
-
-        Returns:
-            ``(new_target [8] float64, StepReport)``; on rejection ``new_target`` equals ``target``.
-        """
-        target = np.asarray(target, dtype=np.float64)
-        report = StepReport()
-        try:
-            if hasattr(action, "detach"):  # torch tensor, without importing torch here
-                action = action.detach().cpu().numpy()
-            delta = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
-            delta = None
-        if delta is None or delta.shape != (self.action_dim,):
-            got = "non-numeric" if delta is None else f"shape {tuple(delta.shape)}"
-            return target.copy(), self._reject("bad_shape", f"action of {got}, expected ({self.action_dim},)", report)
-        if not np.isfinite(delta).all():
-            return target.copy(), self._reject("nonfinite", "action contains NaN or inf", report)
-        # np.minimum/np.maximum: same result as np.clip, a few microseconds cheaper on 8 numbers
-        clipped = np.minimum(np.maximum(delta, -self.cap), self.cap)
-        # float32 actions at the cap (e.g. float32(0.1) > 0.1) are clipped but not counted as interventions
-        if (np.abs(delta) > self.cap * (1.0 + 1e-6)).any():
-            report.delta_clipped = True
-            self._count("delta_clipped", f"per-step delta clipped to {self.max_delta} rad")
-        raw = target + clipped
-        new = np.minimum(np.maximum(raw, self.lower), self.upper)
-        if ((raw < self.lower - 1e-9) | (raw > self.upper + 1e-9)).any():
-            report.limit_clipped = True
-            self._count("limit_clipped", f"joint target clipped to the {self.table} table minus {self.margin} rad")
-        return new, report
-
-    def _reject(self, kind: str, why: str, report: StepReport) -> StepReport:
-        report.rejected = True
-        self.episode_flagged = True
-        self._count(kind, f"{why}: holding the current target and flagging the episode")
-        return report
-
-    def _count(self, kind: str, message: str) -> None:
-        self.counts[kind] += 1
-        if kind not in self._warned:
-            self._warned.add(kind)
-            log.warning("safety layer: %s (further %s events are only counted)", message, kind)
+        super().__init__(lower=np.append(limits[:, 0] + margin, 0.0), upper=np.append(limits[:, 1] - margin, 1.0),
+                         cap=np.append(np.full(7, self.max_delta), self.gripper_max_delta),
+                         label=f"the {table} table minus {margin} rad")
 
     def __repr__(self) -> str:
         return (f"SafetyLayer(table={self.table!r}, max_delta={self.max_delta}, "

@@ -31,24 +31,31 @@ def _cameras(cameras) -> list[str]:
     return sorted(set(cams))
 
 
-def env_options(env_cfg: Mapping | None) -> dict:
+def env_options(env_cfg: Mapping | None, task: str | None = None) -> dict:
     """The ``tasks.make_env`` options of ``env_cfg`` that change the env: ``None`` values and values
-    equal to the :class:`tasks.sim.TaskConfig` default dropped, sorted by name.
+    equal to their default dropped, sorted by name. The defaults are the task's config class's
+    (``tasks.config_class(task)``: the hand's differ from the arm's), over the shared
+    :class:`tasks.sim.SimConfig` ones (so ``robot="embedded"`` is dropped for any task).
 
     Example:
         >>> env_options({"robot": "embedded", "menagerie_path": None, "max_delta": 0.05})
         {'max_delta': 0.05}
+        >>> env_options({"robot_noise": 0.1}, "reach_block"), env_options({"robot_noise": 0.1}, "allegro_reach")
+        ({}, {'robot_noise': 0.1})
     """
     import dataclasses
 
-    from tasks.sim import TaskConfig  # the task layer's config schema (no simulator is built)
+    import tasks  # the task layer's config schema (no simulator is built)
 
-    defaults = {f.name: f.default for f in dataclasses.fields(TaskConfig) if f.default is not dataclasses.MISSING}
+    def defaults_of(cls) -> dict:
+        return {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+
+    defaults = {**defaults_of(tasks.SimConfig), **defaults_of(tasks.config_class(task) if task else tasks.TaskConfig)}
     return {k: v for k, v in sorted((env_cfg or {}).items()) if v is not None and not (k in defaults and v == defaults[k])}
 
 
-def _env_suffix(env_cfg: Mapping | None) -> str:
-    cfg = env_options(env_cfg)
+def _env_suffix(env_cfg: Mapping | None, task: str | None = None) -> str:
+    cfg = env_options(env_cfg, task)
     if not cfg:
         return ""
     blob = json.dumps(cfg, sort_keys=True, default=str)
@@ -60,7 +67,7 @@ def demo_dir(task: str, cameras: Sequence[str], image_size: int, seed: int,
     """Dataset folder of a task's expert demos: ``<data_root>/demos/<task>-<cams>-<size>px-seed<seed>``.
 
     Args:
-        task: task name (``reach_block``).
+        task: task name (``reach_block``; an external one's ``/`` becomes ``.``: ``metaworld.drawer-open``).
         cameras: camera names; order does not matter.
         image_size: frame height = width in pixels.
         seed: collection seed.
@@ -72,15 +79,19 @@ def demo_dir(task: str, cameras: Sequence[str], image_size: int, seed: int,
     Example:
         >>> demo_dir("reach_block", ["wrist"], 224, 0, data_root="/data").as_posix()
         '/data/demos/reach_block-wrist-224px-seed0'
+        >>> demo_dir("metaworld/drawer-open", ["wrist"], 224, 0, data_root="/data").name
+        'metaworld.drawer-open-wrist-224px-seed0'
     """
-    if not isinstance(task, str) or not task or "/" in task:
-        raise ValueError(f"task must be a task name like 'reach_block', got {task!r}")
+    parts = task.split("/") if isinstance(task, str) else []
+    if not parts or len(parts) > 2 or not all(parts) or any(p in (".", "..") or "\\" in p for p in parts):
+        raise ValueError(f"task must be a task name like 'reach_block' or 'metaworld/drawer-open', got {task!r}")
     if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size <= 0:
         raise ValueError(f"image_size must be a positive int (pixels), got {image_size!r}")
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ValueError(f"seed must be an int, got {seed!r}")
     parent = Path(data_root).expanduser() / "demos" if data_root is not None else cache_dir("demos")
-    return parent / f"{task}-{'+'.join(_cameras(cameras))}-{image_size}px-seed{seed}{_env_suffix(env_cfg)}"
+    folder = task.replace("/", ".")  # an external benchmark's task (metaworld/drawer-open): one folder
+    return parent / f"{folder}-{'+'.join(_cameras(cameras))}-{image_size}px-seed{seed}{_env_suffix(env_cfg, task)}"
 
 
 def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wrist",), image_size: int = 224,
@@ -117,7 +128,7 @@ def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wris
     """
     demos = check_demos(demos)
     cams = _cameras(cameras)
-    env_cfg = env_options(env_cfg)
+    env_cfg = env_options(env_cfg, task)
     batched = num_envs is not None and num_envs != 1
     root = demo_dir(task, cams, image_size, seed, data_root, env_cfg)
     if batched:  # its episodes depend on N: never mixed with the reference (serial) dataset

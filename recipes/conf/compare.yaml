@@ -37,6 +37,13 @@ device: auto
 resume: true
 robot: embedded          # embedded | menagerie (MuJoCo Menagerie's ufactory_xarm7 from a local copy)
 menagerie_path: null     # folder of a mujoco_menagerie checkout (or set MVP_TR_MENAGERIE)
+# further options of the task's env (tasks.config_class(task)), for demos and evaluation alike:
+# +env.objects=yellow_cube (allegro_reach), +env.max_delta=0.05 ...
+env: {}
+# held-out evaluation conditions, every model run on each after the task's own variations and
+# reported apart: null = the task's own (allegro_reach: its 45 unseen objects in 3 blocks of the
+# variations), {} = none, or name -> env options: '+eval_sets={wood: {objects: wood_cube}}'
+eval_sets: null
 
 encoder_defs:
   # the project's own MAE: ViT-tiny/16 at 112 px pre-trained here on rendered sim frames, built on

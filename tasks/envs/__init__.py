@@ -1,1 +1,2 @@
-"""Env adapters over :class:`tasks.sim.TaskSim`: torchrl (:class:`TaskEnv`) and gymnasium (:class:`TaskGymEnv`)."""
+"""Env adapters over a task core: torchrl (:class:`TaskEnv`) and gymnasium (:class:`TaskGymEnv`), and
+external-benchmark cores with the same surface (:mod:`tasks.envs.metaworld`, :mod:`tasks.envs.gym_adapter`)."""

@@ -4,6 +4,7 @@
 wrap it for torchrl and gymnasium.
 """
 
-from tasks.sim.core import PARKED_GROUP, TaskConfig, TaskSim, check_variation, grid_point, val_point  # noqa: F401
+from tasks.sim.core import (PARKED_GROUP, SimConfig, SimTask, TaskConfig, TaskSim, check_variation,  # noqa: F401
+                            grid_point, val_point)
 
-__all__ = ["TaskSim", "TaskConfig", "check_variation", "grid_point", "val_point", "PARKED_GROUP"]
+__all__ = ["SimTask", "TaskSim", "SimConfig", "TaskConfig", "check_variation", "grid_point", "val_point", "PARKED_GROUP"]

@@ -19,12 +19,12 @@ import mujoco
 import numpy as np
 
 from mvp_tr.core.keys import CAMERAS, NUM_VAL_VARIATIONS, NUM_VARIATIONS, RANDOM_VARIATION, SPLITS, variation_id
-from tasks.robots import HOME, ROBOTS, build_scene, empty_prefix_quiet
+from tasks.robots import HOME, ROBOTS, build_scene, empty_prefix_quiet, find_menagerie_xml
 from tasks.safety import SafetyLayer
 from tasks.sim.grasp import add_grip_pairs
 from tasks.sim.render import RENDER_QUALITIES, CameraRenderer
 
-__all__ = ["TaskSim", "TaskConfig", "grid_point", "val_point", "check_variation", "ARM_JOINTS", "PARKED_GROUP"]
+__all__ = ["SimTask", "TaskSim", "SimConfig", "TaskConfig", "grid_point", "val_point", "check_variation", "ARM_JOINTS", "PARKED_GROUP"]
 
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 PARKED_GROUP = 5  # geom group of parked bodies (TaskSim.park_body): not drawn by MuJoCo's default scene option
@@ -39,8 +39,8 @@ def check_variation(k, num_variations: int, split: str = "test") -> int | None:
 
 
 @dataclass
-class TaskConfig:
-    """Settings common to every task (pass any of them to ``make_env(..., **cfg)``).
+class SimConfig:
+    """Settings common to every simulated embodiment (pass any of them to ``make_env(..., **cfg)``).
 
     Args:
         cameras: cameras to render, any of ``("wrist", "table")``.
@@ -48,17 +48,15 @@ class TaskConfig:
         max_steps: episode step limit; ``None`` uses the task's default.
         render_quality: ``"fast"`` (no shadows, reflections, skybox; offsamples=0) or ``"high"``.
         max_delta: per-step cap on each joint's target change, rad (0.1 rad / 200 ms = 0.5 rad/s).
-        gripper_max_delta: per-step cap on the normalised gripper command (0 open .. 1 closed).
-        joint_margin: rad kept from each limit of the xArm7 joint table.
-        joint_table: ``"X4"`` (standard) or ``"X4_1305"`` (serial numbers 1305-8499).
+        joint_margin: rad kept from each joint limit.
         control_dt: control period in s (0.2 = 5 Hz); physics sub-steps fill it.
-        timestep: physics time step in s (0.004: 50 sub-steps per control step).
+        timestep: physics time step in s.
         robot_noise: half-width (rad) of the uniform noise on each joint around the centre pose
             for random training resets.
-        robot: ``"embedded"`` (the package's own xArm7 model) or ``"menagerie"`` (MuJoCo Menagerie's
-            ``ufactory_xarm7`` from a local copy; see :mod:`tasks.robots.menagerie`).
-        menagerie_path: the Menagerie checkout (or its ``ufactory_xarm7`` folder) for
-            ``robot="menagerie"``; ``None`` reads ``$MVP_TR_MENAGERIE``.
+        robot: ``"embedded"`` (the package's own model) or ``"menagerie"`` (MuJoCo Menagerie's model
+            from a local copy; see :mod:`tasks.robots.menagerie`).
+        menagerie_path: the Menagerie checkout (or the robot's folder in it) for ``robot="menagerie"``;
+            ``None`` reads ``$MVP_TR_MENAGERIE``.
     """
 
     cameras: tuple[str, ...] = ("wrist",)
@@ -66,9 +64,7 @@ class TaskConfig:
     max_steps: int | None = None
     render_quality: str = "fast"
     max_delta: float = 0.1
-    gripper_max_delta: float = 0.25
     joint_margin: float = 0.05
-    joint_table: str = "X4"
     control_dt: float = 0.2
     timestep: float = 0.004
     robot_noise: float = 0.1
@@ -97,7 +93,7 @@ class TaskConfig:
             raise ValueError(f"robot={self.robot!r} is unknown; choose 'embedded' (default) or 'menagerie'")
 
     @classmethod
-    def from_kwargs(cls, task_name: str, **kwargs) -> "TaskConfig":
+    def from_kwargs(cls, task_name: str, **kwargs) -> "SimConfig":
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(kwargs) - names)
         if unknown:
@@ -107,6 +103,22 @@ class TaskConfig:
     @property
     def substeps(self) -> int:
         return int(round(self.control_dt / self.timestep))
+
+
+@dataclass
+class TaskConfig(SimConfig):
+    """Settings of the xArm7 table-top tasks: :class:`SimConfig`'s, and
+
+    Args:
+        gripper_max_delta: per-step cap on the normalised gripper command (0 open .. 1 closed).
+        joint_table: ``"X4"`` (standard) or ``"X4_1305"`` (serial numbers 1305-8499).
+
+    ``joint_margin`` is kept from each limit of the xArm7 joint table, ``timestep`` 0.004 s gives
+    50 sub-steps per control step; ``robot="menagerie"`` loads ``ufactory_xarm7``.
+    """
+
+    gripper_max_delta: float = 0.25
+    joint_table: str = "X4"
 
 
 def grid_point(k: int, low, high, n: int = 4) -> np.ndarray:
@@ -136,66 +148,97 @@ def val_point(j: int, low, high, n: int = 4) -> np.ndarray:
     return low + (np.array([ix, iy]) + 1.0) * (high - low) / n
 
 
-class TaskSim:
-    """Base class of a table-top xArm7 task (the simulator core, no torch).
+class SimTask:
+    """Base class of every simulated task, whatever the embodiment (the simulator core, no torch).
 
-    Subclasses set ``name`` (done by ``register_task``), ``default_max_steps``, ``expert_class`` and
-    implement :meth:`add_objects`, :meth:`place_objects` and :meth:`is_success`.
+    It holds what every task shares: the config, the safety layer every action goes through, the
+    compiled MuJoCo model, the fixed variations of both splits, the 5 Hz control step (physics
+    sub-steps, success, truncation), rendering and the free-body helpers. An embodiment's base
+    (:class:`TaskSim` for the xArm7, :class:`tasks.sim.hand.HandSim` for the Allegro hand)
+    implements the robot hooks (:meth:`build_spec`, :meth:`make_safety`, :meth:`bind_robot`,
+    :meth:`initial_target`, :meth:`set_robot`, :meth:`apply_ctrl`, :meth:`joint_state`); each task
+    implements :meth:`add_objects`, :meth:`place_objects` and :meth:`is_success`.
 
     Fixed variations come in two splits (``set_variation(k, split=...)``): ``"test"``, k in
-    [0, 16), the reported evaluation variations; ``"val"``, k in [0, 9), fixed positions off the
-    test grid where defaults and hyper-parameters are chosen. Both start the robot at its centre
-    pose and are stateless (the same k gives the same scene whatever ran before). The
-    ``"variation"`` observation is the id of :func:`mvp_tr.core.keys.variation_id` (val k -> 16 + k).
-
-    Args:
-        config: a :class:`TaskConfig`.
-        seed: seed of the random resets (``None``: fresh entropy).
-
-    Example:
-        >>> from tasks import make_sim
-        >>> core = make_sim("reach_block")
-        >>> obs = core.reset()
-        >>> obs["state"].shape, obs["image"]["wrist"].shape
-        ((8,), (3, 224, 224))
+    [0, num_variations), the reported evaluation variations; ``"val"``, k in [0, 9), fixed
+    positions off the test grid where defaults and hyper-parameters are chosen. Both start the
+    robot at its centre pose and are stateless (the same k gives the same scene whatever ran
+    before). The ``"variation"`` observation is the id of :func:`mvp_tr.core.keys.variation_id`
+    (val k -> 16 + k).
     """
 
     name: str = "task"
+    config_class: type = SimConfig
     default_max_steps: int = 50
     expert_class: type | None = None
     num_variations: int = NUM_VARIATIONS
     num_val_variations: int = NUM_VAL_VARIATIONS
-    state_dim = 8
-    action_dim = 8
+    state_dim: int = 8
+    action_dim: int = 8
     #: hidden sizes of the BC controller MLP the paper uses for this task (recipes read it)
     controller_hidden: tuple[int, ...] = (256, 128, 64)
+    #: held-out evaluation conditions besides the task's own (``recipes.compare`` runs every model on
+    #: each and reports them apart): name -> the env options of each block of the protocol's variations
+    #: (AllegroReach: ``"unseen"``, three blocks of 16 variations over its 45 unseen objects)
+    eval_sets: dict[str, tuple[dict, ...]] = {}
 
-    def __init__(self, config: TaskConfig | None = None, seed: int | None = None):
-        self.config = config or TaskConfig()
+    def __init__(self, config: SimConfig | None = None, seed: int | None = None):
+        self.config = config or self.config_class()
         self.max_steps = self.config.max_steps or self.default_max_steps
-        self.safety = SafetyLayer(max_delta=self.config.max_delta, gripper_max_delta=self.config.gripper_max_delta,
-                                  margin=self.config.joint_margin, table=self.config.joint_table)
-        spec, self.robot = build_scene(self.config.robot, self.config.menagerie_path)
+        self.safety = self.make_safety()
+        spec = self.build_spec()
         self.add_objects(spec)
-        add_grip_pairs(spec)
-        with empty_prefix_quiet():  # a Menagerie robot is attached with an empty name prefix
-            self.model = spec.compile()
+        self.model = self.compile_spec(spec)
         self.model.opt.timestep = self.config.timestep
         self.data = mujoco.MjData(self.model)
-        m = self.model
-        self.arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
-        self.arm_dofs = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
-        self.finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in self.robot.gripper_joints])
-        self.tcp_site = m.site("tcp").id
-        self.finger_bodies = (m.body("left_finger").id, m.body("right_finger").id)  # for fingers_touch
+        self.bind_robot()
         self.rng = np.random.default_rng(seed)
         self.variation: int | None = None  # index within self.split, None = random resets
         self.split = "test"
         self.current_variation = RANDOM_VARIATION
-        self.target = np.append(HOME, 0.0)  # [8] absolute joint targets (rad) + gripper (0..1)
+        self.target = self.initial_target(None)  # [action_dim] absolute targets
         self.steps = 0
         self._renderer: CameraRenderer | None = None
         self._parked: dict[int, tuple] = {}  # body id -> its own collision, group and gravcomp settings
+
+    # ---- to implement by each robot base ---------------------------------------------------------
+    @classmethod
+    def menagerie_xml(cls, path=None):
+        """The robot's MJCF in a local MuJoCo Menagerie copy (``robot="menagerie"``); ``ValueError``
+        naming where it was looked for when it is not there."""
+        raise ValueError(f"task {cls.name!r} has no MuJoCo Menagerie robot")
+
+    def make_safety(self):
+        """The :class:`tasks.safety.JointSafetyLayer` of this robot, from ``self.config``."""
+        raise NotImplementedError
+
+    def build_spec(self) -> mujoco.MjSpec:
+        """The robot's scene as an ``MjSpec`` (objects are added to it next)."""
+        raise NotImplementedError
+
+    def compile_spec(self, spec: mujoco.MjSpec) -> mujoco.MjModel:
+        return spec.compile()
+
+    def bind_robot(self) -> None:
+        """Look up the robot's joint / site / body ids in the compiled ``self.model``."""
+        raise NotImplementedError
+
+    def initial_target(self, rng) -> np.ndarray:
+        """The absolute target ``[action_dim]`` to reset to: the centre pose, plus noise from ``rng``
+        (a random training reset) unless ``rng`` is None (a fixed variation), clipped into the safety bounds."""
+        raise NotImplementedError
+
+    def set_robot(self, target: np.ndarray) -> None:
+        """Put the robot's joints at the absolute target ``target`` (a reset)."""
+        raise NotImplementedError
+
+    def apply_ctrl(self) -> None:
+        """Write ``self.target`` to the actuators."""
+        raise NotImplementedError
+
+    def joint_state(self) -> np.ndarray:
+        """Proprio ``[state_dim]`` float32."""
+        raise NotImplementedError
 
     # ---- to implement by each task -------------------------------------------------------------
     def add_objects(self, spec: mujoco.MjSpec) -> None:
@@ -220,7 +263,7 @@ class TaskSim:
         """Fix the next resets to variation ``k`` of ``split``, or ``None`` for random resets.
 
         Args:
-            k: test variation in [0, 16), val variation in [0, 9), or None.
+            k: test variation in [0, num_variations), val variation in [0, num_val_variations), or None.
             split: ``"test"`` (reported) or ``"val"`` (where defaults are chosen).
         """
         if split not in SPLITS:
@@ -229,23 +272,15 @@ class TaskSim:
         self.variation = check_variation(k, n, split)
         self.split = split
 
-    def centre_pose(self) -> np.ndarray:
-        """Robot joint positions ``[7]`` at the centre of the initial-pose randomisation (home)."""
-        return HOME.copy()
-
     def reset(self) -> dict:
         """Reset robot and objects (variation or random) and return the first observation."""
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
-        q = self.centre_pose()
-        if self.variation is None:
-            q = q + self.rng.uniform(-self.config.robot_noise, self.config.robot_noise, size=7)
-        q = self.safety.clip_target(np.append(q, 0.0))[:7]
-        d.qpos[self.arm_qpos] = q
-        d.qpos[self.finger_qpos] = 0.0
+        target = self.initial_target(self.rng if self.variation is None else None)
+        self.set_robot(target)
         self.place_objects(self.variation, split=self.split)
-        self.target = np.append(q, 0.0)
-        self._apply_ctrl()
+        self.target = target
+        self.apply_ctrl()
         mujoco.mj_forward(m, d)
         self.steps = 0
         self.current_variation = (RANDOM_VARIATION if self.variation is None
@@ -254,13 +289,13 @@ class TaskSim:
         return self.observation()
 
     def step(self, action) -> tuple[dict, float, bool, bool, dict]:
-        """Apply one 200 ms control step of a delta action ``[8]`` through the safety layer.
+        """Apply one control step (``control_dt``, 200 ms) of a delta action through the safety layer.
 
         Returns:
             ``(obs, reward, terminated, truncated, info)``; ``info`` has ``success`` and ``safety_violation``.
         """
         self.target, report = self.safety.apply(action, self.target)
-        self._apply_ctrl()
+        self.apply_ctrl()
         m, d = self.model, self.data
         bad_before = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         mujoco.mj_step(m, d, nstep=self.config.substeps)
@@ -278,25 +313,9 @@ class TaskSim:
         info = {"success": success, "safety_violation": self.safety.episode_flagged, "safety": report}
         return self.observation(), float(success), terminated, truncated, info
 
-    def _apply_ctrl(self) -> None:
-        self.data.ctrl[:7] = self.target[:7]
-        self.data.ctrl[7] = self.target[7] * self.robot.gripper_ctrl
-
     # ---- observation -----------------------------------------------------------------------------
-    def joint_state(self) -> np.ndarray:
-        """Proprio ``[8]`` float32: 7 joint positions (rad) + gripper (0 open .. 1 closed)."""
-        qpos = self.data.qpos
-        state = np.empty(8, dtype=np.float32)  # [8]
-        state[:7] = qpos[self.arm_qpos]
-        state[7] = min(max(qpos[self.finger_qpos[0]] / self.robot.gripper_travel, 0.0), 1.0)
-        return state
-
     def observation(self) -> dict:
         return {"image": self.render(), "state": self.joint_state(), "variation": self.current_variation}
-
-    def tcp_pos(self) -> np.ndarray:
-        """World position ``[3]`` of the gripper's TCP site."""
-        return self.data.site_xpos[self.tcp_site].copy()
 
     @property
     def renderer(self) -> CameraRenderer:
@@ -374,3 +393,83 @@ class TaskSim:
         d.qpos[adr:adr + 3] = pos
         d.qpos[adr + 3:adr + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
         d.qvel[dof:dof + 6] = 0.0
+
+
+class TaskSim(SimTask):
+    """Base class of a table-top xArm7 task: the xArm7 scene (``tasks/robots``), 5 Hz delta-joint
+    control of 7 joints + the gripper through :class:`tasks.safety.SafetyLayer`, robot initial-pose
+    randomisation around the home pose.
+
+    Subclasses set ``name`` (done by ``register_task``), ``default_max_steps``, ``expert_class`` and
+    implement :meth:`add_objects`, :meth:`place_objects` and :meth:`is_success`.
+
+    Args:
+        config: a :class:`TaskConfig`.
+        seed: seed of the random resets (``None``: fresh entropy).
+
+    Example:
+        >>> from tasks import make_sim
+        >>> core = make_sim("reach_block")
+        >>> obs = core.reset()
+        >>> obs["state"].shape, obs["image"]["wrist"].shape
+        ((8,), (3, 224, 224))
+    """
+
+    config_class = TaskConfig
+    state_dim = 8
+    action_dim = 8
+
+    @classmethod
+    def menagerie_xml(cls, path=None):
+        return find_menagerie_xml(path)
+
+    def make_safety(self) -> SafetyLayer:
+        return SafetyLayer(max_delta=self.config.max_delta, gripper_max_delta=self.config.gripper_max_delta,
+                           margin=self.config.joint_margin, table=self.config.joint_table)
+
+    def build_spec(self) -> mujoco.MjSpec:
+        spec, self.robot = build_scene(self.config.robot, self.config.menagerie_path)
+        return spec
+
+    def compile_spec(self, spec: mujoco.MjSpec) -> mujoco.MjModel:
+        add_grip_pairs(spec)
+        with empty_prefix_quiet():  # a Menagerie robot is attached with an empty name prefix
+            return spec.compile()
+
+    def bind_robot(self) -> None:
+        m = self.model
+        self.arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
+        self.arm_dofs = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
+        self.finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in self.robot.gripper_joints])
+        self.tcp_site = m.site("tcp").id
+        self.finger_bodies = (m.body("left_finger").id, m.body("right_finger").id)  # for fingers_touch
+
+    def centre_pose(self) -> np.ndarray:
+        """Robot joint positions ``[7]`` at the centre of the initial-pose randomisation (home)."""
+        return HOME.copy()
+
+    def initial_target(self, rng) -> np.ndarray:
+        q = self.centre_pose()
+        if rng is not None:
+            q = q + rng.uniform(-self.config.robot_noise, self.config.robot_noise, size=7)
+        return self.safety.clip_target(np.append(q, 0.0))  # gripper open
+
+    def set_robot(self, target: np.ndarray) -> None:
+        self.data.qpos[self.arm_qpos] = target[:7]
+        self.data.qpos[self.finger_qpos] = 0.0
+
+    def apply_ctrl(self) -> None:
+        self.data.ctrl[:7] = self.target[:7]
+        self.data.ctrl[7] = self.target[7] * self.robot.gripper_ctrl
+
+    def joint_state(self) -> np.ndarray:
+        """Proprio ``[8]`` float32: 7 joint positions (rad) + gripper (0 open .. 1 closed)."""
+        qpos = self.data.qpos
+        state = np.empty(8, dtype=np.float32)  # [8]
+        state[:7] = qpos[self.arm_qpos]
+        state[7] = min(max(qpos[self.finger_qpos[0]] / self.robot.gripper_travel, 0.0), 1.0)
+        return state
+
+    def tcp_pos(self) -> np.ndarray:
+        """World position ``[3]`` of the gripper's TCP site."""
+        return self.data.site_xpos[self.tcp_site].copy()

@@ -141,7 +141,7 @@ def test_report_tables_curves_and_demos_needed(tmp_path):
     assert demos_to_reach(curve, "base")[1] is None
     report = write_study_report(groups, tmp_path, title="t").read_text()
     assert "- mae: reaches the best other encoder's 80-demo success (56.2%) at 40 demos" in report
-    assert "- base: reaches the best other encoder's 80-demo success (93.8%) at not within 80 demos" in report
+    assert "- base: does not reach the best other encoder's 80-demo success (93.8%) within 80 demos" in report
     assert "| default | 80 | mae | 93.8% (45/48) |" in report
     assert "| mae | ? | ? | 93.8 |" in report  # these docs record no family / params: shown as unknown
     assert "cannot be told apart" in report  # at 20 demos 6/16 vs 4/16 per seed, on other variations

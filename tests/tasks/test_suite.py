@@ -26,6 +26,7 @@ from tasks.robots import menagerie
 
 CAMERA_SETS = [("wrist",), ("table",), ("wrist", "table")]
 ALL_TASKS = tasks.list_tasks()
+ARM_TASKS = [n for n in ALL_TASKS if issubclass(tasks.task_class(n), tasks.TaskSim)]  # the xArm7's (Menagerie xarm7 switch)
 
 
 # ---- a fake MuJoCo Menagerie ufactory_xarm7 folder --------------------------------------------------
@@ -204,7 +205,7 @@ def test_gymnasium_id_every_task(name):
     env = gymnasium.make(tasks.gym_id(name), cameras=("wrist", "table"), image_size=24)
     obs, info = env.reset(seed=0, options={"variation": 1})
     assert env.observation_space.contains(obs) and obs["variation"].tolist() == [1]
-    obs, reward, terminated, truncated, info = env.step(np.zeros(8, dtype=np.float32))
+    obs, reward, terminated, truncated, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
     assert env.observation_space.contains(obs) and reward == 0.0 and not info["safety_violation"]
     assert set(obs["image"]) == {"wrist", "table"}
     env.close()
@@ -348,7 +349,7 @@ def test_menagerie_fake_copy_loads_through_the_switch(monkeypatch, tmp_path):
     env.close()
 
 
-@pytest.mark.parametrize("name", ALL_TASKS)
+@pytest.mark.parametrize("name", ARM_TASKS)
 def test_menagerie_switch_builds_every_task(name, tmp_path):
     folder = make_fake_menagerie(tmp_path)
     core = tasks.make_sim(name, cameras=("wrist",), image_size=24, robot="menagerie", menagerie_path=str(folder))
