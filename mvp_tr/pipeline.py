@@ -294,9 +294,10 @@ def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations:
                   bc: Mapping | None = None, bc_end_to_end: Mapping | None = None, env_cfg: Mapping | None = None,
                   split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
                   device: str = "auto", augment: Mapping | None = None, ray: Mapping | None = None,
-                  echo: Callable[[str], None] = print):
-    """Every check :func:`run_compare` makes before any work (inputs, then each contender's weights:
-    :func:`preflight`, notes to ``echo``); a study calls it once before its first cell.
+                  eval_sets: Mapping | None = None, echo: Callable[[str], None] = print):
+    """Every check :func:`run_compare` makes before any work (inputs, the evaluation sets
+    (:func:`resolve_eval_sets`), then each contender's weights: :func:`preflight`, notes to
+    ``echo``); a study calls it once before its first cell.
 
     Returns:
         ``(env_cfg, variations, controller, choices, device)``: the checked env options, the
@@ -343,6 +344,7 @@ def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations:
     from mvp_tr.data.augment import AugmentConfig
 
     _check_section("augment", AugmentConfig, augment or {})
+    resolve_eval_sets(task, eval_sets, env_cfg=env_cfg, camera=camera, image_size=image_size, seed=seed)
     device = resolve_device(device)
     choices = resolve_encoders(encoders, encoder_defs)
     for note in preflight(choices):
@@ -401,7 +403,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
         task=task, encoders=encoders, demos=demos, variations=variations, seed=seed, camera=camera,
         image_size=image_size, encoder_defs=encoder_defs, controller=controller, bc=bc, bc_end_to_end=bc_end_to_end,
         env_cfg=env_cfg, split=split, collect_envs=collect_envs, eval_envs=eval_envs, device=device, augment=augment,
-        ray=ray, echo=echo)
+        ray=ray, eval_sets=eval_sets, echo=echo)
     sets = resolve_eval_sets(task, eval_sets, env_cfg=env_cfg, camera=camera, image_size=image_size, seed=seed)
     n_split = keys.num_variations(split)
     import tasks

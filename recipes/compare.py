@@ -36,18 +36,24 @@ def compare_kwargs(c: dict) -> dict:
                 env_cfg={"robot": c["robot"], "menagerie_path": c["menagerie_path"], **(c.get("env") or {})})
 
 
-@hydra.main(version_base=None, config_path="conf", config_name="compare")
-def main(cfg: DictConfig) -> None:
+def run(cfg: DictConfig, recipe: str = "compare") -> tuple[dict, str]:
+    """Apply the process settings, run one compare from a Hydra config in the Hydra run dir (user
+    mistakes as one ``error:`` line); returns ``(results, run_dir)``. ``recipes.probe`` runs through it too."""
     from recipes._cli import setup_process
 
-    setup_process("compare")
+    setup_process(recipe)
     from mvp_tr.pipeline import run_compare
     from recipes._cli import user_errors
 
     run_dir = HydraConfig.get().runtime.output_dir
     with user_errors():
         c = OmegaConf.to_container(cfg, resolve=True)
-        results = run_compare(**compare_kwargs(c), run_dir=run_dir, resume=c["resume"])
+        return run_compare(**compare_kwargs(c), run_dir=run_dir, resume=c["resume"]), run_dir
+
+
+@hydra.main(version_base=None, config_path="conf", config_name="compare")
+def main(cfg: DictConfig) -> None:
+    results, run_dir = run(cfg)
     print(Path(run_dir, "report.md").read_text().split("\n\nPer variation")[0])
     print(f"total {results['timings']['total_s']} s")
     print(run_dir)

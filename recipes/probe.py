@@ -15,8 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import hydra
-from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 
 def reach_table(results: dict) -> str:
@@ -33,17 +32,9 @@ def reach_table(results: dict) -> str:
 
 @hydra.main(version_base=None, config_path="conf", config_name="probe")
 def main(cfg: DictConfig) -> None:
-    from recipes._cli import setup_process
+    from recipes.compare import run
 
-    setup_process("probe")
-    from mvp_tr.pipeline import run_compare
-    from recipes._cli import user_errors
-    from recipes.compare import compare_kwargs
-
-    run_dir = HydraConfig.get().runtime.output_dir
-    with user_errors():
-        c = OmegaConf.to_container(cfg, resolve=True)
-        results = run_compare(**compare_kwargs(c), run_dir=run_dir, resume=c["resume"])
+    results, run_dir = run(cfg, "probe")
     print(reach_table(results))
     print(f"total {results['timings']['total_s']} s")
     print(Path(run_dir))

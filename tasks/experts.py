@@ -21,6 +21,20 @@ def dls_step(jac: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
     return jac.T @ np.linalg.solve(jjt + damping**2 * np.eye(jjt.shape[0]), err)
 
 
+class _Policy:
+    """The torchrl side of every expert: ``policy(td)`` writes :meth:`act`'s action into ``td``."""
+
+    def act(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def __call__(self, tensordict):
+        """torchrl policy: writes ``"action"`` into ``tensordict`` and returns it."""
+        import torch
+
+        tensordict.set("action", torch.as_tensor(self.act(), device=tensordict.device))
+        return tensordict
+
+
 def _core_of(env):
     core = env
     if not hasattr(core, "core"):
@@ -31,7 +45,7 @@ def _core_of(env):
     return core
 
 
-class IKExpert:
+class IKExpert(_Policy):
     """Base scripted expert: moves the TCP to :meth:`goal` with the gripper pointing down.
 
     Subclasses implement ``goal(core) -> (tcp_target [3], gripper_command in [0, 1])``.
@@ -96,15 +110,9 @@ class IKExpert:
         grip_delta = np.clip(grip - core.target[7], -gcap, gcap)
         return np.append(joint_delta, grip_delta).astype(np.float32)
 
-    def __call__(self, tensordict):
-        """torchrl policy: writes ``"action"`` into ``tensordict`` and returns it."""
-        import torch
-
-        tensordict.set("action", torch.as_tensor(self.act(), device=tensordict.device))
-        return tensordict
 
 
-class FingerIKExpert:
+class FingerIKExpert(_Policy):
     """Base scripted expert of the hand: per-finger DLS IK on MuJoCo's Jacobian.
 
     Moves one fingertip (:attr:`finger`) toward :meth:`goal` through its 4 joints (position rows
@@ -155,12 +163,6 @@ class FingerIKExpert:
         cap = core.safety.cap
         return np.clip(want - core.target, -cap, cap).astype(np.float32)
 
-    def __call__(self, tensordict):
-        """torchrl policy: writes ``"action"`` into ``tensordict`` and returns it."""
-        import torch
-
-        tensordict.set("action", torch.as_tensor(self.act(), device=tensordict.device))
-        return tensordict
 
 
 # ---- shared primitives for the manipulation tasks ------------------------------------------------

@@ -31,13 +31,14 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
-from mvp_tr.core.keys import CAMERAS, NUM_VAL_VARIATIONS, NUM_VARIATIONS, RANDOM_VARIATION, SPLITS, variation_id
+from mvp_tr.core.keys import NUM_VAL_VARIATIONS, NUM_VARIATIONS, RANDOM_VARIATION, SPLITS, variation_id
 from tasks.safety import JointSafetyLayer
-from tasks.sim import check_variation
+from tasks.sim import ViewConfig, check_variation
+from tasks.sim.core import Variations
 
 __all__ = ["ExternalConfig", "ExternalCore", "GymAdapter", "make_gym_env", "variation_seed", "VARIATION_SEEDS"]
 
@@ -63,42 +64,13 @@ _EVALUATION_SEEDS = frozenset(VARIATION_SEEDS[s] + k for s, n in (("test", NUM_V
 
 
 @dataclass
-class ExternalConfig:
-    """Settings of an external env (pass any of them to ``make_env`` / ``make_gym_env``).
-
-    Args:
-        cameras: the pipeline's camera names to emit, from ``("wrist", "table")``.
-        image_size: square image side in pixels (16..1024).
-        max_steps: episode step limit; ``None`` uses the task's default.
-    """
-
-    cameras: tuple[str, ...] = ("wrist",)
-    image_size: int = 224
-    max_steps: int | None = None
-
-    def __post_init__(self):
-        if isinstance(self.cameras, str):
-            self.cameras = (self.cameras,)
-        self.cameras = tuple(self.cameras)
-        bad = [c for c in self.cameras if c not in CAMERAS]
-        if not self.cameras or bad or len(set(self.cameras)) != len(self.cameras):
-            raise ValueError(f"cameras={self.cameras!r} is invalid; give distinct names from {CAMERAS}")
-        if isinstance(self.image_size, bool) or not isinstance(self.image_size, int) or not 16 <= self.image_size <= 1024:
-            raise ValueError(f"image_size={self.image_size!r} must be an int in [16, 1024], e.g. 224")
-        if self.max_steps is not None and (isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int)
-                                           or self.max_steps < 1):
-            raise ValueError(f"max_steps={self.max_steps!r} must be a positive int or None")
-
-    @classmethod
-    def from_kwargs(cls, task_name: str, **kwargs) -> "ExternalConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(kwargs) - names)
-        if unknown:
-            raise ValueError(f"unknown option(s) {unknown} for task {task_name!r}; valid: {sorted(names)}")
-        return cls(**kwargs)
+class ExternalConfig(ViewConfig):
+    """Settings of an external env (pass any of them to ``make_env`` / ``make_gym_env``): the
+    shared :class:`tasks.sim.ViewConfig` (``cameras``: the pipeline's camera names to emit,
+    ``image_size``, ``max_steps``: ``None`` uses the task's default)."""
 
 
-class ExternalCore:
+class ExternalCore(Variations):
     """Base of a core over a gymnasium env: the surface of :class:`tasks.sim.SimTask` (config,
     name, max_steps, state_dim, action_dim, safety, seed, set_variation, reset, step, render,
     close), so :class:`tasks.envs.torchrl_env.TaskEnv`, :class:`tasks.envs.gym_env.TaskGymEnv` and
@@ -183,19 +155,6 @@ class ExternalCore:
     # ---- shared machinery ------------------------------------------------------------------------
     def _neutral(self) -> np.ndarray:
         return self.safety.clip_target(np.zeros(self.safety.action_dim))
-
-    def seed(self, seed: int | None) -> None:
-        """Reseed the random training resets."""
-        self.rng = np.random.default_rng(seed)
-
-    def set_variation(self, k: int | None, split: str = "test") -> None:
-        """Fix the next resets to variation ``k`` of ``split`` (test [0, 16), val [0, 9)), or ``None``
-        for random training resets."""
-        if split not in SPLITS:
-            raise ValueError(f"split={split!r} is unknown; use one of {SPLITS}")
-        n = self.num_variations if split == "test" else self.num_val_variations
-        self.variation = check_variation(k, n, split)
-        self.split = split
 
     def reset(self) -> dict:
         """Reset to the fixed variation (or a random training start) and return the first observation."""

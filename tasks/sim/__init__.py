@@ -4,7 +4,7 @@
 wrap it for torchrl and gymnasium.
 """
 
-from tasks.sim.core import (PARKED_GROUP, SimConfig, SimTask, TaskConfig, TaskSim, check_variation,  # noqa: F401
-                            grid_point, val_point)
+from tasks.sim.core import (PARKED_GROUP, SimConfig, SimTask, TaskConfig, TaskSim, ViewConfig,  # noqa: F401
+                            check_variation, grid_point, val_point)
 
-__all__ = ["SimTask", "TaskSim", "SimConfig", "TaskConfig", "check_variation", "grid_point", "val_point", "PARKED_GROUP"]
+__all__ = ["SimTask", "TaskSim", "ViewConfig", "SimConfig", "TaskConfig", "check_variation", "grid_point", "val_point", "PARKED_GROUP"]

@@ -24,7 +24,7 @@ from tasks.safety import SafetyLayer
 from tasks.sim.grasp import add_grip_pairs
 from tasks.sim.render import RENDER_QUALITIES, CameraRenderer
 
-__all__ = ["SimTask", "TaskSim", "SimConfig", "TaskConfig", "grid_point", "val_point", "check_variation", "ARM_JOINTS", "PARKED_GROUP"]
+__all__ = ["Variations", "SimTask", "TaskSim", "ViewConfig", "SimConfig", "TaskConfig", "grid_point", "val_point", "check_variation", "ARM_JOINTS", "PARKED_GROUP"]
 
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 PARKED_GROUP = 5  # geom group of parked bodies (TaskSim.park_body): not drawn by MuJoCo's default scene option
@@ -39,13 +39,47 @@ def check_variation(k, num_variations: int, split: str = "test") -> int | None:
 
 
 @dataclass
-class SimConfig:
-    """Settings common to every simulated embodiment (pass any of them to ``make_env(..., **cfg)``).
+class ViewConfig:
+    """What every task's config has, simulated here or external: the cameras and the episode limit.
 
     Args:
         cameras: cameras to render, any of ``("wrist", "table")``.
         image_size: square image side in pixels (16..1024).
         max_steps: episode step limit; ``None`` uses the task's default.
+    """
+
+    cameras: tuple[str, ...] = ("wrist",)
+    image_size: int = 224
+    max_steps: int | None = None
+
+    def __post_init__(self):
+        if isinstance(self.cameras, str):
+            self.cameras = (self.cameras,)
+        self.cameras = tuple(self.cameras)
+        bad = [c for c in self.cameras if c not in CAMERAS]
+        if not self.cameras or bad or len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"cameras={self.cameras!r} is invalid; give distinct names from {CAMERAS}")
+        if isinstance(self.image_size, bool) or not isinstance(self.image_size, int) or not 16 <= self.image_size <= 1024:
+            raise ValueError(f"image_size={self.image_size!r} must be an int in [16, 1024], e.g. 224")
+        if self.max_steps is not None and (isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int)
+                                           or self.max_steps < 1):
+            raise ValueError(f"max_steps={self.max_steps!r} must be a positive int or None")
+
+    @classmethod
+    def from_kwargs(cls, task_name: str, **kwargs) -> "ViewConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(kwargs) - names)
+        if unknown:
+            raise ValueError(f"unknown option(s) {unknown} for task {task_name!r}; valid: {sorted(names)}")
+        return cls(**kwargs)
+
+
+@dataclass
+class SimConfig(ViewConfig):
+    """Settings common to every simulated embodiment (pass any of them to ``make_env(..., **cfg)``):
+    :class:`ViewConfig`'s, and
+
+    Args:
         render_quality: ``"fast"`` (no shadows, reflections, skybox; offsamples=0) or ``"high"``.
         max_delta: per-step cap on each joint's target change, rad (0.1 rad / 200 ms = 0.5 rad/s).
         joint_margin: rad kept from each joint limit.
@@ -59,9 +93,6 @@ class SimConfig:
             ``None`` reads ``$MVP_TR_MENAGERIE``.
     """
 
-    cameras: tuple[str, ...] = ("wrist",)
-    image_size: int = 224
-    max_steps: int | None = None
     render_quality: str = "fast"
     max_delta: float = 0.1
     joint_margin: float = 0.05
@@ -72,16 +103,7 @@ class SimConfig:
     menagerie_path: str | None = None
 
     def __post_init__(self):
-        if isinstance(self.cameras, str):
-            self.cameras = (self.cameras,)
-        self.cameras = tuple(self.cameras)
-        bad = [c for c in self.cameras if c not in CAMERAS]
-        if not self.cameras or bad or len(set(self.cameras)) != len(self.cameras):
-            raise ValueError(f"cameras={self.cameras!r} is invalid; give distinct names from {CAMERAS}")
-        if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 1024:
-            raise ValueError(f"image_size={self.image_size!r} must be an int in [16, 1024], e.g. 224")
-        if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps < 1):
-            raise ValueError(f"max_steps={self.max_steps!r} must be a positive int or None")
+        super().__post_init__()
         if self.render_quality not in RENDER_QUALITIES:
             raise ValueError(f"render_quality={self.render_quality!r}; choose one of {RENDER_QUALITIES}")
         substeps = self.control_dt / self.timestep
@@ -91,14 +113,6 @@ class SimConfig:
             raise ValueError(f"robot_noise={self.robot_noise} rad must be in [0, 0.5]")
         if self.robot not in ROBOTS:
             raise ValueError(f"robot={self.robot!r} is unknown; choose 'embedded' (default) or 'menagerie'")
-
-    @classmethod
-    def from_kwargs(cls, task_name: str, **kwargs) -> "SimConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(kwargs) - names)
-        if unknown:
-            raise ValueError(f"unknown option(s) {unknown} for task {task_name!r}; valid: {sorted(names)}")
-        return cls(**kwargs)
 
     @property
     def substeps(self) -> int:
@@ -148,7 +162,33 @@ def val_point(j: int, low, high, n: int = 4) -> np.ndarray:
     return low + (np.array([ix, iy]) + 1.0) * (high - low) / n
 
 
-class SimTask:
+class Variations:
+    """The fixed-variation and seeding surface every task core shares (simulated here or external):
+    ``num_variations`` test and ``num_val_variations`` validation variations, ``self.rng`` for the
+    random training resets."""
+
+    num_variations: int = NUM_VARIATIONS
+    num_val_variations: int = NUM_VAL_VARIATIONS
+
+    def seed(self, seed: int | None) -> None:
+        """Reseed the random training resets."""
+        self.rng = np.random.default_rng(seed)
+
+    def set_variation(self, k: int | None, split: str = "test") -> None:
+        """Fix the next resets to variation ``k`` of ``split``, or ``None`` for random resets.
+
+        Args:
+            k: test variation in [0, num_variations), val variation in [0, num_val_variations), or None.
+            split: ``"test"`` (reported) or ``"val"`` (where defaults are chosen).
+        """
+        if split not in SPLITS:
+            raise ValueError(f"split={split!r} is unknown; use one of {SPLITS}")
+        n = self.num_variations if split == "test" else self.num_val_variations
+        self.variation = check_variation(k, n, split)
+        self.split = split
+
+
+class SimTask(Variations):
     """Base class of every simulated task, whatever the embodiment (the simulator core, no torch).
 
     It holds what every task shares: the config, the safety layer every action goes through, the
@@ -171,8 +211,6 @@ class SimTask:
     config_class: type = SimConfig
     default_max_steps: int = 50
     expert_class: type | None = None
-    num_variations: int = NUM_VARIATIONS
-    num_val_variations: int = NUM_VAL_VARIATIONS
     state_dim: int = 8
     action_dim: int = 8
     #: hidden sizes of the BC controller MLP the paper uses for this task (recipes read it)
@@ -255,23 +293,6 @@ class SimTask:
         raise NotImplementedError
 
     # ---- shared machinery ----------------------------------------------------------------------
-    def seed(self, seed: int | None) -> None:
-        """Reseed the random training resets."""
-        self.rng = np.random.default_rng(seed)
-
-    def set_variation(self, k: int | None, split: str = "test") -> None:
-        """Fix the next resets to variation ``k`` of ``split``, or ``None`` for random resets.
-
-        Args:
-            k: test variation in [0, num_variations), val variation in [0, num_val_variations), or None.
-            split: ``"test"`` (reported) or ``"val"`` (where defaults are chosen).
-        """
-        if split not in SPLITS:
-            raise ValueError(f"split={split!r} is unknown; use one of {SPLITS}")
-        n = self.num_variations if split == "test" else self.num_val_variations
-        self.variation = check_variation(k, n, split)
-        self.split = split
-
     def reset(self) -> dict:
         """Reset robot and objects (variation or random) and return the first observation."""
         m, d = self.model, self.data

@@ -132,7 +132,7 @@ class HandSim(SimTask):
     config_class = HandConfig
     state_dim = 16
     action_dim = 16
-    controller_hidden = (256, 128, 64)
+
     @classmethod
     def menagerie_xml(cls, path=None) -> Path:
         return find_menagerie_hand_xml(path)

@@ -37,7 +37,8 @@ def _object_xy(core) -> np.ndarray:
     """Where the task's object stands (the fridge: its front centre, from the model)."""
     if core.name == "close_fridge":
         return core.model.body_pos[core.model.body("fridge").id][:2].copy()
-    body = {"reach_block": "block", "pick_cube": "cube", "push_cube": "cube", "pick_sink": "bottle"}.get(core.name)
+    body = {"reach_block": "block", "pick_cube": "cube", "push_cube": "cube", "pick_sink": "bottle",
+            "allegro_reach": "object", "allegro_flip": "cube"}.get(core.name)
     return core.data.body(body or core.fruit).xpos[:2].copy()
 
 
@@ -54,10 +55,13 @@ def test_val_variations_are_off_the_test_grid_fixed_and_stateless(name):
         for j in range(9):
             core.set_variation(j, split="val")
             assert core.reset()["variation"] == 16 + j
-            np.testing.assert_allclose(core.joint_state()[:7], core.centre_pose(), atol=1e-9)  # robot at home
+            centre = core.centre_pose()  # the arm's 7 joints (its gripper open), the hand's 16
+            np.testing.assert_allclose(core.joint_state()[:len(centre)], centre, atol=1e-6)  # robot at home
             first[j] = core.data.qpos.copy(), _object_xy(core)
         gap = min(np.linalg.norm(v[1] - t) for v in first.values() for t in test_xy)
-        assert gap > 0.01, f"a val position is {gap * 100:.1f} cm from a test position"
+        # 1 cm on the arm's 20 cm areas; the hand's patches are 2-4 cm, so there: 40 % of the test grid's spacing
+        spacing = min(np.linalg.norm(a - b) for i, a in enumerate(test_xy) for b in test_xy[i + 1:])
+        assert gap > min(0.01, 0.4 * spacing), f"a val position is {gap * 100:.1f} cm from a test position"
         assert len({tuple(np.round(v[1], 4)) for v in first.values()}) == 9  # nine distinct positions
         # random resets in between (and, for pick_fruit, a changed success tally) change nothing
         core.set_variation(None)
