@@ -327,3 +327,27 @@ def test_device_reaches_encoder_policy_and_rollout_with_cuda_patched_away(tiny_r
                       bc={"epochs": 1}, device="cuda")
     assert seen == {"asked": "cuda", "encoder_device": torch.device("cpu")} and res["device"] == "cpu"
     assert casts == [True]
+
+
+def test_probe_trains_on_one_object_and_reports_every_probe_apart(tmp_path):
+    """recipes.probe: allegro_reach trained on the yellow cube, every probe of probe.yaml evaluated model by
+    model and written apart (results.json eval_sets, report.md's table, the recipe's last table)."""
+    out = subprocess.run(
+        [sys.executable, "-m", "recipes.probe", "encoders=[mae_vit_tiny:random]", "demos=2", "variations=1",
+         "image_size=32", "bc.epochs=5", "bc.warmup_epochs=1", "progress=false", f"data_root={tmp_path / 'data'}",
+         f"hydra.run.dir={tmp_path / 'run'}"],
+        cwd=ROOT, env={**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}, capture_output=True, text=True,
+        timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    results = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert results["task"] == "allegro_reach" and results["config"]["env_cfg"] == {"objects": "yellow_cube"}
+    probes = {"wood_cube", "yellow_ball", "blue_cube", "yellow_cube_distractor"}
+    assert set(results["eval_sets"]) == probes
+    assert results["eval_sets"]["yellow_cube_distractor"]["env"] == [{"objects": "yellow_cube", "distractor": "green_cylinder"}]
+    (alias,) = results["encoders"]
+    for s in results["eval_sets"].values():
+        assert len(s["encoders"][alias]["successes"]) == 1
+    report = (tmp_path / "run" / "report.md").read_text()
+    assert "## Evaluation sets" in report and all(p in report for p in probes)
+    assert "wood_cube | yellow_ball | blue_cube | yellow_cube_distractor" in out.stdout
+    assert any(d.name.startswith("allegro_reach-wrist-32px-seed0-env") for d in (tmp_path / "data" / "demos").iterdir())
