@@ -11,6 +11,10 @@ def reached(obs, info):  # Reacher-v5: obs[8:10] is fingertip - target (m); modu
     return bool(np.abs(obs[8:10]).max() < 0.01)
 
 
+def _still(tensordict):  # torchrl reads a policy's argument names: keep "tensordict"
+    return tensordict.set("action", torch.zeros(2))
+
+
 def _reacher(**kw):
     return make_gym_env("Reacher-v5", camera="table", image_size=kw.pop("image_size", 32), state=slice(0, 4),
                         success=reached, **kw)
@@ -25,7 +29,8 @@ def test_specs_keys_and_frames_at_the_configured_size():
     assert td["observation", "image", "table"].shape == (3, 48, 48) and td["observation", "image", "table"].dtype == torch.uint8
     assert td["observation", "state"].shape == (4,) and env.action_spec.shape == (2,)
     assert td["variation"].item() == -1 and int(td["observation", "image", "table"].float().std()) > 5  # a real frame
-    rollout = env.rollout(100)
+    env.set_variation(0)  # a fixed start, and no motion: the fingertip stays away from the target
+    rollout = env.rollout(100, policy=_still)
     assert rollout.shape[0] == 50  # Reacher's own 50-step time limit ends the episode (truncated)
     assert bool(rollout["next", "truncated"][-1]) and not rollout["next", "success"].any()
 
