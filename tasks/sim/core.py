@@ -13,16 +13,12 @@ randomisation, object placement and parking, and rendering through
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
 
 import mujoco
 import numpy as np
 
-from mvp_tr.core.keys import CAMERAS, NUM_VAL_VARIATIONS, NUM_VARIATIONS, RANDOM_VARIATION, SPLITS, variation_id
-from tasks.robots import HOME, ROBOTS, build_scene, empty_prefix_quiet, find_menagerie_xml
-from tasks.safety import SafetyLayer
-from tasks.sim.grasp import add_grip_pairs
-from tasks.sim.render import RENDER_QUALITIES, CameraRenderer
+from mvp_tr.core.keys import NUM_VAL_VARIATIONS, NUM_VARIATIONS, RANDOM_VARIATION, SPLITS, variation_id
+from tasks.sim.render import CameraRenderer
 
 __all__ = ["Variations", "SimTask", "TaskSim", "ViewConfig", "SimConfig", "TaskConfig", "grid_point", "val_point", "check_variation", "ARM_JOINTS", "PARKED_GROUP"]
 
@@ -38,101 +34,8 @@ def check_variation(k, num_variations: int, split: str = "test") -> int | None:
     return None if k is None else int(k)
 
 
-@dataclass
-class ViewConfig:
-    """What every task's config has, simulated here or external: the cameras and the episode limit.
-
-    Args:
-        cameras: cameras to render, any of ``("wrist", "table")``.
-        image_size: square image side in pixels (16..1024).
-        max_steps: episode step limit; ``None`` uses the task's default.
-    """
-
-    cameras: tuple[str, ...] = ("wrist",)
-    image_size: int = 224
-    max_steps: int | None = None
-
-    def __post_init__(self):
-        if isinstance(self.cameras, str):
-            self.cameras = (self.cameras,)
-        self.cameras = tuple(self.cameras)
-        bad = [c for c in self.cameras if c not in CAMERAS]
-        if not self.cameras or bad or len(set(self.cameras)) != len(self.cameras):
-            raise ValueError(f"cameras={self.cameras!r} is invalid; give distinct names from {CAMERAS}")
-        if isinstance(self.image_size, bool) or not isinstance(self.image_size, int) or not 16 <= self.image_size <= 1024:
-            raise ValueError(f"image_size={self.image_size!r} must be an int in [16, 1024], e.g. 224")
-        if self.max_steps is not None and (isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int)
-                                           or self.max_steps < 1):
-            raise ValueError(f"max_steps={self.max_steps!r} must be a positive int or None")
-
-    @classmethod
-    def from_kwargs(cls, task_name: str, **kwargs) -> "ViewConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(kwargs) - names)
-        if unknown:
-            raise ValueError(f"unknown option(s) {unknown} for task {task_name!r}; valid: {sorted(names)}")
-        return cls(**kwargs)
-
-
-@dataclass
-class SimConfig(ViewConfig):
-    """Settings common to every simulated embodiment (pass any of them to ``make_env(..., **cfg)``):
-    :class:`ViewConfig`'s, and
-
-    Args:
-        render_quality: ``"fast"`` (no shadows, reflections, skybox; offsamples=0) or ``"high"``.
-        max_delta: per-step cap on each joint's target change, rad (0.1 rad / 200 ms = 0.5 rad/s).
-        joint_margin: rad kept from each joint limit.
-        control_dt: control period in s (0.2 = 5 Hz); physics sub-steps fill it.
-        timestep: physics time step in s.
-        robot_noise: half-width (rad) of the uniform noise on each joint around the centre pose
-            for random training resets.
-        robot: ``"embedded"`` (the package's own model) or ``"menagerie"`` (MuJoCo Menagerie's model
-            from a local copy; see :mod:`tasks.robots.menagerie`).
-        menagerie_path: the Menagerie checkout (or the robot's folder in it) for ``robot="menagerie"``;
-            ``None`` reads ``$MVP_TR_MENAGERIE``.
-    """
-
-    render_quality: str = "fast"
-    max_delta: float = 0.1
-    joint_margin: float = 0.05
-    control_dt: float = 0.2
-    timestep: float = 0.004
-    robot_noise: float = 0.1
-    robot: str = "embedded"
-    menagerie_path: str | None = None
-
-    def __post_init__(self):
-        super().__post_init__()
-        if self.render_quality not in RENDER_QUALITIES:
-            raise ValueError(f"render_quality={self.render_quality!r}; choose one of {RENDER_QUALITIES}")
-        substeps = self.control_dt / self.timestep
-        if self.timestep <= 0 or substeps < 1 or abs(substeps - round(substeps)) > 1e-6:
-            raise ValueError(f"control_dt={self.control_dt} must be a positive multiple of timestep={self.timestep}")
-        if not 0.0 <= self.robot_noise <= 0.5:
-            raise ValueError(f"robot_noise={self.robot_noise} rad must be in [0, 0.5]")
-        if self.robot not in ROBOTS:
-            raise ValueError(f"robot={self.robot!r} is unknown; choose 'embedded' (default) or 'menagerie'")
-
-    @property
-    def substeps(self) -> int:
-        return int(round(self.control_dt / self.timestep))
-
-
-@dataclass
-class TaskConfig(SimConfig):
-    """Settings of the xArm7 table-top tasks: :class:`SimConfig`'s, and
-
-    Args:
-        gripper_max_delta: per-step cap on the normalised gripper command (0 open .. 1 closed).
-        joint_table: ``"X4"`` (standard) or ``"X4_1305"`` (serial numbers 1305-8499).
-
-    ``joint_margin`` is kept from each limit of the xArm7 joint table, ``timestep`` 0.004 s gives
-    50 sub-steps per control step; ``robot="menagerie"`` loads ``ufactory_xarm7``.
-    """
-
-    gripper_max_delta: float = 0.25
-    joint_table: str = "X4"
+# the configs live in tasks/sim/config.py; imported here for the stable path
+from tasks.sim.config import SimConfig, TaskConfig, ViewConfig  # noqa: E402,F401
 
 
 def grid_point(k: int, low, high, n: int = 4) -> np.ndarray:
@@ -416,81 +319,6 @@ class SimTask(Variations):
         d.qvel[dof:dof + 6] = 0.0
 
 
-class TaskSim(SimTask):
-    """Base class of a table-top xArm7 task: the xArm7 scene (``tasks/robots``), 5 Hz delta-joint
-    control of 7 joints + the gripper through :class:`tasks.safety.SafetyLayer`, robot initial-pose
-    randomisation around the home pose.
 
-    Subclasses set ``name`` (done by ``register_task``), ``default_max_steps``, ``expert_class`` and
-    implement :meth:`add_objects`, :meth:`place_objects` and :meth:`is_success`.
-
-    Args:
-        config: a :class:`TaskConfig`.
-        seed: seed of the random resets (``None``: fresh entropy).
-
-    Example:
-        >>> from tasks import make_sim
-        >>> core = make_sim("reach_block")
-        >>> obs = core.reset()
-        >>> obs["state"].shape, obs["image"]["wrist"].shape
-        ((8,), (3, 224, 224))
-    """
-
-    config_class = TaskConfig
-    state_dim = 8
-    action_dim = 8
-
-    @classmethod
-    def menagerie_xml(cls, path=None):
-        return find_menagerie_xml(path)
-
-    def make_safety(self) -> SafetyLayer:
-        return SafetyLayer(max_delta=self.config.max_delta, gripper_max_delta=self.config.gripper_max_delta,
-                           margin=self.config.joint_margin, table=self.config.joint_table)
-
-    def build_spec(self) -> mujoco.MjSpec:
-        spec, self.robot = build_scene(self.config.robot, self.config.menagerie_path)
-        return spec
-
-    def compile_spec(self, spec: mujoco.MjSpec) -> mujoco.MjModel:
-        add_grip_pairs(spec)
-        with empty_prefix_quiet():  # a Menagerie robot is attached with an empty name prefix
-            return spec.compile()
-
-    def bind_robot(self) -> None:
-        m = self.model
-        self.arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
-        self.arm_dofs = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
-        self.finger_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in self.robot.gripper_joints])
-        self.tcp_site = m.site("tcp").id
-        self.finger_bodies = (m.body("left_finger").id, m.body("right_finger").id)  # for fingers_touch
-
-    def centre_pose(self) -> np.ndarray:
-        """Robot joint positions ``[7]`` at the centre of the initial-pose randomisation (home)."""
-        return HOME.copy()
-
-    def initial_target(self, rng) -> np.ndarray:
-        q = self.centre_pose()
-        if rng is not None:
-            q = q + rng.uniform(-self.config.robot_noise, self.config.robot_noise, size=7)
-        return self.safety.clip_target(np.append(q, 0.0))  # gripper open
-
-    def set_robot(self, target: np.ndarray) -> None:
-        self.data.qpos[self.arm_qpos] = target[:7]
-        self.data.qpos[self.finger_qpos] = 0.0
-
-    def apply_ctrl(self) -> None:
-        self.data.ctrl[:7] = self.target[:7]
-        self.data.ctrl[7] = self.target[7] * self.robot.gripper_ctrl
-
-    def joint_state(self) -> np.ndarray:
-        """Proprio ``[8]`` float32: 7 joint positions (rad) + gripper (0 open .. 1 closed)."""
-        qpos = self.data.qpos
-        state = np.empty(8, dtype=np.float32)  # [8]
-        state[:7] = qpos[self.arm_qpos]
-        state[7] = min(max(qpos[self.finger_qpos[0]] / self.robot.gripper_travel, 0.0), 1.0)
-        return state
-
-    def tcp_pos(self) -> np.ndarray:
-        """World position ``[3]`` of the gripper's TCP site."""
-        return self.data.site_xpos[self.tcp_site].copy()
+# the xArm7 base lives in tasks/sim/arm.py (one concept per file); imported here for the stable path
+from tasks.sim.arm import TaskSim  # noqa: E402,F401
