@@ -146,7 +146,8 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
         data = cached_features(dataset, encoder, camera=camera, cache_root=cache_root, progress=progress, augment=aug)
     t1 = time.perf_counter()
     result = train_bc(policy, data, bcfg, out_dir=out_dir, progress=progress, source=f"dataset {dataset.root}",
-                      meta={"encoder": encoder.name, "weights_id": encoder.weights_id, "augment": dict(augment or {})},
+                      meta={"encoder": encoder.name, "weights_id": encoder.weights_id, "augment": dict(augment or {}),
+                            **_deploy_meta(dataset, camera)},
                       augment=aug)
     # frozen encoders run as a transform on the eval env; end-to-end policies read the image themselves
     contender = Contender(policy) if encoder.trainable else Contender(
@@ -154,6 +155,20 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     info.update(bc_first_loss=result.first_loss, bc_final_loss=result.final_loss,
                 encoder_s=round(t_built - t0, 2), features_s=round(t1 - t_built, 2), bc_s=round(result.seconds, 2))
     return contender, info
+
+
+def _deploy_meta(dataset, camera: str) -> dict:
+    """What ``mvp_tr.deploy`` checks a policy against before a robot moves: its task, embodiment, camera, image size."""
+    import tasks
+
+    task = dataset.meta.get("task")
+    robot = dataset.meta.get("robot")
+    if robot is None and task is not None:
+        try:
+            robot = tasks.task_class(task).embodiment
+        except (KeyError, ValueError, ImportError):  # a dataset of a task this install does not have
+            robot = None
+    return {"task": task, "robot": robot, "camera": camera, "image_size": dataset.meta.get("image_size")}
 
 
 def _recorded_augment(augment: Mapping) -> dict:

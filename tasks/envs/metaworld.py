@@ -147,6 +147,7 @@ class MetaWorldTask(ExternalCore):
     name = "metaworld"
     metaworld_name = ""
     config_class = MetaWorldConfig
+    embodiment = "sawyer"
     default_max_steps = 200
     state_dim = 4
     action_dim = 4

@@ -37,6 +37,7 @@ class TaskSim(SimTask):
     """
 
     config_class = TaskConfig
+    embodiment = "xarm7"  # the robot a policy of this task drives (checked by mvp_tr.deploy)
     state_dim = 8
     action_dim = 8
 

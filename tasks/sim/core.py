@@ -72,6 +72,7 @@ class Variations:
 
     num_variations: int = NUM_VARIATIONS
     num_val_variations: int = NUM_VAL_VARIATIONS
+    embodiment: str | None = None  # the robot ("xarm7", "allegro", ...); a deployed policy is checked against it
 
     def seed(self, seed: int | None) -> None:
         """Reseed the random training resets."""

@@ -130,6 +130,7 @@ class HandSim(SimTask):
     """
 
     config_class = HandConfig
+    embodiment = "allegro"
     state_dim = 16
     action_dim = 16
 
