@@ -9,7 +9,7 @@ from collections.abc import Mapping, Sequence
 from mvp_tr.core import keys
 from mvp_tr.core.errors import UserError
 
-__all__ = ["check_count", "check_env_inputs", "resolve_eval_sets"]
+__all__ = ["check_count", "check_env_inputs", "check_sections", "resolve_eval_sets"]
 
 
 def check_count(name: str, value, *, low: int = 1, high: int | None = None, example: str = "") -> int:
@@ -81,6 +81,24 @@ def _check_section(section: str, cls, values: Mapping, **fixed) -> None:
         cls(**fixed, **values)
     except ValueError as e:  # the config's own __post_init__ checks
         raise UserError(f"{section}: {e}") from None
+
+
+def check_sections(*, controller: Mapping, bc: Mapping | None = None, bc_end_to_end: Mapping | None = None,
+                   augment: Mapping | None = None) -> None:
+    """The ``controller`` (its sizes resolved), ``bc``, ``bc_end_to_end`` and ``augment`` sections of a
+    compare config, each against its dataclass (``recipes.compare`` and ``dataset=`` alike).
+
+    Raises:
+        UserError: an unknown option or a value the dataclass refuses, named with its section.
+    """
+    from mvp_tr.bc import BCConfig
+    from mvp_tr.data.augment import AugmentConfig
+    from mvp_tr.policy import ControllerConfig
+
+    _check_section("controller", ControllerConfig, controller, feature_dim=1)
+    _check_section("bc", BCConfig, bc or {})
+    _check_section("bc_end_to_end", BCConfig, bc_end_to_end or {})
+    _check_section("augment", AugmentConfig, augment or {})
 
 
 def resolve_eval_sets(task: str, eval_sets: Mapping | None, *, env_cfg: Mapping, camera: str, image_size: int,

@@ -23,7 +23,7 @@ from mvp_tr.policy import ControllerConfig, make_policy
 from mvp_tr.contenders import ENCODER_OPTIONS, EncoderChoice, preflight, resolve_encoders  # noqa: F401  (API)
 from mvp_tr.report import build_results, plot_success, write_report, write_results
 from mvp_tr.stats import success_summary
-from mvp_tr.inputs import _check_section, check_count, check_env_inputs, resolve_eval_sets  # noqa: F401  (API)
+from mvp_tr.inputs import check_count, check_env_inputs, check_sections, resolve_eval_sets  # noqa: F401  (API)
 
 __all__ = ["EncoderChoice", "resolve_encoders", "preflight", "check_env_inputs", "check_count", "build_encoder",
            "prepare_demos", "train_contender", "check_compare", "compare_hash", "run_compare"]
@@ -240,12 +240,7 @@ def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations:
     for dim in ("state_dim", "action_dim"):  # the task's sizes; the xArm7's 8 is the default, so its configs stay as they were
         if controller.get(dim) is None and getattr(tasks.task_class(task), dim) != getattr(ControllerConfig, dim):
             controller[dim] = getattr(tasks.task_class(task), dim)
-    _check_section("controller", ControllerConfig, controller, feature_dim=1)
-    _check_section("bc", BCConfig, bc or {})
-    _check_section("bc_end_to_end", BCConfig, bc_end_to_end or {})
-    from mvp_tr.data.augment import AugmentConfig
-
-    _check_section("augment", AugmentConfig, augment or {})
+    check_sections(controller=controller, bc=bc, bc_end_to_end=bc_end_to_end, augment=augment)
     resolve_eval_sets(task, eval_sets, env_cfg=env_cfg, camera=camera, image_size=image_size, seed=seed)
     device = resolve_device(device)
     choices = resolve_encoders(encoders, encoder_defs)

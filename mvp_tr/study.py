@@ -125,6 +125,9 @@ def load_results(paths: str | Path | Iterable[str | Path]) -> list[dict]:
             raise UserError(f"{f} is not a readable results.json ({e})") from None
         if not isinstance(doc, dict) or "encoders" not in doc or "task" not in doc:
             raise UserError(f"{f} is not a mvp_tr results.json (no task / encoders)")
+        if str(doc.get("evaluation", "")).startswith("offline"):
+            raise UserError(f"{f} is an offline comparison (recipes.compare dataset=): its action errors do not pool "
+                            "with success rates; its own report.md is the result")
         doc["_path"] = str(f)
         out.append(doc)
     if not out:
