@@ -8,6 +8,13 @@
 ``split=val`` evaluates on the validation split (9 positions off the test grid) where defaults are
 chosen; ``split=test`` (default) on the 16 reported variations.
 
+    python -m recipes.compare dataset=/path/to/episodes 'encoders=[mae_sim,scratch_convnet]' seed=0
+
+``dataset=`` trains on a recorded episode dataset (``recipes.convert``, ``recipes.record``) and
+evaluates offline: action error on held-out episodes (``offline.*``; ``mvp_tr.offline``), no
+success rate. ``task``, ``demos``, ``camera`` and ``image_size`` default to the dataset's there; the
+simulator's options (split, variations, eval_sets, env, ...) are refused.
+
 ``mae`` is MVP's published ViT-B, as in ``encoders.create_encoder("mae")``; ``mae_sim`` is the
 project's own ViT-tiny MAE, pre-trained here on sim frames on first use. Every input and every
 contender's weights are checked before any work: a mistake, or missing weights (all of them named
@@ -24,16 +31,46 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from mvp_tr.core.errors import UserError
+
+# simulated evaluation only: given with dataset= they are refused (they would silently mean nothing)
+SIMULATION_ONLY = ("split", "variations", "eval_sets", "collect_envs", "eval_envs", "ray", "env", "robot",
+                   "menagerie_path")
+
 
 def compare_kwargs(c: dict) -> dict:
     """``mvp_tr.pipeline.run_compare`` keyword arguments from a resolved compare config (also the
     base of every study recipe, which then sets ``demos`` / ``seed`` per cell)."""
+    if c.get("dataset") is not None:
+        raise UserError("dataset= trains and evaluates offline on recorded episodes: only recipes.compare takes it")
     return dict(task=c["task"], encoders=c["encoders"], demos=c["demos"], variations=c["variations"], seed=c["seed"],
                 camera=c["camera"], image_size=c["image_size"], split=c["split"], collect_envs=c["collect_envs"],
                 eval_envs=c["eval_envs"], device=c["device"], encoder_defs=c["encoder_defs"], controller=c["controller"], bc=c["bc"],
                 bc_end_to_end=c["bc_end_to_end"], augment=c["augment"], ray=c["ray"], data_root=c["data_root"],
                 progress=c["progress"], eval_sets=c.get("eval_sets"),
                 env_cfg={"robot": c["robot"], "menagerie_path": c["menagerie_path"], **(c.get("env") or {})})
+
+
+def given_keys(overrides) -> set[str]:
+    """The top-level config keys that Hydra overrides set (``+env.max_delta=0.05`` -> ``env``)."""
+    return {o.split("=", 1)[0].lstrip("+~").split(".")[0] for o in overrides}
+
+
+def offline_kwargs(c: dict, given: set[str]) -> dict:
+    """``mvp_tr.offline.run_offline`` keyword arguments from a resolved compare config with ``dataset``
+    set; ``given``: the top-level keys on the command line (the others of task, demos, camera and
+    image_size are left to the dataset)."""
+    refused = sorted(given & set(SIMULATION_ONLY))
+    if refused:
+        raise UserError(f"{', '.join(refused)} choose(s) the simulated evaluation; with dataset= the evaluation is "
+                        "offline on held-out episodes (offline.heldout, offline.split_seed): leave them out")
+    unknown = sorted(set(c["offline"]) - {"heldout", "split_seed", "draws"})
+    if unknown:
+        raise UserError(f"offline has unknown option(s) {unknown}; valid: draws, heldout, split_seed")
+    own = {k: c[k] if k in given else None for k in ("task", "demos", "camera", "image_size")}
+    return dict(data=c["dataset"], encoders=c["encoders"], seed=c["seed"], **own, **c["offline"],
+                encoder_defs=c["encoder_defs"], controller=c["controller"], bc=c["bc"], bc_end_to_end=c["bc_end_to_end"],
+                augment=c["augment"], data_root=c["data_root"], device=c["device"], progress=c["progress"])
 
 
 def run(cfg: DictConfig, recipe: str = "compare") -> tuple[dict, str]:
@@ -45,16 +82,22 @@ def run(cfg: DictConfig, recipe: str = "compare") -> tuple[dict, str]:
     from mvp_tr.pipeline import run_compare
     from recipes._cli import user_errors
 
-    run_dir = HydraConfig.get().runtime.output_dir
+    hc = HydraConfig.get()
+    run_dir = hc.runtime.output_dir
     with user_errors():
         c = OmegaConf.to_container(cfg, resolve=True)
+        if c.get("dataset") is not None and recipe == "compare":  # offline: action error on held-out episodes
+            from mvp_tr.offline import run_offline
+
+            kwargs = offline_kwargs(c, given_keys(hc.overrides.task))
+            return run_offline(**kwargs, run_dir=run_dir, resume=c["resume"]), run_dir
         return run_compare(**compare_kwargs(c), run_dir=run_dir, resume=c["resume"]), run_dir
 
 
 @hydra.main(version_base=None, config_path="conf", config_name="compare")
 def main(cfg: DictConfig) -> None:
     results, run_dir = run(cfg)
-    print(Path(run_dir, "report.md").read_text().split("\n\nPer variation")[0])
+    print(Path(run_dir, "report.md").read_text().split("\n\nPer ")[0])  # the table ("Per variation" / "Per episode")
     print(f"total {results['timings']['total_s']} s")
     print(run_dir)
 

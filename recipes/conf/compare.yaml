@@ -17,6 +17,17 @@ camera: wrist
 image_size: 224
 # demos and the feature cache live here (default: $MVP_TR_HOME or ~/.cache/mvp_tr)
 data_root: null
+# a recorded episode dataset instead of the simulator (imported by recipes.convert from Open-X RLDS or
+# LeRobot, or recorded by recipes.record): BC on its train episodes, then an OFFLINE evaluation, the
+# action error on held-out episodes (no success rate; mvp_tr.offline). task, demos, camera and
+# image_size not given are the dataset's (its task, every train episode, wrist or its only camera,
+# its frame size); split, variations, eval_sets, env, robot, collect_envs, eval_envs, ray are refused.
+# (Named dataset, not data: `data` is recipes.pretrain's config group, so Hydra reserves data=.)
+dataset: null
+offline:
+  heldout: 0.2       # share of episodes held out: a numpy default_rng(split_seed) permutation's first
+  split_seed: 0      #   max(1, round(heldout * n)), at most n - 1; the same split for every seed=
+  draws: 10000       # bootstrap draws of the intervals over held-out episodes
 progress: true
 # simulator worker processes (tasks.make_env(num_envs=N), torchrl's ParallelEnv); null = one env in
 # this process. Evaluation gives the same trials either way (N variations at a time, every model on

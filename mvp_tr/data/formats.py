@@ -1,0 +1,174 @@
+"""Shared pieces of the dataset converters (:mod:`mvp_tr.data.rlds`, :mod:`mvp_tr.data.lerobot`).
+
+* :func:`ted_episode` builds one episode in the layout ``env.rollout`` returns from T+1
+  observations and T actions, ready for :class:`~mvp_tr.data.episodes.EpisodeWriter`;
+* :func:`crop_frame` turns a stored camera frame into the ``uint8 [3,S,S]`` our datasets hold
+  (MVP's lower-centre crop, a centred square, or a plain resize);
+* every imported step records its source episode under :data:`SOURCE_EPISODE`, so an interrupted
+  import resumes by skipping what the output already holds (:func:`dataset_sources`);
+* the optional ``[data]`` packages are imported through :func:`require`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from mvp_tr.core import keys as K
+from mvp_tr.core.errors import UserError
+
+from .episodes import EpisodeDataset, EpisodeRejected, EpisodeWriter
+
+__all__ = ["SOURCE_EPISODE", "CROPS", "MVP_CROP", "require", "task_name", "crop_frame", "ted_episode",
+           "dataset_sources", "open_writer", "ImportSummary"]
+
+SOURCE_EPISODE = "source_episode"        # int64 [T,1]: which source episode each step came from
+MVP_CROP = 448                           # MVP's lower-centre crop of its 480x640 frames (tasks.real.camera)
+CROPS = ("mvp", "center", "none")
+_EXTRA = "pip install -e '.[data]' -c constraints.txt"
+
+
+def require(module: str):
+    """Import a package of the ``[data]`` extra, or fail with the one line that installs it."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise UserError(f"{module.split('.')[0]} is not installed ({e}); install the data extra: {_EXTRA}") from None
+
+
+def task_name(instruction: str) -> str:
+    """The dataset name of a language instruction: ``"Pick up the cube."`` -> ``"pick_up_the_cube"``."""
+    return re.sub(r"[^a-z0-9]+", "_", instruction.lower()).strip("_")[:64]
+
+
+# ----------------------------------------------------------------------------- frames and episodes
+def crop_frame(image: np.ndarray, size: int | None, crop: str = "mvp") -> np.ndarray:
+    """One camera frame as stored: uint8 ``[H,W,3]`` -> uint8 ``[3,size,size]`` (the crop's own side for size None).
+
+    ``crop="mvp"`` is the real camera's preprocessing, :func:`tasks.real.camera.mvp_crop` (MVP's
+    lower-centre 448 square of a 480x640 frame, resized), so imported frames match what a deployed
+    policy sees; ``"center"`` is the centred square of the shorter side; ``"none"`` resizes the
+    whole frame. Resizing is Pillow's bilinear filter, as in ``mvp_crop``.
+
+    Example:
+        >>> crop_frame(np.zeros((480, 640, 3), np.uint8), 224).shape
+        (3, 224, 224)
+    """
+    from PIL import Image
+
+    h, w = image.shape[:2]
+    if crop == "mvp":
+        from tasks.real.camera import mvp_crop
+
+        return mvp_crop(image, size if size is not None else min(round(h * MVP_CROP / 480), w))
+    if crop == "center":
+        s = min(h, w)
+        image = image[(h - s) // 2:(h - s) // 2 + s, (w - s) // 2:(w - s) // 2 + s]
+    elif crop != "none":
+        raise UserError(f"crop={crop!r} is unknown; use one of {CROPS}")
+    if size is not None and image.shape[:2] != (size, size):
+        image = np.asarray(Image.fromarray(np.ascontiguousarray(image)).resize((size, size), Image.BILINEAR))
+    return np.ascontiguousarray(image.transpose(2, 0, 1))
+
+
+def ted_episode(frames: dict[str, torch.Tensor], state: torch.Tensor, action: torch.Tensor, *,
+                reward: torch.Tensor | None = None, success: torch.Tensor | None = None,
+                terminated: bool = True, source: int = -1) -> TensorDict:
+    """One recorded episode in the layout ``env.rollout`` returns (torchrl TED), for :class:`EpisodeWriter`.
+
+    Args:
+        frames: camera -> uint8 ``[T+1,3,H,W]``: the T root observations and the final one.
+        state: float32 ``[T+1,S]``, same steps. action: float32 ``[T,A]``.
+        reward: float32 ``[T]`` (``("next","reward")``) or None. success: bool ``[T]`` or None.
+        terminated: the last transition ends in a terminal state (else it is truncated).
+        source: the source episode id, stored per step as ``source_episode`` ``[T,1]``.
+
+    Raises:
+        EpisodeRejected: observations, images and actions of different lengths.
+
+    Example:
+        >>> frames = {"wrist": torch.zeros(4, 3, 8, 8, dtype=torch.uint8)}
+        >>> td = ted_episode(frames, torch.zeros(4, 8), torch.zeros(3, 8))
+        >>> td.batch_size, td["next", "done"][-1].item()
+        (torch.Size([3]), True)
+    """
+    T = action.shape[0]
+    lens = {"state": state.shape[0] - 1, **{f"image/{c}": f.shape[0] - 1 for c, f in frames.items()}}
+    for name, v in (("reward", reward), ("success", success)):
+        if v is not None:
+            lens[name] = v.shape[0]
+    if T < 1 or any(n != T for n in lens.values()):
+        raise EpisodeRejected(f"length mismatch: {T} actions, transitions by key {lens}")
+    col = lambda v, dtype: torch.full((T, 1), v, dtype=dtype)  # noqa: E731
+    last = col(False, torch.bool)
+    last[-1] = True
+    td = TensorDict({K.ACTION: action.float(), K.VARIATION: col(K.RANDOM_VARIATION, torch.int64),
+                     K.DONE: col(False, torch.bool), K.TERMINATED: col(False, torch.bool),
+                     K.TRUNCATED: col(False, torch.bool), SOURCE_EPISODE: col(int(source), torch.int64)}, [T])
+    td.set(K.STATE, state[:-1].float())
+    nxt = {K.STATE: state[1:].float(), K.VARIATION: col(K.RANDOM_VARIATION, torch.int64), K.DONE: last,
+           K.TERMINATED: last & bool(terminated), K.TRUNCATED: last & (not terminated)}
+    if reward is not None:
+        nxt[K.REWARD] = reward.float().reshape(T, 1)
+    if success is not None:
+        s = success.bool().reshape(T, 1)
+        nxt[K.SUCCESS] = s
+        td.set(K.SUCCESS, torch.cat([torch.zeros(1, 1, dtype=torch.bool), s[:-1]]))
+    for cam, f in frames.items():
+        td.set(K.image_key(cam), f[:-1])
+        nxt[K.image_key(cam)] = f[1:]
+    for key, v in nxt.items():
+        td.set(K.next_key(key), v)
+    return td
+
+
+def dataset_sources(root: Path, meta: dict) -> set[int]:
+    """``source_episode`` ids already in the dataset at ``root`` (empty if there is none).
+
+    Raises:
+        UserError: ``root`` holds a dataset whose metadata differs from ``meta`` (another source,
+            image size, gripper mapping ...): a rerun with other settings is refused, never mixed in.
+    """
+    meta_path = root / "meta.json"
+    if not meta_path.is_file():
+        return set()
+    stored = json.loads(meta_path.read_text())
+    for key, value in meta.items():
+        if stored.get(key) != json.loads(json.dumps(value)):
+            raise UserError(f"{root} holds a dataset with {key}={stored.get(key)!r}, not {value!r}: "
+                            "pass another out= or delete that folder")
+    ds = EpisodeDataset(root, verify=False)
+    return {int(ds.episode(i)[SOURCE_EPISODE][0, 0]) for i in range(len(ds))}
+
+
+def open_writer(root: Path, meta: dict, fsync: bool) -> EpisodeWriter:
+    """An :class:`EpisodeWriter` on ``root``; a folder of other settings is one :class:`UserError`."""
+    try:
+        return EpisodeWriter(root, meta=meta, fsync=fsync)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+
+
+@dataclass
+class ImportSummary:
+    """What an import did: the datasets it wrote to and what happened to each source episode."""
+
+    out: Path
+    datasets: dict[str, Path] = field(default_factory=dict)   # task -> dataset folder
+    imported: int = 0                                          # episodes written by this call
+    already: int = 0                                           # source episodes found in out (a resumed import)
+    rejected: list[tuple[str, str]] = field(default_factory=list)   # (which source episode, why)
+    seconds: float = 0.0
+    checks: dict = field(default_factory=dict)                 # convention diagnostics over the imported data
+
+    def __str__(self) -> str:
+        rate = f", {self.imported / self.seconds:.2f} episodes/s" if self.seconds > 0 and self.imported else ""
+        return (f"{self.imported} episodes imported, {self.already} already there, {len(self.rejected)} rejected "
+                f"({self.seconds:.1f} s{rate}) into {len(self.datasets)} dataset(s) under {self.out}")

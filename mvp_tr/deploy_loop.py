@@ -1,0 +1,281 @@
+"""Running a deployed policy: one episode at the robot's rate, with a live preview and the operator's keys.
+
+:func:`run_episode` steps any torchrl env with a composed actor (:func:`mvp_tr.deploy.load_actor`). A real
+env paces its own ``step`` (its ``RateLoop``, 5 Hz) and lists the guards of the last step in
+``env.core.guards``; for a simulated one the safety layer's counts stand in. :class:`Preview` keeps the
+camera frame and the action on screen and in a PNG; :class:`TerminalKeys` reads ``q`` without blocking."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mvp_tr.core import keys
+
+__all__ = ["Episode", "Preview", "TerminalKeys", "run_episode"]
+
+log = logging.getLogger(__name__)
+# guards after which an episode does not go on (the robot is stopped or its state unknown)
+TERMINATING = ("estop", "sdk_error", "disconnected", "camera_error", "comm_fault", "comm_timeout", "can_error",
+               "over_temperature")
+
+
+@dataclass
+class Episode:
+    """What one episode did: ``stopped`` is ``success``, ``step limit``, ``done``, ``guard: <name>``,
+    ``operator (q|Ctrl-C): e-stop`` or ``operator: ended, holding``; ``guards`` per step; the actor's latency per step (ms); the env's
+    loop period statistics over the episode (``{}`` for an env without a ``RateLoop``)."""
+
+    steps: int = 0
+    success: bool = False
+    stopped: str = ""
+    guards: list[list[str]] = field(default_factory=list)
+    latency_ms: list[float] = field(default_factory=list)
+    periods: dict = field(default_factory=dict)
+
+    def guard_counts(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for g in (g for step in self.guards for g in step):
+            out[g] = out.get(g, 0) + 1
+        return out
+
+
+def _display() -> bool:
+    return sys.platform in ("darwin", "win32") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+class Preview:
+    """The live view of a deployed policy: the camera frame beside a bar plot of its action per joint.
+
+    Every :meth:`update` composes the view with OpenCV (a few ms, so it fits the control period) and
+    rewrites ``path`` (a PNG, atomically: a viewer never reads half a file); where a display is
+    available (``window=None``: ``$DISPLAY`` / Wayland / macOS / Windows) it also refreshes a matplotlib
+    window without blocking. Headless it only writes the PNG; a window that fails to open is logged and
+    dropped.
+
+    Example:
+        >>> p = Preview("run/preview.png", window=False)  # doctest: +SKIP
+        >>> p.update(np.zeros((64, 64, 3), np.uint8), np.zeros(8), "step 0", cap=0.1)  # doctest: +SKIP
+    """
+
+    SIDE, WIDTH = 240, 320  # the frame's side and the bar plot's width, px
+
+    def __init__(self, path: str | os.PathLike, *, window: bool | None = None):
+        self.path = Path(path)
+        self.window = _display() if window is None else bool(window)
+        self._fig = self._im = None
+
+    def render(self, frame: np.ndarray, action: np.ndarray, text: str, *, cap: float = 1.0) -> np.ndarray:
+        """The view, uint8 RGB ``[SIDE + 20, SIDE + WIDTH, 3]``, of ``frame`` uint8 ``[H, W, 3]`` and ``action`` ``[A]``."""
+        import cv2
+
+        s, w = self.SIDE, self.WIDTH
+        img = np.full((s + 20, s + w, 3), 255, dtype=np.uint8)
+        img[20:, :s] = cv2.resize(np.ascontiguousarray(frame), (s, s), interpolation=cv2.INTER_AREA)
+        action = np.nan_to_num(np.asarray(action, dtype=np.float64).ravel(), nan=0.0)
+        zero, half, slot = 20 + s // 2, s // 2 - 16, (w - 20) // max(len(action), 1)
+        cv2.line(img, (s + 10, zero), (s + w - 10, zero), (0, 0, 0), 1)
+        for i, a in enumerate(action):
+            x0, h = s + 10 + i * slot + 2, int(round(half * float(np.clip(a / cap, -1, 1))))
+            colour = (200, 40, 40) if abs(a) >= cap * (1 - 1e-6) else (31, 119, 180)  # at the cap: red
+            cv2.rectangle(img, (x0, min(zero, zero - h)), (x0 + slot - 4, max(zero, zero - h)), colour, -1)
+            cv2.putText(img, f"j{i + 1}", (x0, 20 + s - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1)
+        cv2.putText(img, f"+/-{cap:g}", (s + 10, 34), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (90, 90, 90), 1)
+        cv2.putText(img, text[:80], (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+        return img
+
+    def update(self, frame: np.ndarray, action: np.ndarray, text: str, *, cap: float = 1.0) -> None:
+        """Show ``frame`` (uint8 ``[H, W, 3]``) and ``action`` (``[A]``) under the title ``text``."""
+        import cv2
+
+        img = self.render(frame, action, text, cap=cap)
+        ok, png = cv2.imencode(".png", img[..., ::-1])
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        tmp.write_bytes(png.tobytes())
+        os.replace(tmp, self.path)
+        if self.window:
+            self._show(img)
+
+    def _show(self, img: np.ndarray) -> None:
+        try:
+            import matplotlib.pyplot as plt
+
+            if self._fig is None:
+                if plt.get_backend().lower() in ("agg", "pdf", "ps", "svg", "pgf", "cairo", "template"):
+                    raise RuntimeError(f"matplotlib backend {plt.get_backend()} draws no window")
+                self._fig = plt.figure("mvp_tr deploy", figsize=(img.shape[1] / 80, img.shape[0] / 80))
+                self._im = self._fig.add_axes((0, 0, 1, 1)).imshow(img)
+                self._im.axes.set_axis_off()
+                plt.show(block=False)
+            self._im.set_data(img)
+            self._fig.canvas.draw_idle()
+            self._fig.canvas.flush_events()
+        except Exception as e:  # noqa: BLE001  (no usable display after all: the PNG is the preview)
+            log.warning("no preview window (%s); the preview is %s", e, self.path)
+            self.window = False
+
+    def close(self) -> None:
+        if self._fig is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._fig)
+            self._fig = self._im = None
+
+
+class TerminalKeys:
+    """Key presses from the terminal without blocking: ``with TerminalKeys() as poll: poll() -> str | None``.
+
+    Inside the block the terminal is in cbreak mode (a key counts without Enter; the teleop's
+    :class:`tasks.real.teleop_devices.TerminalKeys`); it is restored on exit. ``poll`` answers the
+    stop key (``q`` / Esc) if one was typed since the last call, else the last key typed, else None;
+    without a terminal (a pipe, a test) always None.
+    """
+
+    def __init__(self, stream=None):
+        self.stream = stream if stream is not None else sys.stdin
+        self._keys = None
+
+    def __enter__(self) -> Callable[[], str | None]:
+        if hasattr(self.stream, "isatty") and self.stream.isatty() and sys.platform != "win32":
+            from tasks.real.teleop_devices import TerminalKeys as Keys
+
+            self._keys = Keys(self.stream.fileno())
+            self._keys.start()
+        return self.poll
+
+    def poll(self) -> str | None:
+        typed = self._keys() if self._keys is not None else ""
+        for stop in ("q", "\x1b"):
+            if stop in typed:
+                return stop
+        return typed[-1] if typed else None
+
+    def __exit__(self, *exc) -> None:
+        if self._keys is not None:
+            self._keys.close()
+            self._keys = None
+
+
+def _estop(env) -> None:
+    stop = getattr(env, "estop", None) or getattr(getattr(env, "core", None), "estop", None)
+    if stop is None:
+        log.warning("%s has no estop(): nothing to stop", type(env).__name__)
+    else:
+        stop()
+
+
+def _fmt(x) -> str:
+    return "[" + " ".join(f"{v:+.3f}" for v in np.asarray(x, dtype=np.float64).ravel()) + "]"
+
+
+def _step_guards(core, before: dict) -> list[str]:
+    """The env's own guard list of the last step, else the safety-layer kinds that counted up in it."""
+    guards = getattr(core, "guards", None)
+    if guards is not None:
+        return [str(g) for g in guards]
+    counts = dict(getattr(getattr(core, "safety", None), "counts", None) or {})
+    return [k for k, v in counts.items() if v > before.get(k, 0)]
+
+
+def _summary(guards: list[str]) -> str:
+    """``"stall, watchdog_hold x5"``: each guard once, with its count."""
+    counts = {g: guards.count(g) for g in dict.fromkeys(guards)}
+    return ", ".join(g if n == 1 else f"{g} x{n}" for g, n in counts.items()) or "-"
+
+
+def run_episode(env, actor, *, max_steps: int | None = None, echo: Callable[[str], None] = print,
+                verbose: bool = False, preview: Preview | None = None, poll_key=None) -> Episode:
+    """Reset ``env`` and step ``actor`` on it until done, ``max_steps``, an operator key or a terminating guard.
+
+    The actor (and the preview) run once on a zero observation before the reset, so their cold start
+    (allocation, kernel selection) is not inside the control loop (reliability matrix L3).
+
+    Args:
+        env: a torchrl env with the task keys (``tasks.real.xarm.make_xarm_env(...)``, ``tasks.make_env(...)``).
+        actor: ``TensorDict -> TensorDict`` writing ``"action"`` (:func:`mvp_tr.deploy.load_actor`).
+        max_steps: step limit (default: the env's ``max_steps``).
+        echo: where the per-step lines go (``verbose``: step, action, the target commanded, the guards that fired).
+        preview: a :class:`Preview` updated every step with the policy camera's frame and the action.
+        poll_key: ``() -> str | None`` or a context manager giving one (:class:`TerminalKeys`). ``q`` or Esc
+            stops the robot through the env's ``estop()`` (so does Ctrl-C); space or Enter ends the episode
+            with the robot holding its pose (``hold()``).
+
+    Returns:
+        :class:`Episode`.
+    """
+    from mvp_tr.bc import flush_denormal
+
+    core = getattr(env, "core", env)
+    loop = getattr(core, "loop", None)
+    max_steps = int(max_steps or getattr(env, "max_steps", 0) or 50)
+    in_keys = list(actor.in_keys)
+    camera = next((k for k in in_keys if isinstance(k, tuple) and k[:2] == (keys.OBSERVATION, "image")), None)
+    device = next(iter(actor.parameters()), torch.empty(0)).device  # a parameter-free actor: the CPU
+    cap = float(torch.as_tensor(env.action_spec.space.high).abs().max()) if hasattr(env.action_spec, "space") else 1.0
+
+    def act(td):
+        with torch.no_grad(), flush_denormal():
+            return actor(td.select(*in_keys).to(device)).get(keys.ACTION).to(env.device)
+
+    zero = env.observation_spec.zero()
+    warm = act(zero)  # the cold start, outside the loop
+    if preview is not None and camera is not None:
+        preview.update(zero.get(camera).permute(1, 2, 0).cpu().numpy(), warm.cpu().numpy(), "warming up", cap=cap)
+    ep = Episode(stopped="step limit")
+    first, late = (len(loop.periods), loop.overruns) if loop is not None else (0, 0)
+    ctx = poll_key if hasattr(poll_key, "__enter__") else contextlib.nullcontext(poll_key)
+    with ctx as poll:
+        try:
+            td = env.reset()
+            if loop is not None:  # the reset's ramp is not the episode's
+                first, late = len(loop.periods), loop.overruns
+            for step in range(max_steps):
+                t0 = time.perf_counter()
+                action = act(td)
+                ep.latency_ms.append((time.perf_counter() - t0) * 1e3)
+                before = dict(getattr(getattr(core, "safety", None), "counts", None) or {})
+                td.set(keys.ACTION, action)
+                nxt = env.step(td).get(keys.NEXT)
+                guards = _step_guards(core, before)
+                ep.guards.append(guards)
+                ep.steps = step + 1
+                ep.success = ep.success or bool(nxt.get(keys.SUCCESS).any())
+                if verbose:
+                    sent = getattr(core, "target", None)
+                    echo(f"step {step:3d}  action {_fmt(action)}  sent {_fmt(sent) if sent is not None else '-'}  "
+                         f"guards: {_summary(guards)}")
+                if preview is not None and camera is not None:
+                    preview.update(nxt.get(camera).permute(1, 2, 0).cpu().numpy(), action.cpu().numpy(),
+                                   f"step {step}  guards: {_summary(guards)}", cap=cap)
+                key = poll() if poll is not None else None
+                if key in ("q", "Q", "\x1b"):
+                    _estop(env)
+                    ep.stopped = "operator (q): e-stop"
+                    break
+                if key in (" ", "\n", "\r"):
+                    getattr(core, "hold", lambda: None)()
+                    ep.stopped = "operator: ended, holding"
+                    break
+                fatal = [g for g in guards if g.split()[0] in TERMINATING]
+                if bool(nxt.get(keys.DONE).any()) or fatal:
+                    ep.stopped = ("success" if ep.success else f"guard: {fatal[0]}" if fatal else
+                                  "step limit" if bool(nxt.get(keys.TRUNCATED, torch.zeros(1)).any()) else "done")
+                    break
+                td = nxt
+        except KeyboardInterrupt:
+            _estop(env)
+            ep.stopped = "operator (Ctrl-C): e-stop"
+    if loop is not None and len(loop.periods) > first:
+        ms = np.asarray(loop.periods[first:]) * 1e3
+        ep.periods = {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+                      "max_ms": float(ms.max()), "overruns": loop.overruns - late, "n": int(ms.size)}
+    return ep

@@ -1,0 +1,396 @@
+"""In-process fakes of the vendor surfaces the real stack uses, for tests and ``dry_run=True``:
+:class:`FakeXArmAPI` (``xarm.wrapper.XArmAPI`` of xarm-python-sdk 1.18) and :class:`FakeRealSense`
+(the ``pyrealsense2`` module; it lives in :mod:`tasks.real.realsense_fake`).
+
+Each fake keeps the vendor's names, argument names and return conventions (the tests check them
+against the installed packages with ``inspect.signature`` / the pybind docstrings), records every
+call, and can inject the faults a real robot has: latency and one-off stalls (xArm-Python-SDK#154),
+controller error codes, a lost connection, a camera that stalls, repeats frames or is unplugged.
+
+Example:
+    >>> api = FakeXArmAPI(is_radian=True)
+    >>> [api.motion_enable(True), api.set_mode(1), api.set_state(0)]
+    [0, 0, 0]
+    >>> api.set_servo_angle_j([0, 0, 0, 3.0, 0, 0, 0])
+    0
+    >>> api.set_servo_angle_j([0, 2.5, 0, 0, 0, 0, 0])   # J2 past the table: API code -8
+    -8
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import threading
+import time
+from typing import NamedTuple
+
+import numpy as np
+
+from tasks.real.realsense_fake import FakeRealSense
+from tasks.robots import HOME
+from tasks.safety import joint_table
+
+__all__ = ["FakeXArmAPI", "FakeRealSense", "Call", "FAKE_ONLY"]
+
+NOT_CONNECTED, OUT_OF_RANGE, HAS_ERROR, STATE_NOT_READY = -1, -8, 1, 9  # xarm.x3.code.APIState
+#: members of the fakes that the vendor packages do not have (fault injection and inspection)
+FAKE_ONLY = frozenset({"calls", "commands", "inject_error", "drop_connection", "stall_next", "fail_next",
+                       "move_by_hand", "joints", "latency_s", "refuse_connect", "gripper_target", "stall",
+                       "repeat", "unplug", "plug", "fail_starts", "serial", "kinematics"})
+
+
+class Call(NamedTuple):
+    """One recorded call: method name, positional and keyword arguments, ``time.monotonic()`` at entry."""
+
+    name: str
+    args: tuple
+    kwargs: dict
+    t: float
+
+
+def _sdk(kind: str = "set", *, needs_connection: bool = True):
+    """Record the call, apply injected latency / failures, then the SDK's not-connected convention."""
+
+    def deco(fn):
+        @functools.wraps(fn)
+        def wrapper(self, *args, **kwargs):
+            name = fn.__name__
+            self.calls.append(Call(name, args, kwargs, time.monotonic()))
+            delay = self.latency_s + self._take(self._stalls, name, 0.0)
+            if delay > 0:
+                time.sleep(delay)  # outside the lock: another thread (an e-stop) is not held up
+            forced = self._take(self._fails, name, None)
+            if forced is not None:
+                return forced if kind == "set" else (forced, None)
+            if needs_connection and not self._connected:
+                return NOT_CONNECTED if kind == "set" else (NOT_CONNECTED, "xArm is not connect")
+            with self._lock:
+                self._advance()
+                return fn(self, *args, **kwargs)
+
+        return wrapper
+
+    return deco
+
+
+class FakeXArmAPI:
+    """A faithful stand-in for ``xarm.wrapper.XArmAPI`` (the surface the xArm env uses) with
+    first-order joint dynamics toward the servo target.
+
+    Controller semantics kept: ``set_mode`` takes effect at ``set_state(0)``; ``set_state(0)`` needs
+    motion enabled and no error; servo targets move the arm only in mode 1 and states 0-2 (else
+    API code 9, or 1 with an uncleared error); ``check_joint_limit`` returns -8 for a target past the
+    joint table of the serial (the SDK's own rule); ``emergency_stop()`` puts the arm in state 4 until
+    ``motion_enable(True)`` + ``set_state(0)``; an enabled reduced-mode TCP boundary raises controller
+    error 35 for a target outside it; a dropped connection makes every call return -1.
+
+    Args:
+        port, is_radian, do_not_open: as ``XArmAPI`` (``do_not_open=False`` connects at once).
+        serial: the robot serial ``sn`` (xArm7 serials start with ``"XS"``; ``sn[2:6]`` in [1305, 8500)
+            selects the X4_1305 joint table).
+        q0: initial joints [7] (rad); default the home pose.
+        tau_s: time constant of the joint servo; ``max_speed``: rad/s cap (the servo mode's 180 deg/s).
+        latency_s: added to every call.
+        check_joint_limit: the SDK's client-side joint-range check (default True, as in the SDK).
+
+    Attributes (fake only, :data:`FAKE_ONLY`): ``calls`` (list of :class:`Call`), ``joints`` (true q [7]),
+    :meth:`commands`, :meth:`inject_error`, :meth:`drop_connection`, :meth:`stall_next`,
+    :meth:`fail_next`, :meth:`move_by_hand`, ``refuse_connect``.
+    """
+
+    def __init__(self, port=None, is_radian=False, do_not_open=False, *, serial: str = "XS120300000000", q0=None,
+                 tau_s: float = 0.02, max_speed: float = math.pi, latency_s: float = 0.0,
+                 check_joint_limit: bool = True, **kwargs):
+        self._port, self._default_is_radian, self.serial = port, bool(is_radian), serial
+        self.calls: list[Call] = []
+        self.latency_s, self.refuse_connect = float(latency_s), False
+        self._stalls: dict[str | None, float] = {}
+        self._fails: dict[str, int] = {}
+        self._lock = threading.RLock()
+        self._connected = False
+        self._q = np.array(HOME if q0 is None else q0, dtype=np.float64)
+        self._target = self._q.copy()
+        self._tau, self._max_speed = float(tau_s), float(max_speed)
+        self._check_joint_limit = bool(check_joint_limit)
+        self._mode = self._pending_mode = 0
+        self._state, self._enabled = 4, False
+        self._error = self._warn = 0
+        self._error_latched = False
+        self._callbacks: list = []
+        self._boundary: list[int] | None = None
+        self._reduced, self._reduced_speed, self._collision = False, None, 3
+        self._grip, self.gripper_target, self._grip_enabled = 850.0, 850.0, False
+        self._t = time.monotonic()
+        self.kinematics = None  # ArmKinematics, built on first use (get_position, the reduced-mode boundary)
+        if not do_not_open:
+            self.connect()
+
+    # ---- fake internals -------------------------------------------------------------------------
+    @staticmethod
+    def _take(table: dict, name: str, default):
+        for key in (name, None):
+            if key in table:
+                return table.pop(key)
+        return default
+
+    def _advance(self) -> None:
+        now = time.monotonic()
+        dt, self._t = now - self._t, now
+        if dt <= 0:
+            return
+        if self._mode == 1 and self._state in (0, 1, 2) and not self._error:
+            speed = min(self._max_speed, self._reduced_speed or math.inf) if self._reduced else self._max_speed
+            step = (self._target - self._q) * (1.0 - math.exp(-dt / self._tau))
+            self._q += np.clip(step, -speed * dt, speed * dt)
+            self._state = 1 if np.abs(self._target - self._q).max() > 1e-4 else 2
+        self._grip += (self.gripper_target - self._grip) * (1.0 - math.exp(-dt / 0.05))
+
+    def _table(self) -> np.ndarray:
+        sn = self.serial or ""
+        return joint_table("X4_1305" if sn[2:6].isdigit() and 1305 <= int(sn[2:6]) < 8500 else "X4")
+
+    def _kin(self):
+        if self.kinematics is None:
+            from tasks.real.kinematics import ArmKinematics
+
+            self.kinematics = ArmKinematics()
+        return self.kinematics
+
+    def _raise(self, code: int, *, notify: bool = True) -> None:
+        self._error, self._state = int(code), 4
+        self._target = self._q.copy()
+        for callback in list(self._callbacks) if notify else []:
+            callback({"error_code": self._error, "warn_code": self._warn})
+
+    # ---- fault injection and inspection (not on XArmAPI) ----------------------------------------
+    def inject_error(self, code: int, *, latched: bool = False, notify: bool = True) -> None:
+        """Raise controller error ``code`` (the arm stops, state 4); ``latched``: ``clean_error`` cannot clear it
+        (an E-stop button still pressed); ``notify=False``: the report thread's callbacks do not fire (yet)."""
+        with self._lock:
+            self._advance()
+            self._error_latched = latched
+            self._raise(code, notify=notify)
+
+    def drop_connection(self) -> None:
+        """The network is gone: ``connected`` is False and every call returns -1."""
+        self._connected = False
+
+    def stall_next(self, seconds: float, method: str | None = None) -> None:
+        """The next call (of ``method``, or any) blocks ``seconds`` before it acts (xArm-Python-SDK#154)."""
+        self._stalls[method] = float(seconds)
+
+    def fail_next(self, method: str, code: int) -> None:
+        """The next call of ``method`` returns API code ``code`` without acting."""
+        self._fails[method] = int(code)
+
+    def move_by_hand(self, q7) -> None:
+        """Kinesthetic teaching: put the joints at ``q7`` (only in manual mode 2, like the real arm)."""
+        with self._lock:
+            if self._mode != 2:
+                raise RuntimeError(f"the arm is in mode {self._mode}, not manual mode 2: it cannot be moved by hand")
+            self._q[:] = self._target[:] = np.asarray(q7, dtype=np.float64)
+
+    @property
+    def joints(self) -> np.ndarray:
+        with self._lock:
+            self._advance()
+            return self._q.copy()
+
+    def commands(self) -> np.ndarray:
+        """Every ``set_servo_angle_j`` target received, in rad: float64 ``[n, 7]``."""
+        rows = [self._rad(c.args[0] if c.args else c.kwargs["angles"], c.kwargs.get("is_radian"))
+                for c in self.calls if c.name == "set_servo_angle_j"]
+        return np.array(rows, dtype=np.float64).reshape(-1, 7)
+
+    def _rad(self, values, is_radian) -> np.ndarray:
+        is_radian = self._default_is_radian if is_radian is None else is_radian
+        values = np.asarray(values, dtype=np.float64)[:7]
+        return values if is_radian else np.radians(values)
+
+    # ---- XArmAPI surface ------------------------------------------------------------------------
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    @property
+    def default_is_radian(self) -> bool:
+        return self._default_is_radian
+
+    @property
+    def sn(self):
+        return self.serial if self._connected else None
+
+    @property
+    def axis(self) -> int:
+        return 7
+
+    @property
+    def device_type(self) -> int:
+        return 7  # XCONF.Robot.Type.XARM7_X4
+
+    @property
+    def mode(self) -> int:
+        return self._mode
+
+    @property
+    def state(self) -> int:
+        with self._lock:
+            self._advance()
+            return self._state
+
+    @property
+    def error_code(self) -> int:
+        return self._error
+
+    @property
+    def warn_code(self) -> int:
+        return self._warn
+
+    @property
+    def has_error(self) -> bool:
+        return self._error != 0
+
+    def connect(self, port=None, baudrate=None, timeout=None, axis=None, **kwargs):
+        self.calls.append(Call("connect", (), {"port": port}, time.monotonic()))
+        if self.refuse_connect:
+            raise Exception(f"can not connect to port/ip {port or self._port}")  # what the SDK raises
+        self._connected = True
+
+    def disconnect(self):
+        self.calls.append(Call("disconnect", (), {}, time.monotonic()))
+        self._connected = False
+
+    @_sdk("get")
+    def get_robot_sn(self):
+        return 0, self.serial
+
+    @_sdk("get")
+    def get_err_warn_code(self, show=False, lang="en"):
+        return 0, [self._error, self._warn]
+
+    @_sdk()
+    def motion_enable(self, enable=True, servo_id=None):
+        self._enabled = bool(enable)
+        if not enable:
+            self._state = 4
+        return 0
+
+    @_sdk()
+    def set_mode(self, mode=0, detection_param=0):
+        self._pending_mode = int(mode)
+        return 0
+
+    @_sdk()
+    def set_state(self, state=0):
+        if state in (3, 4, 6):
+            self._state, self._target = (4 if state == 6 else state), self._q.copy()
+        elif state == 0 and self._enabled and not self._error:
+            self._state, self._mode = 0, self._pending_mode
+            self._target = self._q.copy()
+        return 0
+
+    @_sdk()
+    def clean_error(self):
+        if not self._error_latched:
+            self._error = 0
+        return 0
+
+    @_sdk()
+    def clean_warn(self):
+        self._warn = 0
+        return 0
+
+    @_sdk()
+    def emergency_stop(self):
+        self._state, self._target = 4, self._q.copy()  # XArmAPI.emergency_stop returns None
+
+    @_sdk("get")
+    def get_servo_angle(self, servo_id=None, is_radian=None, is_real=False):
+        is_radian = self._default_is_radian if is_radian is None else is_radian
+        q = [round(float(v if is_radian else math.degrees(v)), 6) for v in self._q]
+        return 0, (q if servo_id is None or servo_id == 8 else q[servo_id - 1])
+
+    @_sdk("get")
+    def get_position(self, is_radian=None):
+        is_radian = self._default_is_radian if is_radian is None else is_radian
+        pos, quat = self._kin().fk(self._q)
+        w, x, y, z = quat
+        rpy = [math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)), math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x)))),
+               math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))]
+        return 0, [*(pos * 1000.0).round(6).tolist(), *[round(a if is_radian else math.degrees(a), 6) for a in rpy]]
+
+    @_sdk()
+    def set_servo_angle_j(self, angles, speed=None, mvacc=None, mvtime=None, is_radian=None, **kwargs):
+        q = self._rad(angles, is_radian)
+        if self._check_joint_limit:  # XArm._is_out_of_joint_range: the serial's table, 0.1 deg of slack
+            table, slack = self._table(), math.radians(0.1)
+            if ((q < table[:, 0] - slack) | (q > table[:, 1] + slack)).any():
+                return OUT_OF_RANGE
+        if self._error:
+            return HAS_ERROR
+        if not self._enabled or self._state not in (0, 1, 2):
+            return STATE_NOT_READY
+        if self._reduced and self._boundary is not None:
+            x_max, x_min, y_max, y_min, z_max, z_min = self._boundary
+            x, y, z = self._kin().tcp_mm(q)
+            if not (x_min <= x <= x_max and y_min <= y <= y_max and z_min <= z <= z_max):
+                self._raise(35)  # controller error 35: safety boundary limit
+                return HAS_ERROR
+        if self._mode == 1:  # other modes: the controller ignores servo targets (the SDK only warns)
+            self._target = q.copy()
+        return 0
+
+    @_sdk()
+    def set_reduced_tcp_boundary(self, boundary):
+        b = list(map(int, boundary))  # the SDK's ordering: [x_max, x_min, y_max, y_min, z_max, z_min]
+        self._boundary = [max(b[0], b[1]), min(b[0], b[1]), max(b[2], b[3]), min(b[2], b[3]), max(b[4], b[5]), min(b[4], b[5])]
+        return 0
+
+    @_sdk()
+    def set_reduced_max_joint_speed(self, speed, is_radian=None):
+        is_radian = self._default_is_radian if is_radian is None else is_radian
+        self._reduced_speed = float(speed if is_radian else math.radians(speed))
+        return 0
+
+    @_sdk()
+    def set_reduced_mode(self, on):
+        self._reduced = bool(on)
+        return 0
+
+    @_sdk()
+    def set_collision_sensitivity(self, value, wait=True):
+        if not 0 <= int(value) <= 5:
+            return 12  # parameter error
+        self._collision = int(value)
+        return 0
+
+    @_sdk()
+    def register_error_warn_changed_callback(self, callback=None):
+        if callback is not None and callback not in self._callbacks:
+            self._callbacks.append(callback)
+        return True
+
+    @_sdk(needs_connection=False)
+    def release_error_warn_changed_callback(self, callback=None):
+        self._callbacks = [] if callback is None else [c for c in self._callbacks if c is not callback]
+        return True
+
+    @_sdk()
+    def set_gripper_enable(self, enable, **kwargs):
+        self._grip_enabled = bool(enable)
+        return 0
+
+    @_sdk()
+    def set_gripper_mode(self, mode, **kwargs):
+        return 0
+
+    @_sdk()
+    def set_gripper_position(self, pos, wait=False, speed=None, auto_enable=False, timeout=None, **kwargs):
+        if self._grip_enabled or auto_enable:
+            self.gripper_target = float(min(max(pos, -10.0), 850.0))
+        return 0
+
+    @_sdk("get")
+    def get_gripper_position(self, **kwargs):
+        return 0, int(round(self._grip))

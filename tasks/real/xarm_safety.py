@@ -1,0 +1,398 @@
+"""What keeps the real xArm7 safe besides the shared :class:`tasks.safety.SafetyLayer`: the joint table
+from the serial, the workspace box through forward kinematics, the guard log, and :class:`XArmLink`,
+the guarded channel every command to the controller leaves through.
+
+Facts (``../shared/reference/safety.md`` 4.1, xarm-python-sdk 1.18): an xArm7's serial starts with
+``"XS"`` (the SDK's ``axis_map = {5: 'F', 6: 'I', 7: 'S'}``); ``sn[2:6]`` in [1305, 8500) selects the
+``X4_1305`` joint table (``XArm._is_out_of_joint_range``); the controller's reduced-mode TCP
+boundary is ``[x_max, x_min, y_max, y_min, z_max, z_min]`` in mm.
+
+Example:
+    >>> table_for_serial("XS130512345678"), table_for_serial("XS120012345678")
+    ('X4_1305', 'X4')
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+
+from tasks.safety import JOINT_TABLES
+
+__all__ = ["CONTROLLER_ERRORS", "API_CODES", "describe_code", "table_for_serial", "check_serial_table", "Workspace",
+           "GuardLog", "GUARD_KINDS", "XArmLink", "READY_STATES", "checked", "connect_xarm", "xarm7_table"]
+
+log = logging.getLogger(__name__)
+READY_STATES = (0, 1, 2)  # xArm states in which servo targets are executed (3: paused, 4: stopped)
+
+#: controller error codes the env names when it aborts (``xarm_api_code.md``); any nonzero code aborts
+CONTROLLER_ERRORS = {
+    1: "emergency stop button pushed", 2: "emergency IO triggered", 3: "three-state switch released",
+    22: "self-collision", 23: "joint angle exceeds limit", 24: "speed exceeds limit",
+    30: "feedback speed exceeds limit", 31: "collision caused abnormal current", 35: "safety boundary limit",
+}
+#: API return codes of motion calls (``xarm.x3.code.APIState``); any nonzero code aborts
+API_CODES = {
+    -1: "not connected", -2: "not ready (motion not enabled or state not set)", -3: "API exception",
+    -7: "joint limit", -8: "out of range (SDK joint-limit check)", -9: "emergency stop",
+    1: "the controller has an uncleared error", 2: "the controller has an uncleared warning",
+    3: "reply timeout", 9: "state not ready", 10: "invalid result", 12: "parameter error",
+}
+#: guard kinds the xArm env adds to the safety layer's counts (events are "<kind>[ detail]")
+GUARD_KINDS = ("stall", "stale_frame", "repeated_frame", "watchdog_hold", "workspace", "sdk_error", "disconnected",
+               "not_ready", "estop", "camera_error", "motion_refused")
+
+
+def describe_code(code: int, *, controller: bool) -> str:
+    """A short text for a controller error code (``controller=True``) or an API return code."""
+    table = CONTROLLER_ERRORS if controller else API_CODES
+    return table.get(int(code), "see the xArm SDK's xarm_api_code.md")
+
+
+def table_for_serial(sn) -> str:
+    """The xArm7 joint table of a robot serial, as the SDK chooses it: ``"X4_1305"`` when ``sn[2:6]``
+    is in [1305, 8500), else ``"X4"``; ``ValueError`` for a serial that is not an xArm7's."""
+    text = sn if isinstance(sn, str) else ""
+    if not (len(text) >= 6 and text[:2].upper() == "XS" and text[2:6].isdigit()):
+        raise ValueError(f"robot serial {sn!r} is not an xArm7 serial ('XS' + digits, as XArmAPI.sn reports; 'XF' is an "
+                         "xArm5, 'XI' an xArm6): this env drives the xArm7 only; check the ip of the arm")
+    return "X4_1305" if 1305 <= int(text[2:6]) < 8500 else "X4"
+
+
+def xarm7_table(api, requested: str | None) -> tuple[str, str]:
+    """``(serial, joint table)`` of a connected arm; ``ValueError`` unless it is an xArm7 X4 whose serial's table
+    agrees with ``requested`` (None: take the serial's)."""
+    serial = api.sn or checked(api.get_robot_sn(), "get_robot_sn")
+    table = check_serial_table(serial, requested)
+    if getattr(api, "axis", 7) != 7 or getattr(api, "device_type", 7) not in (7, 71305):
+        raise ValueError(f"the arm {serial} reports {api.axis} axes, type {api.device_type}: this env drives the "
+                         "xArm7 X4 (J4 -11..225 deg) only")
+    return serial, table
+
+
+def check_serial_table(sn, requested: str | None) -> str:
+    """The joint table for serial ``sn``; an explicit ``requested`` table must agree with it."""
+    table = table_for_serial(sn)
+    if requested is not None and requested != table:
+        if requested not in JOINT_TABLES:
+            raise ValueError(f"joint_table={requested!r} is unknown; use None (from the serial) or one of {sorted(JOINT_TABLES)}")
+        raise ValueError(f"joint_table={requested!r} disagrees with the arm's serial {sn!r}, whose table is {table!r} "
+                         "(sn[2:6] in [1305, 8500) -> X4_1305); leave joint_table=None to use the serial's")
+    return table
+
+
+class Workspace:
+    """An axis-aligned TCP box in the robot base frame (mm), checked through forward kinematics.
+
+    Args:
+        box_mm: ``(x_min, x_max, y_min, y_max, z_min, z_max)``.
+        kinematics: a :class:`tasks.real.kinematics.ArmKinematics`.
+
+    Example:
+        >>> from tasks.real.kinematics import ArmKinematics
+        >>> from tasks.robots import HOME
+        >>> box = Workspace((150, 700, -400, 400, -110, 600), ArmKinematics())
+        >>> box.violation_mm(HOME)
+        0.0
+    """
+
+    def __init__(self, box_mm, kinematics):
+        box = np.asarray(box_mm, dtype=np.float64).reshape(-1)
+        if box.shape != (6,) or not np.isfinite(box).all() or not (box[0::2] < box[1::2]).all():
+            raise ValueError(f"workspace_mm={tuple(box_mm)} must be (x_min, x_max, y_min, y_max, z_min, z_max) in mm, "
+                             "each min < max")
+        self.low, self.high = box[0::2], box[1::2]  # [3] each
+        self.kinematics = kinematics
+
+    def violation_mm(self, q7) -> float:
+        """How far (mm) the TCP at joints ``q7`` is outside the box (0 inside)."""
+        p = self.kinematics.tcp_mm(q7)
+        return float(max(0.0, (self.low - p).max(), (p - self.high).max()))
+
+    def allows(self, new_q7, current_q7) -> bool:
+        """A target is allowed inside the box, or (a robot started outside) when it does not go farther out."""
+        v_new = self.violation_mm(new_q7)
+        return v_new == 0.0 or v_new <= self.violation_mm(current_q7) + 1e-6
+
+    def boundary(self, margin_mm: float = 0.0) -> list[int]:
+        """The controller's reduced-mode boundary ``[x_max, x_min, y_max, y_min, z_max, z_min]`` (mm, ints), the box
+        grown by ``margin_mm`` so the env's own check acts first and the controller's is the backstop."""
+        lo, hi = np.floor(self.low - margin_mm), np.ceil(self.high + margin_mm)
+        return [int(v) for v in (hi[0], lo[0], hi[1], lo[1], hi[2], lo[2])]
+
+
+class GuardLog:
+    """Guard events between two reads (:meth:`take`), counted by kind into the safety layer's ``counts``
+    and logged once per kind (thread-safe: the watchdog and the SDK's report thread fire too).
+
+    Args:
+        counts: the :class:`tasks.safety.SafetyLayer` ``counts`` dict (the env's ``safety_counts()``).
+    """
+
+    def __init__(self, counts: dict):
+        for kind in GUARD_KINDS:
+            counts.setdefault(kind, 0)
+        self.counts = counts
+        self._events: list[str] = []
+        self._lock = threading.Lock()
+        self._logged: set[str] = set()
+
+    def fire(self, event: str, *, counted: bool = True, error: bool = False) -> str:
+        """Record ``event`` (``"<kind>[ detail]"``); ``counted=False`` for kinds the safety layer counts itself."""
+        kind = event.split(" ", 1)[0]
+        with self._lock:
+            self._events.append(event)
+            if counted:
+                self.counts[kind] = self.counts.get(kind, 0) + 1
+            first = kind not in self._logged
+            self._logged.add(kind)
+        if error:
+            log.error("xArm guard: %s", event)
+        elif first and counted:  # the safety layer logs its own kinds
+            log.warning("xArm guard: %s (further %s events are only counted)", event, kind)
+        return event
+
+    def take(self) -> list[str]:
+        """The events since the last call (oldest first), and forget them."""
+        with self._lock:
+            events, self._events = self._events, []
+        return events
+
+
+def connect_xarm(ip: str):
+    """A connected ``xarm.wrapper.XArmAPI`` (radians); one clear error when the SDK is missing or the arm is not there."""
+    try:
+        from xarm.wrapper import XArmAPI
+    except ImportError as err:
+        raise ImportError(f"the xArm env needs xarm-python-sdk: pip install -e '.[real]' -c constraints.txt ({err})") from err
+    api = XArmAPI(ip, is_radian=True, do_not_open=True)
+    try:
+        api.connect()
+    except Exception as err:  # the SDK raises a bare Exception
+        raise ConnectionError(f"cannot connect to the xArm at {ip} ({err}); check the cable, the ip and that the "
+                              "controller is on (or pass dry_run=True)") from err
+    return api
+
+
+def checked(result, name: str):
+    """An SDK result (``code`` or ``(code, value)``) -> value; ``RuntimeError`` naming a nonzero code."""
+    code, value = result if isinstance(result, tuple) else (result, None)
+    if code != 0:
+        raise RuntimeError(f"xArm {name} failed with API code {code} ({describe_code(code, controller=False)})")
+    return value
+
+
+class XArmLink:
+    """The guarded channel to the xArm controller: every servo and gripper command leaves through
+    :meth:`send`, which refuses unless the arm may move (connected, enabled, no latched fault or e-stop,
+    no controller error, mode 1 and state 0-2: R8, R9), re-checks that the target is inside the joint
+    table and within the per-step cap of the last one sent, and aborts on any nonzero API code.
+
+    Args:
+        api: an ``xarm.wrapper.XArmAPI`` or :class:`tasks.real.fakes.FakeXArmAPI`, connected.
+        safety: the :class:`tasks.safety.SafetyLayer` (its joint table and caps).
+        guards: the :class:`GuardLog`; workspace: the :class:`Workspace` :meth:`move` checks.
+        gripper: ``None`` (no gripper) or ``(open_pulse, closed_pulse)``.
+        enable_timeout_s: how long :meth:`set_mode` waits for the controller to report the mode.
+
+    Attributes:
+        fault: the event that ended the episode (None: none); ``estopped``, ``enabled``: latches;
+        sent: the last target sent float64 [8]; io: the lock every SDK call of the env holds;
+        on_send / on_abort: hooks (the watchdog's kick / disarm).
+    """
+
+    def __init__(self, api, *, safety, guards: GuardLog, workspace: Workspace, gripper: tuple[int, int] | None,
+                 enable_timeout_s: float = 2.0):
+        self.api, self.safety, self.guards, self.workspace, self.gripper = api, safety, guards, workspace, gripper
+        self.enable_timeout_s = float(enable_timeout_s)
+        self.io = threading.RLock()
+        self.fault: str | None = None
+        self.estopped = self.enabled = False
+        self.sent: np.ndarray | None = None
+        self.sent_grip = 0.0
+        self.on_send = self.on_abort = None
+
+    def configure(self, boundary: list[int], max_joint_speed: float, collision_sensitivity: int) -> None:
+        """Reduced mode (the TCP boundary and joint speed, then on), collision sensitivity, gripper, error callback."""
+        api = self.api
+        calls = [("set_reduced_tcp_boundary", lambda: api.set_reduced_tcp_boundary(boundary)),
+                 ("set_reduced_max_joint_speed", lambda: api.set_reduced_max_joint_speed(max_joint_speed, is_radian=True)),
+                 ("set_reduced_mode", lambda: api.set_reduced_mode(True)),
+                 ("set_collision_sensitivity", lambda: api.set_collision_sensitivity(collision_sensitivity))]
+        if self.gripper is not None:
+            calls += [("set_gripper_mode", lambda: api.set_gripper_mode(0)), ("set_gripper_enable", lambda: api.set_gripper_enable(True))]
+        with self.io:
+            for name, call in calls:
+                checked(call(), name)
+            api.register_error_warn_changed_callback(self.on_error_warn)
+
+    def set_mode(self, mode: int) -> None:
+        """Clear errors, enable motion, ``set_mode(mode)``, ``set_state(0)``, and wait until the controller reports
+        them; ``RuntimeError`` naming what it reports instead (an E-stop still pressed keeps its error)."""
+        api = self.api
+        with self.io:
+            if not api.connected:
+                raise ConnectionError("lost the connection to the xArm; reconnect and rebuild the env")
+            for name, call in (("clean_error", api.clean_error), ("clean_warn", api.clean_warn),
+                               ("motion_enable", lambda: api.motion_enable(enable=True)),
+                               ("set_mode", lambda: api.set_mode(mode)), ("set_state", lambda: api.set_state(0))):
+                checked(call(), name)
+            deadline = time.monotonic() + self.enable_timeout_s
+            while not (api.mode == mode and api.state in READY_STATES and not api.error_code):
+                if time.monotonic() > deadline:
+                    code = api.error_code
+                    why = f"error {code} ({describe_code(code, controller=True)})" if code else f"mode {api.mode}, state {api.state}"
+                    raise RuntimeError(f"the xArm did not become ready in mode {mode} ({why}); clear the cause (release "
+                                       "the E-stop, free the arm) and call enable() again")
+                time.sleep(0.01)
+            self.fault, self.estopped = None, False
+
+    def refusal(self) -> str | None:
+        """Why a servo command may not be sent now, as a guard event (None: it may)."""
+        api = self.api
+        if not api.connected:
+            return "disconnected"
+        if self.fault or self.estopped or not self.enabled:
+            return "motion_refused"
+        if api.error_code:
+            return f"sdk_error {api.error_code}"
+        mode, state = api.mode, api.state
+        return None if mode == 1 and state in READY_STATES else f"not_ready mode={mode} state={state}"
+
+    def abort(self, event: str) -> None:
+        """Record a guard that ends the episode; no motion from now until the next enable."""
+        if event == "motion_refused":
+            self.guards.fire(event)
+            return
+        self.guards.fire(event, error=True)
+        if self.fault is None:
+            self.fault = event
+            log.error("xArm: %s; the episode ends, no motion until reset() / enable()", event)
+        self.safety.episode_flagged = True
+        if self.on_abort is not None:
+            self.on_abort()
+
+    def move(self, delta, target: np.ndarray) -> np.ndarray | None:
+        """The full command path of a delta action from ``target``: safety layer (reject / cap / clip), the cap
+        from the last sent target, the workspace, :meth:`send`. Returns the new target, or None (held)."""
+        safety, before = self.safety, dict(self.safety.counts)
+        new, report = safety.apply(delta, target)
+        if report.rejected:
+            return self.hold_for("nan_action" if safety.counts["nonfinite"] > before["nonfinite"] else "bad_action",
+                                 counted=False)
+        for kind in ("delta_clipped", "limit_clipped"):
+            if getattr(report, kind):
+                self.guards.fire(kind, counted=False)
+        new = np.clip(new, self.sent - safety.cap, self.sent + safety.cap)  # a start inside the margin
+        if not self.workspace.allows(new[:7], self.sent[:7]):
+            safety.episode_flagged = True
+            return self.hold_for("workspace")
+        return new if self.send(new) else None
+
+    def hold(self) -> bool:
+        """Re-send the last target sent (no motion); False when motion is not allowed now."""
+        with self.io:
+            return self.sent is not None and self.refusal() is None and self.send(self.sent)
+
+    def hold_for(self, *events: str, counted: bool = True) -> None:
+        """Record ``events`` and hold."""
+        for event in events:
+            self.guards.fire(event, counted=counted)
+        self.hold()
+
+    def send(self, q8: np.ndarray, *, rebase: bool = False) -> bool:
+        """Command joints ``q8[:7]`` (and the gripper ``q8[7]`` when it changed); ``rebase``: a measured pose
+        (the first command after an enable) is exempt from the cap check. False when refused or failed."""
+        with self.io:
+            why = self.refusal()
+            if why is not None:
+                self.abort(why)
+                return False
+            limits = self.safety.joint_limits
+            if not rebase and ((q8[:7] < limits[:, 0]).any() or (q8[:7] > limits[:, 1]).any()
+                               or (np.abs(q8 - self.sent) > self.safety.cap * (1 + 1e-6) + 1e-12).any()):
+                raise RuntimeError(f"xArm env bug: target {q8.tolist()} escaped the safety layer (last {self.sent.tolist()})")
+            code = self.api.set_servo_angle_j(q8[:7].tolist(), is_radian=True)
+            if code != 0:
+                self.abort("disconnected" if code == -1 else f"sdk_error api={code}")
+                return False
+            self.sent = np.array(q8, dtype=np.float64)
+            if self.gripper is not None and abs(q8[7] - self.sent_grip) > 1e-3 and not self.grip_to(q8[7]):
+                return False
+            if self.on_send is not None:
+                self.on_send()
+            return True
+
+    def grip_to(self, g: float) -> bool:
+        """Command the gripper to ``g`` (0 open .. 1 closed)."""
+        opened, closed = self.gripper
+        code = self.api.set_gripper_position(int(round(opened + g * (closed - opened))), wait=False)
+        if code != 0:
+            self.abort("disconnected" if code == -1 else f"sdk_error api={code}")
+            return False
+        self.sent_grip = float(g)
+        return True
+
+    def measure(self) -> np.ndarray | None:
+        """Measured joints (rad) and gripper (0..1; the last command without a gripper reading), float32 [8]; None
+        when the SDK cannot read them (aborted)."""
+        with self.io:
+            code, q = self.api.get_servo_angle(is_radian=True)
+            if code != 0 or q is None or len(q) < 7:
+                self.abort("disconnected" if code == -1 else f"sdk_error api={code}")
+                return None
+            grip = self.sent_grip
+            if self.gripper is not None:
+                code, pulse = self.api.get_gripper_position()
+                if code == 0 and pulse is not None:
+                    grip = (self.gripper[0] - pulse) / (self.gripper[0] - self.gripper[1])
+        return np.append(np.asarray(q[:7], dtype=np.float64), min(max(grip, 0.0), 1.0)).astype(np.float32)
+
+    def rebase(self) -> np.ndarray:
+        """Command the measured pose as is (the first command after an enable: exempt from the cap) and enable;
+        returns it, float64 [8] (the new target)."""
+        with self.io:
+            state = self.measure()
+            if state is None:
+                raise RuntimeError(f"cannot read the xArm's joints ({self.fault})")
+            target = state.astype(np.float64)
+            self.sent, self.sent_grip, self.enabled = target.copy(), float(target[7]), True
+            if not self.send(target, rebase=True):
+                self.enabled = False
+                raise RuntimeError(f"the xArm refused the measured pose as its first target ({self.fault})")
+            return target
+
+    def check(self, teaching: bool = False) -> None:
+        """After a step: abort on what the controller reports now (an error, a lost link, a mode or state change)."""
+        if self.fault is None and not self.estopped:
+            why = self.refusal()
+            if why is not None and why != "motion_refused" and not (teaching and why.startswith("not_ready")):
+                self.abort(why)
+
+    def teach_gripper(self, action) -> None:
+        """Manual mode: the gripper follows ``action[7]`` (capped); the joints are the operator's."""
+        a = np.asarray(action, dtype=np.float64).reshape(-1) if np.size(action) == 8 else None
+        if a is not None and np.isfinite(a[7]) and self.gripper is not None and self.api.connected and not self.fault:
+            cap = self.safety.gripper_max_delta
+            self.grip_to(min(max(self.sent_grip + float(np.clip(a[7], -cap, cap)), 0.0), 1.0))
+
+    def estop(self) -> None:
+        """``emergency_stop()`` at once (not under :attr:`io`: a stalled call must not delay it), then latch."""
+        self.estopped, self.enabled = True, False  # first: the watchdog and the loop refuse from here on
+        self.api.emergency_stop()
+        self.safety.episode_flagged = True
+        self.guards.fire("estop", error=True)
+        if self.on_abort is not None:
+            self.on_abort()
+
+    def on_error_warn(self, data: dict) -> None:
+        """The SDK's report thread: a controller error aborts at once."""
+        code = int(data.get("error_code") or 0)
+        if code:
+            log.error("xArm controller error %d: %s", code, describe_code(code, controller=True))
+            self.abort(f"sdk_error {code}")
+        elif data.get("warn_code"):
+            log.warning("xArm controller warning %s", data["warn_code"])
