@@ -159,7 +159,8 @@ def export_lerobot(src, out, *, vcodec: str = "libx264", crf: int = 18, gop: int
             for name, (key, dtype) in _NEXT.items():
                 if K.next_key(key) in ep.keys(True, True):
                     v = ep[K.next_key(key)].reshape(L - 1, 1)
-                    cols[name] = torch.cat([v, v[-1:]]).numpy().astype(dtype)
+                    pad = torch.zeros_like(v[-1:]) if name == "next.reward" else v[-1:]  # the return stays the episode's
+                    cols[name] = torch.cat([v, pad]).numpy().astype(dtype)
             cols.update(timestamp=(np.arange(L) / fps).astype(np.float32)[:, None], frame_index=np.arange(L)[:, None],
                         episode_index=np.full((L, 1), i), index=np.arange(frames, frames + L)[:, None],
                         task_index=np.zeros((L, 1), np.int64))
@@ -312,7 +313,8 @@ def _episode(av, pa, ep, row: dict, info: dict, src: Path, keys: tuple[str, str]
         frames[cam] = torch.from_numpy(np.stack([crop_frame(im, image_size, crop) for im in images]))
     extra = {}
     if "next.reward" in ep.column_names:
-        extra["reward"] = torch.from_numpy(col("next.reward")[:-1, 0].astype(np.float32))
+        r = col("next.reward")[:, 0].astype(np.float32)  # the last frame's (sparse success) reward: the last transition's
+        extra["reward"] = torch.from_numpy(np.append(r[:-2], r[-2] + r[-1]))
     if "next.success" in ep.column_names:                       # the last frame's flag belongs to the last transition
         s = col("next.success")[:, 0].astype(bool)
         extra["success"] = torch.from_numpy(np.append(s[:-2], s[-2] | s[-1]))

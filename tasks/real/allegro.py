@@ -177,6 +177,8 @@ class AllegroReal(Variations):
         Raises:
             HandFault: the hand still reports its fault; RuntimeError: home not reached in time.
         """
+        if self.driver.fault == "estop":  # latched, as the xArm's: only an explicit enable() clears it
+            raise HandFault("estop", "the e-stop is latched: check the hand, then call enable() before reset()")
         if self.driver.fault is not None:
             self.driver.reset()
         home = self.safety.clip_target(HAND_HOME)
@@ -270,8 +272,12 @@ class AllegroReal(Variations):
         return True
 
     def estop(self) -> None:
-        """Stop now: zero torque, the episode ends, commands are refused until the next reset."""
+        """Stop now: zero torque, the episode ends, commands are refused until :meth:`enable` (latched)."""
         self.driver.stop("estop", "e-stop requested")
+
+    def enable(self) -> None:
+        """The explicit re-enable after :meth:`estop` (the hand must answer healthy); then :meth:`reset`."""
+        self.driver.reset()
 
     def _apply(self, action) -> None:
         before = dict(self.safety.counts)

@@ -2,10 +2,9 @@
 :class:`FakeXArmAPI` (``xarm.wrapper.XArmAPI`` of xarm-python-sdk 1.18) and :class:`FakeRealSense`
 (the ``pyrealsense2`` module; it lives in :mod:`tasks.real.realsense_fake`).
 
-Each fake keeps the vendor's names, argument names and return conventions (the tests check them
-against the installed packages with ``inspect.signature`` / the pybind docstrings), records every
-call, and can inject the faults a real robot has: latency and one-off stalls (xArm-Python-SDK#154),
-controller error codes, a lost connection, a camera that stalls, repeats frames or is unplugged.
+Each fake keeps the vendor's names, argument names and return conventions (checked against the
+installed packages by the tests), records every call, and injects a real robot's faults: latency and
+stalls (xArm-Python-SDK#154), controller errors, a lost link, a camera that stalls, repeats or unplugs.
 
 Example:
     >>> api = FakeXArmAPI(is_radian=True)
@@ -105,21 +104,16 @@ class FakeXArmAPI:
         self._port, self._default_is_radian, self.serial = port, bool(is_radian), serial
         self.calls: list[Call] = []
         self.latency_s, self.refuse_connect = float(latency_s), False
-        self._stalls: dict[str | None, float] = {}
-        self._fails: dict[str, int] = {}
-        self._lock = threading.RLock()
-        self._connected = False
+        self._stalls, self._fails = {}, {}  # method (None: any) -> one-off stall s / forced API codes left
+        self._lock, self._connected = threading.RLock(), False
         self._q = np.array(HOME if q0 is None else q0, dtype=np.float64)
         self._target = self._q.copy()
-        self._tau, self._max_speed = float(tau_s), float(max_speed)
-        self._check_joint_limit = bool(check_joint_limit)
-        self._mode = self._pending_mode = 0
-        self._state, self._enabled = 4, False
-        self._error = self._warn = 0
-        self._error_latched = False
-        self._callbacks: list = []
-        self._boundary: list[int] | None = None
-        self._reduced, self._reduced_speed, self._collision = False, None, 3
+        self._tau, self._max_speed, self._check_joint_limit = float(tau_s), float(max_speed), bool(check_joint_limit)
+        self._mode = self._pending_mode = self._error = self._warn = 0
+        self._state, self._enabled, self._error_latched = 4, False, False
+        self._callbacks, self._boundary = [], None  # error/warn callbacks; the reduced-mode TCP boundary (mm)
+        self._reduced, self._reduced_speed, self._collision, self._fence = False, None, 3, False
+        self._tcp_offset = [0.0] * 6  # [x, y, z] mm, [roll, pitch, yaw] (the SDK's tcp_offset)
         self._grip, self.gripper_target, self._grip_enabled = 850.0, 850.0, False
         self._t = time.monotonic()
         self.kinematics = None  # ArmKinematics, built on first use (get_position, the reduced-mode boundary)
@@ -331,7 +325,7 @@ class FakeXArmAPI:
             return HAS_ERROR
         if not self._enabled or self._state not in (0, 1, 2):
             return STATE_NOT_READY
-        if self._reduced and self._boundary is not None:
+        if (self._reduced or self._fence) and self._boundary is not None:
             x_max, x_min, y_max, y_min, z_max, z_min = self._boundary
             x, y, z = self._kin().tcp_mm(q)
             if not (x_min <= x <= x_max and y_min <= y <= y_max and z_min <= z <= z_max):
@@ -356,6 +350,16 @@ class FakeXArmAPI:
     @_sdk()
     def set_reduced_mode(self, on):
         self._reduced = bool(on)
+        return 0
+
+    @_sdk()
+    def set_fence_mode(self, on):
+        self._fence = bool(on)
+        return 0
+
+    @_sdk()
+    def set_tcp_offset(self, offset, is_radian=None, wait=True, **kwargs):
+        self._tcp_offset = [float(v) for v in offset]
         return 0
 
     @_sdk()

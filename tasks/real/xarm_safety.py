@@ -4,8 +4,8 @@ the guarded channel every command to the controller leaves through.
 
 Facts (``../shared/reference/safety.md`` 4.1, xarm-python-sdk 1.18): an xArm7's serial starts with
 ``"XS"`` (the SDK's ``axis_map = {5: 'F', 6: 'I', 7: 'S'}``); ``sn[2:6]`` in [1305, 8500) selects the
-``X4_1305`` joint table (``XArm._is_out_of_joint_range``); the controller's reduced-mode TCP
-boundary is ``[x_max, x_min, y_max, y_min, z_max, z_min]`` in mm.
+``X4_1305`` joint table (``XArm._is_out_of_joint_range``); the controller's TCP boundary is
+``[x_max, x_min, y_max, y_min, z_max, z_min]`` mm, set on with reduced and fence mode.
 
 Example:
     >>> table_for_serial("XS130512345678"), table_for_serial("XS120012345678")
@@ -32,15 +32,13 @@ READY_STATES = (0, 1, 2)  # xArm states in which servo targets are executed (3: 
 CONTROLLER_ERRORS = {
     1: "emergency stop button pushed", 2: "emergency IO triggered", 3: "three-state switch released",
     22: "self-collision", 23: "joint angle exceeds limit", 24: "speed exceeds limit",
-    30: "feedback speed exceeds limit", 31: "collision caused abnormal current", 35: "safety boundary limit",
-}
+    30: "feedback speed exceeds limit", 31: "collision caused abnormal current", 35: "safety boundary limit"}
 #: API return codes of motion calls (``xarm.x3.code.APIState``); any nonzero code aborts
 API_CODES = {
     -1: "not connected", -2: "not ready (motion not enabled or state not set)", -3: "API exception",
     -7: "joint limit", -8: "out of range (SDK joint-limit check)", -9: "emergency stop",
     1: "the controller has an uncleared error", 2: "the controller has an uncleared warning",
-    3: "reply timeout", 9: "state not ready", 10: "invalid result", 12: "parameter error",
-}
+    3: "reply timeout", 9: "state not ready", 10: "invalid result", 12: "parameter error"}
 #: guard kinds the xArm env adds to the safety layer's counts (events are "<kind>[ detail]")
 GUARD_KINDS = ("stall", "stale_frame", "repeated_frame", "watchdog_hold", "workspace", "sdk_error", "disconnected",
                "not_ready", "estop", "camera_error", "motion_refused")
@@ -215,12 +213,14 @@ class XArmLink:
         self.sent_grip = 0.0
         self.on_send = self.on_abort = None
 
-    def configure(self, boundary: list[int], max_joint_speed: float, collision_sensitivity: int) -> None:
-        """Reduced mode (the TCP boundary and joint speed, then on), collision sensitivity, gripper, error callback."""
+    def configure(self, boundary: list[int], max_joint_speed: float, collision_sensitivity: int, tcp_mm=172.0) -> None:
+        """TCP offset (the boundary is checked at it), reduced mode (boundary, joint speed, on), fence mode (the
+        boundary's switch), collision sensitivity, gripper, error callback."""
         api = self.api
-        calls = [("set_reduced_tcp_boundary", lambda: api.set_reduced_tcp_boundary(boundary)),
+        calls = [("set_tcp_offset", lambda: api.set_tcp_offset([0, 0, tcp_mm, 0, 0, 0], is_radian=True)),
+                 ("set_reduced_tcp_boundary", lambda: api.set_reduced_tcp_boundary(boundary)),
                  ("set_reduced_max_joint_speed", lambda: api.set_reduced_max_joint_speed(max_joint_speed, is_radian=True)),
-                 ("set_reduced_mode", lambda: api.set_reduced_mode(True)),
+                 ("set_reduced_mode", lambda: api.set_reduced_mode(True)), ("set_fence_mode", lambda: api.set_fence_mode(True)),
                  ("set_collision_sensitivity", lambda: api.set_collision_sensitivity(collision_sensitivity))]
         if self.gripper is not None:
             calls += [("set_gripper_mode", lambda: api.set_gripper_mode(0)), ("set_gripper_enable", lambda: api.set_gripper_enable(True))]
@@ -255,10 +255,10 @@ class XArmLink:
         api = self.api
         if not api.connected:
             return "disconnected"
+        if api.error_code:  # before the latch: in manual (teaching) mode motion is refused, errors still end it
+            return f"sdk_error {api.error_code}"
         if self.fault or self.estopped or not self.enabled:
             return "motion_refused"
-        if api.error_code:
-            return f"sdk_error {api.error_code}"
         mode, state = api.mode, api.state
         return None if mode == 1 and state in READY_STATES else f"not_ready mode={mode} state={state}"
 
@@ -312,7 +312,7 @@ class XArmLink:
                 self.abort(why)
                 return False
             limits = self.safety.joint_limits
-            if not rebase and ((q8[:7] < limits[:, 0]).any() or (q8[:7] > limits[:, 1]).any()
+            if not np.isfinite(q8).all() or not rebase and ((q8[:7] < limits[:, 0]).any() or (q8[:7] > limits[:, 1]).any()
                                or (np.abs(q8 - self.sent) > self.safety.cap * (1 + 1e-6) + 1e-12).any()):
                 raise RuntimeError(f"xArm env bug: target {q8.tolist()} escaped the safety layer (last {self.sent.tolist()})")
             code = self.api.set_servo_angle_j(q8[:7].tolist(), is_radian=True)
@@ -375,7 +375,8 @@ class XArmLink:
     def teach_gripper(self, action) -> None:
         """Manual mode: the gripper follows ``action[7]`` (capped); the joints are the operator's."""
         a = np.asarray(action, dtype=np.float64).reshape(-1) if np.size(action) == 8 else None
-        if a is not None and np.isfinite(a[7]) and self.gripper is not None and self.api.connected and not self.fault:
+        if (a is not None and np.isfinite(a[7]) and self.gripper is not None and self.api.connected
+                and self.fault is None and not self.estopped and not self.api.error_code):
             cap = self.safety.gripper_max_delta
             self.grip_to(min(max(self.sent_grip + float(np.clip(a[7], -cap, cap)), 0.0), 1.0))
 

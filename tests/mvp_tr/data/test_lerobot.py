@@ -133,7 +133,7 @@ def _duration(path: Path) -> float:
 
 
 def write_v3(root: Path, lengths=(6, 9, 5), fps: int = 30, cut: tuple[int, int] | None = None, stated: bool = False,
-             tasks=("push the cube", "push the cube", "open the drawer")) -> dict:
+             tasks=("push the cube", "push the cube", "open the drawer"), reward: bool = False) -> dict:
     """A LeRobot v3 dataset laid out as lerobot writes it (30 fps, per-episode mp4s concatenated, pandas tasks).
 
     ``cut=(e, k)`` drops the last k frames of episode e's video; its to_timestamp then says so, or with
@@ -157,7 +157,8 @@ def write_v3(root: Path, lengths=(6, 9, 5), fps: int = 30, cut: tuple[int, int] 
                               "timestamp": pa.array(np.arange(L, dtype=np.float32) / fps),
                               "frame_index": pa.array(np.arange(L)), "episode_index": pa.array([e] * L),
                               "index": pa.array(np.arange(n, n + L)),
-                              "task_index": pa.array([names.index(tasks[e])] * L)}))
+                              "task_index": pa.array([names.index(tasks[e])] * L),
+                              **({"next.reward": pa.array(np.eye(L, dtype=np.float32)[-1])} if reward else {})}))
         d = L / fps if stated else _duration(part)
         rows.append({"episode_index": e, "tasks": [tasks[e]], "length": L, "data/chunk_index": 0, "data/file_index": 0,
                      "dataset_from_index": n, "dataset_to_index": n + L,
@@ -183,7 +184,8 @@ def write_v3(root: Path, lengths=(6, 9, 5), fps: int = 30, cut: tuple[int, int] 
                 "observation.images.front": {"dtype": "video", "shape": [48, 48, 3],
                                              "names": ["height", "width", "channels"], "info": {"video.fps": fps}},
                 "timestamp": scalar("float32"), "frame_index": scalar("int64"), "episode_index": scalar("int64"),
-                "index": scalar("int64"), "task_index": scalar("int64")}
+                "index": scalar("int64"), "task_index": scalar("int64"),
+                **({"next.reward": scalar("float32")} if reward else {})}
     info = {"codebase_version": "v3.0", "robot_type": "so100", "total_episodes": len(lengths), "total_frames": n,
             "total_tasks": len(names), "chunks_size": 1000, "data_files_size_in_mb": 100,
             "video_files_size_in_mb": 200, "fps": fps, "splits": {"train": f"0:{len(lengths)}"},
@@ -264,3 +266,12 @@ def test_export_refuses_a_folder_in_use_and_writes_nothing_on_failure(tmp_path, 
     with pytest.raises(RuntimeError, match="disk full"):
         export_lerobot(src.root, tmp_path / "lr", progress=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["busy", "ours"]   # no partial dataset left behind
+
+
+def test_a_sparse_reward_on_the_last_frame_stays_with_the_last_transition(tmp_path):
+    write_v3(tmp_path / "v3", lengths=(6, 9), tasks=("push the cube", "push the cube"), reward=True)
+    import_lerobot(tmp_path / "v3", tmp_path / "ours", progress=False)
+    ds = EpisodeDataset(tmp_path / "ours")
+    for pos in range(len(ds)):
+        r = ds.episode(pos)["next", "reward"].reshape(-1)
+        assert float(r.sum()) == 1.0 and float(r[-1]) == 1.0  # the episode's return is kept

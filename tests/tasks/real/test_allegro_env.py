@@ -217,3 +217,15 @@ def test_bad_input_is_one_clear_error_before_the_hand_moves(rig):
     with pytest.raises(ValueError, match="unknown option"):
         make_allegro_env(dry_run=True, cameras=(), gripper_max_delta=0.2)
     assert not hand.torque_frames  # nothing was ever sent
+
+
+def test_the_estop_latches_until_an_explicit_enable(rig):
+    hand, driver = rig
+    core = AllegroReal(AllegroConfig(cameras=(), **FAST), driver=driver)
+    core.reset()
+    core.estop()
+    with pytest.raises(HandFault, match="latched"):
+        core.reset()  # a new trial does not clear the e-stop silently
+    assert driver.fault == "estop"
+    core.enable()
+    assert core.reset()["state"].shape == (16,) and driver.fault is None

@@ -120,6 +120,11 @@ def test_r5_setup_configures_the_controllers_reduced_mode_before_anything_moves(
     speed = next(c for c in api.calls if c.name == "set_reduced_max_joint_speed")
     assert speed.args == (0.8,) and speed.kwargs == {"is_radian": True}
     assert "set_servo_angle_j" not in names and "motion_enable" not in names
+    # the controller checks its boundary at its own TCP offset: ours (the gripper's 172 mm) is set before it,
+    # and fence mode (the safety-boundary switch) is on with reduced mode
+    tcp = next(c for c in api.calls if c.name == "set_tcp_offset")
+    assert tcp.args[0] == [0, 0, 172.0, 0, 0, 0] and names.index("set_tcp_offset") < names.index("set_reduced_tcp_boundary")
+    assert next(c for c in api.calls if c.name == "set_fence_mode").args == (True,)
 
 
 def test_r5_the_controller_boundary_is_the_backstop(xarm_core):
@@ -408,6 +413,33 @@ def test_teaching_commands_nothing_and_records_the_measured_change(xarm_core):
     core.set_teaching(False)  # servo mode again from where the operator left the arm: no jump
     assert api.mode == 1 and np.allclose(api.commands()[n0], held, atol=1e-5)
     assert not core.step(np.zeros(8))[2]
+
+
+def test_teaching_after_an_estop_moves_nothing_not_even_the_gripper(xarm_core):
+    api = _fake()
+    core = xarm_core(api)
+    core.reset()
+    core.set_teaching(True)
+    core.estop()
+    t_stop = next(c.t for c in api.calls if c.name == "emergency_stop")
+    action = np.zeros(8)
+    action[7] = 0.25
+    core.step(action)
+    assert not [c for c in api.calls if c.t >= t_stop and c.name in ("set_gripper_position", "set_servo_angle_j")]
+
+
+def test_teaching_a_controller_error_still_ends_the_episode(xarm_core):
+    api = _fake()
+    core = xarm_core(api)
+    core.reset()
+    core.set_teaching(True)
+    api.inject_error(31, notify=False)  # no callback: only the per-step poll can see it
+    n = len([c for c in api.calls if c.name == "set_gripper_position"])
+    action = np.zeros(8)
+    action[7] = 0.25
+    _, _, terminated, _, info = core.step(action)
+    assert terminated and "sdk_error 31" in info["guards"]
+    assert len([c for c in api.calls if c.name == "set_gripper_position"]) == n  # the gripper did not follow
 
 
 def test_command_joints_goes_through_the_same_guards(xarm_core):
