@@ -25,6 +25,7 @@ Hydra run dir (``hydra.run.dir=...``) and prints that dir as its last line.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import hydra
@@ -102,5 +103,16 @@ def main(cfg: DictConfig) -> None:
     print(run_dir)
 
 
+def refuse_data_key(argv) -> None:
+    """``data=<folder>`` means ``dataset=<folder>`` here; ``data`` is ``recipes.pretrain``'s config group, and
+    Hydra's own message ("Could not override 'data'") would not say so."""
+    bad = [a for a in argv if a.split("=", 1)[0].lstrip("+~") == "data"]
+    if bad:
+        print(f"error: {bad[0]}: recipes.compare trains on a recorded or imported dataset with dataset=<folder> "
+              "(data= is recipes.pretrain's config group: hoi, ego, folder, sim)", file=sys.stderr)
+        sys.exit(2)
+
+
 if __name__ == "__main__":
+    refuse_data_key(sys.argv[1:])
     main()

@@ -93,3 +93,14 @@ def test_the_studies_refuse_a_dataset():
     with pytest.raises(UserError, match="only recipes.compare takes it"):
         compare_kwargs(c)
     assert compare_kwargs(_config()[0])["task"] == "reach_block"  # without one, compare is as before
+
+
+def test_data_key_says_to_use_dataset(capsys):
+    from recipes.compare import refuse_data_key
+
+    refuse_data_key(["task=reach_block", "seed=1"])  # nothing to refuse
+    with pytest.raises(SystemExit) as stop:
+        refuse_data_key(["data=/data/mvp/pick_cube"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: data=/data/mvp/pick_cube") and "dataset=<folder>" in err[0]
