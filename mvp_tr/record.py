@@ -171,11 +171,17 @@ def record_demos(env, teleop, root: str | os.PathLike, episodes: int, *, max_ste
     max_steps = int(max_steps or env.max_steps)
     nominal = round(1.0 / dt, 6)
     pace = _Pacer(None if getattr(core, "loop", None) is not None else dt)   # a real core paces its own steps
-    meta = {"fps": nominal if nominal != int(nominal) else int(nominal), "source": "teleoperation", **(meta or {})}
+    cams = sorted(getattr(core.config, "cameras", ()) or ())  # checked against a dataset already there, up front
+    meta = {"fps": nominal if nominal != int(nominal) else int(nominal), "source": "teleoperation",
+            **({"cameras": cams, "image_size": core.config.image_size} if cams else {}), **(meta or {})}
+    try:
+        writer = EpisodeWriter(root, meta=meta, fsync=True)
+    except ValueError as err:  # another dataset in that folder (other cameras, size, task, fps)
+        raise UserError(f"{err} (out=<another folder>)") from None
     device, kept = teleop.device, 0
     device.start()
     try:
-        with EpisodeWriter(root, meta=meta, fsync=True) as writer, \
+        with writer, \
                 tqdm(total=episodes, disable=not progress, unit="ep", desc=f"record {root.name}") as bar:
             idle = _Pacer(dt)
             idle_since = time.monotonic()

@@ -184,3 +184,12 @@ def test_hand_keypoints_drive_the_simulated_allegro(tmp_path):
         assert flex[[1, 2, 5, 6, 9, 10]].min() > 0.05                 # the fingers curl as the streamed hand does
     finally:
         env.close()
+
+
+def test_a_folder_of_another_dataset_is_one_error_before_recording(env, tmp_path):
+    with EpisodeWriter(tmp_path, meta={"fps": 10, "cameras": ["wrist"], "image_size": 64}):
+        pass  # a dataset at 64 px; the env records at 32
+    device = keys(["\n", "w", "\n"])
+    with pytest.raises(UserError, match=r"image_size=64, not 32.*out=<another folder>"):
+        record_demos(env, make_teleop(env.core, device), tmp_path, 1, progress=False, **LOOSE)
+    assert len(EpisodeDataset(tmp_path)) == 0
