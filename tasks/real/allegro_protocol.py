@@ -105,15 +105,11 @@ def torque_to_pwm(torque, limits: np.ndarray, tau_to_pwm: float = 1200.0) -> np.
 
 
 def allegro_limits(margin: float = 0.02, max_delta: float = 0.1) -> JointSafetyLayer:
-    """The shared safety layer on the Allegro joint limits minus ``margin``: the simulated hand's
-    bounds (:meth:`tasks.sim.hand.HandSim.make_safety`, from the embedded MJCF's ranges)."""
-    import mujoco
+    """The shared safety layer on the Allegro joint limits minus ``margin``: the simulated hand's bounds
+    (:func:`tasks.sim.hand.hand_safety`)."""
+    from tasks.sim.hand import hand_safety
 
-    from tasks.sim.hand import HAND_XML, hand_joint_limits
-
-    limits = hand_joint_limits(mujoco.MjModel.from_xml_path(str(HAND_XML)))
-    return JointSafetyLayer(lower=limits[:, 0] + margin, upper=limits[:, 1] - margin, cap=max_delta,
-                            label=f"the Allegro joint limits minus {margin} rad")
+    return hand_safety(margin, max_delta)
 
 
 class HandFault(RuntimeError):

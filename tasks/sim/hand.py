@@ -27,7 +27,7 @@ from tasks.robots import ROBOTS_DIR, empty_prefix_quiet
 from tasks.safety import JointSafetyLayer
 from tasks.sim.core import SimConfig, SimTask
 
-__all__ = ["HandConfig", "HandSim", "FINGERS", "HAND_JOINTS", "HAND_HOME", "PALM_TOP", "build_hand_scene",
+__all__ = ["HandConfig", "HandSim", "FINGERS", "HAND_JOINTS", "HAND_HOME", "PALM_TOP", "build_hand_scene", "hand_safety",
            "find_menagerie_hand_xml", "hand_joint_limits"]
 
 HAND_XML = ROBOTS_DIR / "allegro.xml"
@@ -139,11 +139,7 @@ class HandSim(SimTask):
         return find_menagerie_hand_xml(path)
 
     def make_safety(self) -> JointSafetyLayer:
-        m = self.config.joint_margin
-        # the limits are known before the model is compiled: read them from the embedded MJCF once
-        limits = _embedded_limits()
-        return JointSafetyLayer(lower=limits[:, 0] + m, upper=limits[:, 1] - m, cap=self.config.max_delta,
-                                label=f"the Allegro joint limits minus {m} rad")
+        return hand_safety(self.config.joint_margin, self.config.max_delta)
 
     def build_spec(self) -> mujoco.MjSpec:
         return build_hand_scene(self.config.robot, self.config.menagerie_path)
@@ -202,6 +198,14 @@ def _actuator_of(model: mujoco.MjModel, joint: str) -> int:
 
 
 _LIMITS: np.ndarray | None = None
+
+
+def hand_safety(margin: float = 0.02, max_delta: float = 0.1) -> JointSafetyLayer:
+    """The shared safety layer on the embedded Allegro MJCF's joint limits minus ``margin`` (rad), capped at
+    ``max_delta`` rad per step: the simulated hand's and the real driver's (``tasks.real.allegro``) bounds."""
+    limits = _embedded_limits()  # known before any model is compiled: read from the embedded MJCF once
+    return JointSafetyLayer(lower=limits[:, 0] + margin, upper=limits[:, 1] - margin, cap=max_delta,
+                            label=f"the Allegro joint limits minus {margin} rad")
 
 
 def _embedded_limits() -> np.ndarray:
