@@ -88,6 +88,12 @@ def test_cli_error_is_one_line(tmp_path):
     assert out.returncode == 2, (out.stdout[-2000:], out.stderr[-2000:])
     err = out.stderr.strip().splitlines()
     assert err == [err[-1]] and err[-1].startswith("error: unknown task 'reach_blok'"), err[-5:]
+    assert not (tmp_path / "run").exists()  # nothing written: Hydra's own run dir is removed too
+    kept = tmp_path / "resumed"
+    kept.mkdir()
+    (kept / "results.json").write_text("{}")
+    out = _compare("task=reach_blok", f"data_root={tmp_path}", f"hydra.run.dir={kept}", cwd=ROOT)
+    assert out.returncode == 2 and (kept / "results.json").read_text() == "{}"  # a dir with work in it stays
 
 
 def test_only_user_mistakes_become_one_line(capsys):
