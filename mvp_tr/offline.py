@@ -40,7 +40,7 @@ from mvp_tr.offline_report import plot_offline, write_offline_report
 from mvp_tr.pipeline import preflight, resolve_encoders, train_contender
 from mvp_tr.policy import PAPER_HIDDEN
 from mvp_tr.report import write_results
-from mvp_tr.stats import _resampled_means
+from mvp_tr.stats import resampled_means
 from mvp_tr.study import Cell
 
 __all__ = ["STD_FLOOR", "EpisodeSubset", "split_episodes", "check_offline", "predict_actions", "episode_errors",
@@ -216,7 +216,7 @@ def _interval(*values, draws: int, seed: int) -> list[float] | None:
     ``values[0] - values[1]``, the same episodes drawn for both); None below 2 episodes."""
     if len(values[0]) < 2:
         return None
-    means = _resampled_means([np.asarray(v, dtype=np.float64)[None] for v in values], draws, seed)
+    means = resampled_means([np.asarray(v, dtype=np.float64)[None] for v in values], draws, seed)
     return [float(v) for v in np.quantile(means[0] - (means[1] if len(values) > 1 else 0), [0.025, 0.975])]
 
 

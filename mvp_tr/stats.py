@@ -18,7 +18,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["wilson_interval", "success_summary", "mcnemar_exact", "cluster_bootstrap", "paired_difference"]
+__all__ = ["wilson_interval", "success_summary", "mcnemar_exact", "cluster_bootstrap", "paired_difference",
+           "resampled_means"]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -80,9 +81,15 @@ def _grid(outcomes) -> np.ndarray:
     return np.asarray(rows, dtype=np.float64)
 
 
-def _resampled_means(grids: Sequence[np.ndarray], draws: int, seed: int) -> np.ndarray:
+def resampled_means(grids: Sequence[np.ndarray], draws: int, seed: int) -> np.ndarray:
     """Means of each grid over ``draws`` two-way resamples (seeds and variations with replacement),
-    the same resampled cells for every grid (paired). Returns ``[len(grids), draws]``."""
+    the same resampled cells for every grid (paired). Returns ``[len(grids), draws]``.
+
+    Example:
+        >>> m = resampled_means([np.ones((2, 3)), np.zeros((2, 3))], draws=4, seed=0)
+        >>> m.shape, float(m[0].min()), float(m[1].max())
+        ((2, 4), 1.0, 0.0)
+    """
     s, k = grids[0].shape
     rng = np.random.default_rng(seed)
     out = np.empty((len(grids), draws))
@@ -121,7 +128,7 @@ def cluster_bootstrap(outcomes, *, draws: int = 10000, seed: int = 0, level: flo
            "n_seeds": s, "n_variations": k}
     if s == 1:
         return {**out, "ci95": list(wilson_interval(int(grid.sum()), k)), "method": "Wilson over variations"}
-    means = _resampled_means([grid], draws, seed)[0]
+    means = resampled_means([grid], draws, seed)[0]
     tail = (1 - level) / 2
     lo, hi = np.quantile(means, [tail, 1 - tail])
     w_lo, w_hi = wilson_interval(int(grid.sum()), grid.size)
@@ -149,7 +156,7 @@ def paired_difference(a, b, *, draws: int = 10000, seed: int = 0, level: float =
     if ga.shape[0] == 1 and (ga == gb).all():
         lo = hi = 0.0
     else:
-        ma, mb = _resampled_means([ga, gb], draws, seed)
+        ma, mb = resampled_means([ga, gb], draws, seed)
         tail = (1 - level) / 2
         lo, hi = (float(v) for v in np.quantile(ma - mb, [tail, 1 - tail]))
     p = mcnemar_exact(ga.ravel().astype(bool).tolist(), gb.ravel().astype(bool).tolist())
