@@ -110,12 +110,13 @@ def plan(models: Sequence[str], data: Sequence[str], *, model_defs: Mapping, dat
         UserError: an unknown or repeated model / data name, a ``weights`` key that is no cell of
             the grid, or (one message) every cell without weights, with what to place where.
 
-    Example:
+    Example (a fresh machine, offline: nothing runs until the published file is placed):
         >>> cells = plan(["vits"], ["hoi"], model_defs={"vits": {"encoder": "mae_vit_small"}},
         ...              data_defs={"hoi": {"published": {"vits": "mae_vit_small.mvp_hoi"}}}, weights={},
-        ...              pretrain=False, pretrain_config=None)
-        >>> [(c.alias, c.source, c.encoder) for c in cells]
-        [('vits_hoi', 'published', 'mae_vit_small.mvp_hoi')]
+        ...              pretrain=False, pretrain_config=None)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        mvp_tr.core.errors.UserError: scale cells that cannot be built, so nothing was run ...: vits_hoi ...
     """
     models, data = _names("model", models, model_defs), _names("data", data, data_defs)
     weights = dict(weights or {})

@@ -67,8 +67,8 @@ def list_tasks() -> list[str]:
     """Names of all registered tasks, sorted.
 
     Example:
-        >>> list_tasks()[:1]
-        ['reach_block']
+        >>> "reach_block" in list_tasks() and list_tasks() == sorted(list_tasks())
+        True
     """
     return sorted(_TASKS)
 
