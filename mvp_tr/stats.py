@@ -141,13 +141,18 @@ def paired_difference(a, b, *, draws: int = 10000, seed: int = 0, level: float =
 
     The difference of pooled rates ``a - b`` with the percentile interval of the same two-way
     cluster bootstrap (both models resampled on the same cells), and the exact McNemar p-value over
-    all cells (which treats cells as independent). ``distinguishable`` is whether the interval
-    excludes 0.
+    all cells (which treats cells as independent). ``distinguishable`` needs both: the interval
+    excludes 0 *and* ``p < 1 - level``. Each alone is too eager somewhere: McNemar ignores that
+    one seed's trials share a policy, and the percentile bootstrap is too narrow when few cells
+    differ (4 of 16 one way: the interval excludes 0, while the exact p is 0.125).
 
     Example:
         >>> d = paired_difference([[True] * 16] * 3, [[False] * 16] * 3)
         >>> d["difference"], d["distinguishable"]
         (1.0, True)
+        >>> few = paired_difference([[True] * 4 + [False] * 12], [[False] * 16])
+        >>> few["ci95"][0] > 0, round(few["mcnemar_p"], 3), few["distinguishable"]
+        (True, 0.125, False)
     """
     ga, gb = _grid(a), _grid(b)
     if ga.shape != gb.shape:
@@ -160,4 +165,5 @@ def paired_difference(a, b, *, draws: int = 10000, seed: int = 0, level: float =
         tail = (1 - level) / 2
         lo, hi = (float(v) for v in np.quantile(ma - mb, [tail, 1 - tail]))
     p = mcnemar_exact(ga.ravel().astype(bool).tolist(), gb.ravel().astype(bool).tolist())
-    return {"difference": diff, "ci95": [lo, hi], "mcnemar_p": p, "distinguishable": bool(lo > 0 or hi < 0)}
+    return {"difference": diff, "ci95": [lo, hi], "mcnemar_p": p,
+            "distinguishable": bool((lo > 0 or hi < 0) and p < 1 - level)}

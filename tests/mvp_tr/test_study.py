@@ -45,6 +45,8 @@ def test_paired_difference_tells_apart_only_what_differs():
     assert far["distinguishable"] and far["ci95"][0] > 0 and far["difference"] == pytest.approx(0.75)
     close = paired_difference(a, [_succ(14, shift=s) for s in range(3)])
     assert not close["distinguishable"] and close["ci95"][0] <= 0 <= close["ci95"][1]
+    few = paired_difference([_succ(4)], [_succ(0)])  # 4 of 16 one way, one seed: the bootstrap alone says "apart"
+    assert few["ci95"][0] > 0 and few["mcnemar_p"] == pytest.approx(0.125) and not few["distinguishable"]
     with pytest.raises(ValueError, match="same seeds x variations"):
         paired_difference(a, a[:2])
 
