@@ -132,7 +132,8 @@ def _bars(groups: Sequence[Group], labels: Mapping[str, str], path: Path) -> Pat
     curves = series(groups)
     panels = [(k, c[-1]) for k, c in curves.items()]  # each series at its largest demo count
     aliases = list(dict.fromkeys(a for _, g in panels for a in g.aliases()))
-    fig = Figure(figsize=(max(4.0, 1.1 * len(panels) * max(1, len(aliases)) * 0.5 + 2), 3.6), dpi=120)
+    fig = Figure(figsize=(max(4.0, 1.1 * len(panels) * max(1, len(aliases)) * 0.5 + 2), 3.8), dpi=120,
+                 layout="constrained")
     ax = fig.subplots()
     width = 0.8 / max(1, len(aliases))
     for j, alias in enumerate(aliases):
@@ -153,9 +154,9 @@ def _bars(groups: Sequence[Group], labels: Mapping[str, str], path: Path) -> Pat
     ax.set_xticks(range(len(panels)), names, fontsize=7)
     ax.set_ylim(0, 105)
     ax.set_ylabel("success (%)")
-    ax.legend(fontsize=7, ncols=min(4, len(aliases)))
-    ax.set_title("pooled success over seeds × variations, 95% interval", fontsize=9)
-    fig.tight_layout()
+    # above the axes: bars near 100 % would hide under a legend inside them
+    ax.legend(fontsize=7, ncols=min(4, len(aliases)), loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
+    fig.suptitle("pooled success over seeds × variations, 95% interval", fontsize=9)
     fig.savefig(path)
     return path
 
