@@ -44,7 +44,7 @@ from mvp_tr.core.keys import RANDOM_VARIATION, variation_id
 from tasks import list_tasks, task_class
 from tasks.real.allegro_can import AllegroCAN
 from tasks.real.allegro_protocol import HandFault, allegro_limits
-from tasks.real.camera import RealSenseCamera, camera_dict, read_cameras
+from tasks.real.camera import RealSenseCamera, camera_dict, camera_errors, read_cameras
 from tasks.real.loop import RateLoop
 from tasks.sim.config import ViewConfig
 from tasks.sim.core import Variations
@@ -210,6 +210,8 @@ class AllegroReal(Variations):
             ``info``: ``success`` (False), ``safety_violation``, ``guards``, ``fault``.
         """
         self.guards, before = [], self.target.copy()
+        for err in camera_errors(self.cameras):  # failed after the last observation: trip before any target
+            self.driver.stop("camera_error", str(err))
         if self.driver.fault is None:
             if self._flags:
                 self.guards += self._flags  # the policy saw an old or repeated frame: hold the target

@@ -25,7 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CameraError", "Frame", "RealSenseCamera", "mvp_crop", "import_realsense", "camera_dict", "read_cameras"]
+__all__ = ["CameraError", "Frame", "RealSenseCamera", "mvp_crop", "import_realsense", "camera_dict", "read_cameras",
+           "camera_errors"]
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +92,13 @@ def camera_dict(camera, names: tuple[str, ...], make=None) -> dict:
         if hasattr(cam, "start"):
             cam.start()
     return dict(camera)
+
+
+def camera_errors(cameras: dict) -> list:
+    """The :class:`CameraError` of each camera known to have failed by now, without waiting (a camera
+    object without an ``error`` attribute counts as healthy): checked before a command goes out, so a
+    camera that failed after the last observation stops the robot at once."""
+    return [err for camera in cameras.values() if (err := getattr(camera, "error", None)) is not None]
 
 
 def read_cameras(cameras: dict, last_index: dict, size: int, max_age_s: float) -> tuple[dict, list[str], list]:
@@ -213,6 +221,12 @@ class RealSenseCamera:
             if self._frame is None:
                 raise CameraError(f"{self.name}: no frame within {self.timeout_s} s (was start() called?)")
             return self._frame
+
+    @property
+    def error(self) -> CameraError | None:
+        """The :class:`CameraError` once the camera has failed for good (past its reconnects), else None; no wait."""
+        with self._new:
+            return self._error
 
     def close(self) -> None:
         """Stop the reader thread and the pipeline."""

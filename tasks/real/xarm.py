@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mvp_tr.core.keys import RANDOM_VARIATION, variation_id
-from tasks.real.camera import RealSenseCamera, camera_dict, read_cameras
+from tasks.real.camera import RealSenseCamera, camera_dict, camera_errors, read_cameras
 from tasks.real.kinematics import ArmKinematics
 from tasks.real.loop import RateLoop, Watchdog
 from tasks.real.xarm_safety import GuardLog, Workspace, XArmLink, connect_xarm, xarm7_table
@@ -246,6 +246,8 @@ class XArmReal(Variations):
             link.teach_gripper(action)
         elif link.fault or link.estopped or not link.enabled:
             self._guards.fire("motion_refused")
+        elif camera_errors(self.cameras):  # failed after the last observation: end here, send nothing
+            link.abort("camera_error")
         elif self._obs_time is not None and time.monotonic() - self._obs_time > cfg.stall_periods * cfg.control_dt:
             link.hold_for("stall")
         elif self._flags:

@@ -4,6 +4,7 @@ driver, and each guard of the README's fault matrix as the env reports it."""
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import time
@@ -172,15 +173,26 @@ def test_a_stale_or_repeated_camera_frame_holds_the_target():
         camera.close()
 
 
-def test_a_camera_failure_trips_the_hand_and_ends_the_episode():
+@contextlib.contextmanager
+def _unpluggable_hand(timeout_s: float):
+    """A dry-run hand env on a fake RealSense that the test can unplug: ``(rs, camera, env)``, reset."""
     from tasks.real.camera import RealSenseCamera
     from tasks.real.fakes import FakeRealSense
 
     rs = FakeRealSense()
-    camera = RealSenseCamera(rs=rs, warmup_s=0.0, timeout_s=0.1, reconnect_attempts=1, reconnect_wait_s=0.01).start()
+    camera = RealSenseCamera(rs=rs, warmup_s=0.0, timeout_s=timeout_s, reconnect_attempts=1,
+                             reconnect_wait_s=0.01).start()
     env = make_allegro_env(dry_run=True, camera=camera, cameras=("wrist",), image_size=32, **FAST)
     try:
         env.reset()
+        yield rs, camera, env
+    finally:
+        env.close()
+        camera.close()
+
+
+def test_a_camera_failure_trips_the_hand_and_ends_the_episode():
+    with _unpluggable_hand(0.1) as (rs, _, env):
         rs.unplug()
         deadline = time.monotonic() + 3.0
         while not env.core.driver.fault and time.monotonic() < deadline:
@@ -188,9 +200,16 @@ def test_a_camera_failure_trips_the_hand_and_ends_the_episode():
         assert env.core.driver.fault == "camera_error" and td["next", "terminated"].item()
         assert "camera_error" in env.core.guards
         assert _until(lambda: not env.core.fake_hand.pwm.any(), 0.5)  # zero torque reached the fake hand
-    finally:
-        env.close()
-        camera.close()
+
+
+def test_a_camera_that_failed_since_the_last_observation_moves_nothing():
+    with _unpluggable_hand(0.05) as (rs, camera, env):
+        rs.unplug()
+        assert _until(lambda: camera.error is not None, 3.0)  # failed between two steps
+        target = env.core.target.copy()
+        td = env.step(env.full_action_spec.one())
+        assert env.core.driver.fault == "camera_error" and td["next", "terminated"].item()
+        assert np.array_equal(env.core.target, target)  # the action was never applied
 
 
 def test_command_joints_goes_through_the_same_safety_path(rig):

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from tasks.real.camera import CameraError, Frame, RealSenseCamera, camera_dict, mvp_crop, read_cameras
+from tasks.real.camera import CameraError, Frame, RealSenseCamera, camera_dict, camera_errors, mvp_crop, read_cameras
 from tasks.real.fakes import FakeRealSense
 
 
@@ -88,12 +88,14 @@ def test_reconnects_are_bounded_then_latest_raises():
     rs = FakeRealSense()
     cam = _camera(rs, timeout_s=0.05, reconnect_attempts=2).start()
     try:
+        assert cam.error is None and camera_errors({"wrist": cam, "plain": object()}) == []
         rs.unplug()
         deadline = time.monotonic() + 3.0
-        while cam._error is None and time.monotonic() < deadline:
+        while cam.error is None and time.monotonic() < deadline:
             time.sleep(0.02)
-        with pytest.raises(CameraError, match="no frames after 2 restarts|could not start after 2 attempts"):
+        with pytest.raises(CameraError, match="no frames after 2 restarts|could not start after 2 attempts") as raised:
             cam.latest()
+        assert cam.error is raised.value and camera_errors({"wrist": cam}) == [raised.value]
         starts = sum(1 for c in rs.calls if c[0] == "pipeline.start")
         assert starts <= 1 + 2 * 2  # the first start, then at most 2 restarts of at most 2 attempts each
     finally:

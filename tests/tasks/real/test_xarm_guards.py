@@ -235,7 +235,7 @@ def test_r11_a_camera_past_its_reconnects_ends_the_episode(xarm_core):
     rs.unplug()
     camera = core.cameras["wrist"]
     deadline = time.monotonic() + 3
-    while camera._error is None and time.monotonic() < deadline:
+    while camera.error is None and time.monotonic() < deadline:
         core.step(np.zeros(8))
     n0 = len(api.commands())
     _, _, terminated, _, info = core.step(MOVING)
