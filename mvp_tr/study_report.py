@@ -132,8 +132,14 @@ def _bars(groups: Sequence[Group], labels: Mapping[str, str], path: Path) -> Pat
     curves = series(groups)
     panels = [(k, c[-1]) for k, c in curves.items()]  # each series at its largest demo count
     aliases = list(dict.fromkeys(a for _, g in panels for a in g.aliases()))
-    fig = Figure(figsize=(max(4.0, 1.1 * len(panels) * max(1, len(aliases)) * 0.5 + 2), 3.8), dpi=120,
-                 layout="constrained")
+    names = []
+    for (task, split, _, cond), g in panels:
+        lab = labels.get(cond, "default")
+        names.append(f"{task}\n{g.demos} demos · {len(g.seeds)} seeds" + ("" if lab == "default" else f"\n{lab}")
+                     + ("" if split == "test" else " · VAL"))
+    longest = max(len(line) for name in names for line in name.split("\n"))  # 7-pt labels: ~0.06 in a character
+    wide = max(4.0, 1.1 * len(panels) * max(1, len(aliases)) * 0.5 + 2, len(panels) * (0.06 * longest + 0.2) + 1.0)
+    fig = Figure(figsize=(wide, 3.8), dpi=120)
     ax = fig.subplots()
     width = 0.8 / max(1, len(aliases))
     for j, alias in enumerate(aliases):
@@ -146,17 +152,13 @@ def _bars(groups: Sequence[Group], labels: Mapping[str, str], path: Path) -> Pat
                 lo.append(100 * (p["success_rate"] - p["ci95"][0]))
                 hi.append(100 * (p["ci95"][1] - p["success_rate"]))
         ax.bar(xs, ys, width=width, yerr=[lo, hi], capsize=3, label=alias, alpha=0.85)
-    names = []
-    for (task, split, _, cond), g in panels:
-        lab = labels.get(cond, "default")
-        names.append(f"{task}\n{g.demos} demos · {len(g.seeds)} seeds" + ("" if lab == "default" else f"\n{lab}")
-                     + ("" if split == "test" else " · VAL"))
     ax.set_xticks(range(len(panels)), names, fontsize=7)
     ax.set_ylim(0, 105)
     ax.set_ylabel("success (%)")
     # above the axes: bars near 100 % would hide under a legend inside them
     ax.legend(fontsize=7, ncols=min(4, len(aliases)), loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
     fig.suptitle("pooled success over seeds × variations, 95% interval", fontsize=9)
+    fig.tight_layout()
     fig.savefig(path)
     return path
 
