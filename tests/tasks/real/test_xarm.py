@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -65,7 +66,11 @@ def test_random_and_scripted_rollouts(env):
     state = td["next", "observation", "state"]
     moved = env.core.target[0] - HOME[0]
     assert 0.15 - 1e-6 <= moved <= 0.3 + 1e-6 and abs(moved / 0.05 - round(moved / 0.05)) < 1e-6  # capped steps (a hold: none)
-    assert state[-1, 0] - start[0] == pytest.approx(moved, abs=0.04)  # the fake's servo follows the targets
+    # the fake's servo follows the targets: the last observation may come right after its command when a
+    # period overran (no catch-up), so it lags up to a step; settled (tau 20 ms), the arm is on the target
+    assert moved - 0.05 - 0.03 <= state[-1, 0] - start[0] <= moved + 0.01
+    time.sleep(0.2)
+    assert env.core.measured_state()[0] == pytest.approx(env.core.target[0], abs=1e-3)
     assert (torch.diff(state[:, 0]) > -1e-6).all() and state[-1, 7] > 0.2  # the gripper closes
 
 
