@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 from mvp_tr.core import keys
 from mvp_tr.core.checkpoint import CheckpointError, atomic_save, safe_load, strict_load
 from mvp_tr.core.errors import UserError
-from mvp_tr.core.runtime import torch_state
+from mvp_tr.core.runtime import FairShare, torch_state
 from mvp_tr.optim import param_groups, warmup_cosine
 from mvp_tr.policy import ControllerConfig, controller_of, make_policy
 
@@ -249,31 +249,39 @@ def _fit(policy, rb, loss_fn, optim, sched, cfg: BCConfig, device, bf16: bool, p
     result, t0 = BCResult(), time.perf_counter()
     policy.train()
     bar = tqdm(range(cfg.epochs), desc="BC", unit="ep", disable=not progress, leave=False)
-    for epoch in bar:
-        running, n = 0.0, 0
-        for batch in rb:
-            if augment is not None:
-                batch = augment(batch)
-            batch = batch.to(device)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-                loss = loss_fn(batch)["loss_bc"]
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"BC loss became {loss.item()} at epoch {epoch}: lower bc.lr "
-                                         "or check the data for NaN (nothing was saved)")
-            optim.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0:
-                nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
-            optim.step()
-            sched.step()
-            running += loss.item() * batch.shape[0]
-            n += batch.shape[0]
-            result.steps += 1
-        result.epoch_losses.append(running / n)
-        bar.set_postfix(loss=f"{result.epoch_losses[-1]:.3g}", lr=f"{sched.get_last_lr()[0]:.2g}")
+    with FairShare() as share:  # end to end on every thread: a fair share when the machine is shared
+        for epoch in bar:
+            _epoch(policy, rb, loss_fn, optim, sched, cfg, device, bf16, augment, result, epoch, share)
+            bar.set_postfix(loss=f"{result.epoch_losses[-1]:.3g}", lr=f"{sched.get_last_lr()[0]:.2g}")
     policy.eval()
     result.seconds = time.perf_counter() - t0
     return result
+
+
+def _epoch(policy, rb, loss_fn, optim, sched, cfg: BCConfig, device, bf16: bool, augment, result: BCResult,
+           epoch: int, share: FairShare) -> None:
+    """One pass over ``rb``; appends its mean loss to ``result.epoch_losses``."""
+    running, n = 0.0, 0
+    for batch in rb:
+        share.tick()
+        if augment is not None:
+            batch = augment(batch)
+        batch = batch.to(device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            loss = loss_fn(batch)["loss_bc"]
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"BC loss became {loss.item()} at epoch {epoch}: lower bc.lr "
+                                     "or check the data for NaN (nothing was saved)")
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        optim.step()
+        sched.step()
+        running += loss.item() * batch.shape[0]
+        n += batch.shape[0]
+        result.steps += 1
+    result.epoch_losses.append(running / n)
 
 
 def save_policy(path: str | Path, policy: TensorDictModuleBase, **meta) -> Path:

@@ -15,10 +15,29 @@ from pathlib import Path
 from mvp_tr.core.checkpoint import CheckpointError
 from mvp_tr.core.errors import UserError
 
-__all__ = ["ENCODER_OPTIONS", "EncoderChoice", "resolve_encoders", "preflight"]
+__all__ = ["ENCODER_OPTIONS", "ORACLE", "EncoderChoice", "resolve_encoders", "preflight", "check_oracle"]
 
 
 ENCODER_OPTIONS = ("finetune", "seed", "precision", "feature")  # what an encoder_defs entry may add to create_encoder
+#: the privileged-state contender: the same controller and BC on the task's privileged state
+#: (``("observation", "privileged")``: what its expert reads) plus proprio, no pixels; the
+#: pipeline's upper bound on a task
+ORACLE = "oracle_state"
+
+
+def check_oracle(task: str, choices) -> None:
+    """Refuse ``oracle_state`` on a task that declares no privileged state (one line naming it).
+
+    Example:
+        >>> check_oracle("reach_block", resolve_encoders(["oracle_state"]))
+    """
+    if not any(c.name == ORACLE for c in choices):
+        return
+    import tasks
+
+    if not tasks.task_class(task).privileged_names:
+        raise UserError(f"oracle_state needs the task's privileged state, and task {task!r} declares none "
+                        "(its core has no privileged_names: a real robot, or a gymnasium env made without them)")
 
 
 @dataclass
@@ -70,6 +89,11 @@ def resolve_encoders(spec: Sequence[str] | str, defs: Mapping[str, Mapping] | No
                                      options=d))
             continue
         name, _, weights = item.partition(":")
+        if name == ORACLE:
+            if weights:
+                raise UserError(f"{ORACLE} has no weights (it reads the task's privileged state): write '{ORACLE}'")
+            out.append(EncoderChoice(alias=item, name=ORACLE, weights="none"))
+            continue
         out.append(EncoderChoice(alias=item, name=name,
                                  weights=weights or ("random" if name.startswith("scratch") else "published")))
     return out
@@ -81,6 +105,8 @@ def _check_choice(c: EncoderChoice, missing: list[str]) -> str:
     from encoders.registry import get_entry
     from encoders.weights import offline, pinned_revision, published_cache_path, published_url, read_weights
 
+    if c.name == ORACLE:
+        return f"{c.alias}: the task's privileged state and proprio, no pixels (the pipeline's upper bound)"
     try:
         entry = get_entry(c.name)
     except ValueError as e:  # the registry's message: close matches and the known names

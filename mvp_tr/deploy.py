@@ -142,6 +142,17 @@ def find_policies(sources: str | os.PathLike | Sequence, *, aliases: Sequence[st
         if unknown:
             raise UserError(f"no policy named {unknown} in {[str(s) for s in sources]}; there are {list(by)}")
         found = [by[a] for a in aliases]
+    # the privileged-state bound reads the simulator's object poses, which no robot has
+    from mvp_tr.contenders import ORACLE
+
+    oracle = [p.alias for p in found if p.encoder == ORACLE]
+    if oracle and aliases:
+        raise UserError(f"{oracle} read the simulator's privileged state ({ORACLE}: object poses), which a robot "
+                        "does not have: deploy a model that sees the camera")
+    found = [p for p in found if p.encoder != ORACLE]
+    if not found:
+        raise UserError(f"{[str(s) for s in sources]} hold only {ORACLE} policies, which read the simulator's "
+                        "privileged state: train a visual model to deploy")
     return found
 
 

@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 
 from mvp_tr.core import keys
 from mvp_tr.bc import flush_denormal
+from mvp_tr.core.runtime import FairShare
 
 __all__ = ["Contender", "Trial", "evaluate_protocol"]
 
@@ -140,37 +141,39 @@ def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, vari
     blocks = [list(range(k, min(k + width, variations))) for k in range(0, variations, width)]
     results: dict[str, list[Trial]] = {a: [] for a in contenders}
     bar = tqdm(total=variations * len(contenders), desc=f"evaluate ({split})", unit="trial", disable=not progress)
-    try:
-        for block in blocks:
-            for alias, c in contenders.items():
-                env.set_seed(seed + block[0])
-                before = _safety(env, batched)
-                c.policy.eval()
-                # a policy on another device (cuda) than the env (the simulator, cpu): torchrl moves the
-                # data to it and back every step
-                cast = _device_of(c.policy) not in (None, env.device or torch.device("cpu"))
-                t0 = time.perf_counter()
-                with torch.no_grad(), flush_denormal():
-                    if batched:  # a short last block repeats its last variation on the idle workers
-                        ks = block + block[-1:] * (width - len(block))
-                        td = wrapped[alias].reset(list_of_kwargs=[{"variation": k, "split": split} for k in ks])
-                        td = wrapped[alias].rollout(max_steps, c.policy, auto_reset=False, tensordict=td,
-                                                    break_when_any_done=False, break_when_all_done=True,
-                                                    auto_cast_to_device=cast)
-                    else:
-                        env.set_variation(block[0]) if split == "test" else env.set_variation(block[0], split=split)
-                        td = wrapped[alias].rollout(max_steps, c.policy, break_when_any_done=True,
-                                                    auto_cast_to_device=cast)
-                seconds = (time.perf_counter() - t0) / len(block)
-                success, steps = _outcomes(td, batched)
-                after = _safety(env, batched)
-                for i, k in enumerate(block):
-                    results[alias].append(Trial(variation=k, success=bool(success[i]), steps=int(steps[i]),
-                                                seconds=seconds, split=split,
-                                                safety={n: after[i][n] - before[i].get(n, 0) for n in after[i]}))
-                bar.update(len(block))
-                bar.set_postfix(var=block[-1], **{a: sum(t.success for t in r) for a, r in results.items()})
-    finally:
-        bar.close()
-        env.set_variation(None)  # on a ParallelEnv: on every worker
+    with FairShare() as share:  # frozen encoders run on every thread: a fair share on a shared machine
+        try:
+            for block in blocks:
+                for alias, c in contenders.items():
+                    share.tick()
+                    env.set_seed(seed + block[0])
+                    before = _safety(env, batched)
+                    c.policy.eval()
+                    # a policy on another device (cuda) than the env (the simulator, cpu): torchrl moves the
+                    # data to it and back every step
+                    cast = _device_of(c.policy) not in (None, env.device or torch.device("cpu"))
+                    t0 = time.perf_counter()
+                    with torch.no_grad(), flush_denormal():
+                        if batched:  # a short last block repeats its last variation on the idle workers
+                            ks = block + block[-1:] * (width - len(block))
+                            td = wrapped[alias].reset(list_of_kwargs=[{"variation": k, "split": split} for k in ks])
+                            td = wrapped[alias].rollout(max_steps, c.policy, auto_reset=False, tensordict=td,
+                                                        break_when_any_done=False, break_when_all_done=True,
+                                                        auto_cast_to_device=cast)
+                        else:
+                            env.set_variation(block[0]) if split == "test" else env.set_variation(block[0], split=split)
+                            td = wrapped[alias].rollout(max_steps, c.policy, break_when_any_done=True,
+                                                        auto_cast_to_device=cast)
+                    seconds = (time.perf_counter() - t0) / len(block)
+                    success, steps = _outcomes(td, batched)
+                    after = _safety(env, batched)
+                    for i, k in enumerate(block):
+                        results[alias].append(Trial(variation=k, success=bool(success[i]), steps=int(steps[i]),
+                                                    seconds=seconds, split=split,
+                                                    safety={n: after[i][n] - before[i].get(n, 0) for n in after[i]}))
+                    bar.update(len(block))
+                    bar.set_postfix(var=block[-1], **{a: sum(t.success for t in r) for a, r in results.items()})
+        finally:
+            bar.close()
+            env.set_variation(None)  # on a ParallelEnv: on every worker
     return results

@@ -37,7 +37,7 @@ from mvp_tr.core.runtime import resolve_device
 from mvp_tr.data import EpisodeDataset
 from mvp_tr.inputs import check_count, check_sections
 from mvp_tr.offline_report import plot_offline, write_offline_report
-from mvp_tr.pipeline import preflight, resolve_encoders, train_contender
+from mvp_tr.pipeline import ORACLE, preflight, resolve_encoders, train_contender
 from mvp_tr.policy import PAPER_HIDDEN
 from mvp_tr.report import write_results
 from mvp_tr.stats import resampled_means
@@ -163,6 +163,9 @@ def check_offline(*, data, encoders: Sequence[str], demos: int | None = None, ta
     check_sections(controller=controller, bc=bc, bc_end_to_end=bc_end_to_end, augment=augment)
     dev = resolve_device(device)
     choices = resolve_encoders(encoders, encoder_defs)
+    if any(c.name == ORACLE for c in choices) and keys.PRIVILEGED not in first.keys(True):
+        raise UserError(f"oracle_state needs the privileged state a simulated task records, and dataset={data} has "
+                        "none (a robot recording or an import): leave oracle_state out")
     for note in preflight(choices):
         echo(f"[preflight] {note}")
     return {"dataset": ds, "train": EpisodeSubset(ds, train), "heldout": EpisodeSubset(ds, held), "task": task,

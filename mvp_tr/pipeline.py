@@ -20,7 +20,8 @@ from mvp_tr.core.runtime import resolve_device
 from mvp_tr.bc import BCConfig, refuse_evaluation_frames, train_bc
 from mvp_tr.evaluate import Contender, evaluate_protocol
 from mvp_tr.policy import ControllerConfig, make_policy
-from mvp_tr.contenders import ENCODER_OPTIONS, EncoderChoice, preflight, resolve_encoders  # noqa: F401  (API)
+from mvp_tr.contenders import (ENCODER_OPTIONS, ORACLE, EncoderChoice, check_oracle, preflight,  # noqa: F401  (API)
+                               resolve_encoders)
 from mvp_tr.report import build_results, plot_success, write_report, write_results
 from mvp_tr.stats import success_summary
 from mvp_tr.inputs import check_count, check_env_inputs, check_sections, resolve_eval_sets  # noqa: F401  (API)
@@ -122,6 +123,9 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
 
     refuse_evaluation_frames(dataset.frames(), source=f"dataset {dataset.root}")  # non-image keys: cheap
     aug = AugmentConfig(**dict(augment or {}))
+    if choice.name == ORACLE:
+        return _train_oracle(choice, dataset, camera=camera, controller=controller, bc=bc, out_dir=out_dir,
+                             progress=progress, device=device, augment=augment, aug=aug)
     t0 = time.perf_counter()
     encoder = build_encoder(choice, progress=progress, device=device)  # the embedded MAE: pre-trained on first use
     t_built = time.perf_counter()
@@ -155,6 +159,33 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     info.update(bc_first_loss=result.first_loss, bc_final_loss=result.final_loss,
                 encoder_s=round(t_built - t0, 2), features_s=round(t1 - t_built, 2), bc_s=round(result.seconds, 2))
     return contender, info
+
+
+def _train_oracle(choice: EncoderChoice, dataset, *, camera: str, controller: Mapping, bc: Mapping, out_dir: Path,
+                  progress: bool, device, augment: Mapping | None, aug) -> tuple[Contender, dict]:
+    """``oracle_state``: the frozen-feature controller and BC (``bc``, feature standardisation
+    included) on the episodes' privileged state instead of an image feature; no transform at
+    evaluation (the env emits the key)."""
+    frame = dataset.frames()
+    if keys.PRIVILEGED not in frame.keys(True):
+        raise UserError(f"oracle_state: the demos at {dataset.root} hold no privileged state "
+                        f"({'/'.join(keys.PRIVILEGED)}): they were recorded before it was, or by a robot; "
+                        "remove that folder to collect them again")
+    dim = int(frame.get(keys.PRIVILEGED).shape[-1])
+    ccfg = ControllerConfig(feature_dim=dim, **dict(controller))
+    bcfg = BCConfig(**dict(bc))
+    with torch.random.fork_rng(devices=[]):  # the controller's init depends on the seed alone
+        torch.manual_seed(bcfg.seed)
+        policy = make_policy(ccfg, camera=camera, feature_in=keys.PRIVILEGED).to(device)
+    data = frame.select(keys.PRIVILEGED, keys.STATE, keys.ACTION, keys.EPISODE, keys.STEP, strict=False)
+    result = train_bc(policy, data, bcfg, out_dir=out_dir, progress=progress, source=f"dataset {dataset.root}",
+                      meta={"encoder": ORACLE, "weights_id": None, "augment": dict(augment or {}),
+                            **_deploy_meta(dataset, camera)}, augment=aug)
+    info = {"name": ORACLE, "family": "oracle", "params_m": 0.0, "weights": f"none: privileged state [{dim}] + proprio",
+            "weights_id": None, "trainable": False, "weights_file": None, "feature_dim": dim,
+            "bc_first_loss": result.first_loss, "bc_final_loss": result.final_loss, "encoder_s": 0.0,
+            "features_s": 0.0, "bc_s": round(result.seconds, 2)}
+    return Contender(policy), info
 
 
 def _deploy_meta(dataset, camera: str) -> dict:
@@ -244,6 +275,7 @@ def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations:
     resolve_eval_sets(task, eval_sets, env_cfg=env_cfg, camera=camera, image_size=image_size, seed=seed)
     device = resolve_device(device)
     choices = resolve_encoders(encoders, encoder_defs)
+    check_oracle(task, choices)
     for note in preflight(choices):
         echo(f"[preflight] {note}")
     return env_cfg, variations, controller, choices, device

@@ -134,7 +134,7 @@ class MVPController(nn.Module):
 
 
 def make_policy(cfg: ControllerConfig, *, camera: str = keys.DEFAULT_CAMERA,
-                encoder: nn.Module | None = None) -> TensorDictModule | TensorDictSequential:
+                encoder: nn.Module | None = None, feature_in=None) -> TensorDictModule | TensorDictSequential:
     """Build the policy as a TensorDict module.
 
     Without ``encoder`` the policy reads ``("observation","feature",camera)`` (cached features, or an
@@ -145,6 +145,8 @@ def make_policy(cfg: ControllerConfig, *, camera: str = keys.DEFAULT_CAMERA,
         cfg: controller architecture.
         camera: which camera's feature / image to read.
         encoder: an ``encoders.Encoder`` to prepend (its output size must be ``cfg.feature_dim``).
+        feature_in: the key the controller reads its feature from instead of the camera's
+            (``keys.PRIVILEGED``: the ``oracle_state`` contender, the task's privileged state).
 
     Example:
         >>> from tensordict import TensorDict
@@ -156,7 +158,9 @@ def make_policy(cfg: ControllerConfig, *, camera: str = keys.DEFAULT_CAMERA,
     """
     if encoder is not None and cfg.normalize_features:  # its features are not fixed: no statistics to take
         cfg = replace(cfg, normalize_features=False)
-    controller = TensorDictModule(MVPController(cfg), in_keys=[keys.feature_key(camera), keys.STATE],
+    if feature_in is not None and encoder is not None:
+        raise ValueError("feature_in replaces the encoder's feature: pass one or the other")
+    controller = TensorDictModule(MVPController(cfg), in_keys=[feature_in or keys.feature_key(camera), keys.STATE],
                                   out_keys=[keys.ACTION])
     if encoder is None:
         return controller

@@ -9,7 +9,7 @@ from pathlib import Path
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.stats import mcnemar_exact, success_summary
 
-__all__ = ["build_results", "write_results", "write_report", "plot_success"]
+__all__ = ["build_results", "write_results", "write_report", "plot_success", "is_bound"]
 
 
 def build_results(*, task: str, demos: int, seed: int, outcomes: Mapping[str, list[bool]],
@@ -32,6 +32,11 @@ def build_results(*, task: str, demos: int, seed: int, outcomes: Mapping[str, li
     if extra:
         out.update(extra)
     return out
+
+
+def is_bound(encoder: Mapping) -> bool:
+    """Whether a results.json encoder entry is the privileged-state bound (``oracle_state``), not a visual model."""
+    return encoder.get("family") == "oracle"
 
 
 def write_results(results: dict, run_dir: str | Path) -> Path:
@@ -57,13 +62,22 @@ def write_report(results: dict, run_dir: str | Path, *, plot_name: str = "succes
               "| model | " + " | ".join(str(i) for i in range(k)) + " |", "|---|" + "---|" * k]
     for alias, e in enc.items():
         lines.append(f"| {alias} | " + " | ".join(_mark(s) for s in e["successes"]) + " |")
-    if len(enc) > 1:
-        best = max(enc, key=lambda a: enc[a]["success_rate"])
-        lines += ["", f"Paired exact McNemar test against the best model ({best}):", ""]
-        for alias, e in enc.items():
+    visual = [a for a in enc if not is_bound(enc[a])]
+    if len(visual) > 1:
+        best = max(visual, key=lambda a: enc[a]["success_rate"])
+        lines += ["", f"Paired exact McNemar test over the variations against the best visual model ({best}); with "
+                  "one seed it is about these trained policies, not the encoders (a study over seeds: "
+                  "`recipes.report`):", ""]
+        for alias in visual:
             if alias != best:
-                p = mcnemar_exact(enc[best]["successes"], e["successes"])
+                p = mcnemar_exact(enc[best]["successes"], enc[alias]["successes"])
                 lines.append(f"- {best} vs {alias}: p = {p:.3g}")
+    bounds = [a for a in enc if is_bound(enc[a])]
+    if bounds and visual:
+        lines += ["", "The pipeline's bound (the same controller and BC on the task's privileged state, no pixels): "
+                  + "; ".join(f"{b} − {v} = {100 * (enc[b]['success_rate'] - enc[v]['success_rate']):+.1f} points"
+                              for b in bounds for v in visual)
+                  + ". A visual model near the bound leaves no room to rank encoders on this task."]
     if results.get("eval_sets"):
         lines += _eval_sets_section(results)
     for key in ("timings", "notes"):
@@ -111,7 +125,8 @@ def plot_success(results: dict, run_dir: str | Path, name: str = "success.png") 
            [100 * enc[a]["ci95"][1] - r for a, r in zip(aliases, rates)]]
     fig = Figure(figsize=(max(3.0, 1.2 * len(aliases) + 1), 3.2), dpi=120)
     ax = fig.subplots()
-    ax.bar(aliases, rates, yerr=err, capsize=4, color="tab:blue", alpha=0.85)
+    colors = ["tab:gray" if is_bound(enc[a]) else "tab:blue" for a in aliases]  # the privileged-state bound apart
+    ax.bar(aliases, rates, yerr=err, capsize=4, color=colors, alpha=0.85)
     for i, (r, up) in enumerate(zip(rates, err[1])):
         ax.text(i + 0.08, r + up + 1.5, f"{r:.0f}%", ha="left", va="bottom", fontsize=8)
     ax.set_ylim(0, 110)

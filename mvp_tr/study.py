@@ -6,8 +6,8 @@ demo count and seed, every encoder evaluated at each variation in turn) that wri
 the same ``config_hash`` is not recomputed, a cell that raises is recorded and the others go on.
 :func:`aggregate` pools any set of ``results.json`` over seeds: the cells that differ only in
 their seed form one group, and within it each encoder gets the pooled rate over seeds x
-variations with a two-way cluster-bootstrap interval, per-seed rates, and a paired comparison
-with the group's best encoder over the same (seed, variation) cells (:mod:`mvp_tr.stats`).
+variations with a seed-level interval, per-seed rates, and a paired comparison with the group's
+best encoder, seed by seed (:mod:`mvp_tr.stats`: the seed is the unit that was trained).
 """
 
 from __future__ import annotations
@@ -180,8 +180,19 @@ class Group:
             self._pooled[alias] = cluster_bootstrap([self.outcomes[alias][s] for s in self.seeds])
         return self._pooled[alias]
 
+    def visual(self) -> list[str]:
+        """The aliases of the visual models: every one but the privileged-state bound (``oracle_state``)."""
+        from mvp_tr.report import is_bound
+
+        return [a for a in self.aliases() if not is_bound(self.encoders.get(a, {}))]
+
+    def bounds(self) -> list[str]:
+        """The aliases of the privileged-state bound (``oracle_state``), the pipeline's upper bound."""
+        return [a for a in self.aliases() if a not in self.visual()]
+
     def best(self) -> str:
-        return max(self.aliases(), key=lambda a: self.pooled(a)["success_rate"])
+        """The best visual model (the bound is no contender), or the best alias when all are bounds."""
+        return max(self.visual() or self.aliases(), key=lambda a: self.pooled(a)["success_rate"])
 
     def compare(self, a: str, b: str) -> dict:
         return paired_difference([self.outcomes[a][s] for s in self.seeds], [self.outcomes[b][s] for s in self.seeds])

@@ -1,9 +1,10 @@
 """A study's ``report.md`` and figures from pooled groups (:func:`mvp_tr.study.aggregate`).
 
 * a table per task: every (condition, demo count, encoder) with the pooled success over seeds x
-  variations, its 95% interval (two-way cluster bootstrap; Wilson with one seed), per-seed rates;
-* paired comparisons against each group's best encoder over the same (seed, variation) cells,
-  saying when two encoders cannot be told apart;
+  variations, its 95% interval (a t interval over per-seed rates; Wilson with one seed), per-seed rates;
+* paired comparisons against each group's best encoder, seed by seed (a paired t test over per-seed
+  differences; exact McNemar over variations with one seed, about those trained policies), saying
+  when two encoders cannot be told apart and when the seed count cannot resolve much at all;
 * ``success.png``: bars with intervals per task and encoder (the paper's basic-tasks figure);
 * ``sample_complexity_<task>.png`` and the line "demos needed to reach the best other encoder's
   largest-demo success" wherever a condition was run at several demo counts;
@@ -20,6 +21,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from mvp_tr.core.checkpoint import atomic_write_text
+from mvp_tr.stats import seed_count_warning
 from mvp_tr.study import Group
 
 __all__ = ["condition_labels", "series", "demos_to_reach", "models_table", "scale_section", "write_study_report"]
@@ -27,7 +29,8 @@ __all__ = ["condition_labels", "series", "demos_to_reach", "models_table", "scal
 # what each encoder family learned from (the "supervision" column of the paper's table of concurrent work)
 SUPERVISION = {"mae": "image-only (MAE)", "vc1": "image-only (MAE)", "dinov2": "image-only (self-distillation)",
                "clip": "image-text", "r3m": "video-text", "vip": "video (value-implicit)",
-               "imagenet": "image labels", "scratch": "none (trained on the demos)"}
+               "imagenet": "image labels", "scratch": "none (trained on the demos)",
+               "oracle": "none: the task's privileged state, no pixels (the bound)"}
 
 
 def _flat(d: Mapping, prefix: str = "") -> dict:
@@ -111,18 +114,31 @@ def models_table(g: Group) -> list[str]:
     return lines
 
 
+def _evidence(d: Mapping) -> str:
+    """The paired difference's interval and test, named (never a p-value over pooled seed x variation cells)."""
+    test = (f"paired t over {d['n_seeds']} seeds p = {d['p']:.3g}" if d["n_seeds"] > 1 else
+            f"exact McNemar over variations p = {d['p']:.3g} (one seed: these two trained policies, not the encoders)")
+    return f"{100 * d['difference']:+.1f} points, 95% CI [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}], {test}"
+
+
 def _comparisons(g: Group, label: str) -> list[str]:
     if len(g.aliases()) < 2:
         return []
     best = g.best()
     lines = [f"- {g.task} · {label} · {g.demos} demos · best {best}:"]
-    for alias in g.aliases():
+    warning = seed_count_warning(len(g.seeds), g.variations)
+    if warning:
+        lines.append(f"  - note: {warning}")
+    for alias in g.visual():
         if alias == best:
             continue
         d = g.compare(best, alias)
         verdict = "better" if d["distinguishable"] else "cannot be told apart"
-        lines.append(f"  - {best} − {alias}: {100 * d['difference']:+.1f} points, 95% CI "
-                     f"[{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}], McNemar p = {d['mcnemar_p']:.3g}: {verdict}")
+        lines.append(f"  - {best} − {alias}: {_evidence(d)}: {verdict}")
+    for bound in g.bounds():  # the room a representation has on this task
+        for alias in g.visual():
+            d = g.compare(bound, alias)
+            lines.append(f"  - the bound {bound} − {alias}: {_evidence(d)}")
     return lines
 
 
@@ -151,7 +167,9 @@ def _bars(groups: Sequence[Group], labels: Mapping[str, str], path: Path) -> Pat
                 ys.append(100 * p["success_rate"])
                 lo.append(100 * (p["success_rate"] - p["ci95"][0]))
                 hi.append(100 * (p["ci95"][1] - p["success_rate"]))
-        ax.bar(xs, ys, width=width, yerr=[lo, hi], capsize=3, label=alias, alpha=0.85)
+        bound = any(alias in g.bounds() for _, g in panels)  # the privileged-state bound: grey, apart
+        ax.bar(xs, ys, width=width, yerr=[lo, hi], capsize=3, label=alias + (" (bound)" if bound else ""), alpha=0.85,
+               color="0.65" if bound else None, hatch="//" if bound else None)
     ax.set_xticks(range(len(panels)), names, fontsize=7)
     ax.set_ylim(0, 105)
     ax.set_ylabel("success (%)")
@@ -198,8 +216,7 @@ def _step(g: Group, big: str, small: str, what: str) -> str:
     d = g.compare(big, small)
     verdict = ("higher" if d["difference"] > 0 else "lower") if d["distinguishable"] else "cannot be told apart"
     return (f"- {what}: {small} {_pct(g.pooled(small)['success_rate'])}% → {big} {_pct(g.pooled(big)['success_rate'])}%: "
-            f"{100 * d['difference']:+.1f} points, 95% CI [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}], "
-            f"McNemar p = {d['mcnemar_p']:.3g}: {verdict}")
+            f"{_evidence(d)}: {verdict}")
 
 
 def scale_section(g: Group, path: Path) -> list[str]:
@@ -220,7 +237,7 @@ def scale_section(g: Group, path: Path) -> list[str]:
         params = next((g.encoders[at[(m, d)]].get("params_m") for d in data if (m, d) in at), None)
         lines.append(f"| {m} ({params:g}M) | " + " | ".join(row) + " |" if params is not None else
                      f"| {m} | " + " | ".join(row) + " |")
-    lines += ["", "Each step along one axis, and both together (paired over the same seed × variation cells):", ""]
+    lines += ["", "Each step along one axis, and both together (paired seed by seed):", ""]
     for d in data:
         for small, big in zip(models, models[1:]):
             if (small, d) in at and (big, d) in at:
@@ -258,8 +275,9 @@ def write_study_report(groups: Sequence[Group], out_dir: str | Path, *, title: s
     labels = condition_labels(groups)
     n_runs = sum(len(g.paths) for g in groups)
     lines = [f"# {title}", "", f"{n_runs} runs in {len(groups)} groups (runs that differ only in their seed pool "
-             "together). Success is pooled over seeds × variations; the 95% interval is a two-way cluster "
-             "bootstrap over seeds and variations (Wilson over variations for one seed).", ""]
+             "together). Success is pooled over seeds × variations; the 95% interval is a t interval over the "
+             "per-seed rates, the seed being the unit that was trained (Wilson over variations for one seed, "
+             "about that trained policy).", ""]
     if any(g.split == "val" for g in groups):
         lines += ["> Groups marked VAL are on the **validation split**: for choosing defaults, not test results.", ""]
     for task in dict.fromkeys(g.task for g in groups):
@@ -267,7 +285,8 @@ def write_study_report(groups: Sequence[Group], out_dir: str | Path, *, title: s
         for g in (g for g in groups if g.task == task):
             lab = labels[g.condition] + ("" if g.split == "test" else " (VAL)")
             lines += _group_table(g, lab)
-        lines += ["", "Paired comparisons over the same (seed, variation) cells:", ""]
+        lines += ["", "Paired comparisons, seed by seed (a paired t test over the per-seed differences; with one "
+                  "seed exact McNemar over the variations):", ""]
         for g in (g for g in groups if g.task == task):
             lines += _comparisons(g, labels[g.condition])
         largest = max((g for g in groups if g.task == task), key=lambda g: (g.split == "test", g.demos))

@@ -57,6 +57,7 @@ def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, e
     after the report if a cell failed.
     """
     from mvp_tr.pipeline import check_compare, prepare_demos, run_compare
+    from mvp_tr.stats import seed_count_warning
     from mvp_tr.study import Cell, aggregate, load_results, run_cells
     from mvp_tr.study_report import write_study_report
     from recipes.compare import compare_kwargs
@@ -68,7 +69,10 @@ def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, e
     env_cfgs = {}  # every condition's inputs and weights, once, before any work
     for label, base in bases.items():
         checked = {k: v for k, v in base.items() if k not in ("data_root", "progress")}  # where, not what
-        env_cfgs[label], *_ = check_compare(**{**checked, "demos": demos[-1], "seed": seeds[0]}, echo=echo)
+        env_cfgs[label], n_variations, *_ = check_compare(**{**checked, "demos": demos[-1], "seed": seeds[0]}, echo=echo)
+    warning = seed_count_warning(len(seeds), n_variations)
+    if warning:  # the seed is the unit the test counts: too few and nothing can be resolved
+        echo(f"[{study}] warning: {warning}")
     cells, labels = [], {}
     for label, base in bases.items():
         for s in seeds:

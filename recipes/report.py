@@ -4,8 +4,9 @@ comparisons, bars per task and encoder, sample-complexity curves.
     python -m recipes.report multirun/compare/2026-12-17_10-00-00          # a Hydra multirun over seeds / tasks
     python -m recipes.report outputs/sample_complexity/reach_block/... runs/other --out reports/all
 
-Runs that differ only in their seed are pooled (success over seeds x variations, a two-way
-cluster-bootstrap 95% interval); different tasks, demo counts, splits or configs stay apart.
+Runs that differ only in their seed are pooled (success over seeds x variations; the seed is the
+unit that was trained: a seed-level t interval over per-seed rates, paired t tests over per-seed
+differences); different tasks, demo counts, splits or configs stay apart.
 Writes ``report.md``, ``success.png`` and ``sample_complexity_<task>.png`` (where a config was run
 at several demo counts) into ``--out`` (default: the first folder) and prints the report's path.
 """

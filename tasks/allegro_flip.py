@@ -84,6 +84,10 @@ class AllegroFlip(HandSim):
 
     default_max_steps = 50
     expert_class = AllegroFlipExpert
+    #: what AllegroFlipExpert reads: the cube's centre and its up axis (world z of each cube axis),
+    #: the two pushing fingertips
+    privileged_names = ("cube_x", "cube_y", "cube_z", "axis_x_up", "axis_y_up", "axis_z_up",
+                        *(f"{f}_tip_{c}" for f in PUSHERS for c in "xyz"))
 
     def __init__(self, config=None, seed=None):
         self._initial_up = (2, 1.0)
@@ -113,6 +117,10 @@ class AllegroFlip(HandSim):
         rot = self.data.body("cube").xmat.reshape(3, 3)  # columns: the cube's axes in world
         axis = int(np.argmax(np.abs(rot[2])))
         return axis, float(np.sign(rot[2, axis])), float(abs(rot[2, axis]))
+
+    def privileged_state(self) -> np.ndarray:
+        rot = self.data.body("cube").xmat.reshape(3, 3)
+        return np.concatenate([self.cube_pos(), rot[2], *(self.tip_pos(f) for f in PUSHERS)]).astype(np.float32)
 
     def is_success(self) -> bool:
         axis, sign, cos = self.up_face()

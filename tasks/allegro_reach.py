@@ -141,6 +141,8 @@ class AllegroReach(HandSim):
     config_class = AllegroReachConfig
     default_max_steps = 50
     expert_class = AllegroReachExpert
+    #: what AllegroReachExpert reads: the object's top and the index fingertip
+    privileged_names = ("top_x", "top_y", "top_z", "ff_tip_x", "ff_tip_y", "ff_tip_z")
     # the paper reports seen and unseen objects apart: the task's own variations are the seen ones,
     # three blocks of the unseen objects (48 trials at 16 variations) cover all 45 of them
     eval_sets = {"unseen": tuple({"objects": "unseen", "unseen_block": b} for b in range(3))}
@@ -202,6 +204,9 @@ class AllegroReach(HandSim):
         pos = self.data.body(slot).xpos.copy()
         pos[2] += 0.5 * self._heights[slot]
         return pos
+
+    def privileged_state(self) -> np.ndarray:
+        return np.concatenate([self.object_top(), self.tip_pos("ff")]).astype(np.float32)
 
     def is_success(self) -> bool:
         return bool(np.linalg.norm(self.tip_pos("ff") - self.object_top()) <= SUCCESS_RADIUS)

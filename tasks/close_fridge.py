@@ -36,7 +36,7 @@ import numpy as np
 
 from tasks import register_task
 from tasks.sim import TaskSim
-from tasks.experts import IKExpert
+from tasks.experts import TCP_NAMES, IKExpert
 
 WIDTH, DEPTH, HEIGHT = 0.18, 0.16, 0.26  # carcass outer size, m
 WALL = 0.01  # panel thickness, m
@@ -148,6 +148,8 @@ class CloseFridge(TaskSim):
 
     default_max_steps = 60
     expert_class = CloseFridgeExpert
+    #: what CloseFridgeExpert reads: the door angle, the hinge, the door's frame (along, outer normal), the TCP
+    privileged_names = ("door_angle", "hinge_x", "hinge_y", "along_x", "along_y", "normal_x", "normal_y", *TCP_NAMES)
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
         box = mujoco.mjtGeom.mjGEOM_BOX
@@ -254,6 +256,11 @@ class CloseFridge(TaskSim):
         s = self.hinge_sign
         rot = _rot(self.fridge_yaw + s * theta)
         return rot @ np.array([0.0, s]), rot @ np.array([-1.0, 0.0])
+
+    def privileged_state(self) -> np.ndarray:
+        theta = self.door_angle()
+        u, n = self.door_frame(theta)
+        return np.array([theta, *self.hinge_xy(), *u, *n, *self.tcp_pos()], dtype=np.float32)
 
     def is_success(self) -> bool:
         return self.door_angle() <= math.radians(CLOSED_DEG)

@@ -12,7 +12,11 @@ import math
 import mujoco
 import numpy as np
 
-__all__ = ["IKExpert", "FingerIKExpert", "dls_step", "nearest_yaw", "PickExpert", "PushExpert"]
+__all__ = ["IKExpert", "FingerIKExpert", "dls_step", "nearest_yaw", "PickExpert", "PushExpert",
+           "PICK_PRIVILEGED", "pick_privileged", "PUSH_PRIVILEGED", "push_privileged", "TCP_NAMES"]
+
+#: the TCP's world position: every arm task's privileged state ends with it (the experts read it)
+TCP_NAMES = ("tcp_x", "tcp_y", "tcp_z")
 
 
 def dls_step(jac: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
@@ -293,6 +297,27 @@ class PickExpert(_PhaseExpert):
         return np.array([tcp[0], tcp[1], pos[2] + self.hover]), 0.0
 
 
+#: what :class:`PickExpert` reads, as the ``oracle_state`` contender's input (``privileged_state``
+#: of every pick task): the grasp point, the grasp yaw's error against the jaw's (as an angle on
+#: the yaw's symmetry period, so it is continuous), the object's height, the TCP
+PICK_PRIVILEGED = ("grasp_x", "grasp_y", "grasp_z", "yaw_err_sin", "yaw_err_cos", "object_z", *TCP_NAMES)
+
+
+def _yaw_error(core, yaw: float | None, period: float) -> tuple[float, float]:
+    """``(sin, cos)`` of the jaw's yaw error to ``yaw`` on its symmetry ``period`` (``(0, 1)``: no yaw to hold)."""
+    if yaw is None:
+        return 0.0, 1.0
+    current = _jaw_yaw_of(core)
+    err = 2 * math.pi * (nearest_yaw(current, yaw, period) - current) / period
+    return math.sin(err), math.cos(err)
+
+
+def pick_privileged(core) -> np.ndarray:
+    """:data:`PICK_PRIVILEGED` of a pick task's core, float32 ``[9]``."""
+    pos, yaw, period = core.grasp_pose()
+    return np.array([*pos, *_yaw_error(core, yaw, period), core.object_z(), *core.tcp_pos()], dtype=np.float32)
+
+
 class PushExpert(_PhaseExpert):
     """Scripted push with the closed gripper as the pusher, steering the object to a target.
 
@@ -362,3 +387,16 @@ class PushExpert(_PhaseExpert):
         if tcp[2] > high - 0.015 or self.phase_steps > 4:  # retreat
             self._enter("align")
         return np.array([tcp[0] - 0.02 * u[0], tcp[1] - 0.02 * u[1], high]), 1.0
+
+
+#: what :class:`PushExpert` reads (``privileged_state`` of a push task): the object and the target,
+#: the object's yaw against the push line (on a cube's quarter-turn period), the back-face distance,
+#: the TCP
+PUSH_PRIVILEGED = ("object_x", "object_y", "target_x", "target_y", "face_sin", "face_cos", "back", *TCP_NAMES)
+
+
+def push_privileged(core) -> np.ndarray:
+    """:data:`PUSH_PRIVILEGED` of a push task's core, float32 ``[10]``."""
+    obj, tgt, back, _ = core.push_state()
+    face = 4.0 * (math.atan2(tgt[1] - obj[1], tgt[0] - obj[0]) - core.object_yaw())
+    return np.array([*obj, *tgt, math.sin(face), math.cos(face), back, *core.tcp_pos()], dtype=np.float32)

@@ -28,7 +28,7 @@ import numpy as np
 from tasks import register_task
 from tasks.sim import TaskSim, grid_point, val_point
 from tasks.sim.grasp import GRIP_CONTACT, body_yaw, fingers_touch, grasp_height
-from tasks.experts import PickExpert
+from tasks.experts import PICK_PRIVILEGED, PickExpert, pick_privileged
 
 __all__ = ["PickCube"]
 
@@ -42,6 +42,7 @@ class PickCube(TaskSim):
 
     default_max_steps = 60
     expert_class = PickExpert
+    privileged_names = PICK_PRIVILEGED  # what PickExpert reads (tasks/experts.py)
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
         self.add_free_box(spec, "cube", HALF, mass=0.08, rgba=[0.95, 0.78, 0.08, 1.0], friction=[1.0, 0.01, 0.001],
@@ -62,6 +63,9 @@ class PickCube(TaskSim):
         pos = self.data.body("cube").xpos.copy()
         pos[2] = grasp_height(pos[2])
         return pos, body_yaw(self, "cube"), math.pi / 2
+
+    def privileged_state(self) -> np.ndarray:
+        return pick_privileged(self)
 
     def object_z(self) -> float:
         return float(self.data.body("cube").xpos[2])

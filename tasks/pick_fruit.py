@@ -49,7 +49,7 @@ import numpy as np
 from tasks import register_task
 from tasks.sim import TaskSim, grid_point, val_point
 from tasks.sim.grasp import GRIP_CONTACT, body_yaw, fingers_touch, grasp_height
-from tasks.experts import PickExpert
+from tasks.experts import PICK_PRIVILEGED, PickExpert, pick_privileged
 
 __all__ = ["PickFruit", "FRUITS"]
 
@@ -115,6 +115,7 @@ class PickFruit(TaskSim):
 
     default_max_steps = 60
     expert_class = PickExpert
+    privileged_names = PICK_PRIVILEGED  # what PickExpert reads (tasks/experts.py)
 
     def __init__(self, config=None, seed=None):
         super().__init__(config, seed)
@@ -174,6 +175,9 @@ class PickFruit(TaskSim):
         offset = FRUIT_SPECS[self.fruit][2]
         yaw = None if offset is None else body_yaw(self, self.fruit) + offset
         return pos, yaw, math.pi
+
+    def privileged_state(self) -> np.ndarray:
+        return pick_privileged(self)
 
     def object_z(self) -> float:
         return float(self.data.body(self.fruit).xpos[2])

@@ -38,7 +38,7 @@ import numpy as np
 from tasks import register_task
 from tasks.sim import TaskSim, grid_point, val_point
 from tasks.sim.grasp import GRIP_CONTACT, body_yaw, fingers_touch
-from tasks.experts import PickExpert
+from tasks.experts import PICK_PRIVILEGED, PickExpert, pick_privileged
 
 __all__ = ["PickSink", "clutter_layout"]
 
@@ -107,6 +107,7 @@ class PickSink(TaskSim):
 
     default_max_steps = 60
     expert_class = PickExpert
+    privileged_names = PICK_PRIVILEGED  # what PickExpert reads (tasks/experts.py)
     controller_hidden = (512, 256, 128)
 
     def __init__(self, config=None, seed=None):
@@ -201,6 +202,9 @@ class PickSink(TaskSim):
         pos = self.data.body("bottle").xpos.copy()
         pos[2] += BOTTLE[2] - GRASP_BELOW_TOP
         return pos, body_yaw(self, "bottle") + math.pi / 2, math.pi
+
+    def privileged_state(self) -> np.ndarray:
+        return pick_privileged(self)
 
     def object_z(self) -> float:
         return float(self.data.body("bottle").xpos[2])

@@ -35,7 +35,7 @@ import numpy as np
 from tasks import register_task
 from tasks.sim import TaskSim, grid_point, val_point
 from tasks.sim.grasp import body_yaw
-from tasks.experts import PushExpert
+from tasks.experts import PUSH_PRIVILEGED, PushExpert, push_privileged
 
 __all__ = ["PushCube"]
 
@@ -54,6 +54,7 @@ class PushCube(TaskSim):
 
     default_max_steps = 60
     expert_class = PushExpert
+    privileged_names = PUSH_PRIVILEGED  # what PushExpert reads (tasks/experts.py)
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
         target = spec.worldbody.add_body(name="target", pos=[0.45, 0.12, 0.0], mocap=True)
@@ -101,6 +102,13 @@ class PushCube(TaskSim):
         rel = math.atan2(tgt[1] - cube[1], tgt[0] - cube[0]) - body_yaw(self, "cube")
         back = HALF * (abs(math.cos(rel)) + abs(math.sin(rel)))  # support of the square along the push
         return cube, tgt, back, PUSH_Z
+
+    def object_yaw(self) -> float:
+        """The cube's yaw (rad)."""
+        return body_yaw(self, "cube")
+
+    def privileged_state(self) -> np.ndarray:
+        return push_privileged(self)
 
     def is_success(self) -> bool:
         off = self.data.body("cube").xpos[:2] - self.target_xy()

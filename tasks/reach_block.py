@@ -23,7 +23,7 @@ import numpy as np
 
 from tasks import register_task
 from tasks.sim import TaskSim, grid_point, val_point
-from tasks.experts import IKExpert
+from tasks.experts import TCP_NAMES, IKExpert
 
 AREA_LOW = np.array([0.35, -0.10])
 AREA_HIGH = np.array([0.55, 0.10])
@@ -47,6 +47,8 @@ class ReachBlock(TaskSim):
 
     default_max_steps = 50
     expert_class = ReachBlockExpert
+    #: what ReachBlockExpert reads: the block's top-face centre and the TCP
+    privileged_names = ("top_x", "top_y", "top_z", *TCP_NAMES)
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
         self.add_free_box(spec, "block", HALF, mass=0.1, rgba=[0.85, 0.08, 0.08, 1.0], friction=[1.0, 0.01, 0.001])
@@ -66,6 +68,9 @@ class ReachBlock(TaskSim):
         rot = body.xmat.reshape(3, 3)  # columns: the block's axes in world
         axis = int(np.argmax(np.abs(rot[2])))
         return body.xpos + HALF * np.sign(rot[2, axis]) * rot[:, axis]
+
+    def privileged_state(self) -> np.ndarray:
+        return np.concatenate([self.block_top(), self.tcp_pos()]).astype(np.float32)
 
     def is_success(self) -> bool:
         return bool(np.linalg.norm(self.tcp_pos() - self.block_top()) <= SUCCESS_RADIUS)

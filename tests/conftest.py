@@ -6,6 +6,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # the suite spawns workers and subprocesses beside
 # its own threads; the recipes keep libgomp's spinning default instead (mvp_tr/core/runtime.py)
 os.environ["HF_HUB_OFFLINE"] = "1"
+os.environ.setdefault("MVP_TR_FAIR_SHARE", "0")  # thread counts stay put in tests (results comparable bit for
+# bit whatever else runs); tests/mvp_tr/core/test_runtime.py turns it on for FairShare's own tests
 
 import pytest  # noqa: E402
 

@@ -7,6 +7,7 @@ The layout is torchrl's TED / VLA layout so that OpenX and LeRobot data map 1:1:
 | ("observation", "image", <camera>)    | uint8 [..., 3, H, W]    | camera frames; cameras "wrist", "table" |
 | ("observation", "state")              | float32 [..., n+1]      | joint positions (rad) + gripper         |
 | ("observation", "feature", <camera>)  | float32 [..., D]        | frozen encoder output                   |
+| ("observation", "privileged")         | float32 [..., P]        | simulated tasks only: the expert's state |
 | "action"                              | float32 [..., n+1]      | delta joint-position target, gripper last |
 | ("next", "success"), ("next", "done") | bool [..., 1]           | task success; episode end               |
 | "variation"                           | int64 [..., 1]          | evaluation variation id, -1 for random resets |
@@ -26,6 +27,7 @@ CAMERAS = ("wrist", "table")
 DEFAULT_CAMERA = "wrist"
 
 STATE = (OBSERVATION, "state")
+PRIVILEGED = (OBSERVATION, "privileged")  # float32 [..., P]: what a simulated task's expert reads (oracle_state)
 ACTION = "action"
 REWARD = "reward"
 DONE = "done"

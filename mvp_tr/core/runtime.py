@@ -15,6 +15,13 @@ Imports nothing heavy (no torch), so the recipes can apply it before torch loads
   is harmful only when other busy processes of the same job share the cores (a spinning pool
   starves a DataLoader worker: the embedded pre-training with one worker dropped to 23–34 img/s),
   so the engine warns about that combination (see :func:`oversubscribed`).
+* :class:`FairShare` — torch's intra-op threads follow the machine's other load while a long loop
+  runs: with another busy job on the cores, a team of threads that meets at a barrier every op
+  waits for a member the scheduler has parked (spinning, with libgomp's default), so it runs at a
+  small fraction of its share; one thread runs at its share. The loops that use every thread (MAE
+  pre-training, end-to-end BC, feature caching) call ``tick()`` every step; it looks at the load
+  (:func:`other_runnable`) at most every few seconds and sets ``cpus - others`` threads (at least 1,
+  at most what the loop started with), back to the full team once the other job is gone.
 * :func:`torch_state` — torch's own process-wide settings (threads, deterministic algorithms,
   denormal flushing, RNG seeding) for the length of a block: library functions that need them
   use it, so the previous values are back when they return or raise.
@@ -33,7 +40,7 @@ import os
 import sys
 
 __all__ = ["resolve_device", "apply_process_settings", "keep_freed_memory", "openmp_spins", "oversubscribed", "torch_state",
-           "usable_cpus"]
+           "usable_cpus", "other_runnable", "FairShare"]
 
 # glibc <malloc.h>
 _M_TRIM_THRESHOLD = -1
@@ -124,6 +131,106 @@ def oversubscribed(threads: int, helpers: int, cpus: int | None = None) -> bool:
     Counts one process: DDP ranks on the same machine each check their own share."""
     cpus = usable_cpus() if cpus is None else cpus
     return helpers > 0 and threads > 1 and openmp_spins() and threads + helpers > cpus
+
+
+def _own_runnable() -> int:
+    """Threads of this process that are running or runnable now (``/proc/self/task/*/stat`` state R)."""
+    n = 0
+    try:
+        tasks = os.listdir("/proc/self/task")
+    except OSError:
+        return 1
+    for tid in tasks:
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                n += f.read().rpartition(")")[2].split()[0] == "R"
+        except (OSError, IndexError):
+            continue
+    return max(n, 1)  # the thread reading this is running
+
+
+def other_runnable(samples: int = 5, gap_s: float = 0.01) -> float | None:
+    """How many threads of *other* processes are running or waiting for a CPU now: the kernel's
+    runnable count (``/proc/loadavg``'s ``R/T`` field) minus this process's own, averaged over a few
+    samples ``gap_s`` apart. None where ``/proc/loadavg`` cannot be read (not Linux).
+
+    Example:
+        >>> other = other_runnable()
+        >>> other is None or other >= 0
+        True
+    """
+    total = 0.0
+    for i in range(samples):
+        try:
+            with open("/proc/loadavg") as f:
+                running = int(f.read().split()[3].partition("/")[0])
+        except (OSError, IndexError, ValueError):
+            return None
+        total += max(0, running - _own_runnable())
+        if i + 1 < samples:
+            import time
+
+            time.sleep(gap_s)
+    return total / samples
+
+
+class FairShare:
+    """Keep torch's intra-op threads at this process's fair share of the CPUs while a loop runs.
+
+    ``with FairShare() as share:`` then ``share.tick()`` every step: at most every ``every_s``
+    seconds it reads :func:`other_runnable` and sets ``min(start, max(1, cpus - round(others)))``
+    threads, where ``start`` is the thread count the block began with; on exit that count is back.
+    ``MVP_TR_FAIR_SHARE=0`` turns it off (the thread count stays as it is).
+
+    Example:
+        >>> import torch
+        >>> before = torch.get_num_threads()
+        >>> with FairShare(every_s=0.0) as share:
+        ...     share.tick()
+        ...     1 <= torch.get_num_threads() <= before
+        True
+        >>> torch.get_num_threads() == before
+        True
+    """
+
+    def __init__(self, every_s: float = 5.0, cpus: int | None = None):
+        self.every_s, self.cpus = every_s, cpus or usable_cpus()
+        self.enabled = os.environ.get("MVP_TR_FAIR_SHARE", "1").strip().lower() not in ("0", "false", "no")
+        self.start = self.last = None
+        self.changes: list[tuple[float, int]] = []  # (seconds into the block, threads) at every change
+
+    def __enter__(self) -> "FairShare":
+        import time
+
+        import torch
+
+        self.start, self.t0, self.last = torch.get_num_threads(), time.perf_counter(), float("-inf")
+        return self
+
+    def tick(self) -> int:
+        """Adjust the threads if ``every_s`` has passed since the last look; returns the thread count."""
+        import time
+
+        import torch
+
+        now = time.perf_counter()
+        if not self.enabled or self.start is None or self.start <= 1 or now - self.last < self.every_s:
+            return torch.get_num_threads()
+        self.last = now
+        others = other_runnable()
+        if others is None:
+            return torch.get_num_threads()
+        want = min(self.start, max(1, self.cpus - int(others + 0.5)))
+        if want != torch.get_num_threads():
+            torch.set_num_threads(want)
+            self.changes.append((round(now - self.t0, 1), want))
+        return want
+
+    def __exit__(self, *exc) -> None:
+        import torch
+
+        if self.start is not None and torch.get_num_threads() != self.start:
+            torch.set_num_threads(self.start)
 
 
 def apply_process_settings() -> dict:

@@ -41,6 +41,7 @@ from tqdm.auto import tqdm
 from mvp_tr.core import keys as K
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.paths import cache_dir
+from mvp_tr.core.runtime import FairShare
 
 from .augment import AugmentConfig, augment_images, episode_generator
 from .episodes import EpisodeDataset
@@ -225,9 +226,10 @@ def cached_features(dataset: EpisodeDataset, encoder, *, camera: str = K.DEFAULT
             encoder.eval()
         total = sum(dataset.lengths[i] + 1 for i in todo) * copies
         try:
-            with torch.no_grad(), tqdm(total=total, disable=not progress, unit="frame",
+            with torch.no_grad(), FairShare() as share, tqdm(total=total, disable=not progress, unit="frame",
                                        desc=f"features {encoder.name}/{camera}" + (f" x{copies}" if pixels else "")) as bar:
                 for i in todo:
+                    share.tick()  # a fair share of the CPUs when another job runs beside this one
                     try:
                         feats = _encode_episode(dataset.images(i, camera), encoder, copies, augment if pixels else None,
                                                 dataset.episode_fingerprints[i], batch_size, device)

@@ -112,7 +112,9 @@ def embedded_encoder_info(path: str | os.PathLike | None = None, cfg=None) -> di
 def embedded_encoder_path(progress: bool = True, cfg=None) -> Path:
     """The project's own MAE encoder (ViT-tiny/16, pre-trained on rendered sim frames), built once.
 
-    On first use this renders the sim frames and runs the embedded default pre-training
+    On first use this installs the build the package ships (:mod:`mvp_tr.mae.shipped`: the same
+    configuration, built once by ``python -m mvp_tr.mae.shipped --rebuild``, its sha256 checked),
+    or, without one (``MVP_TR_BUILD_EMBEDDED=1``, another configuration), renders the sim frames and runs the embedded default pre-training
     (``mvp_tr.mae.engine.embedded_config``) **to the end of its schedule** with a progress bar,
     then caches ``encoder.pth`` (+ ``.safetensors``) at :func:`embedded_encoder_file`. The
     configuration's ``time_limit_min`` is not applied here: a run cut short would make the default
@@ -147,6 +149,13 @@ def embedded_encoder_path(progress: bool = True, cfg=None) -> Path:
     with open(dest.parent / f".{dest.stem}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if embedded_encoder_info(dest, cfg)["finished"]:
+            return dest
+        from mvp_tr.mae.shipped import install_shipped, shipped_record
+
+        if install_shipped(dest) and embedded_encoder_info(dest, cfg)["finished"]:  # the package's own build
+            rec = shipped_record()
+            print(f"[embedded] the shipped build of this MAE ({rec['date']}, {rec['machine']}; sha256 "
+                  f"{rec['sha256'][:12]}…) installed at {dest}; MVP_TR_BUILD_EMBEDDED=1 builds it here instead")
             return dest
         from mvp_tr.mae.engine import pretrain
 

@@ -31,7 +31,7 @@ from typing import Callable, Iterable, Iterator
 import mvp_tr.core  # noqa: F401  (first: MUJOCO_GL default; torchrl's loggers import mujoco)
 import torch  # noqa: E402
 
-from mvp_tr.core.runtime import oversubscribed, torch_state, usable_cpus  # noqa: E402
+from mvp_tr.core.runtime import FairShare, oversubscribed, torch_state, usable_cpus  # noqa: E402
 from mvp_tr.mae.checkpoints import CheckpointManager  # noqa: E402
 from mvp_tr.mae.config import PretrainConfig, embedded_config, embedded_model_config, resolve_amp  # noqa: E402
 from mvp_tr.mae.data import BadDataError, ResumableDistributedSampler, build_dataset  # noqa: E402
@@ -269,13 +269,17 @@ def pretrain(cfg: PretrainConfig, run_dir: str | os.PathLike, *, callbacks: Iter
     Example:
         >>> summary = pretrain(PretrainConfig(data=DataConfig(root="frames/")), "runs/mae")  # doctest: +SKIP
     """
-    with torch_state(threads=cfg.threads or None, deterministic=cfg.deterministic or None, seed=cfg.seed):
+    with torch_state(threads=cfg.threads or None, deterministic=cfg.deterministic or None, seed=cfg.seed), \
+            FairShare() as share:
+        share.enabled = share.enabled and not cfg.deterministic  # an exact run keeps its thread count
         run, prog = setup(cfg, run_dir, echo=echo)
         try:
             while prog.step < run.total_steps and prog.epoch < cfg.epochs and not prog.out_of_time:
-                train_one_epoch(run, prog, callbacks)
+                train_one_epoch(run, prog, [*callbacks, lambda _: share.tick()])
         finally:
             run.close()
+        if share.changes:
+            run.say(f"threads followed the machine's other load (seconds in, threads): {share.changes}")
         if prog.out_of_time:
             run.say(f"time_limit_min={cfg.time_limit_min} reached at step {prog.step}/{run.total_steps}: stopping "
                     "(set time_limit_min=null for the full schedule; resume=auto would continue it)")

@@ -5,8 +5,10 @@
 task: reach_block
 # aliases from encoder_defs below, or any registry name or alias, which means here what it means to
 # encoders.create_encoder (published weights; weights after a colon: mae_vit_small:random):
-# mae (= mvp, MVP's ViT-B), clip, imagenet, r3m, vip, vc1, dinov2 ... (python -m encoders list)
-encoders: [mae_sim, mae_sim_random, scratch_convnet]
+# mae (= mvp, MVP's ViT-B), clip, imagenet, r3m, vip, vc1, dinov2 ... (python -m encoders list);
+# oracle_state: the same controller and BC on the task's privileged state (what its expert reads:
+# object and goal poses, the door angle) plus proprio, no pixels: the pipeline's upper bound
+encoders: [oracle_state, mae_sim, mae_sim_random, scratch_convnet]
 demos: 80               # the paper collects 80 per task (20-80 in its sample-complexity study)
 # test: the 16 reported variations; val: the validation split (9 fixed positions off the test grid),
 # where defaults and hyper-parameters are chosen; its report says so in a banner

@@ -190,7 +190,10 @@ class ExternalCore(Variations):
     def observation(self, obs) -> dict:
         self.env_obs = obs
         state = np.asarray(self.state_of(obs), dtype=np.float32).reshape(-1)  # [state_dim]
-        return {"image": self.render(), "state": state, "variation": self.current_variation}
+        out = {"image": self.render(), "state": state, "variation": self.current_variation}
+        if self.privileged_names:  # an adapter that declares it (MetaWorld: object poses and goal)
+            out["privileged"] = np.asarray(self.privileged_state(), dtype=np.float32).reshape(-1)
+        return out
 
     def close(self) -> None:
         """Close the env (and its renderer)."""

@@ -197,6 +197,17 @@ class MetaWorldTask(ExternalCore):
     def state_of(self, obs) -> np.ndarray:
         return np.asarray(obs[:4], dtype=np.float32)  # hand xyz + gripper opening
 
+    #: what MetaWorld's scripted policies read: the current frame of its observation (hand, gripper
+    #: opening, both objects' position and quaternion) and the goal, without the previous frame
+    privileged_names = ("hand_x", "hand_y", "hand_z", "gripper",
+                        *(f"obj{i}_{c}" for i in (1, 2) for c in ("x", "y", "z", "qw", "qx", "qy", "qz")),
+                        "goal_x", "goal_y", "goal_z")
+
+    def privileged_state(self) -> np.ndarray:
+        """``[21]``: ``obs[:18]`` and the goal ``obs[36:39]`` of MetaWorld's last observation."""
+        obs = np.asarray(self.env_obs, dtype=np.float32)
+        return np.concatenate([obs[:18], obs[36:39]])
+
     def is_success(self, obs, info) -> bool:
         return bool(info["success"])
 

@@ -7,7 +7,8 @@ from tensordict import TensorDict
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from mvp_tr.core.keys import (ACTION, DONE, OBSERVATION, RANDOM_VARIATION, REWARD, SAFETY_VIOLATION, STATE, SUCCESS,
+from mvp_tr.core.keys import (ACTION, DONE, OBSERVATION, RANDOM_VARIATION, PRIVILEGED, REWARD, SAFETY_VIOLATION, STATE,
+                              SUCCESS,
                               TERMINATED, TRUNCATED, VARIATION, image_key, variation_id)
 from tasks.sim import TaskSim
 
@@ -24,7 +25,8 @@ class TaskEnv(EnvBase):
     ``"variation"`` int64 ``[1]`` (-1 for random resets, k for test variation k, 16 + k for val
     variation k: :func:`mvp_tr.core.keys.variation_id`), ``"action"`` float32 ``[8]`` delta target bounded
     by the per-step cap, ``"reward"`` float32 ``[1]`` (1 on success), ``"done"/"terminated"/"truncated"``,
-    ``"success"`` and ``"safety_violation"`` bool ``[1]``.
+    ``"success"`` and ``"safety_violation"`` bool ``[1]``; a simulated task that declares its
+    privileged state (``core.privileged_names``) adds ``("observation", "privileged")`` float32 ``[P]``.
 
     Args:
         core: the simulator task.
@@ -53,6 +55,8 @@ class TaskEnv(EnvBase):
         for cam in core.config.cameras:
             obs[image_key(cam)] = Bounded(low=0, high=255, shape=(3, size, size), dtype=torch.uint8, device=dev)
         obs[STATE] = Unbounded(shape=(core.state_dim,), dtype=torch.float32, device=dev)
+        if core.privileged_names:  # a simulated task: the expert's state, for the oracle_state contender
+            obs[PRIVILEGED] = Unbounded(shape=(len(core.privileged_names),), dtype=torch.float32, device=dev)
         obs[VARIATION] = Bounded(low=RANDOM_VARIATION, high=variation_id(core.num_val_variations - 1, "val"),
                                  shape=(1,), dtype=torch.int64, device=dev)
         obs[SUCCESS] = flag()
@@ -120,8 +124,11 @@ class TaskEnv(EnvBase):
 
     def _obs_td(self, obs: dict, success: bool, violation: bool, **extra) -> TensorDict:
         images = {cam: torch.from_numpy(img) for cam, img in obs["image"].items()}  # uint8 [3, H, W]
+        observation = {_IMAGE: images, _STATE: torch.from_numpy(obs["state"])}
+        if "privileged" in obs:
+            observation[PRIVILEGED[1]] = torch.from_numpy(obs["privileged"])
         return TensorDict({
-            OBSERVATION: {_IMAGE: images, _STATE: torch.from_numpy(obs["state"])},
+            OBSERVATION: observation,
             VARIATION: torch.tensor([obs["variation"]], dtype=torch.int64),
             SUCCESS: self._flag(success), SAFETY_VIOLATION: self._flag(violation), **extra,
         }, batch_size=self.batch_size, device=self.device)

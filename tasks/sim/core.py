@@ -73,6 +73,14 @@ class Variations:
     num_variations: int = NUM_VARIATIONS
     num_val_variations: int = NUM_VAL_VARIATIONS
     embodiment: str | None = None  # the robot ("xarm7", "allegro", ...); a deployed policy is checked against it
+    #: names of the entries of :meth:`privileged_state` (what the task's expert reads: object and goal
+    #: poses, the door angle ...); ``()``: the task declares none (a real robot, a plain gymnasium env)
+    privileged_names: tuple[str, ...] = ()
+
+    def privileged_state(self) -> np.ndarray | None:
+        """The low-dimensional privileged state ``[len(privileged_names)]`` float32 of the current
+        step (``("observation", "privileged")``; the ``oracle_state`` contender's input), or None."""
+        return None
 
     def seed(self, seed: int | None) -> None:
         """Reseed the random training resets."""
@@ -240,7 +248,10 @@ class SimTask(Variations):
 
     # ---- observation -----------------------------------------------------------------------------
     def observation(self) -> dict:
-        return {"image": self.render(), "state": self.joint_state(), "variation": self.current_variation}
+        obs = {"image": self.render(), "state": self.joint_state(), "variation": self.current_variation}
+        if self.privileged_names:
+            obs["privileged"] = np.asarray(self.privileged_state(), dtype=np.float32)
+        return obs
 
     @property
     def renderer(self) -> CameraRenderer:

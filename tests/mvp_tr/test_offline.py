@@ -222,6 +222,7 @@ def _other_format(root):
     (lambda d, t: d, {"heldout": 1.5}, "offline.heldout must be a fraction"),
     (lambda d, t: d, {"bc": {"epoch": 3}}, "bc has unknown option"),
     (lambda d, t: d, {"encoders": ["mae_vit_tiny_112:/no/such/file.pth"]}, "no/such/file.pth"),
+    (lambda d, t: d, {"encoders": ["oracle_state"]}, "oracle_state needs the privileged state"),
 ])
 def test_bad_input_is_one_clear_error_before_any_work(small, tmp_path, make, change, message):
     run_dir = tmp_path / "run"

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from mvp_tr.core.errors import UserError
-from mvp_tr.stats import cluster_bootstrap, paired_difference, wilson_interval
+from mvp_tr.stats import (cluster_bootstrap, difference_from_counts, min_seeds_to_resolve, paired_difference,
+                          pooled_from_counts, seed_count_warning, t_quantile, t_two_sided_p, wilson_interval)
 from mvp_tr.study import Cell, aggregate, load_results, run_cells
 from mvp_tr.study_report import demos_to_reach, models_table, series, write_study_report
 
@@ -26,29 +27,56 @@ def test_one_seed_is_wilson_and_several_seeds_widen_with_seed_spread():
     spread = cluster_bootstrap([_succ(2), _succ(8, shift=3), _succ(14, shift=5)])
     assert steady["success_rate"] == spread["success_rate"] == 0.5
     assert spread["per_seed"] == [2 / 16, 0.5, 14 / 16] and spread["n_seeds"] == 3
+    assert spread["method"].startswith("t interval over per-seed rates")
     width = lambda r: r["ci95"][1] - r["ci95"][0]  # noqa: E731
     assert width(spread) > width(steady)  # seeds that disagree are less certain than one pooled binomial says
     assert spread["ci95"][0] < 0.5 < spread["ci95"][1]
-    every = cluster_bootstrap([[True] * 9] * 3)  # 27 of 27: the bootstrap alone would say [1, 1]
-    assert every["ci95"] == [pytest.approx(wilson_interval(27, 27)[0]), 1.0] and every["ci95"][0] < 0.9
-    assert cluster_bootstrap([_succ(2), _succ(8), _succ(14)], seed=3) == cluster_bootstrap([_succ(2), _succ(8), _succ(14)], seed=3)
+    every = cluster_bootstrap([[True] * 9] * 3)  # 27 of 27: the seeds agree, which is not certainty
+    assert every["ci95"][1] == 1.0 and every["ci95"][0] < 0.9
+    assert cluster_bootstrap([_succ(2), _succ(8), _succ(14)]) == pooled_from_counts([2, 8, 14], 16)
     with pytest.raises(ValueError, match="same variations"):
         cluster_bootstrap([_succ(2), _succ(2, n=8)])
 
 
-def test_paired_difference_tells_apart_only_what_differs():
+def test_paired_difference_is_seed_level_and_one_seed_is_about_the_policies():
     a = [_succ(15, shift=s) for s in range(3)]
     same = paired_difference(a, a)
-    assert same["difference"] == 0.0 and same["ci95"] == [0.0, 0.0] and not same["distinguishable"]
-    assert same["mcnemar_p"] == 1.0
+    assert same["difference"] == 0.0 and same["p"] == 1.0 and not same["distinguishable"]
+    assert same["ci95"][0] == -same["ci95"][1] < 0  # the binomial floor: agreeing seeds are not certainty
     far = paired_difference(a, [_succ(3, shift=s) for s in range(3)])
     assert far["distinguishable"] and far["ci95"][0] > 0 and far["difference"] == pytest.approx(0.75)
+    assert far["method"].startswith("paired t over per-seed differences") and far["n_seeds"] == 3
     close = paired_difference(a, [_succ(14, shift=s) for s in range(3)])
     assert not close["distinguishable"] and close["ci95"][0] <= 0 <= close["ci95"][1]
-    few = paired_difference([_succ(4)], [_succ(0)])  # 4 of 16 one way, one seed: the bootstrap alone says "apart"
-    assert few["ci95"][0] > 0 and few["mcnemar_p"] == pytest.approx(0.125) and not few["distinguishable"]
+    steady = paired_difference([_succ(9, shift=s) for s in range(3)], [_succ(8, shift=s) for s in range(3)])
+    assert steady["p"] > 0.5 and not steady["distinguishable"]  # the same +1 on every seed is not infinitely sure
+    # 48 pooled cells, 12 discordant all one way (McNemar over the cells: p = 0.0005), but one seed does it all
+    lucky = paired_difference([_succ(16), _succ(4), _succ(4)], [_succ(4), _succ(4), _succ(4)])
+    assert lucky["difference"] == pytest.approx(0.25) and not lucky["distinguishable"]
+    few = paired_difference([_succ(4)], [_succ(0)])  # one seed, 4 of 16 one way: exact McNemar p = 0.125
+    assert few["p"] == pytest.approx(0.125) and not few["distinguishable"] and few["ci95"][0] <= 0
+    assert few["method"].startswith("exact McNemar over variations (one seed: about these two trained policies")
+    for k in range(17):  # one seed: the interval excludes 0 exactly when McNemar's p < 0.05
+        d = paired_difference([_succ(k)], [_succ(0)])
+        assert (d["ci95"][0] > 0) == d["distinguishable"] and d["ci95"][1] == pytest.approx(k / 16)
+    assert difference_from_counts([15, 15, 15], [3, 3, 3], 16) == far
+    with pytest.raises(ValueError, match="one seed"):
+        difference_from_counts([4], [0], 16)
     with pytest.raises(ValueError, match="same seeds x variations"):
         paired_difference(a, a[:2])
+
+
+def test_t_distribution_and_what_a_seed_count_can_resolve():
+    scipy_stats = pytest.importorskip("scipy.stats")
+    t = np.array([0.0, 0.4, 1.3, 2.9, 7.0, 40.0])
+    for df in (1, 2, 3, 4, 7, 12, 29):
+        assert t_two_sided_p(t, df) == pytest.approx(2 * scipy_stats.t.sf(t, df), abs=1e-12)
+        assert t_quantile(0.975, df) == pytest.approx(scipy_stats.t.ppf(0.975, df), abs=1e-9)
+    assert min_seeds_to_resolve(variations=16) == 2 and min_seeds_to_resolve(0.2) == 6
+    assert "one seed" in seed_count_warning(1) and "99 points" in seed_count_warning(2)
+    assert seed_count_warning(8) is None
+    with pytest.raises(ValueError, match="base"):
+        min_seeds_to_resolve(0.8, base=0.2)
 
 
 # ------------------------------------------------------------------ pooling results.json
@@ -147,5 +175,21 @@ def test_report_tables_curves_and_demos_needed(tmp_path):
     assert "| default | 80 | mae | 93.8% (45/48) |" in report
     assert "| mae | ? | ? | 93.8 |" in report  # these docs record no family / params: shown as unknown
     assert "cannot be told apart" in report  # at 20 demos 6/16 vs 4/16 per seed, on other variations
+    assert "McNemar p" not in report and "paired t over 3 seeds p = " in report  # no p over pooled cells
+    assert "- mae − base: +37.5 points" in report
+    assert "note: 3 seeds x 16 variations: no difference under 42 points" in report
     for png in ("success.png", "sample_complexity_reach_block.png"):
         assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_privileged_state_bound_is_no_contender_but_its_gap_is_reported(tmp_path):
+    docs = [{**_doc(seed=s, oracle_state=_succ(16), mae=_succ(12, shift=s), scratch=_succ(4, shift=s)), "_path": str(s)}
+            for s in range(3)]
+    for d in docs:
+        d["encoders"]["oracle_state"]["family"] = "oracle"
+    (g,) = aggregate(docs)
+    assert g.visual() == ["mae", "scratch"] and g.bounds() == ["oracle_state"]
+    assert g.best() == "mae"  # the bound's 100 % is not "the best model"
+    text = write_study_report([g], tmp_path, title="t").read_text()
+    assert "best mae:" in text and "  - mae − scratch" in text and "  - oracle_state − " not in text
+    assert "the bound oracle_state − mae" in text and "the bound oracle_state − scratch" in text

@@ -171,7 +171,7 @@ def test_recipe_aliases_mean_what_the_registry_means():
     from encoders import resolve_name
 
     conf = _compare_yaml()
-    assert conf["encoders"] == ["mae_sim", "mae_sim_random", "scratch_convnet"]
+    assert conf["encoders"] == ["oracle_state", "mae_sim", "mae_sim_random", "scratch_convnet"]
     defs = conf["encoder_defs"]
     for alias in ("mae", "mvp", "clip", "imagenet", "r3m"):
         (c,) = resolve_encoders([alias], defs)

@@ -31,6 +31,8 @@ def test_sample_complexity_cells_nested_demos_resume_and_report(tmp_path):  # 4 
     log = []
     report = run_study("sample_complexity", c, tmp_path / "run", demos=c["demos"], seeds=c["seeds"], title="t",
                        echo=log.append)
+    # 2 seeds: the seed-level test cannot resolve a modest difference, and the study says so before any work
+    assert any(line.startswith("[sample_complexity] warning: 2 seeds") for line in log[:5]), log[:5]
     cells = sorted(p.name for p in (tmp_path / "run" / "cells").iterdir())
     assert cells == ["demos001-seed0", "demos001-seed1", "demos002-seed0", "demos002-seed1"]
     res = {n: json.loads((tmp_path / "run" / "cells" / n / "results.json").read_text()) for n in cells}

@@ -64,6 +64,10 @@ def test_specs_keys_and_both_cameras(mw):
     core = env.core
     np.testing.assert_allclose(td["observation", "state"].numpy(), core.env_obs[:4].astype(np.float32))  # hand xyz + gripper
     assert env.action_spec.space.low.tolist() == [-1.0] * 4 and env.action_spec.space.high.tolist() == [1.0] * 4
+    # the privileged state (oracle_state's input): MetaWorld's current frame and goal, not the previous frame
+    obs = core.env_obs.astype(np.float32)
+    np.testing.assert_array_equal(td["observation", "privileged"].numpy(), np.concatenate([obs[:18], obs[36:39]]))
+    assert len(core.privileged_names) == 21 == env.observation_spec["observation", "privileged"].shape[0]
     env.close()
 
 
@@ -197,7 +201,7 @@ def test_compare_runs_end_to_end_on_drawer_open(mw, tmp_path):
     env = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
     run_dir = tmp_path / "run"
     out = subprocess.run([sys.executable, "-m", "recipes.compare", "task=metaworld/drawer-open",
-                          "encoders=[mae_vit_tiny:random]", "demos=3", "variations=2", "image_size=32", "seed=0",
+                          "encoders=[oracle_state,mae_vit_tiny:random]", "demos=3", "variations=2", "image_size=32", "seed=0",
                           "bc.epochs=30", "bc.warmup_epochs=3", "progress=false", f"data_root={tmp_path / 'data'}",
                           f"hydra.run.dir={run_dir}"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -205,4 +209,5 @@ def test_compare_runs_end_to_end_on_drawer_open(mw, tmp_path):
     assert res["task"] == "metaworld/drawer-open" and res["variations"] == 2 and res["demos"] == 3
     enc = res["encoders"]["mae_vit_tiny:random"]
     assert len(enc["successes"]) == 2 and enc["bc_final_loss"] < enc["bc_first_loss"]
+    assert res["encoders"]["oracle_state"]["feature_dim"] == 21
     assert (tmp_path / "data" / "demos" / "metaworld.drawer-open-wrist-32px-seed0" / "meta.json").exists()
