@@ -86,7 +86,7 @@ def _mae_gflop_per_image() -> tuple[float, str]:
     with FlopCounterMode(display=False) as fc:
         loss = model(x)[0]
         loss.backward()
-    return fc.get_total_flops() / 8 / 1e9, str(resolve_amp(cfg.amp, "cpu"))
+    return fc.get_total_flops() / 8 / 1e9, str(resolve_amp(cfg.amp, torch.device("cpu")))
 
 
 def main() -> None:
@@ -100,9 +100,13 @@ def main() -> None:
 
     from benchmarks.encoders import cpu_model, matmul_peak
 
-    peaks = {"fp32": matmul_peak(torch.float32, "cpu"), "bf16": matmul_peak(torch.bfloat16, "cpu", repeats=2)}
+    from encoders import cpu_has_bf16
+
+    # emulated bf16 (no AMX / AVX512-BF16) runs a 2048² mm in minutes: a smaller one says the same
+    peaks = {"fp32": matmul_peak(torch.float32, "cpu"),
+             "bf16": matmul_peak(torch.bfloat16, "cpu", n=2048 if cpu_has_bf16() else 512, repeats=2)}
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cpus; matmul peaks fp32 {peaks['fp32']:.0f}, "
-          f"bf16 {peaks['bf16']:.0f} GFLOP/s")
+          f"bf16 {peaks['bf16']:.3g} GFLOP/s", flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="first_run_"))
     cwd, python, install = ROOT, sys.executable, 0.0
     if args.clone:
@@ -129,7 +133,7 @@ def main() -> None:
         images = cfg.epochs * cfg.data.sim_frames
         gflop, amp = _mae_gflop_per_image()
         rate = images / sim["encoder_s"]
-        peak = peaks["bf16" if "bfloat16" in amp else "fp32"]
+        peak = peaks["bf16" if amp == "bf16" else "fp32"]
         print(f"embedded MAE build: {images:,} images in {sim['encoder_s']:.0f} s (rendering included) = {rate:.1f} img/s, "
               f"{gflop:.2f} GFLOP/img ({amp}): {rate * gflop:.0f} GFLOP/s = {100 * rate * gflop / peak:.1f} % of the "
               f"measured peak")

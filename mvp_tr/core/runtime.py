@@ -186,8 +186,8 @@ class FairShare:
         >>> import torch
         >>> before = torch.get_num_threads()
         >>> with FairShare(every_s=0.0) as share:
-        ...     share.tick()
-        ...     1 <= torch.get_num_threads() <= before
+        ...     threads = share.tick()
+        ...     1 <= threads == torch.get_num_threads() <= before
         True
         >>> torch.get_num_threads() == before
         True

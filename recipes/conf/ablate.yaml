@@ -7,7 +7,8 @@ defaults:
   - _self_
 
 study: null              # a name from `studies` below (required)
-seeds: [0]
+# 5 seeds: the seed-level test resolves a 30-point difference 45 % of the time, 50 points 89 % (3 seeds: 12 / 45 %; docs/studies.md)
+seeds: [0, 1, 2, 3, 4]
 demos: 80               # one count (a sample-complexity study is recipes.sample_complexity)
 
 studies:

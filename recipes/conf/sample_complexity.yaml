@@ -7,7 +7,8 @@ defaults:
   - _self_
 
 demos: [20, 40, 60, 80]   # strictly increasing; each seed's largest set is collected first
-seeds: [0]                # each seed: its own demos (seed s), BC init and batch order; the variations stay fixed
+# 5 seeds: the seed-level test resolves a 30-point difference 45 % of the time, 50 points 89 % (3 seeds: 12 / 45 %; docs/studies.md)
+seeds: [0, 1, 2, 3, 4]   # each seed: its own demos (seed s), BC init and batch order; the variations stay fixed
 
 hydra:
   run:

@@ -38,7 +38,7 @@ def test_the_embedded_preset_reuses_the_default_mae_for_one_cell():
 
     with initialize_config_dir(version_base=None, config_dir=str(ROOT / "recipes" / "conf" / "scale")):
         c = OmegaConf.to_container(compose("scale", overrides=["preset=embedded"]), resolve=True)
-    assert c["task"] == "reach_block" and c["seeds"] == [0, 1, 2] and c["encoders"]  # compare's config is the base
+    assert c["task"] == "reach_block" and c["seeds"] == [0, 1, 2, 3, 4] and c["encoders"]  # compare's config is the base
     cells = scale.plan(c["model"], c["data"], model_defs=c["models"], data_defs=c["datasets"], weights=c["weights"],
                        pretrain=c["pretrain"], pretrain_config=pretrain_config_maker(c))
     assert [x.alias for x in cells] == ["tiny_sim3k", "tiny_sim12k", "small_sim3k", "small_sim12k"]

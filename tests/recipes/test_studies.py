@@ -114,7 +114,7 @@ def test_multirun_on_the_joblib_launcher_then_one_report(tmp_path):  # ~60 s: tw
 
 def _ablate_cfg(*overrides):
     with initialize_config_dir(version_base=None, config_dir=str(ROOT / "recipes" / "conf")):
-        return OmegaConf.to_container(compose("ablate", overrides=[*TINY, "demos=1", *overrides]), resolve=True)
+        return OmegaConf.to_container(compose("ablate", overrides=[*TINY, "demos=1", "seeds=[0]", *overrides]), resolve=True)
 
 
 def test_ablate_modality_runs_one_cell_per_condition_and_labels_them(tmp_path):  # 3 tiny compare cells

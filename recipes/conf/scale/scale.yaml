@@ -22,7 +22,8 @@ weights:                   # weights.vits_hoi=/path/encoder.pth (or a recipes.pr
 pretrain: false            # pre-train cells that have neither a path nor published weights
 data_base: null            # folder holding the datasets of recipes/conf/data/<data>.yaml (pretrain=true)
 pretrain_overrides: []     # extra recipes.pretrain overrides for every pre-trained cell, e.g. '[epochs=100]'
-seeds: [0]
+# 5 seeds: the seed-level test resolves a 30-point difference 45 % of the time, 50 points 89 % (3 seeds: 12 / 45 %; docs/studies.md)
+seeds: [0, 1, 2, 3, 4]
 
 models:                    # name -> the registry architecture it is evaluated as, and its pre-training model config
   vits: {encoder: mae_vit_small, pretrain_model: vit_small}

@@ -17,6 +17,7 @@ pytest.importorskip("can")
 
 import tasks  # noqa: E402
 from mvp_tr.core.errors import UserError  # noqa: E402
+from mvp_tr.core import keys  # noqa: E402
 from tasks.real.allegro import AllegroConfig, AllegroReal, make_allegro_env  # noqa: E402
 from tasks.real.allegro_can import AllegroCAN  # noqa: E402
 from tasks.real.allegro_fake import FakeAllegroHand  # noqa: E402
@@ -56,7 +57,10 @@ def test_the_real_hand_has_the_simulated_hands_keys_and_specs():
     sim = tasks.make_env("allegro_reach", cameras=("wrist",), image_size=64)
     env = make_allegro_env("allegro_reach", dry_run=True, cameras=("wrist",), image_size=64, **FAST)
     try:
-        assert env.observation_spec == sim.observation_spec
+        # every key a policy reads; the simulator adds only its privileged state (oracle_state's input)
+        expected = sim.observation_spec.clone()
+        del expected[keys.PRIVILEGED]
+        assert env.observation_spec == expected and keys.PRIVILEGED not in env.observation_spec.keys(True)
         assert env.action_spec == sim.action_spec and env.reward_spec == sim.reward_spec
         assert env.done_spec == sim.done_spec
         assert (env.max_steps, env.num_variations, env.state_dim) == (sim.max_steps, sim.num_variations, 16)

@@ -172,7 +172,12 @@ def _pybind_overloads(doc: str, name: str) -> list[list[str]]:
 
 
 def test_the_fake_has_the_pyrealsense2_names_and_argument_names():
-    rs = pytest.importorskip("pyrealsense2")  # needs libusb-1.0
+    try:
+        import pyrealsense2 as rs
+    except ModuleNotFoundError:
+        pytest.skip("pyrealsense2 is not installed: pip install -e '.[real]' -c constraints.txt")
+    except ImportError as e:  # installed, but its system library is missing
+        pytest.skip(f"pyrealsense2 cannot load ({e}): apt-get install -y libusb-1.0-0")
     fake = FakeRealSense()
     assert hasattr(rs.stream, "color") and hasattr(rs.format, "rgb8")
     pipe, cfg = fake.pipeline(), fake.config()

@@ -13,6 +13,7 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 import tasks
+from mvp_tr.core.keys import PRIVILEGED
 from tasks.real.camera import RealSenseCamera
 from tasks.real.fakes import FakeRealSense, FakeXArmAPI
 from tasks.real.xarm import make_xarm_env
@@ -38,8 +39,9 @@ def test_keys_and_specs_are_the_simulated_arms():
     try:
         for spec_of in (lambda e: e.full_observation_spec, lambda e: e.full_done_spec, lambda e: e.full_reward_spec):
             s, r = spec_of(sim), spec_of(real)
-            assert set(s.keys(True, True)) == set(r.keys(True, True))
-            for key in s.keys(True, True):
+            # every key a policy reads; the simulator adds only its privileged state (oracle_state's input)
+            assert set(s.keys(True, True)) - {PRIVILEGED} == set(r.keys(True, True)) and PRIVILEGED not in r.keys(True)
+            for key in r.keys(True, True):
                 assert (s[key].shape, s[key].dtype) == (r[key].shape, r[key].dtype), key
         assert torch.equal(sim.action_spec.space.low, real.action_spec.space.low)
         assert torch.equal(sim.action_spec.space.high, real.action_spec.space.high)
