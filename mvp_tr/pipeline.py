@@ -121,10 +121,11 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     from mvp_tr.data import cached_features
     from mvp_tr.data.augment import AugmentConfig
 
-    refuse_evaluation_frames(dataset.frames(), source=f"dataset {dataset.root}")  # non-image keys: cheap
+    frames = dataset.frames()  # every non-image key: cheap
+    refuse_evaluation_frames(frames, source=f"dataset {dataset.root}")
     aug = AugmentConfig(**dict(augment or {}))
     if choice.name == ORACLE:
-        return _train_oracle(choice, dataset, camera=camera, controller=controller, bc=bc, out_dir=out_dir,
+        return _train_oracle(frames, dataset, camera=camera, controller=controller, bc=bc, out_dir=out_dir,
                              progress=progress, device=device, augment=augment, aug=aug)
     t0 = time.perf_counter()
     encoder = build_encoder(choice, progress=progress, device=device)  # the embedded MAE: pre-trained on first use
@@ -161,12 +162,11 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     return contender, info
 
 
-def _train_oracle(choice: EncoderChoice, dataset, *, camera: str, controller: Mapping, bc: Mapping, out_dir: Path,
+def _train_oracle(frame, dataset, *, camera: str, controller: Mapping, bc: Mapping, out_dir: Path,
                   progress: bool, device, augment: Mapping | None, aug) -> tuple[Contender, dict]:
     """``oracle_state``: the frozen-feature controller and BC (``bc``, feature standardisation
-    included) on the episodes' privileged state instead of an image feature; no transform at
-    evaluation (the env emits the key)."""
-    frame = dataset.frames()
+    included) on the episodes' privileged state (``frame``: the dataset's non-image keys) instead of
+    an image feature; no transform at evaluation (the env emits the key)."""
     if keys.PRIVILEGED not in frame.keys(True):
         raise UserError(f"oracle_state: the demos at {dataset.root} hold no privileged state "
                         f"({'/'.join(keys.PRIVILEGED)}): they were recorded before it was, or by a robot; "

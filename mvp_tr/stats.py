@@ -77,11 +77,6 @@ def success_summary(outcomes: Sequence[bool]) -> dict:
     return {"success_rate": k / n, "ci95": [lo, hi], "successes": outcomes, "n": n}
 
 
-def _binom_cdf(k: int, n: int, p: float) -> float:
-    """P(X <= k) for X ~ Binomial(n, p)."""
-    return sum(math.comb(n, i) * p ** i * (1 - p) ** (n - i) for i in range(k + 1))
-
-
 def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> float:
     """Two-sided exact McNemar p-value for paired outcomes of two models on the same trials.
 
@@ -101,74 +96,53 @@ def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> float:
     n = only_a + only_b
     if n == 0:
         return 1.0
-    return min(1.0, 2 * _binom_cdf(min(only_a, only_b), n, 0.5))
+    from scipy.stats import binom
+
+    return min(1.0, 2 * float(binom.cdf(min(only_a, only_b), n, 0.5)))
 
 
 def _clopper_pearson(k: int, n: int, level: float) -> tuple[float, float]:
-    """Exact (Clopper-Pearson) interval of a binomial proportion, by bisection on the tails."""
+    """Exact (Clopper-Pearson) interval of a binomial proportion: the beta quantiles (scipy)."""
+    from scipy.stats import beta
+
     tail = (1 - level) / 2
-
-    def solve(f, target: float) -> float:  # the p in [0, 1] where the decreasing f(p) crosses target
-        lo, hi = 0.0, 1.0
-        for _ in range(60):
-            mid = (lo + hi) / 2
-            lo, hi = (mid, hi) if f(mid) > target else (lo, mid)
-        return (lo + hi) / 2
-
-    lower = 0.0 if k == 0 else solve(lambda p: _binom_cdf(k - 1, n, p), 1 - tail)  # P(X >= k | lower) = tail
-    upper = 1.0 if k == n else solve(lambda p: _binom_cdf(k, n, p), tail)  # P(X <= k | upper) = tail
+    lower = 0.0 if k == 0 else float(beta.ppf(tail, k, n - k + 1))
+    upper = 1.0 if k == n else float(beta.ppf(1 - tail, k + 1, n - k))
     return lower, upper
 
 
-# ------------------------------------------------------------------ Student t, numpy only
+# ------------------------------------------------------------------ Student t (scipy)
+def _df(df) -> int:
+    if int(df) != df or df < 1:
+        raise ValueError(f"df must be a positive integer, got {df}")
+    return int(df)
+
+
 def t_two_sided_p(t, df: int) -> np.ndarray:
-    """Two-sided p-value ``P(|T| >= |t|)`` of Student's t with an integer ``df`` >= 1 (exact, the
-    finite series of Abramowitz & Stegun 26.7.3-4; vectorised over ``t``; ``inf`` gives 0).
+    """Two-sided p-value ``P(|T| >= |t|)`` of Student's t with an integer ``df`` >= 1 (scipy's;
+    vectorised over ``t``; ``inf`` gives 0).
 
     Example:
         >>> round(float(t_two_sided_p(4.302652729911275, 2)), 6), float(t_two_sided_p(0.0, 5))
         (0.05, 1.0)
     """
-    if int(df) != df or df < 1:
-        raise ValueError(f"df must be a positive integer, got {df}")
-    df = int(df)
-    t = np.abs(np.asarray(t, dtype=np.float64))
-    theta = np.arctan(t / math.sqrt(df))
-    s, c2 = np.sin(theta), np.cos(theta) ** 2
-    if df % 2:  # odd: (2/pi) (theta + sin cos (1 + 2/3 cos^2 + 2*4/(3*5) cos^4 + ...))
-        term, total = np.ones_like(t), np.ones_like(t)
-        for j in range(1, (df - 1) // 2):
-            term = term * c2 * (2 * j) / (2 * j + 1)
-            total = total + term
-        inside = 2 / math.pi * (theta + (s * np.cos(theta) * total if df > 1 else 0.0))
-    else:  # even: sin (1 + 1/2 cos^2 + 1*3/(2*4) cos^4 + ...)
-        term, total = np.ones_like(t), np.ones_like(t)
-        for j in range(1, df // 2):
-            term = term * c2 * (2 * j - 1) / (2 * j)
-            total = total + term
-        inside = s * total
-    return np.clip(1 - inside, 0.0, 1.0)
+    from scipy.stats import t as student_t
+
+    return np.clip(2 * student_t.sf(np.abs(np.asarray(t, dtype=np.float64)), _df(df)), 0.0, 1.0)
 
 
 def t_quantile(q: float, df: int) -> float:
-    """The ``q`` quantile (0.5 < q < 1) of Student's t with integer ``df`` (bisection on
-    :func:`t_two_sided_p`).
+    """The ``q`` quantile (0.5 < q < 1) of Student's t with integer ``df`` (scipy's).
 
     Example:
         >>> round(t_quantile(0.975, 2), 4), round(t_quantile(0.975, 30), 4)
         (4.3027, 2.0423)
     """
+    from scipy.stats import t as student_t
+
     if not 0.5 < q < 1:
         raise ValueError(f"q must be in (0.5, 1), got {q}")
-    target = 2 * (1 - q)
-    hi = 1.0
-    while float(t_two_sided_p(hi, df)) > target:
-        hi *= 2
-    lo = 0.0
-    for _ in range(100):
-        mid = (lo + hi) / 2
-        lo, hi = (mid, hi) if float(t_two_sided_p(mid, df)) > target else (lo, mid)
-    return (lo + hi) / 2
+    return float(student_t.ppf(q, _df(df)))
 
 
 # ------------------------------------------------------------------ the seed-level rule (vectorised)

@@ -38,6 +38,7 @@ import contextlib
 import ctypes
 import os
 import sys
+import time
 
 __all__ = ["resolve_device", "apply_process_settings", "keep_freed_memory", "openmp_spins", "oversubscribed", "torch_state",
            "usable_cpus", "other_runnable", "FairShare"]
@@ -168,8 +169,6 @@ def other_runnable(samples: int = 5, gap_s: float = 0.01) -> float | None:
             return None
         total += max(0, running - _own_runnable())
         if i + 1 < samples:
-            import time
-
             time.sleep(gap_s)
     return total / samples
 
@@ -196,23 +195,21 @@ class FairShare:
     def __init__(self, every_s: float = 5.0, cpus: int | None = None):
         self.every_s, self.cpus = every_s, cpus or usable_cpus()
         self.enabled = os.environ.get("MVP_TR_FAIR_SHARE", "1").strip().lower() not in ("0", "false", "no")
-        self.start = self.last = None
+        self.start = self.last = self._torch = None
         self.changes: list[tuple[float, int]] = []  # (seconds into the block, threads) at every change
 
     def __enter__(self) -> "FairShare":
-        import time
-
         import torch
 
+        self._torch = torch  # imported once here, not on every tick of the loop
         self.start, self.t0, self.last = torch.get_num_threads(), time.perf_counter(), float("-inf")
         return self
 
     def tick(self) -> int:
         """Adjust the threads if ``every_s`` has passed since the last look; returns the thread count."""
-        import time
-
-        import torch
-
+        if self._torch is None:
+            raise RuntimeError("FairShare.tick() runs inside its block: with FairShare() as share: share.tick()")
+        torch = self._torch
         now = time.perf_counter()
         if not self.enabled or self.start is None or self.start <= 1 or now - self.last < self.every_s:
             return torch.get_num_threads()

@@ -125,6 +125,8 @@ def ship(built: str | os.PathLike, out_dir: str | os.PathLike = SHIPPED_DIR) -> 
     """
     import datetime
 
+    import torch
+
     from mvp_tr.core.checkpoint import sha256_file
     from mvp_tr.core.runtime import usable_cpus
     from mvp_tr.mae import embedded_encoder_file, embedded_encoder_info
@@ -138,7 +140,7 @@ def ship(built: str | os.PathLike, out_dir: str | os.PathLike = SHIPPED_DIR) -> 
     rec = {"config_tag": _tag(built), "cache_name": built.name, "sha256": sha256_file(out / _WEIGHTS),
            "command": "python -m mvp_tr.mae.shipped --rebuild",
            "date": datetime.date.today().isoformat(), "machine": _cpu_model(), "cpus": usable_cpus(),
-           "python": platform.python_version(), "torch": _torch_version()}
+           "python": platform.python_version(), "torch": torch.__version__}
     (out / _RECORD).write_text(json.dumps(rec, indent=2) + "\n")
     return rec
 
@@ -151,12 +153,6 @@ def _cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
-
-
-def _torch_version() -> str:
-    import torch
-
-    return torch.__version__
 
 
 if __name__ == "__main__":

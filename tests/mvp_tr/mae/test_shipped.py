@@ -49,7 +49,7 @@ def test_another_configuration_a_bad_hash_or_the_switch_build_instead(tmp_path, 
 def test_the_shipped_build_is_of_todays_embedded_default():
     rec = shipped.shipped_record()
     if rec is None:
-        pytest.skip("this checkout ships no embedded build")
+        pytest.skip("this checkout ships no embedded build (mvp_tr/mae/shipped/): python -m mvp_tr.mae.shipped --rebuild writes it")
     dest = embedded_encoder_file()
     assert rec["config_tag"] == dest.stem.rpartition("_")[2], (
         "the embedded default changed since the shipped build: run python -m mvp_tr.mae.shipped --rebuild")
@@ -62,7 +62,7 @@ def test_the_default_first_use_installs_the_shipped_build_without_building(tmp_p
 
     rec = shipped.shipped_record()
     if rec is None:
-        pytest.skip("this checkout ships no embedded build")
+        pytest.skip("this checkout ships no embedded build (mvp_tr/mae/shipped/): python -m mvp_tr.mae.shipped --rebuild writes it")
     monkeypatch.setenv("MVP_TR_HOME", str(tmp_path))
     monkeypatch.delenv("MVP_TR_BUILD_EMBEDDED", raising=False)
 
