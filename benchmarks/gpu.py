@@ -91,7 +91,7 @@ def compare_row(device: torch.device, smoke: bool) -> dict:
     from mvp_tr.pipeline import run_compare
 
     size = dict(demos=1, variations=1, image_size=64, encoders=["mae_vit_tiny:random", "scratch_convnet"],
-                bc={"epochs": 2}, bc_end_to_end={"epochs": 1}) if smoke else \
+                bc={"epochs": 2, "warmup_epochs": 0}, bc_end_to_end={"epochs": 1, "warmup_epochs": 0}) if smoke else \
         dict(demos=8, variations=4, image_size=224, encoders=["mae_vit_small:random", "scratch_convnet"],
              bc={"epochs": 100}, bc_end_to_end={"epochs": 10})
     with tempfile.TemporaryDirectory() as tmp:

@@ -67,6 +67,9 @@ class BCConfig:
             raise ValueError(f"bc.epochs and bc.batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
         if self.lr <= 0:
             raise ValueError(f"bc.lr must be > 0, got {self.lr}")
+        if not 0 <= self.warmup_epochs <= self.epochs:
+            raise ValueError(f"warmup_epochs={self.warmup_epochs:g} must be in [0, epochs={self.epochs}]: a longer "
+                             "warm-up never reaches the peak learning rate; set warmup_epochs <= epochs")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise ValueError(f"bc.precision must be auto, bf16 or fp32, got {self.precision!r}")
 
@@ -185,7 +188,7 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
         >>> from mvp_tr.policy import ControllerConfig, make_policy
         >>> td = TensorDict({("observation", "feature", "wrist"): torch.randn(64, 16),
         ...                  ("observation", "state"): torch.randn(64, 8), "action": torch.randn(64, 8)}, [64])
-        >>> r = train_bc(make_policy(ControllerConfig(feature_dim=16)), td, BCConfig(epochs=2), progress=False)
+        >>> r = train_bc(make_policy(ControllerConfig(feature_dim=16)), td, BCConfig(epochs=2, warmup_epochs=0), progress=False)
         >>> len(r.epoch_losses)
         2
     """

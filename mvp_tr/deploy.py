@@ -99,15 +99,32 @@ def _read_spec(path: Path, alias: str, info: Mapping, run: Mapping) -> DeployedP
                           run={k: v for k, v in run.items() if k != "encoders"})
 
 
+def _run_results(run_dir: Path) -> dict:
+    """A compare run dir's ``results.json``, checked (:func:`mvp_tr.report.read_results`); ``{}`` when it has none."""
+    from mvp_tr.report import read_results
+
+    path = run_dir / "results.json"
+    return read_results(path) if path.exists() else {}
+
+
+def _unlisted(run_dir: Path, alias: str, run: Mapping) -> UserError:
+    return UserError(f"{run_dir / 'policies' / alias} is not a model of {run_dir / 'results.json'} (it lists "
+                     f"{list(run['encoders'])}): a leftover of another run in that folder, not what these results "
+                     "evaluated; deploy one of those, or retrain it (recipes.compare with overwrite=true there)")
+
+
 def find_policies(sources: str | os.PathLike | Sequence, *, aliases: Sequence[str] | None = None) -> list[DeployedPolicy]:
     """Every policy of the given compare run dirs and ``policy.pt`` files, in the runs' model order.
 
     Args:
         sources: a run dir (``policies/<alias>/policy.pt`` + ``results.json``), a ``policy.pt``, or a list of them.
+            A run dir with a ``results.json`` gives the models it lists only (read by
+            :func:`mvp_tr.report.read_results`); one without (an unfinished run) every policy it holds.
         aliases: keep only these models (in this order); an alias found in two runs is ``alias@<run dir name>``.
 
     Raises:
-        UserError: a path that is neither, a run dir without policies, an unknown alias.
+        UserError: a path that is neither, a run dir without policies, an unknown alias, a policy its run's
+            ``results.json`` does not list, a damaged ``results.json``.
 
     Example:
         >>> [p.alias for p in find_policies("outputs/compare/reach_block/run")]  # doctest: +SKIP
@@ -119,15 +136,25 @@ def find_policies(sources: str | os.PathLike | Sequence, *, aliases: Sequence[st
     found: list[DeployedPolicy] = []
     for src in map(lambda s: Path(s).expanduser(), sources):
         if src.is_file():
-            results = src.parent.parent.parent / "results.json"  # <run>/policies/<alias>/policy.pt
-            run = json.loads(results.read_text()) if src.parent.parent.name == "policies" and results.exists() else {}
+            run_dir = src.parent.parent.parent if src.parent.parent.name == "policies" else None  # <run>/policies/<a>/
+            run = _run_results(run_dir) if run_dir is not None else {}
+            if run and src.parent.name not in run["encoders"]:
+                raise _unlisted(run_dir, src.parent.name, run)
             found.append(_read_spec(src, src.parent.name, run.get("encoders", {}).get(src.parent.name, {}), run))
         elif (src / "policies").is_dir():
-            run = json.loads((src / "results.json").read_text()) if (src / "results.json").exists() else {}
-            names = [a for a in run.get("encoders", {}) if (src / "policies" / a / "policy.pt").exists()]
-            names += sorted(p.parent.name for p in (src / "policies").glob("*/policy.pt") if p.parent.name not in names)
+            run = _run_results(src)
+            stored = sorted(p.parent.name for p in (src / "policies").glob("*/policy.pt"))
+            if run:  # a finished run: its models only; another policy there is a leftover of another run
+                names = [a for a in run["encoders"] if a in stored]
+                unlisted = [a for a in stored if a not in run["encoders"] and a in (aliases or ())]
+                if unlisted:
+                    raise _unlisted(src, unlisted[0], run)
+            else:  # an unfinished run (no results.json yet): every policy it saved
+                names = stored
             if not names:
-                raise UserError(f"{src}/policies holds no <alias>/policy.pt: train with python -m recipes.compare first")
+                of = " of the models its results.json lists" if run else ""
+                raise UserError(f"{src}/policies holds no <alias>/policy.pt{of}: train with python -m recipes.compare "
+                                "first")
             for a in names:
                 found.append(_read_spec(src / "policies" / a / "policy.pt", a, run.get("encoders", {}).get(a, {}), run))
         else:

@@ -73,6 +73,19 @@ def variation_setup(task: str | None, variations: int, split: str = "test", *, e
     return [f"{c}: {p}" if p else c for c, p in zip(cells, poses)]
 
 
+def _until_end_of_input(ask: Callable[[str], str], record: Path, progress: dict, total: int) -> Callable[[str], str]:
+    """``ask``, with the end of the operator's input (EOF: a closed pipe, Ctrl-D) as one :class:`UserError`
+    that says how many trials are kept and how to resume, instead of an ``EOFError`` traceback."""
+    def ask_or_stop(prompt: str) -> str:
+        try:
+            return ask(prompt)
+        except EOFError:
+            raise UserError(f"the operator's input ended (end of file) at the prompt {prompt.strip()!r}; "
+                            f"{len(progress['trials'])} of {total} trials are kept in {record}: run the same "
+                            "command in a terminal to resume") from None
+    return ask_or_stop
+
+
 def _ask_outcome(ask: Callable[[str], str], label: str) -> str:
     """``y``, ``n`` or ``r`` from the operator (asked again on anything else)."""
     while True:
@@ -181,6 +194,7 @@ def operator_evaluation(env, policies: Sequence, run_dir: str | os.PathLike, *, 
         echo(f"[evaluate] resuming {record}: {len(done)} of {n * len(policies)} trials done")
     setups = variation_setup(policies[0].task, n, split, env=env)
     view = Preview(run_dir / "preview.png") if preview else None
+    ask = _until_end_of_input(ask, record, progress, n * len(policies))
     try:
         for k in range(n):
             todo = [p for p in policies if (k, p.alias) not in done]

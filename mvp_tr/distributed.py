@@ -163,12 +163,13 @@ def ray_collect_demos(make_env: Callable[[int], EnvBase], writer_root, n: int, *
     makers = [functools.partial(make_env, attempt_seed(seed, w)) for w in range(num_workers)]
     meta = {**dict(meta or {}), "seed": seed, "ray_workers": num_workers, "only_success": True,
             "max_steps": max_steps}
-    with EpisodeWriter(writer_root, meta=meta) as writer:
+    with EpisodeWriter(writer_root, meta=meta, wait=True) as writer:
         have = len(writer)
         if have < n:
-            # the workers replay the same episodes from the start, so the first `have` successes
-            # are the ones already stored: skipped, the dataset grows as a fresh run would make it
-            skip, tries, budget = have, 0, 3 * (n - have) + 10 + have
+            # the workers replay the same episodes from the start: the k-th success is episode k, kept
+            # where the folder lacks it (a fresh run, a kill, a quarantined episode), so the dataset is
+            # the one a fresh run would make
+            k, tries, budget = 0, 0, 3 * (n - have) + 10 + have
             collector = _collector(makers, expert_policy(), max_steps)
             pending: list[list[TensorDictBase]] = [[] for _ in makers]
             try:
@@ -181,8 +182,8 @@ def ray_collect_demos(make_env: Callable[[int], EnvBase], writer_root, n: int, *
                                 tries += 1
                                 if len(writer) >= n or not bool(ep.get(keys.NEXT_SUCCESS).any()):
                                     continue
-                                if skip:
-                                    skip -= 1
+                                k += 1
+                                if k - 1 in writer:
                                     continue
                                 writer.add(_strip(ep))
                                 bar.update(1)

@@ -22,7 +22,6 @@ from __future__ import annotations
 import hashlib
 import inspect
 import itertools
-import json
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -40,8 +39,9 @@ from mvp_tr.offline_report import plot_offline, write_offline_report
 from mvp_tr.pipeline import ORACLE, preflight, resolve_encoders, train_contender
 from mvp_tr.policy import PAPER_HIDDEN
 from mvp_tr.report import write_results
+from mvp_tr.run_folder import claim, finished, swap_in
 from mvp_tr.stats import resampled_means
-from mvp_tr.study import Cell
+from mvp_tr.study import hashed_arguments, run_hash
 
 __all__ = ["STD_FLOOR", "EpisodeSubset", "split_episodes", "check_offline", "predict_actions", "episode_errors",
            "summarise", "paired_differences", "run_offline"]
@@ -266,7 +266,7 @@ def run_offline(*, data, encoders: Sequence[str], run_dir: str | Path, demos: in
                 controller: Mapping | None = None, bc: Mapping | None = None, bc_end_to_end: Mapping | None = None,
                 augment: Mapping | None = None, data_root: str | None = None, device: str = "auto",
                 progress: bool = True, echo: Callable[[str], None] = print, extra: Mapping | None = None,
-                resume: bool = False) -> dict:
+                resume: bool = False, overwrite: bool = False) -> dict:
     """Train one BC policy per encoder on the train episodes of ``data``, measure each one's action
     error on the held-out episodes (module docstring); write ``results.json``, ``report.md``,
     ``offline.png`` and ``policies/<alias>/policy.pt`` into ``run_dir``; return the results.
@@ -274,16 +274,19 @@ def run_offline(*, data, encoders: Sequence[str], run_dir: str | Path, demos: in
     Arguments as :func:`mvp_tr.pipeline.run_compare`'s, ``None`` meaning the dataset's
     (:func:`check_offline`, whose UserError comes before any training); ``heldout`` / ``split_seed``
     the split, ``draws`` the bootstrap's. ``resume=True``: a ``run_dir`` whose ``results.json`` has
-    this ``config_hash`` (of the arguments and the dataset's fingerprint) is returned as it is.
+    this ``config_hash`` (of the arguments and the dataset's fingerprint) is returned as it is; a
+    ``run_dir`` of another config is refused before any training unless ``overwrite=True`` (replaced
+    whole when this run is done; :mod:`mvp_tr.run_folder`), as for ``run_compare``.
     """
     arguments = dict(locals())
     plan = check_offline(**{k: arguments[k] for k in inspect.signature(check_offline).parameters})
     ds, train, held, camera, dev = plan["dataset"], plan["train"], plan["heldout"], plan["camera"], plan["device"]
-    cell = Cell("offline", Path(run_dir), {**arguments, "dataset_fingerprint": ds.fingerprint})  # compare's hash
-    if resume and cell.is_done():
+    run_config = {**arguments, "dataset_fingerprint": ds.fingerprint}  # hashed as compare's arguments are
+    previous = finished(run_dir, run_hash(run_config)) if resume else None
+    if previous is not None:
         echo(f"[compare] {run_dir} already holds the results of this config: not recomputed")
-        return json.loads((cell.run_dir / "results.json").read_text())
-    cell.run_dir.mkdir(parents=True, exist_ok=True)
+        return previous
+    out = claim(run_dir, run_config, overwrite=overwrite)  # run_dir, or where its replacement is built
     echo(f"[offline] {ds.root}: {len(ds)} episodes; training on {train.episode_ids}, held out {held.episode_ids}")
     t0 = time.perf_counter()
     train_actions = train.frames(keys=[keys.ACTION]).get(keys.ACTION).float()  # [N, A]
@@ -297,7 +300,7 @@ def run_offline(*, data, encoders: Sequence[str], run_dir: str | Path, demos: in
         t = time.perf_counter()
         contender, infos[c.alias] = train_contender(
             c, train, camera=camera, controller=plan["controller"], bc=bc or {}, bc_end_to_end=bc_end_to_end or {},
-            out_dir=cell.run_dir / "policies" / c.alias, cache_root=cache_root, progress=progress, device=dev,
+            out_dir=out / "policies" / c.alias, cache_root=cache_root, progress=progress, device=dev,
             augment=augment)
         train_s += time.perf_counter() - t
         predicted = predict_actions(contender, held, camera=camera, cache_root=cache_root, progress=progress)
@@ -324,11 +327,12 @@ def run_offline(*, data, encoders: Sequence[str], run_dir: str | Path, demos: in
                    "bc_end_to_end": dict(bc_end_to_end or {}), "augment": dict(augment or {}), "device": str(dev),
                    "heldout": heldout, "split_seed": split_seed,
                    "encoder_defs": {c.alias: dict((encoder_defs or {}).get(c.alias) or {}) for c in plan["choices"]}},
-        "config_hash": cell.hash,
+        "config_hash": run_hash(run_config), "arguments": hashed_arguments(run_config),
         "timings": {"train_s": round(train_s, 1), "evaluate_s": round(total_s - train_s, 1), "total_s": round(total_s, 1)},
         "notes": {f"{a} weights file": i["weights_file"] or "none (random init)" for a, i in infos.items()},
     }
-    write_results(results, cell.run_dir)
-    write_offline_report(results, cell.run_dir)
-    plot_offline(results, cell.run_dir)
+    write_results(results, out)
+    write_offline_report(results, out)
+    plot_offline(results, out)
+    swap_in(out, run_dir)
     return results

@@ -6,7 +6,6 @@ or one layer further down (``mvp_tr.data``, ``mvp_tr.bc``, ``mvp_tr.evaluate``).
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -23,7 +22,9 @@ from mvp_tr.policy import ControllerConfig, make_policy
 from mvp_tr.contenders import (ENCODER_OPTIONS, ORACLE, EncoderChoice, check_oracle, preflight,  # noqa: F401  (API)
                                resolve_encoders)
 from mvp_tr.report import build_results, plot_success, write_report, write_results
+from mvp_tr.run_folder import claim, finished, swap_in
 from mvp_tr.stats import success_summary
+from mvp_tr.study import hashed_arguments
 from mvp_tr.inputs import check_count, check_env_inputs, check_sections, resolve_eval_sets  # noqa: F401  (API)
 
 __all__ = ["EncoderChoice", "resolve_encoders", "preflight", "check_env_inputs", "check_count", "build_encoder",
@@ -86,7 +87,7 @@ def prepare_demos(task: str, demos: int, *, camera: str, image_size: int, seed: 
         root = root.with_name(f"{root.name}-ray{n}")
         if (root / "meta.json").exists():
             try:
-                ds = EpisodeDataset(root, verify=False)
+                ds = EpisodeDataset(root)  # verified: a mismatch is quarantined and re-collected
             except ValueError:
                 ds = None
             if ds is not None and (ds.meta.get("seed"), ds.meta.get("ray_workers")) != (seed, n):
@@ -215,7 +216,7 @@ def _augments(augment: Mapping | None) -> bool:
 
 def compare_hash(kwargs: Mapping) -> str:
     """The hash of :func:`run_compare` arguments that decide its result (not ``run_dir``,
-    ``progress``, ``echo``, ``extra``, ``resume`` or Ray's address): a study's cell and a resumed
+    ``progress``, ``echo``, ``extra``, ``resume``, ``overwrite`` or Ray's address): a study's cell and a resumed
     run use it (:func:`mvp_tr.study.run_hash`)."""
     from mvp_tr.study import run_hash
 
@@ -288,7 +289,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
                 split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
                 device: str = "auto", augment: Mapping | None = None, ray: Mapping | None = None,
                 echo: Callable[[str], None] = print, extra: Mapping | None = None, resume: bool = False,
-                eval_sets: Mapping | None = None) -> dict:
+                eval_sets: Mapping | None = None, overwrite: bool = False) -> dict:
     """Collect or reuse demos, train one policy per encoder, evaluate all under the protocol, report.
 
     ``split="val"`` evaluates on the validation split (9 positions off the test grid, where defaults
@@ -310,24 +311,23 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     ``eval_sets``: held-out evaluation conditions run after the task's own variations, every model
     on each (:func:`resolve_eval_sets`; ``None``: the task's own, e.g. allegro_reach's unseen objects;
     ``{}``: none); results.json's ``eval_sets`` and a report section give them apart.
-    ``results.json`` records the run's ``config`` (what a study pools over seeds by), ``extra`` and
-    ``config_hash`` (:func:`compare_hash` of these arguments); with ``resume=True`` a ``run_dir``
-    whose ``results.json`` has the same hash is not recomputed: its results are returned.
+    ``results.json`` records the run's ``config`` (what a study pools over seeds by), ``extra``,
+    ``config_hash`` (:func:`compare_hash` of these arguments) and ``arguments`` (what was hashed);
+    with ``resume=True`` a ``run_dir`` whose ``results.json`` has the same hash is not recomputed:
+    its results are returned. A ``run_dir`` holding another config's outputs is refused after the
+    checks, before any work, unless ``overwrite=True``: then they are replaced whole when this run
+    is done (:mod:`mvp_tr.run_folder`).
 
     Raises:
-        UserError: a bad input or missing weights (one message listing every missing file).
+        UserError: a bad input or missing weights (one message listing every missing file), or a
+            ``run_dir`` of another config without ``overwrite``.
     """
     arguments = dict(locals())
     run_hash = compare_hash(arguments)  # every argument that decides the result, from the signature
-    done = Path(run_dir) / "results.json"
-    if resume and done.exists():
-        try:
-            previous = json.loads(done.read_text())
-        except ValueError:
-            previous = {}
-        if previous.get("config_hash") == run_hash:
-            echo(f"[compare] {run_dir} already holds the results of this config: not recomputed")
-            return previous
+    previous = finished(run_dir, run_hash) if resume else None
+    if previous is not None:
+        echo(f"[compare] {run_dir} already holds the results of this config: not recomputed")
+        return previous
     env_cfg, variations, controller, choices, dev = check_compare(
         task=task, encoders=encoders, demos=demos, variations=variations, seed=seed, camera=camera,
         image_size=image_size, encoder_defs=encoder_defs, controller=controller, bc=bc, bc_end_to_end=bc_end_to_end,
@@ -338,7 +338,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     import tasks
 
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    out = claim(run_dir, arguments, overwrite=overwrite)  # run_dir, or where its replacement is built
     timings, t0 = {}, time.perf_counter()
     dataset = prepare_demos(task, demos, camera=camera, image_size=image_size, seed=seed,
                             data_root=data_root, progress=progress, env_cfg=env_cfg, num_envs=collect_envs, ray=ray)
@@ -348,7 +348,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     for c in choices:
         contenders[c.alias], infos[c.alias] = train_contender(
             c, dataset, camera=camera, controller=controller, bc=bc or {}, bc_end_to_end=bc_end_to_end or {},
-            out_dir=run_dir / "policies" / c.alias, cache_root=cache_root, progress=progress, device=dev,
+            out_dir=out / "policies" / c.alias, cache_root=cache_root, progress=progress, device=dev,
             augment=augment)
     timings["train_s"] = round(time.perf_counter() - t0 - timings["demos_s"], 1)
     def evaluate(options: Mapping) -> dict:
@@ -390,14 +390,15 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
                             outcomes={a: [t.success for t in ts] for a, ts in trials.items()}, encoders=infos,
                             extra={**dict(extra or {}), "split": split, "camera": camera, "image_size": image_size,
                                    "device": str(dev), "eval_envs": eval_envs, "collect_envs": collect_envs,
-                                   "config": config, "config_hash": run_hash, "timings": timings, "notes": notes})
+                                   "config": config, "config_hash": run_hash,
+                                   "arguments": hashed_arguments(arguments), "timings": timings, "notes": notes})
     for alias, ts in trials.items():
         results["encoders"][alias]["steps"] = [t.steps for t in ts]
     if set_outcomes:
         results["eval_sets"] = {name: {"env": s["env"], "encoders": {a: success_summary(o) for a, o in s["outcomes"].items()}}
                                 for name, s in set_outcomes.items()}
-    write_results(results, run_dir)
-    report = write_report(results, run_dir)
+    write_results(results, out)
+    report = write_report(results, out)
     if split == "val":  # nobody may mistake these for test numbers
         title, _, rest = report.read_text().partition("\n")
         lo = keys.variation_id(0, "val")
@@ -405,5 +406,6 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
                   f"{lo}-{lo + n_split - 1}): these numbers are for choosing defaults and hyper-parameters. "
                   "They are **not test results**; report the 16 test variations (`split=test`).")
         atomic_write_text(f"{title}\n\n{banner}\n{rest}", report)
-    plot_success(results, run_dir)
+    plot_success(results, out)
+    swap_in(out, run_dir)
     return results

@@ -21,9 +21,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mvp_tr.core.errors import UserError
+from mvp_tr.report import read_results
 from mvp_tr.stats import cluster_bootstrap, paired_difference
 
-__all__ = ["Cell", "config_hash", "run_hash", "run_cells", "load_results", "Group", "aggregate", "group_key"]
+__all__ = ["Cell", "config_hash", "hashed_arguments", "run_hash", "run_cells", "load_results", "Group", "aggregate",
+           "group_key"]
 
 
 def config_hash(config: Mapping) -> str:
@@ -32,16 +34,23 @@ def config_hash(config: Mapping) -> str:
 
 
 # arguments of a compare run that never change its result (where it runs, how it reports)
-_NOT_RESULT = {"run_dir", "progress", "echo", "extra", "resume", "ray"}
+_NOT_RESULT = {"run_dir", "progress", "echo", "extra", "resume", "overwrite", "ray"}
+
+
+def hashed_arguments(config: Mapping) -> dict:
+    """What :func:`run_hash` hashes of a compare run's arguments, as JSON (results.json's ``arguments``,
+    so a reader recomputes ``config_hash``): every argument but those that never change the result;
+    Ray's address is not a result, its worker count is (Ray-collected demos are another dataset)."""
+    ray_workers = (config.get("ray") or {}).get("workers")
+    kept = {**{k: v for k, v in config.items() if k not in _NOT_RESULT},
+            **({"ray_workers": ray_workers} if ray_workers else {})}
+    return json.loads(json.dumps(kept, sort_keys=True, default=str))
 
 
 def run_hash(config: Mapping) -> str:
-    """The hash of a compare run's arguments that decide its result: ``Cell.hash`` and
-    ``mvp_tr.pipeline.compare_hash`` (recorded in results.json) are both this. Ray's address is
-    not a result; its worker count is (Ray-collected demos are another dataset)."""
-    ray_workers = (config.get("ray") or {}).get("workers")
-    return config_hash({**{k: v for k, v in config.items() if k not in _NOT_RESULT},
-                        **({"ray_workers": ray_workers} if ray_workers else {})})
+    """The hash of a compare run's arguments that decide its result (:func:`hashed_arguments`):
+    ``Cell.hash`` and ``mvp_tr.pipeline.compare_hash`` (recorded in results.json) are both this."""
+    return config_hash(hashed_arguments(config))
 
 
 @dataclass
@@ -58,12 +67,11 @@ class Cell:
         return run_hash(self.config)
 
     def is_done(self) -> bool:
-        """True if ``run_dir/results.json`` exists and was made from this very config."""
-        path = Path(self.run_dir) / "results.json"
-        try:
-            return json.loads(path.read_text()).get("config_hash") == self.hash
-        except (OSError, ValueError):
-            return False
+        """True if ``run_dir/results.json`` exists and was made from this very config (a damaged
+        one of this config: UserError, :func:`mvp_tr.run_folder.finished`)."""
+        from mvp_tr.run_folder import finished
+
+        return finished(self.run_dir, self.hash) is not None
 
 
 def run_cells(cells: Sequence[Cell], run: Callable[[Cell], object], *,
@@ -106,10 +114,11 @@ def run_cells(cells: Sequence[Cell], run: Callable[[Cell], object], *,
 
 
 def load_results(paths: str | Path | Iterable[str | Path]) -> list[dict]:
-    """Every ``results.json`` under the given folders (recursively) or files, each with ``"_path"``.
+    """Every ``results.json`` under the given folders (recursively) or files, each with ``"_path"``,
+    checked by :func:`mvp_tr.report.read_results`.
 
     Raises:
-        UserError: a path that does not exist, or no ``results.json`` at all.
+        UserError: a path that does not exist, no ``results.json`` at all, a damaged one, an offline run.
     """
     paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
     files: list[Path] = []
@@ -119,12 +128,7 @@ def load_results(paths: str | Path | Iterable[str | Path]) -> list[dict]:
         files += sorted(p.rglob("results.json")) if p.is_dir() else [p]
     out = []
     for f in files:
-        try:
-            doc = json.loads(f.read_text())
-        except (OSError, ValueError) as e:
-            raise UserError(f"{f} is not a readable results.json ({e})") from None
-        if not isinstance(doc, dict) or "encoders" not in doc or "task" not in doc:
-            raise UserError(f"{f} is not a mvp_tr results.json (no task / encoders)")
+        doc = read_results(f)
         if str(doc.get("evaluation", "")).startswith("offline"):
             raise UserError(f"{f} is an offline comparison (recipes.compare dataset=): its action errors do not pool "
                             "with success rates; its own report.md is the result")

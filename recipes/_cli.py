@@ -53,6 +53,160 @@ def setup_process(recipe: str) -> dict:
     them once, as the first line of the run's log. Every recipe's ``main`` calls it first."""
     from mvp_tr.core.runtime import apply_process_settings
 
+    global _started
+    _started = True
     settings = apply_process_settings()
     print(f"[{recipe}] process: " + ", ".join(f"{k}={v}" for k, v in settings.items()), flush=True)
     return settings
+
+
+# ----------------------------------------------------------------------------- the command line
+CONF_DIR = Path(__file__).resolve().parent / "conf"
+# Sections whose entries are free-form (each checked where it is used: an env option by the task's
+# config, an encoder entry by encoders.create_encoder): '+env.max_delta=0.05' adds to them. Every
+# other '+key' names a key the recipe never reads.
+OPEN_SECTIONS = frozenset({"encoder_defs", "env", "eval_sets", "studies", "device_options", "teleop"})
+_started = False
+
+
+def entry(main, config_name: str, argv: list[str] | None = None, *, config_dir: Path = CONF_DIR) -> None:
+    """Run a Hydra recipe's ``main`` from the command line: every override is checked against the
+    recipe's config first (:func:`check_overrides`), Hydra's own refusals exit 2 like ours, and
+    Ctrl-C ends with one line and exit code 130 (:func:`_on_interrupt`)."""
+    import signal
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        check_overrides(config_name, argv, config_dir=config_dir)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    signal.signal(signal.SIGINT, _on_interrupt)
+    try:
+        main()
+    except KeyboardInterrupt:
+        sys.exit(130)
+    except SystemExit as e:
+        if _interrupted:
+            sys.exit(130)
+        if e.code == 1 and not _started:      # Hydra refused the command line before the recipe ran
+            sys.exit(2)
+        raise
+
+
+_interrupted = False
+
+
+def _on_interrupt(signum, frame) -> None:
+    """Ctrl-C: say so in one line, then unwind as any exception does (a writer removes its partial
+    episode, envs close; what is published stays resumable, as after a kill -9). What the unwinding
+    prints (a traceback rewritten by a library on its way out, EGL at teardown) goes to /dev/null.
+    A second Ctrl-C ends the process at once."""
+    global _interrupted
+    if _interrupted:
+        os._exit(130)
+    _interrupted = True
+    print("\ninterrupted; rerun the same command to resume", file=sys.stderr, flush=True)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
+    os.close(devnull)
+    raise KeyboardInterrupt
+
+
+def check_overrides(config_name: str, argv: list[str], *, config_dir: Path = CONF_DIR) -> None:
+    """Refuse a command line whose overrides the recipe would not read, before any work.
+
+    A key that is not in the config (``demo=2`` for ``demos=2``) and an added one (``+demo=2``,
+    which Hydra itself suggests and would then ignore) are one :class:`UserError` with a
+    did-you-mean; ``+key`` is accepted only in a free-form section (:data:`OPEN_SECTIONS`, or one
+    that is empty in the config) and for a key that is there but null. Any other composition error
+    (a group option that does not exist, a value of the wrong type) is the same one line. Command
+    lines with Hydra's own flags (``--help``, ``--cfg``...) other than ``-m`` are left to Hydra.
+    """
+    if any(a.startswith("-") and a not in ("-m", "--multirun") for a in argv):
+        return
+    from hydra import compose, initialize_config_dir
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.override_parser.types import OverrideType
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+
+    args = [a for a in argv if not a.startswith("-")]
+    try:
+        parsed = OverridesParser.create().parse_overrides(args)
+    except HydraException as e:
+        raise UserError(_one_line(e)) from None
+    parsed = [o for o in parsed if not o.key_or_group.startswith("hydra")]
+    plain = [f"{o.get_key_element()}={next(o.sweep_string_iterator())}" if o.is_sweep_override() else o.input_line
+             for o in parsed]
+    added = [(o, line) for o, line in zip(parsed, plain) if o.type in (OverrideType.ADD, OverrideType.FORCE_ADD)]
+
+    def composed(overrides):
+        with initialize_config_dir(config_dir=str(config_dir), version_base=None):
+            return OmegaConf.to_container(compose(config_name, overrides=overrides), resolve=False)
+
+    base = None
+    try:
+        base = composed([line for (o, line) in zip(parsed, plain) if (o, line) not in added])
+        composed(plain)
+    except HydraException as e:
+        msg = str(e)
+        if base is None:
+            base = composed([])
+        key = _unknown_key(msg)
+        if key is not None:
+            raise UserError(f"{key}: {_no_such_key(config_name, key, base)}") from None
+        raise UserError(_one_line(e)) from None
+    for o, line in added:
+        key = o.key_or_group
+        if o.value_type is not None and "/" not in key and not _may_add(base, key):
+            raise UserError(f"{line}: {_no_such_key(config_name, key, base)} (a '+' adds a key the recipe never "
+                            "reads, so it would be ignored)")
+
+
+def _may_add(base: dict, key: str) -> bool:
+    parts = key.split(".")
+    if parts[0] in OPEN_SECTIONS:
+        return True
+    node = base
+    for part in parts:
+        if not isinstance(node, dict) or part not in node:
+            return isinstance(node, dict) and not node and node is not base
+        node = node[part]
+    return node is None or node == {}
+
+
+def _unknown_key(message: str) -> str | None:
+    import re
+
+    m = re.search(r"Could not override '([^']+)'", message)
+    if m and "To append to your config" in message:
+        return m.group(1)
+    return None
+
+
+def _no_such_key(config_name: str, key: str, base: dict) -> str:
+    import difflib
+
+    keys = list(_dotted(base))
+    near = difflib.get_close_matches(key, keys, n=1, cutoff=0.6)
+    hint = f"did you mean {near[0]}? " if near else ""
+    return f"recipes.{config_name} has no option {key!r}; {hint}python -m recipes.{config_name} --cfg job lists them"
+
+
+def _dotted(node: dict, prefix: str = ""):
+    for k, v in node.items():
+        if k == "hydra":
+            continue
+        yield prefix + str(k)
+        if isinstance(v, dict):
+            yield from _dotted(v, f"{prefix}{k}.")
+
+
+def _one_line(e: BaseException) -> str:
+    """Hydra's message and its cause's first line, on one line, without the config search path."""
+    text = str(e).split("Config search path")[0]
+    if e.__cause__ is not None:
+        text += "\n" + str(e.__cause__).splitlines()[0]
+    lines = [ln.strip().rstrip(".:") for ln in text.splitlines() if ln.strip() and "HYDRA_FULL_ERROR" not in ln]
+    return "; ".join(dict.fromkeys(lines))

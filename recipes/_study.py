@@ -53,10 +53,13 @@ def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, e
     """Cells (condition x seed x demos) of ``recipes.compare`` with config ``c`` (each condition's
     dotted overrides applied) under ``run_dir/cells``, then ``report.md`` and figures in ``run_dir``.
     Every input and every contender's weights are checked before any work. ``extra`` goes into
-    every cell's ``results.json`` (the scale grid). Returns the report's path; exits with code 1
-    after the report if a cell failed.
+    every cell's ``results.json`` (the scale grid). A cell folder holding another config's outputs
+    is refused before any work unless ``c["overwrite"]`` (then that cell is replaced whole); cells
+    of this config resume. Returns the report's path; exits with code 1 after the report if a cell
+    failed.
     """
     from mvp_tr.pipeline import check_compare, prepare_demos, run_compare
+    from mvp_tr.run_folder import conflict
     from mvp_tr.stats import seed_count_warning
     from mvp_tr.study import Cell, aggregate, load_results, run_cells
     from mvp_tr.study_report import write_study_report
@@ -84,6 +87,12 @@ def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, e
                 cells.append(Cell(name, run_dir / "cells" / name, cfg))
                 labels[name] = label
     todo = [cell for cell in cells if not cell.is_done()]
+    overwrite = bool(c.get("overwrite"))
+    taken = [problem for problem in (conflict(cell.run_dir, cell.hash) for cell in todo) if problem]
+    if taken and not overwrite:
+        raise UserError(f"{len(taken)} cell(s) of {run_dir / 'cells'} hold another config's outputs, e.g. {taken[0]}. "
+                        "A run folder holds one config: give another hydra.run.dir, or pass overwrite=true to replace "
+                        "those cells whole")
     # the largest set first (nested subsets), once per dataset a condition uses
     datasets = {(c.config["seed"], c.config["camera"], c.config["image_size"]): c for c in todo}
     for key, cell in sorted(datasets.items()):
@@ -92,7 +101,8 @@ def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, e
                       data_root=base["data_root"], progress=base["progress"], env_cfg=env_cfgs[labels[cell.name]],
                       num_envs=base["collect_envs"], ray=base.get("ray"))
     outcome = run_cells(cells, lambda cell: run_compare(**cell.config, run_dir=cell.run_dir, echo=echo,
-                                                        extra={"study": study, **(extra or {})}), echo=echo)
+                                                        extra={"study": study, **(extra or {})},
+                                                        overwrite=overwrite), echo=echo)
     finished = [cell.run_dir for cell in cells if cell.is_done()]
     if not finished:
         raise UserError(f"every cell of the study failed ({outcome['failed'][0][1]}); see the error.txt in {run_dir / 'cells'}")

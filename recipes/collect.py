@@ -44,4 +44,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from recipes._cli import entry
+
+    entry(main, "collect")

@@ -20,7 +20,9 @@ project's own ViT-tiny MAE, pre-trained here on sim frames on first use. Every i
 contender's weights are checked before any work: a mistake, or missing weights (all of them named
 in one message, each with its URL and the path to place it at), is one ``error: ...`` line and
 exit code 2. Writes results.json, report.md, success.png and policies/<alias>/policy.pt into the
-Hydra run dir (``hydra.run.dir=...``) and prints that dir as its last line.
+Hydra run dir (``hydra.run.dir=...``) and prints that dir as its last line. A run dir holds one
+config: one whose outputs are another config's is refused (exit 2) before any work, unless
+``overwrite=true`` replaces them whole; one of this config resumes (``resume=true``).
 """
 
 from __future__ import annotations
@@ -91,8 +93,8 @@ def run(cfg: DictConfig, recipe: str = "compare") -> tuple[dict, str]:
             from mvp_tr.offline import run_offline
 
             kwargs = offline_kwargs(c, given_keys(hc.overrides.task))
-            return run_offline(**kwargs, run_dir=run_dir, resume=c["resume"]), run_dir
-        return run_compare(**compare_kwargs(c), run_dir=run_dir, resume=c["resume"]), run_dir
+            return run_offline(**kwargs, run_dir=run_dir, resume=c["resume"], overwrite=c["overwrite"]), run_dir
+        return run_compare(**compare_kwargs(c), run_dir=run_dir, resume=c["resume"], overwrite=c["overwrite"]), run_dir
 
 
 @hydra.main(version_base=None, config_path="conf", config_name="compare")
@@ -114,5 +116,7 @@ def refuse_data_key(argv) -> None:
 
 
 if __name__ == "__main__":
+    from recipes._cli import entry
+
     refuse_data_key(sys.argv[1:])
-    main()
+    entry(main, "compare")

@@ -6,8 +6,12 @@
 
 ``from=rlds`` writes one episode dataset per task (``out/<task>``; ``recipes.compare dataset=out/<task>``
 trains on one). Imports resume where an interrupted run stopped. A bad input (an unknown ``from``,
-a folder of another dataset or schema, an ``out`` in use) is one ``error: ...`` line and exit code
-2 before anything is written. Prints what was converted, then the output folder as the last line.
+a folder of another dataset or schema, an ``out`` in use, a file the source's metadata lists that
+is missing or empty, data columns other than the metadata says) is one ``error: ...`` line and exit
+code 2 before anything is written. Source episodes broken past that are rejected and counted per
+reason in one warning; an import that leaves ``out`` without an episode (all rejected) is the same
+one line and exit 2, with those counts, and leaves no folder. Otherwise prints what was converted,
+then the output folder (which exists) as the last line.
 The libraries: :func:`mvp_tr.data.rlds.import_rlds`, :func:`mvp_tr.data.lerobot.import_lerobot`,
 :func:`mvp_tr.data.lerobot.export_lerobot`.
 """
@@ -57,8 +61,7 @@ def run(cfg: DictConfig):
 
         summary = import_rlds(src, out, image_size=cfg.image_size or 224, tasks=tasks, episodes=cfg.episodes,
                               gripper_action=cfg.gripper_action, fsync=cfg.fsync, progress=cfg.progress)
-        lines = [str(summary)] + [f"  {task}: {path}" for task, path in sorted(summary.datasets.items())]
-        return "\n".join(lines + [f"  rejected {w}: {why}" for w, why in summary.rejected]), out
+        return "\n".join([str(summary)] + [f"  {task}: {path}" for task, path in sorted(summary.datasets.items())]), out
     if direction == "lerobot":
         from mvp_tr.core.errors import UserError
         from mvp_tr.data.lerobot import import_lerobot
@@ -69,7 +72,7 @@ def run(cfg: DictConfig):
                                  action_key=cfg.action_key, image_size=cfg.image_size, crop=cfg.crop,
                                  task=tasks[0] if isinstance(tasks, list) else tasks, episodes=cfg.episodes,
                                  fsync=cfg.fsync, progress=cfg.progress)
-        return "\n".join([str(summary)] + [f"  rejected {w}: {why}" for w, why in summary.rejected]), out
+        return str(summary), out
     from mvp_tr.data.lerobot import export_lerobot
 
     export_lerobot(src, out, vcodec=cfg.vcodec, crf=cfg.crf, gop=cfg.gop, progress=cfg.progress)
@@ -88,4 +91,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from recipes._cli import entry
+
+    entry(main, "convert")

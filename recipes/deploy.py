@@ -5,6 +5,8 @@
     python -m recipes.deploy policy=<run> robot=xarm7 mode=evaluate dry_run=false +env.ip=...           # 16 variations
     python -m recipes.deploy 'policy=[<run seed 0>,<run seed 1>]' robot=allegro mode=evaluate variations=4
 
+A run dir gives the models its ``results.json`` lists (checked as it is read); a ``policies/<alias>``
+it does not list is a leftover of another run and is refused by name.
 ``dry_run=true`` (the default) runs against the vendors' SDK fakes and prints each commanded step and
 every guard that fired. Before anything moves, every policy is checked against the robot (embodiment,
 state / action size, camera, image size) and its encoder weights are found; a mistake is one
@@ -41,4 +43,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from recipes._cli import entry
+
+    entry(main, "deploy")

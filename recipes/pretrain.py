@@ -31,13 +31,16 @@ def to_config(cfg: DictConfig) -> PretrainConfig:
 
 @hydra.main(version_base=None, config_path="conf", config_name="pretrain")
 def main(cfg: DictConfig) -> None:
-    from recipes._cli import setup_process
+    from recipes._cli import setup_process, user_errors
 
     setup_process("pretrain")
     run_dir = HydraConfig.get().runtime.output_dir
-    pretrain(to_config(cfg), run_dir)
+    with user_errors():
+        pretrain(to_config(cfg), run_dir)
     print(run_dir)
 
 
 if __name__ == "__main__":
-    main()
+    from recipes._cli import entry
+
+    entry(main, "pretrain")

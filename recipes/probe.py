@@ -41,4 +41,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from recipes._cli import entry
+
+    entry(main, "probe")

@@ -7,6 +7,8 @@ comparisons, bars per task and encoder, sample-complexity curves.
 Runs that differ only in their seed are pooled (success over seeds x variations; the seed is the
 unit that was trained: a seed-level t interval over per-seed rates, paired t tests over per-seed
 differences); different tasks, demo counts, splits or configs stay apart.
+Every results.json is checked as it is read (``mvp_tr.report.read_results``): a damaged one, or an
+output folder that cannot be written, is one ``error: ...`` line and exit code 2.
 Writes ``report.md``, ``success.png`` and ``sample_complexity_<task>.png`` (where a config was run
 at several demo counts) into ``--out`` (default: the first folder) and prints the report's path.
 """
@@ -14,7 +16,11 @@ at several demo counts) into ``--out`` (default: the first folder) and prints th
 from __future__ import annotations
 
 import argparse
+import errno
 from pathlib import Path
+
+# why an output folder cannot be written: the user's to fix (another --out), not a bug
+UNWRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.ENOTDIR, errno.EEXIST)
 
 
 def main(argv=None) -> None:
@@ -27,13 +33,23 @@ def main(argv=None) -> None:
     from recipes._cli import user_errors
 
     with user_errors():
+        from mvp_tr.core.errors import UserError
         from mvp_tr.study import aggregate, load_results
         from mvp_tr.study_report import write_study_report
 
         docs = load_results(args.runs)
+        groups = aggregate(docs)
         first = Path(args.runs[0])
         out = Path(args.out) if args.out else (first if first.is_dir() else first.parent)
-        report = write_study_report(aggregate(docs), out, title=args.title)
+        try:
+            report = write_study_report(groups, out, title=args.title)
+        except UserError:  # already one line (a full disk: mvp_tr.core.errors.NoSpace)
+            raise
+        except OSError as e:
+            if e.errno not in UNWRITABLE:
+                raise
+            raise UserError(f"cannot write {e.filename or out}: {e.strerror}; pass --out <folder> (one you can "
+                            "write)") from None
     print(f"{len(docs)} runs pooled")
     print(report)
 

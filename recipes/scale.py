@@ -123,4 +123,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from recipes._cli import CONF_DIR, entry
+
+    entry(main, "scale", config_dir=CONF_DIR / "scale")

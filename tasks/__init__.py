@@ -166,7 +166,10 @@ def make_env(name: str, *, num_envs: int | None = None, cameras=("wrist",), imag
         # config errors here, not in a worker: the options are validated without building a simulator
         task_class(name)
         config_class(name).from_kwargs(name, **{k: v for k, v in kwargs.items() if k not in ("device", "expert_actions")})
-        env = ParallelEnv(num_envs, functools.partial(_make_single_env, name, **kwargs), mp_start_method="spawn")
+        from mvp_tr.core.runtime import start_workers
+
+        env = start_workers(ParallelEnv(num_envs, functools.partial(_make_single_env, name, **kwargs),
+                                        mp_start_method="spawn"))
     else:
         env = _make_single_env(name, **kwargs)
     if seed is not None:

@@ -4,7 +4,10 @@ Rules kept here once so no other module re-invents them:
 
 * every ``torch.load`` is ``weights_only=True`` and is never retried unsafely;
 * every write goes to a temporary file in the same folder, is fsynced, then ``os.replace``-d
-  into place, so a process killed mid-write leaves the previous file intact;
+  into place, so a process killed mid-write leaves the previous file intact; its bytes are known
+  before the file is opened (``torch.save`` serializes to memory), checked against the free space
+  and reserved (:mod:`mvp_tr.core.space`), so a full disk is :class:`~mvp_tr.core.errors.NoSpace`
+  and leaves no temporary file;
 * a truncated, zero-length or wrong-format file raises :class:`CheckpointError` naming the file;
 * ``.safetensors`` is preferred when it sits beside a ``.pth``;
 * downloads land in a temporary file, are verified against a sha256 and only then renamed.
@@ -15,6 +18,7 @@ This module imports nothing of ours outside :mod:`mvp_tr.core`.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import tempfile
@@ -26,6 +30,7 @@ from typing import Any
 import torch
 
 from mvp_tr.core.paths import cache_dir
+from mvp_tr.core.space import no_space, require_space, write_reserved
 
 __all__ = [
     "CheckpointError",
@@ -65,25 +70,32 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _atomic_write(path: str | os.PathLike, write) -> Path:
+def _atomic_write(path: str | os.PathLike, data, tmp_prefix: str | None = None) -> Path:
+    """Write the bytes-like ``data`` to a reserved temporary file beside ``path``, fsync, rename."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    nbytes = memoryview(data).nbytes
+    with no_space(path, nbytes):
+        require_space(path.parent, nbytes)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=tmp_prefix or f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            try:
+                write_reserved(fd, data, fsync=True)
+            finally:
+                os.close(fd)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
     _fsync_dir(path.parent)
     return path
 
 
 def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
-    """``torch.save`` to a temporary file beside ``path``, fsync, then rename into place.
+    """``torch.save`` into memory, then write it to ``path`` atomically (see :func:`atomic_write_bytes`).
+
+    Raises:
+        NoSpace: the file system cannot hold it (``no space left on <path> (about N MB needed)``).
 
     Example:
         >>> import torch, tempfile, os
@@ -91,12 +103,20 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
         >>> safe_load(p)["w"].tolist()
         [1.0, 1.0]
     """
-    return _atomic_write(path, lambda f: torch.save(obj, f))
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return _atomic_write(path, buf.getbuffer())
 
 
-def atomic_write_bytes(data: bytes, path: str | os.PathLike) -> Path:
-    """Write ``data`` to ``path`` atomically (temporary file + rename)."""
-    return _atomic_write(path, lambda f: f.write(data))
+def atomic_write_bytes(data: bytes, path: str | os.PathLike, *, tmp_prefix: str | None = None) -> Path:
+    """Write ``data`` to ``path`` atomically: a temporary file beside it (``<tmp_prefix>*.tmp``,
+    default ``.<name>.*.tmp``), space checked and reserved first, fsynced, then ``os.replace``-d into
+    place; on any error the temporary file is removed.
+
+    Raises:
+        NoSpace: the file system cannot hold ``data``.
+    """
+    return _atomic_write(path, data, tmp_prefix)
 
 
 def atomic_write_text(text: str, path: str | os.PathLike) -> Path:

@@ -20,8 +20,34 @@ Example:
 
 from __future__ import annotations
 
-__all__ = ["UserError"]
+import errno
+import math
+import os
+
+__all__ = ["UserError", "NoSpace"]
 
 
 class UserError(ValueError):
     """A mistake in what the user asked for; the message says what was wrong and how to fix it."""
+
+
+class NoSpace(UserError, OSError):
+    """The file system holding ``path`` is full: ``no space left on <path> (about N MB needed)``.
+
+    Raised by :mod:`mvp_tr.core.space` for a free-space check that fails and for ``ENOSPC`` /
+    ``EDQUOT`` at any write. It is also an ``OSError`` with ``errno`` ENOSPC, so code that skips a
+    failed optional write (``except OSError``) keeps doing so. ``nbytes`` is the size of the write
+    (MB = 10^6 bytes, rounded up).
+
+    Example:
+        >>> print(NoSpace("/data/demos", 15_000_001))
+        no space left on /data/demos (about 16 MB needed)
+    """
+
+    def __init__(self, path: str | os.PathLike, nbytes: int):
+        self.path, self.nbytes = os.fspath(path), int(nbytes)
+        super().__init__(f"no space left on {self.path} (about {max(1, math.ceil(self.nbytes / 1e6))} MB needed)")
+        self.errno = errno.ENOSPC
+
+    def __reduce__(self):
+        return type(self), (self.path, self.nbytes)

@@ -40,7 +40,7 @@ import os
 import sys
 import time
 
-__all__ = ["resolve_device", "apply_process_settings", "keep_freed_memory", "openmp_spins", "oversubscribed", "torch_state",
+__all__ = ["resolve_device", "start_workers", "apply_process_settings", "keep_freed_memory", "openmp_spins", "oversubscribed", "torch_state",
            "usable_cpus", "other_runnable", "FairShare"]
 
 # glibc <malloc.h>
@@ -228,6 +228,29 @@ class FairShare:
 
         if self.start is not None and torch.get_num_threads() != self.start:
             torch.set_num_threads(self.start)
+
+
+def start_workers(env):
+    """Start a batched env's worker processes with Ctrl-C ignored in them, and return the env.
+
+    A terminal's Ctrl-C goes to every process of the foreground group. Workers started while the
+    parent ignores it inherit that (Python then installs no handler of its own), so only the parent
+    sees it: it unwinds, closes the env and ends them, instead of each worker printing a traceback
+    from wherever it was. The cost: a Ctrl-C in the seconds the workers take to start is lost
+    (a worker's disposition can only be inherited, and only as "ignore"); press it again.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        env.start()
+        return env
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        env.start()
+    finally:
+        signal.signal(signal.SIGINT, old)
+    return env
 
 
 def apply_process_settings() -> dict:

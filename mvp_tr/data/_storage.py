@@ -6,6 +6,7 @@ Kept apart from :mod:`mvp_tr.data.episodes` (the public classes) so each file re
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import logging
 import math
@@ -19,6 +20,7 @@ from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 
 from mvp_tr.core import keys as K
 from mvp_tr.core.checkpoint import atomic_write_text, sha256_file
+from mvp_tr.core.space import write_reserved
 
 log = logging.getLogger("mvp_tr.data.episodes")
 
@@ -168,23 +170,24 @@ def _split_episode(episode, meta: dict) -> tuple[TensorDict, TensorDict, dict]:
     return data, TensorDict(frames, [T + 1]), schema
 
 
-def _hash_tree(folder: Path, *, fsync: bool) -> dict[str, dict]:
-    """sha256 + size of every file under ``folder``; ``fsync`` each too so the rename publishes durable bytes."""
+def _write_files(folder: Path, parts: dict[str, TensorDictBase], *, fsync: bool) -> dict[str, dict]:
+    """Write each tensor of ``parts`` to ``folder/<part>/<key>.memmap`` (raw C-order bytes, the files
+    :func:`_map` maps), its space reserved before any byte is written; their manifest entries."""
     files = {}
-    for p in sorted(folder.rglob("*")):
-        if p.is_file():
-            if fsync:
-                with open(p, "rb") as f:
-                    os.fsync(f.fileno())
-            files[p.relative_to(folder).as_posix()] = {"sha256": sha256_file(p), "size": p.stat().st_size}
+    for sub, td in parts.items():
+        for key, value in td.items(True, True):
+            rel = f"{sub}/{_kstr(key)}.memmap"
+            raw = value.contiguous().view(-1).view(torch.uint8).numpy()
+            path = folder / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            try:
+                write_reserved(fd, raw, fsync=fsync)
+            finally:
+                os.close(fd)
+            files[rel] = {"sha256": hashlib.sha256(raw).hexdigest(), "size": raw.nbytes, "key": _kstr(key),
+                          "dtype": str(value.dtype).removeprefix("torch."), "shape": list(value.shape)}
     return files
-
-
-def _leaf_entries(td: TensorDictBase, sub: str) -> dict[str, dict]:
-    """Key, dtype and shape of each memmap file that ``td.memmap_(folder/sub)`` wrote."""
-    return {f"{sub}/{_kstr(k)}.memmap": {"key": _kstr(k), "dtype": str(v.dtype).removeprefix("torch."),
-                                         "shape": list(v.shape)}
-            for k, v in td.items(True, True)}
 
 
 def _write_manifest(folder: Path, manifest: dict) -> None:

@@ -7,8 +7,8 @@ Layout of a dataset folder (details and guarantees in ``docs/data.md``)::
       .writer.lock               flock held by the one EpisodeWriter open on root
       episode_000000/            one complete episode, made visible by os.rename
         manifest.json            length, schema, sha256 + size of every file below
-        data/...                 td.memmap_ of the TED rollout [T] without any image
-        frames/...               td.memmap_ of the camera frames [T+1]: root images + the final frame
+        data/<key>.memmap        raw tensor bytes of the TED rollout [T] without any image, one file per key
+        frames/<key>.memmap      the camera frames [T+1]: root images + the final frame
       .partial-episode_000007-*  an episode being written (removed when a writer next opens root)
       quarantine/                episodes that failed verification, with the reason
 
@@ -37,7 +37,7 @@ from mvp_tr.core.checkpoint import atomic_write_text
 from ._storage import (FORMAT, LOCK, MANIFEST, META, EpisodeRejected, _check_episode_dir, _kfrom, _map, _meta_counts,
                        _published, _quarantine, _read_json, episode_name)
 
-from .writer import EpisodeWriter
+from .writer import EpisodeWriter, require_episode_space
 
 __all__ = ["EpisodeWriter", "EpisodeDataset", "EpisodeRejected", "collect_demos", "check_demos"]
 
@@ -329,6 +329,7 @@ def collect_demos(env, policy, root: str | os.PathLike, n: int, *, max_steps: in
     max_steps = max_steps if max_steps is not None else getattr(env, "max_steps", None)
     if not isinstance(max_steps, int) or max_steps <= 0:
         raise ValueError(f"max_steps must be a positive int (the env has no max_steps), got {max_steps!r}")
+    require_episode_space(env, root, n - len(_published(Path(root))), max_steps)   # NoSpace before any rollout
     if max_attempts is not None and (isinstance(max_attempts, bool) or not isinstance(max_attempts, int)
                                      or max_attempts <= 0):
         raise ValueError(f"max_attempts must be a positive int or None, got {max_attempts!r}")
@@ -343,7 +344,8 @@ def collect_demos(env, policy, root: str | os.PathLike, n: int, *, max_steps: in
         if stored.get("seed") not in (None, 0) and stored.get("num_episodes") and "attempt_seeds" not in stored:
             raise ValueError(f"{root} was collected with per-attempt seeds seed + attempt, so seed {stored['seed']} "
                              "shares its episodes with the neighbouring seeds: delete the folder and run again")
-    with EpisodeWriter(root, meta=meta) as writer:
+    # wait=True: a second job on the folder waits for the first, then reuses its episodes
+    with EpisodeWriter(root, meta=meta, wait=True) as writer:
         missing = n - len(writer)
         budget = max_attempts if max_attempts is not None else 3 * missing + 10
         attempt = int(writer.meta.get("attempts", 0))

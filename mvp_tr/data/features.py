@@ -10,6 +10,7 @@ history it is read through. Layout under ``cache_root``::
       cache.json                        what the key covers
       ep-<episode fingerprint[:32]>.safetensors   float32 [K, T+1, *feature_shape]: every frame, K copies
       .tmp-<host>-<pid>-*               an episode being written (never read; removed once its writer is gone)
+      .locks/ep-<...>.safetensors       flock held by the one process encoding that episode
     .<folder>.lock                      flock while a folder is set up
 
 Entries of the earlier format (``mvp_tr.features/1``: one ``td/`` memmap folder per dataset) are
@@ -23,15 +24,12 @@ a generator of (augmentation seed, episode, copy).
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import hashlib
 import json
 import logging
 import os
 import re
 import socket
-import tempfile
 from pathlib import Path
 
 import torch
@@ -39,7 +37,8 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from mvp_tr.core import keys as K
-from mvp_tr.core.checkpoint import atomic_write_text
+from mvp_tr.core import locks
+from mvp_tr.core.checkpoint import atomic_write_bytes, atomic_write_text
 from mvp_tr.core.paths import cache_dir
 from mvp_tr.core.runtime import FairShare
 
@@ -52,6 +51,7 @@ log = logging.getLogger(__name__)
 
 FORMAT = "mvp_tr.features/2"
 _INFO = "cache.json"
+_LOCKS = ".locks"
 
 
 def feature_cache_key(encoder, camera: str, augment: AugmentConfig | None = None) -> str:
@@ -70,17 +70,6 @@ def _check_encoder(encoder) -> None:
     if getattr(encoder, "trainable", False):
         raise ValueError(f"encoder {encoder.name!r} is trainable: caching its features would freeze it; "
                          "train it end to end on pixels instead")
-
-
-@contextlib.contextmanager
-def _flock(path: Path):
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
-    finally:
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        os.close(fd)
 
 
 def _device(encoder) -> torch.device:
@@ -133,20 +122,11 @@ def _read_episode(path: Path, copies: int, length: int, shape: tuple[int, ...]) 
 
 
 def _write_episode(folder: Path, name: str, feats: torch.Tensor) -> None:
-    from safetensors.torch import save_file
+    from safetensors.torch import save
 
-    # .tmp-<host>-<pid>-...: a later call removes it only once that process is gone
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{socket.gethostname().replace('-', '_')}-{os.getpid()}-",
-                               suffix=".safetensors", dir=folder)
-    os.close(fd)
-    try:
-        save_file({"features": feats.contiguous()}, tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, folder / name)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    # .tmp-<host>-<pid>-...: a later call removes it only once that process is gone; a full disk is NoSpace
+    atomic_write_bytes(save({"features": feats.contiguous()}), folder / name,
+                       tmp_prefix=f".tmp-{socket.gethostname().replace('-', '_')}-{os.getpid()}-")
 
 
 def cached_features(dataset: EpisodeDataset, encoder, *, camera: str = K.DEFAULT_CAMERA,
@@ -160,8 +140,8 @@ def cached_features(dataset: EpisodeDataset, encoder, *, camera: str = K.DEFAULT
     not encoded again. Each episode is encoded alone, so its features do not depend on which
     other episodes were encoded with it. An episode file is written to a temporary name and
     published with ``os.replace`` when complete, so a killed run leaves nothing that is ever read;
-    concurrent callers never wait on each other's pass (the same episode encoded twice at once
-    gives the same file).
+    an episode is encoded by one process at a time, under its own lock: a concurrent caller encodes
+    the episodes no one holds, then waits for the others' and reads what they wrote.
 
     Args:
         dataset: the episodes.
@@ -207,7 +187,7 @@ def cached_features(dataset: EpisodeDataset, encoder, *, camera: str = K.DEFAULT
     folder, shape = root / name, _shape(encoder)
     files = [f"ep-{fp[:32]}.safetensors" for fp in dataset.episode_fingerprints]
     lock = root / f".{name}.lock"
-    with _flock(lock):  # held only to set the folder up; encoding runs without it
+    with locks.exclusive(lock, what=f"setting up the feature cache {folder}"):  # held only for the set-up
         folder.mkdir(exist_ok=True)
         _clean_stale(folder)
         info = {"format": FORMAT, "key": key, "encoder": str(encoder.name), "encoder_fingerprint": encoder.fingerprint,
@@ -218,25 +198,44 @@ def cached_features(dataset: EpisodeDataset, encoder, *, camera: str = K.DEFAULT
     todo = [i for i, f in enumerate(files)
             if not (folder / f).is_file() or _read_episode(folder / f, copies, dataset.lengths[i], shape) is None]
     if todo:
-        # two processes may encode the same episode at once (the same bits): each publishes its
-        # file with os.replace, so neither waits on the other's whole pass
+        # one process encodes an episode, under that episode's lock: a second job on the same entry
+        # encodes the episodes nobody holds, then waits for the others' and reuses what they wrote
         device = _device(encoder)
         was_training = getattr(encoder, "training", False)
         if hasattr(encoder, "eval"):
             encoder.eval()
         total = sum(dataset.lengths[i] + 1 for i in todo) * copies
+        (folder / _LOCKS).mkdir(exist_ok=True)
+
+        def encode(i: int, bar) -> None:
+            path = folder / files[i]
+            if not path.is_file() or _read_episode(path, copies, dataset.lengths[i], shape) is None:  # not done meanwhile
+                try:
+                    feats = _encode_episode(dataset.images(i, camera), encoder, copies, augment if pixels else None,
+                                            dataset.episode_fingerprints[i], batch_size, device)
+                except ValueError as e:
+                    raise ValueError(f"{e} on episode {i} of {dataset.root}") from None
+                _write_episode(folder, files[i], feats)
+            bar.update((dataset.lengths[i] + 1) * copies)
+
         try:
             with torch.no_grad(), FairShare() as share, tqdm(total=total, disable=not progress, unit="frame",
                                        desc=f"features {encoder.name}/{camera}" + (f" x{copies}" if pixels else "")) as bar:
+                held_elsewhere = []
                 for i in todo:
                     share.tick()  # a fair share of the CPUs when another job runs beside this one
+                    fd = locks.try_acquire(folder / _LOCKS / files[i])
+                    if fd is None:
+                        held_elsewhere.append(i)
+                        continue
                     try:
-                        feats = _encode_episode(dataset.images(i, camera), encoder, copies, augment if pixels else None,
-                                                dataset.episode_fingerprints[i], batch_size, device)
-                    except ValueError as e:
-                        raise ValueError(f"{e} on episode {i} of {dataset.root}") from None
-                    _write_episode(folder, files[i], feats)
-                    bar.update((dataset.lengths[i] + 1) * copies)
+                        encode(i, bar)
+                    finally:
+                        locks.release(fd)
+                for i in held_elsewhere:
+                    with locks.exclusive(folder / _LOCKS / files[i],
+                                         what=f"encoding episode {i} of {dataset.root} with {encoder.name}"):
+                        encode(i, bar)
         finally:
             if was_training and hasattr(encoder, "train"):
                 encoder.train(True)

@@ -6,6 +6,10 @@
   (MVP's lower-centre crop, a centred square, or a plain resize);
 * every imported step records its source episode under :data:`SOURCE_EPISODE`, so an interrupted
   import resumes by skipping what the output already holds (:func:`dataset_sources`);
+* an import fails loudly: :func:`require_files` checks every file the source's metadata lists before
+  anything is written, :class:`ImportSummary` counts the rejected episodes per reason, and
+  :func:`finish_import` makes an import that leaves its output empty one :class:`UserError` (the
+  folders it created removed);
 * the optional ``[data]`` packages are imported through :func:`require`.
 """
 
@@ -13,7 +17,9 @@ from __future__ import annotations
 
 import importlib
 import json
+import logging
 import re
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,7 +33,9 @@ from mvp_tr.core.errors import UserError
 from .episodes import EpisodeDataset, EpisodeRejected, EpisodeWriter
 
 __all__ = ["SOURCE_EPISODE", "CROPS", "MVP_CROP", "require", "task_name", "crop_frame", "ted_episode",
-           "dataset_sources", "open_writer", "ImportSummary"]
+           "dataset_sources", "open_writer", "require_files", "listing", "ImportSummary", "finish_import"]
+
+log = logging.getLogger(__name__)
 
 SOURCE_EPISODE = "source_episode"        # int64 [T,1]: which source episode each step came from
 MVP_CROP = 448                           # MVP's lower-centre crop of its 480x640 frames (tasks.real.camera)
@@ -156,6 +164,34 @@ def open_writer(root: Path, meta: dict, fsync: bool) -> EpisodeWriter:
         raise UserError(str(e)) from None
 
 
+def listing(items: list[str], shown: int = 3) -> str:
+    """``items`` for a message: ``"episode 0, episode 1, episode 2 and 77 more"``.
+
+    Example:
+        >>> listing(["a", "b"]), listing([str(i) for i in range(5)])
+        ('a, b', '0, 1, 2 and 2 more')
+    """
+    more = f" and {len(items) - shown} more" if len(items) > shown else ""
+    return ", ".join(items[:shown]) + more
+
+
+def require_files(files: dict[Path, str]) -> None:
+    """Check that every file a source's metadata lists exists and is not empty, before anything is read or written.
+
+    Args:
+        files: path -> who lists it, for the message (``"meta/episodes lists it for episode 3"``).
+
+    Raises:
+        UserError: one naming the first missing or empty file and how many others are.
+    """
+    bad = [p for p in files if not p.is_file() or p.stat().st_size == 0]
+    if bad:
+        first = bad[0]
+        state = "empty" if first.is_file() else "missing" if not first.exists() else "not a file"
+        more = f"; {len(bad) - 1} more of the {len(files)} files listed are missing or empty" if len(bad) > 1 else ""
+        raise UserError(f"{first} is {state} ({files[first]}){more}: restore the source (copy it again)")
+
+
 @dataclass
 class ImportSummary:
     """What an import did: the datasets it wrote to and what happened to each source episode."""
@@ -168,7 +204,50 @@ class ImportSummary:
     seconds: float = 0.0
     checks: dict = field(default_factory=dict)                 # convention diagnostics over the imported data
 
+    def reject(self, where: str, why: str) -> None:
+        """Count the source episode ``where`` as rejected for ``why`` (logged at DEBUG; the counts come at the end)."""
+        self.rejected.append((where, why))
+        log.debug("rejected %s: %s", where, why)
+
+    def rejections(self) -> str:
+        """The rejections counted per reason, most frequent first, on one line.
+
+        Example:
+            >>> s = ImportSummary(Path("out"), imported=1)
+            >>> for e in range(3):
+            ...     s.reject(f"episode {e}", "7 values, not 8" if e else "no video")
+            >>> s.rejections()
+            'rejected 3 of 4 episodes: 2 × 7 values, not 8 (episode 1, episode 2); 1 × no video (episode 0)'
+        """
+        groups: dict[str, list[str]] = {}
+        for where, why in self.rejected:
+            groups.setdefault(why, []).append(where)
+        parts = [f"{len(w)} × {why} ({listing(w)})" for why, w in sorted(groups.items(), key=lambda g: -len(g[1]))]
+        return f"rejected {len(self.rejected)} of {self.imported + len(self.rejected)} episodes: " + "; ".join(parts)
+
     def __str__(self) -> str:
         rate = f", {self.imported / self.seconds:.2f} episodes/s" if self.seconds > 0 and self.imported else ""
         return (f"{self.imported} episodes imported, {self.already} already there, {len(self.rejected)} rejected "
                 f"({self.seconds:.1f} s{rate}) into {len(self.datasets)} dataset(s) under {self.out}")
+
+
+def finish_import(summary: ImportSummary, logger: logging.Logger, src: Path, *, held: int, created: list[Path],
+                  nothing: str) -> None:
+    """End an import: report its rejections once, or fail when its output holds no episode.
+
+    Args:
+        summary: the import's summary. logger: the importer's logger.
+        src: the source, for the message. held: the episodes its output held before this call.
+        created: the folders this call created (removed when it imported nothing).
+        nothing: why nothing was imported when no episode was rejected (a task filter ...).
+
+    Raises:
+        UserError: nothing imported and nothing held: the count per rejection reason (or ``nothing``).
+    """
+    if summary.imported == 0 and held == 0:
+        for path in created:
+            shutil.rmtree(path, ignore_errors=True)
+        raise UserError(f"imported nothing from {src}: {summary.rejections() if summary.rejected else nothing}")
+    if summary.rejected:
+        logger.warning("%s: %s", src, summary.rejections())
+    logger.debug("%s", summary)

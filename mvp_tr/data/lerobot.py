@@ -23,6 +23,13 @@ source_episode stay ours.
 Videos are H.264 (``libx264``) ``yuv420p`` at ``crf=18`` with a keyframe every 2 frames (LeRobot's
 default GOP, so its random access stays cheap): a round trip at 224 px is ~1.8/255 mean abs, ~40 dB PSNR,
 nearly all of it the yuv420p conversion itself. Any codec PyAV decodes (LeRobot's AV1 too) is read.
+
+Importing checks the source before it writes anything: every file ``meta/episodes`` lists for the
+task (through info.json's ``data_path`` / ``video_path`` templates, as lerobot 0.6.2 resolves them)
+exists and is not empty, and every data file's columns are info.json's features (names, dtypes,
+values per frame); a mismatch is one :class:`~mvp_tr.core.errors.UserError` naming the file and the
+feature. An episode broken past that (a truncated video) is rejected and counted per reason; an
+import that rejects them all is a UserError too and leaves no output folder.
 """
 
 from __future__ import annotations
@@ -44,7 +51,8 @@ from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.errors import UserError
 
 from .episodes import EpisodeDataset, EpisodeRejected
-from .formats import CROPS, ImportSummary, crop_frame, dataset_sources, open_writer, require, task_name, ted_episode
+from .formats import (CROPS, ImportSummary, crop_frame, dataset_sources, finish_import, listing, open_writer, require,
+                      require_files, task_name, ted_episode)
 from .video import VideoFiles, probe, read_frames
 
 __all__ = ["CODEBASE_VERSION", "export_lerobot", "import_lerobot", "read_info"]
@@ -234,6 +242,10 @@ def _write_meta(pa, pq, root, ds, table, rows, stats, fps, task, robot_type, chu
 
 
 # ----------------------------------------------------------------------------- import
+_EPISODE_COLUMNS = ("episode_index", "tasks", "length", "data/chunk_index", "data/file_index")
+_VIDEO_COLUMNS = ("chunk_index", "file_index", "from_timestamp", "to_timestamp")
+
+
 def read_info(src, *, keys=("observation.state", "action")) -> dict:
     """``meta/info.json`` of a LeRobot v3 dataset, checked: another version or missing features is one UserError.
 
@@ -254,20 +266,46 @@ def read_info(src, *, keys=("observation.state", "action")) -> dict:
     features = info.get("features") or {}
     missing = [k for k in (*INDEX_FEATURES, *keys) if k not in features]
     videos = any(f.get("dtype") == "video" for f in features.values())
-    if missing or not isinstance(info.get("fps"), (int, float)) or info.get("data_path") != DATA_PATH or \
-            (videos and info.get("video_path") != VIDEO_PATH):
+    if missing or not isinstance(info.get("fps"), (int, float)) or not _template(info.get("data_path")) or \
+            (videos and not _template(info.get("video_path"))):
         raise UserError(f"{path} is not the v3.0 schema: features lack {missing}, fps {info.get('fps')!r}, "
-                        f"data_path {info.get('data_path')!r}, video_path {info.get('video_path')!r} "
-                        f"(expected {DATA_PATH!r}, {VIDEO_PATH!r})")
+                        f"data_path {info.get('data_path')!r}, video_path {info.get('video_path')!r} (expected "
+                        f"templates of chunk_index, file_index and video_key like {DATA_PATH!r}, {VIDEO_PATH!r})")
     for name in ("meta/tasks.parquet", "meta/episodes"):
         if not (Path(src) / name).exists():
             raise UserError(f"{src} lacks {name}, which LeRobot v3 always writes")
     return info
 
 
-def _task_names(pq, path: Path) -> set[str]:
+def _template(template) -> bool:
+    """``template`` formats with chunk_index, file_index and video_key, as lerobot formats data_path / video_path."""
+    try:
+        return isinstance(template, str) and bool(template.format(video_key="k", chunk_index=0, file_index=0))
+    except (KeyError, IndexError, ValueError):
+        return False
+
+
+def _read(pa, pq, path: Path, columns=None, *, schema: bool = False):
+    """A parquet table of the source (or only its schema); an unreadable file is one UserError naming it."""
+    try:
+        return pq.read_schema(path) if schema else pq.read_table(path, columns=columns)
+    except (pa.ArrowException, OSError) as e:
+        raise UserError(f"{path} is not a readable parquet file ({type(e).__name__}: {e})") from None
+
+
+def _numeric(pa, dtype):
+    """The arrow type of a numeric info.json dtype (``"float32"``, ``"int64"``, ``"bool"``); None for the others
+    (``video``, ``image``, ``string``, lerobot 0.6's ``language``), whose columns are only required to exist."""
+    try:
+        kind = np.dtype(dtype).kind if isinstance(dtype, str) else None
+    except TypeError:
+        return None
+    return pa.from_numpy_dtype(np.dtype(dtype)) if kind is not None and kind in "biuf" else None
+
+
+def _task_names(pa, pq, path: Path) -> set[str]:
     """The task texts of meta/tasks.parquet: its pandas index, ``task`` or ``__index_level_0__`` as pandas stored it."""
-    table = pq.read_table(path)
+    table = _read(pa, pq, path)
     pandas = json.loads((table.schema.metadata or {}).get(b"pandas", b"{}"))
     found = [c for c in [*pandas.get("index_columns", []), "task"] if isinstance(c, str) and c in table.column_names]
     name = found[0] if found else None
@@ -276,19 +314,99 @@ def _task_names(pq, path: Path) -> set[str]:
     return set(table.column(name).to_pylist())
 
 
+def _episode_rows(pa, pq, src: Path, text: str, cameras: dict) -> list[dict]:
+    """meta/episodes' rows of the task ``text`` by episode (the columns read); a file lacking one is a UserError."""
+    need = [*_EPISODE_COLUMNS, *(f"videos/{key}/{c}" for key in cameras for c in _VIDEO_COLUMNS)]
+    rows = []
+    for path in sorted((src / "meta/episodes").glob("*/*.parquet")):
+        table = _read(pa, pq, path)
+        absent = [c for c in need if c not in table.column_names or table.column(c).null_count]
+        if absent:
+            raise UserError(f"{path} lacks the columns {absent} (or holds nulls in them), which LeRobot v3 writes")
+        rows += [r for r in table.select(need).to_pylist() if text in (r["tasks"] or [])]
+    if not rows:
+        raise UserError(f"{src / 'meta/episodes'} lists no episode of the task {text!r}")
+    return sorted(rows, key=lambda r: r["episode_index"])
+
+
+def _files(src: Path, info: dict, row: dict, cameras: dict) -> tuple[Path, dict[str, Path]]:
+    """The data file and the video file per video key that meta/episodes lists for the episode ``row``."""
+    data = src / info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+    return data, {key: src / info["video_path"].format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
+                                                       file_index=row[f"videos/{key}/file_index"]) for key in cameras}
+
+
+def _layout(pa, typ) -> tuple:
+    """A parquet column type as (value type, values per frame); None per frame for a variable-length list."""
+    per_frame = 1
+    while True:
+        if isinstance(typ, pa.ExtensionType):                  # datasets' Array2D .. Array5D
+            typ = typ.storage_type
+        elif pa.types.is_fixed_size_list(typ):
+            per_frame, typ = None if per_frame is None else per_frame * typ.list_size, typ.value_type
+        elif pa.types.is_list(typ) or pa.types.is_large_list(typ):
+            per_frame, typ = None, typ.value_type
+        else:
+            return typ, per_frame
+
+
+def _check_columns(pa, pq, pc, path: Path, features: dict, keys: tuple[str, str]) -> None:
+    """The columns of the data file ``path`` are the features of info.json: names, dtypes and values per frame
+    (a variable-length list of the state or action is read to count them); a mismatch is one UserError."""
+    schema, variable = _read(pa, pq, path, schema=True), {}
+    for name, spec in features.items():
+        if spec.get("dtype") == "video":
+            continue
+        if name not in schema.names:
+            raise UserError(f"{path} has no column {name!r}, which meta/info.json lists as a feature")
+        want = _numeric(pa, spec.get("dtype"))
+        if want is None:
+            continue
+        typ, per_frame = _layout(pa, schema.field(name).type)
+        size = int(np.prod(spec.get("shape") or [1]))
+        if typ != want:
+            raise UserError(f"{path}: {name} holds {typ} values, meta/info.json says {spec['dtype']}")
+        if per_frame is None and name in keys:
+            variable[name] = size
+        elif per_frame is not None and per_frame != size:
+            raise UserError(f"{path}: {name} has {per_frame} values per frame, meta/info.json says {size} "
+                            f"(shape {spec.get('shape')})")
+    table = _read(pa, pq, path, columns=list(variable)) if variable else None
+    for name, size in variable.items():
+        low, high = (v.as_py() for v in pc.min_max(pc.list_value_length(table.column(name))).values())
+        if (low, high) != (size, size):
+            raise UserError(f"{path}: {name} has {low}..{high} values per frame, meta/info.json says {size}")
+
+
+def _check_source(pa, pq, pc, src: Path, info: dict, rows: list[dict], cameras: dict, keys: tuple[str, str]) -> None:
+    """Before anything is written: every file meta/episodes lists for ``rows`` is there and not empty, and every
+    data file holds the features of info.json (:func:`_check_columns`)."""
+    listed: dict[Path, list[str]] = {}
+    data = set()
+    for row in rows:
+        path, videos = _files(src, info, row, cameras)
+        data.add(path)
+        for p in (path, *videos.values()):
+            listed.setdefault(p, []).append(f"episode {row['episode_index']}")
+    require_files({p: f"meta/episodes lists it for {listing(eps)}" for p, eps in listed.items()})
+    for path in sorted(data):
+        _check_columns(pa, pq, pc, path, info["features"], keys)
+
+
 def _column(pa, table, key: str, width: int) -> np.ndarray:
     """Column ``key`` of an episode's rows as [L, width] (a list column flattened); another width rejects it."""
     c = table.column(key).combine_chunks()
     listed = pa.types.is_list(c.type) or pa.types.is_fixed_size_list(c.type) or pa.types.is_large_list(c.type)
     x = np.asarray((c.flatten() if listed else c).to_numpy(zero_copy_only=False))
     if x.size != table.num_rows * width:
-        raise EpisodeRejected(f"{key} holds {x.size} values for {table.num_rows} frames, info.json says {width} each")
+        raise EpisodeRejected(f"{key} has {x.size / max(table.num_rows, 1):g} values per frame, info.json says {width}")
     return x.reshape(table.num_rows, width)
 
 
-def _episode(av, pa, ep, row: dict, info: dict, src: Path, keys: tuple[str, str], cameras: dict, image_size, crop,
-             tolerance: float):
-    """One LeRobot episode (its data rows ``ep``) as a TED rollout of L-1 transitions; EpisodeRejected if broken."""
+def _episode(av, pa, ep, row: dict, info: dict, videos: dict[str, Path], keys: tuple[str, str], cameras: dict,
+             image_size, crop, tolerance: float):
+    """One LeRobot episode (its data rows ``ep``, its video file per key) as a TED rollout of L-1 transitions;
+    EpisodeRejected if broken."""
     L, fps = ep.num_rows, float(info["fps"])
     col = lambda k, width=1: _column(pa, ep, k, width)  # noqa: E731
     stamps, index = col("timestamp")[:, 0].astype(np.float64), col("frame_index")[:, 0]
@@ -299,9 +417,7 @@ def _episode(av, pa, ep, row: dict, info: dict, src: Path, keys: tuple[str, str]
     state, action = (torch.from_numpy(col(k, int(np.prod(info["features"][k]["shape"]))).astype(np.float32))
                      for k in keys)
     frames = {}
-    for key, cam in cameras.items():
-        path = src / info["video_path"].format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
-                                               file_index=row[f"videos/{key}/file_index"])
+    for key, path in videos.items():
         begin, end = float(row[f"videos/{key}/from_timestamp"]), float(row[f"videos/{key}/to_timestamp"])
         if (end - begin) * fps < L - 0.5:
             raise EpisodeRejected(f"{path} holds {(end - begin) * fps:.1f} frames [{begin:.3f}, {end:.3f}) s for this "
@@ -309,8 +425,11 @@ def _episode(av, pa, ep, row: dict, info: dict, src: Path, keys: tuple[str, str]
         try:
             images = read_frames(path, begin, stamps, tolerance)
         except av.FFmpegError as err:
-            raise EpisodeRejected(f"{path} cannot be decoded ({type(err).__name__}: {err})") from None
-        frames[cam] = torch.from_numpy(np.stack([crop_frame(im, image_size, crop) for im in images]))
+            why = getattr(err, "strerror", None) or err         # PyAV's message repeats the path
+            raise EpisodeRejected(f"{path} cannot be decoded ({type(err).__name__}: {why})") from None
+        except IndexError:                                      # read_frames' container.streams.video[0]
+            raise EpisodeRejected(f"{path} holds no video stream (a file cut inside its header)") from None
+        frames[cameras[key]] = torch.from_numpy(np.stack([crop_frame(im, image_size, crop) for im in images]))
     extra = {}
     if "next.reward" in ep.column_names:
         r = col("next.reward")[:, 0].astype(np.float32)  # the last frame's (sparse success) reward: the last transition's
@@ -327,6 +446,12 @@ def import_lerobot(src, out, *, cameras: dict | None = None, state_key: str = "o
                    fsync: bool = False, progress: bool = True) -> ImportSummary:
     """Import (one task of) a LeRobot v3 dataset into the episode dataset ``out``; resumable like ``import_rlds``.
 
+    Before anything is written, every file meta/episodes lists for the task's episodes (its data
+    parquet files and the chosen cameras' mp4s) must exist and not be empty, and every data file's
+    columns must be info.json's features (names, dtypes, values per frame). An episode that is
+    broken beyond that (a video that is truncated or shorter than its episode, frame indices out of
+    order) is rejected and counted per reason; an import that rejects every episode is a UserError.
+
     Args:
         src: the LeRobot dataset folder. out: our dataset folder.
         cameras: LeRobot video key -> our camera; default each ``observation.images.<c>`` with c in ``K.CAMERAS``,
@@ -339,7 +464,9 @@ def import_lerobot(src, out, *, cameras: dict | None = None, state_key: str = "o
         fsync, progress: as for :class:`EpisodeWriter`; a tqdm bar.
 
     Raises:
-        UserError: another schema (v2.1, missing features), no such camera or task; before anything is written.
+        UserError: another schema (v2.1, missing features), a file missing, empty or of other columns than
+            info.json says, no such camera or task: before anything is written. Every episode rejected: with
+            the count per reason, ``out`` not left behind.
 
     Example:
         >>> import_lerobot("/data/lerobot/berkeley_mvp", "/data/ours/berkeley_mvp", image_size=224)  # doctest: +SKIP
@@ -353,18 +480,17 @@ def import_lerobot(src, out, *, cameras: dict | None = None, state_key: str = "o
     if not cameras or any(k not in videos for k in cameras) or crop not in CROPS:
         raise UserError(f"cameras={cameras} / crop={crop!r}: pass cameras={{<video key>: wrist}} with a key of "
                         f"{videos} and a crop of {CROPS}")
-    names = _task_names(pq, src / "meta/tasks.parquet")
+    names = _task_names(pa, pq, src / "meta/tasks.parquet")
     chosen = {t for t in names if task is None or task in (t, task_name(t))}
     if len(chosen) != 1:
         raise UserError(f"{src} holds the tasks {sorted(names)}; pick one with task=" if task is None else
                         f"task={task!r} names {len(chosen)} of the tasks of {src}: {sorted(names)}")
     (text,) = chosen
-    tables = [pq.read_table(p) for p in sorted((src / "meta/episodes").glob("*/*.parquet"))]
-    rows = sorted((r for t in tables for r in t.select([c for c in t.column_names if not c.startswith("stats/")])
-                   .to_pylist() if text in (r["tasks"] or [])), key=lambda r: r["episode_index"])
+    rows = _episode_rows(pa, pq, src, text, cameras)
+    _check_source(pa, pq, pc, src, info, rows, cameras, (state_key, action_key))
     settings = {"source": f"lerobot:{src.resolve().name}", "lerobot_task": text, "crop": crop,
                 **({"image_size": image_size} if image_size is not None else {})}
-    done = dataset_sources(out, settings)
+    done, fresh = dataset_sources(out, settings), not out.exists()
     summary, writer, table, table_path = ImportSummary(out), None, None, None
     try:
         for row in tqdm(rows, disable=not progress, unit="ep", desc="lerobot"):
@@ -374,11 +500,17 @@ def import_lerobot(src, out, *, cameras: dict | None = None, state_key: str = "o
             if e in done:
                 summary.already += 1
                 continue
-            path = src / DATA_PATH.format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
-            if path != table_path:
-                table, table_path = pq.read_table(path), path
+            path, files = _files(src, info, row, cameras)
             try:
-                td = _episode(av, pa, table.filter(pc.equal(table.column("episode_index"), e)), row, info, src,
+                if path != table_path:                          # its columns were checked; its pages may be broken
+                    try:
+                        table = _read(pa, pq, path)
+                    except UserError as err:
+                        table = str(err)                        # rejects each of its episodes
+                    table_path = path
+                if isinstance(table, str):
+                    raise EpisodeRejected(table)
+                td = _episode(av, pa, table.filter(pc.equal(table.column("episode_index"), e)), row, info, files,
                               (state_key, action_key), cameras, image_size, crop, tolerance_s)
                 if writer is None:
                     writer = open_writer(out, {"task": task_name(text), "robot": info.get("robot_type"),
@@ -386,15 +518,15 @@ def import_lerobot(src, out, *, cameras: dict | None = None, state_key: str = "o
                                                **settings}, fsync)
                 writer.add(td)
             except EpisodeRejected as err:
-                log.warning("rejected episode %d of %s: %s", e, src, err.reason)
-                summary.rejected.append((f"episode {e}", err.reason))
+                summary.reject(f"episode {e}", err.reason)
                 continue
             summary.imported += 1
     finally:
         if writer is not None:
             writer.close()
     summary.seconds = time.perf_counter() - started
+    finish_import(summary, log, src, held=len(done), created=[out] if fresh else [],
+                  nothing=f"no episode of the task {text!r} to import")
     if (out / "meta.json").is_file():
         summary.datasets[task_name(text)] = out
-    log.info("%s", summary)
     return summary

@@ -10,10 +10,21 @@ TFDS/RLDS folder::
 
 A record holds one episode, its steps flattened the TFDS way: ``steps/observation/hand_image`` (T
 JPEGs), ``steps/action`` (T*8 floats), ``steps/observation/gripper`` (T int64; TFDS stores bools as
-int64) ... It is read with the maintained ``tfrecord`` package (its record framing and protobuf
-``Example``; the two CRCs per record, which its reader skips, are checked with its own
-``masked_crc``). TensorFlow is not used: it does not install beside the pinned torch set at a
+int64) ... It is read with the maintained ``tfrecord`` package's protobuf ``Example`` and its
+``masked_crc`` for the two CRCs of a record, which its own reader skips; the record framing is read
+here (see Accounting). TensorFlow is not used: it does not install beside the pinned torch set at a
 reasonable size.
+
+**Accounting.** Every train shard ``dataset_info.json`` lists must be there and not empty before
+anything is written (one :class:`UserError` otherwise). Reading a shard, each record is one source
+episode, imported or rejected with its reason. The record framing is read here, so a record's
+length is trusted only once its CRC matches: a record whose data CRC fails is rejected alone, but a
+length CRC mismatch or a cut loses the framing, and the rest of the shard cannot be read. Each
+record the shard still held by ``dataset_info.json``'s ``shardLengths`` is then counted as
+rejected, with the reason ``the rest of <shard> is unreadable (..., N bytes unread)``; when the
+metadata lists no more records than were read, their number is unknown and the rest of the shard
+counts as one. A shard that ends cleanly short of its ``shardLengths`` has its missing records
+counted the same way, and records past it are rejected (their split positions are the next shard's).
 
 One dataset per task, ``out/<task>/`` (``task`` = the language instruction as a snake_case name):
 
@@ -41,7 +52,6 @@ recorded command. ``"absolute"`` stores the command itself (0 open .. 1 closed).
 from __future__ import annotations
 
 import io
-import itertools
 import json
 import logging
 import math
@@ -57,7 +67,8 @@ from tqdm.auto import tqdm
 from mvp_tr.core.errors import UserError
 
 from .episodes import EpisodeRejected
-from .formats import ImportSummary, crop_frame, dataset_sources, open_writer, require, task_name, ted_episode
+from .formats import (ImportSummary, crop_frame, dataset_sources, finish_import, open_writer, require, require_files,
+                      task_name, ted_episode)
 
 __all__ = ["DATASET", "SOURCE", "SCHEMA", "GRIPPER_ACTIONS", "import_rlds", "open_rlds", "RLDSSource",
            "gripper_steps"]
@@ -132,7 +143,8 @@ def open_rlds(src) -> RLDSSource:
 
     Raises:
         UserError: a missing or unreadable ``dataset_info.json`` / ``features.json``, another
-            dataset's name or features, no train shard in the folder. Nothing is read beyond them.
+            dataset's name or features, a train shard it lists missing or empty. Nothing is read
+            beyond them.
     """
     root = Path(src)
     docs = {}
@@ -158,43 +170,53 @@ def open_rlds(src) -> RLDSSource:
         raise UserError(f"{root / 'dataset_info.json'} lists no train split with shardLengths")
     lengths = [int(n) for n in split["shardLengths"]]
     template = split.get("filepathTemplate") or "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"
-    shards, first, absent = [], 0, []
+    shards, listed, first = [], {}, 0
     for i, n in enumerate(lengths):
         fname = (template.replace("{DATASET}", DATASET).replace("{SPLIT}", "train").replace("{FILEFORMAT}", "tfrecord")
                  .replace("{SHARD_X_OF_Y}", f"{i:05d}-of-{len(lengths):05d}"))
-        (shards.append((root / fname, first, n)) if (root / fname).is_file() else absent.append(fname))
+        if n:                                                   # a shard of no record may be absent
+            shards.append((root / fname, first, n))
+            listed[root / fname] = f"dataset_info.json lists it as train shard {i + 1} of {len(lengths)}, {n} records"
         first += n
-    if not shards:
-        raise UserError(f"{root} holds none of the {len(lengths)} train shards (e.g. {absent[0]})")
-    if absent:
-        log.warning("%s: %d of %d train shards are missing (e.g. %s); importing the %d present",
-                    root, len(absent), len(lengths), absent[0], len(shards))
-    return RLDSSource(root, tuple(shards), sum(n for _, _, n in shards))
+    require_files(listed)
+    return RLDSSource(root, tuple(shards), first)
 
 
-def _records(path: Path):
-    """(record index, payload or None, why) for each record of a shard, CRCs checked; stops at broken framing."""
-    reader, writer = require("tfrecord.reader"), require("tfrecord.writer")
-    crc = writer.TFRecordWriter.masked_crc
-    records, offset = reader.tfrecord_iterator(str(path)), 0
+def _records(path: Path, count: int):
+    """(record index, payload or None, why) for every record of a shard that dataset_info.json says holds ``count``.
+
+    A TFRecord is ``length`` (uint64) + its masked CRC, the payload + its masked CRC; the length is
+    used only once its CRC matches. Broken framing yields each record still due by ``count`` (at
+    least one) with the same reason, a clean end short of ``count`` each missing one (module doc).
+    """
+    crc = require("tfrecord.writer").TFRecordWriter.masked_crc
+    size, index, lost = path.stat().st_size, 0, None
     with open(path, "rb") as f:
-        for index in itertools.count():
-            try:
-                data = bytes(next(records))   # the reader reuses its buffer
-            except StopIteration:
-                return
-            except RuntimeError as e:        # its framing check: a truncated shard
-                yield index, None, f"the shard is truncated here ({e}); its remaining records are lost"
-                return
-            f.seek(offset)
-            head = f.read(12)
-            f.seek(offset + 12 + len(data))
-            tail = f.read(4)
-            offset += 16 + len(data)
-            if head[8:] != crc(head[:8]):
-                yield index, None, "length CRC mismatch; the shard's framing is lost from here"
-                return
-            yield index, (data if tail == crc(data) else None), (None if tail == crc(data) else "data CRC mismatch")
+        while True:
+            offset, head = f.tell(), f.read(12)
+            if not head:                                        # a clean end
+                if index < count:
+                    lost = f"{path.name} ends after {index} records; dataset_info.json lists {count}"
+                break
+            length, problem = int.from_bytes(head[:8], "little"), None
+            if len(head) < 12 or head[8:] != crc(head[:8]):
+                problem = "length CRC mismatch" if len(head) == 12 else "truncated in a record header"
+            elif offset + 16 + length > size:
+                problem = f"truncated: the record claims {length} bytes, {size - offset - 16} are left"
+            if problem is not None:
+                lost = f"the rest of {path.name} is unreadable ({problem} at byte {offset}, " \
+                       f"{size - offset} bytes unread)"
+                if index >= count:
+                    lost += "; how many records it held is unknown"
+                break
+            data = f.read(length)
+            why = None if f.read(4) == crc(data) else "data CRC mismatch"
+            if index >= count:
+                why = f"a record past the {count} that dataset_info.json lists for {path.name}"
+            yield index, (data if why is None else None), why
+            index += 1
+    for i in range(index, max(count, index + 1) if lost else index):
+        yield i, None, lost
 
 
 def _steps(payload: bytes) -> dict:
@@ -290,7 +312,8 @@ def import_rlds(src, out, *, image_size: int = 224, tasks=None, episodes: int | 
     Resumable: every episode records its source position (``source_episode``), so rerunning an
     interrupted import skips what ``out`` already holds and continues. An episode that breaks the
     schema (length mismatch, NaN, a corrupt JPEG or record, gripper values outside [0, 1]) is
-    rejected with a log line naming the shard and record; the others continue.
+    rejected, and so is every record a broken shard loses (module doc); the others continue, and
+    the rejections are counted per reason in one warning at the end (naming shard and record).
 
     Args:
         src: the TFDS folder (``.../berkeley_mvp_converted_externally_to_rlds/0.1.0``).
@@ -307,7 +330,9 @@ def import_rlds(src, out, *, image_size: int = 224, tasks=None, episodes: int | 
         an :class:`ImportSummary` (``datasets``: task -> folder).
 
     Raises:
-        UserError: ``src`` is not this dataset (before anything is written), bad arguments.
+        UserError: ``src`` is not this dataset or lacks a shard (before anything is written), bad
+            arguments; ``out`` holds no episode afterwards (every record rejected, or none of ``tasks``):
+            with the count per reason, the folders this call created removed.
 
     Example:
         >>> import_rlds(f"/data/{DATASET}/0.1.0", "/data/mvp").datasets  # doctest: +SKIP
@@ -320,16 +345,16 @@ def import_rlds(src, out, *, image_size: int = 224, tasks=None, episodes: int | 
                 **({"gripper_max_delta": gripper_max_delta} if gripper_action == "delta" else {})}
     folders = [p for p in out.iterdir() if (p / "meta.json").is_file()] if out.is_dir() else []
     done = set().union(*(dataset_sources(p, settings) for p in folders))
-    summary, writers, have = ImportSummary(out), {}, len(done)
-    diffs, closed_start = [], []
+    summary, writers, have, fresh = ImportSummary(out), {}, len(done), not out.exists()
+    diffs, closed_start, seen, created = [], [], set(), []
     try:
         with tqdm(total=source.total, disable=not progress, unit="ep", desc="rlds") as bar:
-            for path, first, _ in source.shards:
-                for index, payload, why in _records(path):
+            for path, first, count in source.shards:
+                for index, payload, why in _records(path, count):
                     if episodes is not None and have >= episodes:
                         break
                     bar.update(1)
-                    if first + index in done:
+                    if index < count and first + index in done:
                         summary.already += 1
                         continue
                     where = f"{path.name} record {index} (episode {first + index})"
@@ -338,6 +363,7 @@ def import_rlds(src, out, *, image_size: int = 224, tasks=None, episodes: int | 
                             raise EpisodeRejected(why)
                         steps = _steps(payload)
                         task = task_name(steps["instruction"])
+                        seen.add(task)
                         if wanted is not None and task not in wanted:
                             continue
                         td = _episode(steps, image_size, gripper_action, gripper_max_delta, first + index)
@@ -346,11 +372,11 @@ def import_rlds(src, out, *, image_size: int = 224, tasks=None, episodes: int | 
                                     "crop": "mvp_lower_center_448", "gripper": "0 open .. 1 closed", **settings}
                             if not (out / task / "meta.json").exists():
                                 meta["instruction"] = steps["instruction"]
+                            created += [] if (out / task).exists() else [out / task]
                             writers[task] = open_writer(out / task, meta, fsync)
                         writers[task].add(td)
                     except EpisodeRejected as e:
-                        log.warning("rejected %s in %s: %s", where, source.root, e.reason)
-                        summary.rejected.append((where, e.reason))
+                        summary.reject(where, e.reason)
                         continue
                     summary.imported, have = summary.imported + 1, have + 1
                     summary.datasets[task] = out / task
@@ -361,6 +387,9 @@ def import_rlds(src, out, *, image_size: int = 224, tasks=None, episodes: int | 
         for w in writers.values():
             w.close()
     summary.seconds = time.perf_counter() - started
+    finish_import(summary, log, source.root, held=len(done), created=[out] if fresh else created,
+                  nothing=f"none of its episodes has the tasks {sorted(wanted)} (it holds {sorted(seen)})"
+                  if wanted is not None else "its train shards hold no episode")
     for p in folders:
         summary.datasets.setdefault(json.loads((p / "meta.json").read_text()).get("task", p.name), p)
     if diffs:   # how the stored conventions look on this data (docs: the action and gripper mapping)
@@ -369,5 +398,4 @@ def import_rlds(src, out, *, image_size: int = 224, tasks=None, episodes: int | 
         if summary.checks["episodes_starting_closed"] > 0.5:
             log.warning("%.0f%% of the imported episodes start with the gripper closed; check the gripper "
                         "convention (docs: mvp_tr.data.rlds)", 100 * summary.checks["episodes_starting_closed"])
-    log.info("%s", summary)
     return summary

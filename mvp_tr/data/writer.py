@@ -5,27 +5,65 @@ The dataset layout and its guarantees are described in :mod:`mvp_tr.data.episode
 
 from __future__ import annotations
 
-import fcntl
 import json
 import logging
+import math
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
 
 from tensordict import TensorDictBase
 
-
 from mvp_tr.core import keys as K
+from mvp_tr.core import locks
 from mvp_tr.core.checkpoint import atomic_write_text
+from mvp_tr.core.space import no_space, require_space
 
-from ._storage import (_COMPUTED_META, EPISODE_FORMAT, FORMAT, LOCK, MANIFEST, META, PARTIAL_PREFIX, _fsync_dir,
-                       _hash_tree, _leaf_entries, _meta_counts, _normalise, _published, _quarantine, _read_json,
-                       _split_episode, _write_manifest, episode_name)
+from ._storage import (_COMPUTED_META, _IMAGE_ROOT, EPISODE_FORMAT, FORMAT, LOCK, MANIFEST, META, PARTIAL_PREFIX,
+                       _fsync_dir, _kstr, _meta_counts, _normalise, _published, _quarantine, _read_json,
+                       _split_episode, _write_files, _write_manifest, episode_name)
 
-__all__ = ["EpisodeWriter"]
+__all__ = ["EpisodeWriter", "episode_bytes", "require_episode_space"]
 
 log = logging.getLogger(__name__)
+
+_KEY_PART = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
+_BLOCK = 4096              # a file's last block is allocated in full
+_EPISODE_EXTRA = 1 << 16   # manifest.json and the meta.json rewritten after it
+
+
+def episode_bytes(env, max_steps: int) -> int:
+    """Upper bound of the bytes one episode of ``env`` (at most ``max_steps`` steps) takes on disk.
+
+    From the env's specs: each camera's ``T+1`` frames, every other key ``2 T`` times (root and
+    ``next``), each file rounded up to a 4 KiB block, plus room for the manifest and ``meta.json``.
+
+    Example:
+        >>> from mvp_tr.testing import FakeReachEnv
+        >>> episode_bytes(FakeReachEnv(image_size=8), 10) > 11 * 3 * 8 * 8
+        True
+    """
+    batch = len(env.batch_size)
+    total = _EPISODE_EXTRA
+    for spec in (env.full_observation_spec, env.full_action_spec, env.full_reward_spec, env.full_done_spec):
+        for key, leaf in spec.items(True, True):
+            step = math.prod(leaf.shape[batch:]) * leaf.dtype.itemsize
+            image = spec is env.full_observation_spec and isinstance(key, tuple) and key[:2] == _IMAGE_ROOT
+            files, steps = (1, max_steps + 1) if image else (2, 2 * max_steps)
+            total += step * steps + files * _BLOCK
+    return total
+
+
+def require_episode_space(env, root: str | os.PathLike, episodes: int, max_steps: int) -> None:
+    """Refuse to start collecting ``episodes`` episodes into ``root`` when its disk cannot hold them.
+
+    Raises:
+        NoSpace: ``no space left on <root> (about N MB needed)``, before any episode is recorded.
+    """
+    if episodes > 0:
+        require_space(root, episodes * episode_bytes(env, max_steps))
 
 
 class EpisodeWriter:
@@ -34,12 +72,13 @@ class EpisodeWriter:
     Opening takes an exclusive ``flock`` on ``root/.writer.lock`` (released by the OS even on
     SIGKILL), deletes partial episodes a killed writer left behind, rewrites ``meta.json`` from the
     episodes on disk and resumes numbering at the lowest free index (``len(self)`` for an intact
-    dataset). ``add`` validates the rollout, writes it into a temporary folder inside root,
-    hashes every file into ``manifest.json`` and publishes it with one ``os.rename``.
+    dataset). ``add`` validates the rollout, writes it into a temporary folder inside root (each
+    file's space reserved before its bytes are written: a full disk is ``NoSpace``, never a bus
+    error), hashes every file into ``manifest.json`` and publishes it with one ``os.rename``.
 
     A SIGKILL at any point leaves only complete episodes visible (the page cache outlives the
     process). Surviving a *power loss* needs ``fsync=True``, which fsyncs every file before the
-    rename (~5 ms per file here, ~25 files per episode); without it, an episode whose bytes
+    rename (~5 ms per file here, ~17 files per episode: one per key); without it, an episode whose bytes
     were lost fails its sha256/size check at open and is quarantined rather than read.
 
     Args:
@@ -48,6 +87,8 @@ class EpisodeWriter:
             match those already stored in ``root/meta.json``; ``cameras``/``image_size`` are
             inferred from the first episode when absent; ``fps`` defaults to 5 (the control rate).
         fsync: make every published episode durable against power loss (real-robot data).
+        wait: when another process holds the folder, wait for it, saying so in one line
+            (:mod:`mvp_tr.core.locks`), instead of raising ``RuntimeError`` at once.
 
     Example:
         >>> import tempfile
@@ -58,17 +99,19 @@ class EpisodeWriter:
         (0, 1)
     """
 
-    def __init__(self, root: str | os.PathLike, *, meta: dict | None = None, fsync: bool = False):
+    def __init__(self, root: str | os.PathLike, *, meta: dict | None = None, fsync: bool = False, wait: bool = False):
         self.root = Path(root)
         self.fsync = bool(fsync)
         self.root.mkdir(parents=True, exist_ok=True)
-        self._lock_fd = os.open(self.root / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(self._lock_fd)
-            self._lock_fd = None
-            raise RuntimeError(f"another process is writing to {self.root}; wait for it or use another folder") from None
+        self._lock_fd = None
+        if wait:
+            self._lock_fd = locks.acquire(self.root / LOCK, what=f"writing episodes into {self.root}")
+        else:
+            self._lock_fd = locks.try_acquire(self.root / LOCK)
+            if self._lock_fd is None:
+                pid = locks.holder(self.root / LOCK)
+                raise RuntimeError(f"another process is writing to {self.root}{f' (pid {pid})' if pid else ''}; "
+                                   "wait for it or use another folder")
         try:
             self._open(dict(meta or {}))
         except BaseException:
@@ -138,34 +181,36 @@ class EpisodeWriter:
         Raises:
             EpisodeRejected: NaN/inf, length or shape mismatch, missing keys or cameras, or next
                 images that do not follow the root images; nothing is written then.
+            NoSpace: the disk cannot hold the episode (checked, then reserved file by file); its
+                temporary folder is removed and the dataset keeps the episodes before it.
         """
         if self._lock_fd is None:
             raise RuntimeError(f"EpisodeWriter on {self.root} is closed")
         data, frames, schema = _split_episode(episode, self._meta)
+        parts = {"data": data, "frames": frames}
+        for td in parts.values():
+            for key in td.keys(True, True):
+                if not all(_KEY_PART.fullmatch(k) for k in (key if isinstance(key, tuple) else (key,))):
+                    raise RuntimeError(f"key {_kstr(key)!r} cannot be stored as a file name; "
+                                       "rename it to plain [A-Za-z0-9_] parts")
         index = self._next_index()
         name = episode_name(index)
-        tmp = Path(tempfile.mkdtemp(prefix=f"{PARTIAL_PREFIX}{name}-", dir=self.root))
-        try:
-            data.memmap_(tmp / "data")
-            frames.memmap_(tmp / "frames")
-            leaves = {**_leaf_entries(data, "data"), **_leaf_entries(frames, "frames")}
-            files = _hash_tree(tmp, fsync=self.fsync)
-            unmatched = sorted(set(leaves) - set(files))
-            if unmatched:
-                raise RuntimeError(f"tensordict wrote {unmatched[0]} under another file name; "
-                                   "rename the key to plain [A-Za-z0-9_] parts")
-            for rel, entry in leaves.items():
-                files[rel].update(entry)
-            success = episode.get(K.NEXT_SUCCESS, None)
-            manifest = {"format": EPISODE_FORMAT, "index": index, "length": data.batch_size[0],
-                        "cameras": sorted(k[-1] for k in frames.keys(True, True)),
-                        "success": None if success is None else bool(success.any()),
-                        "schema": schema, "files": files}
-            _write_manifest(tmp, manifest)
-            os.rename(tmp, self.root / name)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+        nbytes = sum(v.numel() * v.element_size() for td in parts.values() for v in td.values(True, True))
+        with no_space(self.root, nbytes + _EPISODE_EXTRA):
+            require_space(self.root, nbytes + _EPISODE_EXTRA)
+            tmp = Path(tempfile.mkdtemp(prefix=f"{PARTIAL_PREFIX}{name}-", dir=self.root))
+            try:
+                files = _write_files(tmp, parts, fsync=self.fsync)
+                success = episode.get(K.NEXT_SUCCESS, None)
+                manifest = {"format": EPISODE_FORMAT, "index": index, "length": data.batch_size[0],
+                            "cameras": sorted(k[-1] for k in frames.keys(True, True)),
+                            "success": None if success is None else bool(success.any()),
+                            "schema": schema, "files": files}
+                _write_manifest(tmp, manifest)
+                os.rename(tmp, self.root / name)
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
         _fsync_dir(self.root)
         if "schema" not in self._meta:
             self._meta["schema"] = schema
@@ -180,11 +225,14 @@ class EpisodeWriter:
     def __len__(self) -> int:
         return len(self._lengths)
 
+    def __contains__(self, index: int) -> bool:
+        """Whether episode ``index`` is published in the folder."""
+        return index in self._lengths
+
     def close(self) -> None:
         """Release the writer lock (also released when the process dies)."""
         if getattr(self, "_lock_fd", None) is not None:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            os.close(self._lock_fd)
+            locks.release(self._lock_fd)
             self._lock_fd = None
 
     def __enter__(self) -> EpisodeWriter:

@@ -15,12 +15,13 @@ Importing this package is light; the submodules load torch / timm when used.
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import os
 import shutil
 from pathlib import Path
+
+from mvp_tr.core import locks
 
 __all__ = ["embedded_config_equal", "embedded_encoder_file", "embedded_encoder_info", "embedded_encoder_path"]
 
@@ -146,8 +147,7 @@ def embedded_encoder_path(progress: bool = True, cfg=None) -> Path:
     dest = embedded_encoder_file(cfg)
     if embedded_encoder_info(dest, cfg)["finished"]:
         return dest
-    with open(dest.parent / f".{dest.stem}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with locks.exclusive(dest.parent / f".{dest.stem}.lock", what=f"building the embedded MAE {dest.name}"):
         if embedded_encoder_info(dest, cfg)["finished"]:
             return dest
         from mvp_tr.mae.shipped import install_shipped, shipped_record

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from mvp_tr.core.checkpoint import CheckpointError, atomic_save, safe_load
+from mvp_tr.core.errors import UserError
 
 __all__ = ["CheckpointManager", "ResumeConfigWarning", "check_resume_config", "rng_state", "set_rng_states",
            "gather_rng_states"]
@@ -131,7 +132,7 @@ def check_resume_config(saved: dict, current: dict, path: Path, warn: Callable[[
     if saved.get("model") != current.get("model"):
         diff = [f"{k}: {saved['model'].get(k)} -> {v}" for k, v in current.get("model", {}).items()
                 if saved.get("model", {}).get(k) != v]
-        raise ValueError(f"checkpoint {path} was trained with another model ({', '.join(diff)}); resume with the "
+        raise UserError(f"checkpoint {path} was trained with another model ({', '.join(diff)}); resume with the "
                          "same model settings or pass resume=none / another hydra.run.dir")
     changed = [f"{k}: {saved.get(k)} -> {current.get(k)}" for k in _WATCHED if saved.get(k) != current.get(k)]
     if changed:

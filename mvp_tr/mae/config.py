@@ -9,6 +9,7 @@ from typing import Optional
 
 import torch
 
+from mvp_tr.core.errors import UserError
 from mvp_tr.mae.data import DataConfig
 from mvp_tr.mae.model import MAEConfig
 
@@ -99,16 +100,19 @@ class PretrainConfig:
         if isinstance(self.data, dict):
             self.data = DataConfig(**self.data)
         if self.amp not in AMP:
-            raise ValueError(f"amp={self.amp!r} must be one of {AMP}")
+            raise UserError(f"amp={self.amp!r} must be one of {AMP}")
         if self.attention not in ("auto", "sdpa", "math"):
-            raise ValueError(f"attention={self.attention!r} must be auto, sdpa or math")
+            raise UserError(f"attention={self.attention!r} must be auto, sdpa or math")
         if self.logger not in ("csv", "tensorboard", "none"):
-            raise ValueError(f"logger={self.logger!r} must be csv, tensorboard or none")
+            raise UserError(f"logger={self.logger!r} must be csv, tensorboard or none")
         for name in ("epochs", "batch_size", "accum_iter", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+                raise UserError(f"{name}={getattr(self, name)} must be >= 1")
+        if self.warmup_epochs > self.epochs:
+            raise UserError(f"warmup_epochs={self.warmup_epochs} is longer than epochs={self.epochs}: the learning "
+                            "rate would never reach its peak; set warmup_epochs <= epochs")
         if self.keep_checkpoints < 2:
-            raise ValueError(f"keep_checkpoints={self.keep_checkpoints} must be >= 2 (a failed save must "
+            raise UserError(f"keep_checkpoints={self.keep_checkpoints} must be >= 2 (a failed save must "
                              "leave an older one)")
 
     def to_dict(self) -> dict:
@@ -132,7 +136,7 @@ def resolve_amp(amp: str, device: torch.device) -> str:
     """``auto`` -> ``bf16`` on CUDA with bf16 or on an AMX / AVX512-BF16 CPU, else ``fp32``."""
     if amp != "auto":
         if amp == "fp16" and device.type != "cuda":
-            raise ValueError("amp=fp16 needs a CUDA device; use amp=bf16 or amp=fp32 on CPU")
+            raise UserError("amp=fp16 needs a CUDA device; use amp=bf16 or amp=fp32 on CPU")
         return amp
     if device.type == "cuda":
         return "bf16" if torch.cuda.is_bf16_supported() else "fp16"

@@ -29,8 +29,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, DistributedSampler
 
-from mvp_tr.mae.video import VIDEO_EXTS, extract_video_frames  # noqa: F401  (public here too)
+from mvp_tr.core.errors import UserError
 from mvp_tr.core.paths import cache_dir
+from mvp_tr.mae.video import VIDEO_EXTS, extract_video_frames  # noqa: F401  (public here too)
 
 __all__ = ["IMAGE_EXTS", "VIDEO_EXTS", "BadDataError", "SourceConfig", "DataConfig", "list_images",
            "decode_image", "MAEImageDataset", "ResumableDistributedSampler", "extract_video_frames",
@@ -43,8 +44,9 @@ _LOG_FIRST = 20      # log every bad file up to this many, then one line per _LO
 _LOG_EVERY = 100
 
 
-class BadDataError(RuntimeError):
-    """Too many unreadable files: the message summarises what was skipped and why."""
+class BadDataError(UserError, RuntimeError):
+    """Too many unreadable files: the message summarises what was skipped and why (the user's data
+    to fix: a recipe prints it as one ``error:`` line)."""
 
 
 @dataclass
@@ -94,10 +96,10 @@ class DataConfig:
 
     def __post_init__(self):
         if not 0 < self.scale_min <= self.scale_max <= 1:
-            raise ValueError(f"data.scale_min/scale_max=({self.scale_min}, {self.scale_max}) must satisfy "
+            raise UserError(f"data.scale_min/scale_max=({self.scale_min}, {self.scale_max}) must satisfy "
                              "0 < min <= max <= 1")
         if self.num_workers < 0 or self.max_consecutive_failures < 1:
-            raise ValueError("data.num_workers must be >= 0 and data.max_consecutive_failures >= 1")
+            raise UserError("data.num_workers must be >= 0 and data.max_consecutive_failures >= 1")
 
 
 def list_images(root: str | os.PathLike) -> list[Path]:
@@ -107,16 +109,36 @@ def list_images(root: str | os.PathLike) -> list[Path]:
         >>> list_images("/no/such/dir")
         Traceback (most recent call last):
         ...
-        ValueError: data root /no/such/dir does not exist; set data.root to an image folder
+        mvp_tr.core.errors.UserError: data root /no/such/dir does not exist; set data.root to an image folder
     """
     root = Path(root).expanduser()
     if not root.is_dir():
-        raise ValueError(f"data root {root} does not exist; set data.root to an image folder")
+        raise UserError(f"data root {root} does not exist; set data.root to an image folder")
     files = sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_EXTS and p.is_file())
     if not files:
-        raise ValueError(f"data root {root} holds no images ({', '.join(IMAGE_EXTS)}); "
+        raise UserError(f"data root {root} holds no images ({', '.join(IMAGE_EXTS)}); "
                          "point data.root at a folder with images or run the frame extraction first")
     return files
+
+
+def require_readable(files: Sequence[Path], root, max_pixels: int, probe: int = 16) -> None:
+    """Refuse a folder where none of ``probe`` evenly spaced files decodes, before any training.
+
+    A folder of a few unreadable files among good ones trains (they are skipped and counted); one
+    with none readable would otherwise fail only once training has started.
+    """
+    k = min(probe, len(files))
+    picks = sorted({round(i * (len(files) - 1) / max(k - 1, 1)) for i in range(k)})
+    reasons: Counter = Counter()
+    for i in picks:
+        try:
+            decode_image(files[i], max_pixels).close()
+            return
+        except (ValueError, OSError) as e:
+            reasons[str(e).split(" (")[0]] += 1
+    detail = ", ".join(f"{n} × {why}" for why, n in reasons.most_common())
+    raise UserError(f"data root {root}: none of {len(picks)} sampled files of {len(files)} is a readable image "
+                    f"({detail}); point data.root at a folder of images")
 
 
 def decode_image(path: str | os.PathLike, max_pixels: int = 64_000_000):
@@ -205,7 +227,7 @@ class MAEImageDataset(Dataset):
                  max_pixels: int = 64_000_000, max_consecutive_failures: int = 20,
                  sources: Sequence[str] | None = None):
         if not files:
-            raise ValueError("MAEImageDataset got no files")
+            raise UserError("MAEImageDataset got no files")
         self.files = [str(f) for f in files]
         self.img_size, self.scale, self.hflip = img_size, scale, hflip
         self.max_pixels, self.max_consecutive_failures = max_pixels, max_consecutive_failures
@@ -306,16 +328,17 @@ def build_mixture(data: DataConfig, img_size: int, *, progress: bool = True, ech
             m = extract_video_frames(src.root, _frames_dir(data, name, src), src.fps, source=name,
                                      progress=progress)
             if m["total_frames"] == 0:
-                raise ValueError(f"source {name!r}: no frames could be extracted from {src.root} "
+                raise UserError(f"source {name!r}: no frames could be extracted from {src.root} "
                                  f"({len(m['videos'])} videos, {m.get('failed', 0)} failed)")
             got = list_images(_frames_dir(data, name, src))
         elif src.kind == "images":
             try:
                 got = list_images(src.root)
-            except ValueError as e:
-                raise ValueError(f"source {name!r}: {e}") from None
+                require_readable(got, src.root, data.max_pixels)
+            except UserError as e:
+                raise UserError(f"source {name!r}: {e}") from None
         else:
-            raise ValueError(f"source {name!r}: kind={src.kind!r} must be 'images' or 'video'")
+            raise UserError(f"source {name!r}: kind={src.kind!r} must be 'images' or 'video'")
         counts[name] = len(got)
         files += got
         names += [name] * len(got)
@@ -342,12 +365,13 @@ def build_dataset(data: DataConfig, img_size: int, *, progress: bool = True, ech
         return build_mixture(data, img_size, progress=progress, echo=echo)
     if data.root:
         files, name = list_images(data.root), "folder"
+        require_readable(files, data.root, data.max_pixels)
     else:
         import tasks
         from mvp_tr.mae.sim_frames import render_sim_frames
 
         if data.sim_scene != tasks.RANDOM_SCENE_VERSION:
-            raise ValueError(f"data.sim_scene={data.sim_scene!r}, but this version renders "
+            raise UserError(f"data.sim_scene={data.sim_scene!r}, but this version renders "
                              f"{tasks.RANDOM_SCENE_VERSION!r} scenes; set data.sim_scene={tasks.RANDOM_SCENE_VERSION}")
         root = render_sim_frames(n=data.sim_frames, size=data.sim_size, seed=data.sim_seed, progress=progress)
         files, name = list_images(root), "sim"

@@ -10,6 +10,8 @@ import os
 
 import torch
 
+from mvp_tr.core.errors import UserError
+
 __all__ = ["init_distributed", "all_ranks", "rank_zero_first"]
 
 
@@ -31,7 +33,7 @@ def init_distributed(device: str = "auto") -> tuple[int, int, torch.device]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
     if device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device=cuda but no CUDA device is visible; use device=auto or device=cpu")
+        raise UserError("device=cuda but no CUDA device is visible; use device=auto or device=cpu")
     want_cuda = device == "cuda" or (device == "auto" and torch.cuda.is_available())
     dev = torch.device(f"cuda:{local}" if want_cuda else "cpu")
     if want_cuda:

@@ -31,6 +31,7 @@ from typing import Callable, Iterable, Iterator
 import mvp_tr.core  # noqa: F401  (first: MUJOCO_GL default; torchrl's loggers import mujoco)
 import torch  # noqa: E402
 
+from mvp_tr.core.errors import UserError  # noqa: E402
 from mvp_tr.core.runtime import FairShare, oversubscribed, torch_state, usable_cpus  # noqa: E402
 from mvp_tr.mae.checkpoints import CheckpointManager  # noqa: E402
 from mvp_tr.mae.config import PretrainConfig, embedded_config, embedded_model_config, resolve_amp  # noqa: E402
@@ -95,7 +96,7 @@ def setup(cfg: PretrainConfig, run_dir: str | os.PathLike, *, echo: Callable[[st
     sampler = ResumableDistributedSampler(dataset, num_replicas=world, rank=rank, seed=cfg.seed)
     batches_per_epoch = (len(sampler) // cfg.batch_size) // cfg.accum_iter * cfg.accum_iter
     if batches_per_epoch == 0:
-        raise ValueError(f"{len(dataset)} images over {world} process(es) do not fill one step of batch_size="
+        raise UserError(f"{len(dataset)} images over {world} process(es) do not fill one step of batch_size="
                          f"{cfg.batch_size} x accum_iter={cfg.accum_iter}; lower batch_size or add data")
     steps_per_epoch = batches_per_epoch // cfg.accum_iter
     total_steps = cfg.epochs * steps_per_epoch
@@ -195,7 +196,10 @@ def _optimizer_step(run: Run, prog: Progress, batches: Iterator[dict]) -> tuple[
     cfg, dev = run.cfg, run.device
     loss_sum = torch.zeros((), device=dev)
     for micro in range(cfg.accum_iter):
-        batch = next(batches)
+        try:
+            batch = next(batches)
+        except BadDataError as e:  # from a loader worker, the worker's traceback in its text: keep the message
+            raise BadDataError(str(e).rstrip().splitlines()[-1].split("BadDataError: ", 1)[-1]) from None
         prog.skipped += int(batch["skipped"].sum())
         prog.seen += batch["image"].shape[0]
         x = normalise(batch["image"].to(dev, non_blocking=True))  # [B, 3, S, S]

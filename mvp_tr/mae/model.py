@@ -22,6 +22,7 @@ import torch.nn as nn
 # ViT-S has 12 heads, not timm's 6), shared with the encoder zoo so weights move 1:1.
 from encoders.mae import ARCHS, build_vit
 from encoders.registry import IMAGENET_MEAN, IMAGENET_STD
+from mvp_tr.core.errors import UserError
 
 __all__ = ["ARCHS", "ATTENTION", "MAEConfig", "MaskedAutoencoder", "build_encoder", "set_attention",
            "sincos_pos_embed_2d",
@@ -65,28 +66,28 @@ class MAEConfig:
 
     def __post_init__(self):
         if self.arch != "custom" and self.arch not in ARCHS:
-            raise ValueError(f"model.arch={self.arch!r} is unknown; use one of {sorted(ARCHS)} or 'custom'")
+            raise UserError(f"model.arch={self.arch!r} is unknown; use one of {sorted(ARCHS)} or 'custom'")
         if self.arch == "custom":
             if None in (self.embed_dim, self.depth, self.num_heads):
-                raise ValueError("model.arch=custom needs model.embed_dim, model.depth and model.num_heads")
+                raise UserError("model.arch=custom needs model.embed_dim, model.depth and model.num_heads")
         else:
             d, n, h, s = ARCHS[self.arch]
             for name, want in (("embed_dim", d), ("depth", n), ("num_heads", h)):
                 got = getattr(self, name)
                 if got is not None and got != want:
-                    raise ValueError(f"model.{name}={got} contradicts arch {self.arch} ({want}); "
+                    raise UserError(f"model.{name}={got} contradicts arch {self.arch} ({want}); "
                                      "drop the override or use model.arch=custom")
             self.embed_dim, self.depth, self.num_heads = d, n, h
             self.img_size = s if self.img_size is None else self.img_size
         if self.img_size is None or self.img_size % self.patch_size:
-            raise ValueError(f"model.img_size={self.img_size} must be set and a multiple of "
+            raise UserError(f"model.img_size={self.img_size} must be set and a multiple of "
                              f"model.patch_size={self.patch_size}")
         if self.embed_dim % self.num_heads or self.decoder_embed_dim % self.decoder_num_heads:
-            raise ValueError("embed dims must be divisible by their head counts "
+            raise UserError("embed dims must be divisible by their head counts "
                              f"({self.embed_dim}/{self.num_heads}, "
                              f"{self.decoder_embed_dim}/{self.decoder_num_heads})")
         if not 0.0 <= self.mask_ratio < 1.0:
-            raise ValueError(f"model.mask_ratio={self.mask_ratio} must be in [0, 1)")
+            raise UserError(f"model.mask_ratio={self.mask_ratio} must be in [0, 1)")
 
     def to_dict(self) -> dict:
         return asdict(self)

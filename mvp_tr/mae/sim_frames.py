@@ -7,11 +7,11 @@ tasks' table with random objects, colours, lights and cameras); this module writ
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 from pathlib import Path
 
+from mvp_tr.core import locks
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.paths import cache_dir
 
@@ -47,8 +47,7 @@ def render_sim_frames(n: int = 12000, size: int = 112, seed: int = 0, *, out_dir
     out = Path(out_dir) if out_dir else cache_dir("sim_frames", f"n{n}_s{size}_seed{seed}_{tasks.RANDOM_SCENE_VERSION}")
     out.mkdir(parents=True, exist_ok=True)
     mpath = out / "manifest.json"
-    with open(out / ".lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with locks.exclusive(out / ".lock", what=f"rendering the sim frames {out}"):
         done = json.loads(mpath.read_text())["done"] if mpath.exists() else 0
         if done >= n:
             return out

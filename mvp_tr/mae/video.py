@@ -14,6 +14,7 @@ import os
 from pathlib import Path
 
 from mvp_tr.core.checkpoint import atomic_write_text
+from mvp_tr.core.errors import UserError
 
 __all__ = ["VIDEO_EXTS", "extract_video_frames"]
 
@@ -23,7 +24,7 @@ VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 
 def _video_files(root: Path) -> list[Path]:
     if not root.is_dir():
-        raise ValueError(f"video folder {root} does not exist; fix the source's root")
+        raise UserError(f"video folder {root} does not exist; fix the source's root")
     return sorted(p for p in root.rglob("*") if p.suffix.lower() in VIDEO_EXTS and p.is_file())
 
 
@@ -57,7 +58,7 @@ def extract_video_frames(root: str | os.PathLike, out_dir: str | os.PathLike, fp
     from tqdm.auto import tqdm
 
     if fps is None or fps <= 0:
-        raise ValueError(f"source {source!r}: fps must be > 0 for video extraction, got {fps}")
+        raise UserError(f"source {source!r}: fps must be > 0 for video extraction, got {fps}")
     root, out_dir = Path(root).expanduser(), Path(out_dir).expanduser()
     videos = _video_files(root)
     mpath = out_dir / "manifest.json"

@@ -48,6 +48,10 @@ device: auto
 # a run dir whose results.json was made from this same config is not recomputed (a multirun rerun
 # with the same hydra.sweep.dir resumes: finished jobs return at once)
 resume: true
+# a run dir holds one config: one holding results.json or policies/ of another config is refused
+# before any work; true: replace them whole (built aside, swapped in when this run is done: no
+# policy of the other config survives). A study applies it to each of its cells
+overwrite: false
 robot: embedded          # embedded | menagerie (MuJoCo Menagerie's ufactory_xarm7 from a local copy)
 menagerie_path: null     # folder of a mujoco_menagerie checkout (or set MVP_TR_MENAGERIE)
 # further options of the task's env (tasks.config_class(task)), for demos and evaluation alike:

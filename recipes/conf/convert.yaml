@@ -2,6 +2,8 @@
 # python -m recipes.convert from=lerobot src=/data/lerobot/my_set out=/data/ours/my_set
 # python -m recipes.convert to=lerobot src=~/.cache/mvp_tr/demos/reach_block-wrist-224px-seed0 out=/data/lerobot/reach
 # Imports resume: rerunning an interrupted one continues. The output folder is printed last.
+# A file the source's metadata lists missing or empty, columns unlike its metadata, or an import that
+# rejects every episode: one error line, exit 2, no folder. Rejections are counted per reason at the end.
 from: null               # rlds | lerobot: import src into our episode format at out
 to: null                 # lerobot: export our episode dataset src as a LeRobot v3 dataset at out (must be new)
 src: null                # the folder to read

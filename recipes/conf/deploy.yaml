@@ -3,6 +3,7 @@
 # (embodiment, state / action size, camera, image size), builds the robot's env and only then moves it.
 # A mistake is one `error: ...` line and exit code 2, before the robot moves.
 policy: null             # a compare run dir (policies/<alias>/policy.pt + results.json), a policy.pt, or a list
+                         # (a run dir: the models its results.json lists; another policies/<alias>: refused)
 robot: xarm7             # xarm7 | allegro
 # true: the vendors' SDK fakes (FakeXArmAPI / FakeAllegroHand + a fake RealSense): no hardware is touched.
 # Set dry_run=false to drive the real robot.

@@ -355,8 +355,10 @@ def make_gym_env(env, *, camera: str = "table", image_size: int = 224, state=Non
             raise ValueError(f"num_envs={num_envs!r} must be None or a positive int")
         from torchrl.envs import ParallelEnv
 
-        out = ParallelEnv(num_envs, functools.partial(_make_gym_task_env, env, device=device, **kwargs),
-                          mp_start_method="spawn")
+        from mvp_tr.core.runtime import start_workers
+
+        out = start_workers(ParallelEnv(num_envs, functools.partial(_make_gym_task_env, env, device=device, **kwargs),
+                                        mp_start_method="spawn"))
     if seed is not None:
         out.set_seed(seed)
     return out

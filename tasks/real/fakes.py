@@ -30,13 +30,13 @@ from tasks.real.realsense_fake import FakeRealSense
 from tasks.robots import HOME
 from tasks.safety import joint_table
 
-__all__ = ["FakeXArmAPI", "FakeRealSense", "Call", "FAKE_ONLY"]
+__all__ = ["FakeXArmAPI", "FakeConnection", "FakeRealSense", "Call", "FAKE_ONLY"]
 
 NOT_CONNECTED, OUT_OF_RANGE, HAS_ERROR, STATE_NOT_READY = -1, -8, 1, 9  # xarm.x3.code.APIState
 #: members of the fakes that the vendor packages do not have (fault injection and inspection)
-FAKE_ONLY = frozenset({"calls", "commands", "inject_error", "drop_connection", "stall_next", "fail_next",
-                       "move_by_hand", "joints", "latency_s", "refuse_connect", "gripper_target", "stall",
-                       "repeat", "unplug", "plug", "fail_starts", "serial", "kinematics"})
+FAKE_ONLY = frozenset({"calls", "commands", "inject_error", "inject_warning", "drop_connection", "second_connection",
+                       "stall_next", "fail_next", "move_by_hand", "joints", "latency_s", "refuse_connect", "gripper_target", "stall",
+                       "repeat", "unplug", "plug", "fail_starts", "serial", "kinematics", "firmware"})
 
 
 class Call(NamedTuple):
@@ -49,24 +49,30 @@ class Call(NamedTuple):
 
 
 def _sdk(kind: str = "set", *, needs_connection: bool = True):
-    """Record the call, apply injected latency / failures, then the SDK's not-connected convention."""
+    """Under the connection's one command lock (the SDK's ``UxbusCmd.lock``, held until the reply is in): record
+    the call (its time is when the command goes out), apply a forced code or the not-connected convention, act,
+    then hold the reply for the injected latency / stall (the command has acted; every other call on this
+    connection waits, as with the SDK; :meth:`FakeXArmAPI.second_connection` has its own lock)."""
 
     def deco(fn):
         @functools.wraps(fn)
         def wrapper(self, *args, **kwargs):
             name = fn.__name__
-            self.calls.append(Call(name, args, kwargs, time.monotonic()))
-            delay = self.latency_s + self._take(self._stalls, name, 0.0)
-            if delay > 0:
-                time.sleep(delay)  # outside the lock: another thread (an e-stop) is not held up
-            forced = self._take(self._fails, name, None)
-            if forced is not None:
-                return forced if kind == "set" else (forced, None)
-            if needs_connection and not self._connected:
-                return NOT_CONNECTED if kind == "set" else (NOT_CONNECTED, "xArm is not connect")
-            with self._lock:
-                self._advance()
-                return fn(self, *args, **kwargs)
+            with self._cmd_lock:
+                self.calls.append(Call(name, args, kwargs, time.monotonic()))
+                delay = self.latency_s + self._take(self._stalls, name, 0.0)
+                forced = self._take(self._fails, name, None)
+                if forced is not None:
+                    result = {"set": forced, "list": [forced]}.get(kind, (forced, None))
+                elif needs_connection and not self._connected:  # xarm_is_connected: an int even where a list is usual
+                    result = NOT_CONNECTED if kind in ("set", "list") else (NOT_CONNECTED, "xArm is not connect")
+                else:
+                    with self._lock:
+                        self._advance()
+                        result = fn(self, *args, **kwargs)
+                if delay > 0:
+                    time.sleep(delay)
+                return result
 
         return wrapper
 
@@ -76,6 +82,15 @@ def _sdk(kind: str = "set", *, needs_connection: bool = True):
 class FakeXArmAPI:
     """A faithful stand-in for ``xarm.wrapper.XArmAPI`` (the surface the xArm env uses) with
     first-order joint dynamics toward the servo target.
+
+    Return shapes are the SDK's (``xarm/x3/*.py``): most calls an int code, getters ``(code, value)``,
+    ``set_fence_mode`` the whole reply list ``[code]`` (but ``-1`` when not connected); the settings calls
+    that return the reply's raw status (``clean_error``, ``clean_warn``, ``set_tcp_offset``,
+    ``set_reduced_*``, ``set_fence_mode``, ``set_collision_sensitivity``) give 1 while a controller error
+    is active and 2 while only a warning is; ``set_tcp_load`` is a queued motion command (9 before the arm
+    is ready to move, as the SDK's ``_check_code(is_move_cmd=True)``); ``set_collision_sensitivity`` ends
+    with the SDK's own ``set_state(0)``; ``get_servo_angle()`` returns the last target (the controller's
+    GET_JOINT_POS), ``get_servo_angle(is_real=True)`` the measured joints on firmware >= 1.9.110.
 
     Controller semantics kept: ``set_mode`` takes effect at ``set_state(0)``; ``set_state(0)`` needs
     motion enabled and no error; servo targets move the arm only in mode 1 and states 0-2 (else
@@ -92,6 +107,7 @@ class FakeXArmAPI:
         tau_s: time constant of the joint servo; ``max_speed``: rad/s cap (the servo mode's 180 deg/s).
         latency_s: added to every call.
         check_joint_limit: the SDK's client-side joint-range check (default True, as in the SDK).
+        firmware: the controller's version ``(major, minor, revision)`` (``version_number``).
 
     Attributes (fake only, :data:`FAKE_ONLY`): ``calls`` (list of :class:`Call`), ``joints`` (true q [7]),
     :meth:`commands`, :meth:`inject_error`, :meth:`drop_connection`, :meth:`stall_next`,
@@ -100,12 +116,14 @@ class FakeXArmAPI:
 
     def __init__(self, port=None, is_radian=False, do_not_open=False, *, serial: str = "XS120300000000", q0=None,
                  tau_s: float = 0.02, max_speed: float = math.pi, latency_s: float = 0.0,
-                 check_joint_limit: bool = True, **kwargs):
+                 check_joint_limit: bool = True, firmware: tuple = (2, 5, 0), **kwargs):
         self._port, self._default_is_radian, self.serial = port, bool(is_radian), serial
         self.calls: list[Call] = []
         self.latency_s, self.refuse_connect = float(latency_s), False
         self._stalls, self._fails = {}, {}  # method (None: any) -> one-off stall s / forced API codes left
-        self._lock, self._connected = threading.RLock(), False
+        self._lock, self._connected = threading.RLock(), False  # the arm's state (the controller side)
+        self._cmd_lock = threading.Lock()  # this connection's one command lock (the SDK side)
+        self._seconds: list[FakeConnection] = []
         self._q = np.array(HOME if q0 is None else q0, dtype=np.float64)
         self._target = self._q.copy()
         self._tau, self._max_speed, self._check_joint_limit = float(tau_s), float(max_speed), bool(check_joint_limit)
@@ -114,6 +132,9 @@ class FakeXArmAPI:
         self._callbacks, self._boundary = [], None  # error/warn callbacks; the reduced-mode TCP boundary (mm)
         self._reduced, self._reduced_speed, self._collision, self._fence = False, None, 3, False
         self._tcp_offset = [0.0] * 6  # [x, y, z] mm, [roll, pitch, yaw] (the SDK's tcp_offset)
+        self._tcp_load, self._report_callbacks = [0.0, [0.0, 0.0, 0.0]], []
+        self._reduced_tcp_speed, self._rebound = 1000.0, 0
+        self.firmware = tuple(int(v) for v in firmware)
         self._grip, self.gripper_target, self._grip_enabled = 850.0, 850.0, False
         self._t = time.monotonic()
         self.kinematics = None  # ArmKinematics, built on first use (get_position, the reduced-mode boundary)
@@ -158,6 +179,20 @@ class FakeXArmAPI:
             callback({"error_code": self._error, "warn_code": self._warn})
 
     # ---- fault injection and inspection (not on XArmAPI) ----------------------------------------
+    def inject_warning(self, code: int) -> None:
+        """Raise controller warning ``code`` (the arm keeps going; raw-status calls return 2 until ``clean_warn``)."""
+        with self._lock:
+            self._warn = int(code)
+            for callback in list(self._callbacks):
+                callback({"error_code": self._error, "warn_code": self._warn})
+
+    def _status(self) -> int:
+        """The raw status a reply carries now: 1 an error is active, 2 only a warning (UxbusState ERR_CODE / WAR_CODE)."""
+        return 1 if self._error else 2 if self._warn else 0
+
+    def _ready(self) -> bool:
+        return self._enabled and self._state not in (4, 5) and not self._error
+
     def inject_error(self, code: int, *, latched: bool = False, notify: bool = True) -> None:
         """Raise controller error ``code`` (the arm stops, state 4); ``latched``: ``clean_error`` cannot clear it
         (an E-stop button still pressed); ``notify=False``: the report thread's callbacks do not fire (yet)."""
@@ -167,8 +202,17 @@ class FakeXArmAPI:
             self._raise(code, notify=notify)
 
     def drop_connection(self) -> None:
-        """The network is gone: ``connected`` is False and every call returns -1."""
+        """The network is gone: ``connected`` is False and every call returns -1 (on every connection)."""
         self._connected = False
+        for other in self._seconds:
+            other._connected = False
+
+    def second_connection(self) -> FakeConnection:
+        """Another ``XArmAPI`` connected to the same controller (the controller takes several; the env's e-stop
+        uses one): its own command lock, so a call stalled here does not hold it up."""
+        other = FakeConnection(self)
+        self._seconds.append(other)
+        return other
 
     def stall_next(self, seconds: float, method: str | None = None) -> None:
         """The next call (of ``method``, or any) blocks ``seconds`` before it acts (xArm-Python-SDK#154)."""
@@ -245,6 +289,22 @@ class FakeXArmAPI:
     def has_error(self) -> bool:
         return self._error != 0
 
+    @property
+    def version_number(self) -> tuple:
+        return self.firmware
+
+    @property
+    def tcp_offset(self) -> list:
+        return list(self._tcp_offset)
+
+    @property
+    def tcp_load(self) -> list:
+        return [self._tcp_load[0], list(self._tcp_load[1])]
+
+    @property
+    def collision_sensitivity(self) -> int:
+        return self._collision
+
     def connect(self, port=None, baudrate=None, timeout=None, axis=None, **kwargs):
         self.calls.append(Call("connect", (), {"port": port}, time.monotonic()))
         if self.refuse_connect:
@@ -258,6 +318,10 @@ class FakeXArmAPI:
     @_sdk("get")
     def get_robot_sn(self):
         return 0, self.serial
+
+    @_sdk("get")
+    def get_version(self):
+        return 0, f"7,7,{self.serial},AC1201000000,v{'.'.join(map(str, self.firmware))}"
 
     @_sdk("get")
     def get_err_warn_code(self, show=False, lang="en"):
@@ -288,12 +352,12 @@ class FakeXArmAPI:
     def clean_error(self):
         if not self._error_latched:
             self._error = 0
-        return 0
+        return self._status()
 
     @_sdk()
     def clean_warn(self):
         self._warn = 0
-        return 0
+        return self._status()
 
     @_sdk()
     def emergency_stop(self):
@@ -302,7 +366,8 @@ class FakeXArmAPI:
     @_sdk("get")
     def get_servo_angle(self, servo_id=None, is_radian=None, is_real=False):
         is_radian = self._default_is_radian if is_radian is None else is_radian
-        q = [round(float(v if is_radian else math.degrees(v)), 6) for v in self._q]
+        measured = is_real and self.firmware >= (1, 9, 110)  # else GET_JOINT_POS: the controller's target
+        q = [round(float(v if is_radian else math.degrees(v)), 6) for v in (self._q if measured else self._target)]
         return 0, (q if servo_id is None or servo_id == 8 else q[servo_id - 1])
 
     @_sdk("get")
@@ -339,35 +404,70 @@ class FakeXArmAPI:
     def set_reduced_tcp_boundary(self, boundary):
         b = list(map(int, boundary))  # the SDK's ordering: [x_max, x_min, y_max, y_min, z_max, z_min]
         self._boundary = [max(b[0], b[1]), min(b[0], b[1]), max(b[2], b[3]), min(b[2], b[3]), max(b[4], b[5]), min(b[4], b[5])]
-        return 0
+        return self._status()
 
     @_sdk()
     def set_reduced_max_joint_speed(self, speed, is_radian=None):
         is_radian = self._default_is_radian if is_radian is None else is_radian
         self._reduced_speed = float(speed if is_radian else math.radians(speed))
-        return 0
+        return self._status()
 
     @_sdk()
     def set_reduced_mode(self, on):
         self._reduced = bool(on)
-        return 0
+        return self._status()
 
-    @_sdk()
+    @_sdk("list")
     def set_fence_mode(self, on):
         self._fence = bool(on)
-        return 0
+        return [self._status()]  # XArm.set_fence_mode returns the reply list, not its code
+
+    @_sdk("get")
+    def get_reduced_states(self, is_radian=None):
+        is_radian = self._default_is_radian if is_radian is None else is_radian
+        speed = math.pi if self._reduced_speed is None else self._reduced_speed
+        jrange = [float(v) for row in self._table() for v in row]
+        return 0, [int(self._reduced), list(self._boundary or [0] * 6), self._reduced_tcp_speed,
+                   speed if is_radian else round(math.degrees(speed), 1),
+                   jrange if is_radian else [round(math.degrees(v), 2) for v in jrange], int(self._fence), self._rebound]
 
     @_sdk()
     def set_tcp_offset(self, offset, is_radian=None, wait=True, **kwargs):
-        self._tcp_offset = [float(v) for v in offset]
+        is_radian = self._default_is_radian if is_radian is None else is_radian
+        self._tcp_offset = [float(v if is_radian or i < 3 else math.radians(v)) for i, v in enumerate(offset[:6])]
+        return self._status()
+
+    @_sdk()
+    def set_tcp_load(self, weight, center_of_gravity, wait=False, **kwargs):
+        if self._error:
+            return HAS_ERROR
+        if not self._ready():  # a queued motion command: the SDK's _check_code(is_move_cmd=True)
+            return STATE_NOT_READY
+        self._tcp_load = [float(weight), [float(v) for v in center_of_gravity[:3]]]
         return 0
 
     @_sdk()
     def set_collision_sensitivity(self, value, wait=True):
-        if not 0 <= int(value) <= 5:
-            return 12  # parameter error
+        assert isinstance(value, int) and 0 <= value <= 5  # the SDK's own check
         self._collision = int(value)
-        return 0
+        code = self._status()
+        if self._enabled and not self._error:  # XArm.set_collision_sensitivity ends with self.set_state(0)
+            self._state, self._mode, self._target = 0, self._pending_mode, self._q.copy()
+        return code
+
+    @_sdk()
+    def register_report_callback(self, callback=None, report_cartesian=True, report_joints=True, report_state=True,
+                                 report_error_code=True, report_warn_code=True, report_mtable=True, report_mtbrake=True,
+                                 report_cmd_num=True):
+        if callback is not None and callback not in self._report_callbacks:
+            self._report_callbacks.append(callback)
+            callback({"error_code": self._error, "warn_code": self._warn, "state": self._state})  # always fresh here
+        return True
+
+    @_sdk(needs_connection=False)
+    def release_report_callback(self, callback=None):
+        self._report_callbacks = [] if callback is None else [c for c in self._report_callbacks if c is not callback]
+        return True
 
     @_sdk()
     def register_error_warn_changed_callback(self, callback=None):
@@ -398,3 +498,43 @@ class FakeXArmAPI:
     @_sdk("get")
     def get_gripper_position(self, **kwargs):
         return 0, int(round(self._grip))
+
+
+class FakeConnection:
+    """A second ``XArmAPI`` connection to a :class:`FakeXArmAPI`'s controller (:meth:`FakeXArmAPI.second_connection`,
+    made for the e-stop): the SDK surface an e-stop needs, its own command lock; calls are recorded in the arm's
+    ``calls``."""
+
+    def __init__(self, arm: FakeXArmAPI):
+        self._arm, self._cmd_lock, self._connected = arm, threading.Lock(), True
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    @property
+    def default_is_radian(self) -> bool:
+        return self._arm.default_is_radian
+
+    @property
+    def state(self) -> int:
+        return self._arm.state
+
+    @property
+    def error_code(self) -> int:
+        return self._arm.error_code
+
+    def connect(self, port=None, baudrate=None, timeout=None, axis=None, **kwargs):
+        self._connected = self._arm.connected
+
+    def disconnect(self):
+        self._connected = False
+
+    def emergency_stop(self):
+        with self._cmd_lock:
+            arm = self._arm
+            arm.calls.append(Call("emergency_stop", (), {"connection": 2}, time.monotonic()))
+            if self._connected:
+                with arm._lock:
+                    arm._advance()
+                    arm._state, arm._target = 4, arm._q.copy()

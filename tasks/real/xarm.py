@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mvp_tr.core.errors import UserError
 from mvp_tr.core.keys import RANDOM_VARIATION, variation_id
 from tasks.real.camera import RealSenseCamera, camera_dict, camera_errors, read_cameras
 from tasks.real.kinematics import ArmKinematics
@@ -69,6 +70,12 @@ class XArmConfig(ViewConfig):
         home: the reset pose [7] (rad); ``None``: ``tasks.robots.HOME``, where simulated episodes start.
         camera_serial, camera_fps, camera_timeout_s, camera_warmup_s: the RealSense the env opens itself.
         enable_timeout_s: how long enabling waits for the controller to report mode and state.
+        payload_kg, payload_com_mm: the gripper's payload that enabling sets with ``set_tcp_load`` (with
+            ``gripper``): 0.82 kg, centre of mass (0, 0, 48) mm in the flange frame (UFACTORY's xArm Gripper
+            figures; a different tool needs its own).
+        readback_timeout_s: how long a controller setting may take to show in its report (5 Hz) when read back.
+        estop_connection: an env that connects the arm itself opens a second connection for ``estop()`` (the
+            SDK's one command lock makes an e-stop on the main connection wait for a stalled call).
     """
 
     ip: str = "192.168.1.185"
@@ -95,10 +102,15 @@ class XArmConfig(ViewConfig):
     camera_timeout_s: float = 1.0
     camera_warmup_s: float = 1.0
     enable_timeout_s: float = 2.0
+    payload_kg: float = 0.82
+    payload_com_mm: tuple = (0.0, 0.0, 48.0)
+    readback_timeout_s: float = 1.0
+    estop_connection: bool = True
 
     def __post_init__(self):
         super().__post_init__()
         self.workspace_mm = tuple(float(v) for v in self.workspace_mm)
+        self.payload_com_mm = tuple(float(v) for v in self.payload_com_mm)
         checks = [
             (isinstance(self.ip, str) and self.ip != "" and 0.0 < self.control_dt <= 10.0,
              f"ip={self.ip!r} must be the controller's address, control_dt={self.control_dt} s in (0, 10]"),
@@ -112,8 +124,11 @@ class XArmConfig(ViewConfig):
             (self.collision_sensitivity in range(6) and self.gripper_open_pulse != self.gripper_closed_pulse,
              f"collision_sensitivity={self.collision_sensitivity!r} must be 0..5, the gripper pulses must differ"),
             (self.home is None or (len(self.home) == 7 and np.isfinite(self.home).all()), f"home={self.home!r}: 7 joints (rad)"),
-            (self.controller_margin_mm >= 0 and self.camera_fps > 0 and self.enable_timeout_s > 0,
-             "controller_margin_mm, camera_fps and enable_timeout_s must be positive"),
+            (self.controller_margin_mm >= 0 and self.camera_fps > 0 and self.enable_timeout_s > 0 and self.readback_timeout_s > 0,
+             "controller_margin_mm, camera_fps, enable_timeout_s and readback_timeout_s must be positive"),
+            (0.0 <= self.payload_kg <= 5.0 and len(self.payload_com_mm) == 3 and np.isfinite(self.payload_com_mm).all(),
+             f"payload_kg={self.payload_kg} must be in [0, 5] (the xArm7's payload), payload_com_mm={self.payload_com_mm} "
+             "three finite mm"),
         ]
         bad = [message for ok, message in checks if not ok]
         if bad:
@@ -130,7 +145,10 @@ class XArmReal(Variations):
     Args:
         config: an :class:`XArmConfig`.
         task: the task the policy was trained on (its name and step limit; an xArm7 task), or None.
-        api: an ``xarm.wrapper.XArmAPI`` (or :class:`tasks.real.fakes.FakeXArmAPI`); ``None`` connects to ``config.ip``.
+        api: an ``xarm.wrapper.XArmAPI`` (or :class:`tasks.real.fakes.FakeXArmAPI`); ``None`` connects to ``config.ip``
+            (and, with ``config.estop_connection``, a second connection for the e-stop).
+        estop_api: the e-stop's own connection to the same controller (``XArmAPI``, or
+            ``FakeXArmAPI.second_connection()``); None with a given ``api``: the e-stop goes through ``api``.
         camera: a camera (``.latest() -> Frame``) for the only camera of ``config.cameras``, a dict camera -> camera,
             or ``None`` (a :class:`RealSenseCamera` for a single camera).
 
@@ -145,7 +163,7 @@ class XArmReal(Variations):
     action_dim = 8
     embodiment = "xarm7"
 
-    def __init__(self, config: XArmConfig | None = None, task: str | None = None, *, api=None, camera=None):
+    def __init__(self, config: XArmConfig | None = None, task: str | None = None, *, api=None, camera=None, estop_api=None):
         self.config = cfg = config or XArmConfig()
         self.name, self.max_steps = _task(task, cfg)
         self.rng, self.variation, self.split, self.current_variation = np.random.default_rng(), None, "test", RANDOM_VARIATION
@@ -158,7 +176,10 @@ class XArmReal(Variations):
             if api is None:
                 api = connect_xarm(cfg.ip)
                 self._owned.append(api.disconnect)
-            self.api = api
+                if estop_api is None and cfg.estop_connection:
+                    estop_api = connect_xarm(cfg.ip, report=False)
+                    self._owned.append(estop_api.disconnect)
+            self.api, self.estop_api = api, estop_api
             self.serial, self.table = xarm7_table(api, cfg.joint_table)
             self.safety = SafetyLayer(max_delta=cfg.max_delta, gripper_max_delta=cfg.gripper_max_delta,
                                       margin=cfg.joint_margin, table=self.table)
@@ -172,7 +193,9 @@ class XArmReal(Variations):
             self.cameras = camera_dict(camera, cfg.cameras, self._default_camera)
             grip = (cfg.gripper_open_pulse, cfg.gripper_closed_pulse) if cfg.gripper else None
             self.link = XArmLink(self.api, safety=self.safety, guards=self._guards, workspace=self.workspace, gripper=grip,
-                                 enable_timeout_s=cfg.enable_timeout_s)
+                                 enable_timeout_s=cfg.enable_timeout_s, readback_timeout_s=cfg.readback_timeout_s,
+                                 payload=(cfg.payload_kg, cfg.payload_com_mm) if cfg.gripper else None, estop_api=estop_api)
+            self._owned.append(self.link.restore)  # after the callback is released, before an owned arm disconnects
             self.link.configure(self.workspace.boundary(cfg.controller_margin_mm), cfg.reduced_max_joint_speed,
                                 cfg.collision_sensitivity)
             self._owned.append(lambda: self.api.release_error_warn_changed_callback(self.link.on_error_warn))
@@ -350,18 +373,20 @@ def _task(task: str | None, cfg: XArmConfig) -> tuple[str, int]:
 
     cls = task_class(task)
     if getattr(cls, "embodiment", None) != "xarm7":
-        raise ValueError(f"task {task!r} is for the {cls.embodiment or 'unknown'} robot, not the xArm7; "
+        raise UserError(f"task {task!r} is for the {cls.embodiment or 'unknown'} robot, not the xArm7; "
                          "use a task whose policies drive the xArm7 (e.g. reach_block)")
     return task, cfg.max_steps or cls.default_max_steps
 
 
-def make_xarm_env(task: str = "reach_block", *, api=None, camera=None, dry_run: bool = False, device="cpu", **config):
+def make_xarm_env(task: str = "reach_block", *, api=None, camera=None, dry_run: bool = False, device="cpu", estop_api=None,
+                  **config):
     """The real xArm7 as a torchrl :class:`tasks.envs.torchrl_env.TaskEnv`.
 
     Args:
         task: the task its policies were trained on (name and step limit).
-        api, camera: as :class:`XArmReal`; with ``dry_run=True`` and None, :class:`tasks.real.fakes.FakeXArmAPI`
-            and a :class:`RealSenseCamera` on :class:`tasks.real.fakes.FakeRealSense` (no hardware).
+        api, camera, estop_api: as :class:`XArmReal`; with ``dry_run=True`` and None, :class:`tasks.real.fakes.FakeXArmAPI`
+            (and its second connection for the e-stop) and a :class:`RealSenseCamera` on
+            :class:`tasks.real.fakes.FakeRealSense` (no hardware).
         device: torch device of the output tensors.
         **config: :class:`XArmConfig` fields.
 
@@ -378,13 +403,15 @@ def make_xarm_env(task: str = "reach_block", *, api=None, camera=None, dry_run: 
     if dry_run:
         from tasks.real.fakes import FakeRealSense, FakeXArmAPI
 
-        api = FakeXArmAPI(cfg.ip, is_radian=True) if api is None else api
+        if api is None:
+            api = FakeXArmAPI(cfg.ip, is_radian=True)
+            estop_api = api.second_connection() if estop_api is None and cfg.estop_connection else estop_api
         owned = {} if camera is not None else {cam: RealSenseCamera(
             rs=FakeRealSense(), fps=cfg.camera_fps, timeout_s=cfg.camera_timeout_s, warmup_s=min(cfg.camera_warmup_s, 0.1))
             for cam in cfg.cameras}
         log.info("xArm env: dry run on the fake SDK and camera (nothing moves)")
     try:
-        core = XArmReal(cfg, task, api=api, camera=camera if camera is not None or not owned else owned)
+        core = XArmReal(cfg, task, api=api, camera=camera if camera is not None or not owned else owned, estop_api=estop_api)
     except BaseException:
         for cam in owned.values():
             cam.close()

@@ -20,13 +20,22 @@ import time
 
 import numpy as np
 
+from mvp_tr.core.errors import UserError
 from tasks.safety import JOINT_TABLES
 
 __all__ = ["CONTROLLER_ERRORS", "API_CODES", "describe_code", "table_for_serial", "check_serial_table", "Workspace",
-           "GuardLog", "GUARD_KINDS", "XArmLink", "READY_STATES", "checked", "connect_xarm", "xarm7_table"]
+           "GuardLog", "GUARD_KINDS", "XArmLink", "READY_STATES", "SETTING_OK", "IS_REAL_FIRMWARE", "checked", "sdk_reply",
+           "connect_xarm", "xarm7_table"]
 
 log = logging.getLogger(__name__)
 READY_STATES = (0, 1, 2)  # xArm states in which servo targets are executed (3: paused, 4: stopped)
+#: the codes of a settings call that returns the reply's raw status (``set_tcp_offset``, ``set_reduced_*``,
+#: ``set_fence_mode``, ``set_collision_sensitivity``, ``clean_warn``) that mean it was executed: 0, and 2 (only a
+#: warning is active; the SDK's own ``_check_code`` counts WAR_CODE as success); 1 (an error is active) is not
+SETTING_OK = (0, 2)
+#: the firmware from which ``get_servo_angle(is_real=True)`` reads the measured joints (the SDK's own gate in
+#: ``XArm.get_servo_angle``: ``version_is_ge(1, 9, 110)``); older firmware returns the controller's targets
+IS_REAL_FIRMWARE = (1, 9, 110)
 
 #: controller error codes the env names when it aborts (``xarm_api_code.md``); any nonzero code aborts
 CONTROLLER_ERRORS = {
@@ -160,13 +169,14 @@ class GuardLog:
         return events
 
 
-def connect_xarm(ip: str):
-    """A connected ``xarm.wrapper.XArmAPI`` (radians); one clear error when the SDK is missing or the arm is not there."""
+def connect_xarm(ip: str, *, report: bool = True):
+    """A connected ``xarm.wrapper.XArmAPI`` (radians); one clear error when the SDK is missing or the arm is not there.
+    ``report=False``: no report socket (the e-stop's second connection: the SDK then asks for the state)."""
     try:
         from xarm.wrapper import XArmAPI
     except ImportError as err:
         raise ImportError(f"the xArm env needs xarm-python-sdk: pip install -e '.[real]' -c constraints.txt ({err})") from err
-    api = XArmAPI(ip, is_radian=True, do_not_open=True)
+    api = XArmAPI(ip, is_radian=True, do_not_open=True, **({} if report else {"enable_report": False}))
     try:
         api.connect()
     except Exception as err:  # the SDK raises a bare Exception
@@ -175,11 +185,35 @@ def connect_xarm(ip: str):
     return api
 
 
-def checked(result, name: str):
-    """An SDK result (``code`` or ``(code, value)``) -> value; ``RuntimeError`` naming a nonzero code."""
-    code, value = result if isinstance(result, tuple) else (result, None)
-    if code != 0:
-        raise RuntimeError(f"xArm {name} failed with API code {code} ({describe_code(code, controller=False)})")
+def sdk_reply(result, name: str) -> tuple[int, object]:
+    """An SDK reply as ``(code, value)``: an int code -> ``(code, None)``; ``(code, value)`` as is; a reply list
+    ``[code, ...]`` (``set_fence_mode`` returns the SDK's whole reply) -> ``(code, the rest or None)``. Any other
+    shape is one :class:`UserError` naming the call and the reply (an SDK this env was not written for).
+
+    Example:
+        >>> sdk_reply(0, "set_mode"), sdk_reply((0, [1, 2]), "get_err_warn_code"), sdk_reply([2], "set_fence_mode")
+        ((0, None), (0, [1, 2]), (2, None))
+    """
+    def is_code(v) -> bool:
+        return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+    if is_code(result):
+        return int(result), None
+    if isinstance(result, (tuple, list)) and result and is_code(result[0]):
+        rest = list(result[1:])
+        if isinstance(result, tuple) and len(rest) == 1:
+            return int(result[0]), rest[0]
+        return int(result[0]), rest or None
+    raise UserError(f"xArm {name} returned {result!r}, not an SDK reply (an int code, (code, value) or [code, ...]); "
+                    "this env is written for xarm-python-sdk 1.18 (pip install -e '.[real]' -c constraints.txt)")
+
+
+def checked(result, name: str, ok=(0,)):
+    """An SDK reply (any shape :func:`sdk_reply` takes) -> its value; ``RuntimeError`` naming a code not in ``ok``."""
+    code, value = sdk_reply(result, name)
+    if code not in ok:
+        what = "a controller error is active" if code == 1 and 1 not in ok else describe_code(code, controller=False)
+        raise RuntimeError(f"xArm {name} failed with API code {code} ({what})")
     return value
 
 
@@ -195,39 +229,197 @@ class XArmLink:
         guards: the :class:`GuardLog`; workspace: the :class:`Workspace` :meth:`move` checks.
         gripper: ``None`` (no gripper) or ``(open_pulse, closed_pulse)``.
         enable_timeout_s: how long :meth:`set_mode` waits for the controller to report the mode.
+        payload: ``(kg, (x, y, z) mm)`` that :meth:`set_mode` sets with ``set_tcp_load``, or None.
+        estop_api: a second connection to the controller that :meth:`estop` uses (the SDK sends every call of a
+            connection under one lock and waits for its reply, so an e-stop on ``api`` waits for a stalled call, up
+            to the SDK's 2 s timeout); None: ``api``.
+        readback_timeout_s: how long a setting may take to show in the controller's report.
 
     Attributes:
         fault: the event that ended the episode (None: none); ``estopped``, ``enabled``: latches;
         sent: the last target sent float64 [8]; io: the lock every SDK call of the env holds;
-        on_send / on_abort: hooks (the watchdog's kick / disarm).
+        on_send / on_abort: hooks (the watchdog's kick / disarm); previous: the controller's settings
+        :meth:`configure` found (:meth:`restore` puts them back); is_real: ``get_servo_angle(is_real=True)``
+        reads measured joints on this firmware.
     """
 
     def __init__(self, api, *, safety, guards: GuardLog, workspace: Workspace, gripper: tuple[int, int] | None,
-                 enable_timeout_s: float = 2.0):
+                 enable_timeout_s: float = 2.0, payload: tuple | None = None, readback_timeout_s: float = 1.0,
+                 estop_api=None):
         self.api, self.safety, self.guards, self.workspace, self.gripper = api, safety, guards, workspace, gripper
-        self.enable_timeout_s = float(enable_timeout_s)
+        self.estop_api = estop_api
+        self.enable_timeout_s, self.readback_timeout_s = float(enable_timeout_s), float(readback_timeout_s)
+        self.payload = None if payload is None else (float(payload[0]), [float(v) for v in payload[1]])
         self.io = threading.RLock()
         self.fault: str | None = None
         self.estopped = self.enabled = False
         self.sent: np.ndarray | None = None
         self.sent_grip = 0.0
         self.on_send = self.on_abort = None
+        self.previous: dict | None = None
+        self._payload_set = False
+        version = getattr(api, "version_number", None)
+        self.is_real = isinstance(version, tuple) and len(version) == 3 and version >= IS_REAL_FIRMWARE
+        if not self.is_real:
+            log.warning("xArm firmware %s is older than %s: get_servo_angle(is_real=True) is not supported, the "
+                        "measured joints are the controller's last targets", version, ".".join(map(str, IS_REAL_FIRMWARE)))
 
     def configure(self, boundary: list[int], max_joint_speed: float, collision_sensitivity: int, tcp_mm=172.0) -> None:
-        """TCP offset (the boundary is checked at it), reduced mode (boundary, joint speed, on), fence mode (the
-        boundary's switch), collision sensitivity, gripper, error callback."""
+        """Clear errors and warnings, read the controller's settings (for :meth:`restore`), then TCP offset (the
+        boundary is checked at it), reduced mode (boundary, joint speed, on), fence mode (the boundary's switch),
+        collision sensitivity; read each back (``RuntimeError`` naming what did not take); gripper, error callback."""
         api = self.api
-        calls = [("set_tcp_offset", lambda: api.set_tcp_offset([0, 0, tcp_mm, 0, 0, 0], is_radian=True)),
+        offset = [0.0, 0.0, float(tcp_mm), 0.0, 0.0, 0.0]
+        calls = [("set_tcp_offset", lambda: api.set_tcp_offset(offset, is_radian=True)),
                  ("set_reduced_tcp_boundary", lambda: api.set_reduced_tcp_boundary(boundary)),
                  ("set_reduced_max_joint_speed", lambda: api.set_reduced_max_joint_speed(max_joint_speed, is_radian=True)),
                  ("set_reduced_mode", lambda: api.set_reduced_mode(True)), ("set_fence_mode", lambda: api.set_fence_mode(True)),
-                 ("set_collision_sensitivity", lambda: api.set_collision_sensitivity(collision_sensitivity))]
-        if self.gripper is not None:
-            calls += [("set_gripper_mode", lambda: api.set_gripper_mode(0)), ("set_gripper_enable", lambda: api.set_gripper_enable(True))]
+                 ("set_collision_sensitivity",
+                  lambda: self._keeping_state(lambda: api.set_collision_sensitivity(collision_sensitivity)))]
+        with self.io:
+            self._clear_faults()
+            self.previous = self._read_settings()
+            for name, call in calls:
+                checked(call(), name, ok=SETTING_OK)
+            want = {"reduced_mode": 1, "boundary": _ordered(boundary), "joint_speed": float(max_joint_speed), "fence": 1,
+                    "tcp_offset": offset, "collision": int(collision_sensitivity)}
+            self._read_back(want)
+            if self.gripper is not None:
+                for name, call in (("set_gripper_mode", lambda: api.set_gripper_mode(0)),
+                                   ("set_gripper_enable", lambda: api.set_gripper_enable(True))):
+                    checked(call(), name)
+            api.register_error_warn_changed_callback(self.on_error_warn)
+
+    # ---- settings: clear, read, read back, restore ----------------------------------------------------------
+    def _clear_faults(self) -> None:
+        """``clean_error`` and ``clean_warn`` before any setting (a setting's raw status carries an active error's bit)."""
+        api = self.api
+        checked(api.clean_error(), "clean_error", ok=(0, 1, 2))
+        checked(api.clean_warn(), "clean_warn", ok=(0, 1, 2))
+        error, warn = checked(api.get_err_warn_code(), "get_err_warn_code")
+        if error:
+            raise RuntimeError(f"the xArm keeps controller error {error} ({describe_code(error, controller=True)}) after "
+                               "clean_error; clear the cause (release the E-stop, free the arm) and build the env again")
+        if warn:
+            log.warning("xArm controller warning %s stays after clean_warn; settings are still applied", warn)
+
+    def _wait_report(self) -> None:
+        """Block until the controller's next report has been parsed (the settings read from it are current)."""
+        api, seen = self.api, threading.Event()
+
+        def on_report(_data):
+            seen.set()
+
+        if api.register_report_callback(on_report) is not True:
+            raise RuntimeError("the xArm SDK refused a report callback (is the report enabled? XArmAPI(enable_report=True))")
+        try:
+            if not seen.wait(self.readback_timeout_s):
+                raise RuntimeError(f"the xArm sent no report in {self.readback_timeout_s} s (report port 30002): the env "
+                                   "reads state, mode and errors from it; check the network and the controller")
+        finally:
+            api.release_report_callback(on_report)
+
+    def _read_settings(self) -> dict:
+        """The controller's settings now: reduced mode, boundary, joint speed, fence (``get_reduced_states``), TCP
+        offset, collision sensitivity and payload (the report)."""
+        api = self.api
+        states = checked(api.get_reduced_states(is_radian=True), "get_reduced_states")
+        if not isinstance(states, list) or len(states) < 4 or not isinstance(states[1], (list, tuple)):
+            raise UserError(f"xArm get_reduced_states returned {states!r}: expected [mode, boundary[6], tcp speed, "
+                            "joint speed, ...] (xarm-python-sdk 1.18)")
+        self._wait_report()
+        load = api.tcp_load
+        return {"reduced_mode": int(states[0]), "boundary": [int(v) for v in states[1]], "joint_speed": float(states[3]),
+                "fence": int(states[5]) if len(states) > 5 else None, "tcp_offset": [float(v) for v in api.tcp_offset],
+                "collision": int(api.collision_sensitivity), "tcp_load": (float(load[0]), [float(v) for v in load[1]])}
+
+    @staticmethod
+    def _differences(want: dict, have: dict) -> list[str]:
+        bad = []
+        for key, value in want.items():
+            got = have.get(key)
+            if key == "tcp_load":
+                same = got is not None and abs(got[0] - value[0]) < 1e-3 and np.allclose(got[1], value[1], atol=1e-2)
+            elif isinstance(value, float) or key == "tcp_offset":
+                same = got is not None and np.allclose(got, value, atol=1e-3)
+            else:
+                same = got == value
+            if not same:
+                bad.append(f"{key} is {got!r}, not {value!r}")
+        return bad
+
+    def _read_back(self, want: dict) -> None:
+        """Poll the settings until they equal ``want`` (the report lags a period); one ``RuntimeError`` naming each
+        that did not take, or a controller error that a setting raised."""
+        deadline = time.monotonic() + self.readback_timeout_s
+        while True:
+            have = self._read_settings()
+            error, _ = checked(self.api.get_err_warn_code(), "get_err_warn_code")
+            bad = self._differences(want, have) + ([f"controller error {error} ({describe_code(error, controller=True)})"]
+                                                   if error else [])
+            if not bad:
+                return
+            if time.monotonic() > deadline:
+                raise RuntimeError("the xArm did not take its settings: " + "; ".join(bad) + "; check the controller "
+                                   "(UFACTORY Studio) and its firmware, nothing has moved")
+            time.sleep(0.02)
+
+    def _keeping_state(self, call):
+        """Run a settings call that ends with the SDK's own ``set_state(0)`` (``set_collision_sensitivity``) and put a
+        stopped arm (state 4) back to stopped: building or closing the env must not make the arm ready."""
+        api = self.api
+        before = api.state
+        result = call()
+        if before == 4 and api.state != 4:
+            checked(api.set_state(4), "set_state")
+        return result
+
+    def _set_payload(self) -> None:
+        """``set_tcp_load`` (a queued command: the controller takes it only when ready, after ``set_state(0)``), read back."""
+        api = self.api
+        mass, com = self.payload
+        checked(api.set_tcp_load(mass, com), "set_tcp_load")
+        deadline = time.monotonic() + self.readback_timeout_s
+        while True:
+            load = api.tcp_load
+            bad = self._differences({"tcp_load": (mass, com)}, {"tcp_load": (float(load[0]), [float(v) for v in load[1]])})
+            if not bad:
+                self._payload_set = True
+                return
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the xArm did not take its payload: {bad[0]}; check the controller (UFACTORY Studio)")
+            time.sleep(0.02)
+
+    def restore(self) -> None:
+        """Put back the settings :meth:`configure` found (at close; each failure is logged, none raises)."""
+        api, prev = self.api, self.previous
+        if prev is None:
+            return
+        self.previous = None
+        if not api.connected:
+            log.warning("xArm: not connected, the controller keeps this env's settings (reduced mode, boundary, TCP offset)")
+            return
+        calls = [("set_tcp_offset", lambda: api.set_tcp_offset(prev["tcp_offset"], is_radian=True)),
+                 ("set_reduced_tcp_boundary", lambda: api.set_reduced_tcp_boundary(prev["boundary"])),
+                 ("set_reduced_max_joint_speed", lambda: api.set_reduced_max_joint_speed(prev["joint_speed"], is_radian=True)),
+                 ("set_reduced_mode", lambda: api.set_reduced_mode(bool(prev["reduced_mode"])))]
+        if prev["fence"] is not None:
+            calls.append(("set_fence_mode", lambda: api.set_fence_mode(bool(prev["fence"]))))
+        if 0 <= prev["collision"] <= 5:
+            calls.append(("set_collision_sensitivity",
+                          lambda: self._keeping_state(lambda: api.set_collision_sensitivity(prev["collision"]))))
+        if self._payload_set:
+            calls.append(("set_tcp_load", lambda: api.set_tcp_load(prev["tcp_load"][0], prev["tcp_load"][1])))
         with self.io:
             for name, call in calls:
-                checked(call(), name)
-            api.register_error_warn_changed_callback(self.on_error_warn)
+                try:
+                    code, _ = sdk_reply(call(), name)
+                except Exception as err:  # restore everything else whatever one call does
+                    code = f"{type(err).__name__}: {err}"
+                if code not in SETTING_OK:
+                    why = " (the arm is not ready: the controller takes it only after set_state(0))" if code == 9 else ""
+                    log.warning("xArm: could not restore %s (code %s)%s", name, code, why)
+        log.info("xArm: restored the controller's settings %s", prev)
 
     def set_mode(self, mode: int) -> None:
         """Clear errors, enable motion, ``set_mode(mode)``, ``set_state(0)``, and wait until the controller reports
@@ -236,10 +428,10 @@ class XArmLink:
         with self.io:
             if not api.connected:
                 raise ConnectionError("lost the connection to the xArm; reconnect and rebuild the env")
-            for name, call in (("clean_error", api.clean_error), ("clean_warn", api.clean_warn),
-                               ("motion_enable", lambda: api.motion_enable(enable=True)),
-                               ("set_mode", lambda: api.set_mode(mode)), ("set_state", lambda: api.set_state(0))):
-                checked(call(), name)
+            for name, call, ok in (("clean_error", api.clean_error, (0, 1, 2)), ("clean_warn", api.clean_warn, (0, 1, 2)),
+                                   ("motion_enable", lambda: api.motion_enable(enable=True), (0,)),
+                                   ("set_mode", lambda: api.set_mode(mode), (0,)), ("set_state", lambda: api.set_state(0), (0,))):
+                checked(call(), name, ok=ok)  # a cleaning call's raw status: an error that stays is judged below
             deadline = time.monotonic() + self.enable_timeout_s
             while not (api.mode == mode and api.state in READY_STATES and not api.error_code):
                 if time.monotonic() > deadline:
@@ -248,6 +440,8 @@ class XArmLink:
                     raise RuntimeError(f"the xArm did not become ready in mode {mode} ({why}); clear the cause (release "
                                        "the E-stop, free the arm) and call enable() again")
                 time.sleep(0.01)
+            if self.payload is not None and not self._payload_set:  # once: the controller keeps it
+                self._set_payload()
             self.fault, self.estopped = None, False
 
     def refusal(self) -> str | None:
@@ -315,7 +509,7 @@ class XArmLink:
             if not np.isfinite(q8).all() or not rebase and ((q8[:7] < limits[:, 0]).any() or (q8[:7] > limits[:, 1]).any()
                                or (np.abs(q8 - self.sent) > self.safety.cap * (1 + 1e-6) + 1e-12).any()):
                 raise RuntimeError(f"xArm env bug: target {q8.tolist()} escaped the safety layer (last {self.sent.tolist()})")
-            code = self.api.set_servo_angle_j(q8[:7].tolist(), is_radian=True)
+            code, _ = sdk_reply(self.api.set_servo_angle_j(q8[:7].tolist(), is_radian=True), "set_servo_angle_j")
             if code != 0:
                 self.abort("disconnected" if code == -1 else f"sdk_error api={code}")
                 return False
@@ -329,7 +523,8 @@ class XArmLink:
     def grip_to(self, g: float) -> bool:
         """Command the gripper to ``g`` (0 open .. 1 closed)."""
         opened, closed = self.gripper
-        code = self.api.set_gripper_position(int(round(opened + g * (closed - opened))), wait=False)
+        code, _ = sdk_reply(self.api.set_gripper_position(int(round(opened + g * (closed - opened))), wait=False),
+                            "set_gripper_position")
         if code != 0:
             self.abort("disconnected" if code == -1 else f"sdk_error api={code}")
             return False
@@ -340,13 +535,13 @@ class XArmLink:
         """Measured joints (rad) and gripper (0..1; the last command without a gripper reading), float32 [8]; None
         when the SDK cannot read them (aborted)."""
         with self.io:
-            code, q = self.api.get_servo_angle(is_radian=True)
-            if code != 0 or q is None or len(q) < 7:
+            code, q = sdk_reply(self.api.get_servo_angle(is_radian=True, is_real=self.is_real), "get_servo_angle")
+            if code != 0 or not isinstance(q, list) or len(q) < 7:
                 self.abort("disconnected" if code == -1 else f"sdk_error api={code}")
                 return None
             grip = self.sent_grip
             if self.gripper is not None:
-                code, pulse = self.api.get_gripper_position()
+                code, pulse = sdk_reply(self.api.get_gripper_position(), "get_gripper_position")
                 if code == 0 and pulse is not None:
                     grip = (self.gripper[0] - pulse) / (self.gripper[0] - self.gripper[1])
         return np.append(np.asarray(q[:7], dtype=np.float64), min(max(grip, 0.0), 1.0)).astype(np.float32)
@@ -381,9 +576,11 @@ class XArmLink:
             self.grip_to(min(max(self.sent_grip + float(np.clip(a[7], -cap, cap)), 0.0), 1.0))
 
     def estop(self) -> None:
-        """``emergency_stop()`` at once (not under :attr:`io`: a stalled call must not delay it), then latch."""
+        """``emergency_stop()`` at once, on the e-stop's own connection where there is one (not under :attr:`io`, nor
+        the SDK's command lock of :attr:`api`: a stalled call must not delay it), then latch."""
         self.estopped, self.enabled = True, False  # first: the watchdog and the loop refuse from here on
-        self.api.emergency_stop()
+        other = self.estop_api
+        (other if other is not None and other.connected else self.api).emergency_stop()
         self.safety.episode_flagged = True
         self.guards.fire("estop", error=True)
         if self.on_abort is not None:
@@ -397,3 +594,9 @@ class XArmLink:
             self.abort(f"sdk_error {code}")
         elif data.get("warn_code"):
             log.warning("xArm controller warning %s", data["warn_code"])
+
+
+def _ordered(boundary) -> list[int]:
+    """A TCP boundary as the SDK sends it: each axis ``(max, min)`` (``XArm.set_reduced_tcp_boundary`` swaps a pair)."""
+    b = [int(v) for v in boundary]
+    return [max(b[0], b[1]), min(b[0], b[1]), max(b[2], b[3]), min(b[2], b[3]), max(b[4], b[5]), min(b[4], b[5])]

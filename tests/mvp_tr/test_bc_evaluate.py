@@ -92,13 +92,13 @@ def test_train_bc_leaves_threads_denormal_mode_and_rng_as_it_found_them(demo_fra
         torch.set_flush_denormal(flush_before)
         torch.manual_seed(123)
         rng = torch.get_rng_state()
-        train_bc(policy, frames, BCConfig(epochs=2, batch_size=64, seed=7), progress=False)
+        train_bc(policy, frames, BCConfig(epochs=2, warmup_epochs=0, batch_size=64, seed=7), progress=False)
         assert set(inside) == {(1, True, 7)}
         assert torch.get_num_threads() == 2 and _flushing() is flush_before and torch.equal(torch.get_rng_state(), rng)
         huge = frames.clone()
         huge["action"][0] = 1e30
         with pytest.raises(FloatingPointError, match="nothing was saved"):
-            train_bc(policy, huge, BCConfig(epochs=3, lr=1e3, batch_size=len(huge), seed=7), progress=False)
+            train_bc(policy, huge, BCConfig(epochs=3, warmup_epochs=0, lr=1e3, batch_size=len(huge), seed=7), progress=False)
         assert torch.get_num_threads() == 2 and _flushing() is flush_before and torch.equal(torch.get_rng_state(), rng)
     finally:
         torch.set_num_threads(threads)
@@ -112,7 +112,7 @@ def test_train_bc_same_seed_same_policy(demo_frames):
         torch.manual_seed(0)
         policy = make_policy(ControllerConfig(feature_dim=DIM))
         torch.manual_seed(99)  # the caller's RNG state does not matter: train_bc seeds its own batch order
-        runs.append((train_bc(policy, frames, BCConfig(epochs=3, batch_size=32, seed=1), progress=False).epoch_losses,
+        runs.append((train_bc(policy, frames, BCConfig(epochs=3, warmup_epochs=0, batch_size=32, seed=1), progress=False).epoch_losses,
                      policy.state_dict()))
     (la, a), (lb, b) = runs
     assert la == lb and all(torch.equal(a[k], b[k]) for k in a)
@@ -199,7 +199,7 @@ def test_report_files(tmp_path):
 
 def test_checkpoint_round_trip_and_wrong_architecture(demo_frames, tmp_path):
     policy = make_policy(ControllerConfig(feature_dim=DIM))
-    train_bc(policy, demo_frames, BCConfig(epochs=2), out_dir=tmp_path, progress=False)
+    train_bc(policy, demo_frames, BCConfig(epochs=2, warmup_epochs=0), out_dir=tmp_path, progress=False)
     again = load_policy(tmp_path / "policy.pt")
     td = demo_frames[:5].select(keys.feature_key("wrist"), keys.STATE)
     torch.testing.assert_close(again(td.clone())["action"], policy(td.clone())["action"])
@@ -261,15 +261,15 @@ def test_feature_standardisation_statistics_switch_and_old_checkpoints(demo_fram
 def test_bc_rejects_nan_and_missing_keys(demo_frames):
     policy = make_policy(ControllerConfig(feature_dim=DIM))
     with pytest.raises(KeyError, match="lacks"):
-        train_bc(policy, demo_frames.exclude(keys.feature_key("wrist")), BCConfig(epochs=1), progress=False)
+        train_bc(policy, demo_frames.exclude(keys.feature_key("wrist")), BCConfig(epochs=1, warmup_epochs=0), progress=False)
     bad = demo_frames.select(keys.feature_key("wrist"), keys.STATE, keys.ACTION).contiguous()
     bad["action"][0, 0] = float("nan")
     with pytest.raises(ValueError, match="action.*NaN"):
-        train_bc(policy, bad, BCConfig(epochs=1, batch_size=len(bad)), progress=False)
+        train_bc(policy, bad, BCConfig(epochs=1, warmup_epochs=0, batch_size=len(bad)), progress=False)
     huge = demo_frames.select(keys.feature_key("wrist"), keys.STATE, keys.ACTION).contiguous()
     huge["action"][0] = 1e30
     with pytest.raises(FloatingPointError, match="nothing was saved"):
-        train_bc(policy, huge, BCConfig(epochs=3, lr=1e3, batch_size=len(huge)), progress=False)
+        train_bc(policy, huge, BCConfig(epochs=3, warmup_epochs=0, lr=1e3, batch_size=len(huge)), progress=False)
 
 
 def test_wilson_and_mcnemar():

@@ -197,6 +197,27 @@ def test_a_rerun_of_the_same_config_is_not_recomputed(offline_run, small):
     assert any("not recomputed" in line for line in lines)
 
 
+def test_a_run_dir_of_another_config_is_refused_then_replaced_whole(offline_run, small, tmp_path):
+    import shutil
+
+    from mvp_tr.report import read_results
+
+    src, res, _ = offline_run
+    run_dir = tmp_path / "run"
+    shutil.copytree(src, run_dir)
+    assert read_results(run_dir / "results.json") == res  # the offline kind passes the check it is read with
+    kw = {**TINY, "encoders": ["scratch_convnet"], "data": small, "run_dir": run_dir,
+          "data_root": str(small.parent / "data"), "echo": lambda _: None}
+    with pytest.raises(UserError, match=rf"^{run_dir} holds the outputs of another config \(.*config_hash "
+                                        rf"{res['config_hash']}; .*pass overwrite=true"):
+        run_offline(**kw)
+    assert json.loads((run_dir / "results.json").read_text()) == res
+    again = run_offline(**kw, overwrite=True)
+    assert list(again["encoders"]) == ["scratch_convnet"] and read_results(run_dir / "results.json") == again
+    assert sorted(p.name for p in (run_dir / "policies").iterdir()) == ["scratch_convnet"]
+    assert not (run_dir / ".overwrite").exists() and not (run_dir / ".replaced").exists()
+
+
 def _empty(root):
     EpisodeWriter(root).close()
     return root

@@ -182,5 +182,5 @@ def test_training_refuses_frames_recorded_at_an_evaluation_variation(tmp_path):
     # the trainer itself refuses too, whoever calls it
     frames[keys.feature_key("wrist")] = torch.randn(len(frames), 4)
     with pytest.raises(UserError, match=f"my frames holds {n_bad} of"):
-        train_bc(make_policy(ControllerConfig(feature_dim=4)), frames, BCConfig(epochs=1), progress=False,
+        train_bc(make_policy(ControllerConfig(feature_dim=4)), frames, BCConfig(epochs=1, warmup_epochs=0), progress=False,
                  source="my frames")

@@ -145,7 +145,8 @@ def test_cells_are_resumable_and_a_crash_does_not_stop_the_sweep(tmp_path):
         if cell.config["demos"] == 2 and cell.config.get("crash"):
             raise RuntimeError("simulated crash")
         cell.run_dir.mkdir(parents=True, exist_ok=True)
-        (cell.run_dir / "results.json").write_text(json.dumps({"config_hash": cell.hash}))
+        (cell.run_dir / "results.json").write_text(json.dumps({"task": "t", "variations": 1, "config_hash": cell.hash,
+                                                               "encoders": {"a": {"successes": [True]}}}))
 
     cells = [Cell(f"d{n}", tmp_path / f"d{n}", {"demos": n, "crash": True, "progress": True}) for n in (1, 2, 3)]
     out = run_cells(cells, run, echo=lambda *_: None)
@@ -156,6 +157,17 @@ def test_cells_are_resumable_and_a_crash_does_not_stop_the_sweep(tmp_path):
     again[0] = Cell("d1", tmp_path / "d1", {"demos": 1, "crash": True, "progress": False})  # progress: same hash
     out = run_cells(again, run, echo=lambda *_: None)
     assert calls == ["d2", "d3"] and out["skipped"] == ["d1"]  # d3's config changed: recomputed
+
+
+def test_a_damaged_results_json_of_a_cells_config_is_an_error_not_done(tmp_path):
+    cell = Cell("d1", tmp_path / "d1", {"demos": 1})
+    cell.run_dir.mkdir()
+    doc = {"task": "t", "variations": 2, "config_hash": cell.hash, "encoders": {"a": {"successes": [True, "no"]}}}
+    (cell.run_dir / "results.json").write_text(json.dumps(doc))
+    with pytest.raises(UserError, match=r"results.json: encoder 'a', field 'successes': must be a list of 2 booleans"):
+        cell.is_done()
+    (cell.run_dir / "results.json").write_text(json.dumps({**doc, "config_hash": "another"}))
+    assert not cell.is_done()  # another config's: not done (and not read)
 
 
 # ------------------------------------------------------------------ report

@@ -25,7 +25,7 @@ def tiny_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("compare")
     run_dir = tmp / "run"
     out = _compare("task=reach_block", "encoders=[mae_vit_tiny:random,scratch_convnet]", "demos=2", "variations=3",
-                   "seed=1", "bc.epochs=150", "bc.warmup_epochs=10", "bc_end_to_end.epochs=1", "progress=false",
+                   "seed=1", "bc.epochs=150", "bc.warmup_epochs=10", "bc_end_to_end.epochs=1", "bc_end_to_end.warmup_epochs=0", "progress=false",
                    f"data_root={tmp / 'data'}", f"hydra.run.dir={run_dir}", cwd=ROOT)
     assert out.returncode == 0, out.stderr[-3000:]
     return run_dir, out
@@ -58,7 +58,7 @@ def test_compare_reuses_demos_and_feature_cache(tiny_run, tmp_path):
     before = {p: p.stat().st_mtime_ns for p in data.rglob("*") if p.is_file()}
     run2 = tmp_path / "run2"
     out = _compare("task=reach_block", "encoders=[mae_vit_tiny:random]", "demos=2", "variations=1", "seed=1",
-                   "bc.epochs=2", "progress=false", f"data_root={data}", f"hydra.run.dir={run2}", cwd=ROOT)
+                   "bc.epochs=2", "bc.warmup_epochs=0", "progress=false", f"data_root={data}", f"hydra.run.dir={run2}", cwd=ROOT)
     assert out.returncode == 0, out.stderr[-3000:]
     after = {p: p.stat().st_mtime_ns for p in data.rglob("*") if p.is_file() and p in before}
     changed = [str(p) for p in before if after.get(p) != before[p] and not p.name.endswith(".lock")]
@@ -70,7 +70,7 @@ def test_compare_val_split_is_recorded_and_says_so(tiny_run, tmp_path):
     run = tmp_path / "val"
     # two simulator workers (eval_envs=2): variations 0-1, then 2 alone
     out = _compare("task=reach_block", "encoders=[mae_vit_tiny:random]", "demos=2", "split=val", "variations=3",
-                   "eval_envs=2", "seed=1", "bc.epochs=2", "progress=false", f"data_root={run_dir.parent / 'data'}",
+                   "eval_envs=2", "seed=1", "bc.epochs=2", "bc.warmup_epochs=0", "progress=false", f"data_root={run_dir.parent / 'data'}",
                    f"hydra.run.dir={run}", cwd=ROOT)
     assert out.returncode == 0, out.stderr[-3000:]
     res = json.loads((run / "results.json").read_text())
@@ -94,6 +94,79 @@ def test_cli_error_is_one_line(tmp_path):
     (kept / "results.json").write_text("{}")
     out = _compare("task=reach_blok", f"data_root={tmp_path}", f"hydra.run.dir={kept}", cwd=ROOT)
     assert out.returncode == 2 and (kept / "results.json").read_text() == "{}"  # a dir with work in it stays
+
+
+def _outputs(run_dir):
+    """Every file of a run dir but Hydra's own (``.hydra/``, the job's log): what a run wrote."""
+    return {str(p.relative_to(run_dir)): p.read_bytes() for p in sorted(run_dir.rglob("*"))
+            if p.is_file() and ".hydra" not in p.parts and p.suffix != ".log"}
+
+
+def test_a_run_dir_holds_one_config(tiny_run, tmp_path):
+    """A rerun with another config into a finished run dir is one error line, exit 2, nothing changed;
+    overwrite=true replaces it whole (the policy of the encoder it no longer has goes); recipes.deploy
+    refuses a policies/<alias> its results.json does not list."""
+    import shutil
+
+    from mvp_tr.deploy import find_policies
+
+    src, _ = tiny_run
+    run = tmp_path / "run"
+    shutil.copytree(src, run)
+    before = _outputs(run)
+    other = ["task=reach_block", "encoders=[mae_vit_tiny:random]", "demos=2", "variations=1", "seed=1", "bc.epochs=2",
+             "bc.warmup_epochs=0", "progress=false", f"data_root={src.parent / 'data'}", f"hydra.run.dir={run}"]
+    out = _compare(*other, cwd=ROOT)
+    assert out.returncode == 2, (out.stdout[-2000:], out.stderr[-2000:])
+    err = out.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {run} holds the outputs of another config (policies, "
+                                               "report.md, results.json, run.json, success.png; config_hash "), err
+    assert err[0].endswith("give another run dir (hydra.run.dir=...), or pass overwrite=true to replace its outputs "
+                           "whole")
+    assert _outputs(run) == before  # nothing changed, the stale-prone policies included
+
+    out = _compare(*other, "overwrite=true", cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads((run / "results.json").read_text())
+    assert list(res["encoders"]) == ["mae_vit_tiny:random"] and res["variations"] == 1
+    assert sorted(p.name for p in (run / "policies").iterdir()) == ["mae_vit_tiny:random"]  # scratch_convnet: gone
+    assert sorted(p.name for p in run.iterdir()) == [".hydra", "compare.log", "policies", "report.md", "results.json",
+                                                      "run.json", "success.png"]
+    assert "overwrite=true" in (run / ".hydra" / "overrides.yaml").read_text()  # this run's own Hydra record
+    assert json.loads((run / "run.json").read_text())["config_hash"] == res["config_hash"]
+
+    # a folder from before this check: the old config's policy left beside the new results
+    shutil.copytree(src / "policies" / "scratch_convnet", run / "policies" / "scratch_convnet")
+    assert [p.alias for p in find_policies(run)] == ["mae_vit_tiny:random"]
+    env = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
+    out = subprocess.run([sys.executable, "-m", "recipes.deploy", f"policy={run}", "alias=scratch_convnet",
+                          "robot=xarm7", f"hydra.run.dir={tmp_path / 'deploy'}"], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2, (out.stdout[-2000:], out.stderr[-2000:])
+    err = out.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {run / 'policies' / 'scratch_convnet'} is not a model of "
+                                               f"{run / 'results.json'} (it lists ['mae_vit_tiny:random'])"), err
+    with pytest.raises(UserError, match="is not a model of"):  # named by its file too
+        find_policies(run / "policies" / "scratch_convnet" / "policy.pt")
+
+
+@pytest.mark.parametrize("marker, whose", [
+    ({"config_hash": "0123456789abcdef"}, "config_hash 0123456789abcdef"),  # a run of another config that stopped
+    (None, "an unrecorded config: no run.json, no config_hash in results.json"),  # policies/ alone (an older run)
+])
+def test_partial_outputs_of_another_config_are_refused_before_any_work(tmp_path, marker, whose):
+    run = tmp_path / "run"
+    (run / "policies" / "old").mkdir(parents=True)
+    (run / "policies" / "old" / "policy.pt").write_bytes(b"")
+    if marker is not None:
+        (run / "run.json").write_text(json.dumps(marker))
+    args = dict(task="reach_block", encoders=["mae_vit_tiny:random"], demos=1, variations=1, seed=0, camera="wrist",
+                image_size=64, run_dir=run, data_root=str(tmp_path / "data"), progress=False, echo=lambda *_: None)
+    with pytest.raises(UserError, match=rf"^{run} holds the outputs of another config \(policies(, run.json)?; "
+                                        rf"{whose}; this run's: [0-9a-f]{{16}}\)\. A run folder holds one config"):
+        run_compare(**args)
+    assert not (tmp_path / "data").exists() and sorted(p.name for p in run.rglob("*")) == \
+        sorted(["policies", "old", "policy.pt"] + (["run.json"] if marker else []))
 
 
 def test_only_user_mistakes_become_one_line(capsys):
@@ -297,7 +370,7 @@ def test_controller_init_depends_on_the_seed_not_on_the_process_history(tiny_run
     for i, history in enumerate((0, 1)):
         torch.manual_seed(123 + history)  # what ran before differs (another contender, a file read ...)
         contender, _ = train_contender(choice, dataset, camera="wrist", controller={"hidden": [32]},
-                                       bc={"epochs": 1, "seed": 1}, bc_end_to_end={}, out_dir=tmp_path / str(i),
+                                       bc={"epochs": 1, "warmup_epochs": 0, "seed": 1}, bc_end_to_end={}, out_dir=tmp_path / str(i),
                                        cache_root=str(data / "features"), progress=False)
         states.append({k: v.clone() for k, v in contender.policy.state_dict().items()})
     assert states[0].keys() == states[1].keys()
@@ -330,7 +403,7 @@ def test_device_reaches_encoder_policy_and_rollout_with_cuda_patched_away(tiny_r
     data = tiny_run[0].parent / "data"
     res = run_compare(task="reach_block", encoders=["mae_vit_tiny:random"], demos=2, variations=1, seed=1,
                       camera="wrist", image_size=224, run_dir=tmp_path / "run", data_root=str(data), progress=False,
-                      bc={"epochs": 1}, device="cuda")
+                      bc={"epochs": 1, "warmup_epochs": 0}, device="cuda")
     assert seen == {"asked": "cuda", "encoder_device": torch.device("cpu")} and res["device"] == "cpu"
     assert casts == [True]
 

@@ -206,8 +206,8 @@ def test_actor_rebuilds_the_encoder_from_its_weights_file_and_refuses_a_missing_
     run = tmp_path / "run"
     save_policy(run / "policies" / "m" / "policy.pt", policy, encoder=ENCODER, weights_id=trained.weights_id,
                 task="reach_block", robot="xarm7", camera="wrist", image_size=64)
-    info = {"name": ENCODER, "weights": trained.weights_description, "weights_file": str(weights)}
-    (run / "results.json").write_text(json.dumps({"task": "reach_block", "encoders": {"m": info}}))
+    info = {"name": ENCODER, "weights": trained.weights_description, "weights_file": str(weights), "successes": [True]}
+    (run / "results.json").write_text(json.dumps({"task": "reach_block", "variations": 1, "encoders": {"m": info}}))
     (spec,) = find_policies(run)
     actor = load_actor(spec)
     image = torch.randint(0, 256, (3, 64, 64), dtype=torch.uint8)
@@ -222,6 +222,25 @@ def test_actor_rebuilds_the_encoder_from_its_weights_file_and_refuses_a_missing_
     with pytest.raises(UserError, match=rf"the encoder weights of policy m .* \({ENCODER}, sha256 "
                                         rf"{trained.weights_id[:12]}…\) are not on this machine \(looked at {weights}"):
         load_actor(find_policies(run)[0])
+
+
+def test_policies_come_from_a_checked_results_json_and_only_its_models(run, tmp_path):
+    import shutil
+
+    from mvp_tr.deploy import find_policies
+
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    shutil.copytree(run / "policies" / "a", copy / "policies" / "stale")  # not a model of its results.json
+    assert [p.alias for p in find_policies(copy)] == ["a", "b"]
+    with pytest.raises(UserError, match=rf"^{copy / 'policies' / 'stale'} is not a model of {copy / 'results.json'} "
+                                        r"\(it lists \['a', 'b'\]\)"):
+        find_policies(copy, aliases=["stale"])
+    doc = json.loads((copy / "results.json").read_text())
+    doc["encoders"]["b"]["successes"] = "no"
+    (copy / "results.json").write_text(json.dumps(doc))
+    with pytest.raises(UserError, match=rf"^{copy / 'results.json'}: encoder 'b', field 'successes': must be a list"):
+        find_policies(copy, aliases=["a"])
 
 
 def _script(answers, prompts):
@@ -302,3 +321,17 @@ def test_terminal_keys_answer_the_stop_key_first_and_nothing_without_a_terminal(
         assert poll() == "y"
         assert poll() is None
     os.close(master)
+
+
+def test_evaluate_at_the_end_of_input_is_one_error_line_and_keeps_the_trials(run, tmp_path):
+    """``mode=evaluate`` with the operator's input closed (a pipe, Ctrl-D) used to end in an EOFError traceback."""
+    out = subprocess.run([sys.executable, "-m", "recipes.deploy", f"policy={run}", "robot=xarm7", "mode=evaluate",
+                          "dry_run=true", "variations=1", "max_steps=2", "threads=1", "+env.camera_warmup_s=0",
+                          f"hydra.run.dir={tmp_path / 'ev'}"], cwd=ROOT, input="\ny\n", capture_output=True, text=True,
+                         timeout=300, env={**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"})
+    assert out.returncode == 2, out.stderr[-3000:]
+    errors = [ln for ln in out.stderr.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "Traceback" not in out.stderr, out.stderr[-3000:]
+    assert "input ended (end of file)" in errors[0] and "1 of 2 trials are kept" in errors[0] and "to resume" in errors[0]
+    saved = json.loads((tmp_path / "ev" / "trials.json").read_text())
+    assert [(t["model"], t["success"]) for t in saved["trials"]] == [("a", True)]

@@ -63,6 +63,24 @@ def test_sample_complexity_cells_nested_demos_resume_and_report(tmp_path):  # 4 
     assert log == [f"[compare] {cell} already holds the results of this config: not recomputed"]
 
 
+def test_a_study_refuses_cells_of_another_config_before_any_work_unless_overwrite(tmp_path):  # 1 tiny cell
+    c = _cfg("demos=[1]", "seeds=[0]", f"data_root={tmp_path / 'data'}")
+    assert c["overwrite"] is False  # the compare config's key, the base of every study
+    cell = tmp_path / "run" / "cells" / "demos001-seed0"
+    (cell / "policies" / "mae_sim").mkdir(parents=True)  # a run of another config (encoders) that stopped
+    (cell / "run.json").write_text(json.dumps({"config_hash": "0123456789abcdef"}))
+    study = dict(demos=c["demos"], seeds=c["seeds"], title="t", echo=lambda *_: None)
+    with pytest.raises(UserError, match=rf"^1 cell\(s\) of {tmp_path / 'run' / 'cells'} hold another config's outputs, "
+                                        rf"e.g. {cell} holds the outputs of another config \(policies, run.json; "
+                                        r"config_hash 0123456789abcdef; .*pass overwrite=true to replace those cells"):
+        run_study("sample_complexity", c, tmp_path / "run", **study)
+    assert not (tmp_path / "data").exists()  # before any work
+    run_study("sample_complexity", {**c, "overwrite": True}, tmp_path / "run", **study)
+    assert sorted(p.name for p in (cell / "policies").iterdir()) == ["scratch_convnet"]  # the other config's: gone
+    assert json.loads((cell / "run.json").read_text())["config_hash"] == \
+        json.loads((cell / "results.json").read_text())["config_hash"]
+
+
 @pytest.mark.parametrize("override,message", [
     ("demos=[40,20]", "strictly increasing"),
     ("demos=[]", "non-empty list of positive integers"),

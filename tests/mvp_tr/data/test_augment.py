@@ -81,7 +81,7 @@ def test_each_sample_draws_one_of_the_cached_copies_and_joint_noise_moves_the_st
 def test_pixel_augmentation_on_fixed_features_needs_the_copies():
     policy = make_policy(ControllerConfig(feature_dim=6))
     with pytest.raises(ValueError, match="augment.copies=4 cached copies"):
-        train_bc(policy, _data(), BCConfig(epochs=1), progress=False, augment=AugmentConfig(shift=2))
+        train_bc(policy, _data(), BCConfig(epochs=1, warmup_epochs=0), progress=False, augment=AugmentConfig(shift=2))
 
 
 def test_end_to_end_frames_are_augmented_per_batch():

@@ -234,7 +234,9 @@ def test_a_truncated_video_rejects_its_episodes_only(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="mvp_tr.data.lerobot"):
         summary = import_lerobot(lr, tmp_path / "back", progress=False)
     assert summary.imported == 2 and summary.rejected[0][0] == "episode 1" and "file-001.mp4" in summary.rejected[0][1]
-    assert any("file-001.mp4" in r.message for r in caplog.records)
+    (warning,) = [r.message for r in caplog.records]            # the reason once, counted, at the end
+    assert "rejected 1 of 3 episodes: 1 × " in warning and "file-001.mp4 cannot be decoded" in warning
+    assert warning.endswith("(episode 1)") and warning.count("file-001.mp4") == 1
 
 
 @pytest.mark.parametrize("edit, message", [
@@ -246,11 +248,91 @@ def test_a_truncated_video_rejects_its_episodes_only(tmp_path, caplog):
 ])
 def test_another_schema_is_one_error_naming_what_differs(tmp_path, edit, message):
     write_v3(tmp_path / "v3", lengths=(3,), tasks=("push",))
-    info = json.loads((tmp_path / "v3/meta/info.json").read_text())
-    edit(info)
-    (tmp_path / "v3/meta/info.json").write_text(json.dumps(info))
+    edit_info(tmp_path / "v3", edit)
     with pytest.raises(UserError, match=message):
         import_lerobot(tmp_path / "v3", tmp_path / "ours", progress=False)
+    assert not (tmp_path / "ours").exists()
+
+
+# ----------------------------------------------------------------------------- a source unlike its metadata
+DATA, VIDEO = "data/chunk-000/file-000.parquet", "videos/observation.images.front/chunk-000/file-000.mp4"
+
+
+def edit_info(root: Path, edit) -> None:
+    info = json.loads((root / "meta/info.json").read_text())
+    edit(info)
+    (root / "meta/info.json").write_text(json.dumps(info))
+
+
+def edit_state(root: Path, edit) -> None:
+    """Rewrite the observation.state column of the data file: ``edit`` maps its rows (lists) to a pyarrow array."""
+    table = pq.read_table(root / DATA)
+    rows = table.column("observation.state").to_pylist()
+    pq.write_table(table.set_column(table.schema.get_field_index("observation.state"), "observation.state",
+                                    edit(rows)), root / DATA)
+
+
+def damage(root: Path, kind: str) -> None:
+    """Break a dataset from :func:`write_v3` (3 episodes of one task, state of 6, one data file, one mp4) as named."""
+    if kind == "state_shape":                                  # the data holds 6 values a frame
+        edit_info(root, lambda i: i["features"]["observation.state"].update(shape=[7]))
+    elif kind == "state_dtype":
+        edit_info(root, lambda i: i["features"]["observation.state"].update(dtype="float64"))
+    elif kind == "extra_feature":
+        edit_info(root, lambda i: i["features"].update({"observation.velocity": i["features"]["action"]}))
+    elif kind in ("no_video", "no_data"):
+        (root / (VIDEO if kind == "no_video" else DATA)).unlink()
+    elif kind == "empty_video":
+        (root / VIDEO).write_bytes(b"")
+    elif kind in ("cut_video", "cut_data"):
+        path = root / (VIDEO if kind == "cut_video" else DATA)
+        path.write_bytes(path.read_bytes()[:200])                # past the file header; no frame survives
+    elif kind == "ragged_state":                               # a variable-length list, one frame short of a value
+        edit_state(root, lambda rows: pa.array([rows[0][:-1], *rows[1:]], pa.list_(pa.float32())))
+    elif kind == "nan_state":                                   # readable; our writer refuses every episode
+        edit_state(root, lambda rows: pa.array([[float("nan")] * 6] * len(rows), pa.list_(pa.float32(), 6)))
+    else:
+        raise AssertionError(kind)
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("state_shape", "file-000.parquet: observation.state has 6 values per frame, meta/info.json says 7 (shape [7])"),
+    ("state_dtype", "file-000.parquet: observation.state holds float values, meta/info.json says float64"),
+    ("extra_feature", "file-000.parquet has no column 'observation.velocity', which meta/info.json lists"),
+    ("no_video", "file-000.mp4 is missing (meta/episodes lists it for episode 0, episode 1, episode 2)"),
+    ("empty_video", "file-000.mp4 is empty (meta/episodes lists it"),
+    ("no_data", "file-000.parquet is missing (meta/episodes lists it for episode 0, episode 1, episode 2)"),
+    ("cut_data", "file-000.parquet is not a readable parquet file"),
+    ("ragged_state", "file-000.parquet: observation.state has 5..6 values per frame, meta/info.json says 6"),
+])
+def test_a_source_unlike_its_metadata_is_one_error_before_anything_is_written(tmp_path, kind, message):
+    write_v3(tmp_path / "v3", tasks=("push",) * 3)
+    damage(tmp_path / "v3", kind)
+    with pytest.raises(UserError) as info:
+        import_lerobot(tmp_path / "v3", tmp_path / "ours", progress=False)
+    assert message in str(info.value) and str(tmp_path / "v3") in str(info.value)
+    assert not (tmp_path / "ours").exists()
+
+
+def test_a_variable_length_state_of_the_stated_width_imports(tmp_path):
+    truth = write_v3(tmp_path / "v3", tasks=("push",) * 3)
+    edit_state(tmp_path / "v3", lambda rows: pa.array(rows, pa.list_(pa.float32())))
+    assert import_lerobot(tmp_path / "v3", tmp_path / "ours", progress=False).imported == 3
+    assert torch.equal(EpisodeDataset(tmp_path / "ours").episode(2)[K.STATE], torch.from_numpy(truth[2][1][:-1]))
+
+
+@pytest.mark.parametrize("kind, reason", [
+    ("cut_video", "file-000.mp4 holds no video stream (a file cut inside its header)"),
+    ("nan_state", "NaN/inf in 'observation/state' at step"),   # refused by our writer: the folder it made goes too
+])
+def test_an_import_that_rejects_every_episode_is_one_error_counting_them_and_leaves_no_folder(tmp_path, kind, reason):
+    write_v3(tmp_path / "v3", tasks=("push",) * 3)
+    damage(tmp_path / "v3", kind)
+    with pytest.raises(UserError) as info:
+        import_lerobot(tmp_path / "v3", tmp_path / "ours", progress=False)
+    message = str(info.value)
+    assert message.startswith(f"imported nothing from {tmp_path / 'v3'}: rejected 3 of 3 episodes: 3 × ")
+    assert reason in message and message.count(reason) == 1 and message.endswith("(episode 0, episode 1, episode 2)")
     assert not (tmp_path / "ours").exists()
 
 

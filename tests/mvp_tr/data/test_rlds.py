@@ -203,7 +203,9 @@ def test_bad_episodes_are_rejected_with_file_and_reason_and_the_rest_imports(tmp
     assert "outside [0, 1]" in reasons[f"{shard.name} record 4 (episode 4)"]
     assert "unreadable record (KeyError" in reasons[f"{shard.name} record 5 (episode 5)"]
     assert reasons[f"{shard.name} record 6 (episode 6)"] == "data CRC mismatch"
-    assert sum(shard.name in r.message and str(root) in r.message for r in caplog.records) == 6
+    (warning,) = [r.message for r in caplog.records]            # one line at the end: each reason once, counted
+    assert warning.startswith(f"{root}: rejected 6 of 7 episodes: 1 × ")
+    assert all(warning.count(why) == 1 for why in reasons.values()) and warning.count(shard.name) == 6
 
 
 def test_a_truncated_shard_keeps_its_complete_records(tmp_path, caplog):
@@ -214,6 +216,63 @@ def test_a_truncated_shard_keeps_its_complete_records(tmp_path, caplog):
         summary = import_rlds(root, tmp_path / "out", image_size=32, progress=False)
     assert summary.imported == 2 and [w for w, _ in summary.rejected] == [f"{shard.name} record 1 (episode 1)"]
     assert "truncated" in summary.rejected[0][1] and any("truncated" in r.message for r in caplog.records)
+
+
+def record_offsets(shard: Path) -> list[int]:
+    """Where each record of a shard starts (its 8-byte length, 4-byte length CRC, payload, 4-byte payload CRC)."""
+    data, out, at = shard.read_bytes(), [], 0
+    while at < len(data):
+        out.append(at)
+        at += 16 + int.from_bytes(data[at:at + 8], "little")
+    return out
+
+
+@pytest.mark.parametrize("flip", [8, 5])    # a byte of the length CRC; the length's high byte (it would claim ~1 PB)
+def test_broken_framing_mid_shard_counts_every_record_it_drops(tmp_path, caplog, flip):
+    root = write_rlds(tmp_path / "src", [[episode(4, seed=i) for i in range(5)], [episode(4, seed=5)]])
+    shard = next(root.glob("*00000-of-00002"))
+    data, at = bytearray(shard.read_bytes()), record_offsets(shard)[2]
+    data[at + flip] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    with caplog.at_level(logging.WARNING, logger="mvp_tr.data.rlds"):
+        summary = import_rlds(root, tmp_path / "out", image_size=32, progress=False)
+    why = f"the rest of {shard.name} is unreadable (length CRC mismatch at byte {at}, {len(data) - at} bytes unread)"
+    assert summary.imported == 3 and summary.rejected == [(f"{shard.name} record {i} (episode {i})", why)
+                                                          for i in (2, 3, 4)]
+    (warning,) = [r.message for r in caplog.records]
+    assert f"rejected 3 of 6 episodes: 3 × {why} ({shard.name} record 2" in warning and warning.count(why) == 1
+
+
+@pytest.mark.parametrize("stated, cut, imported, why", [
+    (3, False, 2, "{shard} ends after 2 records; dataset_info.json lists 3"),
+    (1, False, 1, "a record past the 1 that dataset_info.json lists for {shard}"),
+    (1, True, 1, "the rest of {shard} is unreadable (truncated: the record claims"),
+])
+def test_a_shard_that_disagrees_with_its_metadata_counts_the_difference(tmp_path, stated, cut, imported, why):
+    root = write_rlds(tmp_path / "src", [[episode(4, seed=0), episode(4, seed=1)]])
+    shard = next(root.glob("*.tfrecord-*"))
+    info = json.loads((root / "dataset_info.json").read_text())
+    info["splits"][0]["shardLengths"] = [str(stated)]
+    (root / "dataset_info.json").write_text(json.dumps(info))
+    if cut:                                                # past the metadata's count: how many were lost is unknown
+        shard.write_bytes(shard.read_bytes()[:-300])
+    summary = import_rlds(root, tmp_path / "out", image_size=32, progress=False)
+    assert summary.imported == imported and [w for w, _ in summary.rejected] == [
+        f"{shard.name} record {imported} (episode {imported})"]                  # the one record lost or extra
+    assert summary.rejected[0][1].startswith(why.format(shard=shard.name))
+    assert cut == summary.rejected[0][1].endswith("how many records it held is unknown")
+
+
+@pytest.mark.parametrize("tasks, message", [
+    (None, r"imported nothing from .*: rejected 2 of 2 episodes: 2 × NaN/inf in 'observation/state' at step"),
+    (["open_the_door"], r"none of its episodes has the tasks \['open_the_door'\] \(it holds \['pick_up_the_yellow"),
+])
+def test_an_import_that_leaves_its_output_empty_is_an_error_and_no_folder(tmp_path, tasks, message):
+    eps = [_corrupt(episode(4, seed=i), "nan") for i in range(2)] if tasks is None else [episode(4)]
+    root = write_rlds(tmp_path / "src", [eps])             # NaN: readable records that our writer refuses
+    with pytest.raises(UserError, match=message):
+        import_rlds(root, tmp_path / "out", image_size=32, tasks=tasks, progress=False)
+    assert not (tmp_path / "out").exists()                 # the writer's task folder is removed with it
 
 
 def test_an_interrupted_import_continues_where_it_stopped(release, tmp_path, monkeypatch):
@@ -244,12 +303,16 @@ def test_an_interrupted_import_continues_where_it_stopped(release, tmp_path, mon
     ("no_features", "features.json is missing"),
     ("other_name", "holds the TFDS dataset 'berkeley_rpt_converted_externally_to_rlds'"),
     ("other_features", "steps/observation/hand_image: expected"),
-    ("no_shards", "holds none of the 1 train shards"),
+    ("no_shards", r"-train.tfrecord-00000-of-00001 is missing \(dataset_info.json lists it as train shard 1 of 1,"),
+    ("empty_shard", r"-train.tfrecord-00001-of-00002 is empty \(dataset_info.json lists it as train shard 2 of 2,"),
 ])
 def test_a_folder_that_is_not_this_dataset_is_one_error_before_writing(tmp_path, change, message):
     src = tmp_path / "src"
     if change == "other_name":
         write_rlds(src, [[episode(3)]], name="berkeley_rpt_converted_externally_to_rlds")
+    elif change == "empty_shard":
+        write_rlds(src, [[episode(3)], [episode(3)]])
+        next(src.glob("*.tfrecord-00001-*")).write_bytes(b"")
     else:
         wrong = {"hand_image": {"image": {"shape": {"dimensions": ["256", "256", "3"]}, "dtype": "uint8"}}}
         write_rlds(src, [[episode(3)]], features=features_json(**wrong) if change == "other_features" else None)

@@ -154,19 +154,19 @@ def test_pretrain_gives_back_threads_determinism_and_rng(tmp_path, monkeypatch, 
 
 
 SLOW_SAVE = textwrap.dedent("""
-    import sys, time, torch
+    import os, sys, time
     from pathlib import Path
+    import mvp_tr.core.checkpoint as ck
     from mvp_tr.mae.checkpoints import CheckpointManager
     from mvp_tr.core.checkpoint import safe_load
     run = Path(sys.argv[1])
     m = CheckpointManager(run / "checkpoints", keep=3)
     state = safe_load(m.latest())
-    real = torch.save
-    def slow(obj, f, *a, **k):
-        f.write(b"PK-partial-checkpoint-bytes" * 100); f.flush()
+    def slow(fd, data, **kw):  # the serialized checkpoint, killed half written to its temporary file
+        os.write(fd, bytes(data[:len(data) // 2]))
         (run / "writing").write_text("now")
         time.sleep(120)
-    torch.save = slow
+    ck.write_reserved = slow
     state["step"] = 99
     m.save(state, 99)
 """)

@@ -18,16 +18,20 @@ FAST = {"control_dt": 0.05, "image_size": 32, "camera_warmup_s": 0.0, "camera_fp
 
 @pytest.fixture
 def xarm_core():
-    """``make(api=None, rs=None, fps=250, task="reach_block", **config) -> XArmReal`` on the fakes (closed after)."""
+    """``make(api=None, rs=None, fps=250, task="reach_block", estop_api="second", **config) -> XArmReal`` on the fakes
+    (closed after); ``estop_api="second"``: a :class:`FakeXArmAPI`'s second connection (as the env opens one on a real
+    arm), ``None``: the e-stop goes through ``api``."""
     made = []
 
     def make(api=None, *, rs=None, fps: int = 250, task: str | None = "reach_block", camera_timeout_s: float = 1.0,
-             reconnect_attempts: int = 3, **config):
+             reconnect_attempts: int = 3, estop_api="second", **config):
         api = FakeXArmAPI(is_radian=True) if api is None else api
+        if isinstance(estop_api, str):
+            estop_api = api.second_connection() if isinstance(api, FakeXArmAPI) else None
         camera = RealSenseCamera(rs=FakeRealSense() if rs is None else rs, fps=fps, warmup_s=0.0,
                                  timeout_s=camera_timeout_s, reconnect_attempts=reconnect_attempts, reconnect_wait_s=0.01)
         made.append(camera)
-        core = XArmReal(XArmConfig(**{**FAST, **config}), task, api=api, camera=camera)
+        core = XArmReal(XArmConfig(**{**FAST, **config}), task, api=api, camera=camera, estop_api=estop_api)
         made.append(core)
         return core
 

@@ -51,6 +51,19 @@ def test_every_sdk_member_of_the_fake_is_on_xarm_api_with_the_same_arguments():
     assert ours == [p.name for p in real_init.parameters.values() if p.kind in _POSITIONAL]
 
 
+def test_the_second_connection_has_the_sdks_surface():
+    other = FakeXArmAPI(do_not_open=True).second_connection()
+    names = [n for n in dir(other) if not n.startswith("_")]
+    assert {"emergency_stop", "connected", "state", "disconnect"} <= set(names)
+    for name in names:
+        real, ours = inspect.getattr_static(XArmAPI, name), inspect.getattr_static(type(other), name)
+        assert isinstance(ours, property) == isinstance(real, property), name
+        if not isinstance(ours, property):
+            real_pos = [p.name for p in inspect.signature(real).parameters.values() if p.kind in _POSITIONAL]
+            our_pos = [p.name for p in inspect.signature(ours).parameters.values() if p.kind in _POSITIONAL]
+            assert our_pos == real_pos[:len(our_pos)] and len(real_pos) == len(our_pos), (name, our_pos, real_pos)
+
+
 class _Spy:
     """Records every attribute the env reads on the API it was given."""
 
@@ -120,10 +133,10 @@ def test_dynamics_follow_the_target_at_a_bounded_speed():
     t0 = time.monotonic()
     api.set_servo_angle_j(list(target))
     time.sleep(0.05)
-    partway = np.array(api.get_servo_angle(is_radian=True)[1])
+    partway = np.array(api.get_servo_angle(is_radian=True, is_real=True)[1])
     assert 0.0 < partway[0] - HOME[0] <= math.pi * (time.monotonic() - t0) + 1e-6  # the servo mode's 180 deg/s
     time.sleep(0.4)
-    assert np.allclose(api.get_servo_angle(is_radian=True)[1], target, atol=1e-3)
+    assert np.allclose(api.get_servo_angle(is_radian=True, is_real=True)[1], target, atol=1e-3)
     code, pose = api.get_position(is_radian=True)
     assert code == 0 and np.allclose(pose[:3], ArmKinematics().tcp_mm(api.joints), atol=1e-3)
 
@@ -173,18 +186,24 @@ def test_reduced_boundary_raises_controller_error_35():
     assert api.set_servo_angle_j(list(low)) == 1 and api.error_code == 35
 
 
-def test_a_stalled_call_blocks_only_its_own_thread():
+def test_a_stalled_call_holds_its_connection_as_the_sdks_one_lock_but_not_a_second_connection():
     api = FakeXArmAPI(is_radian=True)
-    api.stall_next(0.3, "get_servo_angle")
-    t = threading.Thread(target=api.get_servo_angle)
-    t.start()
-    time.sleep(0.02)
-    t0 = time.monotonic()
-    api.emergency_stop()
-    assert time.monotonic() - t0 < 0.05
-    t.join()
-    stalled = [c for c in api.calls if c.name == "get_servo_angle"][0]
-    assert stalled.t < t0
+    other = api.second_connection()
+    for stop, waits in ((api.emergency_stop, True), (other.emergency_stop, False)):
+        api.stall_next(0.3, "get_servo_angle")
+        t = threading.Thread(target=api.get_servo_angle)
+        t.start()
+        time.sleep(0.02)
+        t0 = time.monotonic()
+        stop()
+        took = time.monotonic() - t0
+        t.join()
+        assert (took > 0.2) if waits else (took < 0.05), (waits, took)
+        assert api.state == 4
+        stalled = [c for c in api.calls if c.name == "get_servo_angle"][-1]
+        assert stalled.t < t0
+    api.drop_connection()
+    assert not other.connected
 
 
 def test_move_by_hand_needs_manual_mode():
