@@ -177,7 +177,7 @@ class AllegroReal(Variations):
         Raises:
             HandFault: the hand still reports its fault; RuntimeError: home not reached in time.
         """
-        if self.driver.fault == "estop":  # latched, as the xArm's: only an explicit enable() clears it
+        if self.driver.estopped:  # latched, as the xArm's, whatever tripped before it: only enable() clears it
             raise HandFault("estop", "the e-stop is latched: check the hand, then call enable() before reset()")
         if self.driver.fault is not None:
             self.driver.reset()
@@ -279,7 +279,7 @@ class AllegroReal(Variations):
 
     def enable(self) -> None:
         """The explicit re-enable after :meth:`estop` (the hand must answer healthy); then :meth:`reset`."""
-        self.driver.reset()
+        self.driver.enable()
 
     def _apply(self, action) -> None:
         before = dict(self.safety.counts)

@@ -37,6 +37,7 @@ __all__ = ["AllegroCAN", "HandFault", "HandInfo", "INSTALL"]
 
 log = logging.getLogger(__name__)
 INSTALL = "pip install -e '.[real]' -c constraints.txt"
+_STOP_ATTEMPTS = 3   # zero-torque sends on a trip before the servo-off
 
 
 class AllegroCAN:
@@ -59,9 +60,14 @@ class AllegroCAN:
         limits: the :class:`tasks.safety.JointSafetyLayer` whose bounds clip every target
             (default :func:`allegro_limits`).
         open_timeout_s: how long :meth:`open` waits for the hand's first answers.
+        send_timeout_ms: how long one frame may wait for room in the transmit queue; past it the send
+            fails and the hand trips ``can_error`` (a full queue never blocks the loop; raise the
+            interface's queue with ``ip link set can0 txqueuelen 1000``).
 
     Attributes:
         fault: ``None`` or the kind of the trip (:data:`FAULTS`); ``fault_message`` says why.
+        estopped: the e-stop latch, apart from the other faults: set by :meth:`stop` with ``"estop"``
+            whatever else tripped before, cleared only by :meth:`enable`.
         info: the latest :class:`HandInfo`; ``serial`` the hand's serial characters.
         pwm_limit: float ``[16]``; ``last_pwm`` int16 ``[16]`` last sent; ``cycles``, ``bad_frames`` counts.
 
@@ -77,12 +83,14 @@ class AllegroCAN:
     def __init__(self, channel="can0", interface: str = "socketcan", *, bus=None, kp=None, kd=None,
                  period_ms: float = 3.0, poll: bool = False, timeout_ms: float = 50.0, info_period_s: float = 0.1,
                  info_timeout_s: float = 0.5, max_speed: float = 0.5, limits: JointSafetyLayer | None = None,
-                 open_timeout_s: float = 1.0):
+                 open_timeout_s: float = 1.0, send_timeout_ms: float = 10.0):
         if not 1.0 <= period_ms <= 100.0:
             raise UserError(f"period_ms={period_ms} must be in [1, 100]; the vendor uses 3")
         if timeout_ms < 3 * period_ms or info_timeout_s < 2 * info_period_s:
             raise UserError(f"timeout_ms={timeout_ms} must be >= 3 periods and info_timeout_s={info_timeout_s} >= "
                             "2 info periods; e.g. timeout_ms=50, info_timeout_s=0.5")
+        if not 0.0 < send_timeout_ms <= 1000.0:
+            raise UserError(f"send_timeout_ms={send_timeout_ms} must be in (0, 1000]; e.g. 10")
         if not 0.0 < max_speed <= 5.0:
             raise UserError(f"max_speed={max_speed} rad/s must be in (0, 5]; e.g. 0.5")
         self.channel, self.interface, self.poll = channel, interface, bool(poll)
@@ -92,8 +100,10 @@ class AllegroCAN:
         self.max_speed = float(max_speed)
         self.limits = limits or allegro_limits()
         self._bus, self._own_bus = bus, bus is None
+        self.send_timeout_s = send_timeout_ms / 1000.0
         self.fault: str | None = None
         self.fault_message = ""
+        self.estopped = False
         self.info: HandInfo | None = None
         self.serial: str | None = None
         self.pwm_limit, self.tau_to_pwm = pwm_limits(4), supply(4)[0]
@@ -244,16 +254,36 @@ class AllegroCAN:
         return self.set_target(self.joints())
 
     def stop(self, kind: str = "estop", message: str = "stop requested") -> None:
-        """Trip now: zero torque, commands refused until :meth:`reset`."""
-        self._trip(kind, message)
+        """Trip now: zero torque, commands refused until :meth:`reset` (``"estop"``: until :meth:`enable`).
+
+        An e-stop is never swallowed by an earlier trip: it latches :attr:`estopped` and sends the zero
+        torque and the servo-off again."""
+        if kind == "estop":
+            with self._lock:
+                self.estopped = True
+        self._trip(kind, message, again=kind == "estop")
+
+    def enable(self, timeout_s: float = 1.0) -> None:
+        """The operator's re-enable: clear the e-stop latch and any trip once the hand answers healthy.
+
+        Raises:
+            HandFault: the hand is still silent or still reports a fault (the latch and the trip stay).
+        """
+        self._clear(timeout_s, enable=True)
 
     def reset(self, timeout_s: float = 1.0) -> None:
         """Clear a trip once the hand answers again with no fault bit; the target becomes the measured pose.
 
         Raises:
-            HandFault: the hand is still silent or still reports the fault (the trip stays).
+            HandFault: the e-stop is latched (only :meth:`enable` clears it), or the hand is still silent
+                or still reports the fault (the trip stays).
         """
-        if self.fault is None:
+        self._clear(timeout_s, enable=False)
+
+    def _clear(self, timeout_s: float, *, enable: bool) -> None:
+        if self.estopped and not enable:
+            raise HandFault("estop", "the e-stop is latched: check the hand, then enable() it")
+        if self.fault is None and not self.estopped:
             return
         with self._lock:
             n, n_info = self.cycles, self._n_info
@@ -264,10 +294,12 @@ class AllegroCAN:
             if not fresh or info is None or info.over_temperature or info.comm_fault:
                 why = "no fresh answer" if not fresh else f"status 0x{info.status:02x}, {info.temperature_c} C"
                 raise HandFault(self.fault, f"cannot reset the Allegro hand: {why}")
-            log.warning("Allegro hand: clearing the %s trip (%s)", self.fault, self.fault_message)
-            self.fault, self.fault_message = None, ""
+            log.warning("Allegro hand: clearing the %s trip (%s)%s", self.fault, self.fault_message,
+                        " and the e-stop latch" if self.estopped else "")
+            self.fault, self.fault_message, self.estopped = None, "", False
             self._goal, self._setpoint, self._mode = self._q.copy(), self._q.copy(), "position"
             self._t_report = time.monotonic()
+        self._send(SYSTEM_ON)   # the trip's servo-off undone: the PD loop holds the measured pose
 
     # ---- the loop --------------------------------------------------------------------------------
     def _run(self) -> None:
@@ -353,19 +385,34 @@ class AllegroCAN:
         elif self.fault is None and now - self._t_info > self.info_timeout_s:
             self._trip("comm_timeout", f"no hand-info answer for {now - self._t_info:.2f} s")
 
-    def _trip(self, kind: str, message: str) -> None:
+    def _trip(self, kind: str, message: str, *, again: bool = False) -> None:
+        """Stop the hand: zero torque (retried), then the vendor's servo-off. A second trip only logs,
+        unless ``again`` (an e-stop), which sends the stop once more."""
         with self._lock:
-            if self.fault is not None:
+            first = self.fault is None
+            if not first and not again:
                 return
-            self.fault, self.fault_message, self._mode = kind, message, "off"
+            if first:
+                self.fault, self.fault_message = kind, message
+            self._mode = "off"
             self._lock.notify_all()
-        log.error("Allegro hand stopped (%s): %s; zero torque until reset()", kind, message)
+        log.error("Allegro hand stopped (%s): %s; zero torque until %s", kind, message,
+                  "enable()" if self.estopped else "reset()")
+        for attempt in range(_STOP_ATTEMPTS):
+            try:
+                self._write(np.zeros(16, dtype=np.int16))
+                break
+            except Exception as e:  # noqa: BLE001 - a full queue or a failed bus: try again, then servo off
+                log.error("Allegro hand: zero torque not sent (try %d of %d): %s", attempt + 1, _STOP_ATTEMPTS, e)
         try:
-            self._write(np.zeros(16, dtype=np.int16))
-        except Exception as e:  # noqa: BLE001 - the bus itself failed: nothing can be sent
-            log.error("Allegro hand: could not send zero torque: %s", e)
+            self._send(SYSTEM_OFF)
+        except Exception as e:  # noqa: BLE001 - the bus itself failed: nothing more can be sent
+            log.error("Allegro hand: could not send the servo-off: %s", e)
 
     def _check(self) -> None:
+        if self.estopped:
+            raise HandFault("estop", f"the e-stop is latched ({self.fault_message}); the hand refuses commands "
+                                     "until enable()")
         if self.fault is not None:
             raise HandFault(self.fault, f"{self.fault_message}; the hand refuses commands until reset()")
 
@@ -380,7 +427,7 @@ class AllegroCAN:
         msg = can.Message(arbitration_id=frame_id(command), is_extended_id=False, is_remote_frame=rtr,
                           dlc=0 if rtr else len(data), data=None if rtr else data)
         with self._send_lock:
-            self._bus.send(msg)
+            self._bus.send(msg, timeout=self.send_timeout_s)   # a full transmit queue raises, never blocks
 
 
 def _gains(value, default: np.ndarray, name: str) -> np.ndarray:

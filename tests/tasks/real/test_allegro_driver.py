@@ -203,7 +203,9 @@ def test_garbage_frames_are_ignored_and_counted(hand, driver):
 def test_estop_and_a_can_error_trip(hand, driver):
     driver.stop()
     assert driver.fault == "estop" and _wait(lambda: not hand.pwm.any())
-    driver.reset()
+    with pytest.raises(HandFault, match="latched"):
+        driver.reset()   # the e-stop waits for the operator's enable()
+    driver.enable()
     driver._bus.shutdown()  # the interface goes away under the driver
     assert _wait(lambda: driver.fault == "can_error", 1.0)
 
