@@ -1,8 +1,10 @@
 """``imagenet`` family: supervised ImageNet encoders (the paper's supervised baselines).
 
-* ``sup_vit_base.in21k``: timm ``vit_base_patch16_224.augreg_in21k`` (alias ``imagenet``, the
-  paper's ViT-B comparison); feature = CLS after the final LayerNorm; timm's eval preprocessing
-  (bicubic shortest side 248, centre crop 224, mean/std 0.5).
+* ``sup_vit_base.in1k``: timm ``vit_base_patch16_224.augreg_in1k`` (alias ``imagenet``, the
+  paper's supervised ImageNet ViT-B comparison: labels of ImageNet-1k only); feature = CLS after the
+  final LayerNorm; timm's eval preprocessing (bicubic shortest side 248, centre crop 224, mean/std 0.5).
+* ``sup_vit_base.in21k``: timm ``vit_base_patch16_224.augreg_in21k`` (alias ``imagenet21k``): the
+  same architecture and preprocessing supervised on ImageNet-21k's 14M images, beyond the paper.
 * ``sup_resnet50.tv_in1k``: timm ``resnet50.tv_in1k`` (torchvision's weights), global-pool 2048-d.
 * ``sup_vit_small.mvp_in``: MVP's supervised ImageNet ViT-S — MVP's **12-head** architecture and
   MVP's preprocessing (bilinear resize to 224, ImageNet mean/std).
@@ -68,8 +70,15 @@ def timm_entry(timm_tag: str, **kw) -> dict:
 
 
 _vit_dims = {m: 768 for m in FEATURES}
+register_encoder(  # first, so the untagged sup_vit_base is the paper's ImageNet-1k model
+    "sup_vit_base.in1k", aliases=("imagenet",), build=build_timm, load=load_timm, family="imagenet", arch="vit_base",
+    embed_dim=768, feature_dims=_vit_dims, allow_unexpected=("head.",),
+    source="supervised ImageNet-1k ViT-B/16 (timm augreg, Steiner et al. 2021)",
+    **timm_entry("vit_base_patch16_224.augreg_in1k", **timm_preprocessing("vit_base_patch16_224.augreg_in1k"),
+                 params={"timm_name": "vit_base_patch16_224.augreg_in1k", "embed_dim": 768, "depth": 12,
+                         "num_heads": 12, "patch_size": 16, "img_size": 224}))
 register_encoder(
-    "sup_vit_base.in21k", aliases=("imagenet",), build=build_timm, load=load_timm, family="imagenet", arch="vit_base",
+    "sup_vit_base.in21k", aliases=("imagenet21k",), paper=False, build=build_timm, load=load_timm, family="imagenet", arch="vit_base",
     embed_dim=768, feature_dims=_vit_dims, allow_unexpected=("head.",),
     source="supervised ImageNet-21k ViT-B/16 (timm augreg, Steiner et al. 2021)",
     **timm_entry("vit_base_patch16_224.augreg_in21k", **timm_preprocessing("vit_base_patch16_224.augreg_in21k"),

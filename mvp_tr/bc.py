@@ -31,7 +31,7 @@ from mvp_tr.core.runtime import FairShare, torch_state
 from mvp_tr.optim import param_groups, warmup_cosine
 from mvp_tr.policy import ControllerConfig, controller_of, make_policy
 
-__all__ = ["BCConfig", "BCResult", "train_bc", "refuse_evaluation_frames", "save_policy", "load_policy",
+__all__ = ["BCConfig", "BCResult", "train_bc", "mvp_frames", "refuse_evaluation_frames", "save_policy", "load_policy",
            "load_policy_weights", "checkpoint_meta", "flush_denormal"]
 
 
@@ -157,6 +157,65 @@ def _augmenter(augment, feature_key, image_key, copies: bool):
     return apply
 
 
+MVP_STATIC_THRESHOLD = 0.004  # rad: mvp/bc/dataset.py _filter_demo's pos_filter_thres
+
+
+def mvp_frames(data: TensorDictBase, threshold: float = MVP_STATIC_THRESHOLD) -> TensorDictBase:
+    """MVP's demo filter and actions (``mvp/bc/dataset.py``, ``_filter_demo`` then
+    ``_compute_joint_action`` with ``frame_skip 0``), per episode: the first step is kept, and each
+    later step when one of its 7 joints moved more than ``threshold`` from the last *kept* step or
+    its gripper state changed; each kept step but the last gets the action ``state[next kept] -
+    state[this]`` (all 8 entries, in robot units: the 0.2 gripper scaling is the controller's,
+    :data:`mvp_tr.policy.MVP_GRIPPER_SCALING`); the last kept step has no next one and is dropped.
+
+    Args:
+        data: ``[N]`` frames with ``("observation","state")`` ``[N, 8]``, ``"episode"`` and ``"step"``
+            (what :meth:`mvp_tr.data.EpisodeDataset.frames` and the feature cache give).
+
+    Returns:
+        The kept frames (every other key indexed with them) with the recomputed ``"action"``.
+
+    Example (a static step between two moves: its motion goes to the step before it):
+        >>> from tensordict import TensorDict
+        >>> s = torch.tensor([[0.0] * 8, [0.001] + [0.0] * 7, [0.01] + [0.0] * 7])
+        >>> td = TensorDict({("observation", "state"): s, "action": torch.zeros(3, 8),
+        ...                  "episode": torch.zeros(3, dtype=torch.long), "step": torch.arange(3)}, [3])
+        >>> out = mvp_frames(td)
+        >>> out["step"].tolist(), out["action"][:, 0].tolist()
+        ([0], [0.009999999776482582])
+    """
+    missing = [k for k in (keys.STATE, keys.EPISODE, keys.STEP) if k not in data.keys(include_nested=True)]
+    if missing:
+        raise KeyError(f"controller.mvp_exact drops static frames per episode and needs {missing} in the BC data")
+    state = torch.as_tensor(data[keys.STATE]).double()
+    if state.shape[-1] != 8:
+        raise ValueError(f"controller.mvp_exact needs states of 7 joints + gripper, got {state.shape[-1]} entries")
+    episode, step = torch.as_tensor(data[keys.EPISODE]).reshape(-1), torch.as_tensor(data[keys.STEP]).reshape(-1)
+    order = sorted(range(len(step)), key=lambda i: (int(episode[i]), int(step[i])))
+    rows, actions = [], []
+    i = 0
+    while i < len(order):
+        j = i
+        while j < len(order) and int(episode[order[j]]) == int(episode[order[i]]):
+            j += 1
+        kept = [order[i]]
+        for k in order[i + 1:j]:
+            prev = state[kept[-1]]
+            if (state[k, :7] - prev[:7]).abs().max() > threshold or state[k, 7] != prev[7]:
+                kept.append(k)
+        for a, b in zip(kept, kept[1:]):
+            rows.append(a)
+            actions.append(state[b] - state[a])
+        i = j
+    if not rows:
+        raise ValueError("controller.mvp_exact: no frame is left once the static ones are dropped (every episode "
+                         "has one moving step at most)")
+    out = data[torch.tensor(rows)]
+    act = torch.as_tensor(data[keys.ACTION])
+    out.set(keys.ACTION, torch.stack(actions).to(act.dtype))
+    return out
+
+
 def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, *,
              out_dir: str | Path | None = None, progress: bool = True, meta: dict | None = None,
              source: str = "the BC data", augment=None) -> BCResult:
@@ -193,6 +252,9 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
         2
     """
     refuse_evaluation_frames(data, source)
+    mvp_exact = controller_of(policy).cfg.mvp_exact
+    if mvp_exact:  # MVP drops static frames and takes actions from the states of the kept ones
+        data = mvp_frames(data)
     needed = [*policy.in_keys, keys.ACTION]
     missing = [k for k in needed if k not in data.keys(include_nested=True)]
     if missing:
@@ -225,7 +287,13 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
     controller_only = all(id(p) in own for p in policy.parameters())
     device = next(policy.parameters()).device
     bf16 = _use_bf16(cfg.precision, trainable_encoder, device)
-    loss_fn = BCLoss(policy, loss_function="mse")
+    if mvp_exact:  # MVP's MSE on its raw output: the target's gripper x 0.2 (our output / action_scale)
+        def mvp_mse(pred, target):
+            return ((pred - target) / controller.action_scale) ** 2
+
+        loss_fn = BCLoss(policy, loss_function=mvp_mse)
+    else:
+        loss_fn = BCLoss(policy, loss_function="mse")
     optim = torch.optim.AdamW(param_groups(policy, cfg.weight_decay), lr=cfg.lr)
     rb = TensorDictReplayBuffer(storage=TensorStorage(data), sampler=SamplerWithoutReplacement(shuffle=True),
                                 batch_size=min(cfg.batch_size, data.shape[0]))

@@ -135,6 +135,28 @@ def _results(policies, progress: dict, n: int, *, robot: str, split: str, dry_ru
                                 "voided": voided, "notes": notes})
 
 
+def _clear_latch(core, stopped: str, ask, echo, label: str) -> None:
+    """After a trial: what the robot latched (the e-stop; on the xArm also a controller error, ``core.latched``) is
+    cleared only by an explicit ``enable()``, once the operator has checked the robot and pressed Enter; the prompt
+    names what it clears. An enable the controller refuses (an E-stop button still pressed) is said and asked again."""
+    enable = getattr(core, "enable", None)
+    if enable is None:
+        return
+    while True:
+        latched = getattr(core, "latched", None)
+        if latched is None and not stopped.endswith("e-stop"):
+            return
+        what = latched or "the e-stop"
+        clears = "" if what == "the e-stop" else f", which clears {what.split(' (')[0]}"
+        ask(f"{label} {what} is latched: check the robot and its surroundings, Enter to re-enable{clears}: ")
+        try:
+            enable()  # commands the measured pose: nothing moves until the next trial's reset
+            return
+        except RuntimeError as err:
+            echo(f"{label} could not re-enable: {err}")
+            stopped = ""
+
+
 def operator_evaluation(env, policies: Sequence, run_dir: str | os.PathLike, *, ask: Callable[[str], str], robot: str,
                         variations: int | None = None, split: str = "test", max_steps: int | None = None,
                         echo: Callable[[str], None] = print, poll_key=None, preview: bool = True,
@@ -212,10 +234,7 @@ def operator_evaluation(env, policies: Sequence, run_dir: str | os.PathLike, *, 
                                      poll_key=poll_key)
                     echo(f"{label} {ep.steps} steps, stopped: {ep.stopped}, guards: {ep.guard_counts() or 'none'}")
                     answer = _ask_outcome(ask, label)
-                    enable = getattr(getattr(env, "core", env), "enable", None)  # the xArm latches its e-stop
-                    if ep.stopped.endswith("e-stop") and enable is not None:
-                        ask(f"{label} the e-stop is latched: check the robot and its surroundings, Enter to re-enable: ")
-                        enable()  # commands the measured pose: nothing moves until the next trial's reset
+                    _clear_latch(getattr(env, "core", env), ep.stopped, ask, echo, label)
                     trial = {"variation": k, "model": p.alias, "steps": ep.steps, "stopped": ep.stopped,
                              "guards": ep.guard_counts(), "periods": ep.periods, "time": time.time()}
                     if answer == "r":

@@ -3,14 +3,18 @@
 :func:`run_episode` steps any torchrl env with a composed actor (:func:`mvp_tr.deploy.load_actor`). A real
 env paces its own ``step`` (its ``RateLoop``, 5 Hz) and lists the guards of the last step in
 ``env.core.guards``; for a simulated one the safety layer's counts stand in. :class:`Preview` keeps the
-camera frame and the action on screen and in a PNG; :class:`TerminalKeys` reads ``q`` without blocking."""
+camera frame and the action on screen and in a PNG; :class:`TerminalKeys` reads ``q`` without blocking;
+:class:`KeyListener` reads the keys in a thread of its own and stops the robot the moment the stop key
+arrives, not when the control loop next looks between two steps."""
 
 from __future__ import annotations
 
 import contextlib
 import logging
 import os
+import select
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -21,9 +25,10 @@ import torch
 
 from mvp_tr.core import keys
 
-__all__ = ["Episode", "Preview", "TerminalKeys", "run_episode"]
+__all__ = ["Episode", "Preview", "TerminalKeys", "KeyListener", "STOP_KEYS", "run_episode"]
 
 log = logging.getLogger(__name__)
+STOP_KEYS = ("q", "Q", "\x1b")  # the operator's e-stop keys (q, Esc)
 # guards after which an episode does not go on (the robot is stopped or its state unknown)
 TERMINATING = ("estop", "sdk_error", "disconnected", "camera_error", "comm_fault", "comm_timeout", "can_error",
                "over_temperature")
@@ -152,6 +157,13 @@ class TerminalKeys:
             self._keys.start()
         return self.poll
 
+    def wait(self, timeout_s: float) -> None:
+        """Block until a key is typed or ``timeout_s`` has passed (without a terminal: sleep ``timeout_s``)."""
+        if self._keys is None or self._keys.fd is None:
+            time.sleep(timeout_s)
+        else:
+            select.select([self._keys.fd], [], [], timeout_s)
+
     def poll(self) -> str | None:
         typed = self._keys() if self._keys is not None else ""
         for stop in ("q", "\x1b"):
@@ -163,6 +175,101 @@ class TerminalKeys:
         if self._keys is not None:
             self._keys.close()
             self._keys = None
+
+
+class KeyListener:
+    """The operator's keys, read in a thread of their own: a stop key calls ``on_stop`` (the env's ``estop()``) from
+    that thread the moment it is read; the control loop only learns of it (:attr:`stopped`) between two steps. A
+    step is a 200 ms period, and a stalled SDK call longer: polled between steps, the stop waited for both.
+
+    ``with KeyListener(source, on_stop) as keys:`` starts and stops the thread; ``keys.take()`` answers the stop key
+    once it came, else the last other key since the last call (None: none).
+
+    Args:
+        source: the keys: ``() -> str | None`` (the keys typed since the last call, e.g. :meth:`TerminalKeys.poll`, or
+            a script); one with a ``wait(timeout_s)`` (a :class:`TerminalKeys`) is waited on, so a key is read when it
+            is typed; any other is read every ``interval_s``. A source that raises (a script run out) ends listening.
+        on_stop: called once, in the listener's thread, when a stop key is read.
+        stop_keys: the keys that stop (:data:`STOP_KEYS`).
+        interval_s: the longest time between two reads.
+
+    Attributes:
+        stopped: the stop key read (None: none yet); key_time, stop_time: ``time.monotonic()`` when it was read and
+        when ``on_stop`` returned; error: what ``on_stop`` raised (None: nothing).
+
+    Example:
+        >>> stops = []
+        >>> with KeyListener(iter([None, "x", "q"]).__next__, lambda: stops.append(1), interval_s=0.001) as keys:
+        ...     _ = keys.wait_stopped(1.0)
+        >>> keys.stopped, stops, keys.take()
+        ('q', [1], 'q')
+    """
+
+    def __init__(self, source: Callable[[], str | None], on_stop: Callable[[], None], *,
+                 stop_keys: tuple[str, ...] = STOP_KEYS, interval_s: float = 0.002):
+        self.source, self.on_stop, self.stop_keys, self.interval_s = source, on_stop, tuple(stop_keys), float(interval_s)
+        self._wait = getattr(getattr(source, "__self__", None), "wait", None)  # a TerminalKeys' poll: wait on its fd
+        self.stopped: str | None = None
+        self.key_time = self.stop_time = None
+        self.error: BaseException | None = None
+        self._last: str | None = None
+        self._lock, self._done, self._stop_seen = threading.Lock(), threading.Event(), threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="operator-keys")
+
+    def __enter__(self) -> KeyListener:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._done.set()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout=1.0)
+
+    def _run(self) -> None:
+        while not self._done.is_set():
+            if self._wait is not None:
+                self._wait(self.interval_s * 25)
+            else:
+                self._done.wait(self.interval_s)
+            try:
+                typed = self.source()
+            except Exception as err:  # noqa: BLE001  (a script run out, a closed terminal: no more keys)
+                if not isinstance(err, StopIteration):
+                    log.warning("the operator's keys are not read any more (%s)", err)
+                return
+            if not typed:
+                continue
+            now = time.monotonic()
+            stop = next((k for k in self.stop_keys if k in typed), None)
+            if stop is None:
+                with self._lock:
+                    self._last = typed[-1]
+                continue
+            self.key_time = now
+            try:
+                self.on_stop()
+            except Exception as err:  # noqa: BLE001  (said, and the loop still ends the episode)
+                log.exception("the e-stop failed")
+                self.error = err
+            self.stop_time = time.monotonic()
+            self.stopped = stop
+            self._stop_seen.set()
+            return  # after a stop nothing more is read
+
+    def take(self) -> str | None:
+        """The stop key once one came, else the last other key since the last call (None: none)."""
+        if self.stopped is not None:
+            return self.stopped
+        with self._lock:
+            key, self._last = self._last, None
+        return key
+
+    def wait_stopped(self, timeout_s: float) -> bool:
+        """Block until a stop key has been handled (True) or ``timeout_s`` has passed (False)."""
+        return self._stop_seen.wait(timeout_s)
 
 
 def _estop(env) -> None:
@@ -205,9 +312,10 @@ def run_episode(env, actor, *, max_steps: int | None = None, echo: Callable[[str
         max_steps: step limit (default: the env's ``max_steps``).
         echo: where the per-step lines go (``verbose``: step, action, the target commanded, the guards that fired).
         preview: a :class:`Preview` updated every step with the policy camera's frame and the action.
-        poll_key: ``() -> str | None`` or a context manager giving one (:class:`TerminalKeys`). ``q`` or Esc
-            stops the robot through the env's ``estop()`` (so does Ctrl-C); space or Enter ends the episode
-            with the robot holding its pose (``hold()``).
+        poll_key: ``() -> str | None`` or a context manager giving one (:class:`TerminalKeys`), read by a
+            :class:`KeyListener` thread from before the reset on. ``q`` or Esc stops the robot through the env's
+            ``estop()`` the moment it is read, even in the middle of a step or the reset's ramp (Ctrl-C stops it
+            too); space or Enter ends the episode with the robot holding its pose (``hold()``) after the step.
 
     Returns:
         :class:`Episode`.
@@ -233,12 +341,22 @@ def run_episode(env, actor, *, max_steps: int | None = None, echo: Callable[[str
     ep = Episode(stopped="step limit")
     first, late = (len(loop.periods), loop.overruns) if loop is not None else (0, 0)
     ctx = poll_key if hasattr(poll_key, "__enter__") else contextlib.nullcontext(poll_key)
-    with ctx as poll:
+    with ctx as poll, (KeyListener(poll, lambda: _estop(env)) if poll is not None else contextlib.nullcontext()) as listener:
         try:
-            td = env.reset()
+            try:
+                td = env.reset()
+            except Exception:
+                if listener is None or listener.stopped is None:
+                    raise
+                log.warning("the reset ended by the operator's e-stop", exc_info=True)  # e.g. the ramp's command refused
+                ep.stopped = f"operator ({listener.stopped.lower().replace(chr(27), 'Esc')}): e-stop"
+                return ep
             if loop is not None:  # the reset's ramp is not the episode's
                 first, late = len(loop.periods), loop.overruns
             for step in range(max_steps):
+                if listener is not None and listener.stopped is not None:  # during the reset or the last step's wait
+                    ep.stopped = f"operator ({listener.stopped.lower().replace(chr(27), 'Esc')}): e-stop"
+                    break
                 t0 = time.perf_counter()
                 action = act(td)
                 ep.latency_ms.append((time.perf_counter() - t0) * 1e3)
@@ -256,10 +374,9 @@ def run_episode(env, actor, *, max_steps: int | None = None, echo: Callable[[str
                 if preview is not None and camera is not None:
                     preview.update(nxt.get(camera).permute(1, 2, 0).cpu().numpy(), action.cpu().numpy(),
                                    f"step {step}  guards: {_summary(guards)}", cap=cap)
-                key = poll() if poll is not None else None
-                if key in ("q", "Q", "\x1b"):
-                    _estop(env)
-                    ep.stopped = "operator (q): e-stop"
+                key = listener.take() if listener is not None else None
+                if key in STOP_KEYS:  # the listener has already called estop()
+                    ep.stopped = f"operator ({key.lower().replace(chr(27), 'Esc')}): e-stop"
                     break
                 if key in (" ", "\n", "\r"):
                     getattr(core, "hold", lambda: None)()

@@ -18,7 +18,7 @@ from mvp_tr.core.errors import UserError
 from mvp_tr.core.runtime import resolve_device
 from mvp_tr.bc import BCConfig, refuse_evaluation_frames, train_bc
 from mvp_tr.evaluate import Contender, evaluate_protocol
-from mvp_tr.policy import ControllerConfig, make_policy
+from mvp_tr.policy import ControllerConfig, attach_final_norm, make_policy
 from mvp_tr.contenders import (ENCODER_OPTIONS, ORACLE, EncoderChoice, check_oracle, preflight,  # noqa: F401  (API)
                                resolve_encoders)
 from mvp_tr.report import build_results, plot_success, write_report, write_results
@@ -146,6 +146,8 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(bcfg.seed)
         policy = make_policy(ccfg, camera=camera, encoder=encoder if encoder.trainable else None).to(device)
+    if not encoder.trainable:  # controller.mvp_exact: the frozen encoder's final LayerNorm trains with it (MVP)
+        attach_final_norm(policy, encoder)
     if encoder.trainable:  # scratch / finetune: end to end on pixels
         data = dataset.frames(keys=[keys.image_key(camera), keys.STATE, keys.ACTION])
     else:                  # frozen: features computed once, cached on disk

@@ -6,7 +6,21 @@ joint state  ─ Linear(s→128) ──┘
 
 Inputs and outputs are in robot units (rad, normalised gripper); the module holds the
 dataset's state / action statistics as buffers so the MLP works on standardised numbers.
-``normalize=False`` with ``normalize_features=False`` gives the MVP code's raw-unit behaviour exactly.
+``normalize=False`` with ``normalize_features=False`` feeds raw units as the MVP code does, but is
+not MVP's code: four things still differ. ``mvp_exact=True`` (``controller.mvp_exact=true``) does
+all four as ir413/mvp does them (``mvp/bc/actor.py``, ``mvp/bc/dataset.py``, ``configs/bc/real.yaml``):
+
+1. the encoder's final LayerNorm stays trainable (MVP's ``freeze()`` leaves ``norm`` out): the
+   controller holds it as parameters, set from the frozen encoder's norm by
+   :func:`attach_final_norm`, applied to the normalised token it recovers from the cached feature;
+2. the two projections keep PyTorch's default ``nn.Linear`` init (MVP initialises only the MLP,
+   orthogonally, gains sqrt(2), sqrt(2), sqrt(2), 0.01, and leaves every bias at its default);
+3. the gripper action is scaled by 0.2 for the loss (``gripper_scaling: 0.2``): the MLP's raw
+   output is 0.2 x the gripper change, and the module's action scale (5 on the gripper) brings it
+   back to robot units;
+4. static frames are dropped (MVP's ``_filter_demo``: a step is kept when a joint moved more
+   than 0.004 rad from the last kept step or the gripper changed) and each kept step's action is
+   the next kept state minus its own (:func:`mvp_tr.bc.mvp_frames`).
 """
 
 from __future__ import annotations
@@ -22,10 +36,12 @@ from torchrl.modules import MLP
 
 from mvp_tr.core import keys
 
-__all__ = ["ControllerConfig", "MVPController", "make_policy", "controller_of"]
+__all__ = ["ControllerConfig", "MVPController", "make_policy", "controller_of", "attach_final_norm",
+           "MVP_GRIPPER_SCALING"]
 
 PAPER_HIDDEN = (256, 128, 64)
 PICK_SINK_HIDDEN = (512, 256, 128)
+MVP_GRIPPER_SCALING = 0.2   # configs/bc/real.yaml: the gripper entry of the action target x 0.2
 
 
 @dataclass
@@ -45,6 +61,10 @@ class ControllerConfig:
             16/16 with this, see docs/decisions.md). Applies to policies trained on fixed (cached)
             features; :func:`make_policy` turns it off whenever it prepends an encoder (trainable or
             not: BC then sees images, not features to take statistics of).
+        mvp_exact: MVP's code exactly (the module docstring's four points): raw units (both
+            normalisations off, whatever they are set to), a trainable copy of the frozen encoder's
+            final LayerNorm, default-init projections, the gripper action x 0.2 in the loss, static
+            frames dropped. Needs the xArm7's 7 joints + gripper (state and action of 8).
     """
 
     feature_dim: int
@@ -56,9 +76,15 @@ class ControllerConfig:
     use_state: bool = True
     normalize: bool = True
     normalize_features: bool = True
+    mvp_exact: bool = False
 
     def __post_init__(self):
         self.hidden = [int(h) for h in self.hidden]
+        if self.mvp_exact:
+            if self.state_dim != 8 or self.action_dim != 8:
+                raise ValueError(f"controller.mvp_exact is MVP's xArm recipe: 7 joints + gripper (state and action of 8), "
+                                 f"got state {self.state_dim}, action {self.action_dim}")
+            self.normalize = self.normalize_features = False  # MVP feeds raw units
         if self.feature_dim <= 0 or self.state_dim <= 0 or self.action_dim <= 0:
             raise ValueError(f"controller sizes must be positive, got {self}")
         if not (self.use_image or self.use_state):
@@ -90,14 +116,42 @@ class MVPController(nn.Module):
         for name, size in stats + ([("feature", cfg.feature_dim)] if cfg.normalize_features else []):
             self.register_buffer(f"{name}_loc", torch.zeros(size))
             self.register_buffer(f"{name}_scale", torch.ones(size))
+        if cfg.mvp_exact:
+            # the encoder's final LayerNorm (weight, bias), trainable, and the frozen copy the cached
+            # feature was made with (norm0_*): identity, and not trained, until attach_final_norm sets them
+            self.norm_weight = nn.Parameter(torch.ones(cfg.feature_dim), requires_grad=False)
+            self.norm_bias = nn.Parameter(torch.zeros(cfg.feature_dim), requires_grad=False)
+            self.register_buffer("norm0_weight", torch.ones(cfg.feature_dim))
+            self.register_buffer("norm0_bias", torch.zeros(cfg.feature_dim))
+            self.action_scale[-1] = 1.0 / MVP_GRIPPER_SCALING  # raw output 0.2 x gripper change -> robot units
         self._init_weights()
 
     def _init_weights(self) -> None:
-        # MVP: orthogonal init, gain sqrt(2) for hidden layers and 0.01 for the output layer.
+        # MVP: orthogonal init of the MLP, gain sqrt(2) for hidden layers and 0.01 for the output layer.
+        # Ours also initialises both projections so and zeroes every bias; mvp_exact leaves the
+        # projections and all biases at PyTorch's default, as MVP's PixelActor.init_weights does.
         linears = [m for m in self.mlp.modules() if isinstance(m, nn.Linear)]
-        for m in [self.feature_proj, self.state_proj, *linears]:
+        for m in ([] if self.cfg.mvp_exact else [self.feature_proj, self.state_proj]) + linears:
             nn.init.orthogonal_(m.weight, gain=0.01 if m is linears[-1] else math.sqrt(2))
-            nn.init.zeros_(m.bias)
+            if not self.cfg.mvp_exact:
+                nn.init.zeros_(m.bias)
+
+    @torch.no_grad()
+    def set_final_norm(self, weight: torch.Tensor, bias: torch.Tensor) -> None:
+        """``mvp_exact``: the frozen encoder's final LayerNorm ``weight, bias [D]``, kept trainable."""
+        if not self.cfg.mvp_exact:
+            raise ValueError("set_final_norm is mvp_exact's: this controller has no trainable final norm")
+        weight, bias = weight.detach().float().reshape(-1), bias.detach().float().reshape(-1)
+        if weight.numel() != self.cfg.feature_dim or bias.numel() != self.cfg.feature_dim:
+            raise ValueError(f"final norm of size {weight.numel()} for a controller of feature_dim {self.cfg.feature_dim}")
+        if weight.abs().min() < 1e-6:
+            raise ValueError("the encoder's final LayerNorm has a zero scale: the normalised token cannot be "
+                             "recovered from its cached feature, so mvp_exact cannot train that norm")
+        for dst, src in ((self.norm_weight, weight), (self.norm_bias, bias), (self.norm0_weight, weight),
+                         (self.norm0_bias, bias)):
+            dst.copy_(src)
+        self.norm_weight.requires_grad_(True)
+        self.norm_bias.requires_grad_(True)
 
     @torch.no_grad()
     def set_statistics(self, state: torch.Tensor, action: torch.Tensor, eps: float = 1e-3,
@@ -126,6 +180,8 @@ class MVPController(nn.Module):
             f = feature.float()
             if self.cfg.normalize_features:
                 f = (f - self.feature_loc) / self.feature_scale
+            if self.cfg.mvp_exact:  # the normalised token back from the frozen norm, then the trainable one
+                f = self.norm_weight * ((f - self.norm0_bias) / self.norm0_weight) + self.norm_bias
             parts.append(self.feature_proj(f))                                            # [..., 128]
         if self.cfg.use_state:
             parts.append(self.state_proj((state.float() - self.state_loc) / self.state_scale))  # [..., 128]
@@ -177,3 +233,23 @@ def controller_of(policy: TensorDictModule | TensorDictSequential) -> MVPControl
             return m
     raise ValueError("policy holds no MVPController: build it with mvp_tr.policy.make_policy")
 
+
+
+def attach_final_norm(policy: TensorDictModule | TensorDictSequential, encoder) -> bool:
+    """``controller.mvp_exact`` on a frozen encoder: give the controller a trainable copy of the
+    encoder's final LayerNorm (MVP trains ``norm`` beside the controller). Returns whether one was
+    attached: False when the controller is not ``mvp_exact``, or the policy holds its encoder (end
+    to end, the encoder's own norm trains), or the encoder's feature does not end in a LayerNorm of
+    its tokens (a ResNet, CLIP's projected feature, the oracle's state): then nothing changes."""
+    c = controller_of(policy)
+    if not c.cfg.mvp_exact or any(m is encoder for m in policy.modules()):
+        return False
+    backbone = getattr(encoder, "backbone", None)
+    vit = getattr(backbone, "vit", None)
+    norm = getattr(vit, "norm", None)
+    if (not isinstance(norm, nn.LayerNorm) or not norm.elementwise_affine
+            or getattr(backbone, "feature", None) not in ("cls", "mean")
+            or not isinstance(getattr(vit, "fc_norm", nn.Identity()), nn.Identity)):
+        return False
+    c.set_final_norm(norm.weight, norm.bias)
+    return True

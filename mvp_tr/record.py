@@ -22,6 +22,7 @@ Episodes are named by their on-disk index (``EpisodeDataset.episode_ids``) throu
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
@@ -39,6 +40,7 @@ from mvp_tr.core import keys as K
 from mvp_tr.core.errors import UserError
 from mvp_tr.core.paths import cache_dir
 from mvp_tr.data import EpisodeDataset, EpisodeWriter
+from mvp_tr.deploy_loop import KeyListener, _estop
 
 __all__ = ["record_demos", "contact_sheet", "replay", "Replay", "delete_episode", "teleop_dir", "sheet_path",
            "TIMESTAMP", "REVIEW", "DELETED"]
@@ -78,20 +80,30 @@ class _Take:
     """One recorded episode before it is written."""
 
     rollout: TensorDictBase | None   # [T], None when nothing was stepped
-    outcome: str                     # "toggle" (stopped), "done", "max_steps", "fault", "discard", "quit"
+    outcome: str                     # "toggle" (stopped), "done", "max_steps", "fault", "discard", "quit", "estop"
     fps: float
 
 
-def _take(env, teleop, max_steps: int, pace) -> _Take:
-    """Run one episode from a reset until the device stops it, the env is done, or ``max_steps``."""
+def _take(env, teleop, max_steps: int, pace, listener=None) -> _Take:
+    """Run one episode from a reset until the device stops it, the env is done, ``max_steps``, or the operator's
+    e-stop key (``listener``: a :class:`~mvp_tr.deploy_loop.KeyListener` that has already stopped the robot)."""
     core = env.core
-    td = env.reset()
+    try:
+        td = env.reset()
+    except Exception:
+        if listener is None or listener.stopped is None:
+            raise
+        log.warning("the reset ended by the operator's e-stop", exc_info=True)
+        return _Take(None, "estop", float("nan"))
     pace(restart=True)
     state = td.get(K.STATE).cpu().numpy()
     stamps, steps, outcome = [time.monotonic()], [], "max_steps"
     teleop.begin(core, state)
     try:
         while len(steps) < max_steps:
+            if listener is not None and listener.stopped is not None:
+                outcome = "estop"
+                break
             command = teleop.device.read()
             if command.event in ("toggle", "discard", "quit"):
                 outcome = command.event
@@ -103,6 +115,9 @@ def _take(env, teleop, max_steps: int, pace) -> _Take:
             next_state = td.get(K.next_key(K.STATE)).cpu().numpy()
             td.set(K.ACTION, torch.from_numpy(teleop.recorded(core, state, next_state)))  # what was actually sent
             steps.append(td.clone())
+            if listener is not None and listener.stopped is not None:  # pressed during this step: not kept
+                outcome = "estop"
+                break
             if bool(td.get(K.NEXT_DONE).any()):   # success, the step limit, or a real core's fault
                 failed = bool(td.get((K.NEXT, K.TERMINATED)).any()) and not bool(td.get(K.NEXT_SUCCESS).any())
                 outcome = "fault" if failed else "done"
@@ -122,7 +137,8 @@ def _take(env, teleop, max_steps: int, pace) -> _Take:
 
 def record_demos(env, teleop, root: str | os.PathLike, episodes: int, *, max_steps: int | None = None,
                  meta: dict | None = None, force_fps: bool = False, fps_tolerance: float = 0.10,
-                 sheets: bool = True, idle_timeout_s: float | None = None, progress: bool = True) -> EpisodeDataset:
+                 sheets: bool = True, idle_timeout_s: float | None = None, progress: bool = True,
+                 estop_keys=None) -> EpisodeDataset:
     """Record teleoperated episodes into ``root`` until it holds ``episodes`` more of them.
 
     The device (``teleop.device``) is read once per control period. Idle, ``"toggle"`` starts an
@@ -144,6 +160,12 @@ def record_demos(env, teleop, root: str | os.PathLike, episodes: int, *, max_ste
         sheets: write a contact sheet per kept episode.
         idle_timeout_s: end the session when no episode starts for this long (None: wait).
         progress: tqdm bar.
+        estop_keys: the operator's e-stop keys, ``() -> str | None`` or a context manager giving one
+            (:class:`mvp_tr.deploy_loop.TerminalKeys`), read for the whole session by a
+            :class:`~mvp_tr.deploy_loop.KeyListener` thread: ``q`` or Esc calls the env's ``estop()`` the moment it
+            is read (not at the next step), the episode being recorded is dropped and the session ends (the e-stop
+            latches: check the robot, then record again). Not the terminal a ``keyboard`` device reads. None: none
+            (the robot's e-stop button is the primary stop in any case).
 
     Returns:
         the :class:`~mvp_tr.data.EpisodeDataset` of ``root``.
@@ -179,13 +201,19 @@ def record_demos(env, teleop, root: str | os.PathLike, episodes: int, *, max_ste
     except ValueError as err:  # another dataset in that folder (other cameras, size, task, fps)
         raise UserError(f"{err} (out=<another folder>)") from None
     device, kept = teleop.device, 0
+    keys_ctx = estop_keys if hasattr(estop_keys, "__enter__") else contextlib.nullcontext(estop_keys)
     device.start()
     try:
-        with writer, \
+        with writer, keys_ctx as poll, \
+                (KeyListener(poll, lambda: _estop(env)) if poll is not None else contextlib.nullcontext()) as listener, \
                 tqdm(total=episodes, disable=not progress, unit="ep", desc=f"record {root.name}") as bar:
             idle = _Pacer(dt)
             idle_since = time.monotonic()
             while kept < episodes:
+                if listener is not None and listener.stopped is not None:
+                    log.error("e-stop: the robot is stopped and latched; the session ends (%d kept): check the robot "
+                              "and its surroundings, then record again", kept)
+                    break
                 event = device.read().event
                 if event == "quit":
                     break
@@ -196,14 +224,15 @@ def record_demos(env, teleop, root: str | os.PathLike, episodes: int, *, max_ste
                     idle()
                     continue
                 log.info("episode started (toggle again to stop and keep it, discard to drop it)")
-                take = _take(env, teleop, max_steps, pace)
+                take = _take(env, teleop, max_steps, pace, listener)
                 idle_since = time.monotonic()
                 idle(restart=True)
-                if take.rollout is None or take.outcome in ("discard", "quit", "fault"):
-                    why = {"discard": "discarded", "quit": "dropped on quit", "fault": "dropped: the robot faulted "
+                if take.rollout is None or take.outcome in ("discard", "quit", "fault", "estop"):
+                    why = {"discard": "discarded", "quit": "dropped on quit", "estop": "dropped: e-stop",
+                           "fault": "dropped: the robot faulted "
                            f"({', '.join(getattr(core, 'guards', []) or ['see the log'])})"}.get(take.outcome, "empty")
-                    log.log(logging.WARNING if take.outcome == "fault" else logging.INFO, "episode %s (%d steps)", why,
-                            0 if take.rollout is None else take.rollout.shape[0])
+                    log.log(logging.WARNING if take.outcome in ("fault", "estop") else logging.INFO, "episode %s (%d steps)",
+                            why, 0 if take.rollout is None else take.rollout.shape[0])
                     if take.outcome == "quit":
                         break
                     continue

@@ -58,9 +58,14 @@ def run(cfg: DictConfig) -> Path:
         else:
             device = make_device(c["device"], **c["device_options"])
         teleop = make_teleop(env.core, device, **c["teleop"])
+        # q / Esc in this terminal e-stops the robot the moment it is typed (a KeyListener thread), unless the
+        # keyboard is the teleop device, which reads the same keys; without a terminal it reads nothing
+        from mvp_tr.deploy_loop import TerminalKeys
+
+        keys = None if c["device"] == "keyboard" else TerminalKeys()
         ds = record_demos(env, teleop, root, c["episodes"], max_steps=c["max_steps"], force_fps=c["force_fps"],
                           meta={"task": c["task"], "robot": c["robot"]}, progress=c["progress"],
-                          idle_timeout_s=5.0 if c["dry_run"] else None)
+                          idle_timeout_s=5.0 if c["dry_run"] else None, estop_keys=keys)
         print(f"{len(ds)} episodes, {ds.num_frames} frames, {ds.meta.get('fps_measured')} Hz measured "
               f"({ds.meta['fps']} Hz nominal); contact sheets in {root / 'review'}")
     finally:

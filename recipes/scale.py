@@ -1,18 +1,23 @@
-"""The paper's scaling study: MAE encoders over a (model x pre-training data) grid, frozen, compared.
+"""The paper's scaling study: MAE encoders at (model, pre-training data) cells, frozen, compared.
 
-    python -m recipes.scale model=vitl                                # ViT-L/256 on HoI and Ego
-    python -m recipes.scale 'model=[vits,vitb,vitl]' 'data=[hoi,ego]' 'seeds=[0,1,2]' task=pick_fruit
-    python -m recipes.scale model=vitl weights.vitl_hoi=runs/mae_vitl_hoi    # a recipes.pretrain run dir
-    python -m recipes.scale 'model=[vits]' 'data=[hoi]' pretrain=true data_base=/datasets
-    python -m recipes.scale preset=embedded                          # laptop grid: ViT-tiny/S x 3k/12k sim frames
+    python -m recipes.scale model=vitl                       # ViT-L/256 Ego beside MVP's ViT-S HoI and ViT-B Ego
+    python -m recipes.scale 'cells=[vits_hoi,vitb_ego,vitl_ego]' 'seeds=[0,1,2]' task=pick_fruit
+    python -m recipes.scale 'model=[vits,vitb,vitl]' 'data=[hoi,ego]'   # the cross product; cells with no source left out
+    python -m recipes.scale 'cells=[vitb_hoi]' weights.vitb_hoi=runs/mae_vitb_hoi   # a recipes.pretrain run dir
+    python -m recipes.scale 'cells=[vits_hoi,vitb_hoi]' pretrain=true data_base=/datasets   # the paper's 1600 HoI epochs
+    python -m recipes.scale preset=embedded                 # laptop study: ViT-tiny/S x 3k/12k sim frames
 
-Each cell ``<model>_<data>`` gets its encoder from ``weights.<cell>=PATH``, else the published MVP
-checkpoint (ViT-S HoI, ViT-B Ego, ViT-L/256 Ego), else (``pretrain=true``) its own pre-training
-with ``recipes/conf/model/<m>.yaml`` and ``recipes/conf/data/<d>.yaml`` (``mvp_tr.scale``). A cell
-that cannot be built is reported before any work, with what to place where. All cells are then
-one ``recipes.compare`` cell per seed (every encoder at each variation in turn) under
-``<run dir>/cells/``, resumable; the run dir gets ``report.md``, ``success.png`` and
-``scale_<task>.png`` (success per model, a line per data, with intervals).
+The study is a list of cells ``<model>_<data>``: named (``cells=``) or the cross product of
+``model`` and ``data``, where a cell with no source is listed and left out, with what would build
+it, and the published cells of smaller models are run beside (``beside=published``). Each cell
+gets its encoder from ``weights.<cell>=PATH``, else the published MVP checkpoint (ViT-S HoI, ViT-B
+Ego, ViT-L/256 Ego), else (``pretrain=true``) its own pre-training with
+``recipes/conf/model/<m>.yaml`` and ``recipes/conf/data/<d>.yaml`` (the paper's schedule of that
+data; ``mvp_tr.scale``). What cannot be built is reported before any work (offline, the missing
+published files before anything heavy is imported: :func:`fast_check`). All cells are then one
+``recipes.compare`` cell per seed (every encoder at each variation in turn) under
+``<run dir>/cells/``, resumable; the run dir gets ``report.md`` (with the model-size axis and the
+cells of the paper's figure that did not run, and why), ``success.png`` and ``scale_<task>.png``.
 """
 
 from __future__ import annotations
@@ -51,12 +56,15 @@ def compose_pretrain(model: str, data: str, overrides=(), *, base: str | None = 
     node = OmegaConf.merge(node, {"model": OmegaConf.load(CONF / "model" / f"{model}.yaml")})
     path = CONF / "data" / f"{data}.yaml"
     group = OmegaConf.load(path)
+    is_global = "@package _global_" in path.read_text().split("\n", 1)[0]  # ego, hoi, sim: data and its schedule
+    data_node = group.get("data", OmegaConf.create({})) if is_global else group
     overrides = list(overrides)
-    if "base" in group.keys() and base is not None:
+    if "base" in data_node.keys() and base is not None:
         overrides.append(f"data.base={base}")
-    if "base" in group.keys() and OmegaConf.is_missing(group, "base") and not any(o.startswith("data.base=") for o in overrides):
+    if ("base" in data_node.keys() and OmegaConf.is_missing(data_node, "base")
+            and not any(o.startswith("data.base=") for o in overrides)):
         raise MissingMandatoryValue("data.base is not set")
-    node = OmegaConf.merge(node, group if "@package _global_" in path.read_text().split("\n", 1)[0] else {"data": group})
+    node = OmegaConf.merge(node, group if is_global else {"data": group})
     node = OmegaConf.merge(node, OmegaConf.from_dotlist(list(overrides)))
     return rp.to_config(node)
 
@@ -87,6 +95,54 @@ def pretrain_config_maker(c: dict):
     return make
 
 
+def _plan_args(c: dict) -> dict:
+    return dict(models=c["model"], data=c["data"], cells=c["cells"], model_defs=c["models"], data_defs=c["datasets"],
+                weights=c["weights"], beside=c["beside"])
+
+
+def _typed_axes(argv) -> set[str]:
+    """Which of ``cells`` / ``model`` / ``data`` the command line sets."""
+    return {a.split("=", 1)[0].lstrip("+~") for a in argv if "=" in a} & {"cells", "model", "data"}
+
+
+def fast_check(argv: list[str]) -> str | None:
+    """The study's import-light checks (no torch: Hydra's compose and :mod:`mvp_tr.scale` only),
+    run before anything heavy so that a command that cannot start fails in seconds even on a
+    loaded machine: unknown model / data / cell names, named cells without a source, and offline
+    every published file missing (URL and destination each). Returns the error line, or None where
+    these checks pass or do not apply (flags, ``-m``, ``+keys``, user weights or ``pretrain=true``:
+    the full :func:`mvp_tr.scale.plan` in :func:`main` then checks everything at once)."""
+    if any(a.startswith("-") or a.startswith("+") or a.startswith("~") for a in argv):
+        return None
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+
+    from mvp_tr import scale
+    from mvp_tr.core.errors import UserError
+
+    try:
+        with initialize_config_dir(version_base=None, config_dir=str(CONF / "scale")):
+            cfg = compose("scale", overrides=[a for a in argv if not a.startswith("hydra")])
+        c = OmegaConf.to_container(cfg, resolve=True)
+    except (HydraException, ValueError, KeyError, TypeError, AttributeError):
+        return None  # the command line's own error is entry()'s to report
+    if c.get("pretrain") or any(v is not None for v in (c.get("weights") or {}).values()):
+        return None
+    try:
+        _check_axes(c, _typed_axes(argv))
+        scale.plan(**_plan_args(c), pretrain=False, pretrain_config=None, check_weights=False)
+    except UserError as e:
+        return str(e)
+    return None
+
+
+def _check_axes(c: dict, typed: set[str]) -> None:
+    from mvp_tr.core.errors import UserError
+
+    if c["cells"] is not None and typed & {"model", "data"}:
+        raise UserError(f"give the study as cells= or as model= / data=, not both (got {sorted(typed)})")
+
+
 @hydra.main(version_base=None, config_path="conf/scale", config_name="scale")
 def main(cfg: DictConfig) -> None:
     from recipes._cli import setup_process
@@ -94,35 +150,53 @@ def main(cfg: DictConfig) -> None:
     setup_process("scale")
     from mvp_tr import scale
     from mvp_tr.pipeline import check_compare
+    from mvp_tr.core.checkpoint import atomic_write_text
+    from mvp_tr.study import aggregate, load_results
     from recipes._cli import user_errors
     from recipes._study import check_demo_list, check_seed_list, run_study
     from recipes.compare import compare_kwargs
 
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    hc = HydraConfig.get()
+    run_dir = Path(hc.runtime.output_dir)
     with user_errors():
         c = OmegaConf.to_container(cfg, resolve=True)
-        cells = scale.plan(c["model"], c["data"], model_defs=c["models"], data_defs=c["datasets"],
-                           weights=c["weights"], pretrain=c["pretrain"], pretrain_config=pretrain_config_maker(c))
+        _check_axes(c, _typed_axes(hc.overrides.task))
+        study = scale.plan(**_plan_args(c), pretrain=c["pretrain"], pretrain_config=pretrain_config_maker(c))
+        cells = study.cells
         demos = check_demo_list(c["demos"])
         seeds = check_seed_list(c["seeds"])
         # every other input (task, split, variations, controller, BC, augment) before any pre-training;
-        # the grid's weights were checked by plan(), so an untrained twin stands in for them here
+        # the study's weights were checked by plan(), so an untrained twin stands in for them here
         base = {k: v for k, v in compare_kwargs(c).items() if k not in ("data_root", "progress")}
         check_compare(**{**base, "encoders": [f"{cells[0].encoder}:random"], "demos": demos[-1], "seed": seeds[0]},
                       echo=lambda *_: None)
         for cell in cells:
             print(f"[scale] {cell.alias}: {cell.encoder}, weights from {cell.source}"
-                  + (f" ({cell.weights})" if cell.weights else ""))
+                  + (f" ({cell.weights})" if cell.weights else "") + (" (beside, on the model-size axis)" if cell.beside else ""))
+        for cell in study.left_out:
+            print(f"[scale] left out {cell.problem}")
         defs = scale.build(cells, run_dir, progress=c["progress"])
         c["encoders"] = [cell.alias for cell in cells]
         c["encoder_defs"] = {**c["encoder_defs"], **defs}
         report = run_study("scale", c, run_dir, demos=demos, seeds=seeds, title=f"Scale: {c['task']}",
                            extra={"scale": scale.grid_of(cells)})
+        groups = aggregate(load_results(run_dir / "cells"))
+        text = report.read_text()
+        head, sep, sources = text.partition("## Sources")
+        extra = scale.report_section(groups, study, c["figure"], axis_names=c["axis_names"],
+                                     data_defs=c["datasets"])
+        atomic_write_text(head + "\n".join(extra) + "\n" + sep + sources, report)
     print(report.read_text().split("## Sources")[0])
     print(run_dir)
 
 
 if __name__ == "__main__":
+    import sys
+
+    _error = fast_check(sys.argv[1:])
+    if _error is not None:
+        print(f"error: {_error}", file=sys.stderr)
+        sys.exit(2)
     from recipes._cli import CONF_DIR, entry
 
     entry(main, "scale", config_dir=CONF_DIR / "scale")

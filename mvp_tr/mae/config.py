@@ -13,7 +13,8 @@ from mvp_tr.core.errors import UserError
 from mvp_tr.mae.data import DataConfig
 from mvp_tr.mae.model import MAEConfig
 
-__all__ = ["PretrainConfig", "embedded_config", "embedded_model_config", "resolve_amp"]
+__all__ = ["PretrainConfig", "PAPER_SCHEDULES", "PAPER_BATCH", "embedded_config", "embedded_model_config", "resolve_amp",
+           "schedule_of"]
 
 AMP = ("auto", "bf16", "fp16", "fp32")
 
@@ -130,6 +131,44 @@ def embedded_config() -> PretrainConfig:
     """
     return PretrainConfig(data=DataConfig(num_workers=0), epochs=4, batch_size=128, blr=1.5e-3, warmup_epochs=0.5,
                           time_limit_min=9.0)
+
+
+# The paper's pre-training schedules (Radosavovic et al. 2022, Sec. 4: "400 epochs for the combined
+# Ego dataset; 1600 epochs for the HOI dataset", "the training recipe closely follows" MAE): MAE's
+# base lr 1.5e-4 at an effective batch of 4096, 40 warm-up epochs, weight decay 0.05. They live in
+# recipes/conf/data/{ego,hoi}.yaml (tests/recipes/test_scale.py checks both against this table).
+# A smaller batch keeps blr and scales the peak lr linearly, lr = blr x effective batch / 256 (MAE).
+PAPER_BATCH = 4096
+PAPER_SCHEDULES = {
+    "ego": {"epochs": 400, "warmup_epochs": 40.0, "blr": 1.5e-4, "weight_decay": 0.05},
+    "hoi": {"epochs": 1600, "warmup_epochs": 40.0, "blr": 1.5e-4, "weight_decay": 0.05},
+}
+
+
+def schedule_of(cfg: PretrainConfig, world: int = 1) -> str:
+    """One line naming the schedule a run uses: the paper's of a dataset, the embedded one, the
+    toy top level of ``pretrain.yaml``, or another; with its epochs, warm-up, effective batch and
+    peak lr, and how the batch relates to the paper's 4096.
+
+    Example:
+        >>> print(schedule_of(embedded_config()))
+        embedded (laptop; not the paper's): 4 epochs, warm-up 0.5, effective batch 128, peak lr 7.50e-04
+    """
+    eff = cfg.batch_size * cfg.accum_iter * world
+    lr = cfg.lr if cfg.lr is not None else cfg.blr * eff / 256
+    base = f"{cfg.epochs} epochs, warm-up {cfg.warmup_epochs:g}, effective batch {eff}, peak lr {lr:.2e}"
+    for name, sch in PAPER_SCHEDULES.items():
+        if all(getattr(cfg, k) == v for k, v in sch.items()) and cfg.lr is None:
+            scaled = ("the paper's batch" if eff == PAPER_BATCH else
+                      f"the paper's batch {PAPER_BATCH} scaled to {eff}, lr by MAE's linear rule")
+            return f"paper {name} (MVP/MAE): {base} ({scaled})"
+    emb = embedded_config()
+    if (cfg.epochs, cfg.batch_size, cfg.blr, cfg.warmup_epochs) == (emb.epochs, emb.batch_size, emb.blr, emb.warmup_epochs):
+        return f"embedded (laptop; not the paper's): {base}"
+    top = PretrainConfig.__dataclass_fields__
+    if all(getattr(cfg, k) == top[k].default for k in ("epochs", "batch_size", "blr", "warmup_epochs")):
+        return f"toy (pretrain.yaml's top level; not the paper's): {base}"
+    return f"custom: {base}"
 
 
 def resolve_amp(amp: str, device: torch.device) -> str:

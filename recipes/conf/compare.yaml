@@ -76,6 +76,11 @@ controller:
   normalize_features: true   # standardise frozen features per dimension too; false = MVP's raw features
   use_image: true            # the modality ablation (recipes.ablate study=modality): drop the image ...
   use_state: true            # ... or the proprio input
+  # MVP's code exactly (docs/decisions.md, mvp_tr.policy): raw units (both normalisations off), the frozen
+  # ViT's final LayerNorm trained with the controller, default-init projections, the gripper action x 0.2
+  # in the loss, static frames dropped (a joint moved > 0.004 rad or the gripper changed) with actions
+  # from the kept states; needs 7 joints + gripper (the xArm7 tasks)
+  mvp_exact: false
 
 bc:                          # frozen encoders, cached features (MVP: 400 epochs, 40 warm-up)
   epochs: 400
@@ -85,7 +90,11 @@ bc:                          # frozen encoders, cached features (MVP: 400 epochs
   warmup_epochs: 40
   seed: ${seed}
 
-bc_end_to_end:               # scratch / finetune on pixels: fewer epochs to fit CPU time
+# scratch / finetune on pixels. MVP trains 400 epochs with 40 warm-up; here 40 / 4 by default because
+# on 2 CPU cores one scratch_convnet epoch at 80 demos takes 23-70 s (17 ms per frame; 400 epochs: 2.5-8 h
+# per contender and seed, 10x the rest of a compare cell; docs/decisions.md). MVP's schedule:
+# bc_end_to_end.epochs=400 bc_end_to_end.warmup_epochs=40 (on a GPU, or where the time is there)
+bc_end_to_end:
   epochs: 40
   batch_size: 64
   lr: 1.0e-3

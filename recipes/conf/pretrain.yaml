@@ -3,6 +3,8 @@
 # data/sim.yaml). Every key is documented in mvp_tr.mae.engine.PretrainConfig, the schema this file
 # is validated against. MAE's paper recipe: blr 1.5e-4, weight decay 0.05, betas (0.9, 0.95),
 # effective batch 4096 (batch_size x accum_iter x processes), warm-up 40 of 400-1600 epochs.
+# The schedule keys below are a short toy run (data=folder); data=ego and data=hoi bring the paper's
+# schedule of that data (400 / 1600 epochs, warm-up 40, lr scaled to the batch), data=sim the embedded one.
 defaults:
   - pretrain_schema
   - _self_

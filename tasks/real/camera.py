@@ -2,8 +2,9 @@
 :class:`Frame`) over ``pyrealsense2``, and :func:`mvp_crop`, MVP's crop of the paper's 480 x 640 frames.
 
 The control loop never waits on the camera: it takes :meth:`RealSenseCamera.latest` and judges its
-age (``Frame.timestamp``, ``time.monotonic`` seconds at arrival) and its index (the camera's frame
-number, equal for a repeated frame). A timeout of ``wait_for_frames`` (librealsense raises
+age (``Frame.timestamp``, seconds at arrival on the camera's ``clock``, ``time.monotonic`` unless a
+test passes a :class:`tasks.real.loop.ManualClock`) and its index (the camera's frame number, equal
+for a repeated frame). A timeout of ``wait_for_frames`` (librealsense raises
 ``RuntimeError``) restarts the pipeline, a bounded number of times in a row; after that, and for a
 camera that cannot start, :class:`CameraError` says what to check.
 
@@ -22,6 +23,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -39,8 +41,9 @@ class CameraError(RuntimeError):
 
 @dataclass(frozen=True)
 class Frame:
-    """One colour frame: ``image`` uint8 ``[H, W, 3]`` RGB, ``timestamp`` ``time.monotonic()`` s at arrival,
-    ``index`` the camera's frame number (the same number twice is a repeated frame)."""
+    """One colour frame: ``image`` uint8 ``[H, W, 3]`` RGB, ``timestamp`` s at arrival on the camera's clock
+    (``time.monotonic()`` by default), ``index`` the camera's frame number (the same number twice is a
+    repeated frame)."""
 
     image: np.ndarray
     timestamp: float
@@ -105,7 +108,8 @@ def read_cameras(cameras: dict, last_index: dict, size: int, max_age_s: float) -
     """One observation's images from each camera's newest frame, and what is wrong with them.
 
     Args:
-        cameras: name -> camera (``.latest() -> Frame``).
+        cameras: name -> camera (``.latest() -> Frame``; its age is judged on the camera's ``clock``
+            attribute where it has one, else on ``time.monotonic``).
         last_index: name -> the frame index of the previous observation (updated in place).
         size: image side after :func:`mvp_crop`.
         max_age_s: a frame older than this is ``"stale_frame"``.
@@ -123,7 +127,7 @@ def read_cameras(cameras: dict, last_index: dict, size: int, max_age_s: float) -
             errors.append(err)
             images[cam] = np.zeros((3, size, size), dtype=np.uint8)
             continue
-        if time.monotonic() - frame.timestamp > max_age_s:
+        if getattr(camera, "clock", time.monotonic)() - frame.timestamp > max_age_s:
             flags.add("stale_frame")
         if frame.index == last_index.get(cam):
             flags.add("repeated_frame")
@@ -153,9 +157,14 @@ class RealSenseCamera:
         warmup_s: frames read and dropped after start (auto exposure settles; LeRobot uses >= 1 s).
         reconnect_attempts: pipeline restarts in a row (start failures or timeouts) before giving up.
         reconnect_wait_s: pause between restarts.
+        clock: the time of warm-up and frame timestamps (``time.monotonic``); sleep: the pause between
+            restarts (``time.sleep``); wait: ``wait(event, timeout) -> bool``, how :meth:`latest` waits
+            for the first frame (``Event.wait``). Tests pass a :class:`tasks.real.loop.ManualClock`
+            and its ``sleep`` and ``wait`` (and the same clock to the fake camera).
 
     Attributes:
-        timeouts: ``wait_for_frames`` timeouts so far; ``restarts``: pipeline restarts so far.
+        timeouts: ``wait_for_frames`` timeouts so far; ``restarts``: pipeline restarts so far;
+        clock: the clock of the timestamps.
 
     Example:
         >>> from tasks.real.fakes import FakeRealSense
@@ -166,7 +175,9 @@ class RealSenseCamera:
 
     def __init__(self, serial: str | None = None, width: int = 640, height: int = 480, fps: int = 30, rs=None, *,
                  timeout_s: float = 1.0, warmup_s: float = 1.0, reconnect_attempts: int = 3,
-                 reconnect_wait_s: float = 0.5):
+                 reconnect_wait_s: float = 0.5, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep,
+                 wait: Callable[[threading.Event, float], bool] | None = None):
         if not (width > 0 and height > 0 and fps > 0 and timeout_s > 0 and warmup_s >= 0 and reconnect_attempts >= 1):
             raise ValueError(f"RealSenseCamera: width={width}, height={height}, fps={fps}, timeout_s={timeout_s}, "
                              f"warmup_s={warmup_s}, reconnect_attempts={reconnect_attempts} must be positive")
@@ -174,10 +185,13 @@ class RealSenseCamera:
         self.timeout_s, self.warmup_s = float(timeout_s), float(warmup_s)
         self.reconnect_attempts, self.reconnect_wait_s = int(reconnect_attempts), float(reconnect_wait_s)
         self._rs = rs
+        self.clock, self._sleep = clock, sleep
+        self._wait = wait if wait is not None else (lambda event, timeout: event.wait(timeout))
         self._pipe = None
         self._frame: Frame | None = None
         self._error: CameraError | None = None
-        self._new = threading.Condition()
+        self._lock = threading.Lock()
+        self._ready = threading.Event()  # a frame or an error is there
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.timeouts = 0
@@ -194,11 +208,11 @@ class RealSenseCamera:
         if self._rs is None:
             self._rs = import_realsense()
         self._open()
-        deadline = time.monotonic() + self.warmup_s
+        deadline = self.clock() + self.warmup_s
         try:
             while True:
                 self._store(self._read_blocking())
-                if time.monotonic() >= deadline:
+                if self.clock() >= deadline:
                     break
         except RuntimeError as err:  # a librealsense timeout during warm-up (CameraError passes through)
             self._stop_pipe()
@@ -213,9 +227,9 @@ class RealSenseCamera:
     def latest(self) -> Frame:
         """The newest frame (it may be old: judge ``timestamp`` / ``index``); ``CameraError`` when the
         camera failed, or no frame arrived within ``timeout_s`` of the first call."""
-        with self._new:
-            if self._frame is None and self._error is None:
-                self._new.wait_for(lambda: self._frame is not None or self._error is not None, self.timeout_s)
+        if not self._ready.is_set():
+            self._wait(self._ready, self.timeout_s)
+        with self._lock:
             if self._error is not None:
                 raise self._error
             if self._frame is None:
@@ -225,7 +239,7 @@ class RealSenseCamera:
     @property
     def error(self) -> CameraError | None:
         """The :class:`CameraError` once the camera has failed for good (past its reconnects), else None; no wait."""
-        with self._new:
+        with self._lock:
             return self._error
 
     def close(self) -> None:
@@ -249,7 +263,7 @@ class RealSenseCamera:
         last = None
         for attempt in range(self.reconnect_attempts):
             if attempt:
-                time.sleep(self.reconnect_wait_s)
+                self._sleep(self.reconnect_wait_s)
             config = rs.config()
             if self.serial is not None:
                 config.enable_device(str(self.serial))
@@ -283,18 +297,18 @@ class RealSenseCamera:
         image = np.asanyarray(color.get_data())
         if image.shape != (self.height, self.width, 3):
             raise CameraError(f"{self.name}: frame of shape {image.shape}, expected ({self.height}, {self.width}, 3)")
-        return Frame(image.copy(), time.monotonic(), int(color.get_frame_number()))
+        return Frame(image.copy(), self.clock(), int(color.get_frame_number()))
 
     def _store(self, frame: Frame) -> None:
-        with self._new:
+        with self._lock:
             self._frame = frame
-            self._new.notify_all()
+        self._ready.set()
 
     def _fail(self, error: CameraError) -> None:
         log.error("%s", error)
-        with self._new:
+        with self._lock:
             self._error = error
-            self._new.notify_all()
+        self._ready.set()
 
     def _run(self) -> None:
         failures = 0

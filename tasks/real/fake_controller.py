@@ -17,8 +17,12 @@
 The arm: seven joints on the project's joint table (from the serial, as the SDK chooses it), motors
 that ``motion_enable`` switches, ``set_mode`` taking effect at ``set_state(0)``, states 0 (ready), 1
 (moving), 2 (sleeping), 3 (paused), 4 (stopped). In servo mode 1 a ``set_servo_angle_j`` target is
-executed at the full joint speed (pi rad/s, or the reduced-mode joint speed): a large jump is a
-full-speed move, and :attr:`FakeController.peak_joint_speed` / :attr:`servo_log` show it. A target
+executed at the full joint speed (pi rad/s, or the reduced-mode joint speed) at once: a large jump is a
+full-speed move with an unbounded acceleration. In mode 6 (joint online trajectory planning, the env's
+mode) a ``set_servo_angle`` target (MOVE_JOINT) is reached on a planned path that keeps each joint under
+the command's speed and acceleration (and the reduced-mode joint speed), a new target replanning from
+the current velocity (:func:`online_plan`). :attr:`FakeController.peak_joint_speed`,
+:attr:`peak_joint_acc` and :attr:`servo_log` show what the joints did. A target
 past the joint table raises controller error 23, one whose TCP leaves the reduced-mode boundary
 (reduced or fence mode on) error 35. ``get_servo_angle()`` returns the last target (what the real
 controller's GET_JOINT_POS returns), ``get_servo_angle(is_real=True)`` the measured joints. The xArm
@@ -50,14 +54,14 @@ import numpy as np
 
 from tasks.safety import joint_table
 
-__all__ = ["FakeController", "ServoCommand", "REGISTERS", "main"]
+__all__ = ["FakeController", "ServoCommand", "REGISTERS", "online_plan", "main"]
 
 log = logging.getLogger(__name__)
 
 #: the registers this controller answers (``xarm.core.config.x_config.XCONF.UxbusReg``)
 REGISTERS = {
     1: "GET_VERSION", 2: "GET_ROBOT_SN", 11: "MOTION_EN", 12: "SET_STATE", 13: "GET_STATE", 14: "GET_CMDNUM",
-    15: "GET_ERROR", 16: "CLEAN_ERR", 17: "CLEAN_WAR", 19: "SET_MODE", 29: "MOVE_SERVOJ", 35: "SET_TCP_OFFSET",
+    15: "GET_ERROR", 16: "CLEAN_ERR", 17: "CLEAN_WAR", 19: "SET_MODE", 23: "MOVE_JOINT", 29: "MOVE_SERVOJ", 35: "SET_TCP_OFFSET",
     36: "SET_LOAD_PARAM", 37: "SET_COLLIS_SENS", 38: "SET_TEACH_SENS", 41: "GET_TCP_POSE", 42: "GET_JOINT_POS",
     47: "SET_REDUCED_TRSV", 48: "SET_REDUCED_P2PV", 49: "GET_REDUCED_MODE", 50: "SET_REDUCED_MODE",
     52: "SET_LIMIT_XYZ", 53: "GET_REDUCED_STATE", 58: "SET_REDUCED_JRANGE", 59: "SET_FENSE_ON", 60: "SET_COLLIS_REB",
@@ -69,13 +73,59 @@ GRIPPER_BAUD = 2000000  # the SDK's default_gripper_baud
 
 
 class ServoCommand(NamedTuple):
-    """One ``set_servo_angle_j`` the controller received: ``time.monotonic()``, the target [7] (rad), the
-    measured joints then [7], and the joint speed (rad/s) it is executed at (0: not executed)."""
+    """One joint target the controller received (``set_servo_angle_j`` in mode 1, ``set_servo_angle`` in mode 6):
+    ``time.monotonic()``, the target [7] (rad), the measured joints then [7], the joint speed (rad/s) it is executed
+    at (0: not executed), the acceleration limit (rad/s^2; inf: mode 1's none) and the register (29 or 23)."""
 
     t: float
     target: np.ndarray
     q: np.ndarray
     speed: float
+    acc: float = math.inf
+    register: int = 29
+
+
+def _servo_j(q, v, target, vmax, dt: float, substep: float = 0.001):
+    """Servo mode 1 over ``dt`` s: each joint goes to ``target`` at ``vmax`` at once (no acceleration limit), in
+    ``substep`` s steps. Returns ``(q, v, peak acceleration, peak speed)``."""
+    n = max(1, math.ceil(dt / substep))
+    h, peak, fastest = dt / n, 0.0, 0.0
+    for _ in range(n):
+        step = np.clip(target - q, -vmax * h, vmax * h)
+        q, v_new = q + step, step / h
+        peak, fastest = max(peak, float(np.abs(v_new - v).max()) / h), max(fastest, float(np.abs(v_new).max()))
+        v = v_new
+        if not np.abs(v).any():
+            break
+    return q, v, peak, fastest
+
+
+def online_plan(q, v, target, vmax, amax, dt: float, substep: float = 0.001):
+    """Joint online trajectory planning (mode 6) over ``dt`` s: each joint goes toward ``target`` from position ``q``
+    and velocity ``v`` (float64 [7]) at most ``vmax`` rad/s and ``amax`` rad/s^2, slowing so that it stops at the
+    target (the fastest speed that can still stop there is sqrt(2 a |e|)); integrated in ``substep`` s steps.
+    Returns ``(q, v, peak acceleration, peak speed)``.
+
+    Example:
+        >>> q, v, acc, speed = online_plan(np.zeros(7), np.zeros(7), np.full(7, 0.1), 1.0, 2.5, 1.0)
+        >>> bool(np.allclose(q, 0.1, atol=1e-4) and np.allclose(v, 0, atol=1e-2)), acc <= 2.5 + 1e-9, speed <= 1.0
+        (True, True, True)
+    """
+    q, v, target = (np.array(x, dtype=np.float64) for x in (q, v, target))
+    n = max(1, math.ceil(dt / substep))
+    h, peak, fastest = dt / n, 0.0, 0.0
+    for _ in range(n):
+        e = target - q
+        want = np.sign(e) * np.minimum(vmax, np.sqrt(2.0 * amax * np.abs(e)))
+        dv = np.clip(want - v, -amax * h, amax * h)
+        v = np.clip(v + dv, -vmax, vmax)
+        q = q + v * h
+        peak, fastest = max(peak, float(np.abs(dv).max()) / h), max(fastest, float(np.abs(v).max()))
+        near = (np.abs(target - q) < amax * h * h) & (np.abs(v) <= amax * h)
+        q[near], v[near] = target[near], 0.0
+        if near.all():  # at rest on the target
+            break
+    return q, v, peak, fastest
 
 
 def _f32(values) -> bytes:
@@ -120,6 +170,7 @@ class FakeController:
         self._lock = threading.RLock()
         self._q = np.array(HOME if q0 is None else q0, dtype=np.float64)
         self._target, self._velocity = self._q.copy(), np.zeros(7)
+        self._plan = (math.pi, 20.0)  # mode 6: the last command's speed and acceleration limits
         self.mode = self._pending_mode = 0
         self.state, self.enabled, self.error_code, self.warn_code = 4, False, 0, 0
         self._latched = False
@@ -135,7 +186,7 @@ class FakeController:
         self.gripper = {"enabled": 0, "mode": 0, "speed": 0, "target": 850.0, "pos": 850.0, "error": 0}
         self.requests: list[tuple[float, int, bytes]] = []
         self.servo_log: list[ServoCommand] = []
-        self._peak = 0.0
+        self._peak = self._peak_acc = 0.0
         self.unknown: set[int] = set()
         self._stalls: dict = {}  # register (None: any) -> seconds the next reply is held
         self._at: list[tuple[int, str, float]] = []  # (servo command number, action, value)
@@ -255,6 +306,19 @@ class FakeController:
             self._advance()
             return self._peak
 
+    @property
+    def peak_joint_acc(self) -> float:
+        """The largest joint acceleration the arm has had (rad/s^2; mode 1's instant speed change: speed / period)."""
+        with self._lock:
+            self._advance()
+            return self._peak_acc
+
+    def reset_peaks(self) -> None:
+        """Start :attr:`peak_joint_speed` and :attr:`peak_joint_acc` again from now."""
+        with self._lock:
+            self._advance()
+            self._peak = self._peak_acc = 0.0
+
     def servo_targets(self) -> np.ndarray:
         """Every servo target received, float64 ``[n, 7]`` (rad)."""
         return np.array([c.target for c in self.servo_log], dtype=np.float64).reshape(-1, 7)
@@ -275,14 +339,18 @@ class FakeController:
         dt, self._t = now - self._t, now
         if dt <= 0:
             return
-        moving = self.mode == 1 and self.state in (0, 1, 2) and self._ready()
+        moving = self.mode in (1, 6) and self.state in (0, 1, 2) and self._ready()
         if moving:
-            limit = self._speed() * dt
-            step = np.clip(self._target - self._q, -limit, limit)
-            self._q += step
-            self._velocity = step / dt
-            self._peak = max(self._peak, float(np.abs(self._velocity).max()))
-            if self.state != 0 or np.abs(step).max() > 0:
+            before, v0 = self._q.copy(), self._velocity.copy()
+            if self.mode == 1:  # each target at the full speed at once (1 ms steps: the speed and its jump are seen)
+                self._q, self._velocity, acc, fastest = _servo_j(self._q, v0, self._target, self._speed(), dt)
+            else:
+                speed, acc_limit = self._plan
+                self._q, self._velocity, acc, fastest = online_plan(self._q, self._velocity, self._target,
+                                                                    min(speed, self._speed()), acc_limit, dt)
+            self._peak = max(self._peak, fastest)
+            self._peak_acc = max(self._peak_acc, acc)
+            if self.state != 0 or np.abs(self._q - before).max() > 0:
                 self.state = 1 if np.abs(self._target - self._q).max() > 1e-6 else 2
         else:
             self._velocity = np.zeros(7)
@@ -311,12 +379,17 @@ class FakeController:
                math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))]
         return [*(np.asarray(pos) * 1000.0).tolist(), *rpy]
 
-    def _servo(self, payload: bytes) -> None:
+    def _servo(self, payload: bytes, register: int = 29) -> None:
+        """MOVE_SERVOJ (29, acted on in mode 1) or MOVE_JOINT (23, in mode 6: 7 joints, speed, acceleration, time)."""
         values = _get_f32(payload, 10)
         target = np.array(values[:7], dtype=np.float64)
         q = self._q.copy()
-        speed = 0.0
-        if self.mode == 1 and self.state in (0, 1, 2) and self._ready():
+        speed, acc = 0.0, math.inf
+        mode = 1 if register == 29 else 6
+        if register == 23:
+            self._plan = (max(float(values[7]), 0.0), max(float(values[8]), 1e-6))
+            acc = self._plan[1]
+        if self.mode == mode and self.state in (0, 1, 2) and self._ready():
             if ((target < self.table[:, 0]) | (target > self.table[:, 1])).any():
                 self._fault(23)  # joint angle exceeds limit
             elif (self.reduced_mode or self.fence_mode) and any(self.boundary):
@@ -325,10 +398,14 @@ class FakeController:
                 if not (x_min <= x <= x_max and y_min <= y <= y_max and z_min <= z <= z_max):
                     self._fault(35)  # safety boundary limit
                 else:
-                    self._target, speed = target, self._speed()
+                    self._target, speed = target, self._command_speed(register)
             else:
-                self._target, speed = target, self._speed()
-        self.servo_log.append(ServoCommand(time.monotonic(), target, q, speed if np.abs(target - q).max() > 0 else 0.0))
+                self._target, speed = target, self._command_speed(register)
+        self.servo_log.append(ServoCommand(time.monotonic(), target, q, speed if np.abs(target - q).max() > 0 else 0.0,
+                                           acc, register))
+
+    def _command_speed(self, register: int) -> float:
+        return self._speed() if register == 29 else min(self._plan[0], self._speed())
 
     def _on_servo_number(self, n: int) -> float:
         """The actions scheduled at servo command ``n``; returns the seconds its reply is held."""
@@ -386,7 +463,7 @@ class FakeController:
             self.requests.append((time.monotonic(), register, bytes(payload)))
             held = self._take_stall(register)
             data, invalid = self._handle(register, payload)
-            if register == 29:
+            if register in (23, 29):
                 held = max(held, self._on_servo_number(len(self.servo_log)))
             status = (ERR if self.error_code else 0) | (WARN if self.warn_code else 0) | (0 if self._ready() else NOT_READY)
             status |= INVALID if invalid else 0
@@ -420,6 +497,7 @@ class FakeController:
                 self.state, self.mode, self._target = 0, self._pending_mode, self._q.copy()
             elif value in (3, 4):
                 self.state, self._target = value, self._q.copy()
+            self._velocity = np.zeros(7)
             return b"", False
         if reg == 13:
             return bytes([self.state]), False
@@ -437,8 +515,8 @@ class FakeController:
         if reg == 19:
             self._pending_mode = p[0]
             return b"", False
-        if reg == 29:
-            self._servo(p)
+        if reg in (23, 29):
+            self._servo(p, reg)
             return b"", False
         if reg == 35:
             self.tcp_offset = _get_f32(p, 6)

@@ -26,6 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from tasks.real.fake_controller import online_plan
 from tasks.real.realsense_fake import FakeRealSense
 from tasks.robots import HOME
 from tasks.safety import joint_table
@@ -93,8 +94,11 @@ class FakeXArmAPI:
     GET_JOINT_POS), ``get_servo_angle(is_real=True)`` the measured joints on firmware >= 1.9.110.
 
     Controller semantics kept: ``set_mode`` takes effect at ``set_state(0)``; ``set_state(0)`` needs
-    motion enabled and no error; servo targets move the arm only in mode 1 and states 0-2 (else
-    API code 9, or 1 with an uncleared error); ``check_joint_limit`` returns -8 for a target past the
+    motion enabled and no error; ``set_servo_angle_j`` targets move the arm only in mode 1 (first-order, at
+    most ``max_speed``), ``set_servo_angle(wait=False)`` targets only in mode 6, joint online trajectory
+    planning (each joint under the command's ``speed`` / ``mvacc``, the SDK's clamps, and the reduced-mode
+    joint speed: :func:`tasks.real.fake_controller.online_plan`), both in states 0-2 (else API code 9, or 1
+    with an uncleared error); ``check_joint_limit`` returns -8 for a target past the
     joint table of the serial (the SDK's own rule); ``emergency_stop()`` puts the arm in state 4 until
     ``motion_enable(True)`` + ``set_state(0)``; an enabled reduced-mode TCP boundary raises controller
     error 35 for a target outside it; a dropped connection makes every call return -1.
@@ -125,7 +129,8 @@ class FakeXArmAPI:
         self._cmd_lock = threading.Lock()  # this connection's one command lock (the SDK side)
         self._seconds: list[FakeConnection] = []
         self._q = np.array(HOME if q0 is None else q0, dtype=np.float64)
-        self._target = self._q.copy()
+        self._target, self._v = self._q.copy(), np.zeros(7)
+        self._plan = (math.radians(20), math.radians(500))  # mode 6: speed, acceleration (the SDK's defaults)
         self._tau, self._max_speed, self._check_joint_limit = float(tau_s), float(max_speed), bool(check_joint_limit)
         self._mode = self._pending_mode = self._error = self._warn = 0
         self._state, self._enabled, self._error_latched = 4, False, False
@@ -154,11 +159,17 @@ class FakeXArmAPI:
         dt, self._t = now - self._t, now
         if dt <= 0:
             return
-        if self._mode == 1 and self._state in (0, 1, 2) and not self._error:
+        if self._mode in (1, 6) and self._state in (0, 1, 2) and not self._error:
             speed = min(self._max_speed, self._reduced_speed or math.inf) if self._reduced else self._max_speed
-            step = (self._target - self._q) * (1.0 - math.exp(-dt / self._tau))
-            self._q += np.clip(step, -speed * dt, speed * dt)
+            if self._mode == 1:
+                step = (self._target - self._q) * (1.0 - math.exp(-dt / self._tau))
+                self._q += np.clip(step, -speed * dt, speed * dt)
+            else:
+                self._q, self._v, _, _ = online_plan(self._q, self._v, self._target, min(speed, self._plan[0]),
+                                                  self._plan[1], min(dt, 1.0))
             self._state = 1 if np.abs(self._target - self._q).max() > 1e-4 else 2
+        else:
+            self._v = np.zeros(7)
         self._grip += (self.gripper_target - self._grip) * (1.0 - math.exp(-dt / 0.05))
 
     def _table(self) -> np.ndarray:
@@ -236,9 +247,13 @@ class FakeXArmAPI:
             return self._q.copy()
 
     def commands(self) -> np.ndarray:
-        """Every ``set_servo_angle_j`` target received, in rad: float64 ``[n, 7]``."""
-        rows = [self._rad(c.args[0] if c.args else c.kwargs["angles"], c.kwargs.get("is_radian"))
-                for c in self.calls if c.name == "set_servo_angle_j"]
+        """Every ``set_servo_angle_j`` / ``set_servo_angle`` target received, in rad: float64 ``[n, 7]``."""
+        rows = []
+        for c in self.calls:
+            if c.name == "set_servo_angle_j":
+                rows.append(self._rad(c.args[0] if c.args else c.kwargs["angles"], c.kwargs.get("is_radian")))
+            elif c.name == "set_servo_angle":
+                rows.append(self._rad(c.args[1] if len(c.args) > 1 else c.kwargs["angle"], c.kwargs.get("is_radian")))
         return np.array(rows, dtype=np.float64).reshape(-1, 7)
 
     def _rad(self, values, is_radian) -> np.ndarray:
@@ -345,7 +360,7 @@ class FakeXArmAPI:
             self._state, self._target = (4 if state == 6 else state), self._q.copy()
         elif state == 0 and self._enabled and not self._error:
             self._state, self._mode = 0, self._pending_mode
-            self._target = self._q.copy()
+            self._target, self._v = self._q.copy(), np.zeros(7)
         return 0
 
     @_sdk()
@@ -379,10 +394,11 @@ class FakeXArmAPI:
                math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))]
         return 0, [*(pos * 1000.0).round(6).tolist(), *[round(a if is_radian else math.degrees(a), 6) for a in rpy]]
 
-    @_sdk()
-    def set_servo_angle_j(self, angles, speed=None, mvacc=None, mvtime=None, is_radian=None, **kwargs):
-        q = self._rad(angles, is_radian)
-        if self._check_joint_limit:  # XArm._is_out_of_joint_range: the serial's table, 0.1 deg of slack
+    def _refuse_target(self, q) -> int | None:
+        """The SDK's and the controller's checks of a joint target, as both servo calls make them: the
+        joint table (XArm._is_out_of_joint_range: the serial's table, 0.1 deg of slack), an active error,
+        a state that is not ready, and the reduced-mode boundary (controller error 35). None: accepted."""
+        if self._check_joint_limit:
             table, slack = self._table(), math.radians(0.1)
             if ((q < table[:, 0] - slack) | (q > table[:, 1] + slack)).any():
                 return OUT_OF_RANGE
@@ -396,7 +412,33 @@ class FakeXArmAPI:
             if not (x_min <= x <= x_max and y_min <= y <= y_max and z_min <= z <= z_max):
                 self._raise(35)  # controller error 35: safety boundary limit
                 return HAS_ERROR
+        return None
+
+    @_sdk()
+    def set_servo_angle_j(self, angles, speed=None, mvacc=None, mvtime=None, is_radian=None, **kwargs):
+        q = self._rad(angles, is_radian)
+        refused = self._refuse_target(q)
+        if refused is not None:
+            return refused
         if self._mode == 1:  # other modes: the controller ignores servo targets (the SDK only warns)
+            self._target = q.copy()
+        return 0
+
+    @_sdk()
+    def set_servo_angle(self, servo_id=None, angle=None, speed=None, mvacc=None, mvtime=None, relative=False,
+                        is_radian=None, wait=False, timeout=None, radius=None, **kwargs):
+        assert (servo_id is None or servo_id == 8) and angle is not None and not relative and not wait, \
+            "the fake takes all seven joints, absolute, wait=False (what the env sends)"
+        is_radian = self._default_is_radian if is_radian is None else is_radian
+        q = self._rad(angle, is_radian)
+        refused = self._refuse_target(q)
+        if refused is not None:
+            return refused
+        to_rad = (lambda v: float(v)) if is_radian else math.radians
+        spd = self._plan[0] if speed is None else to_rad(speed)  # XArm.__get_joint_motion_params' clamps
+        acc = self._plan[1] if mvacc is None else to_rad(mvacc)
+        self._plan = (min(max(spd, 0.0), math.pi), min(max(acc, 0.0), 20.0))
+        if self._mode == 6:  # in mode 0 the controller would queue it: not modelled (the env uses mode 6)
             self._target = q.copy()
         return 0
 

@@ -7,6 +7,7 @@ import math
 import threading
 import time
 from types import SimpleNamespace
+from typing import Callable
 
 import numpy as np
 
@@ -70,7 +71,7 @@ class _Pipeline:
 
     def start(self, config=None):
         dev = self._dev
-        dev.calls.append(("pipeline.start", None if config is None else (config.device, list(config.streams)), time.monotonic()))
+        dev.calls.append(("pipeline.start", None if config is None else (config.device, list(config.streams)), dev._clock()))
         if self._started:
             raise RuntimeError("start() cannot be called before stop()")
         if dev.unplugged or dev.fail_starts > 0 or (config is not None and config.device not in (None, dev.serial)):
@@ -78,18 +79,19 @@ class _Pipeline:
             raise RuntimeError("No device connected")
         for _, width, height, _, fps in (config.streams if config is not None else []):
             self._shape, self._period = (height, width), 1.0 / fps
-        self._started, self._last = True, time.monotonic()
+        self._started, self._last = True, dev._clock()
         return SimpleNamespace(config=config)
 
     def wait_for_frames(self, timeout_ms=5000):
         if not self._started:
             raise RuntimeError("wait_for_frames cannot be called before start()")
-        dev, deadline = self._dev, time.monotonic() + timeout_ms / 1000.0
+        dev = self._dev
+        deadline = dev._clock() + timeout_ms / 1000.0
         due = max(self._last + self._period, dev._stall_until if not dev.unplugged else math.inf)
-        time.sleep(max(min(due, deadline) - time.monotonic(), 0.0))
+        dev._sleep(max(min(due, deadline) - dev._clock(), 0.0))
         if due > deadline:
             raise RuntimeError(f"Frame didn't arrive within {int(timeout_ms)}")
-        self._last = time.monotonic()
+        self._last = dev._clock()
         return _Frameset(dev._frame(self._shape))
 
     def stop(self):
@@ -107,6 +109,10 @@ class FakeRealSense:
     librealsense does), :meth:`repeat` (the next frames keep the same frame number and image),
     :meth:`unplug` / :meth:`plug`, ``fail_starts`` (the next n ``pipeline.start`` calls fail).
 
+    ``clock`` / ``sleep`` (``time.monotonic`` / ``time.sleep``) pace the frames, the timeouts and
+    stalls; a test passes a :class:`tasks.real.loop.ManualClock` and its ``sleep``, the same clock as
+    the camera's.
+
     Example:
         >>> rs = FakeRealSense()
         >>> pipe, cfg = rs.pipeline(), rs.config()
@@ -116,15 +122,17 @@ class FakeRealSense:
         (480, 640, 3)
     """
 
-    def __init__(self, *, serial: str = "123622270882"):
+    def __init__(self, *, serial: str = "123622270882", clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep):
         self.serial = serial
         self.stream = SimpleNamespace(color=_Token("stream.color"), depth=_Token("stream.depth"))
         self.format = SimpleNamespace(rgb8=_Token("format.rgb8"), bgr8=_Token("format.bgr8"), z16=_Token("format.z16"))
-        self.calls: list[tuple] = []  # (what, detail, time.monotonic()); pipeline.start: (device, streams)
+        self.calls: list[tuple] = []  # (what, detail, clock()); pipeline.start: (device, streams)
         self.unplugged, self.fail_starts = False, 0
         self._stall_until, self._repeat, self._number = 0.0, 0, 0
         self._last: _VideoFrame | None = None
         self._lock = threading.Lock()
+        self._clock, self._sleep = clock, sleep
 
     def pipeline(self, ctx=None) -> _Pipeline:
         return _Pipeline(self)
@@ -134,7 +142,7 @@ class FakeRealSense:
 
     def stall(self, seconds: float) -> None:
         """No frames for ``seconds`` from now."""
-        self._stall_until = time.monotonic() + float(seconds)
+        self._stall_until = self._clock() + float(seconds)
 
     def repeat(self, n: int) -> None:
         """The next ``n`` frames repeat the last one (same number, same image)."""
@@ -159,5 +167,5 @@ class FakeRealSense:
             image[..., 2] = 60
             x = (self._number * 17) % max(w - 32, 1)
             image[:, x:x + 32] = 255
-            self._last = _VideoFrame(image, self._number, time.time() * 1000.0)
+            self._last = _VideoFrame(image, self._number, self._clock() * 1000.0)
             return self._last

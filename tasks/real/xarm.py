@@ -2,7 +2,8 @@
 :class:`tasks.envs.torchrl_env.TaskEnv` core surface, so ``make_xarm_env`` gives the keys, specs and
 action semantics of the simulated arm (state float32 [8] = 7 joints rad + gripper 0 open .. 1
 closed; action float32 [8] = delta joint targets + gripper delta): a policy trained in
-``recipes.compare`` runs unchanged. Servo mode 1 (``set_servo_angle_j``, radians) at 5 Hz
+``recipes.compare`` runs unchanged. Mode 6, joint online trajectory planning (``set_servo_angle(wait=False)``,
+radians, under ``joint_speed`` / ``joint_acc``; firmware >= 1.11.0), one target every 5 Hz period
 (:class:`tasks.real.loop.RateLoop`); every command leaves through
 :meth:`tasks.real.xarm_safety.XArmLink.send`. The guards (``core.guards`` / ``info["guards"]`` name
 those of a step, ``core.safety.counts`` counts them): joint table from the serial (a bad serial or a
@@ -10,9 +11,10 @@ disagreeing ``joint_table=`` is a ``ValueError`` before anything moves); per-ste
 (:class:`tasks.safety.SafetyLayer`); NaN / shape -> hold + flag; a ramp from the measured pose at
 enable / reset; the workspace box via FK plus the controller's reduced mode; a step that comes
 later than ``stall_periods`` (``stall``), a stale or repeated frame -> hold, not the action; a
-watchdog thread holds when no step comes; servo commands only in mode 1, state 0-2
+watchdog thread holds when no step comes; servo commands only in mode 6, state 0-2
 (``not_ready``); a controller error, a nonzero API code, a lost connection (``sdk_error <code>``,
-``disconnected``) end the episode, no motion until ``reset()`` / ``enable()``; ``estop()`` latches.
+``disconnected``) end the episode, no motion until ``reset()`` / ``enable()``; ``estop()`` and a controller
+error latch: ``reset()`` refuses, naming it, until an explicit ``enable()``.
 
 Example:
     >>> env = make_xarm_env("reach_block", dry_run=True, image_size=64, camera_warmup_s=0)
@@ -35,7 +37,7 @@ from mvp_tr.core.keys import RANDOM_VARIATION, variation_id
 from tasks.real.camera import RealSenseCamera, camera_dict, camera_errors, read_cameras
 from tasks.real.kinematics import ArmKinematics
 from tasks.real.loop import RateLoop, Watchdog
-from tasks.real.xarm_safety import GuardLog, Workspace, XArmLink, connect_xarm, xarm7_table
+from tasks.real.xarm_safety import MOTION_MODE, GuardLog, Workspace, XArmLink, connect_xarm, xarm7_table
 from tasks.robots import HOME
 from tasks.safety import JOINT_TABLES, SafetyLayer
 from tasks.sim.config import ViewConfig
@@ -76,6 +78,14 @@ class XArmConfig(ViewConfig):
         readback_timeout_s: how long a controller setting may take to show in its report (5 Hz) when read back.
         estop_connection: an env that connects the arm itself opens a second connection for ``estop()`` (the
             SDK's one command lock makes an e-stop on the main connection wait for a stalled call).
+        joint_speed, joint_acc: every target's joint speed (rad/s, at most ``reduced_max_joint_speed``; None: 1 rad/s or
+            that speed if lower) and
+            acceleration (rad/s^2, at most the SDK's 20) limits in mode 6: the controller plans each 5 Hz target
+            under them, to stop at the latest one (so the arm never passes a target the guards checked). With the
+            defaults a stream of full ``max_delta`` steps (0.5 rad/s) runs at 0.375-0.625 rad/s and ends each period
+            within 0.03 rad of its target; 10 rad/s^2 would stop at every target and restart (0-1 rad/s).
+        settle_timeout_s: how long a reset waits after its ramp for the arm to come to rest at the home pose
+            (within 5 mrad; then it goes on with a warning).
     """
 
     ip: str = "192.168.1.185"
@@ -106,11 +116,16 @@ class XArmConfig(ViewConfig):
     payload_com_mm: tuple = (0.0, 0.0, 48.0)
     readback_timeout_s: float = 1.0
     estop_connection: bool = True
+    joint_speed: float | None = None
+    joint_acc: float = 2.5
+    settle_timeout_s: float = 1.0
 
     def __post_init__(self):
         super().__post_init__()
         self.workspace_mm = tuple(float(v) for v in self.workspace_mm)
         self.payload_com_mm = tuple(float(v) for v in self.payload_com_mm)
+        if self.joint_speed is None:
+            self.joint_speed = min(1.0, float(self.reduced_max_joint_speed))
         checks = [
             (isinstance(self.ip, str) and self.ip != "" and 0.0 < self.control_dt <= 10.0,
              f"ip={self.ip!r} must be the controller's address, control_dt={self.control_dt} s in (0, 10]"),
@@ -121,11 +136,15 @@ class XArmConfig(ViewConfig):
             (self.stall_periods >= 1.0 and self.frame_max_age_periods > 0.0,
              f"stall_periods={self.stall_periods} must be >= 1, frame_max_age_periods={self.frame_max_age_periods} > 0"),
             (0.0 < self.reduced_max_joint_speed <= math.pi, f"reduced_max_joint_speed={self.reduced_max_joint_speed} rad/s: (0, pi]"),
+            (0.0 < self.joint_speed <= self.reduced_max_joint_speed and 0.0 < self.joint_acc <= 20.0,
+             f"joint_speed={self.joint_speed} rad/s must be in (0, reduced_max_joint_speed={self.reduced_max_joint_speed}], "
+             f"joint_acc={self.joint_acc} rad/s^2 in (0, 20] (the SDK's limit)"),
             (self.collision_sensitivity in range(6) and self.gripper_open_pulse != self.gripper_closed_pulse,
              f"collision_sensitivity={self.collision_sensitivity!r} must be 0..5, the gripper pulses must differ"),
             (self.home is None or (len(self.home) == 7 and np.isfinite(self.home).all()), f"home={self.home!r}: 7 joints (rad)"),
             (self.controller_margin_mm >= 0 and self.camera_fps > 0 and self.enable_timeout_s > 0 and self.readback_timeout_s > 0,
              "controller_margin_mm, camera_fps, enable_timeout_s and readback_timeout_s must be positive"),
+            (self.settle_timeout_s >= 0, f"settle_timeout_s={self.settle_timeout_s} must be >= 0"),
             (0.0 <= self.payload_kg <= 5.0 and len(self.payload_com_mm) == 3 and np.isfinite(self.payload_com_mm).all(),
              f"payload_kg={self.payload_kg} must be in [0, 5] (the xArm7's payload), payload_com_mm={self.payload_com_mm} "
              "three finite mm"),
@@ -194,7 +213,8 @@ class XArmReal(Variations):
             grip = (cfg.gripper_open_pulse, cfg.gripper_closed_pulse) if cfg.gripper else None
             self.link = XArmLink(self.api, safety=self.safety, guards=self._guards, workspace=self.workspace, gripper=grip,
                                  enable_timeout_s=cfg.enable_timeout_s, readback_timeout_s=cfg.readback_timeout_s,
-                                 payload=(cfg.payload_kg, cfg.payload_com_mm) if cfg.gripper else None, estop_api=estop_api)
+                                 payload=(cfg.payload_kg, cfg.payload_com_mm) if cfg.gripper else None, estop_api=estop_api,
+                                 joint_speed=cfg.joint_speed, joint_acc=cfg.joint_acc)
             self._owned.append(self.link.restore)  # after the callback is released, before an owned arm disconnects
             self.link.configure(self.workspace.boundary(cfg.controller_margin_mm), cfg.reduced_max_joint_speed,
                                 cfg.collision_sensitivity)
@@ -215,12 +235,32 @@ class XArmReal(Variations):
 
     # ---- enabling, teaching, e-stop ------------------------------------------------------------------
     def enable(self) -> None:
-        """(Re-)enable motion: clear errors, servo mode 1, state 0, then command the measured pose (the target
-        becomes it). The explicit re-enable after :meth:`estop`; ``RuntimeError`` if the controller keeps an error."""
-        self.link.set_mode(1)
-        self._teaching, self.target = False, self.link.rebase()
+        """(Re-)enable motion: clear the latches (the e-stop, a controller error: :attr:`latched`) and the controller's
+        errors, mode 6 (:data:`tasks.real.xarm_safety.MOTION_MODE`), state 0, then command the measured pose (the target becomes it). The explicit re-enable
+        after :meth:`estop` or a controller error; ``RuntimeError`` if the controller keeps an error (the latches then
+        stay)."""
+        was = self.link.clear_latches()
+        try:
+            self.link.set_mode(MOTION_MODE)
+            self._teaching, self.target = False, self.link.rebase()
+        except BaseException:
+            self.link.restore_latches(was)
+            raise
         if self._dog is not None:
             self._dog.arm()
+
+    @property
+    def latched(self) -> str | None:
+        """What must be cleared by an explicit :meth:`enable` before :meth:`reset` or teaching (None: nothing):
+        ``"the e-stop"`` or ``"controller error <code> (<what>)"`` (codes 1, 2, 3, 22, 31, 35, ...: every controller
+        error that ends an episode latches; ``mvp_tr.deploy``'s evaluation asks the operator before clearing it)."""
+        return self.link.latch()
+
+    def _refuse_latched(self, before: str) -> None:
+        latched = self.latched
+        if latched is not None:
+            raise RuntimeError(f"{latched} is latched: check the robot and its surroundings, then call enable() "
+                               f"before {before}")
 
     def set_teaching(self, on: bool) -> None:
         """Kinesthetic teaching: ``True`` puts the arm in manual mode 2 (:meth:`step` commands no joint, the
@@ -228,8 +268,7 @@ class XArmReal(Variations):
         mode from the measured pose."""
         if not on:
             return self.enable()
-        if self.link.estopped:
-            raise RuntimeError("the e-stop is latched: check the robot, then call enable() before teaching")
+        self._refuse_latched("teaching")
         if self._dog is not None:
             self._dog.disarm()
         self.link.enabled = False
@@ -242,9 +281,10 @@ class XArmReal(Variations):
 
     # ---- the core surface -------------------------------------------------------------------------------
     def reset(self) -> dict:
-        """Enable if needed, command the measured pose, ramp to the home pose, observe. In teaching mode nothing moves."""
-        if self.link.estopped:
-            raise RuntimeError("the e-stop is latched: check the robot, then call enable() before reset()")
+        """Enable if needed, command the measured pose, ramp to the home pose, wait for the arm to come to rest there,
+        observe. In teaching mode nothing moves.
+        ``RuntimeError`` naming what is latched (the e-stop, a controller error) until an explicit :meth:`enable`."""
+        self._refuse_latched("reset()")
         if self._teaching and self.link.fault:
             self.set_teaching(True)  # a fault while teaching: clear it, manual mode again
         elif not self._teaching:
@@ -253,6 +293,7 @@ class XArmReal(Variations):
             else:
                 self.target = self.link.rebase()
             self._ramp(self.home)
+            self._settle()
         self.safety.reset()
         self.steps, self._index, self._flags = 0, {}, []
         self.current_variation = RANDOM_VARIATION if self.variation is None else variation_id(self.variation, self.split)
@@ -340,6 +381,23 @@ class XArmReal(Variations):
                 raise RuntimeError(f"the ramp to the home pose stopped at step {i}/{n} ({self.link.fault or 'workspace'}); "
                                    "move the arm nearer home by hand (set_teaching(True)) or widen workspace_mm")
             self.loop.wait()
+
+    def _settle(self, tol: float = 5e-3) -> None:
+        """Wait (up to ``settle_timeout_s``) until the measured joints are within ``tol`` rad of the target: mode 6 plans
+        under the acceleration limit, so the arm is still on its way when the ramp's last target goes out, and an
+        episode starts from rest at its first observation, as in the simulator."""
+        deadline = time.monotonic() + self.config.settle_timeout_s
+        while True:
+            state = self.link.measure()
+            if state is None or self.link.fault or np.abs(state[:7] - self.target[:7]).max() <= tol:
+                return
+            if self._dog is not None:
+                self._dog.kick()  # waiting here is not a stalled loop
+            if time.monotonic() > deadline:
+                log.warning("xArm: the arm is %.3f rad from the home pose %.1f s after the ramp; the episode starts anyway",
+                            float(np.abs(state[:7] - self.target[:7]).max()), self.config.settle_timeout_s)
+                return
+            time.sleep(0.01)
 
     # ---- observing and watching -------------------------------------------------------------------------
     def _observe(self) -> dict:

@@ -24,11 +24,19 @@ from mvp_tr.core.errors import UserError
 from tasks.safety import JOINT_TABLES
 
 __all__ = ["CONTROLLER_ERRORS", "API_CODES", "describe_code", "table_for_serial", "check_serial_table", "Workspace",
-           "GuardLog", "GUARD_KINDS", "XArmLink", "READY_STATES", "SETTING_OK", "IS_REAL_FIRMWARE", "checked", "sdk_reply",
+           "GuardLog", "GUARD_KINDS", "XArmLink", "READY_STATES", "SETTING_OK", "IS_REAL_FIRMWARE", "MOTION_MODE",
+           "ONLINE_PLANNING_FIRMWARE", "check_firmware", "checked", "sdk_reply",
            "connect_xarm", "xarm7_table"]
 
 log = logging.getLogger(__name__)
 READY_STATES = (0, 1, 2)  # xArm states in which servo targets are executed (3: paused, 4: stopped)
+#: the mode the env moves the arm in: joint online trajectory planning (``set_servo_angle(wait=False)`` with a joint
+#: speed and acceleration; a new target replans from the current velocity). Mode 1 (``set_servo_angle_j``) executes
+#: each target at the full speed at once: a 5 Hz step of 0.1 rad is a jerk
+MOTION_MODE = 6
+#: the firmware from which the controller plans online (mode 6 / 7 interrupt the running motion with continuous
+#: velocity: UFACTORY, xArm-Python-SDK issues #40 and #48; older firmware finishes each target first)
+ONLINE_PLANNING_FIRMWARE = (1, 11, 0)
 #: the codes of a settings call that returns the reply's raw status (``set_tcp_offset``, ``set_reduced_*``,
 #: ``set_fence_mode``, ``set_collision_sensitivity``, ``clean_warn``) that mean it was executed: 0, and 2 (only a
 #: warning is active; the SDK's own ``_check_code`` counts WAR_CODE as success); 1 (an error is active) is not
@@ -185,6 +193,16 @@ def connect_xarm(ip: str, *, report: bool = True):
     return api
 
 
+def check_firmware(version) -> None:
+    """``RuntimeError`` before anything moves unless ``version`` (``XArmAPI.version_number``) plans online (mode 6)."""
+    need = ".".join(map(str, ONLINE_PLANNING_FIRMWARE))
+    if not (isinstance(version, tuple) and len(version) == 3 and tuple(version) >= ONLINE_PLANNING_FIRMWARE):
+        have = ".".join(map(str, version)) if isinstance(version, tuple) else repr(version)
+        raise RuntimeError(f"xArm firmware {have} is older than {need}: the env moves the arm in mode {MOTION_MODE} "
+                           f"(joint online trajectory planning), which needs firmware >= {need}; update the controller "
+                           "(UFACTORY Studio: Settings > General > Firmware update); nothing has moved")
+
+
 def sdk_reply(result, name: str) -> tuple[int, object]:
     """An SDK reply as ``(code, value)``: an int code -> ``(code, None)``; ``(code, value)`` as is; a reply list
     ``[code, ...]`` (``set_fence_mode`` returns the SDK's whole reply) -> ``(code, the rest or None)``. Any other
@@ -220,8 +238,10 @@ def checked(result, name: str, ok=(0,)):
 class XArmLink:
     """The guarded channel to the xArm controller: every servo and gripper command leaves through
     :meth:`send`, which refuses unless the arm may move (connected, enabled, no latched fault or e-stop,
-    no controller error, mode 1 and state 0-2: R8, R9), re-checks that the target is inside the joint
-    table and within the per-step cap of the last one sent, and aborts on any nonzero API code.
+    no controller error, mode :data:`MOTION_MODE` and state 0-2: R8, R9), re-checks that the target is
+    inside the joint table and within the per-step cap of the last one sent, sends it as
+    ``set_servo_angle(wait=False)`` with the joint speed and acceleration limits, and aborts on any nonzero
+    API code.
 
     Args:
         api: an ``xarm.wrapper.XArmAPI`` or :class:`tasks.real.fakes.FakeXArmAPI`, connected.
@@ -234,9 +254,12 @@ class XArmLink:
             connection under one lock and waits for its reply, so an e-stop on ``api`` waits for a stalled call, up
             to the SDK's 2 s timeout); None: ``api``.
         readback_timeout_s: how long a setting may take to show in the controller's report.
+        joint_speed, joint_acc: the joint speed (rad/s) and acceleration (rad/s^2) limits of every target (mode 6).
 
     Attributes:
-        fault: the event that ended the episode (None: none); ``estopped``, ``enabled``: latches;
+        fault: the event that ended the episode (None: none); ``estopped``, ``enabled``: latches; latched_error: the
+        controller error code that ended an episode (None: none; latched like the e-stop: only :meth:`clear_latches`,
+        the start of an explicit enable, clears it, never :meth:`set_mode` or a reset);
         sent: the last target sent float64 [8]; io: the lock every SDK call of the env holds;
         on_send / on_abort: hooks (the watchdog's kick / disarm); previous: the controller's settings
         :meth:`configure` found (:meth:`restore` puts them back); is_real: ``get_servo_angle(is_real=True)``
@@ -245,14 +268,16 @@ class XArmLink:
 
     def __init__(self, api, *, safety, guards: GuardLog, workspace: Workspace, gripper: tuple[int, int] | None,
                  enable_timeout_s: float = 2.0, payload: tuple | None = None, readback_timeout_s: float = 1.0,
-                 estop_api=None):
+                 estop_api=None, joint_speed: float = 1.0, joint_acc: float = 2.5):
         self.api, self.safety, self.guards, self.workspace, self.gripper = api, safety, guards, workspace, gripper
+        self.joint_speed, self.joint_acc = float(joint_speed), float(joint_acc)
         self.estop_api = estop_api
         self.enable_timeout_s, self.readback_timeout_s = float(enable_timeout_s), float(readback_timeout_s)
         self.payload = None if payload is None else (float(payload[0]), [float(v) for v in payload[1]])
         self.io = threading.RLock()
         self.fault: str | None = None
         self.estopped = self.enabled = False
+        self.latched_error: int | None = None
         self.sent: np.ndarray | None = None
         self.sent_grip = 0.0
         self.on_send = self.on_abort = None
@@ -267,8 +292,10 @@ class XArmLink:
     def configure(self, boundary: list[int], max_joint_speed: float, collision_sensitivity: int, tcp_mm=172.0) -> None:
         """Clear errors and warnings, read the controller's settings (for :meth:`restore`), then TCP offset (the
         boundary is checked at it), reduced mode (boundary, joint speed, on), fence mode (the boundary's switch),
-        collision sensitivity; read each back (``RuntimeError`` naming what did not take); gripper, error callback."""
+        collision sensitivity; read each back (``RuntimeError`` naming what did not take); gripper, error callback.
+        First of all a firmware too old for mode :data:`MOTION_MODE` is one ``RuntimeError`` (:func:`check_firmware`)."""
         api = self.api
+        check_firmware(getattr(api, "version_number", None))
         offset = [0.0, 0.0, float(tcp_mm), 0.0, 0.0, 0.0]
         calls = [("set_tcp_offset", lambda: api.set_tcp_offset(offset, is_radian=True)),
                  ("set_reduced_tcp_boundary", lambda: api.set_reduced_tcp_boundary(boundary)),
@@ -442,7 +469,31 @@ class XArmLink:
                 time.sleep(0.01)
             if self.payload is not None and not self._payload_set:  # once: the controller keeps it
                 self._set_payload()
-            self.fault, self.estopped = None, False
+            self.fault = None  # the latches (e-stop, controller error) are only cleared by clear_latches()
+
+    def latch(self) -> str | None:
+        """What is latched now and needs an explicit enable (None: nothing): ``"the e-stop"``, or ``"controller error
+        <code> (<what>)"`` for the latched code or an error the controller reports now (the report may name it only
+        after the motion call's reply said an error is active)."""
+        if self.estopped:
+            return "the e-stop"
+        code = self.latched_error or (self.api.error_code if self.api.connected else 0)
+        if code:
+            self.latched_error = int(code)
+            return f"controller error {code} ({describe_code(code, controller=True)})"
+        return None
+
+    def clear_latches(self) -> tuple[bool, int | None]:
+        """The start of an explicit enable: forget the e-stop and the latched controller error; returns what they were
+        (``(estopped, latched_error)``, for :meth:`restore_latches` when the enable fails)."""
+        was = (self.estopped, self.latched_error)
+        self.estopped, self.latched_error = False, None
+        return was
+
+    def restore_latches(self, was: tuple[bool, int | None]) -> None:
+        """An enable that failed keeps what was latched before it."""
+        self.estopped = self.estopped or was[0]
+        self.latched_error = self.latched_error or was[1]
 
     def refusal(self) -> str | None:
         """Why a servo command may not be sent now, as a guard event (None: it may)."""
@@ -454,7 +505,7 @@ class XArmLink:
         if self.fault or self.estopped or not self.enabled:
             return "motion_refused"
         mode, state = api.mode, api.state
-        return None if mode == 1 and state in READY_STATES else f"not_ready mode={mode} state={state}"
+        return None if mode == MOTION_MODE and state in READY_STATES else f"not_ready mode={mode} state={state}"
 
     def abort(self, event: str) -> None:
         """Record a guard that ends the episode; no motion from now until the next enable."""
@@ -462,12 +513,33 @@ class XArmLink:
             self.guards.fire(event)
             return
         self.guards.fire(event, error=True)
+        code = self._controller_code(event)
+        if code:
+            self.latched_error = code
         if self.fault is None:
             self.fault = event
             log.error("xArm: %s; the episode ends, no motion until reset() / enable()", event)
         self.safety.episode_flagged = True
         if self.on_abort is not None:
             self.on_abort()
+
+    def _controller_code(self, event: str) -> int | None:
+        """The controller error code behind a guard event: ``sdk_error <code>``, or ``sdk_error api=1`` (a motion call's
+        reply says an error is active: the code the report or ``get_err_warn_code`` names); None for any other event."""
+        kind, _, detail = event.partition(" ")
+        if kind != "sdk_error":
+            return None
+        if detail.isdigit():
+            return int(detail)
+        if detail == "api=1":
+            code = self.api.error_code
+            if not code:
+                try:
+                    code, _ = checked(self.api.get_err_warn_code(), "get_err_warn_code")
+                except Exception:  # noqa: BLE001  (the link is failing: the event still ends the episode)
+                    code = 0
+            return int(code) or None
+        return None
 
     def move(self, delta, target: np.ndarray) -> np.ndarray | None:
         """The full command path of a delta action from ``target``: safety layer (reject / cap / clip), the cap
@@ -509,7 +581,8 @@ class XArmLink:
             if not np.isfinite(q8).all() or not rebase and ((q8[:7] < limits[:, 0]).any() or (q8[:7] > limits[:, 1]).any()
                                or (np.abs(q8 - self.sent) > self.safety.cap * (1 + 1e-6) + 1e-12).any()):
                 raise RuntimeError(f"xArm env bug: target {q8.tolist()} escaped the safety layer (last {self.sent.tolist()})")
-            code, _ = sdk_reply(self.api.set_servo_angle_j(q8[:7].tolist(), is_radian=True), "set_servo_angle_j")
+            code, _ = sdk_reply(self.api.set_servo_angle(angle=q8[:7].tolist(), speed=self.joint_speed, mvacc=self.joint_acc,
+                                                         is_radian=True, wait=False), "set_servo_angle")
             if code != 0:
                 self.abort("disconnected" if code == -1 else f"sdk_error api={code}")
                 return False

@@ -52,7 +52,10 @@ def test_every_entry_builds_random_and_maps_uint8_to_features():
 def test_family_defaults_are_the_paper_models():
     assert get_cfg("mae").name == "mae_vit_base.mvp_ego"
     assert get_cfg("clip").name == "clip_vit_b16.openai"
-    assert get_cfg("imagenet").name == "sup_vit_base.in21k"
+    # the paper's supervised baseline is ImageNet-1k; it was the 21k augreg model before (labels of 14M images)
+    assert get_cfg("imagenet").name == get_cfg("sup_vit_base").name == "sup_vit_base.in1k"
+    assert get_cfg("imagenet").params["timm_name"] == "vit_base_patch16_224.augreg_in1k"
+    assert get_cfg("imagenet21k").name == "sup_vit_base.in21k" and not get_cfg("imagenet21k").paper
     assert get_cfg("r3m").name == "r3m_resnet50" and get_cfg("r3m").embed_dim == 2048
     assert get_cfg("scratch").name == "scratch_vit_base"
     mvp = [get_cfg(n) for n in ("mae_vit_small.mvp_hoi", "mae_vit_small.mvp_in", "sup_vit_small.mvp_in")]

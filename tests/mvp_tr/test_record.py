@@ -154,6 +154,37 @@ def test_a_faulted_xarm_episode_is_dropped(tmp_path, caplog):
         env.close()
 
 
+def test_the_estop_key_stops_the_xarm_mid_step_and_ends_the_session(tmp_path, caplog):
+    """``estop_keys`` are read by a listener thread: Esc typed 50 ms into a 200 ms step reaches ``emergency_stop()``
+    within milliseconds, the episode is dropped and the session ends. The recorder used to have no e-stop key at all
+    (only the device's quit, read once per step, which does not stop the arm)."""
+    from tasks.real.xarm import make_xarm_env
+
+    env = make_xarm_env("reach_block", dry_run=True, image_size=32, camera_warmup_s=0)  # 5 Hz
+    api, typed = env.core.api, {}
+    script = iter(["\n"] + ["w"] * 30)
+
+    def operator():  # Esc, 50 ms into the third step
+        if env.core.steps >= 2 and "at" not in typed:
+            typed["at"] = time.monotonic() + 0.05
+        if "at" in typed and "read" not in typed and time.monotonic() >= typed["at"]:  # typed at typed["at"]
+            typed["read"] = time.monotonic()
+            return "\x1b"
+        return None
+
+    try:
+        with caplog.at_level("WARNING", logger="mvp_tr.record"):
+            ds = record_demos(env, make_teleop(env.core, KeyboardTeleop(keys=lambda: next(script, ""))), tmp_path, 2,
+                              progress=False, force_fps=True, estop_keys=operator)
+        assert len(ds) == 0 and env.core.latched == "the e-stop"
+        (stop,) = [c.t for c in api.calls if c.name == "emergency_stop"]
+        assert stop - typed["at"] < 0.05, f"{(stop - typed['at']) * 1e3:.0f} ms"
+        messages = [r.getMessage() for r in caplog.records]
+        assert any("dropped: e-stop" in m for m in messages) and any("the session ends" in m for m in messages)
+    finally:
+        env.close()
+
+
 def test_kinesthetic_teaching_on_the_dry_run_xarm(tmp_path):
     from tasks.real.xarm import make_xarm_env
 
@@ -164,7 +195,7 @@ def test_kinesthetic_teaching_on_the_dry_run_xarm(tmp_path):
         ep = ds.episode(0)
         moved = ep[K.next_key(K.STATE)] - ep[K.STATE]
         torch.testing.assert_close(ep[K.ACTION], moved)              # the action is the measured change
-        assert ep[K.ACTION][:, 0].min() > 0.015 and env.core.api.mode == 1   # moved by hand; servo mode again
+        assert ep[K.ACTION][:, 0].min() > 0.015 and env.core.api.mode == 6   # moved by hand; mode 6 again
         assert ep[K.STATE][-1, 7] == 0 and ep[K.next_key(K.STATE)][-1, 7] > 0  # the gripper still follows the keys
     finally:
         env.close()

@@ -121,7 +121,7 @@ def test_dry_run_commands_reach_the_fake_sdk_and_a_nan_policy_holds(run, one_thr
         lines.clear()
         ep = run_episode(env, NaNPolicy(), max_steps=3, echo=lines.append, verbose=True)
         assert all("nan_action" in g for g in ep.guards) and all("guards: nan_action" in ln for ln in lines)
-        sent = [c.args[0] for c in api.calls[n:] if c.name == "set_servo_angle_j"]  # the reset's ramp home, then holds
+        sent = [c.kwargs["angle"] for c in api.calls[n:] if c.name == "set_servo_angle"]  # the reset's ramp home, then holds
         held = env.core.target[:7].tolist()
         assert len(sent) >= 3 and sent[-3:] == [held] * 3  # each NaN step re-sent the held target
         assert all(x == x for q in sent for x in q)  # never a NaN
@@ -129,16 +129,74 @@ def test_dry_run_commands_reach_the_fake_sdk_and_a_nan_policy_holds(run, one_thr
         env.close()
 
 
-def test_q_key_stops_through_the_envs_estop(run, one_thread):
+def test_q_key_stops_through_the_envs_estop_the_moment_it_is_typed(run, one_thread):
+    """The key is typed in the middle of a 200 ms step: the listener thread calls ``estop()`` within milliseconds.
+    The loop used to poll the key only between two steps, so the e-stop waited for the rest of the step (~150 ms)."""
+    import time
+
     from mvp_tr.deploy import prepare_deployment, run_episode
 
     api = _fake_api()
-    (policy,), env = prepare_deployment(run, robot="xarm7", aliases=["a"], dry_run=True, env_options={"api": api, **FAST})
+    (policy,), env = prepare_deployment(run, robot="xarm7", aliases=["a"], dry_run=True,
+                                        env_options={"api": api, "camera_warmup_s": 0.0})  # 5 Hz
+    typed = {}
+
+    def keys():  # the operator types q 50 ms into the second step: it waits at typed["at"] until read
+        if env.core.steps >= 1 and "at" not in typed:
+            typed["at"] = time.monotonic() + 0.05
+        if "at" in typed and time.monotonic() >= typed["at"] and "read" not in typed:
+            typed["read"] = time.monotonic()
+            return "q"
+        return None
+
     try:
-        keys = iter([None, "q"])
-        ep = run_episode(env, policy.actor, max_steps=10, poll_key=lambda: next(keys))
+        ep = run_episode(env, policy.actor, max_steps=10, poll_key=keys)
         assert ep.steps == 2 and ep.stopped == "operator (q): e-stop"
-        assert [c.name for c in api.calls].count("emergency_stop") == 1
+        (stop,) = [c.t for c in api.calls if c.name == "emergency_stop"]
+        assert stop - typed["at"] < 0.05, f"the e-stop went out {(stop - typed['at']) * 1e3:.0f} ms after the key"
+    finally:
+        env.close()
+
+
+def test_evaluation_asks_before_clearing_a_latched_controller_error(run, tmp_path, one_thread):
+    """A collision during a trial latches (the next reset would refuse); the operator's prompt names the code it clears,
+    and only after Enter is the arm re-enabled. The evaluation used to ask only after an e-stop."""
+    from mvp_tr.deploy import find_policies, load_actor, operator_evaluation
+    from tasks.real.xarm import make_xarm_env
+
+    (policy,) = find_policies(run, aliases=["a"])
+    load_actor(policy)
+    env = make_xarm_env("reach_block", dry_run=True, image_size=64, cameras=("wrist",), **FAST)
+    api, calls = env.core.api, []
+
+    class Colliding(torch.nn.Module):  # the arm collides while the policy computes its second step
+        in_keys = policy.actor.in_keys
+
+        def forward(self, td):
+            calls.append(1)
+            if len(calls) == 3:
+                api.inject_error(31)
+            return td.set("action", torch.zeros(8))
+
+    policy.actor = Colliding()
+    prompts = []
+    enabled = []
+
+    def ask(prompt):
+        prompts.append(prompt)
+        if "is latched" in prompt:
+            enabled.append(env.core.latched)  # still latched when asked
+        return {0: "", 1: "n"}.get(len(prompts) - 1, "")
+
+    try:
+        results = operator_evaluation(env, [policy], tmp_path / "eval", ask=ask, robot="xarm7", variations=1,
+                                      max_steps=4, echo=lambda s: None)
+        latch = [p for p in prompts if "is latched" in p]
+        assert len(latch) == 1 and "controller error 31 (collision caused abnormal current) is latched" in latch[0]
+        assert "Enter to re-enable, which clears controller error 31" in latch[0]
+        assert enabled == ["controller error 31 (collision caused abnormal current)"] and env.core.latched is None
+        assert results["trials"][0]["stopped"] == "guard: sdk_error 31"
+        env.core.reset()  # cleared by the operator's enable
     finally:
         env.close()
 

@@ -1,17 +1,23 @@
-# python -m recipes.scale model=vitl                      # ViT-L/256 on HoI and Ego (the paper's scaling figure)
-# python -m recipes.scale 'model=[vits,vitb,vitl]' 'data=[hoi,ego]' 'seeds=[0,1,2]' task=pick_fruit
-# python -m recipes.scale preset=embedded                 # the laptop grid: ViT-tiny / ViT-S x 3k / 12k sim frames
-# A grid of (model, pre-training data) MAE encoders, all frozen and compared in one cell per seed
+# python -m recipes.scale model=vitl                      # ViT-L/256 Ego beside MVP's ViT-S HoI and ViT-B Ego
+# python -m recipes.scale 'cells=[vits_hoi,vitb_ego,vitl_ego]' 'seeds=[0,1,2]' task=pick_fruit
+# python -m recipes.scale 'model=[vits,vitb,vitl]' 'data=[hoi,ego]'   # the cross product
+# python -m recipes.scale preset=embedded                 # the laptop study: ViT-tiny / ViT-S x 3k / 12k sim frames
+# A list of (model, pre-training data) MAE encoders, all frozen and compared in one cell per seed
 # (every encoder evaluated at each variation in turn). Each cell's encoder: weights.<model>_<data>=PATH,
-# else the published MVP checkpoint, else (pretrain=true) pre-trained here on the cell's data.
-# Every other key is recipes.compare's.
+# else the published MVP checkpoint, else (pretrain=true) pre-trained here on the cell's data with the
+# paper's schedule of that data (recipes/conf/data/<data>.yaml). Every other key is recipes.compare's.
 defaults:
   - compare
   - _self_
   - optional preset: null
 
-model: [vits, vitb, vitl]  # rows of the grid, smallest first
-data: [hoi, ego]           # columns, smallest first
+# the study's cells, <model>_<data>, e.g. '[vits_hoi,vitb_ego,vitl_ego]': each must be buildable; null = model x data
+cells: null
+model: [vits, vitb, vitl]  # the cross product's models (cells=null); a cell with no source is listed and left out
+data: [hoi, ego]           # ... and its datasets
+# published: with model= / data=, also run the published cells (on data=) of models smaller than the
+# largest in model= (model=vitl: ViT-S HoI and ViT-B Ego beside ViT-L/256 Ego, the paper's model-size axis); none
+beside: published
 weights:                   # weights.vits_hoi=/path/encoder.pth (or a recipes.pretrain run dir); a new cell: +weights.<cell>=
   vits_hoi: null
   vits_ego: null
@@ -19,10 +25,14 @@ weights:                   # weights.vits_hoi=/path/encoder.pth (or a recipes.pr
   vitb_ego: null
   vitl_hoi: null
   vitl_ego: null
-pretrain: false            # pre-train cells that have neither a path nor published weights
+pretrain: false            # pre-train cells that have neither a path nor published weights (the paper's schedule per data)
 data_base: null            # folder holding the datasets of recipes/conf/data/<data>.yaml (pretrain=true)
-pretrain_overrides: []     # extra recipes.pretrain overrides for every pre-trained cell, e.g. '[epochs=100]'
-# 5 seeds: the seed-level test resolves a 30-point difference 45 % of the time, 50 points 89 % (3 seeds: 12 / 45 %; docs/studies.md)
+pretrain_overrides: []     # extra recipes.pretrain overrides for every pre-trained cell, e.g. 'pretrain_overrides=["epochs=100"]'
+# the cells of the paper's scaling figure (Fig. "Scaling model and data": ViT-S vs ViT-B on HoI, ViT-B on
+# Ego, ViT-B -> ViT-L on Ego); the report lists each that did not run and why. MVP published vits_hoi,
+# vitb_ego and vitl_ego; vitb_hoi needs weights.vitb_hoi= or pretrain=true
+figure: [vits_hoi, vitb_hoi, vitb_ego, vitl_ego]
+axis_names: {vits: ViT-S, vitb: ViT-B, vitl: ViT-L/256}   # the report's model-size axis labels
 seeds: [0, 1, 2, 3, 4]
 
 models:                    # name -> the registry architecture it is evaluated as, and its pre-training model config

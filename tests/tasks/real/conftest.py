@@ -41,7 +41,7 @@ def xarm_core():
 
 
 def new_commands(api: FakeXArmAPI, since: int) -> np.ndarray:
-    """The ``set_servo_angle_j`` targets [n, 7] the fake received after its first ``since`` ones."""
+    """The joint targets [n, 7] (``set_servo_angle``, ``set_servo_angle_j``) the fake received after its first ``since`` ones."""
     return api.commands()[since:]
 
 

@@ -68,10 +68,10 @@ def test_random_and_scripted_rollouts(env):
     state = td["next", "observation", "state"]
     moved = env.core.target[0] - HOME[0]
     assert 0.15 - 1e-6 <= moved <= 0.3 + 1e-6 and abs(moved / 0.05 - round(moved / 0.05)) < 1e-6  # capped steps (a hold: none)
-    # the fake's servo follows the targets: the last observation may come right after its command when a
-    # period overran (no catch-up), so it lags up to a step; settled (tau 20 ms), the arm is on the target
-    assert moved - 0.05 - 0.03 <= state[-1, 0] - start[0] <= moved + 0.01
-    time.sleep(0.2)
+    # the fake plans each target under joint_acc (mode 6): at this test's 20 Hz (1 rad/s asked for) the arm lags
+    # the targets while it accelerates, never passes them, and settles on the last one
+    assert 0.02 <= state[-1, 0] - start[0] <= moved + 0.01
+    time.sleep(1.0)
     assert env.core.measured_state()[0] == pytest.approx(env.core.target[0], abs=1e-3)
     assert (torch.diff(state[:, 0]) > -1e-6).all() and state[-1, 7] > 0.2  # the gripper closes
 
@@ -139,7 +139,7 @@ def test_bad_options_are_one_clear_error_before_anything_moves(options, match):
     camera = None if "cameras" not in options else RealSenseCamera(rs=FakeRealSense(), warmup_s=0)
     with pytest.raises(ValueError, match=match):
         make_xarm_env(task, api=api, camera=camera, dry_run=True, **{**FAST, **options})
-    assert not {"motion_enable", "set_servo_angle_j"} & {c.name for c in api.calls}
+    assert not {"motion_enable", "set_servo_angle", "set_servo_angle_j"} & {c.name for c in api.calls}
     if camera is not None:
         camera.close()
 

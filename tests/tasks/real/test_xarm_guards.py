@@ -22,7 +22,7 @@ from tests.tasks.real.conftest import call_names
 
 MOVING = np.full(8, 0.05)
 BIG_BOX = (-1000, 1000, -1000, 1000, -1000, 1500)
-MOTION = {"motion_enable", "set_mode", "set_state", "set_servo_angle_j", "set_gripper_position"}
+MOTION = {"motion_enable", "set_mode", "set_state", "set_servo_angle", "set_servo_angle_j", "set_gripper_position"}
 
 
 def _fake(**kw) -> FakeXArmAPI:
@@ -119,7 +119,7 @@ def test_r5_setup_configures_the_controllers_reduced_mode_before_anything_moves(
     assert on.args == (True,) and names.index("set_reduced_tcp_boundary") < names.index("set_reduced_mode")
     speed = next(c for c in api.calls if c.name == "set_reduced_max_joint_speed")
     assert speed.args == (0.8,) and speed.kwargs == {"is_radian": True}
-    assert "set_servo_angle_j" not in names and "motion_enable" not in names
+    assert "set_servo_angle" not in names and "motion_enable" not in names
     # the controller checks its boundary at its own TCP offset: ours (the gripper's 172 mm) is set before it,
     # and fence mode (the safety-boundary switch) is on with reduced mode
     tcp = next(c for c in api.calls if c.name == "set_tcp_offset")
@@ -182,8 +182,8 @@ def test_r7_the_watchdog_thread_holds_once_when_no_step_comes(xarm_core):
     core.step(MOVING)
     t_end, target = time.monotonic(), core.target.copy()
     time.sleep(3 * timeout)
-    holds = [c for c in api.calls if c.name == "set_servo_angle_j" and c.t > t_end]
-    assert len(holds) == 1 and np.allclose(holds[0].args[0], target[:7])
+    holds = [c for c in api.calls if c.name == "set_servo_angle" and c.t > t_end]
+    assert len(holds) == 1 and np.allclose(holds[0].kwargs["angle"], target[:7])
     assert holds[0].t - t_end >= timeout * 0.95  # only after stall_periods silent periods
     info = core.step(np.zeros(8))[4]
     assert "watchdog_hold" in info["guards"] and "stall" in info["guards"]
@@ -250,7 +250,7 @@ def test_r10_a_190_ms_sdk_stall_keeps_5_hz_without_catch_up(xarm_core):
     core.reset()
     core.step(np.zeros(8))
     n_before = len(core.loop.periods)
-    api.stall_next(0.19, "set_servo_angle_j")  # xArm-Python-SDK#154
+    api.stall_next(0.19, "set_servo_angle")  # xArm-Python-SDK#154
     for _ in range(4):
         core.step(np.full(8, 0.1))
     periods = core.loop.periods[n_before:]
@@ -279,6 +279,8 @@ def test_the_default_loop_is_5_hz_and_holds_on_a_stall(xarm_core):
 @pytest.mark.parametrize("notify", [True, False], ids=["callback", "polled"])
 @pytest.mark.parametrize("code", [1, 2, 3, 22, 23, 24, 30, 31, 35])
 def test_r8_a_controller_error_ends_the_episode_and_refuses_motion(xarm_core, code, notify):
+    """The error latches like the e-stop: ``reset()`` refuses naming the code (it used to clear it and re-enable
+    silently), only ``enable()`` clears it."""
     api = _fake()
     core = xarm_core(api)
     core.reset()
@@ -290,8 +292,12 @@ def test_r8_a_controller_error_ends_the_episode_and_refuses_motion(xarm_core, co
     _, _, terminated, _, info = core.step(MOVING)
     assert terminated and "motion_refused" in info["guards"]
     assert len(api.commands()) == n0
-    core.reset()  # clears the error, re-enables, ramps from the measured pose
-    assert api.error_code == 0 and not core.safety.episode_flagged
+    with pytest.raises(RuntimeError, match=rf"controller error {code} \(.+\) is latched.+call enable\(\) before reset"):
+        core.reset()
+    assert len(api.commands()) == n0 and core.latched.startswith(f"controller error {code} ")
+    core.enable()  # the explicit re-enable clears it
+    core.reset()  # re-enabled: ramps from the measured pose
+    assert api.error_code == 0 and not core.safety.episode_flagged and core.latched is None
     _, _, terminated, _, _ = core.step(MOVING)
     assert not terminated and len(api.commands()) > n0
 
@@ -311,7 +317,12 @@ def test_r8_an_error_that_cannot_be_cleared_blocks_the_reset(xarm_core):
     core.reset()
     api.inject_error(1, latched=True)  # the E-stop button is still pressed
     assert core.step(MOVING)[2]
+    with pytest.raises(RuntimeError, match=r"controller error 1 \(emergency stop button pushed\) is latched"):
+        core.reset()
     with pytest.raises(RuntimeError, match=r"did not become ready.*error 1 \(emergency stop button pushed\)"):
+        core.enable()
+    assert core.latched.startswith("controller error 1 ")  # a failed enable keeps the latch
+    with pytest.raises(RuntimeError, match="is latched"):
         core.reset()
 
 
@@ -320,7 +331,7 @@ def test_r8_a_nonzero_api_code_of_a_motion_call_aborts(xarm_core, code):
     api = _fake()
     core = xarm_core(api)
     core.reset()
-    api.fail_next("set_servo_angle_j", code)
+    api.fail_next("set_servo_angle", code)
     _, _, terminated, _, info = core.step(MOVING)
     assert terminated and f"sdk_error api={code}" in info["guards"]
     n0 = len(api.commands())
@@ -336,7 +347,7 @@ def test_r8_a_lost_connection_ends_the_episode_with_a_clear_error(xarm_core):
     t_drop = time.monotonic()
     _, _, terminated, _, info = core.step(MOVING)
     assert terminated and "disconnected" in info["guards"]
-    assert "set_servo_angle_j" not in call_names(api, t_drop)  # not even attempted on a dead link
+    assert not {"set_servo_angle", "set_servo_angle_j"} & set(call_names(api, t_drop))  # not even attempted on a dead link
     with pytest.raises(ConnectionError, match="lost the connection"):
         core.reset()
 
@@ -370,7 +381,7 @@ def test_estop_is_not_delayed_by_a_stalled_sdk_call(xarm_core):
     api = _fake()
     core = xarm_core(api)
     core.reset()
-    api.stall_next(0.4, "set_servo_angle_j")
+    api.stall_next(0.4, "set_servo_angle")
     stepping = threading.Thread(target=core.step, args=(MOVING,))
     stepping.start()
     time.sleep(0.05)  # the step is inside the stalled call
@@ -382,8 +393,9 @@ def test_estop_is_not_delayed_by_a_stalled_sdk_call(xarm_core):
 
 
 # ---- R9: mode and state ---------------------------------------------------------------------------------
-@pytest.mark.parametrize("mode, state", [(0, 0), (2, 0), (1, 3), (1, 4)])
-def test_r9_servo_commands_only_in_mode_1_and_a_ready_state(xarm_core, mode, state):
+@pytest.mark.parametrize("mode, state", [(0, 0), (1, 0), (2, 0), (6, 3), (6, 4)])
+def test_r9_servo_commands_only_in_mode_6_and_a_ready_state(xarm_core, mode, state):
+    """Mode 1 is refused too: its targets would run at the full speed at once (the env used to move in mode 1)."""
     api = _fake()
     core = xarm_core(api)
     core.reset()
@@ -410,8 +422,8 @@ def test_teaching_commands_nothing_and_records_the_measured_change(xarm_core):
     time.sleep(4 * core.config.control_dt)  # no watchdog holds in manual mode
     assert len(api.commands()) == n0
     held = api.joints
-    core.set_teaching(False)  # servo mode again from where the operator left the arm: no jump
-    assert api.mode == 1 and np.allclose(api.commands()[n0], held, atol=1e-5)
+    core.set_teaching(False)  # mode 6 again from where the operator left the arm: no jump
+    assert api.mode == 6 and np.allclose(api.commands()[n0], held, atol=1e-5)
     assert not core.step(np.zeros(8))[2]
 
 
@@ -425,7 +437,7 @@ def test_teaching_after_an_estop_moves_nothing_not_even_the_gripper(xarm_core):
     action = np.zeros(8)
     action[7] = 0.25
     core.step(action)
-    assert not [c for c in api.calls if c.t >= t_stop and c.name in ("set_gripper_position", "set_servo_angle_j")]
+    assert not [c for c in api.calls if c.t >= t_stop and c.name in ("set_gripper_position", "set_servo_angle", "set_servo_angle_j")]
 
 
 def test_teaching_a_controller_error_still_ends_the_episode(xarm_core):
@@ -456,12 +468,20 @@ def test_command_joints_goes_through_the_same_guards(xarm_core):
     assert "nan_action" in core.guards and np.allclose(api.commands()[n0:], got[:7])
 
 
-def test_a_fault_while_teaching_ends_the_episode_and_reset_clears_it_in_manual_mode(xarm_core):
+def test_a_fault_while_teaching_ends_the_episode_and_latches_until_enable(xarm_core):
+    """A controller error while teaching latches too (reset() used to clear it silently and go back to manual mode):
+    reset() and set_teaching(True) refuse naming it; enable() clears it, then teaching again."""
     api = _fake()
     core = xarm_core(api)
     core.reset()
     core.set_teaching(True)
     api.inject_error(31)
     assert core.step(np.zeros(8))[2]
-    core.reset()  # still teaching: the error cleared, manual mode again, nothing commanded
+    for call in (core.reset, lambda: core.set_teaching(True)):
+        with pytest.raises(RuntimeError, match=r"controller error 31 \(collision caused abnormal current\) is latched"):
+            call()
+    assert api.error_code == 31
+    core.enable()
+    core.set_teaching(True)
+    core.reset()  # teaching: nothing commanded
     assert api.error_code == 0 and api.mode == 2 and not core.step(np.zeros(8))[2]

@@ -76,9 +76,9 @@ class Arm:
 
     def stall_servo(self, seconds: float) -> None:
         if self.ctl is None:
-            self.api.stall_next(seconds, "set_servo_angle_j")
+            self.api.stall_next(seconds, "set_servo_angle")
         else:
-            self.ctl.stall(seconds, register=29)
+            self.ctl.stall(seconds, register=23)  # MOVE_JOINT: set_servo_angle in mode 6
 
     @property
     def true_state(self) -> int:
@@ -124,21 +124,45 @@ def test_connect_configure_enable_and_one_step(arm):
         assert arm.api.tcp_load == [0.82, [0.0, 0.0, 48.0]]
 
 
-def test_an_injected_controller_error_ends_the_episode(arm):
+@pytest.mark.parametrize("code", [31, 35, 1], ids=["collision_31", "boundary_35", "estop_button_1"])
+def test_a_controller_error_ends_the_episode_and_latches_until_enable(arm, code):
+    """A collision, the safety boundary or the E-stop button during an episode ends it and latches like the e-stop:
+    ``reset()`` refuses naming the code (it used to clear the error and re-enable silently); only ``enable()`` clears
+    it."""
     core = arm.core()
     core.reset()
     core.step(MOVING)
-    arm.inject_error(31)
+    arm.inject_error(code)
     held = arm.joints
     _, _, terminated, _, info = core.step(MOVING)
     assert terminated and info["safety_violation"]
-    assert any(g in ("sdk_error 31", "sdk_error api=1") for g in info["guards"]), info["guards"]
+    assert any(g in (f"sdk_error {code}", "sdk_error api=1") for g in info["guards"]), info["guards"]
     _, _, terminated, _, info = core.step(MOVING)
     assert terminated and "motion_refused" in info["guards"]
     time.sleep(0.1)
     assert np.allclose(arm.joints, held, atol=1e-6)  # nothing moved after the error
-    core.reset()  # clears it, re-enables, ramps from the measured pose
+    n = len(arm.api.commands()) if arm.ctl is None else len(arm.ctl.servo_log)
+    with pytest.raises(RuntimeError, match=rf"controller error {code} \(.+\) is latched.*enable\(\) before reset"):
+        core.reset()
+    assert (len(arm.api.commands()) if arm.ctl is None else len(arm.ctl.servo_log)) == n  # nothing was sent
+    assert core.latched.startswith(f"controller error {code} (")
+    core.enable()  # the explicit re-enable clears it
+    assert core.latched is None
+    core.reset()  # ramps from the measured pose
     assert not core.step(MOVING)[2]
+
+
+def test_set_mode_does_not_clear_the_estop(arm):
+    """``XArmLink.set_mode`` used to clear the e-stop latch: a mode change (teaching) made the arm resettable."""
+    core = arm.core()
+    core.reset()
+    core.estop()
+    core.link.set_mode(1)
+    assert core.link.estopped and core.latched == "the e-stop"
+    with pytest.raises(RuntimeError, match="the e-stop is latched"):
+        core.reset()
+    core.enable()
+    assert not core.link.estopped and core.latched is None
 
 
 def test_estop_reaches_state_4_and_latches_until_enable(arm):
@@ -187,7 +211,8 @@ def test_an_episode_through_make_xarm_env_and_the_sdk(controller, caplog):
         td = env.rollout(4)
         assert td["next", "observation", "state"].shape == (4, 8)
         assert env.core.steps == 4 and not td["next", "terminated"].any()
-        assert len(ctl.servo_log) >= 5 and ctl.mode == 1 and ctl.state in (1, 2)
+        assert len(ctl.servo_log) >= 5 and ctl.mode == 6 and ctl.state in (1, 2)
+        assert {c.register for c in ctl.servo_log} == {23}  # set_servo_angle (MOVE_JOINT), never a servo-mode jump
         first = ctl.servo_log[0]
         assert np.allclose(first.target, first.q, atol=1e-5)  # the first command is the measured pose
         jumps = np.abs(np.diff(ctl.servo_targets(), axis=0)).max()
@@ -265,7 +290,7 @@ def test_a_reply_past_the_sdks_timeout_ends_the_episode(controller, xarm_core):
     try:
         core = xarm_core(api, watchdog=False)
         core.reset()
-        ctl.stall(2.3, register=29)  # the SDK waits 2 s (XCONF.UxbusConf.SET_TIMEOUT) for a reply
+        ctl.stall(2.3, register=23)  # the SDK waits 2 s (XCONF.UxbusConf.SET_TIMEOUT) for a reply
         _, _, terminated, _, info = core.step(MOVING)
         assert terminated and "sdk_error api=3" in info["guards"]  # API code 3: reply timeout
     finally:
@@ -283,7 +308,7 @@ def test_estop_and_a_stalled_call(controller, xarm_core, own_connection):
     try:
         core = xarm_core(api, watchdog=False, estop_api=other)
         core.reset()
-        ctl.stall(0.5, register=29)
+        ctl.stall(0.5, register=23)
         stepping = threading.Thread(target=core.step, args=(MOVING,))
         stepping.start()
         time.sleep(0.05)
@@ -313,7 +338,9 @@ SEQUENCE = [
     ("set_collision_sensitivity", (3,), {}), ("set_tcp_load", (0.82, [0, 0, 48]), {}),
     ("motion_enable", (True,), {}), ("set_mode", (1,), {}), ("set_state", (0,), {}),
     ("set_tcp_load", (0.82, [0, 0, 48]), {}), ("get_servo_angle", (), {"is_radian": True, "is_real": True}),
-    ("set_servo_angle_j", (list(HOME),), {"is_radian": True}), ("set_gripper_mode", (0,), {}),
+    ("set_servo_angle_j", (list(HOME),), {"is_radian": True}),
+    ("set_servo_angle", (), {"angle": list(HOME), "speed": 1.0, "mvacc": 2.5, "is_radian": True, "wait": False}),
+    ("set_gripper_mode", (0,), {}),
     ("set_gripper_enable", (True,), {}), ("set_gripper_position", (400,), {"wait": False}),
     ("get_gripper_position", (), {}), ("emergency_stop", (), {}), ("get_version", (), {}),
 ]
@@ -345,6 +372,7 @@ def test_the_fake_and_the_sdk_return_the_same_values_and_types(controller):
         time.sleep(0.3)
         for name, args, kwargs in [("set_tcp_offset", ([0, 0, 172, 0, 0, 0],), {}), ("set_fence_mode", (True,), {}),
                                    ("set_servo_angle_j", (list(HOME),), {}), ("get_err_warn_code", (), {}),
+                                   ("set_servo_angle", (), {"angle": list(HOME), "wait": False}),
                                    ("set_tcp_load", (0.82, [0, 0, 48]), {}), ("clean_warn", (), {})]:
             got_sdk, got_fake = getattr(sdk, name)(*args, **kwargs), getattr(fake, name)(*args, **kwargs)
             assert got_sdk == got_fake, (name, got_sdk, got_fake)
@@ -384,7 +412,9 @@ def test_the_command_line_serves_and_injects_its_faults():
             assert [api.motion_enable(True), api.set_mode(1), api.set_state(0)] == [0, 0, 0]
             assert api.set_servo_angle_j(list(HOME), is_radian=True) == 0
             assert api.set_servo_angle_j(list(HOME), is_radian=True) == 1  # the error came with this reply
-            time.sleep(0.45)
+            deadline = time.monotonic() + 5.0   # the SDK reads the codes from the next 5 Hz report: on a loaded
+            while (api.error_code, api.warn_code, api.state) != (24, 11, 4) and time.monotonic() < deadline:
+                time.sleep(0.05)                 # machine that can take a few periods
             assert (api.error_code, api.warn_code, api.state) == (24, 11, 4)
         finally:
             api.disconnect()
@@ -392,3 +422,81 @@ def test_the_command_line_serves_and_injects_its_faults():
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=10)
     assert proc.returncode == 0 and "request MOVE_SERVOJ" in out, out
+
+
+def test_the_stop_key_reaches_state_4_within_50_ms_while_a_call_is_stalled(controller, xarm_core):
+    """The operator's key thread (``mvp_tr.deploy_loop.KeyListener``, what ``recipes.deploy`` reads the keys with)
+    calls ``estop()`` the moment the key is typed, through the real SDK on the env's e-stop connection, while the
+    control loop is stuck 0.5 s in a servo call whose reply is stalled. Measured on the controller: its receive time of
+    SET_STATE(4) minus the key's time. The loop used to poll the key between steps: the stop waited for the stall."""
+    from mvp_tr.deploy_loop import KeyListener
+
+    ctl = controller()
+    api, other = connect_xarm(ctl.host), connect_xarm(ctl.host, report=False)
+    try:
+        core = xarm_core(api, watchdog=False, estop_api=other)
+        core.reset()
+        core.step(MOVING)
+        ctl.stall(0.5, register=23)
+        typed = {}
+
+        def keys():  # q is typed 100 ms into the stalled step (at typed["at"]) and waits there until read
+            if "at" in typed and "read" not in typed and time.monotonic() >= typed["at"]:
+                typed["read"] = time.monotonic()
+                return "q"
+            return None
+
+        with KeyListener(keys, core.estop) as listener:
+            typed["at"] = time.monotonic() + 0.1
+            core.step(MOVING)  # stalled
+            assert listener.wait_stopped(1.0)
+        stop = next(t for t, reg, payload in ctl.requests if reg == 12 and payload[:1] == b"\x04")
+        latency = stop - typed["at"]
+        logging.getLogger(__name__).warning("key -> SET_STATE(4) on the controller: %.2f ms", latency * 1e3)
+        assert ctl.state == 4 and latency <= 0.05, f"{latency * 1e3:.1f} ms"
+        servo = [t for t, reg, _ in ctl.requests if reg == 23][-1]
+        assert servo < stop < servo + 0.5  # inside the stall: the main connection was still waiting for its reply
+    finally:
+        api.disconnect()
+        other.disconnect()
+
+
+def test_the_largest_action_at_5_hz_keeps_joint_speed_and_acceleration_under_the_caps(controller, xarm_core):
+    """Mode 6 through the real SDK: the largest allowed action (every joint +max_delta each 200 ms period) is planned
+    by the controller under ``joint_speed`` / ``joint_acc``, measured on the controller's joints. The env used to send
+    each 0.1 rad step in servo mode 1, executed at the full (reduced-mode) speed at once: the same targets replayed that
+    way break both caps (the second half of the test), so the old env fails it."""
+    ctl = controller()
+    api = connect_xarm(ctl.host)
+    try:
+        core = xarm_core(api, control_dt=0.2, stall_periods=2.0, frame_max_age_periods=2.0, workspace_mm=BIG_BOX)
+        cfg = core.config
+        core.reset()
+        ctl.reset_peaks()
+        n0, q0 = len(ctl.servo_log), ctl.joints
+        largest = np.append(np.full(7, cfg.max_delta), cfg.gripper_max_delta)
+        for _ in range(5):
+            assert not core.step(largest)[2]
+        time.sleep(0.3)
+        sent = ctl.servo_log[n0:]
+        speed, acc = ctl.peak_joint_speed, ctl.peak_joint_acc
+        logging.getLogger(__name__).warning("mode 6, the largest action at 5 Hz: peak %.3f rad/s, %.2f rad/s^2", speed, acc)
+        assert sent and all(c.register == 23 and c.speed <= cfg.joint_speed + 1e-6 and c.acc <= cfg.joint_acc + 1e-5
+                            for c in sent)
+        assert speed <= cfg.joint_speed * (1 + 1e-6) and acc <= cfg.joint_acc * (1 + 1e-6), (speed, acc)
+        assert np.abs(ctl.joints - q0).max() > 0.4  # it did follow: 5 steps of 0.1 rad
+        targets = ctl.servo_targets()[n0:]
+        # the same targets as the old env sent them: servo mode 1, one every 200 ms
+        assert [api.set_mode(1), api.set_state(0)] == [0, 0]
+        assert api.set_servo_angle_j(list(ctl.joints), is_radian=True) == 0
+        time.sleep(0.1)
+        ctl.reset_peaks()
+        start = ctl.joints
+        for target in targets:
+            assert api.set_servo_angle_j(list(start - (target - targets[0])), is_radian=True) == 0  # back the same way
+            time.sleep(0.2)
+        old_speed, old_acc = ctl.peak_joint_speed, ctl.peak_joint_acc
+        logging.getLogger(__name__).warning("mode 1, the same steps: peak %.3f rad/s, %.1f rad/s^2", old_speed, old_acc)
+        assert old_acc > cfg.joint_acc and old_speed >= cfg.joint_speed * 0.99
+    finally:
+        api.disconnect()

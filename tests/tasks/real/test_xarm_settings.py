@@ -14,7 +14,7 @@ from tasks.real.fakes import FakeXArmAPI
 from tasks.real.xarm_safety import checked, sdk_reply
 from tests.tasks.real.conftest import call_names
 
-MOTION = {"motion_enable", "set_mode", "set_state", "set_servo_angle_j", "set_gripper_position"}
+MOTION = {"motion_enable", "set_mode", "set_state", "set_servo_angle", "set_servo_angle_j", "set_gripper_position"}
 
 
 @pytest.mark.parametrize("reply, expected", [(0, (0, None)), (9, (9, None)), ((0, [1.0, 2.0]), (0, [1.0, 2.0])),
@@ -109,7 +109,7 @@ def test_the_payload_is_set_once_the_arm_is_ready_and_read_back(xarm_core):
     assert "set_tcp_load" not in call_names(api) and api.tcp_load == [0.0, [0.0, 0.0, 0.0]]
     core.reset()
     names = call_names(api)
-    assert names.index("set_state") < names.index("set_tcp_load") < names.index("set_servo_angle_j")
+    assert names.index("set_state") < names.index("set_tcp_load") < names.index("set_servo_angle")
     assert api.tcp_load == [0.9, [1.0, 2.0, 50.0]]
     core.estop()
     core.enable()
@@ -140,16 +140,16 @@ def test_close_restores_the_controllers_previous_settings(xarm_core):
     assert (api.tcp_offset, api.get_reduced_states()[1], api.collision_sensitivity, api.tcp_load) == before
 
 
-def test_old_firmware_says_once_that_measured_joints_are_targets(xarm_core, caplog):
-    with caplog.at_level(logging.WARNING):
-        api = FakeXArmAPI(is_radian=True, firmware=(1, 9, 100))
-        core = xarm_core(api)
-        core.reset()
-        core.step(np.zeros(8))
-    said = [r for r in caplog.records if "measured joints are the controller's last targets" in r.getMessage()]
-    assert len(said) == 1 and not core.link.is_real
-    assert all(not c.kwargs.get("is_real") for c in api.calls if c.name == "get_servo_angle")
-    new = FakeXArmAPI(is_radian=True)
+@pytest.mark.parametrize("firmware", [(1, 9, 100), (1, 10, 9)])
+def test_firmware_too_old_for_online_planning_is_one_error_before_anything_moves(xarm_core, firmware):
+    """Mode 6 (joint online trajectory planning) needs firmware >= 1.11.0: an older controller would finish each
+    target before the next instead of replanning. The env used servo mode 1 and only warned about is_real."""
+    api = FakeXArmAPI(is_radian=True, firmware=firmware)
+    with pytest.raises(RuntimeError, match=rf"firmware {'.'.join(map(str, firmware))} is older than 1\.11\.0.*mode 6"):
+        xarm_core(api)
+    assert not MOTION & set(call_names(api)) and not {n for n in call_names(api) if n.startswith("set_")}
+    new = FakeXArmAPI(is_radian=True)  # 2.5.0: online planning, and measured joints (is_real, >= 1.9.110)
     core = xarm_core(new)
     core.reset()
     assert core.link.is_real and all(c.kwargs.get("is_real") for c in new.calls if c.name == "get_servo_angle")
+    assert new.mode == 6

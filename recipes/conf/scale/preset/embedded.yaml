@@ -9,6 +9,8 @@ data: [sim3k, sim12k]
 pretrain: true
 # 5 seeds: the seed-level test resolves a 30-point difference 45 % of the time, 50 points 89 % (3 seeds: 12 / 45 %; docs/studies.md)
 seeds: [0, 1, 2, 3, 4]
+figure: []              # not the paper's figure: nothing of it is expected here
+axis_names: {tiny: ViT-tiny, small: ViT-S}
 weights: {tiny_sim3k: null, tiny_sim12k: null, small_sim3k: null, small_sim12k: null}
 models:
   tiny: {encoder: mae_vit_tiny_112, pretrain_model: vit_tiny_sim}
