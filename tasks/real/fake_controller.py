@@ -686,16 +686,21 @@ def main(argv=None) -> int:
     log.info("fake xArm7 controller on %s:%d (report %d), serial %s, firmware v%s", args.host, args.port, args.report_port,
              args.serial, args.firmware)
     seen = 0
+
+    def log_requests() -> int:
+        names = ctl.register_names()
+        for name in names[seen:]:
+            log.info("request %s", name)
+        return len(names)
+
     try:
         while True:
             time.sleep(0.5)
-            names = ctl.register_names()
-            for name in names[seen:]:
-                log.info("request %s", name)
-            seen = len(names)
+            seen = log_requests()
     except KeyboardInterrupt:
         pass
     finally:
+        seen = log_requests()   # the requests since the last look too: a Ctrl-C right after them logs them
         ctl.close()
     return 0
 
