@@ -13,7 +13,7 @@ import pytest
 from mvp_tr.core import keys
 from mvp_tr.core.errors import UserError
 
-ray = pytest.importorskip("ray")
+ray = pytest.importorskip("ray", reason="Ray is the [ray] extra: pip install -e '.[ray]' -c constraints.txt")
 pytestmark = pytest.mark.slow
 
 

@@ -202,7 +202,7 @@ def test_kinesthetic_teaching_on_the_dry_run_xarm(tmp_path):
 
 
 def test_hand_keypoints_drive_the_simulated_allegro(tmp_path):
-    pytest.importorskip("dex_retargeting")
+    pytest.importorskip("dex_retargeting", reason="dex-retargeting is the [retarget] extra: pip install -e '.[retarget]' -c constraints.txt")
     from tasks import make_env
 
     env = make_env("allegro_reach", image_size=32, max_steps=10, control_dt=DT)

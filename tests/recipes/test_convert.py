@@ -17,7 +17,7 @@ from tests.mvp_tr.data.test_lerobot import damage, write_v3
 from tests.mvp_tr.data.test_rlds import DATASET, episode, record_offsets, write_rlds
 
 CONF = str(REPO / "recipes" / "conf")
-pytest.importorskip("av")
+pytest.importorskip("av", reason="PyAV is the [data] extra: pip install -e '.[data]' -c constraints.txt")
 
 
 def cfg(*overrides):

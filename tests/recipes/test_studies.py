@@ -116,7 +116,7 @@ def test_report_command_pools_runs_and_errors_in_one_line(tmp_path, capsys):
 def test_multirun_on_the_joblib_launcher_then_one_report(tmp_path):  # ~60 s: two parallel compare jobs, twice
     """hydra/launcher=local (recipes/conf/hydra/launcher/local.yaml) runs a seed sweep in parallel processes;
     recipes.report pools the jobs over seeds; a rerun in the same sweep dir recomputes nothing."""
-    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher", reason="the joblib launcher is in the [dev] and [sweep] extras")
     sweep = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "recipes.compare", "-m", "hydra/launcher=local", "hydra.launcher.n_jobs=2",
            "seed=0,1", "demos=1", *TINY, f"data_root={tmp_path / 'data'}", f"hydra.sweep.dir={sweep}"]

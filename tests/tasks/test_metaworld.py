@@ -24,7 +24,7 @@ R3M_TASKS = ("assembly", "bin-picking", "button-press-topdown", "drawer-open", "
 
 @pytest.fixture
 def mw():
-    return pytest.importorskip("metaworld")
+    return pytest.importorskip("metaworld", reason="MetaWorld is the [metaworld] extra, in its own venv (docs/external.md)")
 
 
 def test_missing_extra_is_one_clear_error(monkeypatch):

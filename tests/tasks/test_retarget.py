@@ -46,7 +46,7 @@ def _tip_error(q_hat: np.ndarray, kp: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def dex():
-    return pytest.importorskip("dex_retargeting")
+    return pytest.importorskip("dex_retargeting", reason="dex-retargeting is the [retarget] extra: pip install -e '.[retarget]' -c constraints.txt")
 
 
 # --- the synthetic keypoints and the frame convention (no extra needed) -------------------------

@@ -16,9 +16,9 @@ from mvp_tr.data import EpisodeDataset, EpisodeWriter
 from mvp_tr.data.formats import ted_episode
 from mvp_tr.data.lerobot import export_lerobot, import_lerobot
 
-av = pytest.importorskip("av")
-pa = pytest.importorskip("pyarrow")
-pq = pytest.importorskip("pyarrow.parquet")
+av = pytest.importorskip("av", reason="PyAV is the [data] extra: pip install -e '.[data]' -c constraints.txt")
+pa = pytest.importorskip("pyarrow", reason="pyarrow is the [data] extra: pip install -e '.[data]' -c constraints.txt")
+pq = pytest.importorskip("pyarrow.parquet", reason="pyarrow is the [data] extra: pip install -e '.[data]' -c constraints.txt")
 
 
 def picture(t: int, size: int = 64, phase: float = 0.0) -> np.ndarray:

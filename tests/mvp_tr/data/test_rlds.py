@@ -17,7 +17,7 @@ from mvp_tr.data import EpisodeDataset
 from mvp_tr.data.formats import SOURCE_EPISODE
 from mvp_tr.data.rlds import DATASET, SOURCE, gripper_steps, import_rlds
 
-tfrecord = pytest.importorskip("tfrecord")
+tfrecord = pytest.importorskip("tfrecord", reason="tfrecord is the [data] extra: pip install -e '.[data]' -c constraints.txt")
 Image = pytest.importorskip("PIL.Image")
 
 

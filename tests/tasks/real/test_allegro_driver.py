@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-pytest.importorskip("can")
+pytest.importorskip("can", reason="python-can is the [real] extra: pip install -e '.[real]' -c constraints.txt")
 
 from tasks.real.allegro_can import AllegroCAN  # noqa: E402
 from tasks.real.allegro_fake import FakeAllegroHand  # noqa: E402

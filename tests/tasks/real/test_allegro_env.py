@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("can")
+pytest.importorskip("can", reason="python-can is the [real] extra: pip install -e '.[real]' -c constraints.txt")
 
 import tasks  # noqa: E402
 from mvp_tr.core.errors import UserError  # noqa: E402

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-can = pytest.importorskip("can")
+can = pytest.importorskip("can", reason="python-can is the [real] extra: pip install -e '.[real]' -c constraints.txt")
 
 from tasks.real.allegro import AllegroConfig, AllegroReal  # noqa: E402
 from tasks.real.allegro_can import AllegroCAN  # noqa: E402

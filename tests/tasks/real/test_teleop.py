@@ -102,7 +102,7 @@ def test_ik_targets_stay_within_the_joint_table_and_the_cap():
 
 
 def test_hand_keypoints_round_trip_through_retargeting():
-    pytest.importorskip("dex_retargeting")
+    pytest.importorskip("dex_retargeting", reason="dex-retargeting is the [retarget] extra: pip install -e '.[retarget]' -c constraints.txt")
     from tasks.retarget import allegro_keypoints
     from tasks.sim.hand import HAND_HOME
 

@@ -22,7 +22,7 @@ from tasks.real.teleop_fakes import FAKE_IVRSYSTEM_METHODS, FAKE_OPENVR_NAMES, F
 
 # ----------------------------------------------------------------------------- openvr fake vs the real module
 def test_fake_openvr_matches_the_real_module():
-    openvr = pytest.importorskip("openvr")
+    openvr = pytest.importorskip("openvr", reason="openvr is the [real] extra: pip install -e '.[real]' -c constraints.txt")
     for name in FAKE_OPENVR_NAMES:
         assert hasattr(openvr, name), f"openvr has no {name}: the fake (and ViveController) use a name that is gone"
         real, fake = getattr(openvr, name), getattr(FakeOpenVR, name)

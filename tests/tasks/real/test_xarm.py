@@ -145,7 +145,7 @@ def test_bad_options_are_one_clear_error_before_anything_moves(options, match):
 
 
 def test_the_real_sdk_path_connects_and_disconnects(monkeypatch):
-    xarm_wrapper = pytest.importorskip("xarm.wrapper")
+    xarm_wrapper = pytest.importorskip("xarm.wrapper", reason="the vendor SDK is the [real] extra: pip install -e '.[real]' -c constraints.txt")
     made = []
 
     def fake_sdk(ip, **kwargs):

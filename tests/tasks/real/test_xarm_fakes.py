@@ -15,7 +15,7 @@ from tasks.real.fakes import FAKE_ONLY, FakeXArmAPI
 from tasks.real.kinematics import ArmKinematics
 from tasks.robots import HOME
 
-XArmAPI = pytest.importorskip("xarm.wrapper").XArmAPI
+XArmAPI = pytest.importorskip("xarm.wrapper", reason="the vendor SDK is the [real] extra: pip install -e '.[real]' -c constraints.txt").XArmAPI
 _POSITIONAL = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
 
 

@@ -24,7 +24,7 @@ from tasks.real.xarm_safety import connect_xarm
 from tasks.robots import HOME
 from tests.tasks.real.conftest import FAST
 
-pytest.importorskip("xarm.wrapper")
+pytest.importorskip("xarm.wrapper", reason="the vendor SDK is the [real] extra: pip install -e '.[real]' -c constraints.txt")
 
 MOVING = np.full(8, 0.05)
 BIG_BOX = (-1000, 1000, -1000, 1000, -1000, 1500)
