@@ -69,10 +69,13 @@ OPEN_SECTIONS = frozenset({"encoder_defs", "env", "eval_sets", "studies", "devic
 _started = False
 
 
-def entry(main, config_name: str, argv: list[str] | None = None, *, config_dir: Path = CONF_DIR) -> None:
+def entry(main, config_name: str, argv: list[str] | None = None, *, config_dir: Path = CONF_DIR,
+          interrupt: bool = True) -> None:
     """Run a Hydra recipe's ``main`` from the command line: every override is checked against the
     recipe's config first (:func:`check_overrides`), Hydra's own refusals exit 2 like ours, and
-    Ctrl-C ends with one line and exit code 130 (:func:`_on_interrupt`)."""
+    Ctrl-C ends with one line and exit code 130 (:func:`_on_interrupt`). ``interrupt=False`` leaves
+    Ctrl-C to the recipe: on the robot (``recipes.deploy``, ``recipes.record``) it is the operator's
+    stop, which e-stops the episode or ends the session, and the recipe goes on to say what it kept."""
     import signal
 
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -81,7 +84,8 @@ def entry(main, config_name: str, argv: list[str] | None = None, *, config_dir: 
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
-    signal.signal(signal.SIGINT, _on_interrupt)
+    if interrupt:
+        signal.signal(signal.SIGINT, _on_interrupt)
     try:
         main()
     except KeyboardInterrupt:

@@ -45,4 +45,4 @@ def main(cfg: DictConfig) -> None:
 if __name__ == "__main__":
     from recipes._cli import entry
 
-    entry(main, "deploy")
+    entry(main, "deploy", interrupt=False)  # Ctrl-C is the operator's stop here

@@ -86,4 +86,4 @@ def main(cfg: DictConfig) -> None:
 if __name__ == "__main__":
     from recipes._cli import entry
 
-    entry(main, "record")
+    entry(main, "record", interrupt=False)  # Ctrl-C is the operator's stop here
