@@ -78,7 +78,7 @@ def build_encoders():
 def compare(work: Path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     cmd = [sys.executable, "-m", "recipes.compare", "task=pick_cube", "encoders=[mae_sim_random,scratch_convnet]", "demos=2",
-           "variations=2", "bc.epochs=20", "bc.warmup_epochs=2", "bc_end_to_end.epochs=1", "progress=false",
+           "variations=2", "bc.epochs=20", "bc.warmup_epochs=2", "bc_end_to_end.epochs=1", "bc_end_to_end.warmup_epochs=0", "progress=false",
            f"data_root={work / 'data'}", f"hydra.run.dir={work / 'run'}"]
     out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
     if out.returncode != 0 or not (work / "run" / "results.json").exists():
