@@ -71,7 +71,7 @@ def test_real_loop_int8_loop_row(capsys):
     from encoders.quant import int8_available
 
     if not int8_available():
-        pytest.skip("this torch has no int8 engine")
+        pytest.skip("this torch build has no quantized engine (fbgemm / qnnpack): the PyPI wheels for x86-64 and ARM64 have one")
     out = real_loop.main(["--quick", "--no-table", "--loop-precision", "int8"])
     text = capsys.readouterr().out
     assert out["table"] == [] and "policy latency per encoder" not in text
@@ -85,7 +85,7 @@ def test_quantize_int8_contract():
     from encoders.quant import feature_cosine, int8_available, quantize_int8
 
     if not int8_available():
-        pytest.skip("this torch has no int8 engine")
+        pytest.skip("this torch build has no quantized engine (fbgemm / qnnpack): the PyPI wheels for x86-64 and ARM64 have one")
     enc = create_encoder("mae_vit_tiny_112", precision="fp32")
     q = quantize_int8(enc)
     assert q.precision == "int8" and enc.precision == "fp32" and q.fingerprint != enc.fingerprint

@@ -80,7 +80,7 @@ def test_other_runnable_sees_a_busy_process_beside_this_one():
     import time
 
     if runtime.other_runnable() is None:
-        pytest.skip("no /proc/loadavg here: other_runnable needs Linux's procfs (runs on Linux)")
+        pytest.skip("no /proc/loadavg here: other_runnable reads Linux's procfs, so this runs on Linux only")
     idle = runtime.other_runnable(samples=10)
     busy = [subprocess.Popen([sys.executable, "-c", "import time\nt = time.time() + 3\nwhile time.time() < t: pass"])
             for _ in range(2)]

@@ -225,7 +225,7 @@ def test_two_jobs_encode_each_episode_once_in_total(tmp_path, jobs):
     lines = wait_lines(b.stderr())
     assert lines[0].startswith(f"[wait] another process (pid {a.pid}) is encoding episode 0 of {ds.root} "
                                "with fake_pool; waiting for it to finish"), lines
-    fa, fb = torch.load(tmp_path / "a.pt"), torch.load(tmp_path / "b.pt")
+    fa, fb = torch.load(tmp_path / "a.pt", weights_only=True), torch.load(tmp_path / "b.pt", weights_only=True)
     assert fa["root"].shape == (ds.num_frames, 4)
     assert torch.equal(fa["root"], fb["root"]) and torch.equal(fa["next"], fb["next"])
     (entry,) = [p for p in cache.iterdir() if p.is_dir()]
