@@ -15,6 +15,9 @@ a few minutes of device time:
    variations, a frozen random ViT-S and the scratch ConvNet, 100 + 10 BC epochs; demos collected
    into a temporary folder): its wall time and the share of each step (demos, train, evaluate).
 
+5. with ``--paper-cell``, one cell of the paper-scale preset (``recipes.compare +preset=paper``) measured at a
+   small size and scaled to its full size (:mod:`benchmarks.cell_cost`).
+
 ``--smoke`` shrinks every size (ViT-tiny MAE at 64 px, ViT-S encoder, tiny batches) so the whole
 path runs on a CPU in seconds; ``tests/benchmarks/test_gpu_smoke.py`` runs it that way. The MFU of the
 ViT-B MAE row is printed last.
@@ -108,6 +111,9 @@ def main(argv=None) -> int:
     p.add_argument("--smoke", action="store_true", help="tiny sizes: checks the whole path on a CPU in seconds")
     p.add_argument("--steps", type=int, default=10, help="timed MAE steps per row")
     p.add_argument("--repeats", type=int, default=10, help="timed encoder calls per row (median)")
+    p.add_argument("--paper-cell", action="store_true",
+                   help="then one cell of the paper preset (+preset=paper) at a small size, scaled to its full size "
+                        "(python -m benchmarks.cell_cost --device <device>)")
     args = p.parse_args(argv)
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -148,6 +154,11 @@ def main(argv=None) -> int:
     print(f"\nrecipes.compare end to end on {c['device']} (reach_block, {c['size']['demos']} demos, "
           f"{c['size']['variations']} variations, {' + '.join(c['size']['encoders'])}):")
     print(f"  total {c['wall_s']:.1f} s: demos {c['demos_s']} s, train {c['train_s']} s, evaluate {c['evaluate_s']} s")
+    if args.paper_cell:
+        from benchmarks import cell_cost
+
+        print("\nOne cell of the paper preset (benchmarks.cell_cost):", flush=True)
+        cell_cost.main(["--device", str(device)])
     first = rows[0]
     print(f"\nMFU of MAE {first['arch']} bf16 on {card(device).split(',')[0]}: {first['mfu']:.1%} "
           f"({first['ips']:.1f} img/s)")

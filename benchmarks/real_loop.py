@@ -10,9 +10,9 @@ quantization of the ViT's Linear layers; kept only if every frame's feature is w
 of fp32, measured on ``--frames`` rendered frames and printed; the shipped, trained sim MAE is checked the same
 way). Each row: calls measured (``--repeats`` rounds of ``--latency-steps``, fewer where ``--row-budget-s`` runs
 out: ViT-L), p50 / p99 latency (medians over the rounds; the quietest round's p99 beside them), GFLOP per frame and
-the arithmetic floor at the measured fp32 peak, and L3 (p99 < 0.5 x period). The CPU's model and measured fp32 /
-bf16 matmul peaks head the table; the setups that keep 5 Hz follow it (by the median p99, then by the quietest
-round's: on a shared machine the second is the closer to a robot PC of this kind).
+the arithmetic floor at the measured fp32 peak, and the latency bound (p99 < 0.5 x period). The CPU's model and
+measured fp32 / bf16 matmul peaks head the table; the setups that keep 5 Hz follow it (by the median p99, then by
+the quietest round's: on a shared machine the second is the closer to a robot PC of this kind).
 
 Then the loop itself (``mvp_tr.deploy.run_episode``) on ``tasks.real.xarm.make_xarm_env(dry_run=True)``:
 the fake SDK (:class:`tasks.real.fakes.FakeXArmAPI`, every guard of the real env on) and a fake RealSense streaming
@@ -20,14 +20,14 @@ the fake SDK (:class:`tasks.real.fakes.FakeXArmAPI`, every guard of the real env
 The actor is built the way a deployed policy is (``save_policy`` -> ``find_policies`` -> ``load_actor``): the frozen
 ``--encoder`` (default ``mae_vit_base``, random weights; precision ``--loop-precision``, default ``auto``: bf16 where
 this CPU has it natively, else fp32; ``int8``: the quantized encoder swapped into the loaded actor) + the MVP
-controller. The actor runs ``--warmup`` times on a zero observation before the loop (its cold start is excluded,
-reliability matrix L3). Two rows: the loop with a zero-cost actor (the fake controller + camera alone), then with
+controller. The actor runs ``--warmup`` times on a zero observation before the loop (its cold start is excluded
+from the latency bound). Two rows: the loop with a zero-cost actor (the fake controller + camera alone), then with
 the ViT policy.
 
 Reported per loop row: the measured periods (p50 / p99 / max, overruns), the actor's latency per step (p50 / p99;
-L3: p99 < 0.5 x period) and the guard events (``stall`` / ``watchdog_hold``: the env held the arm because a step
-came late, R10). The ratio, last: p99 period / target period of the ViT row (target <= 1.5x; L4's "5 Hz kept at
-p99" is a p99 period error < 10 %).
+the latency bound: p99 < 0.5 x period) and the guard events (``stall`` / ``watchdog_hold``: the env held the arm
+because a step came late). The ratio, last: p99 period / target period of the ViT row (target <= 1.5x; the
+period bound, "5 Hz kept at p99", is a p99 period error < 10 %).
 
 On a shared machine the numbers are noisy: the load average is printed before and after.
 
@@ -74,7 +74,7 @@ def build_actor(encoder: str, folder: Path):
 
     enc = create_encoder(encoder)  # its name, embed_dim and weights id: load_actor rebuilds it from those
     policy = make_policy(ControllerConfig(feature_dim=enc.embed_dim, normalize_features=False))
-    save_policy(folder / "policies" / "bench" / "policy.pt", policy, encoder=enc.name, weights_id=enc.weights_id,
+    save_policy(folder / "policies" / "bench", policy, encoder=enc.name, weights_id=enc.weights_id,
                 task="reach_block", robot="xarm7", camera="wrist", image_size=224)
     del enc
     (spec,) = find_policies(folder)
@@ -227,7 +227,7 @@ def shipped_cosine(frames: int, min_cosine: float) -> dict | None:
 
 def print_table(rows: list[dict], period_ms: float) -> None:
     print(f"\n{'encoder':<20} {'px':>4} {'GFLOP':>6} {'floor ms':>9} {'precision':<9} {'calls':>5} {'p50 ms':>8} "
-          f"{'p99 ms':>8} {'quietest':>8} {'int8 cos min':>12}  L3 (p99 < {0.5 * period_ms:.0f} ms)")
+          f"{'p99 ms':>8} {'quietest':>8} {'int8 cos min':>12}  latency (p99 < {0.5 * period_ms:.0f} ms)")
     for r in rows:
         cos = f"{r['cosine']['min']:.4f}" if r["cosine"] else "-"
         if r["status"] == "skipped":
@@ -313,7 +313,7 @@ def main(argv=None) -> dict:
         keep = ", ".join(f"{r['encoder']} {r['precision']}" for r in ok) or "none"
         quiet = [r for r in table if r["status"] in ("pass", "FAIL") and r["p99_min"] < 0.5 * target]
         quiet = ", ".join(f"{r['encoder']} {r['precision']}" for r in quiet) or "none"
-        print(f"keep 5 Hz on this CPU (L3): {keep}; in the quietest round: {quiet}; "
+        print(f"keep 5 Hz on this CPU (p99 < half the period): {keep}; in the quietest round: {quiet}; "
               f"bf16 {'native' if native else 'not native here: its rows are emulated, not candidates'}")
     with tempfile.TemporaryDirectory() as tmp:
         actor, enc = build_actor(args.encoder, Path(tmp))
@@ -336,9 +336,9 @@ def main(argv=None) -> dict:
               f"{r['lat_p50']:>11.1f} {r['lat_p99']:>11.1f} {r['holds']:>6}")
     vit = rows[f"+ {enc.name} {enc.precision} + controller"]
     verdict = lambda ok: "pass" if ok else "FAIL"  # noqa: E731
-    print(f"\npolicy latency p99 {vit['lat_p99']:.1f} ms vs 0.5 x period {0.5 * target:.0f} ms (L3): "
+    print(f"\npolicy latency p99 {vit['lat_p99']:.1f} ms vs 0.5 x period {0.5 * target:.0f} ms (the latency bound): "
           f"{verdict(vit['lat_p99'] < 0.5 * target)}; p99 period error {100 * (vit['p99_ms'] / target - 1):+.1f}% "
-          f"(L4: < 10%): {verdict(vit['p99_ms'] < 1.1 * target)}")
+          f"(the period bound: < 10%): {verdict(vit['p99_ms'] < 1.1 * target)}")
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     ratio = vit["p99_ms"] / target
     print(f"p99 period / target period ({target:.0f} ms), {enc.name} policy: {ratio:.2f}x (target <= 1.5x)")

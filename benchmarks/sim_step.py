@@ -287,7 +287,8 @@ def bench_independent(task: str, rounds: int, block: int, tries: int = 2) -> tup
 def _fused_readout(core) -> dict:
     """The removed fast readout (kept here only to re-measure it): ``mjv_updateScene`` + ``mjr_render``
     + ``mjr_readPixels`` on ``mujoco.Renderer``'s private fields, the vertical flip fused into one
-    CHW split with opencv. Product code renders through the public ``Renderer`` API."""
+    CHW split with opencv (installed by hand: ``--readout`` says so when it is missing). Product code
+    renders through the public ``Renderer`` API."""
     import cv2
 
     r = core.renderer.mujoco_renderer
@@ -343,6 +344,11 @@ def main(argv=None) -> dict:
         raise SystemExit(f"unknown task(s) {unknown}; choose from {tasks.list_tasks()}")
     torch.set_num_threads(1)
     if args.readout:
+        try:
+            import cv2  # noqa: F401  (the removed readout used it; the project no longer depends on OpenCV)
+        except ImportError:
+            raise SystemExit("--readout re-measures the removed fused readout, which needs OpenCV: "
+                             "pip install opencv-python-headless (not a dependency of mvp_tr)") from None
         print(f"frames/s of one {SIZE}x{SIZE} wrist frame (thread CPU time, best of {args.rounds} blocks)")
         print(f"{'task':<13} {'public':>9} {'fused':>9}")
         gains = {}

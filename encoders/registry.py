@@ -37,7 +37,7 @@ BF16_MODES = ("auto", "autocast", "cast")
 class EncoderCfg:
     """One weight entry: what to build, which file holds its weights and how its inputs look.
 
-    Preprocessing is derived from these fields and nowhere else (DESIGN.md, "Encoders").
+    Preprocessing is derived from these fields and nowhere else (``docs/design.md``, encoders).
 
     Attributes:
         name: canonical ``family_arch.tag`` name.

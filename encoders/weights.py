@@ -16,6 +16,7 @@ Every read goes through :mod:`mvp_tr.core.checkpoint` (``weights_only=True``, no
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 from collections.abc import Mapping
@@ -27,7 +28,7 @@ import torch
 
 from mvp_tr.core.checkpoint import (CheckpointError, atomic_save, download_verified, md5_file, record_revision,
                                     record_sha256, recorded_revision, recorded_sha256, safe_load, save_state_dict_file,
-                                    sha256_file)
+                                    sha256_file, verify_file)
 from mvp_tr.core.paths import cache_dir
 
 if TYPE_CHECKING:
@@ -221,12 +222,13 @@ def apply_weights(entry: EncoderEntry, backbone: torch.nn.Module, w: LoadedWeigh
 
 _HF_MAIN = "/resolve/main/"
 _COMMIT = re.compile(r"[0-9a-f]{40}")
+log = logging.getLogger(__name__)
 
 
 def pinned_revision(cfg: EncoderCfg) -> str | None:
     """The Hub commit a Hub-backed entry's weights come from: the entry's own
     ``params["hf_revision"]`` if it declares one, else the commit recorded on the first verified
-    download (the ``X-Repo-Commit`` the Hub answered with), else None (the ``main`` branch)."""
+    download (the snapshot ``hf_hub_download`` resolved ``main`` to), else None (the ``main`` branch)."""
     rev = cfg.params.get("hf_revision") or recorded_revision(cfg.file)
     if rev is not None and not _COMMIT.fullmatch(rev):
         raise ValueError(f"{cfg.name}: hf_revision {rev!r} is not a 40-hex commit hash")
@@ -238,38 +240,90 @@ def published_url(cfg: EncoderCfg, rev: str | None) -> str:
     return cfg.url.replace(_HF_MAIN, f"/resolve/{rev}/", 1) if rev and _HF_MAIN in cfg.url else cfg.url
 
 
-def _copy_from_hf_cache(cfg: EncoderCfg, dest: Path, rev: str | None) -> None:
-    """Hub-backed entries: reuse a copy already in the Hugging Face cache (e.g. from timm/open_clip), offline."""
-    hub, fname = cfg.params.get("hf_hub"), cfg.params.get("hf_file")
-    if not hub or not fname:
-        return
-    try:
-        from huggingface_hub import try_to_load_from_cache
-    except ImportError:
-        return
-    # HF_HUB_CACHE read now: huggingface_hub reads it once, at its import
-    found = try_to_load_from_cache(hub, fname, cache_dir=os.environ.get("HF_HUB_CACHE") or None,
-                                   revision=rev)  # None: what refs/main points at
-    if isinstance(found, str) and Path(found).is_file():
-        import shutil
-        import tempfile
+def hub_file(cfg: EncoderCfg) -> tuple[str, str] | None:
+    """``(repo id, file name)`` of an entry fetched with ``huggingface_hub.hf_hub_download``, else None.
 
-        blob = os.path.realpath(found)  # the snapshot entry is a symlink into blobs/
-        fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".hf", dir=dest.parent)
-        os.close(fd)
-        os.unlink(tmp)
+    An entry is Hub-hosted when it carries ``params["hf_hub"]``/``["hf_file"]`` and its ``url`` is that
+    file on the Hub; an entry whose ``url`` was pointed elsewhere (a mirror, a local server) keeps the
+    plain verified downloader, like the non-Hub entries (MVP's Box files, R3M's Google Drive...).
+    """
+    from ._timm import hf_url
+
+    hub, fname = cfg.params.get("hf_hub"), cfg.params.get("hf_file")
+    return (hub, fname) if hub and fname and cfg.url == hf_url(hub, fname) else None
+
+
+def published_provenance(cfg: EncoderCfg) -> dict[str, str]:
+    """What results.json records of a published file: its cache path and, for a Hub entry, the commit."""
+    rev = pinned_revision(cfg) if hub_file(cfg) else None
+    return {"weights_file": str(published_cache_path(cfg)), **({"hf_revision": rev} if rev else {})}
+
+
+def _not_cached_offline(cfg: EncoderCfg, url: str, dest: Path) -> CheckpointError:
+    return CheckpointError(f"published weights {cfg.file} for {cfg.name} are not in the cache and downloads are off "
+                           f"(HF_HUB_OFFLINE/MVP_TR_OFFLINE): download {url} elsewhere and place it at {dest}")
+
+
+def _record_first_use(cfg: EncoderCfg, path: Path, digest: str | None = None) -> None:
+    """Trust on first use for a file published without any hash; later loads must match."""
+    if cfg.sha256 is None and cfg.md5_prefix is None and recorded_sha256(cfg.file) is None:
+        digest = digest or sha256_file(path)
+        record_sha256(cfg.file, digest)
+        log.info("recorded sha256 %s of %s (%s): later loads must match it", digest, cfg.file, cfg.name)
+
+
+def _fetch_from_hub(cfg: EncoderCfg, repo_id: str, fname: str, dest: Path) -> Path:
+    """Download (or reuse from the Hugging Face cache) a Hub entry's file with ``hf_hub_download``,
+    then place a verified hard link (or copy) of it at ``dest``.
+
+    ``HF_ENDPOINT``, ``HF_HUB_CACHE`` and tokens are read when called (huggingface_hub reads its
+    constants once, at import); offline, only the Hugging Face cache is looked at.
+    """
+    import shutil
+    import tempfile
+
+    from huggingface_hub import hf_hub_download
+
+    rev = pinned_revision(cfg)  # None: main, resolved by the Hub and recorded below
+    url, local_only = published_url(cfg, rev), offline()
+    try:
+        found = hf_hub_download(repo_id, fname, revision=rev, cache_dir=os.environ.get("HF_HUB_CACHE") or None,
+                                endpoint=os.environ.get("HF_ENDPOINT") or None, local_files_only=local_only)
+    except Exception as e:  # noqa: BLE001 (OSError, httpx and Hub errors: one message naming file, URL, place)
+        if local_only:
+            raise _not_cached_offline(cfg, url, dest) from None
+        why = (str(e).splitlines() or [""])[0]
+        raise CheckpointError(f"cannot download {cfg.file} from {url} ({type(e).__name__}: {why}); offline, "
+                              f"download it elsewhere and place it at {dest}") from None
+    commit = Path(found).parents[len(Path(fname).parts) - 1].name  # .../snapshots/<commit>/<fname>
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".hf", dir=dest.parent)
+    os.close(fd)
+    os.unlink(tmp)
+    try:
         try:
-            try:
-                os.link(blob, tmp)  # same file system: no second copy of a 0.3-1.2 GB file
-            except OSError:
-                shutil.copyfile(blob, tmp)
-            os.replace(tmp, dest)  # verified (or its sha256 recorded) by download_verified next
-        finally:
-            Path(tmp).unlink(missing_ok=True)
+            os.link(os.path.realpath(found), tmp)  # the snapshot entry links into blobs/; no second 1 GB copy
+        except OSError:
+            shutil.copyfile(found, tmp)
+        try:
+            digest = verify_file(Path(tmp), sha256=cfg.sha256, md5_prefix=cfg.md5_prefix, name=cfg.file)
+        except CheckpointError as e:
+            raise CheckpointError(str(e).replace(tmp, f"{cfg.file} from {repo_id}@{commit}") +
+                                  f" (delete the Hugging Face cache copy {found})") from None
+        os.replace(tmp, dest)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    _record_first_use(cfg, dest, digest)
+    if rev is None and _COMMIT.fullmatch(commit):
+        record_revision(cfg.file, commit)  # pinned: a re-download asks for this commit, not main
+        log.info("recorded Hub commit %s of %s (%s)", commit, cfg.file, repo_id)
+    return dest
 
 
 def fetch_published(cfg: EncoderCfg) -> Path:
     """Verified local copy of ``cfg``'s published file (download on first use).
+
+    Hub-hosted entries (:func:`hub_file`) are fetched with ``huggingface_hub.hf_hub_download`` at
+    the pinned or recorded commit; the others with :func:`~mvp_tr.core.checkpoint.download_verified`.
 
     Raises:
         ValueError: the entry has no published weights.
@@ -279,17 +333,15 @@ def fetch_published(cfg: EncoderCfg) -> Path:
     if not cfg.has_published:
         raise ValueError(f"{cfg.name} has no published weights; use weights='random' or a local path")
     dest = published_cache_path(cfg)
-    rev = pinned_revision(cfg)
-    if not dest.exists():
-        _copy_from_hf_cache(cfg, dest, rev)
-    url = published_url(cfg, rev)
+    hub = hub_file(cfg)
+    if hub is not None and not dest.exists():
+        return _fetch_from_hub(cfg, *hub, dest)
+    url = published_url(cfg, pinned_revision(cfg))
     if not dest.exists() and offline():
-        raise CheckpointError(f"published weights {cfg.file} for {cfg.name} are not in the cache and downloads are off "
-                              f"(HF_HUB_OFFLINE/MVP_TR_OFFLINE): download {url} elsewhere and place it at {dest}")
-    headers: dict = {}
+        raise _not_cached_offline(cfg, url, dest)
+    headers: dict = {}  # a copy already in our cache is verified (and deleted if it fails), not downloaded
     path = download_verified(url, cfg.file, sha256=cfg.sha256, md5_prefix=cfg.md5_prefix, response_headers=headers)
-    if cfg.sha256 is None and cfg.md5_prefix is None and recorded_sha256(cfg.file) is None:
-        record_sha256(cfg.file, sha256_file(path))  # trust on first use; later loads must match
+    _record_first_use(cfg, path)
     commit = headers.get("x-repo-commit", "")
     if _HF_MAIN in url and _COMMIT.fullmatch(commit):
         record_revision(cfg.file, commit)  # pinned: a re-download asks for this commit, not main

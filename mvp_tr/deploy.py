@@ -1,8 +1,9 @@
 """Deploy trained policies on a robot: load and check them, run episodes at the robot's rate, and walk an
 operator through the paper's evaluation protocol (Appendix B) with success read from a key press.
 
-A policy comes from a compare run dir (``policies/<alias>/policy.pt`` + ``results.json``) or a bare
-``policy.pt``. Its frozen encoder is rebuilt from the checkpoint's meta (registry name + weights id: a
+A policy comes from a compare run dir (``policies/<alias>/`` + ``results.json``) or a bare policy folder
+(``model.safetensors`` + ``config.json``; an old single-file ``policy.pt`` is read for one release). Its
+frozen encoder is rebuilt from the policy's meta (registry name + weights id: a
 random init from its seed, or the file whose sha256 is that id) and composed with the controller into
 one actor, ``TensorDict(image, state) -> action``. Before anything moves, every policy is checked
 against the robot: its embodiment (the recorded task's, an xArm policy on the Allegro and vice
@@ -10,7 +11,7 @@ versa), state / action sizes, camera and image size; each mismatch is one :class
 
 The loop itself is the env's: a real env paces every ``step`` with its own ``RateLoop`` (5 Hz) and
 lists the guards that fired (``env.core.guards``); :func:`run_episode` prints them, keeps a live
-preview and stops on done, on ``q`` / Ctrl-C (the env's ``estop()``) or a terminating guard.
+preview and stops on done, on ``q`` / Ctrl-C (the robot's ``stop()``) or a terminating guard.
 :func:`operator_evaluation` runs every model, in a fixed order, at each fixed variation before the
 next, records each trial after it ends (atomically, so an interrupted evaluation resumes at the next
 trial) and writes ``results.json`` + ``report.md`` shaped like a compare run's.
@@ -29,15 +30,14 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from mvp_tr.core import keys
-from mvp_tr.core.checkpoint import CheckpointError, atomic_write_text, safe_load, sha256_file
+from mvp_tr.core.checkpoint import CheckpointError, atomic_write_text, sha256_file
 from mvp_tr.core.errors import UserError
+from tasks.real.base import make_robot_env, robot_spec
 
-__all__ = ["ROBOTS", "DeployedPolicy", "find_policies", "check_policy", "check_env", "load_actor", "make_robot_env",
-           "prepare_deployment", "run_deploy", "Episode", "Preview", "TerminalKeys", "run_episode", "variation_setup",
+__all__ = ["DeployedPolicy", "find_policies", "check_policy", "check_env", "load_actor", "prepare_deployment", "run_deploy", "Episode", "Preview", "TerminalKeys", "run_episode", "variation_setup",
            "operator_evaluation"]
 
 log = logging.getLogger(__name__)
-ROBOTS = ("xarm7", "allegro")
 
 
 @dataclass
@@ -46,12 +46,12 @@ class DeployedPolicy:
 
     Attributes:
         alias: the model's name in reports (the compare alias, or the file's folder name).
-        path: the ``policy.pt``.
+        path: the policy's folder (an old ``policy.pt`` file: that file).
         task, robot, camera, image_size: what it was trained on (robot = the task's embodiment).
         state_dim, action_dim: the controller's input / output sizes.
         encoder, weights_id: its encoder's registry name and weights (``random-seed<N>`` or a sha256).
-        info: the run's ``results.json`` entry of this model (``{}`` for a bare policy.pt).
-        run: the run's ``results.json`` without its ``encoders`` (``{}`` for a bare policy.pt).
+        info: the run's ``results.json`` entry of this model (``{}`` for a bare policy).
+        run: the run's ``results.json`` without its ``encoders`` (``{}`` for a bare policy).
         actor: the composed encoder + controller once :func:`load_actor` has run.
     """
 
@@ -75,9 +75,10 @@ class DeployedPolicy:
 
 
 def _read_spec(path: Path, alias: str, info: Mapping, run: Mapping) -> DeployedPolicy:
-    ck = safe_load(path)
-    if not isinstance(ck, dict) or "controller" not in ck or "state_dict" not in ck:
-        raise CheckpointError(f"{path} is not a mvp_tr policy checkpoint (write it with mvp_tr.bc.save_policy)")
+    from mvp_tr.bc import policy_path, read_policy_config
+
+    path = policy_path(path)
+    ck = read_policy_config(path)
     meta, ctrl = dict(ck.get("meta") or {}), ck["controller"]
     task = meta.get("task") or run.get("task")
     robot = meta.get("robot")
@@ -113,11 +114,23 @@ def _unlisted(run_dir: Path, alias: str, run: Mapping) -> UserError:
                      "evaluated; deploy one of those, or retrain it (recipes.compare with overwrite=true there)")
 
 
+def _is_policy(path: Path) -> bool:
+    """Whether ``path`` names a policy (:func:`mvp_tr.bc.policy_path`'s rule)."""
+    from mvp_tr.bc import policy_path
+
+    try:
+        policy_path(path)
+    except CheckpointError:
+        return False
+    return True
+
+
 def find_policies(sources: str | os.PathLike | Sequence, *, aliases: Sequence[str] | None = None) -> list[DeployedPolicy]:
-    """Every policy of the given compare run dirs and ``policy.pt`` files, in the runs' model order.
+    """Every policy of the given compare run dirs and policy folders, in the runs' model order.
 
     Args:
-        sources: a run dir (``policies/<alias>/policy.pt`` + ``results.json``), a ``policy.pt``, or a list of them.
+        sources: a run dir (``policies/<alias>/`` + ``results.json``), a policy folder (or an old ``policy.pt``), or
+            a list of them.
             A run dir with a ``results.json`` gives the models it lists only (read by
             :func:`mvp_tr.report.read_results`); one without (an unfinished run) every policy it holds.
         aliases: keep only these models (in this order); an alias found in two runs is ``alias@<run dir name>``.
@@ -132,18 +145,19 @@ def find_policies(sources: str | os.PathLike | Sequence, *, aliases: Sequence[st
     """
     sources = [sources] if isinstance(sources, (str, os.PathLike)) else list(sources or [])
     if not sources:
-        raise UserError("policy= is empty: give a compare run dir or a policy.pt")
+        raise UserError("policy= is empty: give a compare run dir or a policy folder")
     found: list[DeployedPolicy] = []
     for src in map(lambda s: Path(s).expanduser(), sources):
-        if src.is_file():
-            run_dir = src.parent.parent.parent if src.parent.parent.name == "policies" else None  # <run>/policies/<a>/
+        if _is_policy(src):  # one policy: its folder (or a file in it), or an old policy.pt
+            folder = src if src.is_dir() else src.parent
+            run_dir = folder.parent.parent if folder.parent.name == "policies" else None  # <run>/policies/<alias>/
             run = _run_results(run_dir) if run_dir is not None else {}
-            if run and src.parent.name not in run["encoders"]:
-                raise _unlisted(run_dir, src.parent.name, run)
-            found.append(_read_spec(src, src.parent.name, run.get("encoders", {}).get(src.parent.name, {}), run))
+            if run and folder.name not in run["encoders"]:
+                raise _unlisted(run_dir, folder.name, run)
+            found.append(_read_spec(src, folder.name, run.get("encoders", {}).get(folder.name, {}), run))
         elif (src / "policies").is_dir():
             run = _run_results(src)
-            stored = sorted(p.parent.name for p in (src / "policies").glob("*/policy.pt"))
+            stored = sorted(p.name for p in (src / "policies").iterdir() if _is_policy(p))
             if run:  # a finished run: its models only; another policy there is a leftover of another run
                 names = [a for a in run["encoders"] if a in stored]
                 unlisted = [a for a in stored if a not in run["encoders"] and a in (aliases or ())]
@@ -153,16 +167,18 @@ def find_policies(sources: str | os.PathLike | Sequence, *, aliases: Sequence[st
                 names = stored
             if not names:
                 of = " of the models its results.json lists" if run else ""
-                raise UserError(f"{src}/policies holds no <alias>/policy.pt{of}: train with python -m recipes.compare "
+                raise UserError(f"{src}/policies holds no <alias>/ policy{of}: train with python -m recipes.compare "
                                 "first")
             for a in names:
-                found.append(_read_spec(src / "policies" / a / "policy.pt", a, run.get("encoders", {}).get(a, {}), run))
+                found.append(_read_spec(src / "policies" / a, a, run.get("encoders", {}).get(a, {}), run))
         else:
-            raise UserError(f"policy={src} is neither a policy.pt nor a compare run dir (policies/<alias>/policy.pt)")
+            raise UserError(f"policy={src} is neither a policy (a folder with config.json + model.safetensors) nor a "
+                            "compare run dir (policies/<alias>/)")
     counts = {p.alias: sum(q.alias == p.alias for q in found) for p in found}
     for p in found:
         if counts[p.alias] > 1:
-            p.alias = f"{p.alias}@{p.path.parent.parent.parent.name}"
+            folder = p.path.parent if p.path.suffix == ".pt" else p.path
+            p.alias = f"{p.alias}@{folder.parent.parent.name}"
     if aliases:
         by = {p.alias: p for p in found}
         unknown = [a for a in aliases if a not in by]
@@ -192,11 +208,10 @@ def check_policy(p: DeployedPolicy, *, robot: str, cameras: Sequence[str] | None
 
     Example:
         >>> check_policy(policy, robot="allegro")  # doctest: +SKIP
-        UserError: policy mae (run/policies/mae/policy.pt) was trained for the xarm7 (task reach_block), not ...
+        UserError: policy mae (run/policies/mae) was trained for the xarm7 (task reach_block), not ...
     """
     what = p.describe()
-    if robot not in ROBOTS:
-        raise UserError(f"robot={robot!r} is unknown; choose one of {list(ROBOTS)}")
+    robot_spec(robot)  # an unknown robot: one line naming the registered ones
     if p.robot is not None and p.robot != robot:
         raise UserError(f"{what} was trained for the {p.robot} (task {p.task}), not the {robot}: deploy it with "
                         f"robot={p.robot}, or train a policy on one of the {robot}'s tasks")
@@ -277,23 +292,6 @@ def load_actor(p: DeployedPolicy, *, device="cpu") -> torch.nn.Module:
         policy = TensorDictSequential(enc, policy)
     p.actor = policy.eval()
     return p.actor
-
-
-def make_robot_env(robot: str, task: str | None, *, dry_run: bool = False, **options):
-    """The real robot's torchrl env (``tasks.real``), on the vendors' fakes with ``dry_run=True``.
-
-    Args:
-        robot: ``"xarm7"`` (``tasks.real.xarm.make_xarm_env``) or ``"allegro"`` (``tasks.real.allegro.make_allegro_env``).
-        task: the task its policies were trained on (its step limit; None: the robot's default).
-        options: the env's config fields (cameras, image_size, ip / channel, control_dt ...).
-    """
-    if robot not in ROBOTS:
-        raise UserError(f"robot={robot!r} is unknown; choose one of {list(ROBOTS)}")
-    if robot == "xarm7":
-        from tasks.real.xarm import make_xarm_env as make
-    else:
-        from tasks.real.allegro import make_allegro_env as make
-    return make(task, dry_run=dry_run, **options)
 
 
 def prepare_deployment(sources, *, robot: str, aliases: Sequence[str] | None = None, one: bool = False,

@@ -17,7 +17,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from mvp_tr.core import keys
-from mvp_tr.core.checkpoint import atomic_write_text, sha256_file
+from mvp_tr.bc import policy_sha256
+from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.errors import UserError
 from mvp_tr.deploy_loop import Preview, run_episode
 
@@ -208,7 +209,7 @@ def operator_evaluation(env, policies: Sequence, run_dir: str | os.PathLike, *, 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     protocol = {"task": policies[0].task, "robot": robot, "split": split, "variations": n,
-                "models": [[p.alias, sha256_file(p.path)] for p in policies]}
+                "models": [[p.alias, policy_sha256(p.path)] for p in policies]}
     record = run_dir / "trials.json"
     progress = _progress(record, protocol)
     done = {(t["variation"], t["model"]) for t in progress["trials"]}

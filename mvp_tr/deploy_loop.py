@@ -25,7 +25,7 @@ import torch
 
 from mvp_tr.core import keys
 
-__all__ = ["Episode", "Preview", "TerminalKeys", "KeyListener", "STOP_KEYS", "run_episode"]
+__all__ = ["Episode", "Preview", "TerminalKeys", "KeyListener", "STOP_KEYS", "run_episode", "stop_robot"]
 
 log = logging.getLogger(__name__)
 STOP_KEYS = ("q", "Q", "\x1b")  # the operator's e-stop keys (q, Esc)
@@ -61,7 +61,7 @@ def _display() -> bool:
 class Preview:
     """The live view of a deployed policy: the camera frame beside a bar plot of its action per joint.
 
-    Every :meth:`update` composes the view with OpenCV (a few ms, so it fits the control period) and
+    Every :meth:`update` composes the view with Pillow (a few ms, so it fits the control period) and
     rewrites ``path`` (a PNG, atomically: a viewer never reads half a file); where a display is
     available (``window=None``: ``$DISPLAY`` / Wayland / macOS / Windows) it also refreshes a matplotlib
     window without blocking. Headless it only writes the PNG; a window that fails to open is logged and
@@ -81,31 +81,32 @@ class Preview:
 
     def render(self, frame: np.ndarray, action: np.ndarray, text: str, *, cap: float = 1.0) -> np.ndarray:
         """The view, uint8 RGB ``[SIDE + 20, SIDE + WIDTH, 3]``, of ``frame`` uint8 ``[H, W, 3]`` and ``action`` ``[A]``."""
-        import cv2
+        from PIL import Image, ImageDraw, ImageFont
 
         s, w = self.SIDE, self.WIDTH
-        img = np.full((s + 20, s + w, 3), 255, dtype=np.uint8)
-        img[20:, :s] = cv2.resize(np.ascontiguousarray(frame), (s, s), interpolation=cv2.INTER_AREA)
+        view = Image.new("RGB", (s + w, s + 20), (255, 255, 255))
+        view.paste(Image.fromarray(np.ascontiguousarray(frame, dtype=np.uint8)).resize((s, s), Image.BOX), (0, 20))
+        draw = ImageDraw.Draw(view)
+        small, font = ImageFont.load_default(9), ImageFont.load_default(11)
         action = np.nan_to_num(np.asarray(action, dtype=np.float64).ravel(), nan=0.0)
         zero, half, slot = 20 + s // 2, s // 2 - 16, (w - 20) // max(len(action), 1)
-        cv2.line(img, (s + 10, zero), (s + w - 10, zero), (0, 0, 0), 1)
+        draw.line([(s + 10, zero), (s + w - 10, zero)], fill=(0, 0, 0))
         for i, a in enumerate(action):
             x0, h = s + 10 + i * slot + 2, int(round(half * float(np.clip(a / cap, -1, 1))))
             colour = (200, 40, 40) if abs(a) >= cap * (1 - 1e-6) else (31, 119, 180)  # at the cap: red
-            cv2.rectangle(img, (x0, min(zero, zero - h)), (x0 + slot - 4, max(zero, zero - h)), colour, -1)
-            cv2.putText(img, f"j{i + 1}", (x0, 20 + s - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1)
-        cv2.putText(img, f"+/-{cap:g}", (s + 10, 34), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (90, 90, 90), 1)
-        cv2.putText(img, text[:80], (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-        return img
+            draw.rectangle([(x0, min(zero, zero - h)), (x0 + slot - 4, max(zero, zero - h))], fill=colour)
+            draw.text((x0, 20 + s - 4), f"j{i + 1}", fill=(0, 0, 0), font=small, anchor="ls")
+        draw.text((s + 10, 34), f"+/-{cap:g}", fill=(90, 90, 90), font=small, anchor="ls")
+        draw.text((4, 14), text[:80], fill=(0, 0, 0), font=font, anchor="ls")
+        return np.array(view)  # writable, as callers may draw on it
 
     def update(self, frame: np.ndarray, action: np.ndarray, text: str, *, cap: float = 1.0) -> None:
         """Show ``frame`` (uint8 ``[H, W, 3]``) and ``action`` (``[A]``) under the title ``text``."""
-        import cv2
+        from PIL import Image
 
         img = self.render(frame, action, text, cap=cap)
-        ok, png = cv2.imencode(".png", img[..., ::-1])
         tmp = self.path.with_name(f".{self.path.name}.tmp")
-        tmp.write_bytes(png.tobytes())
+        Image.fromarray(img).save(tmp, format="PNG", compress_level=1)  # fast: rewritten every step
         os.replace(tmp, self.path)
         if self.window:
             self._show(img)
@@ -178,7 +179,7 @@ class TerminalKeys:
 
 
 class KeyListener:
-    """The operator's keys, read in a thread of their own: a stop key calls ``on_stop`` (the env's ``estop()``) from
+    """The operator's keys, read in a thread of their own: a stop key calls ``on_stop`` (the robot's ``stop()``) from
     that thread the moment it is read; the control loop only learns of it (:attr:`stopped`) between two steps. A
     step is a 200 ms period, and a stalled SDK call longer: polled between steps, the stop waited for both.
 
@@ -272,12 +273,16 @@ class KeyListener:
         return self._stop_seen.wait(timeout_s)
 
 
-def _estop(env) -> None:
-    stop = getattr(env, "estop", None) or getattr(getattr(env, "core", None), "estop", None)
-    if stop is None:
-        log.warning("%s has no estop(): nothing to stop", type(env).__name__)
+def stop_robot(env) -> None:
+    """The software e-stop of the robot under ``env`` (its :class:`tasks.real.base.Robot` core's ``stop()``); a
+    warning for an env with no robot under it (nothing to stop)."""
+    from tasks.real.base import robot_core
+
+    robot = robot_core(env)
+    if robot is None:
+        log.warning("%s has no robot under it: nothing to stop", type(env).__name__)
     else:
-        stop()
+        robot.stop()
 
 
 def _fmt(x) -> str:
@@ -304,7 +309,7 @@ def run_episode(env, actor, *, max_steps: int | None = None, echo: Callable[[str
     """Reset ``env`` and step ``actor`` on it until done, ``max_steps``, an operator key or a terminating guard.
 
     The actor (and the preview) run once on a zero observation before the reset, so their cold start
-    (allocation, kernel selection) is not inside the control loop (reliability matrix L3).
+    (allocation, kernel selection) is not inside the control loop (the policy-latency bound, ``docs/reliability.md``).
 
     Args:
         env: a torchrl env with the task keys (``tasks.real.xarm.make_xarm_env(...)``, ``tasks.make_env(...)``).
@@ -314,7 +319,7 @@ def run_episode(env, actor, *, max_steps: int | None = None, echo: Callable[[str
         preview: a :class:`Preview` updated every step with the policy camera's frame and the action.
         poll_key: ``() -> str | None`` or a context manager giving one (:class:`TerminalKeys`), read by a
             :class:`KeyListener` thread from before the reset on. ``q`` or Esc stops the robot through the env's
-            ``estop()`` the moment it is read, even in the middle of a step or the reset's ramp (Ctrl-C stops it
+            the robot's ``stop()`` the moment it is read, even in the middle of a step or the reset's ramp (Ctrl-C stops it
             too); space or Enter ends the episode with the robot holding its pose (``hold()``) after the step.
 
     Returns:
@@ -341,7 +346,7 @@ def run_episode(env, actor, *, max_steps: int | None = None, echo: Callable[[str
     ep = Episode(stopped="step limit")
     first, late = (len(loop.periods), loop.overruns) if loop is not None else (0, 0)
     ctx = poll_key if hasattr(poll_key, "__enter__") else contextlib.nullcontext(poll_key)
-    with ctx as poll, (KeyListener(poll, lambda: _estop(env)) if poll is not None else contextlib.nullcontext()) as listener:
+    with ctx as poll, (KeyListener(poll, lambda: stop_robot(env)) if poll is not None else contextlib.nullcontext()) as listener:
         try:
             try:
                 td = env.reset()
@@ -375,7 +380,7 @@ def run_episode(env, actor, *, max_steps: int | None = None, echo: Callable[[str
                     preview.update(nxt.get(camera).permute(1, 2, 0).cpu().numpy(), action.cpu().numpy(),
                                    f"step {step}  guards: {_summary(guards)}", cap=cap)
                 key = listener.take() if listener is not None else None
-                if key in STOP_KEYS:  # the listener has already called estop()
+                if key in STOP_KEYS:  # the listener has already stopped the robot
                     ep.stopped = f"operator ({key.lower().replace(chr(27), 'Esc')}): e-stop"
                     break
                 if key in (" ", "\n", "\r"):
@@ -389,7 +394,7 @@ def run_episode(env, actor, *, max_steps: int | None = None, echo: Callable[[str
                     break
                 td = nxt
         except KeyboardInterrupt:
-            _estop(env)
+            stop_robot(env)
             ep.stopped = "operator (Ctrl-C): e-stop"
     if loop is not None and len(loop.periods) > first:
         ms = np.asarray(loop.periods[first:]) * 1e3

@@ -28,12 +28,13 @@ from mvp_tr.core import keys
 from mvp_tr.bc import flush_denormal
 from mvp_tr.core.runtime import FairShare
 
-__all__ = ["Contender", "Trial", "evaluate_protocol"]
+__all__ = ["Contender", "Trial", "evaluate_protocol", "evaluate"]
 
 
 @dataclass
 class Contender:
-    """One model under evaluation: its policy and, for frozen encoders, the env transform."""
+    """One model under evaluation: its policy (a module, or any ``TensorDict -> TensorDict`` callable)
+    and, for frozen encoders, the env transform."""
 
     policy: torch.nn.Module
     transform: Transform | None = None
@@ -91,7 +92,7 @@ def _outcomes(td, batched: bool) -> tuple[list[bool], list[int]]:
 
 def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, variations: int | None = None,
                       seed: int = 0, max_steps: int | None = None, progress: bool = True,
-                      split: str = "test") -> dict[str, list[Trial]]:
+                      split: str = "test", after_trial=None) -> dict[str, list[Trial]]:
     """Run every contender at each of the first ``variations`` fixed variations of ``split``, in turn.
 
     On a batched env (``tasks.make_env(name, num_envs=N)``, batch size ``[N]``) the variations are
@@ -111,6 +112,8 @@ def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, vari
         seed: env seed; trial k of every model uses ``seed + k`` (a block: ``seed`` + its first k).
         max_steps: step limit per trial (default: the env's own ``max_steps``).
         split: ``"test"`` (the reported variations) or ``"val"`` (where defaults are chosen).
+        after_trial: ``after_trial(alias, variation, rollout)`` after each trial, with its rollout TensorDict
+            ``[T]`` up to its last step (videos: :func:`mvp_tr.run_log.trial_videos`), or None.
 
     Returns:
         alias -> list of :class:`Trial`, one per variation, in variation order.
@@ -148,7 +151,8 @@ def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, vari
                     share.tick()
                     env.set_seed(seed + block[0])
                     before = _safety(env, batched)
-                    c.policy.eval()
+                    if isinstance(c.policy, torch.nn.Module):
+                        c.policy.eval()
                     # a policy on another device (cuda) than the env (the simulator, cpu): torchrl moves the
                     # data to it and back every step
                     cast = _device_of(c.policy) not in (None, env.device or torch.device("cpu"))
@@ -171,9 +175,40 @@ def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, vari
                         results[alias].append(Trial(variation=k, success=bool(success[i]), steps=int(steps[i]),
                                                     seconds=seconds, split=split,
                                                     safety={n: after[i][n] - before[i].get(n, 0) for n in after[i]}))
+                        if after_trial is not None:
+                            after_trial(alias, k, (td[i] if batched else td)[: int(steps[i])])
                     bar.update(len(block))
                     bar.set_postfix(var=block[-1], **{a: sum(t.success for t in r) for a, r in results.items()})
         finally:
             bar.close()
             env.set_variation(None)  # on a ParallelEnv: on every worker
     return results
+
+
+def evaluate(env: EnvBase, policies, *, variations: int | None = None, seed: int = 0, split: str = "test",
+             max_steps: int | None = None, progress: bool = True, after_trial=None) -> dict[str, list[Trial]]:
+    """Evaluate policies under the paper's fixed-variation protocol (:func:`evaluate_protocol`, what
+    ``recipes.compare`` runs after training): every model at each variation before the next.
+
+    Args:
+        env: a task env (``tasks.make_env(name)``, or ``num_envs=N`` of them).
+        policies: alias -> policy (a trained one from :func:`mvp_tr.bc.load_policy`, an expert, any
+            ``TensorDict -> TensorDict`` callable) or :class:`Contender` (a policy on features with
+            its encoder's env transform); or one policy, evaluated as ``"policy"``.
+        variations, seed, split, max_steps, progress, after_trial: as for :func:`evaluate_protocol`.
+
+    Returns:
+        alias -> list of :class:`Trial`, one per variation, in variation order.
+
+    Example:
+        >>> from mvp_tr.testing import FakeReachEnv, fake_expert
+        >>> env = FakeReachEnv(seed=0)
+        >>> trials = evaluate(env, {"expert": fake_expert(env)}, variations=3, progress=False)
+        >>> [t.success for t in trials["expert"]]
+        [True, True, True]
+    """
+    if not isinstance(policies, Mapping):
+        policies = {"policy": policies}
+    contenders = {alias: p if isinstance(p, Contender) else Contender(p) for alias, p in policies.items()}
+    return evaluate_protocol(env, contenders, variations=variations, seed=seed, max_steps=max_steps,
+                             progress=progress, split=split, after_trial=after_trial)

@@ -269,7 +269,7 @@ def run_offline(*, data, encoders: Sequence[str], run_dir: str | Path, demos: in
                 resume: bool = False, overwrite: bool = False) -> dict:
     """Train one BC policy per encoder on the train episodes of ``data``, measure each one's action
     error on the held-out episodes (module docstring); write ``results.json``, ``report.md``,
-    ``offline.png`` and ``policies/<alias>/policy.pt`` into ``run_dir``; return the results.
+    ``offline.png`` and ``policies/<alias>/`` into ``run_dir``; return the results.
 
     Arguments as :func:`mvp_tr.pipeline.run_compare`'s, ``None`` meaning the dataset's
     (:func:`check_offline`, whose UserError comes before any training); ``heldout`` / ``split_seed``

@@ -28,7 +28,7 @@ from mvp_tr.study import hashed_arguments
 from mvp_tr.inputs import check_count, check_env_inputs, check_sections, resolve_eval_sets  # noqa: F401  (API)
 
 __all__ = ["EncoderChoice", "resolve_encoders", "preflight", "check_env_inputs", "check_count", "build_encoder",
-           "prepare_demos", "train_contender", "check_compare", "compare_hash", "run_compare"]
+           "prepare_demos", "train_contender", "check_compare", "compare_hash", "run_compare", "compare"]
 
 def build_encoder(choice: EncoderChoice, *, progress: bool = True, device="cpu"):
     """``create_encoder`` for a choice, on ``device``; ``weights: embedded`` is the project's own
@@ -49,9 +49,9 @@ def _provenance(choice: EncoderChoice, encoder) -> dict:
     if choice.weights == "random":
         return {"weights_file": None}
     if choice.weights == "published":
-        from encoders.weights import published_cache_path
+        from encoders.weights import published_provenance
 
-        return {"weights_file": str(published_cache_path(encoder.cfg))}
+        return published_provenance(encoder.cfg)  # its cache path and, from the Hub, the commit
     if choice.weights == "embedded":
         from mvp_tr.mae import embedded_encoder_info
 
@@ -107,8 +107,10 @@ def prepare_demos(task: str, demos: int, *, camera: str, image_size: int, seed: 
 
 def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: Mapping, bc: Mapping,
                     bc_end_to_end: Mapping, out_dir: Path, cache_root: str | None = None,
-                    progress: bool = True, device="cpu", augment: Mapping | None = None) -> tuple[Contender, dict]:
+                    progress: bool = True, device="cpu", augment: Mapping | None = None,
+                    logger=None) -> tuple[Contender, dict]:
     """Build the encoder, train a BC policy on top (cached features or pixels), return it for evaluation.
+    ``logger``: a torchrl logger for the BC curves (``bc/<alias>/loss``, ``bc/<alias>/lr``), or None.
 
     Encoder, feature caching, BC and the returned policy are on ``device``; the env stays on the CPU.
     ``augment``: the ``augment`` section (:class:`mvp_tr.data.augment.AugmentConfig` fields): BC
@@ -127,7 +129,8 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     aug = AugmentConfig(**dict(augment or {}))
     if choice.name == ORACLE:
         return _train_oracle(frames, dataset, camera=camera, controller=controller, bc=bc, out_dir=out_dir,
-                             progress=progress, device=device, augment=augment, aug=aug)
+                             progress=progress, device=device, augment=augment, aug=aug,
+                             log=dict(logger=logger, log_prefix=f"bc/{choice.alias}"))
     t0 = time.perf_counter()
     encoder = build_encoder(choice, progress=progress, device=device)  # the embedded MAE: pre-trained on first use
     t_built = time.perf_counter()
@@ -156,7 +159,7 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     result = train_bc(policy, data, bcfg, out_dir=out_dir, progress=progress, source=f"dataset {dataset.root}",
                       meta={"encoder": encoder.name, "weights_id": encoder.weights_id, "augment": dict(augment or {}),
                             **_deploy_meta(dataset, camera)},
-                      augment=aug)
+                      augment=aug, logger=logger, log_prefix=f"bc/{choice.alias}")
     # frozen encoders run as a transform on the eval env; end-to-end policies read the image themselves
     contender = Contender(policy) if encoder.trainable else Contender(
         policy, EncoderTransform(encoder, in_keys=[keys.image_key(camera)], out_keys=[keys.feature_key(camera)]))
@@ -166,7 +169,7 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
 
 
 def _train_oracle(frame, dataset, *, camera: str, controller: Mapping, bc: Mapping, out_dir: Path,
-                  progress: bool, device, augment: Mapping | None, aug) -> tuple[Contender, dict]:
+                  progress: bool, device, augment: Mapping | None, aug, log: Mapping | None = None) -> tuple[Contender, dict]:
     """``oracle_state``: the frozen-feature controller and BC (``bc``, feature standardisation
     included) on the episodes' privileged state (``frame``: the dataset's non-image keys) instead of
     an image feature; no transform at evaluation (the env emits the key)."""
@@ -183,7 +186,7 @@ def _train_oracle(frame, dataset, *, camera: str, controller: Mapping, bc: Mappi
     data = frame.select(keys.PRIVILEGED, keys.STATE, keys.ACTION, keys.EPISODE, keys.STEP, strict=False)
     result = train_bc(policy, data, bcfg, out_dir=out_dir, progress=progress, source=f"dataset {dataset.root}",
                       meta={"encoder": ORACLE, "weights_id": None, "augment": dict(augment or {}),
-                            **_deploy_meta(dataset, camera)}, augment=aug)
+                            **_deploy_meta(dataset, camera)}, augment=aug, **(log or {}))
     info = {"name": ORACLE, "family": "oracle", "params_m": 0.0, "weights": f"none: privileged state [{dim}] + proprio",
             "weights_id": None, "trainable": False, "weights_file": None, "feature_dim": dim,
             "bc_first_loss": result.first_loss, "bc_final_loss": result.final_loss, "encoder_s": 0.0,
@@ -230,7 +233,8 @@ def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations:
                   bc: Mapping | None = None, bc_end_to_end: Mapping | None = None, env_cfg: Mapping | None = None,
                   split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
                   device: str = "auto", augment: Mapping | None = None, ray: Mapping | None = None,
-                  eval_sets: Mapping | None = None, echo: Callable[[str], None] = print):
+                  eval_sets: Mapping | None = None, logger: Mapping | None = None,
+                  echo: Callable[[str], None] = print):
     """Every check :func:`run_compare` makes before any work (inputs, the evaluation sets
     (:func:`resolve_eval_sets`), then each contender's weights: :func:`preflight`, notes to
     ``echo``); a study calls it once before its first cell.
@@ -245,8 +249,11 @@ def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations:
     """
     import tasks
 
+    from mvp_tr.run_log import check_logger
+
     env_cfg = check_env_inputs(task, cameras=[camera], image_size=image_size, seed=seed, env_cfg=env_cfg)
     check_count("demos", demos, example="demos=20")
+    check_logger(logger, batched_or_remote=bool((ray or {}).get("workers")) or (eval_envs or 1) > 1)
     for name, value in (("collect_envs", collect_envs), ("eval_envs", eval_envs)):
         if value is not None:
             check_count(name, value, example=f"{name}=2 (simulator processes) or {name}=null (one env, in this process)")
@@ -291,7 +298,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
                 split: str = "test", collect_envs: int | None = None, eval_envs: int | None = None,
                 device: str = "auto", augment: Mapping | None = None, ray: Mapping | None = None,
                 echo: Callable[[str], None] = print, extra: Mapping | None = None, resume: bool = False,
-                eval_sets: Mapping | None = None, overwrite: bool = False) -> dict:
+                eval_sets: Mapping | None = None, overwrite: bool = False, logger: Mapping | None = None) -> dict:
     """Collect or reuse demos, train one policy per encoder, evaluate all under the protocol, report.
 
     ``split="val"`` evaluates on the validation split (9 positions off the test grid, where defaults
@@ -301,7 +308,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     Every input is checked first, and every contender's weights by :func:`preflight` (whose notes
     go to ``echo``), so a mistake or a missing file fails in seconds, before any demo, pre-training
     or training. Writes ``results.json``, ``report.md``, ``success.png`` and one
-    ``policies/<alias>/policy.pt`` per model into ``run_dir``; returns the results dict.
+    ``policies/<alias>/`` (``model.safetensors`` + ``config.json``) per model into ``run_dir``; returns the results dict.
     ``env_cfg`` holds extra ``tasks.make_env`` options (``robot="menagerie"``, ``menagerie_path=...``).
     ``ray``: ``{"workers": N, "address": None | "auto" | "<host>:<port>"}``: demos and evaluation
     rollouts on N Ray workers (:mod:`mvp_tr.distributed`; the same trials; another dataset).
@@ -313,6 +320,9 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     ``eval_sets``: held-out evaluation conditions run after the task's own variations, every model
     on each (:func:`resolve_eval_sets`; ``None``: the task's own, e.g. allegro_reach's unseen objects;
     ``{}``: none); results.json's ``eval_sets`` and a report section give them apart.
+    ``logger``: ``{"backend": "csv" | "tensorboard" | "wandb" | "mlflow" | "none", "video": bool}`` (default csv,
+    no video): BC loss and learning rate per epoch, success per contender and variation, and with ``video``
+    every evaluation rollout, under ``run_dir/logs/compare`` (:mod:`mvp_tr.run_log`); not part of the result.
     ``results.json`` records the run's ``config`` (what a study pools over seeds by), ``extra``,
     ``config_hash`` (:func:`compare_hash` of these arguments) and ``arguments`` (what was hashed);
     with ``resume=True`` a ``run_dir`` whose ``results.json`` has the same hash is not recomputed:
@@ -334,13 +344,17 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
         task=task, encoders=encoders, demos=demos, variations=variations, seed=seed, camera=camera,
         image_size=image_size, encoder_defs=encoder_defs, controller=controller, bc=bc, bc_end_to_end=bc_end_to_end,
         env_cfg=env_cfg, split=split, collect_envs=collect_envs, eval_envs=eval_envs, device=device, augment=augment,
-        ray=ray, eval_sets=eval_sets, echo=echo)
+        ray=ray, eval_sets=eval_sets, logger=logger, echo=echo)
     sets = resolve_eval_sets(task, eval_sets, env_cfg=env_cfg, camera=camera, image_size=image_size, seed=seed)
     n_split = keys.num_variations(split)
+    log_cfg = {"backend": "csv", "video": False, **dict(logger or {})}
     import tasks
+
+    from mvp_tr.run_log import close_logger, log_trials, make_logger, trial_videos
 
     run_dir = Path(run_dir)
     out = claim(run_dir, arguments, overwrite=overwrite)  # run_dir, or where its replacement is built
+    run_log = make_logger(log_cfg["backend"], out / "logs", "compare", video=bool(log_cfg["video"]))
     timings, t0 = {}, time.perf_counter()
     dataset = prepare_demos(task, demos, camera=camera, image_size=image_size, seed=seed,
                             data_root=data_root, progress=progress, env_cfg=env_cfg, num_envs=collect_envs, ray=ray)
@@ -351,10 +365,10 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
         contenders[c.alias], infos[c.alias] = train_contender(
             c, dataset, camera=camera, controller=controller, bc=bc or {}, bc_end_to_end=bc_end_to_end or {},
             out_dir=out / "policies" / c.alias, cache_root=cache_root, progress=progress, device=dev,
-            augment=augment)
+            augment=augment, logger=run_log)
     timings["train_s"] = round(time.perf_counter() - t0 - timings["demos_s"], 1)
-    def evaluate(options: Mapping) -> dict:
-        """Every contender on the split's variations of the env with these options."""
+    def evaluate(options: Mapping, after_trial=None) -> dict:
+        """Every contender on the split's variations of the env with these options (``after_trial``: videos)."""
         if (ray or {}).get("workers"):  # rollouts on Ray workers (other machines); the same trials
             import functools
 
@@ -366,11 +380,15 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
                                 address=ray.get("address"))
         env = tasks.make_env(task, cameras=(camera,), image_size=image_size, seed=seed, num_envs=eval_envs, **options)
         try:
-            return evaluate_protocol(env, contenders, variations=variations, seed=seed, progress=progress, split=split)
+            return evaluate_protocol(env, contenders, variations=variations, seed=seed, progress=progress, split=split,
+                                     after_trial=after_trial)
         finally:
             env.close()
 
-    trials = evaluate(env_cfg)
+    videos = trial_videos(run_log, keys.image_key(camera)) if log_cfg["video"] and run_log is not None else None
+    trials = evaluate(env_cfg, after_trial=videos)  # videos of the task's own variations only
+    log_trials(run_log, trials)
+    close_logger(run_log)
     set_outcomes = {}
     for name, blocks in sets.items():
         outcomes = {alias: [] for alias in contenders}
@@ -411,3 +429,39 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     plot_success(results, out)
     swap_in(out, run_dir)
     return results
+
+
+def compare(task: str, encoders: Sequence[str], *, run_dir: str | Path, demos: int = 80, seed: int = 0,
+            variations: int | None = None, camera: str = "wrist", image_size: int = 224, **options) -> dict:
+    """Compare encoders on one task under the paper's protocol: what ``recipes.compare`` (``mvp-compare``)
+    runs, as a function (:func:`run_compare` with the recipe's defaults for the main choices).
+
+    Args:
+        task: task name (``tasks.list_tasks()``).
+        encoders: aliases of ``encoder_defs``, registry names or aliases (``mae``, ``clip``,
+            ``scratch_convnet``, ``mae_vit_tiny:random`` ...) and ``oracle_state``
+            (:func:`resolve_encoders`).
+        run_dir: where ``results.json``, ``report.md``, ``success.png`` and ``policies/<alias>/`` go.
+        demos, seed, variations, camera, image_size: as in ``recipes/conf/compare.yaml`` (80 demos, seed 0,
+            all 16 test variations, the wrist camera at 224 px).
+        **options: the other arguments of :func:`run_compare`: ``encoder_defs`` (the recipe's
+            ``mae_sim`` is ``{"mae_sim": {"name": "mae_vit_tiny_112", "weights": "embedded"}}``), ``split``,
+            ``device``, ``data_root``, ``progress``, ``resume``, ``overwrite``, ``env_cfg``, ``eval_sets``,
+            ``collect_envs``, ``eval_envs``, ``ray``, ``augment``, and the ``controller`` / ``bc`` /
+            ``bc_end_to_end`` sections, whose ``None`` means the library's defaults
+            (:class:`mvp_tr.bc.BCConfig`: 100 epochs), not the recipe's config (400).
+
+    Returns:
+        The ``results.json`` document.
+
+    Raises:
+        UserError: a bad input or missing weights, before any work (see :func:`run_compare`).
+
+    Example:
+        >>> import tempfile
+        >>> compare("reach_block", ["oracle_state", "scratch_convnet"], run_dir=tempfile.mkdtemp(), demos=0)
+        Traceback (most recent call last):
+        mvp_tr.core.errors.UserError: demos must be a positive integer, got 0: pass e.g. demos=20
+    """
+    return run_compare(task=task, encoders=encoders, run_dir=run_dir, demos=demos, seed=seed, variations=variations,
+                       camera=camera, image_size=image_size, **options)

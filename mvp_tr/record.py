@@ -5,9 +5,9 @@ task keys -- the real xArm7 or Allegro, their dry-run fakes, or a simulated task
 control rate (a real core paces its own steps with its :class:`~tasks.real.loop.RateLoop`; a
 simulated one is paced here, so the operator sees real time). The device starts and stops
 episodes; each kept one is published by :class:`~mvp_tr.data.EpisodeWriter` with ``fsync=True``
-(a recorder killed mid-episode leaves only the complete episodes before it: reliability I1), with
+(a recorder killed mid-episode leaves only the complete episodes before it), with
 
-- the **rate actually achieved** (I5): every step's ``"timestamp"`` (float64 s since the episode's
+- the **rate actually achieved**: every step's ``"timestamp"`` (float64 s since the episode's
   first frame, when each observation arrived) is stored, ``meta.json`` keeps the nominal ``fps``
   (1 / control_dt), each episode's measured rate (its steps' mean period; the reset -> first step
   handoff excluded) in ``episode_fps`` and their median as ``fps_measured``. An episode more than
@@ -40,7 +40,7 @@ from mvp_tr.core import keys as K
 from mvp_tr.core.errors import UserError
 from mvp_tr.core.paths import cache_dir
 from mvp_tr.data import EpisodeDataset, EpisodeWriter
-from mvp_tr.deploy_loop import KeyListener, _estop
+from mvp_tr.deploy_loop import KeyListener, stop_robot
 
 __all__ = ["record_demos", "contact_sheet", "replay", "Replay", "delete_episode", "teleop_dir", "sheet_path",
            "TIMESTAMP", "REVIEW", "DELETED"]
@@ -162,7 +162,7 @@ def record_demos(env, teleop, root: str | os.PathLike, episodes: int, *, max_ste
         progress: tqdm bar.
         estop_keys: the operator's e-stop keys, ``() -> str | None`` or a context manager giving one
             (:class:`mvp_tr.deploy_loop.TerminalKeys`), read for the whole session by a
-            :class:`~mvp_tr.deploy_loop.KeyListener` thread: ``q`` or Esc calls the env's ``estop()`` the moment it
+            :class:`~mvp_tr.deploy_loop.KeyListener` thread: ``q`` or Esc calls the robot's ``stop()`` the moment it
             is read (not at the next step), the episode being recorded is dropped and the session ends (the e-stop
             latches: check the robot, then record again). Not the terminal a ``keyboard`` device reads. None: none
             (the robot's e-stop button is the primary stop in any case).
@@ -177,7 +177,7 @@ def record_demos(env, teleop, root: str | os.PathLike, episodes: int, *, max_ste
         >>> import tempfile
         >>> from tasks import make_env
         >>> from tasks.real.teleop import make_teleop
-        >>> from tasks.real.teleop_fakes import dry_run_device
+        >>> from tasks.real.fakes import dry_run_device
         >>> env = make_env("reach_block", image_size=32, max_steps=20)
         >>> teleop = make_teleop(env.core, dry_run_device("keyboard", episodes=1, steps=3))
         >>> ds = record_demos(env, teleop, tempfile.mkdtemp(), 1, progress=False, fps_tolerance=0.5)  # a busy CI box
@@ -205,7 +205,7 @@ def record_demos(env, teleop, root: str | os.PathLike, episodes: int, *, max_ste
     device.start()
     try:
         with writer, keys_ctx as poll, \
-                (KeyListener(poll, lambda: _estop(env)) if poll is not None else contextlib.nullcontext()) as listener, \
+                (KeyListener(poll, lambda: stop_robot(env)) if poll is not None else contextlib.nullcontext()) as listener, \
                 tqdm(total=episodes, disable=not progress, unit="ep", desc=f"record {root.name}") as bar:
             idle = _Pacer(dt)
             idle_since = time.monotonic()

@@ -34,7 +34,7 @@ def config_hash(config: Mapping) -> str:
 
 
 # arguments of a compare run that never change its result (where it runs, how it reports)
-_NOT_RESULT = {"run_dir", "progress", "echo", "extra", "resume", "overwrite", "ray"}
+_NOT_RESULT = {"run_dir", "progress", "echo", "extra", "resume", "overwrite", "ray", "logger"}
 
 
 def hashed_arguments(config: Mapping) -> dict:
@@ -166,12 +166,15 @@ class Group:
     demos: int
     condition: str
     config: dict
+    name: str | None = None  # the study's name of the condition (recipes.ablate's `studies:` entry), where recorded
     seeds: list[int] = field(default_factory=list)
     outcomes: dict[str, dict[int, list[bool]]] = field(default_factory=dict)  # alias -> seed -> successes
     encoders: dict[str, dict] = field(default_factory=dict)  # alias -> name / weights of the first run
     paths: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     scale: dict[str, dict] = field(default_factory=dict)  # alias -> {model, data, ranks}: a recipes.scale grid
+    #: held-out evaluation sets (results.json's ``eval_sets``): name -> alias -> seed -> successes
+    sets: dict[str, dict[str, dict[int, list[bool]]]] = field(default_factory=dict)
     _pooled: dict[str, dict] = field(default_factory=dict, repr=False, compare=False)
 
     def aliases(self) -> list[str]:
@@ -217,7 +220,8 @@ def aggregate(results: Sequence[Mapping]) -> list[Group]:
         if g is None:
             g = groups[key] = Group(task=key[0], split=key[1], variations=key[2], demos=key[3], condition=key[4],
                                     config=_without_seed({**dict(doc.get("config") or {}), "camera": doc.get("camera"),
-                                                          "image_size": doc.get("image_size")}))
+                                                          "image_size": doc.get("image_size")}),
+                                    name=doc.get("condition"))
         if "config" not in doc:
             g.notes.append(f"{doc['_path']} records no config (an older run): reported alone, not pooled")
         seed = int(doc.get("seed", 0))
@@ -233,6 +237,9 @@ def aggregate(results: Sequence[Mapping]) -> list[Group]:
             for alias, e in doc["encoders"].items():
                 g.outcomes.setdefault(alias, {})[seed] = [bool(x) for x in e["successes"]]
                 g.encoders.setdefault(alias, {k: e.get(k) for k in ("name", "weights", "family", "params_m", "trainable")})
+            for name, es in (doc.get("eval_sets") or {}).items():
+                for alias, e in es.get("encoders", {}).items():
+                    g.sets.setdefault(name, {}).setdefault(alias, {})[seed] = [bool(x) for x in e["successes"]]
     for g in groups.values():
         g.seeds.sort()
         for alias, per in g.outcomes.items():

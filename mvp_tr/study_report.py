@@ -17,14 +17,20 @@ Figures are drawn on ``matplotlib.figure.Figure`` (Agg canvas; no pyplot state, 
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import errno
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 
 from mvp_tr.core.checkpoint import atomic_write_text
-from mvp_tr.stats import seed_count_warning
-from mvp_tr.study import Group
+from mvp_tr.core.errors import UserError
+from mvp_tr.stats import cluster_bootstrap, paired_difference, seed_count_warning
+from mvp_tr.study import Group, aggregate, load_results
 
-__all__ = ["condition_labels", "series", "demos_to_reach", "models_table", "scale_section", "write_study_report"]
+__all__ = ["condition_labels", "series", "demos_to_reach", "models_table", "scale_section", "write_study_report",
+           "report"]
+
+# why an output folder cannot be written: the user's to fix (another ``out`` / ``--out``), not a bug
+UNWRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.ENOTDIR, errno.EEXIST)
 
 # what each encoder family learned from (the "supervision" column of the paper's table of concurrent work)
 SUPERVISION = {"mae": "image-only (MAE)", "vc1": "image-only (MAE)", "dinov2": "image-only (self-distillation)",
@@ -43,11 +49,18 @@ def _flat(d: Mapping, prefix: str = "") -> dict:
     return out
 
 
+def _set(value) -> bool:
+    """Whether a condition sets this value (not off: None, or a number 0)."""
+    return value is not None and not (isinstance(value, (int, float)) and not isinstance(value, bool) and value == 0)
+
+
 def condition_labels(groups: Sequence[Group]) -> dict[str, str]:
     """condition hash -> a readable label: the config entries in which it differs from the other
-    conditions of its task (``"default"`` where a task has one condition)."""
+    conditions of its task (``"default"`` where a task has one condition), after the study's name of the
+    condition where its runs recorded one (``recipes.ablate``)."""
     labels: dict[str, str] = {}
     by_task: dict[tuple, dict[str, dict]] = {}
+    names = {g.condition: g.name for g in groups if g.name}
     for g in groups:
         by_task.setdefault((g.task, g.split), {})[g.condition] = _flat(g.config)
     for conds in by_task.values():  # labels are unique within a task and split
@@ -57,6 +70,9 @@ def condition_labels(groups: Sequence[Group]) -> dict[str, str]:
         for i, (h, flat) in enumerate(conds.items()):
             label = "unrecorded config" if h.startswith("unrecorded-") else \
                 ", ".join(f"{k}={flat.get(k)}" for k in varying) or "default"
+            if h in names:  # the study's own name first, then what it sets: "shift (augment.copies=2, augment.shift=8)"
+                own = ", ".join(f"{k}={flat.get(k)}" for k in varying if _set(flat.get(k)))
+                label = f"{names[h]} ({own})" if own else names[h]
             label = label if label not in used else f"{label} #{i}"
             used.append(label)
             labels.setdefault(h, label)
@@ -148,14 +164,18 @@ def _bars(groups: Sequence[Group], labels: Mapping[str, str], path: Path) -> Pat
     curves = series(groups)
     panels = [(k, c[-1]) for k, c in curves.items()]  # each series at its largest demo count
     aliases = list(dict.fromkeys(a for _, g in panels for a in g.aliases()))
+    import textwrap
+
     names = []
     for (task, split, _, cond), g in panels:
-        lab = labels.get(cond, "default")
+        lab = labels.get(cond, "default")  # a long condition wraps at its commas, 30 characters a line
+        lab = "\n".join(textwrap.wrap(lab, 30, break_long_words=False, break_on_hyphens=False))
         names.append(f"{task}\n{g.demos} demos · {len(g.seeds)} seeds" + ("" if lab == "default" else f"\n{lab}")
                      + ("" if split == "test" else " · VAL"))
     longest = max(len(line) for name in names for line in name.split("\n"))  # 7-pt labels: ~0.06 in a character
     wide = max(4.0, 1.1 * len(panels) * max(1, len(aliases)) * 0.5 + 2, len(panels) * (0.06 * longest + 0.2) + 1.0)
-    fig = Figure(figsize=(wide, 3.8), dpi=120)
+    lines = max(name.count("\n") + 1 for name in names)  # room under the axis for the tallest label
+    fig = Figure(figsize=(wide, 3.2 + 0.12 * lines), dpi=120)
     ax = fig.subplots()
     width = 0.8 / max(1, len(aliases))
     for j, alias in enumerate(aliases):
@@ -267,6 +287,30 @@ def scale_section(g: Group, path: Path) -> list[str]:
     return lines + ["", f"![scale]({path.name})", ""]
 
 
+def _sets_section(g: Group, label: str) -> list[str]:
+    """The held-out evaluation sets of a group (``recipes.probe``'s objects, allegro_reach's unseen ones), pooled
+    over its seeds like the task's own variations, each model against the best on that set, seed by seed."""
+    lines = ["", f"Evaluation sets ({label}, {len(g.seeds)} seeds): success pooled over seeds × variations, 95% "
+             "interval over the seeds; per seed, the successes", "", "| set | model | success | 95% CI | per seed |",
+             "|---|---|---|---|---|"]
+    notes = []
+    for name, per_alias in g.sets.items():
+        full = {a: per for a, per in per_alias.items() if set(per) == set(g.seeds)}
+        pooled = {a: cluster_bootstrap([per[s] for s in g.seeds]) for a, per in full.items()}
+        for a, p in pooled.items():
+            lines.append(f"| {name} | {a} | {_pct(p['success_rate'])}% | [{_pct(p['ci95'][0])}, {_pct(p['ci95'][1])}] | "
+                         + " ".join(str(sum(full[a][s])) for s in g.seeds) + f" (of {len(full[a][g.seeds[0]])}) |")
+        if len(full) > 1:
+            best = max(pooled, key=lambda a: pooled[a]["success_rate"])
+            for a in full:
+                if a != best:
+                    d = paired_difference([full[best][s] for s in g.seeds], [full[a][s] for s in g.seeds])
+                    notes.append(f"- {name}: {best} − {a}: {100 * d['difference']:+.1f} points, 95% CI "
+                                 f"[{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}], p = {d['p']:.3g}: "
+                                 + ("better" if d["distinguishable"] else "cannot be told apart"))
+    return lines + ([""] + notes if notes else [])
+
+
 def write_study_report(groups: Sequence[Group], out_dir: str | Path, *, title: str = "Study") -> Path:
     """``report.md``, ``success.png`` and one ``sample_complexity_<task>[_k].png`` per multi-demo
     series into ``out_dir``; returns the report's path."""
@@ -289,6 +333,8 @@ def write_study_report(groups: Sequence[Group], out_dir: str | Path, *, title: s
                   "seed exact McNemar over the variations):", ""]
         for g in (g for g in groups if g.task == task):
             lines += _comparisons(g, labels[g.condition])
+        for g in (g for g in groups if g.task == task and g.sets):
+            lines += _sets_section(g, labels[g.condition])
         largest = max((g for g in groups if g.task == task), key=lambda g: (g.split == "test", g.demos))
         lines += ["", f"Models at {largest.demos} demos ({labels[largest.condition]}), in the layout of the paper's "
                   "table of concurrent work:", ""] + models_table(largest)
@@ -316,3 +362,52 @@ def write_study_report(groups: Sequence[Group], out_dir: str | Path, *, title: s
         lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
     lines += ["## Sources", ""] + [f"- {p}" for g in groups for p in g.paths] + [""]
     return atomic_write_text("\n".join(lines), out_dir / "report.md")
+
+
+def report(runs: str | Path | Iterable[str | Path], out: str | Path | None = None, *, title: str = "Study report",
+           echo: Callable[[str], None] = print) -> Path:
+    """Pool any mix of ``results.json`` into one report: what ``recipes.report`` (``mvp-report``) runs.
+
+    Runs that differ only in their seed pool together (:func:`mvp_tr.study.aggregate`); every file
+    is checked as it is read (:func:`mvp_tr.report.read_results`). Writes ``report.md``,
+    ``success.png`` and a ``sample_complexity_<task>.png`` per multi-demo series
+    (:func:`write_study_report`), then says how many runs it pooled to ``echo``.
+
+    Args:
+        runs: folders searched recursively for ``results.json``, or ``results.json`` files.
+        out: the output folder (default: the first folder of ``runs``, or the first file's folder).
+        title: the report's title.
+
+    Returns:
+        The path of ``report.md``.
+
+    Raises:
+        UserError: a missing or damaged ``results.json``, an offline run, or an output folder that
+            cannot be written.
+
+    Example:
+        >>> import tempfile
+        >>> from mvp_tr.report import build_results, write_results
+        >>> run = tempfile.mkdtemp()
+        >>> _ = write_results(build_results(task="reach_block", demos=2, seed=0, outcomes={"mae": [True, False]},
+        ...                                 encoders={"mae": {"name": "mae_vit_base"}}), run)
+        >>> report(run).name
+        1 runs pooled
+        'report.md'
+    """
+    runs = [runs] if isinstance(runs, (str, Path)) else list(runs)
+    docs = load_results(runs)
+    groups = aggregate(docs)
+    first = Path(runs[0])
+    out = Path(out) if out is not None else (first if first.is_dir() else first.parent)
+    try:
+        path = write_study_report(groups, out, title=title)
+    except UserError:  # already one line (a full disk: mvp_tr.core.errors.NoSpace)
+        raise
+    except OSError as e:
+        if e.errno not in UNWRITABLE:
+            raise
+        raise UserError(f"cannot write {e.filename or out}: {e.strerror}; pass --out <folder> (one you can "
+                        "write)") from None  # out= here
+    echo(f"{len(docs)} runs pooled")
+    return path

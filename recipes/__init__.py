@@ -1,5 +1,9 @@
 """Hydra entry points (``python -m recipes.<name>``): each composes library calls, no loops of its own.
 
+``compare``, ``scale``, ``report``, ``pretrain``, ``deploy``, ``record`` and ``convert`` are also the
+commands ``mvp-<name>`` (``[project.scripts]``: each module's ``cli``, ``report``'s ``main``), the same
+command line as ``python -m``.
+
 Importing this package changes nothing in the process. Each recipe's ``main`` first calls
 :func:`recipes._cli.setup_process`, which applies the process settings of
 :func:`mvp_tr.core.runtime.apply_process_settings` (glibc's allocator keeping freed memory) and

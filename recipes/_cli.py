@@ -79,6 +79,9 @@ def entry(main, config_name: str, argv: list[str] | None = None, *, config_dir: 
     import signal
 
     argv = sys.argv[1:] if argv is None else list(argv)
+    if "--help" in argv or "-h" in argv:  # Hydra's own: --hydra-help
+        print(recipe_help(main, config_name, config_dir=config_dir))
+        sys.exit(0)
     try:
         check_overrides(config_name, argv, config_dir=config_dir)
     except UserError as e:
@@ -117,13 +120,52 @@ def _on_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def recipe_help(main, config_name: str, *, config_dir: Path = CONF_DIR) -> str:
+    """A recipe's ``--help``: its usage (the module docstring's examples), its options as its YAML file has
+    them (each with its comment, where the documentation lives), and the config groups it takes with their
+    options. Hydra's own help is ``--hydra-help``."""
+    import inspect
+
+    module = sys.modules.get(getattr(main, "__module__", ""), None)
+    usage = inspect.cleandoc(getattr(module, "__doc__", None) or "").split("\n\n")
+    head = "\n\n".join(usage[:2]) if len(usage) > 1 and usage[1].lstrip().startswith("python -m") else usage[0]
+    path = config_dir / f"{config_name}.yaml"
+    groups = _groups(config_dir, path.read_text())
+    lines = [head, "", f"Options ({path.relative_to(CONF_DIR.parent.parent)}; key=value, lists 'key=[a,b]', "
+             "a sweep -m key=a,b):", "", path.read_text().rstrip()]
+    if groups:
+        lines += ["", "Config groups (group=option, or +group=option where the recipe has none by default):"]
+        lines += [f"  {g}: {', '.join(options)}" for g, options in groups.items()]
+    lines += ["", "--cfg job prints the composed config; --hydra-help Hydra's own flags."]
+    return "\n".join(lines)
+
+
+def _groups(config_dir: Path, text: str) -> dict[str, list[str]]:
+    """The config groups a recipe takes: those its defaults list names, ``preset`` where its folder has one,
+    and Hydra's launcher; each with the options on disk."""
+    import re
+
+    names = re.findall(r"^\s*-\s*(?:optional\s+)?([\w/]+)\s*:", text, flags=re.M)
+    compare_based = config_dir == CONF_DIR and re.search(r"^\s*-\s*compare\s*$", text, flags=re.M) is not None
+    if compare_based or text.lstrip().startswith("# python -m recipes.compare"):
+        names.append("preset")  # compare's own group, and of every recipe built on its config
+    out = {}
+    for name in dict.fromkeys(names):
+        folder = config_dir / name
+        if folder.is_dir():
+            out[name] = sorted(p.stem for p in folder.glob("*.yaml"))
+    out["hydra/launcher"] = sorted(p.stem for p in (CONF_DIR / "hydra" / "launcher").glob("*.yaml"))
+    return out
+
+
 def check_overrides(config_name: str, argv: list[str], *, config_dir: Path = CONF_DIR) -> None:
     """Refuse a command line whose overrides the recipe would not read, before any work.
 
     A key that is not in the config (``demo=2`` for ``demos=2``) and an added one (``+demo=2``,
     which Hydra itself suggests and would then ignore) are one :class:`UserError` with a
     did-you-mean; ``+key`` is accepted only in a free-form section (:data:`OPEN_SECTIONS`, or one
-    that is empty in the config) and for a key that is there but null. Any other composition error
+    that is empty in the config), for a key that is there but null, and for a config group added
+    whole (``+preset=paper``). Any other composition error
     (a group option that does not exist, a value of the wrong type) is the same one line. Command
     lines with Hydra's own flags (``--help``, ``--cfg``...) other than ``-m`` are left to Hydra.
     """
@@ -163,6 +205,8 @@ def check_overrides(config_name: str, argv: list[str], *, config_dir: Path = CON
         raise UserError(_one_line(e)) from None
     for o, line in added:
         key = o.key_or_group
+        if (config_dir / key).is_dir():  # a config group added whole (+preset=paper): composed above, so it exists
+            continue
         if o.value_type is not None and "/" not in key and not _may_add(base, key):
             raise UserError(f"{line}: {_no_such_key(config_name, key, base)} (a '+' adds a key the recipe never "
                             "reads, so it would be ignored)")

@@ -101,7 +101,9 @@ def run_study(study: str, c: dict, run_dir: Path, *, demos, seeds, title: str, e
                       data_root=base["data_root"], progress=base["progress"], env_cfg=env_cfgs[labels[cell.name]],
                       num_envs=base["collect_envs"], ray=base.get("ray"))
     outcome = run_cells(cells, lambda cell: run_compare(**cell.config, run_dir=cell.run_dir, echo=echo,
-                                                        extra={"study": study, **(extra or {})},
+                                                        extra={"study": study, **({"condition": labels[cell.name]}
+                                                                                  if labels[cell.name] else {}),
+                                                               **(extra or {})},
                                                         overwrite=overwrite), echo=echo)
     finished = [cell.run_dir for cell in cells if cell.is_done()]
     if not finished:

@@ -19,7 +19,7 @@ simulator's options (split, variations, eval_sets, env, ...) are refused.
 project's own ViT-tiny MAE, pre-trained here on sim frames on first use. Every input and every
 contender's weights are checked before any work: a mistake, or missing weights (all of them named
 in one message, each with its URL and the path to place it at), is one ``error: ...`` line and
-exit code 2. Writes results.json, report.md, success.png and policies/<alias>/policy.pt into the
+exit code 2. Writes results.json, report.md, success.png and policies/<alias>/ (model.safetensors + config.json) into the
 Hydra run dir (``hydra.run.dir=...``) and prints that dir as its last line. A run dir holds one
 config: one whose outputs are another config's is refused (exit 2) before any work, unless
 ``overwrite=true`` replaces them whole; one of this config resumes (``resume=true``).
@@ -42,15 +42,15 @@ SIMULATION_ONLY = ("split", "variations", "eval_sets", "collect_envs", "eval_env
 
 
 def compare_kwargs(c: dict) -> dict:
-    """``mvp_tr.pipeline.run_compare`` keyword arguments from a resolved compare config (also the
-    base of every study recipe, which then sets ``demos`` / ``seed`` per cell)."""
+    """:func:`mvp_tr.pipeline.compare` (``mvp_tr.compare``) keyword arguments from a resolved compare config
+    (also the base of every study recipe, which then sets ``demos`` / ``seed`` per cell)."""
     if c.get("dataset") is not None:
         raise UserError("dataset= trains and evaluates offline on recorded episodes: only recipes.compare takes it")
     return dict(task=c["task"], encoders=c["encoders"], demos=c["demos"], variations=c["variations"], seed=c["seed"],
                 camera=c["camera"], image_size=c["image_size"], split=c["split"], collect_envs=c["collect_envs"],
                 eval_envs=c["eval_envs"], device=c["device"], encoder_defs=c["encoder_defs"], controller=c["controller"], bc=c["bc"],
                 bc_end_to_end=c["bc_end_to_end"], augment=c["augment"], ray=c["ray"], data_root=c["data_root"],
-                progress=c["progress"], eval_sets=c.get("eval_sets"),
+                progress=c["progress"], eval_sets=c.get("eval_sets"), logger=c.get("logger"),
                 env_cfg={"robot": c["robot"], "menagerie_path": c["menagerie_path"], **(c.get("env") or {})})
 
 
@@ -82,7 +82,7 @@ def run(cfg: DictConfig, recipe: str = "compare") -> tuple[dict, str]:
     from recipes._cli import setup_process
 
     setup_process(recipe)
-    from mvp_tr.pipeline import run_compare
+    from mvp_tr.pipeline import compare
     from recipes._cli import user_errors
 
     hc = HydraConfig.get()
@@ -94,7 +94,7 @@ def run(cfg: DictConfig, recipe: str = "compare") -> tuple[dict, str]:
 
             kwargs = offline_kwargs(c, given_keys(hc.overrides.task))
             return run_offline(**kwargs, run_dir=run_dir, resume=c["resume"], overwrite=c["overwrite"]), run_dir
-        return run_compare(**compare_kwargs(c), run_dir=run_dir, resume=c["resume"], overwrite=c["overwrite"]), run_dir
+        return compare(**compare_kwargs(c), run_dir=run_dir, resume=c["resume"], overwrite=c["overwrite"]), run_dir
 
 
 @hydra.main(version_base=None, config_path="conf", config_name="compare")
@@ -115,8 +115,13 @@ def refuse_data_key(argv) -> None:
         sys.exit(2)
 
 
-if __name__ == "__main__":
+def cli() -> None:
+    """The command line (``python -m recipes.compare``, ``mvp-compare``): every override checked first."""
     from recipes._cli import entry
 
     refuse_data_key(sys.argv[1:])
     entry(main, "compare")
+
+
+if __name__ == "__main__":
+    cli()

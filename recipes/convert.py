@@ -90,7 +90,12 @@ def main(cfg: DictConfig) -> None:
     print(out)
 
 
-if __name__ == "__main__":
+def cli() -> None:
+    """The command line (``python -m recipes.convert``, ``mvp-convert``): every override checked first."""
     from recipes._cli import entry
 
     entry(main, "convert")
+
+
+if __name__ == "__main__":
+    cli()

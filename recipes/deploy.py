@@ -1,7 +1,7 @@
 """Deploy trained policies on the real robot: one episode, or the operator's evaluation of several.
 
     python -m recipes.deploy policy=outputs/compare/reach_block/<run> alias=mae_sim robot=xarm7            # dry run
-    python -m recipes.deploy policy=<run>/policies/mae_sim/policy.pt robot=xarm7 dry_run=false +env.ip=192.168.1.208
+    python -m recipes.deploy policy=<run>/policies/mae_sim robot=xarm7 dry_run=false +env.ip=192.168.1.208
     python -m recipes.deploy policy=<run> robot=xarm7 mode=evaluate dry_run=false +env.ip=...           # 16 variations
     python -m recipes.deploy 'policy=[<run seed 0>,<run seed 1>]' robot=allegro mode=evaluate variations=4
 
@@ -11,7 +11,7 @@ it does not list is a leftover of another run and is refused by name.
 every guard that fired. Before anything moves, every policy is checked against the robot (embodiment,
 state / action size, camera, image size) and its encoder weights are found; a mistake is one
 ``error: ...`` line and exit code 2. During an episode ``q`` / Esc (or Ctrl-C) e-stops the robot through
-the env's ``estop()``; space / Enter ends the episode with the robot holding its pose.
+the robot's ``stop()``; space / Enter ends the episode with the robot holding its pose.
 ``mode=evaluate`` walks the operator through the fixed variations (mvp_tr.deploy.operator_evaluation):
 results.json + report.md as a compare run's; rerun with the same ``hydra.run.dir`` to resume.
 Prints the run dir last.
@@ -42,7 +42,12 @@ def main(cfg: DictConfig) -> None:
     print(run_dir)
 
 
-if __name__ == "__main__":
+def cli() -> None:
+    """The command line (``python -m recipes.deploy``, ``mvp-deploy``): every override checked first."""
     from recipes._cli import entry
 
     entry(main, "deploy", interrupt=False)  # Ctrl-C is the operator's stop here
+
+
+if __name__ == "__main__":
+    cli()

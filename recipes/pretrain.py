@@ -40,7 +40,12 @@ def main(cfg: DictConfig) -> None:
     print(run_dir)
 
 
-if __name__ == "__main__":
+def cli() -> None:
+    """The command line (``python -m recipes.pretrain``, ``mvp-pretrain``): every override checked first."""
     from recipes._cli import entry
 
     entry(main, "pretrain")
+
+
+if __name__ == "__main__":
+    cli()

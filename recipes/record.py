@@ -27,7 +27,7 @@ def run(cfg: DictConfig) -> Path:
     then record, replay or delete as ``mode`` says; returns the dataset folder."""
     from mvp_tr.core.errors import UserError
     from mvp_tr.data import EpisodeDataset
-    from mvp_tr.deploy import make_robot_env
+    from tasks.real.base import make_robot_env
     from mvp_tr.record import delete_episode, record_demos, replay, teleop_dir
     from tasks.real.teleop import check_device, make_device, make_teleop
 
@@ -52,7 +52,7 @@ def run(cfg: DictConfig) -> Path:
                   f"largest joint error {r.max_error:.4f} rad; keep it, or delete it with mode=delete episode={k}")
             return root
         if c["dry_run"]:
-            from tasks.real.teleop_fakes import dry_run_device
+            from tasks.real.fakes import dry_run_device
 
             device = dry_run_device(c["device"], episodes=c["episodes"], steps=c["dry_run_steps"], env=env)
         else:
@@ -83,7 +83,12 @@ def main(cfg: DictConfig) -> None:
     print(root)
 
 
-if __name__ == "__main__":
+def cli() -> None:
+    """The command line (``python -m recipes.record``, ``mvp-record``): every override checked first."""
     from recipes._cli import entry
 
     entry(main, "record", interrupt=False)  # Ctrl-C is the operator's stop here
+
+
+if __name__ == "__main__":
+    cli()

@@ -16,15 +16,14 @@ at several demo counts) into ``--out`` (default: the first folder) and prints th
 from __future__ import annotations
 
 import argparse
-import errno
-from pathlib import Path
-
-# why an output folder cannot be written: the user's to fix (another --out), not a bug
-UNWRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.ENOTDIR, errno.EEXIST)
+import os
+import sys
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m recipes.report", description=__doc__.split("\n\n")[0])
+    """The command line (``python -m recipes.report``, ``mvp-report``): :func:`mvp_tr.study_report.report`."""
+    prog = "mvp-report" if os.path.basename(sys.argv[0]) == "mvp-report" else "python -m recipes.report"
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", help="folders searched recursively for results.json, or results.json files")
     parser.add_argument("--out", default=None, help="output folder (default: the first folder given)")
     parser.add_argument("--title", default="Study report")
@@ -33,25 +32,10 @@ def main(argv=None) -> None:
     from recipes._cli import user_errors
 
     with user_errors():
-        from mvp_tr.core.errors import UserError
-        from mvp_tr.study import aggregate, load_results
-        from mvp_tr.study_report import write_study_report
+        from mvp_tr.study_report import report
 
-        docs = load_results(args.runs)
-        groups = aggregate(docs)
-        first = Path(args.runs[0])
-        out = Path(args.out) if args.out else (first if first.is_dir() else first.parent)
-        try:
-            report = write_study_report(groups, out, title=args.title)
-        except UserError:  # already one line (a full disk: mvp_tr.core.errors.NoSpace)
-            raise
-        except OSError as e:
-            if e.errno not in UNWRITABLE:
-                raise
-            raise UserError(f"cannot write {e.filename or out}: {e.strerror}; pass --out <folder> (one you can "
-                            "write)") from None
-    print(f"{len(docs)} runs pooled")
-    print(report)
+        path = report(args.runs, args.out, title=args.title)  # prints "<n> runs pooled"
+    print(path)
 
 
 if __name__ == "__main__":

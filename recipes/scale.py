@@ -143,7 +143,9 @@ def _check_axes(c: dict, typed: set[str]) -> None:
         raise UserError(f"give the study as cells= or as model= / data=, not both (got {sorted(typed)})")
 
 
-@hydra.main(version_base=None, config_path="conf/scale", config_name="scale")
+# an absolute path: Hydra looks a relative one up as the package recipes.conf.scale when main is imported
+# (mvp-scale, a test), and conf/scale is a folder, not a package
+@hydra.main(version_base=None, config_path=str(CONF / "scale"), config_name="scale")
 def main(cfg: DictConfig) -> None:
     from recipes._cli import setup_process
 
@@ -190,13 +192,19 @@ def main(cfg: DictConfig) -> None:
     print(run_dir)
 
 
-if __name__ == "__main__":
+def cli() -> None:
+    """The command line (``python -m recipes.scale``, ``mvp-scale``): the import-light checks, then every
+    override checked, then the study."""
     import sys
 
-    _error = fast_check(sys.argv[1:])
-    if _error is not None:
-        print(f"error: {_error}", file=sys.stderr)
+    error = fast_check(sys.argv[1:])
+    if error is not None:
+        print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
     from recipes._cli import CONF_DIR, entry
 
     entry(main, "scale", config_dir=CONF_DIR / "scale")
+
+
+if __name__ == "__main__":
+    cli()

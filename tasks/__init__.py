@@ -15,6 +15,7 @@ Example:
 from __future__ import annotations
 
 import mvp_tr.core  # noqa: F401  (first: the project's MUJOCO_GL default, before mujoco loads)
+from mvp_tr.core.gym_ids import BUILTIN_TASKS, register_gym_id
 from tasks.sim import SimConfig, SimTask, TaskConfig, TaskSim
 from tasks.sim.random_scene import SCENE_VERSION as RANDOM_SCENE_VERSION
 
@@ -28,17 +29,15 @@ _GYM_IDS: dict[str, str] = {}
 _EXTERNAL = {"metaworld": "tasks.envs.metaworld"}
 
 
-def _camel(name: str) -> str:
-    return "".join(part.capitalize() for part in name.split("_"))
-
-
 def register_task(name: str, *, gym_id: str | None = None):
     """Class decorator registering a :class:`tasks.sim.SimTask` subclass (an xArm7 :class:`TaskSim`,
     an Allegro :class:`tasks.sim.hand.HandSim` ...) under ``name``.
 
     Args:
         name: registry name (snake_case), e.g. ``"reach_block"``.
-        gym_id: gymnasium id; default ``mvp_tr/<CamelName>-v0``.
+        gym_id: gymnasium id; default ``mvp_tr/<CamelName>-v0``. It is registered with the class's
+            ``default_max_steps`` as ``max_episode_steps`` (:func:`mvp_tr.core.gym_ids.register_gym_id`;
+            the built-in tasks' ids exist from ``import mvp_tr`` on, with the limits listed there).
 
     Example:
         >>> @register_task("my_task")          # doctest: +SKIP
@@ -52,12 +51,7 @@ def register_task(name: str, *, gym_id: str | None = None):
             raise ValueError(f"task {name!r} is already registered by {_TASKS[name].__module__}")
         cls.name = name
         _TASKS[name] = cls
-        gid = gym_id or f"mvp_tr/{_camel(name)}-v0"
-        _GYM_IDS[name] = gid
-        import gymnasium
-
-        if gid not in gymnasium.registry:
-            gymnasium.register(id=gid, entry_point="tasks.envs.gym_env:TaskGymEnv", kwargs={"task": name})
+        _GYM_IDS[name] = register_gym_id(name, gym_id=gym_id, max_episode_steps=cls.default_max_steps)
         return cls
 
     return deco
@@ -217,15 +211,12 @@ def expert(name: str) -> type:
     return cls.expert_class
 
 
-# Each task file registers itself on import; a new task is one file plus its name here.
-_TASK_MODULES = ("reach_block", "close_fridge", "pick_cube", "push_cube", "pick_fruit", "pick_sink",
-                 "allegro_reach", "allegro_flip")
-
-
 def _import_tasks() -> None:
+    """Each task file registers itself on import; a new task is one file plus its name and step limit
+    in :data:`mvp_tr.core.gym_ids.BUILTIN_TASKS` (its gymnasium id exists from ``import mvp_tr`` on)."""
     import importlib
 
-    for module in _TASK_MODULES:
+    for module in BUILTIN_TASKS:
         importlib.import_module(f"tasks.{module}")
 
 

@@ -27,11 +27,18 @@ TITLE_H = 26  # px of the title strip above the grid
 
 def _label(tile: np.ndarray, text: str) -> np.ndarray:
     """``tile`` [H, W, 3] uint8 with a dark label strip on top -> [H + LABEL_H, W, 3]."""
-    import cv2
-
-    strip = np.full((LABEL_H, tile.shape[1], 3), 32, dtype=np.uint8)
-    cv2.putText(strip, text, (4, LABEL_H - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (235, 235, 235), 1, cv2.LINE_AA)
+    strip = _text_strip(LABEL_H, tile.shape[1], text, (32,) * 3, (235,) * 3, 11, (4, LABEL_H - 5))
     return np.concatenate([strip, tile], axis=0)
+
+
+def _text_strip(height: int, width: int, text: str, background, colour, px: int, org) -> np.ndarray:
+    """A uint8 ``[height, width, 3]`` strip of ``background`` with ``text`` in Pillow's default font, ``px`` high,
+    its baseline starting at ``org`` (x, y)."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    strip = Image.new("RGB", (width, height), background)
+    ImageDraw.Draw(strip).text(org, text, fill=colour, font=ImageFont.load_default(px), anchor="ls")
+    return np.array(strip)
 
 
 def task_grid(name: str, *, variations=(0, 5, 10, 15), resets: int = 4, size: int = 160, seed: int = 0,
@@ -54,8 +61,6 @@ def task_grid(name: str, *, variations=(0, 5, 10, 15), resets: int = 4, size: in
         >>> grid.shape
         (190, 128, 3)
     """
-    import cv2
-
     from tasks import make_sim
 
     if not variations and resets < 1:
@@ -73,9 +78,8 @@ def task_grid(name: str, *, variations=(0, 5, 10, 15), resets: int = 4, size: in
     finally:
         core.close()
     grid = np.concatenate(columns, axis=1)  # [2 * (LABEL_H + size), n * size, 3]
-    title = np.full((TITLE_H, grid.shape[1], 3), 255, dtype=np.uint8)
-    cv2.putText(title, f"{name}: rows = cameras, columns = evaluation variations then random resets (seed {seed})",
-                (6, TITLE_H - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    title = _text_strip(TITLE_H, grid.shape[1], f"{name}: rows = cameras, columns = evaluation variations then "
+                        f"random resets (seed {seed})", (255,) * 3, (0,) * 3, 13, (6, TITLE_H - 8))
     return np.concatenate([title, grid], axis=0)
 
 
@@ -91,7 +95,7 @@ def write_gallery(out="gallery", names=None, **kwargs) -> list[Path]:
         >>> write_gallery("/tmp/gallery", ["reach_block"], size=64)  # doctest: +SKIP
         [PosixPath('/tmp/gallery/reach_block.png')]
     """
-    import cv2
+    from PIL import Image
     from tqdm import tqdm
 
     from tasks import list_tasks
@@ -105,8 +109,7 @@ def write_gallery(out="gallery", names=None, **kwargs) -> list[Path]:
     paths = []
     for name in tqdm(names, desc="gallery", unit="task"):
         path = out / f"{name}.png"
-        if not cv2.imwrite(str(path), task_grid(name, **kwargs)[:, :, ::-1]):  # cv2 writes BGR
-            raise OSError(f"could not write {path}")
+        Image.fromarray(task_grid(name, **kwargs)).save(path)
         paths.append(path)
     return paths
 

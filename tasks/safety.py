@@ -10,7 +10,7 @@ Every action goes through :meth:`SafetyLayer.apply` before it reaches the servos
    mode's 180 deg/s);
 3. **clips the new target** to the xArm7 joint table minus ``margin`` rad (``table="X4"`` standard,
    ``"X4_1305"`` for serial numbers 1305-8499, from xarm-python-sdk ``XCONF.Robot.JOINT_LIMITS``;
-   see ``../shared/reference/safety.md``) and the gripper to [0, 1].
+   ``docs/tasks.md``, the safety layer) and the gripper to [0, 1].
 
 Each intervention is counted by kind in ``SafetyLayer.counts`` (one count per step and kind) and
 logged once per kind at WARNING level.

@@ -16,7 +16,7 @@ _IMPORT_ALL = textwrap.dedent("""
     # the dependencies first: what they set on import (tensordict, torch's inductor, pygame's prompt)
     # is theirs; the snapshot then measures what importing the project adds
     import matplotlib, torch, tensordict, torchrl, torchrl.envs, torchrl.collectors, torchrl.objectives, timm
-    import open_clip, gymnasium, hydra, cv2, safetensors, torch._inductor.config
+    import open_clip, gymnasium, hydra, PIL.Image, safetensors, torch._inductor.config
     before = {"env": dict(os.environ), "threads": torch.get_num_threads(), "interop": torch.get_num_interop_threads(),
               "backend": matplotlib.get_backend(), "deterministic": torch.are_deterministic_algorithms_enabled(),
               "rng": torch.get_rng_state().sum().item(), "start": __import__("multiprocessing").get_start_method(True)}

@@ -1,4 +1,4 @@
-"""Every TensorDict key used across layers, defined once (DESIGN.md, "Keys").
+"""Every TensorDict key used across layers, defined once (``docs/design.md``, keys).
 
 The layout is torchrl's TED / VLA layout so that OpenX and LeRobot data map 1:1:
 

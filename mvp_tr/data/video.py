@@ -55,9 +55,10 @@ class VideoFiles:
             path = self.path(self.chunk, self.file)
             path.parent.mkdir(parents=True, exist_ok=True)
             self.container = self.av.open(str(path), "w")
-            self.stream = self.container.add_stream(self.vcodec, rate=self.fps, options=self.options)
-            self.stream.height, self.stream.width = frames.shape[2:]
-            self.stream.pix_fmt, self.frames = "yuv420p", 0
+            height, width = frames.shape[2:]
+            self.stream = self.container.add_stream(self.vcodec, rate=self.fps, options=self.options, height=height,
+                                                    width=width, pix_fmt="yuv420p")  # set on the stream: av >= 19
+            self.frames = 0
         start = self.frames
         for image in frames:
             frame = self.av.VideoFrame.from_ndarray(np.ascontiguousarray(image.transpose(1, 2, 0)), format="rgb24")

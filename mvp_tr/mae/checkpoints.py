@@ -2,13 +2,13 @@
 
 * ``checkpoint-<step:08d>.pth`` is written through :func:`mvp_tr.core.checkpoint.atomic_save` (temp
   file + fsync + rename), so a process killed mid-write leaves only a hidden ``.tmp`` file that
-  never matches the pattern, and the previous checkpoint stays the latest (matrix C2).
-* Older checkpoints are pruned only *after* a successful save (C10); at least two are kept.
+  never matches the pattern, and the previous checkpoint stays the latest.
+* Older checkpoints are pruned only *after* a successful save; at least two are kept.
 * ``resume=auto`` walks the checkpoints newest first, names and skips any that fail to load or
-  lack the training state (C8), and never silently restarts when checkpoints exist but none is
-  valid. A checkpoint holding a non-finite weight is never written (C6).
+  lack the training state, and never silently restarts when checkpoints exist but none is
+  valid. A checkpoint holding a non-finite weight is never written.
 * :func:`check_resume_config` lists changed settings (batch size, world size, accumulation …)
-  and refuses a changed architecture (C9).
+  and refuses a changed architecture.
 """
 
 from __future__ import annotations
@@ -119,7 +119,7 @@ class CheckpointManager:
 
 
 def check_resume_config(saved: dict, current: dict, path: Path, warn: Callable[[str], None] = print) -> list[str]:
-    """Compare a checkpoint's run settings with the current ones (matrix C9).
+    """Compare a checkpoint's run settings with the current ones.
 
     A changed model architecture raises ``ValueError``; changed training settings produce one
     :class:`ResumeConfigWarning` listing ``name: old -> new`` and are returned.

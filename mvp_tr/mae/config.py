@@ -52,7 +52,7 @@ class PretrainConfig:
         checkpoint_every: optimizer steps between checkpoints (a final one is always written).
         keep_checkpoints: how many to retain (>= 2).
         resume: ``auto`` (latest valid checkpoint of this run dir, else fresh), ``none``, or a path.
-        log_every: steps between scalar log lines; logger: ``csv``, ``tensorboard`` or ``none``.
+        log_every: steps between scalar log lines; logger: ``csv``, ``tensorboard``, ``wandb``, ``mlflow`` or ``none``.
         vis_every: steps between reconstruction pictures (0 = only at the end); vis_images: how many.
         nonfinite_tolerance: non-finite steps skipped before stopping (0 = stop at the first).
         time_limit_min: stop this many minutes after ``pretrain`` started, frame rendering and
@@ -104,8 +104,8 @@ class PretrainConfig:
             raise UserError(f"amp={self.amp!r} must be one of {AMP}")
         if self.attention not in ("auto", "sdpa", "math"):
             raise UserError(f"attention={self.attention!r} must be auto, sdpa or math")
-        if self.logger not in ("csv", "tensorboard", "none"):
-            raise UserError(f"logger={self.logger!r} must be csv, tensorboard or none")
+        if self.logger not in ("csv", "tensorboard", "wandb", "mlflow", "none"):
+            raise UserError(f"logger={self.logger!r} must be csv, tensorboard, wandb, mlflow or none")
         for name in ("epochs", "batch_size", "accum_iter", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise UserError(f"{name}={getattr(self, name)} must be >= 1")

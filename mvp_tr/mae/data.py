@@ -1,7 +1,7 @@
 """MAE pre-training data: image folders, frames extracted from videos, mixtures, bad-file handling.
 
 * Image folders are scanned recursively. Videos are never decoded during training: a resumable
-  extraction step (:func:`extract_video_frames`, opencv) writes JPEG frames at a per-source rate
+  extraction step (:func:`extract_video_frames`, PyAV) writes JPEG frames at a per-source rate
   plus a ``manifest.json`` with per-video counts, sizes and status.
 * A mixture (:func:`build_mixture`, the paper's "Ego" recipe) concatenates sources and prints
   per-source frame counts; an empty source is an error.
@@ -314,7 +314,7 @@ def _frames_dir(data: DataConfig, name: str, src: SourceConfig) -> Path:
 def build_mixture(data: DataConfig, img_size: int, *, progress: bool = True, echo=print):
     """Dataset over every source of ``data.sources`` (videos extracted first); prints counts.
 
-    Raises ``ValueError`` naming a source that has no usable frames (D6).
+    Raises ``ValueError`` naming a source that has no usable frames.
 
     Returns:
         ``(MAEImageDataset, {source: frame count})``.

@@ -7,12 +7,13 @@ to torchrun DDP.
   warm-up + cosine (:mod:`mvp_tr.optim`); lr = base_lr × effective batch / 256 (MAE).
 * Gradient accumulation (``accum_iter``; DDP skips the all-reduce on inner micro-batches);
   bf16 autocast on CUDA and on CPUs with AMX/AVX512-BF16 (``amp=auto``), fp16 + GradScaler on
-  old GPUs; a non-finite loss or gradient skips the step and stops (matrix C6).
+  old GPUs; a non-finite loss or gradient skips the step and stops.
 * DDP under ``torchrun`` (gloo on CPU, NCCL on GPU) with a resumable distributed sampler; a
   plain ``python -m`` run is a world of one.
 * Atomic checkpoints every N steps (model, optimizer, scaler, step, epoch, data position,
   per-rank RNG states, config) via :class:`mvp_tr.mae.checkpoints.CheckpointManager`; ``resume=auto``
-  continues from the latest valid one, bit-exact on CPU in deterministic mode (C1, C2, C8–C10).
+  continues from the latest valid one, bit-exact on CPU in deterministic mode
+  (``docs/reliability.md``, checkpoints and resume).
 * tqdm bar (loss / lr / img/s), torchrl CSV or TensorBoard scalars, reconstruction PNGs
   (:mod:`mvp_tr.mae.recon`) and an encoder-only export (:mod:`mvp_tr.mae.export`).
 * No hidden process state: threads, deterministic algorithms and the RNGs are set only while

@@ -15,7 +15,8 @@ class Meter:
     """The bar and the scalar log of one process (pass ``active=False`` on ranks other than 0).
 
     Args:
-        logger: ``csv`` or ``tensorboard`` (torchrl's loggers, under ``run_dir/logs/mae``) or ``none``.
+        logger: ``csv``, ``tensorboard``, ``wandb`` or ``mlflow`` (torchrl's loggers through ``get_logger``, under
+            ``run_dir/logs/mae``: :func:`mvp_tr.run_log.make_logger`) or ``none``.
         run_dir: the run's folder.
         total, initial: steps of the run and steps already done (a resumed run).
         every: steps between scalar lines (and the last step).
@@ -60,9 +61,6 @@ class Meter:
 
 
 def _make_logger(kind: str, run_dir: Path):
-    if kind == "none":
-        return None
-    from torchrl.record.loggers import CSVLogger, TensorboardLogger
+    from mvp_tr.run_log import make_logger
 
-    cls = CSVLogger if kind == "csv" else TensorboardLogger
-    return cls(exp_name="mae", log_dir=str(run_dir / "logs"))
+    return make_logger(kind, run_dir / "logs", "mae")

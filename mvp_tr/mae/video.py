@@ -1,4 +1,4 @@
-"""Frames from videos for MAE pre-training: a resumable extraction to JPEG folders (opencv).
+"""Frames from videos for MAE pre-training: a resumable extraction to JPEG folders (PyAV, the ``[data]`` extra).
 
 Videos are never decoded during training: :func:`extract_video_frames` writes JPEG frames at a
 per-source rate plus a ``manifest.json`` with per-video counts, sizes and status; a second call
@@ -37,6 +37,7 @@ def extract_video_frames(root: str | os.PathLike, out_dir: str | os.PathLike, fp
     native fps, and the source name and totals. A video listed in the manifest is not decoded
     again, so a killed extraction resumes where it stopped (an unfinished video is redone).
     Unreadable or truncated videos are recorded as failed and logged; they never yield frames.
+    Decoding is PyAV's (``av``, the ``[data]`` extra: a missing install is one error naming it).
 
     Args:
         root: folder of videos (recursive; ``.mp4 .avi .mov .mkv .webm``).
@@ -54,13 +55,15 @@ def extract_video_frames(root: str | os.PathLike, out_dir: str | os.PathLike, fp
         >>> m["total_frames"]  # doctest: +SKIP
         120
     """
-    import cv2
     from tqdm.auto import tqdm
+
+    from mvp_tr.data.formats import require
 
     if fps is None or fps <= 0:
         raise UserError(f"source {source!r}: fps must be > 0 for video extraction, got {fps}")
     root, out_dir = Path(root).expanduser(), Path(out_dir).expanduser()
     videos = _video_files(root)
+    av = require("av") if videos else None
     mpath = out_dir / "manifest.json"
     manifest = {"source": source, "root": str(root), "fps": fps, "videos": {}}
     if mpath.exists():
@@ -72,7 +75,7 @@ def extract_video_frames(root: str | os.PathLike, out_dir: str | os.PathLike, fp
     for v in tqdm(todo, desc=f"extract {source} @ {fps} fps", disable=not progress, unit="video"):
         rel = str(v.relative_to(root))
         dest = out_dir / v.relative_to(root).with_suffix("")
-        entry = _extract_one(cv2, v, dest, fps, jpeg_quality)
+        entry = _extract_one(av, v, dest, fps, jpeg_quality)
         if entry["status"] != "ok":
             log.warning("skipping bad video %s: %s", v, entry["reason"])
         manifest["videos"][rel] = entry
@@ -84,30 +87,32 @@ def extract_video_frames(root: str | os.PathLike, out_dir: str | os.PathLike, fp
     return manifest
 
 
-def _extract_one(cv2, video: Path, dest: Path, fps: float, quality: int) -> dict:
-    cap = cv2.VideoCapture(str(video))
+def _extract_one(av, video: Path, dest: Path, fps: float, quality: int) -> dict:
     try:
-        if not cap.isOpened():
-            return {"status": "failed", "reason": "cannot open (truncated, missing moov atom or unknown codec)"}
-        native = cap.get(cv2.CAP_PROP_FPS)
+        container = av.open(str(video))
+    except (av.error.FFmpegError, OSError):
+        return {"status": "failed", "reason": "cannot open (truncated, missing moov atom or unknown codec)"}
+    with container:
+        if not container.streams.video:
+            return {"status": "failed", "reason": "no video stream"}
+        stream = container.streams.video[0]
+        native = float(stream.average_rate or stream.guessed_rate or 0)
         if not native or not math.isfinite(native) or native <= 0:
             return {"status": "failed", "reason": f"unknown native fps ({native})"}
         dest.mkdir(parents=True, exist_ok=True)
         step, nxt, idx, kept, size = native / fps, 0.0, 0, 0, None
-        while cap.grab():
-            if idx >= round(nxt):
-                ok, frame = cap.retrieve()
-                if not ok or frame is None:
-                    break
-                size = list(frame.shape[:2])
-                tmp = dest / f".{kept:06d}.tmp.jpg"
-                cv2.imwrite(str(tmp), frame, [cv2.IMWRITE_JPEG_QUALITY, quality])
-                os.replace(tmp, dest / f"{kept:06d}.jpg")
-                kept += 1
-                nxt += step
-            idx += 1
-    finally:
-        cap.release()
+        try:
+            for frame in container.decode(stream):
+                if idx >= round(nxt):
+                    size = [frame.height, frame.width]
+                    tmp = dest / f".{kept:06d}.tmp.jpg"
+                    frame.to_image().save(tmp, format="JPEG", quality=quality)  # RGB
+                    os.replace(tmp, dest / f"{kept:06d}.jpg")
+                    kept += 1
+                    nxt += step
+                idx += 1
+        except av.error.FFmpegError as e:  # a stream cut short: keep the frames decoded before it
+            log.warning("%s: decoding stopped after %d frames (%s)", video, idx, e)
     if kept == 0:
         return {"status": "failed", "reason": f"no frames decoded ({idx} read)"}
     return {"status": "ok", "frames": kept, "size_hw": size, "native_fps": native, "read": idx}

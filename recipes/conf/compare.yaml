@@ -102,6 +102,10 @@ bc_end_to_end:
   warmup_epochs: 4
   seed: ${seed}
 
+logger:                      # torchrl's loggers (get_logger), under <run dir>/logs/compare: BC loss and lr per
+  backend: csv               #   epoch, success per contender and variation; csv | tensorboard | wandb | mlflow | none
+  video: false               # true: every evaluation rollout as a video (torchrl's VideoRecorder)
+
 augment:                     # BC augmentation, off by default (recipes.ablate study=augmentation). Frozen
   copies: 4                  #   encoders: the feature cache holds `copies` augmented copies per frame and
   color_jitter: 0.0          #   each BC sample draws one; end to end: each batch is augmented on the fly.

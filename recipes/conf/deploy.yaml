@@ -1,8 +1,8 @@
-# python -m recipes.deploy policy=<run dir | policy.pt | [list]> robot=xarm7 [dry_run=false] [mode=evaluate]
+# python -m recipes.deploy policy=<run dir | policy folder | [list]> robot=xarm7 [dry_run=false] [mode=evaluate]
 # Loads the policies (frozen encoder rebuilt from each checkpoint's meta), checks them against the robot
 # (embodiment, state / action size, camera, image size), builds the robot's env and only then moves it.
 # A mistake is one `error: ...` line and exit code 2, before the robot moves.
-policy: null             # a compare run dir (policies/<alias>/policy.pt + results.json), a policy.pt, or a list
+policy: null             # a compare run dir (policies/<alias>/ + results.json), a policy folder, or a list
                          # (a run dir: the models its results.json lists; another policies/<alias>: refused)
 robot: xarm7             # xarm7 | allegro
 # true: the vendors' SDK fakes (FakeXArmAPI / FakeAllegroHand + a fake RealSense): no hardware is touched.

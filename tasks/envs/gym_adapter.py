@@ -207,9 +207,9 @@ def _resize(frame: np.ndarray, size: int) -> np.ndarray:
         raise ValueError(f"env.render() must return a uint8 [H, W, 3] frame (render_mode='rgb_array'), "
                          f"got {frame.dtype} {frame.shape}")
     if frame.shape[:2] != (size, size):
-        import cv2
+        from PIL import Image
 
-        frame = cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA)
+        frame = np.asarray(Image.fromarray(np.ascontiguousarray(frame)).resize((size, size), Image.BOX))
     return np.ascontiguousarray(frame.transpose(2, 0, 1))  # [3, H, W]
 
 

@@ -49,6 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mvp_tr.core.errors import UserError
+from mvp_tr.core.gym_ids import register_gym_id
 from mvp_tr.core.keys import NUM_VAL_VARIATIONS, NUM_VARIATIONS
 from tasks.envs.gym_adapter import ExternalConfig, ExternalCore
 from tasks.sim.render import RENDER_QUALITIES, CameraRenderer
@@ -291,10 +292,7 @@ def _task_class(short: str) -> type[MetaWorldTask]:
                {"name": PREFIX + short, "metaworld_name": short, "expert_class": MetaWorldExpert,
                 "gym_id": _gym_id(short), "default_max_steps": DEFAULT_MAX_STEPS.get(short, 200),
                 "__module__": __name__})
-    import gymnasium
-
-    if cls.gym_id not in gymnasium.registry:
-        gymnasium.register(id=cls.gym_id, entry_point="tasks.envs.gym_env:TaskGymEnv", kwargs={"task": cls.name})
+    register_gym_id(cls.name, gym_id=cls.gym_id, max_episode_steps=cls.default_max_steps)
     return cls
 
 

@@ -20,7 +20,7 @@ _IMAGE, _STATE = image_key()[1], STATE[1]  # the nested names under "observation
 class TaskEnv(EnvBase):
     """A simulated xArm7 task as a torchrl env. Build it with :func:`tasks.make_env`.
 
-    Keys (DESIGN.md): ``("observation", "image", cam)`` uint8 ``[3, H, W]`` per camera,
+    Keys (``docs/design.md``): ``("observation", "image", cam)`` uint8 ``[3, H, W]`` per camera,
     ``("observation", "state")`` float32 ``[8]`` (7 joint positions in rad + gripper 0 open .. 1 closed),
     ``"variation"`` int64 ``[1]`` (-1 for random resets, k for test variation k, 16 + k for val
     variation k: :func:`mvp_tr.core.keys.variation_id`), ``"action"`` float32 ``[8]`` delta target bounded

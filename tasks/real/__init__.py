@@ -16,31 +16,18 @@ Example:
 
 from __future__ import annotations
 
-import importlib
+from mvp_tr.core.lazy import lazy_exports
 
 _EXPORTS = {
     "tasks.real.camera": ("CameraError", "Frame", "RealSenseCamera", "mvp_crop"),
-    "tasks.real.loop": ("RateLoop", "Watchdog"),
+    "tasks.real.loop": ("RateLoop", "Watchdog", "ManualClock", "REAL_TIME"),
     "tasks.real.kinematics": ("ArmKinematics",),
     "tasks.real.xarm": ("XArmConfig", "XArmReal", "make_xarm_env"),
     "tasks.real.xarm_safety": ("XArmLink", "Workspace", "table_for_serial"),
-    "tasks.real.fakes": ("FakeXArmAPI", "FakeRealSense"),
-    "tasks.real.allegro": ("AllegroConfig", "AllegroReal", "AllegroCAN", "make_allegro_env"),
-    "tasks.real.allegro_fake": ("FakeAllegroHand",),
+    "tasks.real.allegro": ("AllegroConfig", "AllegroReal", "make_allegro_env"),
+    "tasks.real.allegro_can": ("AllegroCAN",),
+    "tasks.real.base": ("Robot", "register_robot", "robot_spec", "list_robots", "make_robot_env"),
     "tasks.real.teleop": ("Teleop", "make_teleop", "make_device"),
 }
-_WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 
-__all__ = sorted(_WHERE)
-
-
-def __getattr__(name: str):
-    if name not in _WHERE:
-        raise AttributeError(f"module 'tasks.real' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_WHERE[name]), name)
-    globals()[name] = value  # resolved once
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__all__, __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -44,6 +44,7 @@ from mvp_tr.core.keys import RANDOM_VARIATION, variation_id
 from tasks import list_tasks, task_class
 from tasks.real.allegro_can import AllegroCAN
 from tasks.real.allegro_protocol import HandFault, allegro_limits
+from tasks.real.base import Robot
 from tasks.real.camera import RealSenseCamera, camera_dict, camera_errors, read_cameras
 from tasks.real.loop import RateLoop
 from tasks.sim.config import ViewConfig
@@ -116,7 +117,7 @@ class AllegroConfig(ViewConfig):
                           timeout_ms=self.comm_timeout_ms, max_speed=self.max_speed, limits=limits)
 
 
-class AllegroReal(Variations):
+class AllegroReal(Variations, Robot):
     """The real Allegro hand with the task-core surface of :class:`tasks.sim.hand.HandSim`.
 
     Args:
@@ -132,7 +133,7 @@ class AllegroReal(Variations):
         target: float64 ``[16]`` the commanded (safe) target; ``last_action``: float32 ``[16]`` the
             delta the last step actually commanded (zeros when it held).
         loop: the :class:`tasks.real.loop.RateLoop` pacing the steps; ``driver``; ``safety``;
-        fake_hand: the dry run's :class:`tasks.real.allegro_fake.FakeAllegroHand` (else None).
+        fake_hand: the dry run's :class:`tasks.real.fakes.allegro.FakeAllegroHand` (else None).
 
     Raises:
         UserError: an unknown or non-hand task, or cameras configured without a camera.
@@ -140,6 +141,7 @@ class AllegroReal(Variations):
 
     state_dim = 16
     action_dim = 16
+    embodiment = "allegro"
 
     def __init__(self, config: AllegroConfig | None = None, task: str | None = None, *, driver=None, camera=None):
         self.config = config or AllegroConfig()
@@ -150,25 +152,36 @@ class AllegroReal(Variations):
             raise UserError(f"task {self.name!r} is for the {getattr(cls, 'embodiment', None) or 'unknown'} robot, not "
                             f"the Allegro hand; the real hand runs {hands} (an xArm7 task needs make_xarm_env)")
         self.max_steps = self.config.max_steps or cls.default_max_steps
-        self.cameras = _camera_map(self.config.cameras, camera)
+        self._camera = camera
         self.safety = allegro_limits(self.config.joint_margin, self.config.max_delta)
         self._owned: list = []
-        if driver is None:
-            driver = self.config.driver(self.safety)
-            self._owned.append(driver)
-        driver.limits, driver.max_speed = self.safety, self.config.max_speed
         self.driver = driver
-        driver.open()
         self.loop = RateLoop(self.config.control_dt)
         self.rng = np.random.default_rng()
         self.variation, self.split, self.current_variation = None, "test", RANDOM_VARIATION
-        self.target = self.safety.clip_target(driver.joints())
         self.guards: list[str] = []
         self.last_action = np.zeros(16, dtype=np.float32)
         self.steps = 0
         self.fake_hand = None
         self._flags: list[str] = []  # what the last observation's frames were judged (stale / repeated)
         self._last_index: dict[str, int] = {}
+        self.start()
+
+    # ---- the robot's lifecycle (tasks.real.base.Robot) ------------------------------------------------
+    def connect(self) -> None:
+        """The cameras, and the CAN driver (built from the config unless given, then owned), opened: the hand answers
+        with its info and joints; nothing moves."""
+        self.cameras = _camera_map(self.config.cameras, self._camera)
+        if self.driver is None:
+            self.driver = self.config.driver(self.safety)
+            self._owned.append(self.driver)
+        self.driver.limits, self.driver.max_speed = self.safety, self.config.max_speed
+        self.driver.open()
+
+    def configure(self) -> None:
+        """The commanded target starts at the measured joints (clipped to the limits); the PD gains, the
+        setpoint speed and the trip bounds went to the driver in :meth:`connect`."""
+        self.target = self.safety.clip_target(self.driver.joints())
 
     # ---- the task-core surface ---------------------------------------------------------------------
     def reset(self) -> dict:
@@ -243,20 +256,20 @@ class AllegroReal(Variations):
         for err in errors:
             self.driver.stop("camera_error", str(err))
         self._flags = flags  # judged at the next step: its action comes from this observation
-        return {"state": self.measured_state(), "image": images, "variation": self.current_variation}
+        return {"state": self.measure(), "image": images, "variation": self.current_variation}
 
     def close(self) -> None:
-        """Close what this core opened (the driver it built, a dry run's fakes)."""
+        """Close what this core opened (the driver it built, a dry run's fakes); idempotent."""
         for thing in reversed(self._owned):
             thing.close()
         self._owned.clear()
 
     # ---- robot helpers (teleop, deploy) --------------------------------------------------------------
-    def measured_state(self) -> np.ndarray:
+    def measure(self) -> np.ndarray:
         """The measured joint angles ``[16]`` float32 (rad, HAND_JOINTS order)."""
         return self.driver.joints().astype(np.float32)
 
-    def command_joints(self, q) -> np.ndarray:
+    def command(self, q) -> np.ndarray:
         """Command an absolute target ``[16]`` (teleop, retargeting) through the same safety path as
         :meth:`step` (cap, limits, NaN hold); returns the target sent."""
         self.guards = []
@@ -273,13 +286,23 @@ class AllegroReal(Variations):
         self.driver.set_target(self.target)
         return True
 
-    def estop(self) -> None:
+    def stop(self) -> None:
         """Stop now: zero torque, the episode ends, commands are refused until :meth:`enable` (latched)."""
         self.driver.stop("estop", "e-stop requested")
 
     def enable(self) -> None:
-        """The explicit re-enable after :meth:`estop` (the hand must answer healthy); then :meth:`reset`."""
+        """The explicit re-enable after :meth:`stop` (the hand must answer healthy); then :meth:`reset`."""
         self.driver.enable()
+
+    @property
+    def latched(self) -> str | None:
+        """``"the e-stop"`` while the e-stop latch holds (only :meth:`enable` clears it), else the driver's trip
+        (``reset()`` clears a trip once the hand answers healthy), else None."""
+        if self.driver is None:
+            return None
+        if self.driver.estopped:
+            return "the e-stop"
+        return None if self.driver.fault is None else f"the trip {self.driver.fault!r} ({self.driver.fault_message})"
 
     def _apply(self, action) -> None:
         before = dict(self.safety.counts)
@@ -307,7 +330,7 @@ def make_allegro_env(task: str = "allegro_reach", *, driver=None, camera=None, d
     Args:
         task: the hand task the policy was trained on.
         driver, camera: as :class:`AllegroReal`.
-        dry_run: no hardware: a :class:`tasks.real.allegro_fake.FakeAllegroHand` (``env.core.fake_hand``)
+        dry_run: no hardware: a :class:`tasks.real.fakes.allegro.FakeAllegroHand` (``env.core.fake_hand``)
             on a private python-can virtual channel, ``comm_timeout_ms`` 500 unless given (the fake is
             a thread of this process), and a fake RealSense camera when cameras are asked for and
             none is given; all closed with the env.
@@ -328,7 +351,7 @@ def make_allegro_env(task: str = "allegro_reach", *, driver=None, camera=None, d
     owned, hand = [], None
     try:
         if dry_run and driver is None:
-            from tasks.real.allegro_fake import FakeAllegroHand
+            from tasks.real.fakes import FakeAllegroHand
 
             channel = f"allegro-dry-run-{os.getpid()}-{next(_DRY_RUN_IDS)}"
             hand = FakeAllegroHand(channel)

@@ -72,7 +72,7 @@ class AllegroCAN:
         pwm_limit: float ``[16]``; ``last_pwm`` int16 ``[16]`` last sent; ``cycles``, ``bad_frames`` counts.
 
     Example:
-        >>> from tasks.real.allegro_fake import FakeAllegroHand
+        >>> from tasks.real.fakes import FakeAllegroHand
         >>> hand = FakeAllegroHand("doc-bus")
         >>> with AllegroCAN("doc-bus", "virtual") as drv:
         ...     drv.read_joints().shape, drv.hand_info().major

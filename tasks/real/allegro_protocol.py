@@ -1,6 +1,6 @@
 """The Allegro hand v4 (Wonik / SimLab) CAN protocol: message ids, frame encoding, torque -> PWM
 clamps, the hand-info status bits, and the Allegro joint bounds. The driver is
-:class:`tasks.real.allegro_can.AllegroCAN`; the fake hand :class:`tasks.real.allegro_fake.FakeAllegroHand`.
+:class:`tasks.real.allegro_can.AllegroCAN`; the fake hand :class:`tasks.real.fakes.allegro.FakeAllegroHand`.
 
 The protocol was learned from SimLab's public ROS driver (simlabrobotics/allegro_hand_ros_v4 @b19b18ea)
 and written anew here:

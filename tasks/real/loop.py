@@ -7,7 +7,7 @@ occasional ~190 ms call stalls (xArm-Python-SDK#154), a camera can time out. :cl
 sleeps to the next deadline, records each period it actually ran, counts overruns and warns once
 when the body does not fit; after an overrun it starts the next period *from now* — it never
 shortens later periods to catch up (a catch-up would command in a burst what should have been
-spread over time; ``../shared/reference/reliability-matrix.md`` R10).
+spread over time; ``docs/reliability.md``, the 5 Hz loop under SDK stalls).
 
 Everything here that reads or spends time takes it from an injected clock (``time.monotonic`` and
 ``time.sleep`` / ``Event.wait`` by default); tests pass a :class:`ManualClock` and assert order and
@@ -31,7 +31,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["ManualClock", "RateLoop", "Watchdog"]
+__all__ = ["ManualClock", "RealTime", "REAL_TIME", "RateLoop", "Watchdog"]
 
 log = logging.getLogger(__name__)
 
@@ -213,6 +213,31 @@ class Watchdog:
 
 def _event_wait(event: threading.Event, timeout: float | None) -> bool:
     return event.wait(timeout)
+
+
+class RealTime:
+    """The wall clock with :class:`ManualClock`'s surface: ``clock()`` (``time.monotonic``), ``clock.sleep(dt)`` and
+    ``clock.wait(event, timeout)``. The default time of the real robots' envs; a test passes a ManualClock instead.
+
+    Example:
+        >>> clock = RealTime()
+        >>> t = clock(); clock.sleep(0.0); clock() >= t
+        True
+    """
+
+    def __call__(self) -> float:
+        return time.monotonic()
+
+    @staticmethod
+    def sleep(dt: float) -> None:
+        time.sleep(max(float(dt), 0.0))
+
+    @staticmethod
+    def wait(event: threading.Event, timeout: float | None = None) -> bool:
+        return event.wait(timeout)
+
+
+REAL_TIME = RealTime()
 
 
 class ManualClock:

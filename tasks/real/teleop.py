@@ -40,25 +40,25 @@ import mujoco
 import numpy as np
 
 from mvp_tr.core.errors import UserError
+from tasks.real.base import robot_spec
 from tasks.real.teleop_devices import EVENTS, Command, KeyboardTeleop, SpaceMouseTeleop, ViveController
 
 __all__ = ["Teleop", "ArmTeleop", "HandTeleop", "KinestheticTeaching", "HandKeypointStream", "HAND_PORT",
-           "DEVICES", "ROBOT_DEVICES", "make_device", "make_teleop", "check_device"]
+           "DEVICES", "make_device", "make_teleop", "check_device", "arm_retargeting", "hand_retargeting"]
 
 log = logging.getLogger(__name__)
 
 DEVICES = ("vive", "keyboard", "spacemouse", "kinesthetic", "hand")
-ROBOT_DEVICES = {"xarm7": ("vive", "keyboard", "spacemouse", "kinesthetic"), "allegro": ("hand",)}
 
 
 def check_device(robot: str, device: str) -> None:
-    """Refuse an unknown robot or device, or a device that cannot drive that robot (one clear line)."""
-    if robot not in ROBOT_DEVICES:
-        raise UserError(f"unknown robot {robot!r}; choose one of {sorted(ROBOT_DEVICES)}")
+    """Refuse an unknown robot or device, or a device that cannot drive that robot (its registry entry's
+    ``devices``: :func:`tasks.real.base.register_robot`), in one clear line."""
+    takes = robot_spec(robot).devices
     if device not in DEVICES:
         raise UserError(f"unknown device {device!r}; choose one of {list(DEVICES)}")
-    if device not in ROBOT_DEVICES[robot]:
-        raise UserError(f"device={device} cannot drive robot={robot}; it takes {list(ROBOT_DEVICES[robot])}")
+    if device not in takes:
+        raise UserError(f"device={device} cannot drive robot={robot}; it takes {list(takes)}")
 
 
 def _rotvec_quat(rotvec: np.ndarray) -> np.ndarray:
@@ -370,19 +370,29 @@ def make_device(name: str, **options):
 
 
 def make_teleop(core, device, **options) -> Teleop:
-    """The :class:`Teleop` of ``device`` on ``core``: :class:`HandTeleop` for a 16-joint hand,
-    none for kinesthetic teaching, else :class:`ArmTeleop` on the core's joint table; ``options``
+    """The :class:`Teleop` of ``device`` on ``core`` (a real robot's or the simulated one's): none for kinesthetic
+    teaching, else the mapper its robot registered (``register_robot(..., retarget=...)``: :func:`arm_retargeting`
+    for the xArm7, :func:`hand_retargeting` for the Allegro hand), found by the core's ``embodiment``; ``options``
     go to the mapper (``scale=``, ``method=``, ``scaling=`` ...)."""
     if getattr(device, "teaching", False):
         if not hasattr(core, "set_teaching"):
             raise UserError(f"kinesthetic teaching needs the real xArm (or its dry-run fake), not "
                             f"{type(core).__name__}")
         return Teleop(device)
-    if core.action_dim == 16:
-        return Teleop(device, HandTeleop(**options))
-    if core.action_dim != 8:
-        raise UserError(f"no teleoperation for a core with {core.action_dim} actions (xArm7: 8, Allegro: 16)")
+    spec = robot_spec(str(getattr(core, "embodiment", None)))
+    if spec.retarget is None:
+        raise UserError(f"robot={spec.name} registers no teleop retargeting (register_robot(..., retarget=...))")
+    return Teleop(device, spec.resolve("retarget")(core, **options))
+
+
+def arm_retargeting(core, **options) -> ArmTeleop:
+    """The xArm7's mapper: :class:`ArmTeleop` (IK) on the core's joint table."""
     from tasks.real.kinematics import ArmKinematics
 
     table = getattr(getattr(core, "safety", None), "table", "X4")
-    return Teleop(device, ArmTeleop(ArmKinematics(table=table), **options))
+    return ArmTeleop(ArmKinematics(table=table), **options)
+
+
+def hand_retargeting(core, **options) -> HandTeleop:
+    """The Allegro hand's mapper: :class:`HandTeleop` (human hand keypoints to its 16 joints)."""
+    return HandTeleop(**options)

@@ -90,7 +90,7 @@ class ViveController:
         role: ``"right"`` or ``"left"`` hand controller; ``index`` overrides it with a device index.
 
     Example:
-        >>> from tasks.real.teleop_fakes import FakeOpenVR
+        >>> from tasks.real.fakes import FakeOpenVR
         >>> vive = ViveController(openvr=FakeOpenVR([{"position": [0.0, 1.0, 0.0], "grip": True}]))
         >>> vive.start(); cmd = vive.read(); vive.close()
         >>> cmd.clutch, cmd.position.round(3).tolist()

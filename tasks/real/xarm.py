@@ -13,7 +13,7 @@ enable / reset; the workspace box via FK plus the controller's reduced mode; a s
 later than ``stall_periods`` (``stall``), a stale or repeated frame -> hold, not the action; a
 watchdog thread holds when no step comes; servo commands only in mode 6, state 0-2
 (``not_ready``); a controller error, a nonzero API code, a lost connection (``sdk_error <code>``,
-``disconnected``) end the episode, no motion until ``reset()`` / ``enable()``; ``estop()`` and a controller
+``disconnected``) end the episode, no motion until ``reset()`` / ``enable()``; ``stop()`` and a controller
 error latch: ``reset()`` refuses, naming it, until an explicit ``enable()``.
 
 Example:
@@ -27,16 +27,16 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from mvp_tr.core.errors import UserError
 from mvp_tr.core.keys import RANDOM_VARIATION, variation_id
+from tasks.real.base import Robot
 from tasks.real.camera import RealSenseCamera, camera_dict, camera_errors, read_cameras
 from tasks.real.kinematics import ArmKinematics
-from tasks.real.loop import RateLoop, Watchdog
+from tasks.real.loop import REAL_TIME, RateLoop, Watchdog
 from tasks.real.xarm_safety import MOTION_MODE, GuardLog, Workspace, XArmLink, connect_xarm, xarm7_table
 from tasks.robots import HOME
 from tasks.safety import JOINT_TABLES, SafetyLayer
@@ -71,12 +71,14 @@ class XArmConfig(ViewConfig):
         gripper, gripper_open_pulse, gripper_closed_pulse: the xArm Gripper and its pulse range.
         home: the reset pose [7] (rad); ``None``: ``tasks.robots.HOME``, where simulated episodes start.
         camera_serial, camera_fps, camera_timeout_s, camera_warmup_s: the RealSense the env opens itself.
+        fake_camera: a fake RealSense instead (with ``dry_run=False``: the real SDK against the fake controller,
+            ``python -m tasks.real.fakes.xarm_controller``, with no camera on the machine).
         enable_timeout_s: how long enabling waits for the controller to report mode and state.
         payload_kg, payload_com_mm: the gripper's payload that enabling sets with ``set_tcp_load`` (with
             ``gripper``): 0.82 kg, centre of mass (0, 0, 48) mm in the flange frame (UFACTORY's xArm Gripper
             figures; a different tool needs its own).
         readback_timeout_s: how long a controller setting may take to show in its report (5 Hz) when read back.
-        estop_connection: an env that connects the arm itself opens a second connection for ``estop()`` (the
+        estop_connection: an env that connects the arm itself opens a second connection for ``stop()`` (the
             SDK's one command lock makes an e-stop on the main connection wait for a stalled call).
         joint_speed, joint_acc: every target's joint speed (rad/s, at most ``reduced_max_joint_speed``; None: 1 rad/s or
             that speed if lower) and
@@ -108,6 +110,7 @@ class XArmConfig(ViewConfig):
     gripper_closed_pulse: int = 0
     home: tuple | None = None
     camera_serial: str | None = None
+    fake_camera: bool = False
     camera_fps: int = 30
     camera_timeout_s: float = 1.0
     camera_warmup_s: float = 1.0
@@ -154,7 +157,7 @@ class XArmConfig(ViewConfig):
             raise ValueError(bad[0])
 
 
-class XArmReal(Variations):
+class XArmReal(Variations, Robot):
     """The xArm7 task core (the surface :class:`tasks.envs.torchrl_env.TaskEnv` needs; module docstring).
 
     Building it connects, reads the serial, configures the controller's reduced mode and starts the
@@ -170,6 +173,8 @@ class XArmReal(Variations):
             ``FakeXArmAPI.second_connection()``); None with a given ``api``: the e-stop goes through ``api``.
         camera: a camera (``.latest() -> Frame``) for the only camera of ``config.cameras``, a dict camera -> camera,
             or ``None`` (a :class:`RealSenseCamera` for a single camera).
+        clock: the time the loop, the watchdog, the stall guard and every wait run on (:data:`tasks.real.loop.REAL_TIME`;
+            a test passes a :class:`tasks.real.loop.ManualClock` and drives it).
 
     Attributes:
         serial, table: the arm's serial and joint table; safety: the :class:`SafetyLayer`; link: the
@@ -182,50 +187,62 @@ class XArmReal(Variations):
     action_dim = 8
     embodiment = "xarm7"
 
-    def __init__(self, config: XArmConfig | None = None, task: str | None = None, *, api=None, camera=None, estop_api=None):
+    def __init__(self, config: XArmConfig | None = None, task: str | None = None, *, api=None, camera=None, estop_api=None,
+                 clock=REAL_TIME):
         self.config = cfg = config or XArmConfig()
+        self.clock = clock
         self.name, self.max_steps = _task(task, cfg)
         self.rng, self.variation, self.split, self.current_variation = np.random.default_rng(), None, "test", RANDOM_VARIATION
         self._owned: list = []  # closers, run last first
         self._teaching, self.target, self._obs_time, self._flags, self._index = False, None, None, [], {}
         self._state = np.zeros(8, dtype=np.float32)
         self.steps, self.guards, self.last_action = 0, [], np.zeros(8, dtype=np.float32)
-        self.loop, self._dog, self.serial = RateLoop(cfg.control_dt), None, None
-        try:
-            if api is None:
-                api = connect_xarm(cfg.ip)
-                self._owned.append(api.disconnect)
-                if estop_api is None and cfg.estop_connection:
-                    estop_api = connect_xarm(cfg.ip, report=False)
-                    self._owned.append(estop_api.disconnect)
-            self.api, self.estop_api = api, estop_api
-            self.serial, self.table = xarm7_table(api, cfg.joint_table)
-            self.safety = SafetyLayer(max_delta=cfg.max_delta, gripper_max_delta=cfg.gripper_max_delta,
-                                      margin=cfg.joint_margin, table=self.table)
-            self._guards = GuardLog(self.safety.counts)
-            self.kinematics = ArmKinematics(table=self.table)
-            self.workspace = Workspace(cfg.workspace_mm, self.kinematics)
-            self.home = self.safety.clip_target(np.append(HOME if cfg.home is None else cfg.home, 0.0))
-            if self.workspace.violation_mm(self.home[:7]) > 0:
-                raise ValueError(f"the home pose's TCP {self.kinematics.tcp_mm(self.home[:7]).round(1).tolist()} mm is "
-                                 f"outside workspace_mm={cfg.workspace_mm}; widen the box or set home=")
-            self.cameras = camera_dict(camera, cfg.cameras, self._default_camera)
-            grip = (cfg.gripper_open_pulse, cfg.gripper_closed_pulse) if cfg.gripper else None
-            self.link = XArmLink(self.api, safety=self.safety, guards=self._guards, workspace=self.workspace, gripper=grip,
-                                 enable_timeout_s=cfg.enable_timeout_s, readback_timeout_s=cfg.readback_timeout_s,
-                                 payload=(cfg.payload_kg, cfg.payload_com_mm) if cfg.gripper else None, estop_api=estop_api,
-                                 joint_speed=cfg.joint_speed, joint_acc=cfg.joint_acc)
-            self._owned.append(self.link.restore)  # after the callback is released, before an owned arm disconnects
-            self.link.configure(self.workspace.boundary(cfg.controller_margin_mm), cfg.reduced_max_joint_speed,
-                                cfg.collision_sensitivity)
-            self._owned.append(lambda: self.api.release_error_warn_changed_callback(self.link.on_error_warn))
-            if cfg.watchdog:
-                self._dog = Watchdog(cfg.stall_periods * cfg.control_dt, self._watchdog_hold, name="xarm-watchdog").start()
-                self._owned.append(self._dog.close)
-                self.link.on_send, self.link.on_abort = self._dog.kick, self._dog.disarm
-        except BaseException:
-            self.close()
-            raise
+        self.loop, self.watchdog, self.serial = RateLoop(cfg.control_dt, clock=clock, sleep=clock.sleep), None, None
+        self.api, self.estop_api, self._camera = api, estop_api, camera
+        self.start()
+
+    # ---- the robot's lifecycle (tasks.real.base.Robot) ------------------------------------------------
+    def connect(self) -> None:
+        """Connect the arm (and the e-stop's own connection) unless given, read the serial and its joint table, build
+        the safety layer, kinematics and workspace (the home pose must lie in it), start the cameras and the SDK link."""
+        cfg = self.config
+        if self.api is None:
+            self.api = connect_xarm(cfg.ip)
+            self._owned.append(self.api.disconnect)
+            if self.estop_api is None and cfg.estop_connection:
+                self.estop_api = connect_xarm(cfg.ip, report=False)
+                self._owned.append(self.estop_api.disconnect)
+        self.serial, self.table = xarm7_table(self.api, cfg.joint_table)
+        self.safety = SafetyLayer(max_delta=cfg.max_delta, gripper_max_delta=cfg.gripper_max_delta,
+                                  margin=cfg.joint_margin, table=self.table)
+        self._guards = GuardLog(self.safety.counts)
+        self.kinematics = ArmKinematics(table=self.table)
+        self.workspace = Workspace(cfg.workspace_mm, self.kinematics)
+        self.home = self.safety.clip_target(np.append(HOME if cfg.home is None else cfg.home, 0.0))
+        if self.workspace.violation_mm(self.home[:7]) > 0:
+            raise ValueError(f"the home pose's TCP {self.kinematics.tcp_mm(self.home[:7]).round(1).tolist()} mm is "
+                             f"outside workspace_mm={cfg.workspace_mm}; widen the box or set home=")
+        self.cameras = camera_dict(self._camera, cfg.cameras, self._default_camera)
+        grip = (cfg.gripper_open_pulse, cfg.gripper_closed_pulse) if cfg.gripper else None
+        self.link = XArmLink(self.api, safety=self.safety, guards=self._guards, workspace=self.workspace, gripper=grip,
+                             enable_timeout_s=cfg.enable_timeout_s, readback_timeout_s=cfg.readback_timeout_s,
+                             payload=(cfg.payload_kg, cfg.payload_com_mm) if cfg.gripper else None,
+                             estop_api=self.estop_api, joint_speed=cfg.joint_speed, joint_acc=cfg.joint_acc,
+                             clock=self.clock)
+
+    def configure(self) -> None:
+        """The controller's settings (reduced mode and its TCP boundary, joint speed, collision sensitivity, payload;
+        each read back, the previous ones restored by :meth:`close`), its error callback, the watchdog."""
+        cfg = self.config
+        self._owned.append(self.link.restore)  # after the callback is released, before an owned arm disconnects
+        self.link.configure(self.workspace.boundary(cfg.controller_margin_mm), cfg.reduced_max_joint_speed,
+                            cfg.collision_sensitivity)
+        self._owned.append(lambda: self.api.release_error_warn_changed_callback(self.link.on_error_warn))
+        if cfg.watchdog:
+            self.watchdog = Watchdog(cfg.stall_periods * cfg.control_dt, self._watchdog_hold, name="xarm-watchdog",
+                                 clock=self.clock, wait=self.clock.wait).start()
+            self._owned.append(self.watchdog.close)
+            self.link.on_send, self.link.on_abort = self.watchdog.kick, self.watchdog.disarm
 
     def _default_camera(self) -> RealSenseCamera:
         cfg = self.config
@@ -237,7 +254,7 @@ class XArmReal(Variations):
     def enable(self) -> None:
         """(Re-)enable motion: clear the latches (the e-stop, a controller error: :attr:`latched`) and the controller's
         errors, mode 6 (:data:`tasks.real.xarm_safety.MOTION_MODE`), state 0, then command the measured pose (the target becomes it). The explicit re-enable
-        after :meth:`estop` or a controller error; ``RuntimeError`` if the controller keeps an error (the latches then
+        after :meth:`stop` or a controller error; ``RuntimeError`` if the controller keeps an error (the latches then
         stay)."""
         was = self.link.clear_latches()
         try:
@@ -246,8 +263,8 @@ class XArmReal(Variations):
         except BaseException:
             self.link.restore_latches(was)
             raise
-        if self._dog is not None:
-            self._dog.arm()
+        if self.watchdog is not None:
+            self.watchdog.arm()
 
     @property
     def latched(self) -> str | None:
@@ -269,14 +286,15 @@ class XArmReal(Variations):
         if not on:
             return self.enable()
         self._refuse_latched("teaching")
-        if self._dog is not None:
-            self._dog.disarm()
+        if self.watchdog is not None:
+            self.watchdog.disarm()
         self.link.enabled = False
         self.link.set_mode(2)
         self._teaching = True
 
-    def estop(self) -> None:
-        """Emergency stop now (``emergency_stop()``: state 4); no motion is accepted until :meth:`enable`."""
+    def stop(self) -> None:
+        """Emergency stop now (``emergency_stop()``: state 4, on the e-stop's own connection); no motion is accepted
+        until :meth:`enable`."""
         self.link.estop()
 
     # ---- the core surface -------------------------------------------------------------------------------
@@ -312,7 +330,7 @@ class XArmReal(Variations):
             self._guards.fire("motion_refused")
         elif camera_errors(self.cameras):  # failed after the last observation: end here, send nothing
             link.abort("camera_error")
-        elif self._obs_time is not None and time.monotonic() - self._obs_time > cfg.stall_periods * cfg.control_dt:
+        elif self._obs_time is not None and self.clock() - self._obs_time > cfg.stall_periods * cfg.control_dt:
             link.hold_for("stall")
         elif self._flags:
             link.hold_for(*self._flags)
@@ -334,18 +352,18 @@ class XArmReal(Variations):
                 "action": self.last_action.copy()}
         return obs, 0.0, terminated, truncated, info
 
-    def measured_state(self) -> np.ndarray:
+    def measure(self) -> np.ndarray:
         """float32 ``[8]``: the measured joints (rad) and gripper (0 open .. 1 closed)."""
         state = self.link.measure()
         if state is not None:
             self._state = state
         return self._state.copy()
 
-    def command_joints(self, q8_abs) -> np.ndarray:
+    def command(self, q8_abs) -> np.ndarray:
         """Command the absolute target ``q8_abs`` [8] through the full safety path (cap, limits, workspace, SDK
         checks; what teleop and replay use); returns the target now commanded; ``guards`` lists what fired."""
         if self.target is None:
-            raise RuntimeError("call reset() (or enable()) before command_joints()")
+            raise RuntimeError("call reset() (or enable()) before command()")
         self._move(np.asarray(q8_abs, dtype=np.float64) - self.target)
         self.guards = self._guards.take()
         return self.target.copy()
@@ -369,7 +387,7 @@ class XArmReal(Variations):
         self.target = self.target if new is None else new
 
     def _ramp(self, goal: np.ndarray) -> None:
-        """From the target to ``goal`` over >= ramp_steps capped steps, paced by the loop (R4)."""
+        """From the target to ``goal`` over >= ramp_steps capped steps, paced by the loop (the reset ramp)."""
         start, cfg = self.target.copy(), self.config
         dist = float(np.abs(goal[:7] - start[:7]).max())
         n = 0 if dist < 1e-4 and abs(goal[7] - start[7]) < 1e-3 else max(cfg.ramp_steps, math.ceil(dist / cfg.ramp_max_delta))
@@ -386,22 +404,22 @@ class XArmReal(Variations):
         """Wait (up to ``settle_timeout_s``) until the measured joints are within ``tol`` rad of the target: mode 6 plans
         under the acceleration limit, so the arm is still on its way when the ramp's last target goes out, and an
         episode starts from rest at its first observation, as in the simulator."""
-        deadline = time.monotonic() + self.config.settle_timeout_s
+        deadline = self.clock() + self.config.settle_timeout_s
         while True:
             state = self.link.measure()
             if state is None or self.link.fault or np.abs(state[:7] - self.target[:7]).max() <= tol:
                 return
-            if self._dog is not None:
-                self._dog.kick()  # waiting here is not a stalled loop
-            if time.monotonic() > deadline:
+            if self.watchdog is not None:
+                self.watchdog.kick()  # waiting here is not a stalled loop
+            if self.clock() > deadline:
                 log.warning("xArm: the arm is %.3f rad from the home pose %.1f s after the ramp; the episode starts anyway",
                             float(np.abs(state[:7] - self.target[:7]).max()), self.config.settle_timeout_s)
                 return
-            time.sleep(0.01)
+            self.clock.sleep(0.01)
 
     # ---- observing and watching -------------------------------------------------------------------------
     def _observe(self) -> dict:
-        state, size = self.measured_state(), self.config.image_size
+        state, size = self.measure(), self.config.image_size
         if self._teaching:
             self.target = state.astype(np.float64)
         max_age = self.config.frame_max_age_periods * self.config.control_dt
@@ -409,9 +427,9 @@ class XArmReal(Variations):
         for err in errors:
             log.error("%s", err)
             self.link.abort("camera_error")
-        self._obs_time = time.monotonic()
-        if self._dog is not None:
-            self._dog.kick()
+        self._obs_time = self.clock()
+        if self.watchdog is not None:
+            self.watchdog.kick()
         return {"state": state, "image": images, "variation": self.current_variation}
 
     def _watchdog_hold(self) -> None:
@@ -437,7 +455,7 @@ def _task(task: str | None, cfg: XArmConfig) -> tuple[str, int]:
 
 
 def make_xarm_env(task: str = "reach_block", *, api=None, camera=None, dry_run: bool = False, device="cpu", estop_api=None,
-                  **config):
+                  clock=REAL_TIME, **config):
     """The real xArm7 as a torchrl :class:`tasks.envs.torchrl_env.TaskEnv`.
 
     Args:
@@ -446,6 +464,7 @@ def make_xarm_env(task: str = "reach_block", *, api=None, camera=None, dry_run: 
             (and its second connection for the e-stop) and a :class:`RealSenseCamera` on
             :class:`tasks.real.fakes.FakeRealSense` (no hardware).
         device: torch device of the output tensors.
+        clock: as :class:`XArmReal`; a dry run's fake arm and camera run on it too.
         **config: :class:`XArmConfig` fields.
 
     Example:
@@ -458,18 +477,26 @@ def make_xarm_env(task: str = "reach_block", *, api=None, camera=None, dry_run: 
 
     cfg = XArmConfig.from_kwargs(task, **config)
     owned = {}
-    if dry_run:
-        from tasks.real.fakes import FakeRealSense, FakeXArmAPI
+    if dry_run and api is None:
+        from tasks.real.fakes import FakeXArmAPI
 
-        if api is None:
-            api = FakeXArmAPI(cfg.ip, is_radian=True)
-            estop_api = api.second_connection() if estop_api is None and cfg.estop_connection else estop_api
-        owned = {} if camera is not None else {cam: RealSenseCamera(
-            rs=FakeRealSense(), fps=cfg.camera_fps, timeout_s=cfg.camera_timeout_s, warmup_s=min(cfg.camera_warmup_s, 0.1))
+        api = FakeXArmAPI(cfg.ip, is_radian=True, clock=clock)
+        estop_api = api.second_connection() if estop_api is None and cfg.estop_connection else estop_api
+    if camera is None and (dry_run or cfg.fake_camera):
+        from tasks.real.fakes import FakeRealSense
+
+        owned = {cam: RealSenseCamera(
+            rs=FakeRealSense(clock=clock, sleep=clock.sleep), fps=cfg.camera_fps, timeout_s=cfg.camera_timeout_s,
+            warmup_s=min(cfg.camera_warmup_s, 0.1), clock=clock, sleep=clock.sleep, wait=clock.wait)
             for cam in cfg.cameras}
+    if dry_run:
         log.info("xArm env: dry run on the fake SDK and camera (nothing moves)")
+    elif cfg.fake_camera:
+        log.warning("xArm env: the arm at %s with a fake camera (fake_camera=true: for the fake controller, "
+                    "python -m tasks.real.fakes.xarm_controller; a policy sees rendered noise, not the scene)", cfg.ip)
     try:
-        core = XArmReal(cfg, task, api=api, camera=camera if camera is not None or not owned else owned, estop_api=estop_api)
+        core = XArmReal(cfg, task, api=api, camera=camera if camera is not None or not owned else owned, estop_api=estop_api,
+                        clock=clock)
     except BaseException:
         for cam in owned.values():
             cam.close()

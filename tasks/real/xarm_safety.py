@@ -2,7 +2,7 @@
 from the serial, the workspace box through forward kinematics, the guard log, and :class:`XArmLink`,
 the guarded channel every command to the controller leaves through.
 
-Facts (``../shared/reference/safety.md`` 4.1, xarm-python-sdk 1.18): an xArm7's serial starts with
+Facts (xarm-python-sdk 1.18; ``docs/real.md``, the xArm7 env): an xArm7's serial starts with
 ``"XS"`` (the SDK's ``axis_map = {5: 'F', 6: 'I', 7: 'S'}``); ``sn[2:6]`` in [1305, 8500) selects the
 ``X4_1305`` joint table (``XArm._is_out_of_joint_range``); the controller's TCP boundary is
 ``[x_max, x_min, y_max, y_min, z_max, z_min]`` mm, set on with reduced and fence mode.
@@ -16,11 +16,11 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 
 import numpy as np
 
 from mvp_tr.core.errors import UserError
+from tasks.real.loop import REAL_TIME
 from tasks.safety import JOINT_TABLES
 
 __all__ = ["CONTROLLER_ERRORS", "API_CODES", "describe_code", "table_for_serial", "check_serial_table", "Workspace",
@@ -238,7 +238,7 @@ def checked(result, name: str, ok=(0,)):
 class XArmLink:
     """The guarded channel to the xArm controller: every servo and gripper command leaves through
     :meth:`send`, which refuses unless the arm may move (connected, enabled, no latched fault or e-stop,
-    no controller error, mode :data:`MOTION_MODE` and state 0-2: R8, R9), re-checks that the target is
+    no controller error, mode :data:`MOTION_MODE` and state 0-2), re-checks that the target is
     inside the joint table and within the per-step cap of the last one sent, sends it as
     ``set_servo_angle(wait=False)`` with the joint speed and acceleration limits, and aborts on any nonzero
     API code.
@@ -254,6 +254,7 @@ class XArmLink:
             connection under one lock and waits for its reply, so an e-stop on ``api`` waits for a stalled call, up
             to the SDK's 2 s timeout); None: ``api``.
         readback_timeout_s: how long a setting may take to show in the controller's report.
+        clock: the time its waits run on (:data:`tasks.real.loop.REAL_TIME`; a test's ManualClock).
         joint_speed, joint_acc: the joint speed (rad/s) and acceleration (rad/s^2) limits of every target (mode 6).
 
     Attributes:
@@ -268,8 +269,9 @@ class XArmLink:
 
     def __init__(self, api, *, safety, guards: GuardLog, workspace: Workspace, gripper: tuple[int, int] | None,
                  enable_timeout_s: float = 2.0, payload: tuple | None = None, readback_timeout_s: float = 1.0,
-                 estop_api=None, joint_speed: float = 1.0, joint_acc: float = 2.5):
+                 estop_api=None, joint_speed: float = 1.0, joint_acc: float = 2.5, clock=REAL_TIME):
         self.api, self.safety, self.guards, self.workspace, self.gripper = api, safety, guards, workspace, gripper
+        self.clock = clock
         self.joint_speed, self.joint_acc = float(joint_speed), float(joint_acc)
         self.estop_api = estop_api
         self.enable_timeout_s, self.readback_timeout_s = float(enable_timeout_s), float(readback_timeout_s)
@@ -378,7 +380,7 @@ class XArmLink:
     def _read_back(self, want: dict) -> None:
         """Poll the settings until they equal ``want`` (the report lags a period); one ``RuntimeError`` naming each
         that did not take, or a controller error that a setting raised."""
-        deadline = time.monotonic() + self.readback_timeout_s
+        deadline = self.clock() + self.readback_timeout_s
         while True:
             have = self._read_settings()
             error, _ = checked(self.api.get_err_warn_code(), "get_err_warn_code")
@@ -386,10 +388,10 @@ class XArmLink:
                                                    if error else [])
             if not bad:
                 return
-            if time.monotonic() > deadline:
+            if self.clock() > deadline:
                 raise RuntimeError("the xArm did not take its settings: " + "; ".join(bad) + "; check the controller "
                                    "(UFACTORY Studio) and its firmware, nothing has moved")
-            time.sleep(0.02)
+            self.clock.sleep(0.02)
 
     def _keeping_state(self, call):
         """Run a settings call that ends with the SDK's own ``set_state(0)`` (``set_collision_sensitivity``) and put a
@@ -406,16 +408,16 @@ class XArmLink:
         api = self.api
         mass, com = self.payload
         checked(api.set_tcp_load(mass, com), "set_tcp_load")
-        deadline = time.monotonic() + self.readback_timeout_s
+        deadline = self.clock() + self.readback_timeout_s
         while True:
             load = api.tcp_load
             bad = self._differences({"tcp_load": (mass, com)}, {"tcp_load": (float(load[0]), [float(v) for v in load[1]])})
             if not bad:
                 self._payload_set = True
                 return
-            if time.monotonic() > deadline:
+            if self.clock() > deadline:
                 raise RuntimeError(f"the xArm did not take its payload: {bad[0]}; check the controller (UFACTORY Studio)")
-            time.sleep(0.02)
+            self.clock.sleep(0.02)
 
     def restore(self) -> None:
         """Put back the settings :meth:`configure` found (at close; each failure is logged, none raises)."""
@@ -459,14 +461,14 @@ class XArmLink:
                                    ("motion_enable", lambda: api.motion_enable(enable=True), (0,)),
                                    ("set_mode", lambda: api.set_mode(mode), (0,)), ("set_state", lambda: api.set_state(0), (0,))):
                 checked(call(), name, ok=ok)  # a cleaning call's raw status: an error that stays is judged below
-            deadline = time.monotonic() + self.enable_timeout_s
+            deadline = self.clock() + self.enable_timeout_s
             while not (api.mode == mode and api.state in READY_STATES and not api.error_code):
-                if time.monotonic() > deadline:
+                if self.clock() > deadline:
                     code = api.error_code
                     why = f"error {code} ({describe_code(code, controller=True)})" if code else f"mode {api.mode}, state {api.state}"
                     raise RuntimeError(f"the xArm did not become ready in mode {mode} ({why}); clear the cause (release "
                                        "the E-stop, free the arm) and call enable() again")
-                time.sleep(0.01)
+                self.clock.sleep(0.01)
             if self.payload is not None and not self._payload_set:  # once: the controller keeps it
                 self._set_payload()
             self.fault = None  # the latches (e-stop, controller error) are only cleared by clear_latches()

@@ -1,7 +1,7 @@
 <!--
   The project's own right Allegro hand (16 DoF) in primitive geometry, palm up on a fixed wrist
-  mount 25 cm above a table, from the kinematic figures in ../shared/reference/allegro-kinematics.md
-  (Menagerie's wonik_allegro; numbers only, no meshes): the palm frame rotated by quat (0 1 0 1)
+  mount 25 cm above a table, from the kinematic figures of MuJoCo Menagerie's
+  wonik_allegro (numbers only, no meshes; docs/hand.md): the palm frame rotated by quat (0 1 0 1)
   (palm normal = world +z, fingers along world +x), four joints per finger (index ff, middle mf,
   ring rf, thumb th) with the reference's limits, position actuators kp 10, joint damping 1, geom
   density 800. Fingertip capsules carry the sites ff_tip / mf_tip / rf_tip / th_tip at their

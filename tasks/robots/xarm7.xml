@@ -2,8 +2,8 @@
   UFACTORY xArm7 with a prismatic parallel-jaw gripper, primitive geometry only.
 
   Kinematic chain, joint limits, PD gains, damping, armature, frictionloss, masses and the home
-  keyframe follow ../shared/reference/xarm7-kinematics.md (figures from MuJoCo Menagerie's
-  ufactory_xarm7, BSD-3, (c) UFACTORY). Geometry is capsules/cylinders/boxes of roughly the real
+  keyframe follow the figures of MuJoCo Menagerie's ufactory_xarm7 (BSD-3, (c) UFACTORY;
+  docs/tasks.md). Geometry is capsules/cylinders/boxes of roughly the real
   link sizes. The gripper is a 1-DoF stand-in for the xArm Gripper: two fingers slide along y,
   coupled by an equality constraint, opening 0 .. 85 mm; the TCP site is 0.172 m from the gripper base.
   The robot bodies use gravcomp="1" (the real controller compensates gravity; without it the

@@ -1,7 +1,7 @@
 """The Allegro hand's simulation core: :class:`HandSim`, the base of the ``allegro_*`` tasks.
 
 The hand is the project's own right Allegro MJCF (``tasks/robots/allegro.xml``, from
-``../shared/reference/allegro-kinematics.md``) palm up on a fixed wrist mount, or Menagerie's
+the kinematic figures of Menagerie's ``wonik_allegro``; ``docs/hand.md``) palm up on a fixed wrist mount, or Menagerie's
 ``wonik_allegro`` right hand from a local copy (``robot="menagerie"``, :func:`build_hand_scene`).
 It runs through the same machinery as the xArm7 (:class:`tasks.sim.core.SimTask`): 5 Hz control,
 **delta joint-angle targets** for the 16 joints through the shared safety layer

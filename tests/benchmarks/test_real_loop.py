@@ -43,7 +43,7 @@ def test_real_loop_benchmark_quick(capsys):
         assert cos["frames"] == 2 and 0.9 < cos["min"] <= cos["mean"] <= 1.0 + 1e-9
         assert int8["status"] == "rejected" if cos["min"] < 0.99 else int8["status"] in ("pass", "FAIL")
         assert f"{cos['min']:.4f}" in text
-    keep, quiet = re.search(r"^keep 5 Hz on this CPU \(L3\): (.*); in the quietest round: (.*); bf16", text,
+    keep, quiet = re.search(r"^keep 5 Hz on this CPU \(p99 < half the period\): (.*); in the quietest round: (.*); bf16", text,
                             re.M).groups()
     passed = [f"{r['encoder']} {r['precision']}" for r in table if r["status"] == "pass"]
     assert keep == (", ".join(passed) or "none")

@@ -9,7 +9,8 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.envs import SerialEnv
 
 from mvp_tr.core import keys
-from mvp_tr.bc import BCConfig, flush_denormal, load_policy, load_policy_weights, train_bc
+from mvp_tr.bc import (BCConfig, flush_denormal, load_policy, load_policy_weights, read_policy_config, save_policy,
+                       train_bc)
 from mvp_tr.core.checkpoint import CheckpointError, atomic_save
 from mvp_tr.evaluate import Contender, evaluate_protocol
 from mvp_tr.optim import param_groups
@@ -124,7 +125,7 @@ def test_bc_loss_falls_tenfold_and_policy_succeeds(demo_frames, tmp_path):
     res = train_bc(policy, demo_frames, BCConfig(epochs=300, batch_size=64, warmup_epochs=10), out_dir=tmp_path,
                    progress=False)
     assert res.final_loss < res.first_loss / 10, res.epoch_losses[::10]
-    assert (tmp_path / "policy.pt").exists()
+    assert (tmp_path / "model.safetensors").exists() and (tmp_path / "config.json").exists()
     # evaluate: the frozen encoder runs in front of the trained controller
     enc = TensorDictModule(_encoder(), in_keys=[keys.image_key("wrist")], out_keys=[keys.feature_key("wrist")])
     contenders = {"bc": Contender(TensorDictSequential(enc, policy)), "zero": Contender(_Zero())}
@@ -200,18 +201,35 @@ def test_report_files(tmp_path):
 def test_checkpoint_round_trip_and_wrong_architecture(demo_frames, tmp_path):
     policy = make_policy(ControllerConfig(feature_dim=DIM))
     train_bc(policy, demo_frames, BCConfig(epochs=2, warmup_epochs=0), out_dir=tmp_path, progress=False)
-    again = load_policy(tmp_path / "policy.pt")
+    again = load_policy(tmp_path)
     td = demo_frames[:5].select(keys.feature_key("wrist"), keys.STATE)
     torch.testing.assert_close(again(td.clone())["action"], policy(td.clone())["action"])
     other = make_policy(ControllerConfig(feature_dim=DIM, hidden=[512, 256, 128]))
     with pytest.raises(CheckpointError, match="another architecture"):
-        load_policy_weights(other, tmp_path / "policy.pt")
+        load_policy_weights(other, tmp_path)
     atomic_save({"model": {}}, tmp_path / "junk.pt")
     with pytest.raises(CheckpointError, match="not a mvp_tr policy"):
         load_policy(tmp_path / "junk.pt")
+    # the folder is plain safetensors + JSON: any tool reads it without this package
+    import json
+
+    from safetensors.torch import load_file
+
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["controller"]["feature_dim"] == DIM and config["meta"]["bc"]["epochs"] == 2
+    assert set(load_file(tmp_path / "model.safetensors")) == set(policy.state_dict())
+    # weights of another save beside this config: refused, naming both hashes
+    other_dir = tmp_path / "other"
+    save_policy(other_dir, other)
+    (tmp_path / "model.safetensors").write_bytes((other_dir / "model.safetensors").read_bytes())
+    with pytest.raises(CheckpointError, match=r"is not the weights config.json was written with \(sha256 "):
+        load_policy(tmp_path)
+    (tmp_path / "model.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="has a config.json but no model.safetensors"):
+        load_policy(tmp_path)
 
 
-def test_feature_standardisation_statistics_switch_and_old_checkpoints(demo_frames, tmp_path):
+def test_feature_standardisation_statistics_switch_and_old_checkpoints(demo_frames, tmp_path, caplog):
     fk = keys.feature_key("wrist")
     frames = demo_frames.clone()
     frames[fk] = 50.0 + 0.01 * frames[fk]  # a large shared offset, small frame-to-frame variation
@@ -229,18 +247,21 @@ def test_feature_standardisation_statistics_switch_and_old_checkpoints(demo_fram
     manual = c.mlp(torch.cat([c.feature_proj((td[fk] - c.feature_loc) / c.feature_scale),
                               c.state_proj((td[keys.STATE] - c.state_loc) / c.state_scale)], -1))
     torch.testing.assert_close(policy(td.clone())["action"], manual * c.action_scale + c.action_loc)
-    torch.testing.assert_close(load_policy(tmp_path / "policy.pt")(td.clone())["action"], policy(td.clone())["action"])
+    torch.testing.assert_close(load_policy(tmp_path)(td.clone())["action"], policy(td.clone())["action"])
     # the same data with raw features (MVP) learns far less in the same epochs
     raw = make_policy(ControllerConfig(feature_dim=DIM, normalize_features=False))
     assert "feature_loc" not in raw.module.state_dict()
     res_raw = train_bc(raw, frames, BCConfig(epochs=30, batch_size=64, warmup_epochs=2), progress=False)
     assert res.final_loss < 0.3 * res_raw.final_loss, (res.final_loss, res_raw.final_loss)  # measured 0.05x
-    # a policy saved before the switch existed (no key, no buffers) still loads, with it off
-    ck = torch.load(tmp_path / "policy.pt", weights_only=True)
+    # an old single-file policy.pt saved before the switch existed (no key, no buffers) still loads, with it
+    # off, and with a warning that it is read for this release only
+    ck = {"controller": read_policy_config(tmp_path)["controller"], "camera": "wrist", "end_to_end": False,
+          "state_dict": raw.state_dict(), "meta": {}}
     ck["controller"].pop("normalize_features")
-    ck["state_dict"] = raw.state_dict()
     atomic_save(ck, tmp_path / "old.pt")
-    old = load_policy(tmp_path / "old.pt")
+    with caplog.at_level("WARNING", logger="mvp_tr.bc"):
+        old = load_policy(tmp_path / "old.pt")
+    assert any("old single-file policy" in r.getMessage() for r in caplog.records)
     assert not old.module.cfg.normalize_features
     load_policy_weights(make_policy(ControllerConfig(feature_dim=DIM, normalize_features=False)),
                         tmp_path / "old.pt")

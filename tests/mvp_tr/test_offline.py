@@ -157,7 +157,7 @@ def test_run_offline_trains_every_encoder_and_reports_action_errors(offline_run,
         e = res["encoders"][alias]
         assert len(e["per_episode_nmse"]) == len(held) and len(e["mse_per_dim"]) == 8
         assert e["action_nmse_ci95"][0] <= e["action_nmse"] <= e["action_nmse_ci95"][1]
-        assert 0 <= e["gripper_accuracy"] <= 1 and (run_dir / "policies" / alias / "policy.pt").exists()
+        assert 0 <= e["gripper_accuracy"] <= 1 and (run_dir / "policies" / alias / "model.safetensors").exists()
     zeros = res["baselines"]["zeros"]
     assert zeros["action_mse"] == pytest.approx(np.mean([(ds.episode(i)["action"].double() ** 2).mean().item()
                                                          for i in held]))
@@ -171,14 +171,14 @@ def test_run_offline_trains_every_encoder_and_reports_action_errors(offline_run,
 
 
 def test_the_reported_errors_are_the_saved_policys_on_the_held_out_episodes(offline_run, small):
-    """Recomputed from policies/<alias>/policy.pt, the encoder and the held-out episodes alone."""
+    """Recomputed from policies/<alias>/, the encoder and the held-out episodes alone."""
     from encoders import create_encoder
 
     run_dir, res, _ = offline_run
     ds = EpisodeDataset(small)
     held = EpisodeSubset(ds, res["split"]["heldout_episodes"])
     enc = create_encoder("mae_vit_tiny_112", weights="random")
-    policy = load_policy(run_dir / "policies" / "mae_vit_tiny_112:random" / "policy.pt")
+    policy = load_policy(run_dir / "policies" / "mae_vit_tiny_112:random")
     predicted = predict_actions(Contender(policy, SimpleNamespace(encoder=enc)), held, camera="wrist",
                                 cache_root=small.parent / "data" / "features")
     errors = episode_errors(predicted, [held.episode(i)["action"] for i in range(len(held))],
@@ -189,7 +189,7 @@ def test_the_reported_errors_are_the_saved_policys_on_the_held_out_episodes(offl
 
 def test_a_rerun_of_the_same_config_is_not_recomputed(offline_run, small):
     run_dir, res, _ = offline_run
-    policy = run_dir / "policies" / "scratch_convnet" / "policy.pt"
+    policy = run_dir / "policies" / "scratch_convnet"
     mtime, lines = policy.stat().st_mtime_ns, []
     again = run_offline(data=small, run_dir=run_dir, data_root=str(small.parent / "data"), echo=lines.append,
                         resume=True, **TINY)

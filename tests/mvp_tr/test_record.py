@@ -1,4 +1,4 @@
-"""mvp_tr.record: episode boundaries from the device, the achieved rate (I5), faults, contact sheets,
+"""mvp_tr.record: episode boundaries from the device, the achieved rate, faults, contact sheets,
 replay and deletion, on simulated tasks and the dry-run xArm (the SIGKILL case is in tests/recipes/test_record.py)."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from mvp_tr.data import EpisodeDataset, EpisodeWriter
 from mvp_tr.record import (DELETED, TIMESTAMP, contact_sheet, delete_episode, record_demos, replay, sheet_path)
 from tasks.real.teleop import make_teleop
 from tasks.real.teleop_devices import KeyboardTeleop
-from tasks.real.teleop_fakes import dry_run_device
+from tasks.real.fakes import dry_run_device
 
 DT = 0.1  # a 10 Hz simulated task: the same loop, twice as fast tests
 
@@ -224,3 +224,25 @@ def test_a_folder_of_another_dataset_is_one_error_before_recording(env, tmp_path
     with pytest.raises(UserError, match=r"image_size=64, not 32.*out=<another folder>"):
         record_demos(env, make_teleop(env.core, device), tmp_path, 1, progress=False, **LOOSE)
     assert len(EpisodeDataset(tmp_path)) == 0
+
+
+def test_an_episode_recorded_through_the_real_sdk_against_the_fake_controller(tmp_path):
+    """``recipes.record robot=xarm7 dry_run=false +env.ip=<controller>``'s path: the unmodified SDK drives the fake
+    controller while a scripted keyboard operator records one episode (``fake_camera``: no RealSense here)."""
+    pytest.importorskip("xarm.wrapper", reason="the vendor SDK is the [real] extra: pip install -e '.[real]' -c constraints.txt")
+    from tasks.real.base import make_robot_env
+    from tests.tasks.real.conftest import start_controller
+
+    ctl = start_controller()
+    env = make_robot_env("xarm7", "reach_block", dry_run=False, ip=ctl.host, fake_camera=True, image_size=32,
+                         camera_warmup_s=0, control_dt=0.05)
+    try:
+        device = dry_run_device("keyboard", episodes=1, steps=4, env=env)
+        ds = record_demos(env, make_teleop(env.core, device), tmp_path, 1, progress=False, idle_timeout_s=2.0,
+                          force_fps=True)
+        assert len(ds) == 1 and ds.meta["fps"] == 20
+        moved = [c for c in ctl.servo_log if c.register == 23 and c.speed > 0]  # MOVE_JOINT targets the arm ran
+        assert moved and np.abs(ctl.joints - np.asarray(moved[0].q)).max() > 1e-3
+    finally:
+        env.close()
+        ctl.close()

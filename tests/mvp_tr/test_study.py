@@ -205,3 +205,20 @@ def test_the_privileged_state_bound_is_no_contender_but_its_gap_is_reported(tmp_
     text = write_study_report([g], tmp_path, title="t").read_text()
     assert "best mae:" in text and "  - mae − scratch" in text and "  - oracle_state − " not in text
     assert "the bound oracle_state − mae" in text and "the bound oracle_state − scratch" in text
+
+
+def test_evaluation_sets_pool_over_seeds_like_the_tasks_own_variations(tmp_path):
+    """The probe's objects (results.json's ``eval_sets``) pooled over seeds, each model against the best on the set,
+    seed by seed; the task's own variations are reported as before."""
+    for s in range(3):
+        doc = _doc(seed=s, mae=_succ(16), rnd=_succ(16))
+        doc["eval_sets"] = {"blue_cube": {"env": [{"objects": "blue_cube"}],
+                                          "encoders": {"mae": {"successes": _succ(2 + s)}, "rnd": {"successes": _succ(14)}}}}
+        _write(tmp_path, f"s{s}", doc)
+    (g,) = aggregate(load_results([tmp_path]))
+    assert sorted(g.sets["blue_cube"]) == ["mae", "rnd"] and [sum(g.sets["blue_cube"]["mae"][s]) for s in g.seeds] == [2, 3, 4]
+    text = write_study_report([g], tmp_path / "out").read_text()
+    pooled = cluster_bootstrap([_succ(2 + s) for s in range(3)])
+    assert f"| blue_cube | mae | {100 * pooled['success_rate']:.1f}% |" in text and "| 2 3 4 (of 16) |" in text
+    d = paired_difference([_succ(14)] * 3, [_succ(2 + s) for s in range(3)])
+    assert f"- blue_cube: rnd − mae: {100 * d['difference']:+.1f} points" in text and d["distinguishable"]

@@ -51,6 +51,7 @@ def test_an_override_the_recipe_would_not_read_is_refused(argv, match):
     ["++controller.hidden=[3]"],                               # forced onto a key that exists
     ["-m", "seed=0,1,2", "demos=2"],                           # a sweep: its first value is checked
     ["hydra.run.dir=/tmp/x", "task=pick_cube"],
+    ["-m", "+preset=paper", "task=reach_block"],               # a config group added whole
 ])
 def test_overrides_the_recipe_reads_pass(argv):
     check_overrides("compare", argv)
@@ -58,6 +59,9 @@ def test_overrides_the_recipe_reads_pass(argv):
 
 def test_a_group_option_that_does_not_exist_and_a_wrong_type_are_one_line():
     import recipes.pretrain  # noqa: F401  (registers its structured schema, as running it does)
+
+    with pytest.raises(UserError, match=r"Could not find 'preset/nope'"):
+        check_overrides("compare", ["+preset=nope"])
 
     with pytest.raises(UserError, match=r"Could not find 'data/nope'; Available options in 'data'; ego; folder"):
         check_overrides("pretrain", ["data=nope"])
@@ -136,3 +140,19 @@ def test_ctrl_c_is_one_line_exit_130_and_the_run_resumes(tmp_path, workers):
     again = _recipe("compare", *args)
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.strip().splitlines()[-1] == str(tmp_path / "run")
+
+
+def test_help_is_the_recipes_usage_its_documented_options_and_its_own_groups():
+    """``--help`` used to be Hydra's: no usage, no YAML comments (where the options are documented), and every
+    recipe listed pretrain's ``data`` / ``model`` groups, which compare then refuses."""
+    out = _recipe("compare", "--help", timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    text = out.stdout
+    assert text.startswith("Compare encoders on one task under the paper's protocol.")
+    assert "    python -m recipes.compare task=reach_block" in text  # the usage lines
+    assert "demos: 80               # the paper collects 80 per task" in text  # an option with its comment
+    groups = text[text.index("Config groups"):]
+    assert "preset: paper" in groups and "hydra/launcher: local, slurm" in groups
+    assert "data:" not in groups and "model:" not in groups  # pre-training's groups are not compare's
+    pretrain = _recipe("pretrain", "--help", timeout=120).stdout
+    assert "data: ego, folder, hoi, sim" in pretrain and "preset:" not in pretrain

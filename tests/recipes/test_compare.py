@@ -1,5 +1,6 @@
 """recipes.compare end to end on a tiny config, one clear error for each bad input, weights checked before any work."""
 
+import importlib
 import json
 import os
 import subprocess
@@ -31,6 +32,20 @@ def tiny_run(tmp_path_factory):
     return run_dir, out
 
 
+def test_compare_logs_bc_curves_and_success_through_torchrls_csv_logger(tiny_run):
+    run_dir, _ = tiny_run
+    scalars = run_dir / "logs" / "compare" / "scalars"
+    res = json.loads((run_dir / "results.json").read_text())
+    for alias, e in res["encoders"].items():
+        loss = [line.split(",") for line in (scalars / "bc" / alias / "loss.csv").read_text().split()]
+        epochs = 150 if alias == "mae_vit_tiny:random" else 1
+        assert [int(step) for step, _ in loss] == list(range(1, epochs + 1))  # one point per epoch
+        assert float(loss[-1][1]) == pytest.approx(e["bc_final_loss"], rel=1e-6)
+        assert len((scalars / "bc" / alias / "lr.csv").read_text().split()) == epochs
+        success = [line.split(",") for line in (scalars / "eval" / alias / "success.csv").read_text().split()]
+        assert [(int(k), float(v) == 1.0) for k, v in success] == list(enumerate(e["successes"]))
+
+
 def test_compare_writes_results_report_and_plot(tiny_run):
     run_dir, out = tiny_run
     assert out.stdout.strip().splitlines()[-1] == str(run_dir)
@@ -42,7 +57,7 @@ def test_compare_writes_results_report_and_plot(tiny_run):
         assert e["success_rate"] == pytest.approx(sum(e["successes"]) / 3)
         lo, hi = e["ci95"]
         assert 0 <= lo <= e["success_rate"] <= hi <= 1
-        assert (run_dir / "policies" / alias / "policy.pt").exists()
+        assert (run_dir / "policies" / alias / "config.json").exists()
     mae = res["encoders"]["mae_vit_tiny:random"]
     assert mae["bc_final_loss"] < mae["bc_first_loss"] / 10  # BC on real ReachBlock expert demos
     assert mae["name"] == "mae_vit_tiny" and "random" in mae["weights"] and "pretrained" not in mae["weights"]
@@ -119,7 +134,7 @@ def test_a_run_dir_holds_one_config(tiny_run, tmp_path):
     out = _compare(*other, cwd=ROOT)
     assert out.returncode == 2, (out.stdout[-2000:], out.stderr[-2000:])
     err = out.stderr.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(f"error: {run} holds the outputs of another config (policies, "
+    assert len(err) == 1 and err[0].startswith(f"error: {run} holds the outputs of another config (logs, policies, "
                                                "report.md, results.json, run.json, success.png; config_hash "), err
     assert err[0].endswith("give another run dir (hydra.run.dir=...), or pass overwrite=true to replace its outputs "
                            "whole")
@@ -130,8 +145,8 @@ def test_a_run_dir_holds_one_config(tiny_run, tmp_path):
     res = json.loads((run / "results.json").read_text())
     assert list(res["encoders"]) == ["mae_vit_tiny:random"] and res["variations"] == 1
     assert sorted(p.name for p in (run / "policies").iterdir()) == ["mae_vit_tiny:random"]  # scratch_convnet: gone
-    assert sorted(p.name for p in run.iterdir()) == [".hydra", "compare.log", "policies", "report.md", "results.json",
-                                                      "run.json", "success.png"]
+    assert sorted(p.name for p in run.iterdir()) == [".hydra", "compare.log", "logs", "policies", "report.md",
+                                                      "results.json", "run.json", "success.png"]
     assert "overwrite=true" in (run / ".hydra" / "overrides.yaml").read_text()  # this run's own Hydra record
     assert json.loads((run / "run.json").read_text())["config_hash"] == res["config_hash"]
 
@@ -147,7 +162,7 @@ def test_a_run_dir_holds_one_config(tiny_run, tmp_path):
     assert len(err) == 1 and err[0].startswith(f"error: {run / 'policies' / 'scratch_convnet'} is not a model of "
                                                f"{run / 'results.json'} (it lists ['mae_vit_tiny:random'])"), err
     with pytest.raises(UserError, match="is not a model of"):  # named by its file too
-        find_policies(run / "policies" / "scratch_convnet" / "policy.pt")
+        find_policies(run / "policies" / "scratch_convnet" / "config.json")
 
 
 @pytest.mark.parametrize("marker, whose", [
@@ -384,8 +399,9 @@ def test_device_reaches_encoder_policy_and_rollout_with_cuda_patched_away(tiny_r
     import torch
     from torchrl.envs import EnvBase
 
-    import mvp_tr.evaluate as evaluate
     import mvp_tr.pipeline as pipeline
+
+    evaluate = importlib.import_module("mvp_tr.evaluate")  # the module: the name mvp_tr.evaluate is the API function
 
     seen = {}
     monkeypatch.setattr(pipeline, "resolve_device", lambda d: (seen.setdefault("asked", d), torch.device("cpu"))[1])

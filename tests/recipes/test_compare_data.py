@@ -40,7 +40,7 @@ def test_compare_on_a_dataset_trains_every_encoder_and_reports_offline_action_er
     assert set(res["encoders"]) == {"mae_vit_tiny_112:random", "scratch_convnet"} and res["bootstrap_draws"] == 500
     for alias, e in res["encoders"].items():
         assert e["action_nmse"] > 0 and len(e["per_episode_mse"]) == 2
-        assert (run_dir / "policies" / alias / "policy.pt").exists()
+        assert (run_dir / "policies" / alias / "config.json").exists()
     assert (run_dir / "offline.png").read_bytes()[:4] == b"\x89PNG" and (run_dir / "report.md").exists()
 
 

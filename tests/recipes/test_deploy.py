@@ -37,7 +37,7 @@ def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("compare_run")
     encoders = {}
     for seed, alias in enumerate("ab"):
-        _policy(root / "policies" / alias / "policy.pt", seed=seed)
+        _policy(root / "policies" / alias, seed=seed)
         encoders[alias] = {"name": ENCODER, "family": "mae", "weights": f"random init (seed {seed})",
                            "weights_id": f"random-seed{seed}", "weights_file": None, "trainable": False,
                            "success_rate": 0.0, "ci95": [0.0, 1.0], "successes": [False]}
@@ -80,7 +80,7 @@ def test_recipe_dry_run_prints_each_step_and_the_run_dir_last(run, tmp_path):
     steps = [ln for ln in lines if ln.startswith("step ")]
     assert len(steps) == 3 and all("action [" in s and "sent [" in s and "guards: " in s for s in steps)
     episode = json.loads((tmp_path / "d" / "episode.json").read_text())
-    assert episode["steps"] == 3 and episode["dry_run"] and episode["policy"].endswith("policies/b/policy.pt")
+    assert episode["steps"] == 3 and episode["dry_run"] and episode["policy"].endswith("policies/b")
     assert len(episode["latency_ms"]) == 3 and episode["periods"]["n"] == 3  # the env's own RateLoop, measured
     assert (tmp_path / "d" / "preview.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -93,7 +93,7 @@ def test_bad_input_is_one_error_line_exit_2_before_the_robot_moves(run, tmp_path
     with pytest.raises(SystemExit) as exit_info, user_errors():  # what recipes.deploy.main wraps run_deploy in
         run_deploy(policy=str(run), alias="a", robot="allegro", run_dir=tmp_path / "e", env_options={"api": api})
     assert exit_info.value.code == 2
-    assert capsys.readouterr().err == (f"error: policy a ({run / 'policies/a/policy.pt'}) was trained for the xarm7 "
+    assert capsys.readouterr().err == (f"error: policy a ({run / 'policies/a'}) was trained for the xarm7 "
                                        "(task reach_block), not the allegro: deploy it with robot=xarm7, or train a "
                                        "policy on one of the allegro's tasks\n")
     assert _motion(api) == [] and not (tmp_path / "e").exists()
@@ -231,16 +231,16 @@ def test_mismatch_is_refused_before_any_command(run, tmp_path, case):
 
     api, kw = _fake_api(), {}
     if case == "robot":  # an Allegro policy on the xArm
-        path = _policy(tmp_path / "p" / "policy.pt", state_dim=16, action_dim=16, task="allegro_reach", robot="allegro")
+        path = _policy(tmp_path / "p", state_dim=16, action_dim=16, task="allegro_reach", robot="allegro")
         want = "was trained for the allegro (task allegro_reach), not the xarm7"
     elif case == "dims":  # nothing recorded but its sizes: caught on the built env's specs
-        path = _policy(tmp_path / "p" / "policy.pt", state_dim=16, action_dim=16, task=None, robot=None)
+        path = _policy(tmp_path / "p", state_dim=16, action_dim=16, task=None, robot=None)
         want = "has a 16-d state but the xarm7 has 8: it was trained for another robot"
     elif case == "camera":
-        path, kw = run / "policies" / "a" / "policy.pt", {"cameras": ["table"]}
+        path, kw = run / "policies" / "a", {"cameras": ["table"]}
         want = "was trained on the 'wrist' camera; this robot's env has ['table']: set cameras=[wrist]"
     else:  # the env configured at another size than the policy's 64 px
-        path, kw = run / "policies" / "a" / "policy.pt", {"env_options": {"api": api, "image_size": 96, **FAST}}
+        path, kw = run / "policies" / "a", {"env_options": {"api": api, "image_size": 96, **FAST}}
         want = "was trained on 64 px images, the env gives 96 px: set image_size=64"
     kw.setdefault("env_options", {"api": api, **FAST})
     with pytest.raises(UserError, match=want.replace("[", r"\[").replace("(", r"\(").replace(")", r"\)")):
@@ -262,7 +262,7 @@ def test_actor_rebuilds_the_encoder_from_its_weights_file_and_refuses_a_missing_
         torch.manual_seed(3)
         policy = make_policy(ControllerConfig(feature_dim=192, normalize_features=False))
     run = tmp_path / "run"
-    save_policy(run / "policies" / "m" / "policy.pt", policy, encoder=ENCODER, weights_id=trained.weights_id,
+    save_policy(run / "policies" / "m", policy, encoder=ENCODER, weights_id=trained.weights_id,
                 task="reach_block", robot="xarm7", camera="wrist", image_size=64)
     info = {"name": ENCODER, "weights": trained.weights_description, "weights_file": str(weights), "successes": [True]}
     (run / "results.json").write_text(json.dumps({"task": "reach_block", "variations": 1, "encoders": {"m": info}}))
@@ -393,3 +393,24 @@ def test_evaluate_at_the_end_of_input_is_one_error_line_and_keeps_the_trials(run
     assert "input ended (end of file)" in errors[0] and "1 of 2 trials are kept" in errors[0] and "to resume" in errors[0]
     saved = json.loads((tmp_path / "ev" / "trials.json").read_text())
     assert [(t["model"], t["success"]) for t in saved["trials"]] == [("a", True)]
+
+
+def test_recipe_runs_an_episode_through_the_real_sdk_against_the_fake_controller(run, tmp_path):
+    """``dry_run=false +env.ip=<controller>``: the unmodified SDK drives the fake controller (mode 6 MOVE_JOINT
+    targets arrive and the arm moves); ``fake_camera=true`` stands in for the RealSense this machine lacks."""
+    pytest.importorskip("xarm.wrapper", reason="the vendor SDK is the [real] extra: pip install -e '.[real]' -c constraints.txt")
+    from tests.tasks.real.conftest import start_controller
+
+    ctl = start_controller()
+    try:
+        out = _deploy(f"policy={run}", "alias=b", "robot=xarm7", "dry_run=false", "max_steps=3", "threads=1",
+                      f"+env.ip={ctl.host}", "+env.fake_camera=true", "+env.camera_warmup_s=0", "+env.control_dt=0.05",
+                      f"hydra.run.dir={tmp_path / 'd'}")
+        assert out.returncode == 0, out.stderr[-3000:]
+        episode = json.loads((tmp_path / "d" / "episode.json").read_text())
+        assert episode["steps"] == 3 and not episode["dry_run"]
+        moves = [c for c in ctl.servo_log if c.register == 23]  # MOVE_JOINT: mode 6 targets, through the SDK
+        assert moves and ctl.mode == 6 and not ctl.unknown
+        assert ctl.peak_joint_acc <= 2.5 + 1e-6  # the env's joint_acc cap, on the controller's side
+    finally:
+        ctl.close()

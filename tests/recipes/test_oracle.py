@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import tasks
+from mvp_tr.bc import read_policy_config
 from mvp_tr.contenders import ORACLE, check_oracle
 from mvp_tr.core import keys
 from mvp_tr.core.errors import UserError
@@ -67,7 +68,7 @@ def test_oracle_trains_on_privileged_state_and_is_evaluated_like_any_contender(t
     e = res["encoders"][ORACLE]
     assert e["name"] == ORACLE and e["family"] == "oracle" and e["feature_dim"] == 6
     assert e["bc_final_loss"] < e["bc_first_loss"] / 5 and len(e["successes"]) == 2
-    saved = torch.load(tmp_path / "run" / "policies" / ORACLE / "policy.pt", weights_only=True)
+    saved = read_policy_config(tmp_path / "run" / "policies" / ORACLE)
     assert saved["meta"]["encoder"] == ORACLE
     report = (tmp_path / "run" / "report.md").read_text()
     assert f"| {ORACLE} |" in report and f"{ORACLE} − mae_vit_tiny:random = " in report

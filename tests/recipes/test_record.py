@@ -1,6 +1,6 @@
 """recipes.record: a dry-run session end to end (fake xArm, fake camera, a scripted operator on the
 device's own protocol), review sheets, replay, deletion, one-line errors, and a recorder SIGKILLed
-mid-episode (reliability I1)."""
+mid-episode."""
 
 from __future__ import annotations
 
@@ -65,7 +65,7 @@ def test_dry_run_records_reviews_replays_and_deletes(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("overrides, message", [
-    (["robot=ur5"], "unknown robot 'ur5'"),
+    (["robot=ur5"], "robot='ur5' is unknown"),
     (["device=glove"], "unknown device 'glove'"),
     (["device=hand"], "device=hand cannot drive robot=xarm7"),
     (["robot=allegro", "device=keyboard"], "device=keyboard cannot drive robot=allegro"),

@@ -144,8 +144,9 @@ def test_ablate_modality_runs_one_cell_per_condition_and_labels_them(tmp_path): 
     only = json.loads((tmp_path / "run" / "cells" / cells[1] / "results.json").read_text())
     assert only["config"]["controller"]["use_state"] is False and only["config"]["controller"]["use_image"] is True
     text = report.read_text()
-    for label in ("controller.use_image=False, controller.use_state=True",
-                  "controller.use_image=True, controller.use_state=False"):
+    assert only["condition"] == "image_only"  # the study's own name of the condition, first in its label
+    for label in ("proprio_only (controller.use_image=False, controller.use_state=True)",
+                  "image_only (controller.use_image=True, controller.use_state=False)"):
         assert f"| {label} | 1 | scratch_convnet |" in text
     assert len(list((tmp_path / "data" / "demos").iterdir())) == 1  # one dataset serves every condition
 

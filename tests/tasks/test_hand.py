@@ -25,7 +25,7 @@ from tasks.sim.hand import HAND_HOME, HAND_JOINTS, HAND_XML, PALM_TOP, hand_join
 
 HAND_TASKS = ("allegro_reach", "allegro_flip")
 
-# ../shared/reference/allegro-kinematics.md: joint ranges (rad)
+# joint ranges (rad), the figures of Menagerie's wonik_allegro that tasks/robots/allegro.xml follows
 FINGER_RANGES = [(-0.47, 0.47), (-0.196, 1.61), (-0.174, 1.709), (-0.227, 1.618)]
 THUMB_RANGES = [(0.263, 1.396), (-0.105, 1.163), (-0.189, 1.644), (-0.162, 1.719)]
 

@@ -26,8 +26,15 @@ def _first_image(name, k, seed, cam="wrist", size=64):
 
 
 def test_registry_lists_reach_block_and_gym_id():
+    import gymnasium
+
+    from mvp_tr.core.gym_ids import BUILTIN_TASKS
+
     assert "reach_block" in tasks.list_tasks()
     assert tasks.gym_id("reach_block") == "mvp_tr/ReachBlock-v0"
+    assert set(BUILTIN_TASKS) <= set(tasks.list_tasks())
+    for name in tasks.list_tasks():  # each id's TimeLimit is the task's own step limit
+        assert gymnasium.spec(tasks.gym_id(name)).max_episode_steps == tasks.task_class(name).default_max_steps, name
 
 
 def test_unknown_task_and_option_raise_value_error():
@@ -172,6 +179,7 @@ def test_gymnasium_make_and_step():
     import gymnasium
 
     env = gymnasium.make("mvp_tr/ReachBlock-v0", cameras=("wrist", "table"), image_size=32)
+    assert env.spec.max_episode_steps == 50 == env.unwrapped.core.max_steps
     obs, info = env.reset(seed=0, options={"variation": 2})
     assert env.observation_space.contains(obs)
     assert obs["variation"].tolist() == [2] and obs["image"]["table"].shape == (3, 32, 32)

@@ -29,7 +29,7 @@ def test_joint_tables_match_the_sdk():
         joint_table("X3")
 
 
-def test_r2_per_step_delta_is_clipped_per_joint_and_counted():
+def test_per_step_delta_is_clipped_per_joint_and_counted():
     layer = SafetyLayer(max_delta=0.1, gripper_max_delta=0.25)
     target = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.5])
     action = np.array([0.5, -0.3, 0.05, 0.0, 2.0, -0.1, 0.0, 0.9])
@@ -44,7 +44,7 @@ def test_r2_per_step_delta_is_clipped_per_joint_and_counted():
 
 
 @pytest.mark.parametrize("table", ["X4", "X4_1305"])
-def test_r1_targets_outside_the_table_are_clipped_to_limit_minus_margin(table):
+def test_targets_outside_the_table_are_clipped_to_limit_minus_margin(table):
     margin = 0.05
     layer = SafetyLayer(max_delta=0.5, margin=margin, table=table)
     limits = joint_table(table)
@@ -70,7 +70,7 @@ def test_r1_targets_outside_the_table_are_clipped_to_limit_minus_margin(table):
     (None, "bad_shape"),
     ([[0.0, 1.0], [2.0]], "bad_shape"),
 ])
-def test_r6_invalid_actions_hold_the_target_and_flag_the_episode(action, kind):
+def test_invalid_actions_hold_the_target_and_flag_the_episode(action, kind):
     layer = SafetyLayer()
     target = np.array([0.1, -0.2, 0.3, 1.0, 0.0, 1.1, 0.0, 0.4])
     new, report = layer.apply(action, target)
@@ -120,7 +120,7 @@ def _adversarial_action(rng, kind, step, cap):
 
 
 @pytest.mark.parametrize("table", ["X4", "X4_1305"])
-def test_r13_fuzz_no_joint_limit_violation_and_no_nan(table):
+def test_fuzz_no_joint_limit_violation_and_no_nan(table):
     """Random and adversarial actions through the env's own safety path, many episodes."""
     core = tasks.make_sim("reach_block", image_size=16, joint_table=table, seed=0)
     limits = joint_table(table)

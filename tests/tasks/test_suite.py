@@ -293,13 +293,13 @@ def test_rendered_frames_are_mujoco_renderer_frames_in_chw():
 
 
 def test_gallery_writes_one_labelled_grid_per_task(tmp_path):
-    import cv2
+    from PIL import Image
 
     from tasks import gallery
 
     paths = gallery.main(["--out", str(tmp_path), "--variations", "0", "7", "--resets", "1", "--size", "32"])
     assert sorted(p.name for p in paths) == sorted(f"{n}.png" for n in ALL_TASKS)
-    img = cv2.imread(str(tmp_path / "close_fridge.png"))
+    img = np.asarray(Image.open(tmp_path / "close_fridge.png"))
     assert img.shape == (gallery.TITLE_H + 2 * (gallery.LABEL_H + 32), 3 * 32, 3)
     tiles = img[gallery.TITLE_H + gallery.LABEL_H:gallery.TITLE_H + gallery.LABEL_H + 32]  # the wrist row
     assert np.abs(tiles[:, :32].astype(int) - tiles[:, 32:64]).mean() > 1  # variations 0 and 7 differ

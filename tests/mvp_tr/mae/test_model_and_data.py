@@ -1,4 +1,5 @@
-"""MAE model, data pipeline (matrix D1–D4, D6), video extraction, sampler resume and sim frames."""
+"""MAE model, data pipeline (bad and odd files, decompression bombs, runs of bad files, empty sources), video
+extraction, sampler resume and sim frames."""
 
 from __future__ import annotations
 
@@ -133,7 +134,7 @@ def _bomb_png(w=40000, h=40000) -> bytes:
 
 
 def make_fixtures(root: Path) -> dict[str, str]:
-    """Bad and odd files of matrix D1/D2; returns name -> expected ('bad' or 'ok')."""
+    """Bad and odd files (undecodable, odd modes, a decompression bomb); returns name -> expected ('bad' or 'ok')."""
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 255, (48, 40, 3), dtype=np.uint8)
     good = io.BytesIO()
@@ -161,7 +162,7 @@ def make_fixtures(root: Path) -> dict[str, str]:
     return {k: v for k, (_, v) in files.items()}
 
 
-def test_d1_bad_files_skipped_with_logged_path_and_odd_modes_converted(tmp_path, caplog):
+def test_bad_files_skipped_with_logged_path_and_odd_modes_converted(tmp_path, caplog):
     kinds = make_fixtures(tmp_path / "imgs")
     files = list_images(tmp_path / "imgs")
     assert len(files) == len(kinds)
@@ -183,7 +184,7 @@ def test_d1_bad_files_skipped_with_logged_path_and_odd_modes_converted(tmp_path,
             assert any(name in r.getMessage() for r in caplog.records), name
 
 
-def test_d2_decompression_bomb_rejected_from_header(tmp_path, monkeypatch):
+def test_decompression_bomb_rejected_from_header(tmp_path, monkeypatch):
     from PIL import ImageFile
 
     decoded = []
@@ -209,7 +210,7 @@ def _write(path: Path, data: bytes) -> Path:
     return path
 
 
-def test_d4_consecutive_failures_abort_with_summary(tmp_path):
+def test_consecutive_failures_abort_with_summary(tmp_path):
     for i in range(6):
         (tmp_path / f"bad{i}.jpg").write_bytes(b"<html>")
     (tmp_path / "z_ok.png").write_bytes(_png_bytes(np.zeros((8, 8, 3), np.uint8)))
@@ -219,7 +220,7 @@ def test_d4_consecutive_failures_abort_with_summary(tmp_path):
     assert ds[(3, 0)]["skipped"] == 3  # bad3..bad5 then the good one
 
 
-def test_d6_empty_folder_and_empty_source_raise(tmp_path):
+def test_empty_folder_and_empty_source_raise(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="holds no images"):
         list_images(tmp_path / "empty")
@@ -228,16 +229,18 @@ def test_d6_empty_folder_and_empty_source_raise(tmp_path):
         build_mixture(cfg, 16, progress=False, echo=lambda s: None)
 
 
-def _write_video(path: Path, n: int, fps: float = 10.0, size=(32, 24)):
-    import cv2
+def _write_video(path: Path, n: int, fps: int = 10, size=(32, 24)):
+    av = pytest.importorskip("av", reason="video extraction needs the [data] extra (PyAV)")
 
-    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
-    for i in range(n):
-        w.write(np.full((size[1], size[0], 3), i * 5 % 255, np.uint8))
-    w.release()
+    with av.open(str(path), "w") as out:  # mpeg4 (mp4v) in mp4: the moov atom is written last
+        stream = out.add_stream("mpeg4", rate=fps, width=size[0], height=size[1], pix_fmt="yuv420p")
+        for i in range(n):
+            frame = av.VideoFrame.from_ndarray(np.full((size[1], size[0], 3), i * 5 % 255, np.uint8), format="rgb24")
+            out.mux(stream.encode(frame))
+        out.mux(stream.encode())
 
 
-def test_d3_video_extraction_rate_manifest_resume_and_truncated(tmp_path, caplog):
+def test_video_extraction_rate_manifest_resume_and_truncated(tmp_path, caplog):
     vids = tmp_path / "vids"
     (vids / "sub").mkdir(parents=True)
     _write_video(vids / "a.mp4", 40)            # 4 s at 10 fps -> 1 fps gives 4 frames
@@ -263,6 +266,17 @@ def test_d3_video_extraction_rate_manifest_resume_and_truncated(tmp_path, caplog
     assert not (out / "a" / "000000.jpg").exists() and m2["videos"]["sub/b.mp4"]["frames"] == 2
     with pytest.raises(ValueError, match="does not exist"):
         extract_video_frames(tmp_path / "nope", out, fps=1.0, progress=False)
+
+
+def test_tensorboard_logger_without_the_extra_is_one_error_naming_it(tmp_path, monkeypatch):
+    import importlib.util
+
+    from mvp_tr.mae.meter import Meter
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "tensorboard" else real(name, *a))
+    with pytest.raises(ValueError, match=r"tensorboard extra: pip install -e '\.\[tensorboard\]'"):
+        Meter("tensorboard", tmp_path, total=1, initial=0, every=1, bar=False)
 
 
 def test_mixture_prints_per_source_counts(tmp_path):

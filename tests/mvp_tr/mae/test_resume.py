@@ -1,4 +1,5 @@
-"""Checkpoints and resume of MAE pre-training: matrix C1, C2, C6, C8, C9, C10 (CPU, deterministic)."""
+"""Checkpoints and resume of MAE pre-training: kill -9 and resume, a kill during a checkpoint write, a
+non-finite loss, corrupt checkpoints, changed settings, a failed save (CPU, deterministic)."""
 
 from __future__ import annotations
 
@@ -85,7 +86,7 @@ def run_child_killed(data: Path, run: Path, cfg_kw: dict, kill_at: int) -> None:
 @pytest.mark.parametrize("checkpoint_every,kill_at,num_workers,amp", [(2, 5, 0, "fp32"), (3, 5, 1, "fp32"),
                                                                       (2, 5, 0, "auto")],
                          ids=["mid_epoch", "epoch_boundary", "mid_epoch_amp_auto"])
-def test_c1_sigkill_then_resume_equals_uninterrupted(tmp_path, det_torch, checkpoint_every, kill_at, num_workers, amp, image_folder):
+def test_sigkill_then_resume_equals_uninterrupted(tmp_path, det_torch, checkpoint_every, kill_at, num_workers, amp, image_folder):
     # amp=auto is bf16 autocast on a CPU with AMX / AVX512-BF16 (the recipe's default there), else fp32
     data = image_folder(tmp_path / "imgs")
     kw = dict(checkpoint_every=checkpoint_every, amp=amp)
@@ -172,7 +173,7 @@ SLOW_SAVE = textwrap.dedent("""
 """)
 
 
-def test_c2_sigkill_during_checkpoint_write_keeps_previous(tmp_path, det_torch, image_folder):
+def test_sigkill_during_checkpoint_write_keeps_previous(tmp_path, det_torch, image_folder):
     data = image_folder(tmp_path / "imgs")
     run = tmp_path / "run"
     pretrain(tiny_cfg(data, max_steps=4), run, echo=quiet)
@@ -189,7 +190,7 @@ def test_c2_sigkill_during_checkpoint_write_keeps_previous(tmp_path, det_torch, 
     assert res["resumed_from"] == before[-1] and res["steps"] == 9 and len(manager.list()) >= 2
 
 
-def test_c6_nonfinite_loss_skips_step_and_stops_without_nan_checkpoint(tmp_path, det_torch, monkeypatch, image_folder):
+def test_nonfinite_loss_skips_step_and_stops_without_nan_checkpoint(tmp_path, det_torch, monkeypatch, image_folder):
     data = image_folder(tmp_path / "imgs")
     real = MaskedAutoencoder.forward_loss
     calls = {"n": 0}
@@ -224,7 +225,7 @@ def test_c6_nonfinite_loss_skips_step_and_stops_without_nan_checkpoint(tmp_path,
     assert not all(torch.equal(snaps[3][0][k], snaps[4][0][k]) for k in snaps[3][0])
 
 
-def test_c8_corrupt_checkpoints_named_and_refused(tmp_path, det_torch, image_folder):
+def test_corrupt_checkpoints_named_and_refused(tmp_path, det_torch, image_folder):
     data = image_folder(tmp_path / "imgs")
     run = tmp_path / "run"
     pretrain(tiny_cfg(data, max_steps=6, keep_checkpoints=3), run, echo=quiet)
@@ -247,7 +248,7 @@ def test_c8_corrupt_checkpoints_named_and_refused(tmp_path, det_torch, image_fol
         m.resolve(str(safe))
 
 
-def test_c9_resume_with_changed_batch_size_warns_and_lists_changes(tmp_path, det_torch, image_folder):
+def test_resume_with_changed_batch_size_warns_and_lists_changes(tmp_path, det_torch, image_folder):
     data = image_folder(tmp_path / "imgs")
     run = tmp_path / "run"
     pretrain(tiny_cfg(data, max_steps=2), run, echo=quiet)
@@ -260,7 +261,7 @@ def test_c9_resume_with_changed_batch_size_warns_and_lists_changes(tmp_path, det
         pretrain(tiny_cfg(data, model=MAEConfig(**{**TINY, "embed_dim": 64})), run, echo=quiet)
 
 
-def test_c10_failed_save_does_not_prune(tmp_path, monkeypatch):
+def test_failed_save_does_not_prune(tmp_path, monkeypatch):
     import mvp_tr.mae.checkpoints as ck
 
     m = CheckpointManager(tmp_path / "c", keep=2)
@@ -283,7 +284,7 @@ def test_c10_failed_save_does_not_prune(tmp_path, monkeypatch):
         m.save({**state, "model": {"w": torch.tensor([float("nan")])}}, 4)
 
 
-def test_d4_skip_fraction_aborts_training_with_summary(tmp_path, image_folder):
+def test_skip_fraction_aborts_training_with_summary(tmp_path, image_folder):
     from mvp_tr.mae.data import BadDataError
 
     data = image_folder(tmp_path / "imgs", n=20)

@@ -14,7 +14,7 @@ import pytest
 pytest.importorskip("can", reason="python-can is the [real] extra: pip install -e '.[real]' -c constraints.txt")
 
 from tasks.real.allegro_can import AllegroCAN  # noqa: E402
-from tasks.real.allegro_fake import FakeAllegroHand  # noqa: E402
+from tasks.real.fakes import FakeAllegroHand  # noqa: E402
 from tasks.real.allegro_protocol import (FINGER_POSE, HAND_INFO, SET_PERIOD, SET_TORQUE, SYSTEM_ON,  # noqa: E402
                                          HandFault, HandInfo, allegro_limits, command_of, frame_id, pwm_limits,
                                          torque_to_pwm)

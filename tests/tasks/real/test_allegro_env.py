@@ -1,6 +1,6 @@
 """The real Allegro hand as a torchrl env (dry run: the fake hand on a python-can virtual bus, the
 fake RealSense): the simulated hand's keys and specs, the shared safety layer in front of the
-driver, and each guard of the README's fault matrix as the env reports it."""
+driver, and each guard of docs/real.md's fault matrix as the env reports it."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from mvp_tr.core.errors import UserError  # noqa: E402
 from mvp_tr.core import keys  # noqa: E402
 from tasks.real.allegro import AllegroConfig, AllegroReal, make_allegro_env  # noqa: E402
 from tasks.real.allegro_can import AllegroCAN  # noqa: E402
-from tasks.real.allegro_fake import FakeAllegroHand  # noqa: E402
+from tasks.real.fakes import FakeAllegroHand  # noqa: E402
 from tasks.real.allegro_protocol import HandFault  # noqa: E402
 from tasks.sim.hand import HAND_HOME  # noqa: E402
 
@@ -216,19 +216,19 @@ def test_a_camera_that_failed_since_the_last_observation_moves_nothing():
         assert np.array_equal(env.core.target, target)  # the action was never applied
 
 
-def test_command_joints_goes_through_the_same_safety_path(rig):
+def test_command_goes_through_the_same_safety_path(rig):
     hand, driver = rig
     core = AllegroReal(AllegroConfig(cameras=(), **FAST), driver=driver)
     core.reset()
     start = core.target.copy()
-    sent = core.command_joints(core.safety.upper + 1.0)
+    sent = core.command(core.safety.upper + 1.0)
     assert np.allclose(sent - start, np.minimum(core.safety.cap, core.safety.upper - start))
     assert "delta_clipped" in core.guards
-    assert np.array_equal(core.command_joints(np.full(16, math.nan)), sent) and core.guards == ["nan_action"]
-    core.estop()
+    assert np.array_equal(core.command(np.full(16, math.nan)), sent) and core.guards == ["nan_action"]
+    core.stop()
     assert driver.fault == "estop"
     with pytest.raises(HandFault):
-        core.command_joints(HAND_HOME)
+        core.command(HAND_HOME)
 
 
 def test_bad_input_is_one_clear_error_before_the_hand_moves(rig):
@@ -246,7 +246,7 @@ def test_the_estop_latches_until_an_explicit_enable(rig):
     hand, driver = rig
     core = AllegroReal(AllegroConfig(cameras=(), **FAST), driver=driver)
     core.reset()
-    core.estop()
+    core.stop()
     with pytest.raises(HandFault, match="latched"):
         core.reset()  # a new trial does not clear the e-stop silently
     assert driver.fault == "estop"

@@ -13,7 +13,7 @@ can = pytest.importorskip("can", reason="python-can is the [real] extra: pip ins
 
 from tasks.real.allegro import AllegroConfig, AllegroReal  # noqa: E402
 from tasks.real.allegro_can import AllegroCAN  # noqa: E402
-from tasks.real.allegro_fake import FakeAllegroHand  # noqa: E402
+from tasks.real.fakes import FakeAllegroHand  # noqa: E402
 from tasks.real.allegro_protocol import SET_TORQUE, SYSTEM_OFF, SYSTEM_ON, HandFault  # noqa: E402
 
 _CHANNELS = itertools.count()
@@ -47,7 +47,7 @@ def test_an_estop_after_another_fault_latches_and_reset_does_not_drive_home(rig)
     hand.inject("over_temperature")
     assert _until(lambda: driver.fault == "over_temperature")
     offs = hand.received[SYSTEM_OFF]
-    core.estop()
+    core.stop()
     assert driver.estopped and driver.fault == "over_temperature"
     assert _until(lambda: hand.received[SYSTEM_OFF] > offs)   # the stop goes out again, not swallowed
     hand.inject("over_temperature", on=False)

@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from tasks.real.camera import CameraError, Frame, RealSenseCamera, camera_dict, camera_errors, mvp_crop, read_cameras
+from tasks.real.camera import CameraError, Frame, RealSenseCamera, camera_dict, camera_errors, read_cameras
 from tasks.real.fakes import FakeRealSense
 from tasks.real.loop import ManualClock
 

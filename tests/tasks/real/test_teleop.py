@@ -152,7 +152,7 @@ def test_kinesthetic_commands_nothing_and_records_the_measured_change():
 
 
 @pytest.mark.parametrize("robot, device, message", [
-    ("ur5", "vive", "unknown robot 'ur5'"),
+    ("ur5", "vive", "robot='ur5' is unknown"),
     ("xarm7", "glove", "unknown device 'glove'"),
     ("xarm7", "hand", "device=hand cannot drive robot=xarm7"),
     ("allegro", "vive", "device=vive cannot drive robot=allegro"),

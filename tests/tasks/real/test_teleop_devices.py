@@ -17,7 +17,7 @@ from mvp_tr.core.errors import UserError
 from tasks.real.teleop import HandKeypointStream
 from tasks.real.teleop_devices import (BTN_0, BTN_1, EV_ABS, EV_KEY, EV_REL, INPUT_EVENT, VR_TO_BASE, KeyboardTeleop,
                                        SpaceMouseTeleop, TerminalKeys, ViveController, find_spacemouse)
-from tasks.real.teleop_fakes import FAKE_IVRSYSTEM_METHODS, FAKE_OPENVR_NAMES, FakeOpenVR
+from tasks.real.fakes.teleop import FAKE_IVRSYSTEM_METHODS, FAKE_OPENVR_NAMES, FakeOpenVR
 
 
 # ----------------------------------------------------------------------------- openvr fake vs the real module

@@ -1,5 +1,5 @@
 """The xArm7 env as a torchrl env: the simulated arm's keys and specs, rollouts, an adversarial fuzz
-(R13 flavour) on the SDK fake, bad input before anything moves, imports without the vendor packages."""
+(as the safety layer's own fuzz) on the SDK fake, bad input before anything moves, imports without the vendor packages."""
 
 from __future__ import annotations
 
@@ -72,7 +72,7 @@ def test_random_and_scripted_rollouts(env):
     # the targets while it accelerates, never passes them, and settles on the last one
     assert 0.02 <= state[-1, 0] - start[0] <= moved + 0.01
     time.sleep(1.0)
-    assert env.core.measured_state()[0] == pytest.approx(env.core.target[0], abs=1e-3)
+    assert env.core.measure()[0] == pytest.approx(env.core.target[0], abs=1e-3)
     assert (torch.diff(state[:, 0]) > -1e-6).all() and state[-1, 7] > 0.2  # the gripper closes
 
 

@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 
 from tasks.real.fakes import FakeRealSense, FakeXArmAPI
+from tasks.real.loop import ManualClock
 from tasks.real.kinematics import ArmKinematics
 from tasks.real.xarm import XArmConfig
 from tasks.robots import HOME
 from tasks.safety import joint_table
-from tests.tasks.real.conftest import call_names
+from tests.tasks.real.conftest import call_names, push_past_the_table
 
 MOVING = np.full(8, 0.05)
 BIG_BOX = (-1000, 1000, -1000, 1000, -1000, 1500)
@@ -54,28 +55,20 @@ def test_an_explicit_joint_table_must_agree_with_the_serial(xarm_core):
     assert xarm_core(_fake(serial="XS130512345678"), joint_table="X4_1305").table == "X4_1305"
 
 
-# ---- R1 / R2: cap and limits -----------------------------------------------------------------------------
+# ---- the per-step cap and the joint table ----------------------------------------------------------------
 @pytest.mark.parametrize("serial", ["XS120300000000", "XS130500000000"])
-def test_r1_r2_the_sdk_never_receives_an_over_cap_or_out_of_table_target(xarm_core, serial):
+def test_the_sdk_never_receives_an_over_cap_or_out_of_table_target(xarm_core, serial):
     api = _fake(serial=serial, check_joint_limit=False)  # the env's guard must hold, not the SDK's check
     core = xarm_core(api, workspace_mm=BIG_BOX)
     core.reset()
-    n0 = len(api.commands())
-    push, guards = np.array([0, 2.0, 0, -2.0, 0, 2.0, 0, 1.0]), set()  # J2 past its top, J4 past its bottom
-    for _ in range(40):
-        guards |= set(core.step(push)[4]["guards"])
-    cmds = api.commands()[n0 - 1:]
-    lower, upper = core.safety.lower[:7], core.safety.upper[:7]
-    assert (cmds >= lower - 1e-9).all() and (cmds <= upper + 1e-9).all()
-    assert np.abs(np.diff(cmds, axis=0)).max() <= core.config.max_delta + 1e-9
-    assert cmds[-1][1] == pytest.approx(upper[1]) and cmds[-1][3] == pytest.approx(lower[3])
-    assert {"delta_clipped", "limit_clipped"} <= guards
+    cmds = push_past_the_table(core, api.commands, 40, tol=1e-9)
+    assert cmds[-1][3] == pytest.approx(core.safety.lower[3])
     pulses = [c.args[0] for c in api.calls if c.name == "set_gripper_position"]
     assert 0 <= min(pulses) and max(pulses) <= 850 and np.abs(np.diff([850, *pulses])).max() <= 0.25 * 850 + 1
 
 
-# ---- R4: ramp from the measured pose -----------------------------------------------------------------------
-def test_r4_reset_starts_at_the_measured_pose_and_ramps_over_capped_steps(xarm_core):
+# ---- the ramp from the measured pose -----------------------------------------------------------------------
+def test_reset_starts_at_the_measured_pose_and_ramps_over_capped_steps(xarm_core):
     start = HOME + np.array([0.5, 0.2, -0.3, -0.3, 0.4, 0.3, -0.6])
     api = _fake(q0=start)
     core = xarm_core(api, ramp_steps=5, ramp_max_delta=0.05, workspace_mm=BIG_BOX)
@@ -90,8 +83,8 @@ def test_r4_reset_starts_at_the_measured_pose_and_ramps_over_capped_steps(xarm_c
     assert len(near.commands()) - 1 >= 5  # even a short way takes ramp_steps steps
 
 
-# ---- R5: workspace box and the controller's reduced mode --------------------------------------------------
-def test_r5_targets_whose_tcp_leaves_the_box_are_held_and_counted(xarm_core):
+# ---- the workspace box and the controller's reduced mode --------------------------------------------------
+def test_targets_whose_tcp_leaves_the_box_are_held_and_counted(xarm_core):
     kin = ArmKinematics()
     box = (100, 700, -400, 400, kin.tcp_mm(HOME)[2] - 100, 600)  # ~40 mm per 0.1 rad of J2
     api = _fake()
@@ -109,7 +102,7 @@ def test_r5_targets_whose_tcp_leaves_the_box_are_held_and_counted(xarm_core):
     assert "workspace" in guards and core.safety.counts["workspace"] >= 1 and info["safety_violation"]
 
 
-def test_r5_setup_configures_the_controllers_reduced_mode_before_anything_moves(xarm_core):
+def test_setup_configures_the_controllers_reduced_mode_before_anything_moves(xarm_core):
     api = _fake()
     xarm_core(api, workspace_mm=(150, 700, -400, 400, -110, 600), controller_margin_mm=20, reduced_max_joint_speed=0.8)
     names = call_names(api)
@@ -127,7 +120,7 @@ def test_r5_setup_configures_the_controllers_reduced_mode_before_anything_moves(
     assert next(c for c in api.calls if c.name == "set_fence_mode").args == (True,)
 
 
-def test_r5_the_controller_boundary_is_the_backstop(xarm_core):
+def test_the_controller_boundary_is_the_backstop(xarm_core):
     kin = ArmKinematics()
     api = _fake()
     core = xarm_core(api, workspace_mm=(100, 700, -400, 400, kin.tcp_mm(HOME)[2] - 30, 600), controller_margin_mm=0)
@@ -142,10 +135,10 @@ def test_r5_the_controller_boundary_is_the_backstop(xarm_core):
     assert terminated and api.error_code == 35 and "sdk_error 35" in core.guards + info["guards"]
 
 
-# ---- R6: NaN / inf / shape --------------------------------------------------------------------------------
+# ---- NaN / inf / shape ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("bad, guard", [(np.full(8, np.nan), "nan_action"), (np.array([0, 0, np.inf, 0, 0, 0, 0, 0]), "nan_action"),
                                         (np.zeros(7), "bad_action"), ("go", "bad_action"), (np.zeros((2, 8)), "bad_action")])
-def test_r6_a_bad_action_commands_no_motion_holds_and_flags(xarm_core, bad, guard):
+def test_a_bad_action_commands_no_motion_holds_and_flags(xarm_core, bad, guard):
     api = _fake()
     core = xarm_core(api)
     core.reset()
@@ -158,14 +151,15 @@ def test_r6_a_bad_action_commands_no_motion_holds_and_flags(xarm_core, bad, guar
     assert guard in info["guards"] and info["safety_violation"]
 
 
-# ---- R7 / R10 / R11: stalls, the watchdog, stale and repeated frames ----------------------------------------
-def test_r7_a_policy_stall_holds_and_then_does_not_catch_up(xarm_core):
-    api = _fake()
-    core = xarm_core(api, watchdog=False)
+# ---- stalls, the watchdog, the 5 Hz loop, stale and repeated frames -----------------------------------------
+def test_a_policy_stall_holds_and_then_does_not_catch_up(xarm_core):
+    clock = ManualClock()
+    core = xarm_core(watchdog=False, clock=clock)
+    api = core.api
     core.reset()
     core.step(np.zeros(8))
     target, n0 = core.target.copy(), len(api.commands())
-    time.sleep((core.config.stall_periods + 1) * core.config.control_dt)  # the policy takes too long
+    clock.sleep((core.config.stall_periods + 1) * core.config.control_dt)  # the policy takes too long
     info = core.step(np.full(8, 0.1))[4]
     assert "stall" in info["guards"] and np.allclose(api.commands()[n0:], target[:7])
     info = core.step(np.full(8, 0.1))[4]  # on time again: one capped step from the held target, no jump
@@ -174,25 +168,29 @@ def test_r7_a_policy_stall_holds_and_then_does_not_catch_up(xarm_core):
     assert 0.05 < step <= core.config.max_delta + 1e-9
 
 
-def test_r7_the_watchdog_thread_holds_once_when_no_step_comes(xarm_core):
-    api = _fake()
-    core = xarm_core(api)
+def test_the_watchdog_thread_holds_once_when_no_step_comes(xarm_core):
+    clock = ManualClock()
+    core = xarm_core(clock=clock)
+    api = core.api
     timeout = core.config.stall_periods * core.config.control_dt
     core.reset()
     core.step(MOVING)
-    t_end, target = time.monotonic(), core.target.copy()
-    time.sleep(3 * timeout)
+    clock.settle(threads=2)  # the watchdog and the camera's reader wait on the clock
+    t_end, target = clock(), core.target.copy()
+    clock.sleep(3 * timeout)
     holds = [c for c in api.calls if c.name == "set_servo_angle" and c.t > t_end]
     assert len(holds) == 1 and np.allclose(holds[0].kwargs["angle"], target[:7])
-    assert holds[0].t - t_end >= timeout * 0.95  # only after stall_periods silent periods
+    look = min(timeout / 4, 0.05)  # the watchdog's look interval
+    assert timeout <= holds[0].t - t_end <= timeout + look + 1e-9  # only after stall_periods silent periods
     info = core.step(np.zeros(8))[4]
     assert "watchdog_hold" in info["guards"] and "stall" in info["guards"]
 
 
-def test_r11_a_stale_frame_holds_instead_of_stepping_the_policy(xarm_core):
-    rs = FakeRealSense()
-    api = _fake()
-    core = xarm_core(api, rs=rs, camera_timeout_s=2.0)
+def test_a_stale_frame_holds_instead_of_stepping_the_policy(xarm_core):
+    clock = ManualClock()
+    rs = FakeRealSense(clock=clock, sleep=clock.sleep)
+    core = xarm_core(rs=rs, camera_timeout_s=2.0, clock=clock)
+    api = core.api
     core.reset()
     core.step(np.zeros(8))
     rs.stall(0.6)  # frames stop; the camera's own timeout is longer, so the newest frame just ages
@@ -202,13 +200,14 @@ def test_r11_a_stale_frame_holds_instead_of_stepping_the_policy(xarm_core):
         info = core.step(MOVING)[4]
         if "stale_frame" in info["guards"]:
             stale_steps.append((api.commands()[n0:], before))
-    assert len(stale_steps) >= 4
+    # frames older than 4 periods of 50 ms: from 0.2 s into the 0.6 s stall to its end, one step per period
+    assert 6 <= len(stale_steps) <= 9
     for cmds, before in stale_steps:
         assert np.allclose(cmds, before[:7])  # held, the policy's action not applied
     assert "stale_frame" not in info["guards"] and not np.allclose(core.target, before)  # fresh frames: moving again
 
 
-def test_r11_a_repeated_frame_holds(xarm_core):
+def test_a_repeated_frame_holds(xarm_core):
     rs = FakeRealSense()
     api = _fake()
     core = xarm_core(api, rs=rs)
@@ -227,7 +226,7 @@ def test_r11_a_repeated_frame_holds(xarm_core):
     assert "repeated_frame" not in info["guards"] and not np.allclose(core.target, target)
 
 
-def test_r11_a_camera_past_its_reconnects_ends_the_episode(xarm_core):
+def test_a_camera_past_its_reconnects_ends_the_episode(xarm_core):
     rs = FakeRealSense()
     api = _fake()
     core = xarm_core(api, rs=rs, camera_timeout_s=0.05, reconnect_attempts=1)
@@ -244,9 +243,10 @@ def test_r11_a_camera_past_its_reconnects_ends_the_episode(xarm_core):
     assert len(api.commands()) == n0
 
 
-def test_r10_a_190_ms_sdk_stall_keeps_5_hz_without_catch_up(xarm_core):
-    api = _fake()
-    core = xarm_core(api, control_dt=0.2)
+def test_a_190_ms_sdk_stall_keeps_5_hz_without_catch_up(xarm_core):
+    clock = ManualClock()
+    core = xarm_core(control_dt=0.2, clock=clock)
+    api = core.api
     core.reset()
     core.step(np.zeros(8))
     n_before = len(core.loop.periods)
@@ -254,31 +254,32 @@ def test_r10_a_190_ms_sdk_stall_keeps_5_hz_without_catch_up(xarm_core):
     for _ in range(4):
         core.step(np.full(8, 0.1))
     periods = core.loop.periods[n_before:]
-    assert min(periods) >= 0.2 * 0.95  # no period is shortened to make up for the stall
+    assert periods == pytest.approx([0.2] * 4) and core.loop.overruns == 0  # none shortened to make up for the stall
     assert np.abs(np.diff(api.commands(), axis=0)).max() <= 0.1 + 1e-9
 
 
 def test_the_default_loop_is_5_hz_and_holds_on_a_stall(xarm_core):
     defaults = XArmConfig()
     assert (defaults.control_dt, defaults.stall_periods, defaults.frame_max_age_periods) == (0.2, 2.0, 2.0)
-    api = _fake()
-    core = xarm_core(api, control_dt=0.2, stall_periods=2.0, frame_max_age_periods=2.0)
+    clock = ManualClock()
+    core = xarm_core(control_dt=0.2, stall_periods=2.0, frame_max_age_periods=2.0, clock=clock)
+    api = core.api
     assert core.loop.period_s == 0.2
     core.reset()
     for _ in range(5):
         core.step(np.zeros(8))
     stats = core.loop.stats()
-    # (the R10 criterion, p99 <= 1.5 periods, is measured by benchmarks/real_loop.py, not on a shared test machine)
-    assert stats["count"] >= 5 and abs(stats["p50"] - 0.2) < 0.01 and stats["max"] <= 0.4
+    # on the driven clock every period is exactly 200 ms (the wall-time p99 is benchmarks/real_loop.py's)
+    assert stats["count"] >= 5 and stats["p50"] == pytest.approx(0.2) and stats["max"] == pytest.approx(0.2)
     target, n0 = core.target.copy(), len(api.commands())
-    time.sleep(0.45)  # > 2 periods of 200 ms
+    clock.sleep(0.45)  # > 2 periods of 200 ms
     assert "stall" in core.step(MOVING)[4]["guards"] and np.allclose(api.commands()[n0:], target[:7])
 
 
-# ---- R8: SDK errors, API codes, lost connection, e-stop ---------------------------------------------------
+# ---- SDK errors, API codes, lost connection, e-stop -------------------------------------------------------
 @pytest.mark.parametrize("notify", [True, False], ids=["callback", "polled"])
 @pytest.mark.parametrize("code", [1, 2, 3, 22, 23, 24, 30, 31, 35])
-def test_r8_a_controller_error_ends_the_episode_and_refuses_motion(xarm_core, code, notify):
+def test_a_controller_error_ends_the_episode_and_refuses_motion(xarm_core, code, notify):
     """The error latches like the e-stop: ``reset()`` refuses naming the code (it used to clear it and re-enable
     silently), only ``enable()`` clears it."""
     api = _fake()
@@ -302,16 +303,16 @@ def test_r8_a_controller_error_ends_the_episode_and_refuses_motion(xarm_core, co
     assert not terminated and len(api.commands()) > n0
 
 
-def test_r8_the_sdk_error_callback_latches_the_fault_at_once(xarm_core):
+def test_the_sdk_error_callback_latches_the_fault_at_once(xarm_core):
     api = _fake()
     core = xarm_core(api)
     core.reset()
     api.inject_error(31)  # between two steps, from the SDK's report thread
     assert core.link.fault == "sdk_error 31" and not core.hold()
-    assert not core._dog.armed  # the watchdog does not re-send either
+    assert not core.watchdog.armed  # the watchdog does not re-send either
 
 
-def test_r8_an_error_that_cannot_be_cleared_blocks_the_reset(xarm_core):
+def test_an_error_that_cannot_be_cleared_blocks_the_reset(xarm_core):
     api = _fake()
     core = xarm_core(api, enable_timeout_s=0.2)
     core.reset()
@@ -327,7 +328,7 @@ def test_r8_an_error_that_cannot_be_cleared_blocks_the_reset(xarm_core):
 
 
 @pytest.mark.parametrize("code", [-8, -2, 1, 9])
-def test_r8_a_nonzero_api_code_of_a_motion_call_aborts(xarm_core, code):
+def test_a_nonzero_api_code_of_a_motion_call_aborts(xarm_core, code):
     api = _fake()
     core = xarm_core(api)
     core.reset()
@@ -338,7 +339,7 @@ def test_r8_a_nonzero_api_code_of_a_motion_call_aborts(xarm_core, code):
     assert core.step(MOVING)[2] and len(api.commands()) == n0
 
 
-def test_r8_a_lost_connection_ends_the_episode_with_a_clear_error(xarm_core):
+def test_a_lost_connection_ends_the_episode_with_a_clear_error(xarm_core):
     api = _fake()
     core = xarm_core(api)
     core.reset()
@@ -352,21 +353,23 @@ def test_r8_a_lost_connection_ends_the_episode_with_a_clear_error(xarm_core):
         core.reset()
 
 
-def test_estop_stops_within_milliseconds_and_latches_until_enable(xarm_core):
-    api = _fake()
-    core = xarm_core(api)
+def test_estop_stops_at_once_and_latches_until_enable(xarm_core):
+    clock = ManualClock()
+    core = xarm_core(clock=clock)
+    api = core.api
     core.reset()
     core.step(MOVING)
-    t0 = time.monotonic()
-    core.estop()
+    t0 = clock()
+    core.stop()
     stop = next(c for c in api.calls if c.name == "emergency_stop")
-    assert stop.t - t0 < 0.01 and api.state == 4 and "estop" in core._guards._events  # (typically ~20 us)
+    assert stop.t == t0 and api.state == 4 and "estop" in core._guards._events  # no wait on the way (wall time: below)
     n0 = len(api.commands())
     for _ in range(3):
         _, _, terminated, _, info = core.step(MOVING)
         assert terminated and info["safety_violation"]
-    time.sleep(4 * core.config.control_dt)  # nor does the watchdog re-send
-    assert len(api.commands()) == n0
+    clock.settle(threads=2)
+    clock.sleep(4 * core.config.stall_periods * core.config.control_dt)  # nor does the watchdog re-send
+    assert len(api.commands()) == n0 and core.watchdog.fired == 0
     for call in (core.reset, lambda: core.set_teaching(True)):
         with pytest.raises(RuntimeError, match="e-stop is latched"):
             call()
@@ -386,15 +389,15 @@ def test_estop_is_not_delayed_by_a_stalled_sdk_call(xarm_core):
     stepping.start()
     time.sleep(0.05)  # the step is inside the stalled call
     t0 = time.monotonic()
-    core.estop()
+    core.stop()
     stop = next(c for c in api.calls if c.name == "emergency_stop")
     stepping.join()
     assert stop.t - t0 < 0.01  # not after the 0.4 s call
 
 
-# ---- R9: mode and state ---------------------------------------------------------------------------------
+# ---- mode and state -------------------------------------------------------------------------------------
 @pytest.mark.parametrize("mode, state", [(0, 0), (1, 0), (2, 0), (6, 3), (6, 4)])
-def test_r9_servo_commands_only_in_mode_6_and_a_ready_state(xarm_core, mode, state):
+def test_servo_commands_only_in_mode_6_and_a_ready_state(xarm_core, mode, state):
     """Mode 1 is refused too: its targets would run at the full speed at once (the env used to move in mode 1)."""
     api = _fake()
     core = xarm_core(api)
@@ -409,8 +412,9 @@ def test_r9_servo_commands_only_in_mode_6_and_a_ready_state(xarm_core, mode, sta
 
 # ---- kinesthetic teaching and the absolute command path ---------------------------------------------------
 def test_teaching_commands_nothing_and_records_the_measured_change(xarm_core):
-    api = _fake()
-    core = xarm_core(api)
+    clock = ManualClock()
+    core = xarm_core(clock=clock)
+    api = core.api
     core.reset()
     core.set_teaching(True)
     assert api.mode == 2 and call_names(api)[-2:] == ["set_mode", "set_state"]
@@ -419,8 +423,9 @@ def test_teaching_commands_nothing_and_records_the_measured_change(xarm_core):
     _, _, terminated, _, info = core.step(np.full(8, 0.1))  # the joint deltas are not commanded
     assert not terminated and len(api.commands()) == n0
     assert np.allclose(info["action"][:7], moved, atol=1e-4) and api.gripper_target < 850  # the gripper follows
-    time.sleep(4 * core.config.control_dt)  # no watchdog holds in manual mode
-    assert len(api.commands()) == n0
+    clock.settle(threads=2)
+    clock.sleep(4 * core.config.stall_periods * core.config.control_dt)  # no watchdog holds in manual mode
+    assert len(api.commands()) == n0 and core.watchdog.fired == 0
     held = api.joints
     core.set_teaching(False)  # mode 6 again from where the operator left the arm: no jump
     assert api.mode == 6 and np.allclose(api.commands()[n0], held, atol=1e-5)
@@ -432,7 +437,7 @@ def test_teaching_after_an_estop_moves_nothing_not_even_the_gripper(xarm_core):
     core = xarm_core(api)
     core.reset()
     core.set_teaching(True)
-    core.estop()
+    core.stop()
     t_stop = next(c.t for c in api.calls if c.name == "emergency_stop")
     action = np.zeros(8)
     action[7] = 0.25
@@ -454,17 +459,17 @@ def test_teaching_a_controller_error_still_ends_the_episode(xarm_core):
     assert len([c for c in api.calls if c.name == "set_gripper_position"]) == n  # the gripper did not follow
 
 
-def test_command_joints_goes_through_the_same_guards(xarm_core):
+def test_command_goes_through_the_same_guards(xarm_core):
     api = _fake()
     core = xarm_core(api)
     core.reset()
     far = core.target.copy()
     far[0] += 1.0
-    got = core.command_joints(far)
+    got = core.command(far)
     assert got[0] - core.home[0] == pytest.approx(0.1) and "delta_clipped" in core.guards
     assert np.allclose(api.commands()[-1], got[:7])
     n0 = len(api.commands())
-    core.command_joints(np.full(8, np.nan))
+    core.command(np.full(8, np.nan))
     assert "nan_action" in core.guards and np.allclose(api.commands()[n0:], got[:7])
 
 

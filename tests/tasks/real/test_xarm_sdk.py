@@ -1,5 +1,5 @@
 """The xArm7 env through the real, unmodified vendor SDK (xarm-python-sdk 1.18) against
-:mod:`tasks.real.fake_controller` on loopback, beside the in-process :class:`FakeXArmAPI`.
+:mod:`tasks.real.fakes.xarm_controller` on loopback, beside the in-process :class:`FakeXArmAPI`.
 
 The SDK dials fixed ports (502 and the rich report's 30002; ``XCONF.SocketConf``), so each test serves
 them on its own loopback address (127.x.y.z) and skips where they cannot be bound (not root).
@@ -17,27 +17,16 @@ import numpy as np
 import pytest
 
 from tasks.real.camera import RealSenseCamera
-from tasks.real.fake_controller import FakeController
 from tasks.real.fakes import FakeRealSense, FakeXArmAPI
-from tasks.real.xarm import XArmConfig, make_xarm_env
+from tasks.real.xarm import make_xarm_env
 from tasks.real.xarm_safety import connect_xarm
 from tasks.robots import HOME
-from tests.tasks.real.conftest import FAST
+from tests.tasks.real.conftest import FAST, push_past_the_table, start_controller
 
 pytest.importorskip("xarm.wrapper", reason="the vendor SDK is the [real] extra: pip install -e '.[real]' -c constraints.txt")
 
 MOVING = np.full(8, 0.05)
 BIG_BOX = (-1000, 1000, -1000, 1000, -1000, 1500)
-
-
-def _start(**kwargs) -> FakeController:
-    host = f"127.{random.randint(1, 254)}.{random.randint(0, 255)}.{random.randint(1, 254)}"
-    ctl = FakeController(host, **kwargs)
-    try:
-        return ctl.start()
-    except OSError as err:
-        pytest.skip(f"cannot serve {host}:502 and :30002 ({err}): the SDK dials these fixed ports; run the tests as "
-                    "root (or give python CAP_NET_BIND_SERVICE) to un-skip")
 
 
 @pytest.fixture
@@ -46,7 +35,7 @@ def controller():
     made = []
 
     def make(**kwargs):
-        made.append(_start(**kwargs))
+        made.append(start_controller(**kwargs))
         return made[-1]
 
     yield make
@@ -57,16 +46,23 @@ def controller():
 class Arm:
     """One guard scenario's arm: the in-process fake (``"fake"``) or the real SDK + fake controller (``"sdk"``)."""
 
-    def __init__(self, kind: str, controller, xarm_core):
+    def __init__(self, kind: str, controller, xarm_core, *, q0=None):
         self.kind = kind
         if kind == "fake":
-            self.api, self.ctl = FakeXArmAPI(is_radian=True), None
+            self.api, self.ctl = FakeXArmAPI(is_radian=True, q0=q0), None
             self.estop_api = self.api.second_connection()
         else:
-            self.ctl = controller()
+            self.ctl = controller(q0=q0)
             self.api = connect_xarm(self.ctl.host)
             self.estop_api = connect_xarm(self.ctl.host, report=False)  # as XArmReal opens one for itself
         self.make = xarm_core
+
+    def commands(self) -> np.ndarray:
+        """Every joint target the arm received [n, 7] (rad): the fake's calls, or the controller's servo log."""
+        return self.api.commands() if self.ctl is None else self.ctl.servo_targets()
+
+    def move_by_hand(self, q7) -> None:
+        (self.api if self.ctl is None else self.ctl).move_by_hand(q7)
 
     def core(self, **config):
         return self.make(self.api, estop_api=self.estop_api, **config)
@@ -99,6 +95,20 @@ def arm(request, controller, xarm_core):
     made = Arm(request.param, controller, xarm_core)
     yield made
     made.close()
+
+
+@pytest.fixture(params=["fake", "sdk"])
+def arm_at(request, controller, xarm_core):
+    """``arm_at(q0) -> Arm`` starting at joints ``q0`` (closed after)."""
+    made = []
+
+    def make(q0):
+        made.append(Arm(request.param, controller, xarm_core, q0=q0))
+        return made[-1]
+
+    yield make
+    for a in made:
+        a.close()
 
 
 # ---- the guard tests' key scenarios on both ------------------------------------------------------------------
@@ -156,7 +166,7 @@ def test_set_mode_does_not_clear_the_estop(arm):
     """``XArmLink.set_mode`` used to clear the e-stop latch: a mode change (teaching) made the arm resettable."""
     core = arm.core()
     core.reset()
-    core.estop()
+    core.stop()
     core.link.set_mode(1)
     assert core.link.estopped and core.latched == "the e-stop"
     with pytest.raises(RuntimeError, match="the e-stop is latched"):
@@ -170,7 +180,7 @@ def test_estop_reaches_state_4_and_latches_until_enable(arm):
     core.reset()
     core.step(MOVING)
     t0 = time.monotonic()
-    core.estop()
+    core.stop()
     took = time.monotonic() - t0
     assert arm.true_state == 4 and took < 0.5
     held = arm.joints
@@ -199,6 +209,87 @@ def test_a_stalled_reply_delays_one_step_without_catch_up(arm):
         assert not core.step(np.full(8, 0.1))[2]
     assert min(core.loop.periods[n0:]) >= core.config.control_dt * 0.9  # no period shortened to catch up
     assert np.abs(core.target - target).max() <= 2 * core.config.max_delta + 1e-9
+
+
+def test_no_target_over_the_cap_or_past_the_table_reaches_the_arm(arm):
+    core = arm.core(workspace_mm=BIG_BOX)
+    core.reset()
+    push_past_the_table(core, arm.commands, 25, tol=1e-6)  # the SDK's floats: fp32 on the wire
+
+
+def test_reset_ramps_from_the_measured_pose_in_capped_steps(arm_at):
+    start = HOME + np.array([0.3, 0.2, -0.2, -0.3, 0.3, 0.2, -0.4])
+    arm = arm_at(start)
+    core = arm.core(ramp_steps=5, ramp_max_delta=0.05, workspace_mm=BIG_BOX)
+    core.reset()
+    cmds = arm.commands()
+    assert np.allclose(cmds[0], start, atol=1e-5)  # the first command is the measured pose
+    assert np.abs(np.diff(cmds, axis=0)).max() <= 0.05 + 1e-6 and len(cmds) - 1 >= math.ceil(0.4 / 0.05)
+    assert np.allclose(cmds[-1], core.home[:7], atol=1e-6)
+    assert np.abs(arm.joints - core.home[:7]).max() < 5e-3  # settled there before the first observation
+
+
+def test_a_target_leaving_the_workspace_box_is_held(arm):
+    from tasks.real.kinematics import ArmKinematics
+
+    kin = ArmKinematics()
+    box = (100, 700, -400, 400, kin.tcp_mm(HOME)[2] - 100, 600)
+    core = arm.core(workspace_mm=box)
+    core.reset()
+    n0, guards, down = len(arm.commands()), [], np.zeros(8)
+    down[1] = 0.1  # J2 forward: the TCP goes down
+    for _ in range(12):
+        guards += core.step(down)[4]["guards"]
+    cmds = arm.commands()[n0:]
+    assert min(kin.tcp_mm(c)[2] for c in cmds) >= box[4] - 1e-3 and "workspace" in guards
+
+
+def test_a_nan_action_holds_and_nothing_non_finite_reaches_the_arm(arm):
+    core = arm.core()
+    core.reset()
+    core.step(MOVING)
+    target, n0 = core.target.copy(), len(arm.commands())
+    info = core.step(np.full(8, np.nan))[4]
+    held = arm.commands()[n0:]
+    assert len(held) >= 1 and np.allclose(held, target[:7], atol=1e-6) and np.isfinite(arm.commands()).all()
+    assert "nan_action" in info["guards"] and info["safety_violation"]
+
+
+def test_the_watchdog_re_sends_the_target_once_when_no_step_comes(arm):
+    core = arm.core()
+    core.reset()
+    core.step(MOVING)
+    target, n0 = core.target.copy(), len(arm.commands())
+    time.sleep(3 * core.config.stall_periods * core.config.control_dt)
+    holds = arm.commands()[n0:]
+    assert len(holds) == 1 and np.allclose(holds[0], target[:7], atol=1e-6) and core.watchdog.fired == 1
+    assert "watchdog_hold" in core.step(np.zeros(8))[4]["guards"]
+
+
+@pytest.mark.parametrize("mode, state", [(1, 0), (6, 3)])
+def test_no_servo_command_outside_mode_6_and_a_ready_state(arm, mode, state):
+    core = arm.core()
+    core.reset()
+    arm.api.set_mode(mode)  # someone switched the arm (pendant, UFACTORY Studio), through the SDK
+    arm.api.set_state(state)
+    time.sleep(0.25)  # the report carries the new mode / state
+    n0 = len(arm.commands())
+    _, _, terminated, _, info = core.step(MOVING)
+    assert len(arm.commands()) == n0 and terminated and any(g.startswith("not_ready") for g in info["guards"])
+
+
+def test_teaching_commands_no_joint_and_records_the_measured_change(arm):
+    core = arm.core()
+    core.reset()
+    core.set_teaching(True)
+    n0, moved = len(arm.commands()), np.array([0.1, -0.05, 0.0, 0.1, 0.0, 0.0, 0.0])
+    arm.move_by_hand(arm.joints + moved)
+    time.sleep(0.25)  # the next report carries the moved joints
+    _, _, terminated, _, info = core.step(np.full(8, 0.1))
+    assert not terminated and len(arm.commands()) == n0 and np.allclose(info["action"][:7], moved, atol=1e-3)
+    held = arm.joints
+    core.set_teaching(False)  # mode 6 again from where the operator left the arm: no jump
+    assert np.allclose(arm.commands()[n0], held, atol=1e-4)
 
 
 # ---- the SDK path only -----------------------------------------------------------------------------------------
@@ -313,7 +404,7 @@ def test_estop_and_a_stalled_call(controller, xarm_core, own_connection):
         stepping.start()
         time.sleep(0.05)
         t0 = time.monotonic()
-        core.estop()
+        core.stop()
         took = time.monotonic() - t0
         stepping.join()
         stop = next(t for t, reg, payload in ctl.requests if reg == 12 and payload[:1] == b"\x04")
@@ -391,7 +482,7 @@ def test_the_command_line_serves_and_injects_its_faults():
     import sys
 
     host = f"127.{random.randint(1, 254)}.{random.randint(0, 255)}.{random.randint(1, 254)}"
-    proc = subprocess.Popen([sys.executable, "-m", "tasks.real.fake_controller", "--host", host, "--error", "24",
+    proc = subprocess.Popen([sys.executable, "-m", "tasks.real.fakes.xarm_controller", "--host", host, "--error", "24",
                              "--warn", "11", "--at", "2"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 30.0
@@ -446,7 +537,7 @@ def test_the_stop_key_reaches_state_4_within_50_ms_while_a_call_is_stalled(contr
                 return "q"
             return None
 
-        with KeyListener(keys, core.estop) as listener:
+        with KeyListener(keys, core.stop) as listener:
             typed["at"] = time.monotonic() + 0.1
             core.step(MOVING)  # stalled
             assert listener.wait_stopped(1.0)

@@ -111,7 +111,7 @@ def test_the_payload_is_set_once_the_arm_is_ready_and_read_back(xarm_core):
     names = call_names(api)
     assert names.index("set_state") < names.index("set_tcp_load") < names.index("set_servo_angle")
     assert api.tcp_load == [0.9, [1.0, 2.0, 50.0]]
-    core.estop()
+    core.stop()
     core.enable()
     assert call_names(api).count("set_tcp_load") == 1  # the controller keeps it
     assert xarm_core(FakeXArmAPI(is_radian=True), gripper=False).link.payload is None

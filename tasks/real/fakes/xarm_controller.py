@@ -1,6 +1,6 @@
 """A fake xArm7 controller on TCP that the unmodified vendor SDK (xarm-python-sdk 1.18) talks to.
 
-``python -m tasks.real.fake_controller [--host 127.0.0.1] [--port 502] [--report-port 30002] [--stall S]
+``python -m tasks.real.fakes.xarm_controller [--host 127.0.0.1] [--port 502] [--report-port 30002] [--stall S]
 [--error CODE] [--warn CODE] [--drop] [--at N]`` serves, on ``host``:
 
 * the command port (the SDK always dials 502: ``XCONF.SocketConf.TCP_CONTROL_PORT``; it takes no port
@@ -52,9 +52,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from tasks.real.fakes.xarm_motion import online_plan, servo_j
 from tasks.safety import joint_table
 
-__all__ = ["FakeController", "ServoCommand", "REGISTERS", "online_plan", "main"]
+__all__ = ["FakeController", "ServoCommand", "REGISTERS", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -83,49 +84,6 @@ class ServoCommand(NamedTuple):
     speed: float
     acc: float = math.inf
     register: int = 29
-
-
-def _servo_j(q, v, target, vmax, dt: float, substep: float = 0.001):
-    """Servo mode 1 over ``dt`` s: each joint goes to ``target`` at ``vmax`` at once (no acceleration limit), in
-    ``substep`` s steps. Returns ``(q, v, peak acceleration, peak speed)``."""
-    n = max(1, math.ceil(dt / substep))
-    h, peak, fastest = dt / n, 0.0, 0.0
-    for _ in range(n):
-        step = np.clip(target - q, -vmax * h, vmax * h)
-        q, v_new = q + step, step / h
-        peak, fastest = max(peak, float(np.abs(v_new - v).max()) / h), max(fastest, float(np.abs(v_new).max()))
-        v = v_new
-        if not np.abs(v).any():
-            break
-    return q, v, peak, fastest
-
-
-def online_plan(q, v, target, vmax, amax, dt: float, substep: float = 0.001):
-    """Joint online trajectory planning (mode 6) over ``dt`` s: each joint goes toward ``target`` from position ``q``
-    and velocity ``v`` (float64 [7]) at most ``vmax`` rad/s and ``amax`` rad/s^2, slowing so that it stops at the
-    target (the fastest speed that can still stop there is sqrt(2 a |e|)); integrated in ``substep`` s steps.
-    Returns ``(q, v, peak acceleration, peak speed)``.
-
-    Example:
-        >>> q, v, acc, speed = online_plan(np.zeros(7), np.zeros(7), np.full(7, 0.1), 1.0, 2.5, 1.0)
-        >>> bool(np.allclose(q, 0.1, atol=1e-4) and np.allclose(v, 0, atol=1e-2)), acc <= 2.5 + 1e-9, speed <= 1.0
-        (True, True, True)
-    """
-    q, v, target = (np.array(x, dtype=np.float64) for x in (q, v, target))
-    n = max(1, math.ceil(dt / substep))
-    h, peak, fastest = dt / n, 0.0, 0.0
-    for _ in range(n):
-        e = target - q
-        want = np.sign(e) * np.minimum(vmax, np.sqrt(2.0 * amax * np.abs(e)))
-        dv = np.clip(want - v, -amax * h, amax * h)
-        v = np.clip(v + dv, -vmax, vmax)
-        q = q + v * h
-        peak, fastest = max(peak, float(np.abs(dv).max()) / h), max(fastest, float(np.abs(v).max()))
-        near = (np.abs(target - q) < amax * h * h) & (np.abs(v) <= amax * h)
-        q[near], v[near] = target[near], 0.0
-        if near.all():  # at rest on the target
-            break
-    return q, v, peak, fastest
 
 
 def _f32(values) -> bytes:
@@ -343,7 +301,7 @@ class FakeController:
         if moving:
             before, v0 = self._q.copy(), self._velocity.copy()
             if self.mode == 1:  # each target at the full speed at once (1 ms steps: the speed and its jump are seen)
-                self._q, self._velocity, acc, fastest = _servo_j(self._q, v0, self._target, self._speed(), dt)
+                self._q, self._velocity, acc, fastest = servo_j(self._q, v0, self._target, self._speed(), dt)
             else:
                 speed, acc_limit = self._plan
                 self._q, self._velocity, acc, fastest = online_plan(self._q, self._velocity, self._target,
@@ -661,7 +619,7 @@ class FakeController:
 
 def main(argv=None) -> int:
     """The command line (module docstring); serves until Ctrl-C."""
-    parser = argparse.ArgumentParser(prog="python -m tasks.real.fake_controller", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m tasks.real.fakes.xarm_controller", description=__doc__.split("\n\n")[0])
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=502, help="command port (the SDK dials 502)")
     parser.add_argument("--report-port", type=int, default=30002, help="rich report port (the SDK dials 30002)")

@@ -1,10 +1,8 @@
-"""In-process fakes of the vendor surfaces the real stack uses, for tests and ``dry_run=True``:
-:class:`FakeXArmAPI` (``xarm.wrapper.XArmAPI`` of xarm-python-sdk 1.18) and :class:`FakeRealSense`
-(the ``pyrealsense2`` module; it lives in :mod:`tasks.real.realsense_fake`).
+"""An in-process fake of ``xarm.wrapper.XArmAPI`` (xarm-python-sdk 1.18), for the guard tests and ``dry_run=True``.
 
-Each fake keeps the vendor's names, argument names and return conventions (checked against the
+It keeps the vendor's names, argument names and return conventions (checked against the
 installed packages by the tests), records every call, and injects a real robot's faults: latency and
-stalls (xArm-Python-SDK#154), controller errors, a lost link, a camera that stalls, repeats or unplugs.
+stalls (xArm-Python-SDK#154), controller errors and warnings, a lost link.
 
 Example:
     >>> api = FakeXArmAPI(is_radian=True)
@@ -26,22 +24,21 @@ from typing import NamedTuple
 
 import numpy as np
 
-from tasks.real.fake_controller import online_plan
-from tasks.real.realsense_fake import FakeRealSense
+from tasks.real.fakes.xarm_motion import online_plan
 from tasks.robots import HOME
 from tasks.safety import joint_table
 
-__all__ = ["FakeXArmAPI", "FakeConnection", "FakeRealSense", "Call", "FAKE_ONLY"]
+__all__ = ["FakeXArmAPI", "FakeConnection", "Call", "FAKE_ONLY"]
 
 NOT_CONNECTED, OUT_OF_RANGE, HAS_ERROR, STATE_NOT_READY = -1, -8, 1, 9  # xarm.x3.code.APIState
 #: members of the fakes that the vendor packages do not have (fault injection and inspection)
 FAKE_ONLY = frozenset({"calls", "commands", "inject_error", "inject_warning", "drop_connection", "second_connection",
                        "stall_next", "fail_next", "move_by_hand", "joints", "latency_s", "refuse_connect", "gripper_target", "stall",
-                       "repeat", "unplug", "plug", "fail_starts", "serial", "kinematics", "firmware"})
+                       "repeat", "unplug", "plug", "fail_starts", "serial", "kinematics", "firmware", "clock"})
 
 
 class Call(NamedTuple):
-    """One recorded call: method name, positional and keyword arguments, ``time.monotonic()`` at entry."""
+    """One recorded call: method name, positional and keyword arguments, the fake's ``clock()`` at entry."""
 
     name: str
     args: tuple
@@ -60,7 +57,7 @@ def _sdk(kind: str = "set", *, needs_connection: bool = True):
         def wrapper(self, *args, **kwargs):
             name = fn.__name__
             with self._cmd_lock:
-                self.calls.append(Call(name, args, kwargs, time.monotonic()))
+                self.calls.append(Call(name, args, kwargs, self.clock()))
                 delay = self.latency_s + self._take(self._stalls, name, 0.0)
                 forced = self._take(self._fails, name, None)
                 if forced is not None:
@@ -72,7 +69,7 @@ def _sdk(kind: str = "set", *, needs_connection: bool = True):
                         self._advance()
                         result = fn(self, *args, **kwargs)
                 if delay > 0:
-                    time.sleep(delay)
+                    self._sleep(delay)
                 return result
 
         return wrapper
@@ -97,7 +94,7 @@ class FakeXArmAPI:
     motion enabled and no error; ``set_servo_angle_j`` targets move the arm only in mode 1 (first-order, at
     most ``max_speed``), ``set_servo_angle(wait=False)`` targets only in mode 6, joint online trajectory
     planning (each joint under the command's ``speed`` / ``mvacc``, the SDK's clamps, and the reduced-mode
-    joint speed: :func:`tasks.real.fake_controller.online_plan`), both in states 0-2 (else API code 9, or 1
+    joint speed: :func:`tasks.real.fakes.xarm_motion.online_plan`), both in states 0-2 (else API code 9, or 1
     with an uncleared error); ``check_joint_limit`` returns -8 for a target past the
     joint table of the serial (the SDK's own rule); ``emergency_stop()`` puts the arm in state 4 until
     ``motion_enable(True)`` + ``set_state(0)``; an enabled reduced-mode TCP boundary raises controller
@@ -112,6 +109,8 @@ class FakeXArmAPI:
         latency_s: added to every call.
         check_joint_limit: the SDK's client-side joint-range check (default True, as in the SDK).
         firmware: the controller's version ``(major, minor, revision)`` (``version_number``).
+        clock: the time its joints move on and its calls are stamped with (``time.monotonic``; a test's
+            :class:`tasks.real.loop.ManualClock`, whose ``sleep`` then holds the injected latency and stalls).
 
     Attributes (fake only, :data:`FAKE_ONLY`): ``calls`` (list of :class:`Call`), ``joints`` (true q [7]),
     :meth:`commands`, :meth:`inject_error`, :meth:`drop_connection`, :meth:`stall_next`,
@@ -120,8 +119,9 @@ class FakeXArmAPI:
 
     def __init__(self, port=None, is_radian=False, do_not_open=False, *, serial: str = "XS120300000000", q0=None,
                  tau_s: float = 0.02, max_speed: float = math.pi, latency_s: float = 0.0,
-                 check_joint_limit: bool = True, firmware: tuple = (2, 5, 0), **kwargs):
+                 check_joint_limit: bool = True, firmware: tuple = (2, 5, 0), clock=time.monotonic, **kwargs):
         self._port, self._default_is_radian, self.serial = port, bool(is_radian), serial
+        self.clock, self._sleep = clock, getattr(clock, "sleep", time.sleep)
         self.calls: list[Call] = []
         self.latency_s, self.refuse_connect = float(latency_s), False
         self._stalls, self._fails = {}, {}  # method (None: any) -> one-off stall s / forced API codes left
@@ -141,7 +141,7 @@ class FakeXArmAPI:
         self._reduced_tcp_speed, self._rebound = 1000.0, 0
         self.firmware = tuple(int(v) for v in firmware)
         self._grip, self.gripper_target, self._grip_enabled = 850.0, 850.0, False
-        self._t = time.monotonic()
+        self._t = clock()
         self.kinematics = None  # ArmKinematics, built on first use (get_position, the reduced-mode boundary)
         if not do_not_open:
             self.connect()
@@ -155,7 +155,7 @@ class FakeXArmAPI:
         return default
 
     def _advance(self) -> None:
-        now = time.monotonic()
+        now = self.clock()
         dt, self._t = now - self._t, now
         if dt <= 0:
             return
@@ -321,13 +321,13 @@ class FakeXArmAPI:
         return self._collision
 
     def connect(self, port=None, baudrate=None, timeout=None, axis=None, **kwargs):
-        self.calls.append(Call("connect", (), {"port": port}, time.monotonic()))
+        self.calls.append(Call("connect", (), {"port": port}, self.clock()))
         if self.refuse_connect:
             raise Exception(f"can not connect to port/ip {port or self._port}")  # what the SDK raises
         self._connected = True
 
     def disconnect(self):
-        self.calls.append(Call("disconnect", (), {}, time.monotonic()))
+        self.calls.append(Call("disconnect", (), {}, self.clock()))
         self._connected = False
 
     @_sdk("get")
@@ -575,7 +575,7 @@ class FakeConnection:
     def emergency_stop(self):
         with self._cmd_lock:
             arm = self._arm
-            arm.calls.append(Call("emergency_stop", (), {"connection": 2}, time.monotonic()))
+            arm.calls.append(Call("emergency_stop", (), {"connection": 2}, arm.clock()))
             if self._connected:
                 with arm._lock:
                     arm._advance()

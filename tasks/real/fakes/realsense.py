@@ -1,5 +1,5 @@
 """An in-process fake of the ``pyrealsense2`` surface :class:`tasks.real.camera.RealSenseCamera` uses
-(re-exported by :mod:`tasks.real.fakes`); the tests check its names against the installed module."""
+; the tests check its names against the installed module."""
 
 from __future__ import annotations
 
