@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -296,9 +297,14 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
         def mvp_mse(pred, target):
             return ((pred - target) / controller.action_scale) ** 2
 
-        loss_fn = BCLoss(policy, loss_function=mvp_mse)
+        loss_function = mvp_mse
     else:
-        loss_fn = BCLoss(policy, loss_function="mse")
+        loss_function = "mse"
+    with warnings.catch_warnings():
+        # torchrl 0.15's BCLoss annotates actor_network(_params) but not the target_ name its base class checks
+        # for, so every construction warns about a target network BC does not have: nothing for a user to do.
+        warnings.filterwarnings("ignore", message="The name target_actor_network_params wasn't part of the annotations")
+        loss_fn = BCLoss(policy, loss_function=loss_function)
     optim = torch.optim.AdamW(param_groups(policy, cfg.weight_decay), lr=cfg.lr)
     rb = TensorDictReplayBuffer(storage=TensorStorage(data), sampler=SamplerWithoutReplacement(shuffle=True),
                                 batch_size=min(cfg.batch_size, data.shape[0]))

@@ -88,6 +88,8 @@ class AllegroFlip(HandSim):
     #: the two pushing fingertips
     privileged_names = ("cube_x", "cube_y", "cube_z", "axis_x_up", "axis_y_up", "axis_z_up",
                         *(f"{f}_tip_{c}" for f in PUSHERS for c in "xyz"))
+    #: the placement box ``(low, high)`` of the cube's centre (world x, y in m)
+    area = (AREA_LOW, AREA_HIGH)
 
     def __init__(self, config=None, seed=None):
         self._initial_up = (2, 1.0)
@@ -101,10 +103,10 @@ class AllegroFlip(HandSim):
 
     def place_objects(self, variation: int | None, split: str = "test") -> None:
         if variation is None:
-            xy = self.rng.uniform(AREA_LOW, AREA_HIGH)
+            xy = self.rng.uniform(*self.area)
             yaw = self.rng.uniform(-MAX_YAW, MAX_YAW)
         else:
-            xy, yaw = (grid_point if split == "test" else val_point)(variation, AREA_LOW, AREA_HIGH), 0.0
+            xy, yaw = (grid_point if split == "test" else val_point)(variation, *self.area), 0.0
         self.set_free_body("cube", [xy[0], xy[1], PALM_TOP + HALF], yaw)
         self._initial_up = (2, 1.0)  # the cube's own +z face is up at every reset
 

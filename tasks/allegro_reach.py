@@ -125,12 +125,14 @@ class AllegroReachExpert(FingerIKExpert):
     """Index fingertip to 3 cm above the object's top, then onto it."""
 
     finger = "ff"
+    #: m between the fingertip's sphere and the object's top at the end of the descent (negative: pressed onto it)
+    clearance = 0.004
 
     def goal(self, core) -> np.ndarray:
         top = core.object_top()
         tip = core.tip_pos("ff")
         horiz = np.linalg.norm(top[:2] - tip[:2])
-        hover = TIP_RADIUS + 0.004 + min(0.03, 2.0 * horiz)
+        hover = TIP_RADIUS + self.clearance + min(0.03, 2.0 * horiz)
         return top + np.array([0.0, 0.0, hover])
 
 
@@ -146,6 +148,9 @@ class AllegroReach(HandSim):
     # the paper reports seen and unseen objects apart: the task's own variations are the seen ones,
     # three blocks of the unseen objects (48 trials at 16 variations) cover all 45 of them
     eval_sets = {"unseen": tuple({"objects": "unseen", "unseen_block": b} for b in range(3))}
+    #: the placement box ``(low, high)`` of the object's centre (world x, y in m) and the distractor's place
+    area = (AREA_LOW, AREA_HIGH)
+    distractor_xy = DISTRACTOR_XY
 
     def __init__(self, config=None, seed=None):
         self.object_name = SEEN[0]
@@ -174,13 +179,13 @@ class AllegroReach(HandSim):
 
     def place_objects(self, variation: int | None, split: str = "test") -> None:
         if variation is None:
-            xy = self.rng.uniform(AREA_LOW, AREA_HIGH)
+            xy = self.rng.uniform(*self.area)
         else:
-            xy = (grid_point if split == "test" else val_point)(variation, AREA_LOW, AREA_HIGH)
+            xy = (grid_point if split == "test" else val_point)(variation, *self.area)
         self.object_name = self.object_for(variation)
         self._show("object", self.object_name, xy)
         if self.config.distractor is not None:
-            self._show("distractor", self.config.distractor, DISTRACTOR_XY)
+            self._show("distractor", self.config.distractor, self.distractor_xy)
         else:
             self.model.body_pos[self.model.body("distractor").id] = PARK
 
@@ -208,11 +213,14 @@ class AllegroReach(HandSim):
     def privileged_state(self) -> np.ndarray:
         return np.concatenate([self.object_top(), self.tip_pos("ff")]).astype(np.float32)
 
+    #: m: success when the index fingertip's sphere centre is this close to the centre of the object's top
+    success_radius = SUCCESS_RADIUS
+
     def is_success(self) -> bool:
-        return bool(np.linalg.norm(self.tip_pos("ff") - self.object_top()) <= SUCCESS_RADIUS)
+        return bool(np.linalg.norm(self.tip_pos("ff") - self.object_top()) <= self.success_radius)
 
     def reached_distractor(self) -> bool:
         """Whether the index fingertip is at the distractor's top (the probe study's second count)."""
         if self.config.distractor is None:
             return False
-        return bool(np.linalg.norm(self.tip_pos("ff") - self.object_top("distractor")) <= SUCCESS_RADIUS)
+        return bool(np.linalg.norm(self.tip_pos("ff") - self.object_top("distractor")) <= self.success_radius)

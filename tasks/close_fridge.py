@@ -30,6 +30,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -54,6 +55,32 @@ VAL_X, VAL_Y = (0.39, 0.42, 0.45), (0.13, 0.17, 0.21)  # validation split: off t
 VAL_ANGLES = (math.radians(50.0), math.radians(70.0))
 SIDES = ("right", "left")
 
+
+@dataclass(frozen=True)
+class FridgeLayout:
+    """Where a close_fridge task puts the fridge: the random resets' ranges and both splits' fixed
+    variations (m, rad). Test variation k: hinge ``SIDES[k % 2]``, door ``var_angles[(k // 2) % 2]``,
+    front centre at corner ``c = k // 4`` (x ``var_x[c // 2]``, y ``var_y[c % 2]``), yaw
+    ``YAW0 + var_yaw[c]``; validation variation j: x ``val_x[j // 3]``, y ``val_y[j % 3]``, yaw
+    ``YAW0 + val_yaw[j % 3]``, hinge ``SIDES[j % 2]``, door ``val_angles[(j // 2) % 2]``."""
+
+    loc_low: tuple = tuple(LOC_LOW)
+    loc_high: tuple = tuple(LOC_HIGH)
+    yaw_range: float = YAW_RANGE
+    angle_range: tuple = ANGLE_RANGE
+    var_x: tuple = VAR_X
+    var_y: tuple = VAR_Y
+    var_yaw: tuple = (0.0, 0.0, 0.0, 0.0)
+    var_angles: tuple = VAR_ANGLES
+    val_x: tuple = VAL_X
+    val_y: tuple = VAL_Y
+    val_yaw: tuple = (0.0, 0.0, 0.0)
+    val_angles: tuple = VAL_ANGLES
+
+
+#: close_fridge's own layout (the module docstring's numbers)
+LAYOUT = FridgeLayout()
+
 # expert geometry (m, rad)
 PUSH_RADIUS = 0.80 * WIDTH  # distance from the hinge along the door where the TCP pushes
 PUSH_BELOW_TOP = 0.025  # TCP height below the door's top edge: only the closed fingers touch
@@ -63,27 +90,29 @@ STAGE_OUT = 0.07  # staging point distance from the outer face
 LEAD = math.radians(15.0)  # the sweep target leads the door by this angle
 
 
-def variation_params(k: int, split: str = "test") -> dict:
+def variation_params(k: int, split: str = "test", layout: FridgeLayout = LAYOUT) -> dict:
     """Fridge placement of fixed variation ``k`` of ``split`` (robot at home).
 
     Args:
         k: variation index in [0, 16) for ``"test"``, [0, 9) for ``"val"``.
         split: ``"test"`` or ``"val"``.
+        layout: the task's :class:`FridgeLayout` (close_fridge's own by default).
 
     Returns:
-        ``{"xy": [2] front centre (m), "yaw": 45 deg in rad, "side": "right"|"left", "angle": door angle (rad)}``.
+        ``{"xy": [2] front centre (m), "yaw": 45 deg in rad (plus the layout's offset), "side": "right"|"left", "angle": door angle (rad)}``.
 
     Example:
         >>> p = variation_params(3)
         >>> p["side"], round(math.degrees(p["angle"])), p["xy"].tolist()
         ('left', 65, [0.4, 0.14])
     """
+    g = layout
     if split == "val":
-        return {"xy": np.array([VAL_X[k // 3], VAL_Y[k % 3]]), "yaw": YAW0,
-                "side": SIDES[k % 2], "angle": VAL_ANGLES[(k // 2) % 2]}
+        return {"xy": np.array([g.val_x[k // 3], g.val_y[k % 3]]), "yaw": YAW0 + g.val_yaw[k % 3],
+                "side": SIDES[k % 2], "angle": g.val_angles[(k // 2) % 2]}
     corner = k // 4
-    return {"xy": np.array([VAR_X[corner // 2], VAR_Y[corner % 2]]), "yaw": YAW0,
-            "side": SIDES[k % 2], "angle": VAR_ANGLES[(k // 2) % 2]}
+    return {"xy": np.array([g.var_x[corner // 2], g.var_y[corner % 2]]), "yaw": YAW0 + g.var_yaw[corner],
+            "side": SIDES[k % 2], "angle": g.var_angles[(k // 2) % 2]}
 
 
 def _rot(yaw: float) -> np.ndarray:
@@ -148,6 +177,7 @@ class CloseFridge(TaskSim):
 
     default_max_steps = 60
     expert_class = CloseFridgeExpert
+    layout = LAYOUT
     #: what CloseFridgeExpert reads: the door angle, the hinge, the door's frame (along, outer normal), the TCP
     privileged_names = ("door_angle", "hinge_x", "hinge_y", "along_x", "along_y", "normal_x", "normal_y", *TCP_NAMES)
 
@@ -190,13 +220,14 @@ class CloseFridge(TaskSim):
         self.side, self.hinge_sign, self.fridge_yaw = "right", 1.0, 0.0
 
     def place_objects(self, variation: int | None, split: str = "test") -> None:
+        g = self.layout
         if variation is None:
-            xy = self.rng.uniform(LOC_LOW, LOC_HIGH)
-            yaw = YAW0 + self.rng.uniform(-YAW_RANGE, YAW_RANGE)
+            xy = self.rng.uniform(g.loc_low, g.loc_high)
+            yaw = YAW0 + self.rng.uniform(-g.yaw_range, g.yaw_range)
             side = SIDES[int(self.rng.integers(2))]
-            angle = self.rng.uniform(*ANGLE_RANGE)
+            angle = self.rng.uniform(*g.angle_range)
         else:
-            p = variation_params(variation, split)
+            p = variation_params(variation, split, g)
             xy, yaw, side, angle = p["xy"], p["yaw"], p["side"], p["angle"]
         self.set_fridge(xy, yaw, side, angle)
 

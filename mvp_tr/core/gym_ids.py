@@ -24,7 +24,8 @@ ENTRY_POINT = "tasks.envs.gym_env:TaskGymEnv"
 #: episode step limit (the task class's ``default_max_steps``; ``tasks.register_task`` refuses a
 #: mismatch). A new task is one file in ``tasks/`` plus its line here.
 BUILTIN_TASKS = {"reach_block": 50, "close_fridge": 60, "pick_cube": 60, "push_cube": 60, "pick_fruit": 60,
-                 "pick_sink": 60, "allegro_reach": 50, "allegro_flip": 50}
+                 "pick_sink": 60, "allegro_reach": 50, "allegro_flip": 50,
+                 "allegro_reach_wide": 50, "allegro_flip_wide": 50, "close_fridge_wide": 60}
 
 
 def default_gym_id(name: str) -> str:

@@ -2,6 +2,7 @@
 
 import functools
 import json
+import warnings
 
 import pytest
 import torch
@@ -117,6 +118,16 @@ def test_train_bc_same_seed_same_policy(demo_frames):
                      policy.state_dict()))
     (la, a), (lb, b) = runs
     assert la == lb and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_train_bc_prints_no_warning_a_user_cannot_act_on(demo_frames):
+    """torchrl's BCLoss warned on every construction about a target network BC does not have."""
+    frames = demo_frames.select(keys.feature_key("wrist"), keys.STATE, keys.ACTION)[:64].contiguous()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        train_bc(make_policy(ControllerConfig(feature_dim=DIM)), frames,
+                 BCConfig(epochs=1, warmup_epochs=0, batch_size=32), progress=False)
+    assert not [w for w in caught if issubclass(w.category, UserWarning)], [str(w.message) for w in caught]
 
 
 def test_bc_loss_falls_tenfold_and_policy_succeeds(demo_frames, tmp_path):

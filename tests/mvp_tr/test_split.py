@@ -35,10 +35,11 @@ def test_variation_ids_of_both_splits():
 
 def _object_xy(core) -> np.ndarray:
     """Where the task's object stands (the fridge: its front centre, from the model)."""
-    if core.name == "close_fridge":
+    if core.name in ("close_fridge", "close_fridge_wide"):
         return core.model.body_pos[core.model.body("fridge").id][:2].copy()
     body = {"reach_block": "block", "pick_cube": "cube", "push_cube": "cube", "pick_sink": "bottle",
-            "allegro_reach": "object", "allegro_flip": "cube"}.get(core.name)
+            "allegro_reach": "object", "allegro_flip": "cube",
+            "allegro_reach_wide": "object", "allegro_flip_wide": "cube"}.get(core.name)
     return core.data.body(body or core.fruit).xpos[:2].copy()
 
 

@@ -195,6 +195,55 @@ def test_flip_random_resets_move_and_turn_the_cube():
     assert not np.allclose(poses[0], poses[1]) and core.cube_pos()[2] == pytest.approx(PALM_TOP + 0.015, abs=2e-3)
 
 
+# ---- the wide variants ----------------------------------------------------------------------------------
+def _box_centre_reaches(name: str) -> list[bool]:
+    """For each test variation: does a fingertip parked at the placement box's centre, at the object
+    top's height, already count as reached? (what a policy that never looks gets)"""
+    core = tasks.make_sim(name, image_size=16)
+    centre = np.mean(core.area, axis=0)
+    out = []
+    for k in range(16):
+        core.set_variation(k)
+        core.reset()
+        top = core.object_top()
+        out.append(bool(np.linalg.norm(top - np.array([*centre, top[2]])) <= core.success_radius))
+    return out
+
+
+def test_reach_wide_needs_the_object_where_allegro_reach_does_not():
+    assert all(_box_centre_reaches("allegro_reach"))  # why every encoder scores 100 % there
+    assert sum(_box_centre_reaches("allegro_reach_wide")) <= 4  # only the central cells
+    wide = tasks.make_sim("allegro_reach_wide", image_size=16)
+    (lo, hi), (old_lo, old_hi) = wide.area, tasks.task_class("allegro_reach").area
+    assert np.all(lo <= old_lo) and np.all(hi >= old_hi) and np.prod(hi - lo) > 3 * np.prod(old_hi - old_lo)
+    wide.set_variation(5)
+    wide.reset()
+    assert _rollout(wide, tasks.expert("allegro_reach_wide")(wide))["success"]
+
+
+def test_flip_wide_counts_only_the_far_face_up_with_the_cube_on_the_palm():
+    core = tasks.make_sim("allegro_flip_wide", image_size=24)
+    old = tasks.make_sim("allegro_flip", image_size=24)
+    for c in (core, old):
+        c.set_variation(0)
+        c.reset()
+    adr = core.model.jnt_qposadr[core.model.body("cube").jntadr[0]]
+    # about the cube's y axis: -90 deg brings its +x face up (tipped toward the wrist), +90 its -x face
+    for angle, wide_ok, old_ok in ((-np.pi / 2, True, True), (np.pi / 2, False, True), (np.pi, False, True),
+                                   (np.pi / 4, False, False)):
+        for c in (core, old):
+            c.data.qpos[adr + 3:adr + 7] = (np.cos(angle / 2), 0.0, np.sin(angle / 2), 0.0)
+            mujoco.mj_kinematics(c.model, c.data)
+        assert (core.is_success(), old.is_success()) == (wide_ok, old_ok), angle
+    core.data.qpos[adr + 2] -= 0.05  # the far face up, but the cube fell off the palm
+    mujoco.mj_kinematics(core.model, core.data)
+    assert not core.is_success()
+    core.set_variation(9)
+    core.reset()
+    info = _rollout(core, tasks.expert("allegro_flip_wide")(core))
+    assert info["success"] and core.up_face()[:2] == (0, 1.0)
+
+
 # ---- gymnasium ------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", HAND_TASKS)
 def test_gymnasium_check_env(name):
