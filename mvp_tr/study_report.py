@@ -159,6 +159,13 @@ def _comparisons(g: Group, label: str) -> list[str]:
 
 
 def _bars(groups: Sequence[Group], labels: Mapping[str, str], path: Path) -> Path:
+    fig = bars_figure(groups, labels)
+    fig.savefig(path, bbox_inches="tight")  # nothing outside the axes (legend, labels) is cut off
+    return path
+
+
+def bars_figure(groups: Sequence[Group], labels: Mapping[str, str]):
+    """The success bars of every task and condition at its largest demo count (a matplotlib ``Figure``)."""
     from matplotlib.figure import Figure
 
     curves = series(groups)
@@ -173,7 +180,10 @@ def _bars(groups: Sequence[Group], labels: Mapping[str, str], path: Path) -> Pat
         names.append(f"{task}\n{g.demos} demos · {len(g.seeds)} seeds" + ("" if lab == "default" else f"\n{lab}")
                      + ("" if split == "test" else " · VAL"))
     longest = max(len(line) for name in names for line in name.split("\n"))  # 7-pt labels: ~0.06 in a character
-    wide = max(4.0, 1.1 * len(panels) * max(1, len(aliases)) * 0.5 + 2, len(panels) * (0.06 * longest + 0.2) + 1.0)
+    legend = [a + (" (bound)" if any(a in g.bounds() for _, g in panels) else "") for a in aliases]
+    legend_w = max(sum(0.06 * len(t) + 0.45 for t in legend[i:i + 4]) for i in range(0, len(legend), 4))
+    wide = max(4.0, 1.1 * len(panels) * max(1, len(aliases)) * 0.5 + 2, len(panels) * (0.06 * longest + 0.2) + 1.0,
+               legend_w + 0.4)  # the legend row above the axes fits the figure
     lines = max(name.count("\n") + 1 for name in names)  # room under the axis for the tallest label
     fig = Figure(figsize=(wide, 3.2 + 0.12 * lines), dpi=120)
     ax = fig.subplots()
@@ -197,8 +207,7 @@ def _bars(groups: Sequence[Group], labels: Mapping[str, str], path: Path) -> Pat
     ax.legend(fontsize=7, ncols=min(4, len(aliases)), loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
     fig.suptitle("pooled success over seeds × variations, 95% interval", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path)
-    return path
+    return fig
 
 
 def _curve(curve: Sequence[Group], label: str, path: Path) -> Path:

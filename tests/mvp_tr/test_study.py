@@ -11,7 +11,7 @@ from mvp_tr.core.errors import UserError
 from mvp_tr.stats import (cluster_bootstrap, difference_from_counts, min_seeds_to_resolve, paired_difference,
                           pooled_from_counts, seed_count_warning, t_quantile, t_two_sided_p, wilson_interval)
 from mvp_tr.study import Cell, aggregate, load_results, run_cells
-from mvp_tr.study_report import demos_to_reach, models_table, series, write_study_report
+from mvp_tr.study_report import bars_figure, demos_to_reach, models_table, series, write_study_report
 
 
 def _succ(k, n=16, shift=0):
@@ -192,6 +192,18 @@ def test_report_tables_curves_and_demos_needed(tmp_path):
     assert "note: 3 seeds x 16 variations: no difference under 42 points" in report
     for png in ("success.png", "sample_complexity_reach_block.png"):
         assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_bars_legend_fits_the_figure_with_one_task_and_long_names():
+    """One task and four long aliases: the legend row above the axes was wider than the figure and cut off."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    names = ["oracle_state", "mae_vit_small_sim", "mae_vit_small_random", "scratch_convnet_wide"]
+    docs = [{**_doc(seed=s, **{n: _succ(8 + i, shift=s) for i, n in enumerate(names)}), "_path": str(s)} for s in range(3)]
+    fig = bars_figure(aggregate(docs), {})
+    FigureCanvasAgg(fig).draw()
+    legend = fig.axes[0].get_legend().get_window_extent()
+    assert 0 <= legend.x0 and legend.x1 <= fig.bbox.x1, (legend, fig.bbox)
 
 
 def test_the_privileged_state_bound_is_no_contender_but_its_gap_is_reported(tmp_path):
