@@ -20,7 +20,7 @@ import torch.nn as nn
 from mvp_tr.core.checkpoint import strict_load
 
 from ._timm import hf_url, strip_module_prefix, timm_preprocessing
-from .mae import FEATURES, MAE_DROP, ViTFeatures, arch_params, build_mae, load_vit
+from .mae import FEATURES, MAE_DROP, ViTFeatures, arch_params, build_mae, load_vit, vit_feature_dims
 from .registry import EncoderCfg, register_encoder
 
 
@@ -69,7 +69,7 @@ def timm_entry(timm_tag: str, **kw) -> dict:
     return dict(file=f"timm--{timm_tag}.safetensors", url=hf_url(hub), container_key=None, params=params, **kw)
 
 
-_vit_dims = {m: 768 for m in FEATURES}
+_vit_dims = vit_feature_dims(768)
 register_encoder(  # first, so the untagged sup_vit_base is the paper's ImageNet-1k model
     "sup_vit_base.in1k", aliases=("imagenet",), build=build_timm, load=load_timm, family="imagenet", arch="vit_base",
     embed_dim=768, feature_dims=_vit_dims, allow_unexpected=("head.",),
@@ -90,7 +90,7 @@ register_encoder(
     **timm_entry("resnet50.tv_in1k", **timm_preprocessing("resnet50.tv_in1k"), params={"timm_name": "resnet50.tv_in1k"}))
 register_encoder(
     "sup_vit_small.mvp_in", build=build_mae, load=load_vit, family="imagenet", arch="vit_small", embed_dim=384,
-    feature_dims={m: 384 for m in FEATURES}, file="sup_pretrain_imagenet_vit_small.pth",
+    feature_dims=vit_feature_dims(384), file="sup_pretrain_imagenet_vit_small.pth",
     url="https://berkeley.box.com/shared/static/95a4ncqrh1o7llne2b1gpsfip4dt65m4.pth", md5_prefix="f8f23b",
     allow_unexpected=("head.", *MAE_DROP), licence="see github.com/ir413/mvp",
     source="MVP, supervised ImageNet ViT-S (12 heads)", params=arch_params("vit_small"))

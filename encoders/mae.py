@@ -25,6 +25,7 @@ resizes frames to it; every other declared field (heads, width, depth, patch) mu
 
 from __future__ import annotations
 
+import math
 from functools import partial
 
 import torch
@@ -45,7 +46,13 @@ ARCHS: dict[str, tuple[int, int, int, int]] = {
 }
 # shapes alone cannot tell these from a same-width timm/eai-vc twin with another head count
 HEADS_AMBIGUOUS = {"vit_small"}
-FEATURES = ("cls", "mean", "patch")
+FEATURES = ("cls", "mean", "patch", "grid")
+GRID = 3  # "grid": the patch tokens average-pooled to GRID x GRID cells, flattened (where the object is survives)
+
+
+def vit_feature_dims(dim: int) -> dict[str, int]:
+    """``{mode: size}`` of a ViT of width ``dim``: ``grid`` is ``GRID**2 * dim``; ``patch`` is ``[L, dim]``."""
+    return {m: GRID * GRID * dim if m == "grid" else dim for m in FEATURES}
 MAE_DROP = ("decoder", "mask_token")  # MAE pre-training checkpoints carry the decoder
 
 
@@ -101,7 +108,12 @@ def checkpoint_meta(arch: str, **extra) -> dict:
 
 
 class ViTFeatures(nn.Module):
-    """A timm ViT plus a feature mode: float ``[N, 3, S, S]`` -> ``[N, D]`` (``[N, L, D]`` for patch)."""
+    """A timm ViT plus a feature mode: float ``[N, 3, S, S]`` -> ``[N, D]`` (``[N, L, D]`` for patch).
+
+    ``cls``: the CLS token after the final LayerNorm (the paper's); ``mean``: the mean patch token;
+    ``patch``: every patch token; ``grid``: the patch tokens average-pooled to a ``GRID x GRID`` grid of
+    the image and flattened cell by cell, ``[N, GRID * GRID * D]`` (a vector that keeps where things are).
+    """
 
     def __init__(self, vit: nn.Module, feature: str = "cls"):
         super().__init__()
@@ -115,6 +127,13 @@ class ViTFeatures(nn.Module):
         if self.feature == "cls":
             return t[:, 0]
         patches = t[:, self.vit.num_prefix_tokens:]  # [N, L, D]
+        if self.feature == "grid":
+            n, length, d = patches.shape
+            side = math.isqrt(length)
+            if side * side != length:
+                raise ValueError(f"grid features need a square patch grid, got {length} patch tokens")
+            grid = patches.transpose(1, 2).reshape(n, d, side, side)
+            return nn.functional.adaptive_avg_pool2d(grid, GRID).permute(0, 2, 3, 1).reshape(n, GRID * GRID * d)
         return patches.mean(1) if self.feature == "mean" else patches
 
 
@@ -131,7 +150,7 @@ def load_vit(backbone: nn.Module, sd: dict, meta: dict, cfg: EncoderCfg, source:
 
 def _vit_fields(arch: str, **kw) -> dict:
     d = ARCHS[arch][0]
-    return dict(family=kw.pop("family", "mae"), arch=arch, embed_dim=d, feature_dims={m: d for m in FEATURES},
+    return dict(family=kw.pop("family", "mae"), arch=arch, embed_dim=d, feature_dims=vit_feature_dims(d),
                 input_size=ARCHS[arch][3], params={**arch_params(arch), "resolution_from_meta": True}, **kw)
 
 

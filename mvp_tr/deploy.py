@@ -66,6 +66,7 @@ class DeployedPolicy:
     encoder: str
     weights_id: str
     end_to_end: bool
+    feature: str | None = None  # the encoder's feature mode at training (cls, mean, grid ...); None: the entry's default
     info: dict = field(default_factory=dict)
     run: dict = field(default_factory=dict)
     actor: torch.nn.Module | None = None
@@ -96,7 +97,8 @@ def _read_spec(path: Path, alias: str, info: Mapping, run: Mapping) -> DeployedP
     return DeployedPolicy(alias=alias, path=path, task=task, robot=robot, camera=ck.get("camera") or run.get("camera"),
                           image_size=None if size is None else int(size), state_dim=int(ctrl["state_dim"]),
                           action_dim=int(ctrl["action_dim"]), encoder=str(meta["encoder"]),
-                          weights_id=str(meta["weights_id"]), end_to_end=bool(ck.get("end_to_end")), info=dict(info),
+                          weights_id=str(meta["weights_id"]), end_to_end=bool(ck.get("end_to_end")),
+                          feature=meta.get("feature"), info=dict(info),
                           run={k: v for k, v in run.items() if k != "encoders"})
 
 
@@ -275,17 +277,24 @@ def load_actor(p: DeployedPolicy, *, device="cpu") -> torch.nn.Module:
     """
     from encoders import create_encoder, get_cfg
 
-    from mvp_tr.bc import load_policy
+    from mvp_tr.bc import load_policy, read_policy_config
 
     try:
         cfg = get_cfg(p.encoder)
     except ValueError as e:
         raise UserError(f"{p.describe()}: {e}") from None
+    if p.feature is not None and p.feature not in cfg.feature_dims:
+        raise UserError(f"{p.describe()}: was trained on {p.encoder}'s feature {p.feature!r}, which this install's "
+                        f"{p.encoder} does not have (it has {sorted(cfg.feature_dims)})")
     if p.weights_id.startswith("random-seed"):
         encoder = create_encoder(p.encoder, weights="random", seed=int(p.weights_id.removeprefix("random-seed")),
-                                 device=device)
+                                 feature=p.feature, device=device)
     else:
-        encoder = create_encoder(p.encoder, weights=_weights_file(p, cfg), device=device)
+        encoder = create_encoder(p.encoder, weights=_weights_file(p, cfg), feature=p.feature, device=device)
+    want = read_policy_config(p.path)["controller"]["feature_dim"]
+    if not p.end_to_end and encoder.embed_dim != want:  # a feature mode the policy did not record (an older policy)
+        raise UserError(f"{p.describe()}: its controller reads {want} feature values, {p.encoder}'s {encoder.feature!r} "
+                        f"feature has {encoder.embed_dim}; it was trained on another feature mode")
     policy = load_policy(p.path, encoder=encoder).to(device)
     if not p.end_to_end:  # frozen: the encoder writes the feature the controller reads
         enc = TensorDictModule(encoder, in_keys=[keys.image_key(p.camera)], out_keys=[keys.feature_key(p.camera)])

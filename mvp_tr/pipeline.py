@@ -157,8 +157,8 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
         data = cached_features(dataset, encoder, camera=camera, cache_root=cache_root, progress=progress, augment=aug)
     t1 = time.perf_counter()
     result = train_bc(policy, data, bcfg, out_dir=out_dir, progress=progress, source=f"dataset {dataset.root}",
-                      meta={"encoder": encoder.name, "weights_id": encoder.weights_id, "augment": dict(augment or {}),
-                            **_deploy_meta(dataset, camera)},
+                      meta={"encoder": encoder.name, "weights_id": encoder.weights_id, "feature": encoder.feature,
+                            "augment": dict(augment or {}), **_deploy_meta(dataset, camera)},
                       augment=aug, logger=logger, log_prefix=f"bc/{choice.alias}")
     # frozen encoders run as a transform on the eval env; end-to-end policies read the image themselves
     contender = Contender(policy) if encoder.trainable else Contender(

@@ -43,6 +43,8 @@ ON_PALM = 0.01  # m: the cube's centre within this of its resting height
 class AllegroFlipWide(AllegroFlip):
     """allegro_flip over a 5 x 6 cm box, success only with the far face up and the cube on the palm."""
 
+    variant_of = "allegro_flip"
+
     area = (WIDE_LOW, WIDE_HIGH)
 
     def is_success(self) -> bool:

@@ -52,6 +52,7 @@ class AllegroReachWide(AllegroReach):
     """allegro_reach over the index fingertip's whole reach on the palm (4.4 x 4.8 cm instead of 2.8 x 2.2),
     success on a touch of the top (1.5 cm instead of 2.2 cm)."""
 
+    variant_of = "allegro_reach"
     expert_class = AllegroReachWideExpert
     area = (WIDE_LOW, WIDE_HIGH)
     success_radius = TOUCH_RADIUS

@@ -48,4 +48,6 @@ WIDE = FridgeLayout(
 class CloseFridgeWide(CloseFridge):
     """close_fridge with the fridge anywhere in an 18 x 24 cm box at 45 +- 20 deg (see the module docstring)."""
 
+    variant_of = "close_fridge"
+
     layout = WIDE

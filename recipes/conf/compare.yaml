@@ -68,6 +68,10 @@ encoder_defs:
   mae_sim: {name: mae_vit_tiny_112, weights: embedded}
   # the same architecture and input size with random weights: what pre-training adds
   mae_sim_random: {name: mae_vit_tiny_112, weights: random}
+  # the same two with the "grid" feature instead of the paper's CLS token: the patch tokens average-pooled to
+  # 3 x 3 cells of the image and flattened (9 x 192), so the controller sees where things are (docs/compare.md)
+  mae_sim_grid: {name: mae_vit_tiny_112, weights: embedded, feature: grid}
+  mae_sim_random_grid: {name: mae_vit_tiny_112, weights: random, feature: grid}
 
 controller:
   hidden: null               # null = the task's: [256,128,64]; [512,256,128] for pick_sink

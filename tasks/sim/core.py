@@ -73,6 +73,8 @@ class Variations:
     num_variations: int = NUM_VARIATIONS
     num_val_variations: int = NUM_VAL_VARIATIONS
     embodiment: str | None = None  # the robot ("xarm7", "allegro", ...); a deployed policy is checked against it
+    #: the task this one is a harder variant of (``close_fridge`` for ``close_fridge_wide``); None: a task of its own
+    variant_of: str | None = None
     #: names of the entries of :meth:`privileged_state` (what the task's expert reads: object and goal
     #: poses, the door angle ...); ``()``: the task declares none (a real robot, a plain gymnasium env)
     privileged_names: tuple[str, ...] = ()

@@ -134,6 +134,13 @@ def test_feature_modes_and_leading_dims():
     torch.testing.assert_close(mean(x), p.mean(-2), rtol=0, atol=1e-5)
     ref = cls.backbone.vit.forward_features(cls.preprocess(x))[:, 0].view(2, 3, 192)
     torch.testing.assert_close(cls(x), ref, rtol=0, atol=1e-5)
+    # grid: the 14 x 14 patch tokens pooled to 3 x 3 cells (adaptive: cell rows 0-4, 4-9, 9-14), flattened cell by cell
+    grid = create_encoder("mae_vit_tiny", precision="fp32", feature="grid")
+    g = grid(x)
+    assert g.shape == (2, 3, 9 * 192) and grid.feature_shape == (9 * 192,)
+    tokens = p.view(2, 3, 14, 14, 192)
+    torch.testing.assert_close(g[..., :192], tokens[:, :, 0:5, 0:5].mean((2, 3)), rtol=0, atol=1e-5)  # top left
+    torch.testing.assert_close(g[..., 5 * 192:6 * 192], tokens[:, :, 4:10, 9:14].mean((2, 3)), rtol=0, atol=1e-5)  # middle right
 
 
 def test_bf16_features_within_1e2_of_fp32():

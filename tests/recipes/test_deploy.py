@@ -22,10 +22,10 @@ FAST = {"camera_warmup_s": 0.0, "control_dt": 0.05}  # the fake arm at 20 Hz: tr
 MOTION = ("set_servo_angle_j", "set_gripper_position", "set_position", "set_servo_angle")
 
 
-def _policy(path, *, seed=0, state_dim=8, action_dim=8, **meta):
+def _policy(path, *, seed=0, state_dim=8, action_dim=8, feature_dim=192, **meta):
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        policy = make_policy(ControllerConfig(feature_dim=192, state_dim=state_dim, action_dim=action_dim,
+        policy = make_policy(ControllerConfig(feature_dim=feature_dim, state_dim=state_dim, action_dim=action_dim,
                                               normalize_features=False))
     meta = {"task": "reach_block", "robot": "xarm7", "camera": "wrist", "image_size": 64, **meta}
     return save_policy(path, policy, encoder=ENCODER, weights_id=f"random-seed{seed}", **meta)
@@ -272,14 +272,42 @@ def test_actor_rebuilds_the_encoder_from_its_weights_file_and_refuses_a_missing_
     from tensordict import TensorDict
 
     td = TensorDict({("observation", "image", "wrist"): image, ("observation", "state"): torch.zeros(8)}, [])
+    # the actor's encoder takes the machine's precision ("auto": bf16 where the CPU has it natively); the
+    # reference is the same weights at the same precision
+    same = create_encoder(ENCODER, weights=str(weights), precision=actor[0].module.precision)
     with torch.no_grad():
-        want = policy(td.clone().set(("observation", "feature", "wrist"), trained(image)))["action"]
+        want = policy(td.clone().set(("observation", "feature", "wrist"), same(image)))["action"]
         torch.testing.assert_close(actor(td)["action"], want, rtol=0, atol=1e-6)  # encoder + controller, composed
 
     weights.unlink()  # the robot PC lacks the file: one clear line naming where it looked
     with pytest.raises(UserError, match=rf"the encoder weights of policy m .* \({ENCODER}, sha256 "
                                         rf"{trained.weights_id[:12]}…\) are not on this machine \(looked at {weights}"):
         load_actor(find_policies(run)[0])
+
+
+def test_the_actor_rebuilds_the_feature_mode_the_policy_was_trained_on(tmp_path):
+    """A policy trained on the grid feature (9 x 192) deploys with it, not with the entry's default CLS token."""
+    from tensordict import TensorDict
+
+    from encoders import create_encoder
+    from mvp_tr.deploy import _read_spec, load_actor
+
+    _policy(tmp_path / "grid", feature_dim=9 * 192, feature="grid")
+    actor = load_actor(_read_spec(tmp_path / "grid", "grid", {}, {}))
+    assert actor[0].module.feature == "grid" and actor[0].module.embed_dim == 9 * 192
+    image = torch.randint(0, 256, (3, 64, 64), dtype=torch.uint8)
+    td = TensorDict({("observation", "image", "wrist"): image, ("observation", "state"): torch.zeros(8)}, [])
+    same = create_encoder(ENCODER, weights="random", seed=0, feature="grid", precision=actor[0].module.precision)
+    with torch.no_grad():
+        torch.testing.assert_close(actor(td)[("observation", "feature", "wrist")], same(image), rtol=0, atol=0)
+    # a policy that did not record its feature mode and does not fit the default: one line, before anything runs
+    _policy(tmp_path / "old", feature_dim=9 * 192)
+    with pytest.raises(UserError, match=r"its controller reads 1728 feature values, mae_vit_tiny_112's 'cls' feature "
+                                        r"has 192; it was trained on another feature mode"):
+        load_actor(_read_spec(tmp_path / "old", "old", {}, {}))
+    _policy(tmp_path / "unknown", feature="tokens")
+    with pytest.raises(UserError, match=r"feature 'tokens', which this install's mae_vit_tiny_112 does not have"):
+        load_actor(_read_spec(tmp_path / "unknown", "unknown", {}, {}))
 
 
 def test_policies_come_from_a_checked_results_json_and_only_its_models(run, tmp_path):

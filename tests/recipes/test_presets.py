@@ -25,7 +25,8 @@ def test_the_paper_preset_is_the_papers_comparison_at_its_scale():
     assert (cfg["bc"]["epochs"], cfg["bc"]["warmup_epochs"]) == (400, 40)
     assert (cfg["bc_end_to_end"]["epochs"], cfg["bc_end_to_end"]["warmup_epochs"]) == (400, 40)  # MVP's, not 40
     params = cfg["hydra"]["sweeper"]["params"]
-    xarm_tasks = {t for t in list_tasks() if getattr(task_class(t), "embodiment", None) == "xarm7"}
+    xarm_tasks = {t for t in list_tasks() if getattr(task_class(t), "embodiment", None) == "xarm7"
+                  and task_class(t).variant_of is None}  # the paper's six, not their harder variants
     assert set(params["task"].split(",")) == xarm_tasks and len(xarm_tasks) == 6
     assert len(params["seed"].split(",")) >= 3
     assert "JoblibLauncher" in cfg["hydra"]["launcher"]["_target_"]
@@ -49,3 +50,16 @@ def test_the_paper_preset_without_its_weights_is_one_error_naming_every_file(tmp
 @pytest.mark.parametrize("bad", ["+preset=papr"])
 def test_an_unknown_preset_is_one_line(bad):
     assert "Could not find 'preset/papr'" in _one_error(_recipe("compare", bad, timeout=120))
+
+
+def test_the_grid_contenders_are_the_embedded_vits_with_the_grid_feature():
+    """``'encoders=[mae_sim_grid,mae_sim_random_grid]'``: mae_sim and mae_sim_random but for the feature mode."""
+    from mvp_tr.contenders import preflight, resolve_encoders
+
+    defs = _compose()["encoder_defs"]
+    grid, random_grid = resolve_encoders(["mae_sim_grid", "mae_sim_random_grid"], defs)
+    cls, random_cls = resolve_encoders(["mae_sim", "mae_sim_random"], defs)
+    assert (grid.name, grid.weights, grid.options) == (cls.name, cls.weights, {"feature": "grid"})
+    assert (random_grid.name, random_grid.weights, random_grid.options) == (random_cls.name, random_cls.weights,
+                                                                            {"feature": "grid"})
+    assert preflight([random_grid]) == ["mae_sim_random_grid (mae_vit_tiny_112): random init"]

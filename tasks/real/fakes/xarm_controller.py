@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import signal
 import socket
 import struct
 import threading
@@ -180,9 +181,10 @@ class FakeController:
         for server in self._servers:
             server.close()
         self._servers.clear()
+        deadline = time.monotonic() + 2.0  # one budget for all threads (daemons): Ctrl-C ends the server in ~2 s
         for thread in self._threads:
             if thread is not threading.current_thread():
-                thread.join(timeout=2.0)
+                thread.join(timeout=max(0.0, deadline - time.monotonic()))
         self._threads.clear()
 
     def __enter__(self) -> FakeController:
@@ -651,13 +653,16 @@ def main(argv=None) -> int:
             log.info("request %s", name)
         return len(names)
 
+    # Ctrl-C / SIGTERM set an event rather than raise KeyboardInterrupt wherever the main thread happens to be (inside
+    # a lock of the controller, say, which the shutdown below then needs)
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        while True:
-            time.sleep(0.5)
+        while not stop.wait(0.5):
             seen = log_requests()
-    except KeyboardInterrupt:
-        pass
     finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         seen = log_requests()   # the requests since the last look too: a Ctrl-C right after them logs them
         ctl.close()
     return 0
