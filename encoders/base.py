@@ -82,7 +82,7 @@ class Encoder(nn.Module):
     Attributes:
         name: canonical registry name (``mae_vit_small.mvp_hoi``).
         embed_dim: feature size D.
-        feature: feature mode (``cls``, ``mean``, ``patch``, ``proj``, ``pre``, ``pool``).
+        feature: feature mode (``cls``, ``mean``, ``patch``, ``grid``, ``proj``, ``pre``, ``pool``).
         feature_shape: ``(D,)``, or ``(L, D)`` for ``patch``.
         cfg: the :class:`~encoders.registry.EncoderCfg` weight entry.
         weights: what was asked: ``"random"``, ``"published"`` or a path.
@@ -245,7 +245,7 @@ def create_encoder(name_or_alias: str, *, weights: str | Path = "random", finetu
             loading weights, so no global RNG state leaks in or out).
         precision: ``"auto"`` (bf16 for frozen encoders where the hardware has it), ``"fp32"``
             or ``"bf16"``. Output is always float32.
-        feature: feature mode (``cls``, ``mean``, ``patch`` for ViTs; ``proj``/``pre`` for CLIP);
+        feature: feature mode (``cls``, ``mean``, ``patch``, ``grid`` for ViTs; ``proj``/``pre`` for CLIP);
             None = the entry's default.
         device: where the encoder runs (``"cpu"``, ``"cuda"``, ``"cuda:1"``); ``precision="auto"``
             follows it. Frames may come from any device; features return on the frames' device.
