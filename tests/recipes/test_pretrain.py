@@ -151,7 +151,9 @@ def test_ddp_two_cpu_processes(tmp_path, image_folder):
            "batch_size=2", "checkpoint_every=2", f"hydra.run.dir={run}", "progress=false", "vis_images=0",
            "hydra.output_subdir=null", "hydra/job_logging=disabled", "hydra/hydra_logging=disabled"]
     p = subprocess.run(cmd, cwd=tmp_path, env=run_env(), capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, (p.stdout[-2000:], p.stderr[-3000:])
+    # torchrun's summary ends stderr; the rank's own error (a gloo exception, a traceback) comes before it
+    why = [ln for ln in p.stderr.splitlines() if any(w in ln for w in ("Error", "error:", "what()", "terminate", "Traceback"))]
+    assert p.returncode == 0, (p.stdout[-2000:], why[:30], p.stderr[-3000:])
     amp = resolve_amp("auto", torch.device("cpu"))  # the default amp: bf16 autocast under DDP where the CPU has it
     assert f"2 process(es), effective batch 4, lr 2.34e-05, {amp}, math attention" in p.stdout, p.stdout[-2000:]
     ckpts = sorted((run / "checkpoints").glob("checkpoint-*.pth"))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import socket
 
 import numpy as np
 import pytest
@@ -77,10 +78,24 @@ def push_past_the_table(core, commands, steps: int, tol: float) -> np.ndarray:
     return cmds
 
 
+def free_loopback_host() -> str:
+    """A loopback address (127.x.y.z) where nothing answers on the SDK's ports. Drawn from the OS's randomness, not
+    the ``random`` module, which other tests seed: a seeded draw gave every run the same address, and one run's
+    leftover server answered the next run's client."""
+    draw = random.SystemRandom()
+    for _ in range(20):
+        host = f"127.{draw.randint(1, 254)}.{draw.randint(0, 255)}.{draw.randint(1, 254)}"
+        try:
+            socket.create_connection((host, 30002), timeout=0.05).close()
+        except OSError:
+            return host
+    raise RuntimeError("20 loopback addresses all had a server on port 30002: old fake controllers still running?")
+
+
 def start_controller(**kwargs) -> FakeController:
     """A :class:`FakeController` serving on its own loopback address (127.x.y.z), or a skip naming root: the SDK dials
     the fixed ports 502 and 30002."""
-    host = f"127.{random.randint(1, 254)}.{random.randint(0, 255)}.{random.randint(1, 254)}"
+    host = free_loopback_host()
     ctl = FakeController(host, **kwargs)
     try:
         return ctl.start()

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import logging
 import math
-import random
 import threading
 import time
 
@@ -21,7 +20,7 @@ from tasks.real.fakes import FakeRealSense, FakeXArmAPI
 from tasks.real.xarm import make_xarm_env
 from tasks.real.xarm_safety import connect_xarm
 from tasks.robots import HOME
-from tests.tasks.real.conftest import FAST, push_past_the_table, start_controller
+from tests.tasks.real.conftest import FAST, free_loopback_host, push_past_the_table, start_controller
 
 pytest.importorskip("xarm.wrapper", reason="the vendor SDK is the [real] extra: pip install -e '.[real]' -c constraints.txt")
 
@@ -481,7 +480,7 @@ def test_the_command_line_serves_and_injects_its_faults():
     import subprocess
     import sys
 
-    host = f"127.{random.randint(1, 254)}.{random.randint(0, 255)}.{random.randint(1, 254)}"
+    host = free_loopback_host()
     proc = subprocess.Popen([sys.executable, "-m", "tasks.real.fakes.xarm_controller", "--host", host, "--error", "24",
                              "--warn", "11", "--at", "2"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -511,7 +510,12 @@ def test_the_command_line_serves_and_injects_its_faults():
             api.disconnect()
     finally:
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=10)
+        try:
+            out, _ = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:  # never leave a server on the address behind: a later run would reach it
+            proc.kill()
+            out = proc.communicate()[0]
+            raise AssertionError(f"the fake controller did not stop within 10 s of Ctrl-C:\n{out}") from None
     assert proc.returncode == 0 and "request MOVE_SERVOJ" in out, out
 
 
