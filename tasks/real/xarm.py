@@ -5,7 +5,7 @@ closed; action float32 [8] = delta joint targets + gripper delta): a policy trai
 ``recipes.compare`` runs unchanged. Mode 6, joint online trajectory planning (``set_servo_angle(wait=False)``,
 radians, under ``joint_speed`` / ``joint_acc``; firmware >= 1.11.0), one target every 5 Hz period
 (:class:`tasks.real.loop.RateLoop`); every command leaves through
-:meth:`tasks.real.xarm_safety.XArmLink.send`. The guards (``core.guards`` / ``info["guards"]`` name
+:meth:`tasks.real.xarm_link.XArmLink.send`. The guards (``core.guards`` / ``info["guards"]`` name
 those of a step, ``core.safety.counts`` counts them): joint table from the serial (a bad serial or a
 disagreeing ``joint_table=`` is a ``ValueError`` before anything moves); per-step cap and limit clip
 (:class:`tasks.safety.SafetyLayer`); NaN / shape -> hold + flag; a ramp from the measured pose at
@@ -37,7 +37,8 @@ from tasks.real.base import Robot
 from tasks.real.camera import RealSenseCamera, camera_dict, camera_errors, read_cameras
 from tasks.real.kinematics import ArmKinematics
 from tasks.real.loop import REAL_TIME, RateLoop, Watchdog
-from tasks.real.xarm_safety import MOTION_MODE, GuardLog, Workspace, XArmLink, connect_xarm, xarm7_table
+from tasks.real.xarm_link import XArmLink
+from tasks.real.xarm_safety import MOTION_MODE, GuardLog, Workspace, connect_xarm, xarm7_table
 from tasks.robots import HOME
 from tasks.safety import JOINT_TABLES, SafetyLayer
 from tasks.sim.config import ViewConfig

@@ -53,26 +53,14 @@ from typing import NamedTuple
 
 import numpy as np
 
-from tasks.real.fakes.xarm_motion import online_plan, servo_j
+from tasks.real.fakes.xarm_gripper import BAUDRATES, GRIPPER_BAUD, FakeGripper
+from tasks.real.fakes.xarm_motion import online_plan, servo_j, table_name
+from tasks.real.fakes.xarm_wire import ERR, INVALID, NOT_READY, REGISTERS, WARN, f32, get_f32, rich_report
 from tasks.safety import joint_table
 
-__all__ = ["FakeController", "ServoCommand", "REGISTERS", "main"]
+__all__ = ["FakeController", "ServoCommand", "main"]
 
 log = logging.getLogger(__name__)
-
-#: the registers this controller answers (``xarm.core.config.x_config.XCONF.UxbusReg``)
-REGISTERS = {
-    1: "GET_VERSION", 2: "GET_ROBOT_SN", 11: "MOTION_EN", 12: "SET_STATE", 13: "GET_STATE", 14: "GET_CMDNUM",
-    15: "GET_ERROR", 16: "CLEAN_ERR", 17: "CLEAN_WAR", 19: "SET_MODE", 23: "MOVE_JOINT", 29: "MOVE_SERVOJ", 35: "SET_TCP_OFFSET",
-    36: "SET_LOAD_PARAM", 37: "SET_COLLIS_SENS", 38: "SET_TEACH_SENS", 41: "GET_TCP_POSE", 42: "GET_JOINT_POS",
-    47: "SET_REDUCED_TRSV", 48: "SET_REDUCED_P2PV", 49: "GET_REDUCED_MODE", 50: "SET_REDUCED_MODE",
-    52: "SET_LIMIT_XYZ", 53: "GET_REDUCED_STATE", 58: "SET_REDUCED_JRANGE", 59: "SET_FENSE_ON", 60: "SET_COLLIS_REB",
-    124: "RS485_RTU", 127: "TGPIO_W16B", 128: "TGPIO_R16B", 253: "FEEDBACK_CHECK", 254: "SET_FEEDBACK_TYPE"}
-ERR, WARN, NOT_READY, INVALID = 0x40, 0x20, 0x10, 0x08  # reply status bits (UxbusCmdTcp.check_private_protocol)
-REPORT_SIZE = 587  # the longest rich report the SDK parses (fields up to rx_data[581:587])
-BAUDRATES = (4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600, 1000000, 1500000, 2000000, 2500000)
-GRIPPER_BAUD = 2000000  # the SDK's default_gripper_baud
-
 
 class ServoCommand(NamedTuple):
     """One joint target the controller received (``set_servo_angle_j`` in mode 1, ``set_servo_angle`` in mode 6):
@@ -85,19 +73,6 @@ class ServoCommand(NamedTuple):
     speed: float
     acc: float = math.inf
     register: int = 29
-
-
-def _f32(values) -> bytes:
-    values = [float(v) for v in values]
-    return struct.pack(f"<{len(values)}f", *values)
-
-
-def _get_f32(data: bytes, n: int, offset: int = 0) -> list[float]:
-    return list(struct.unpack_from(f"<{n}f", data, offset))
-
-
-def _table_name(serial: str) -> str:
-    return "X4_1305" if serial[2:6].isdigit() and 1305 <= int(serial[2:6]) < 8500 else "X4"
 
 
 class FakeController:
@@ -124,7 +99,7 @@ class FakeController:
 
         self.host, self.port, self.report_port = host, int(port), int(report_port)
         self.serial, self.control_box_sn, self.firmware = serial, control_box_sn, firmware
-        self.table = joint_table(_table_name(serial))
+        self.table = joint_table(table_name(serial))
         self.max_speed, self.report_interval_s = float(max_speed), float(report_interval_s)
         self._lock = threading.RLock()
         self._q = np.array(HOME if q0 is None else q0, dtype=np.float64)
@@ -142,7 +117,7 @@ class FakeController:
         self.reduced_tcp_speed, self.reduced_joint_speed = 1000.0, math.pi
         self.reduced_joint_range = [v for row in self.table for v in row]
         self.feedback_type, self.tgpio_baud_index = 0, BAUDRATES.index(int(tool_baud))
-        self.gripper = {"enabled": 0, "mode": 0, "speed": 0, "target": 850.0, "pos": 850.0, "error": 0}
+        self.gripper = FakeGripper()
         self.requests: list[tuple[float, int, bytes]] = []
         self.servo_log: list[ServoCommand] = []
         self._peak = self._peak_acc = 0.0
@@ -314,9 +289,7 @@ class FakeController:
                 self.state = 1 if np.abs(self._target - self._q).max() > 1e-6 else 2
         else:
             self._velocity = np.zeros(7)
-        grip = self.gripper
-        if grip["enabled"]:
-            grip["pos"] += (grip["target"] - grip["pos"]) * (1.0 - math.exp(-dt / 0.05))
+        self.gripper.advance(dt)
 
     def _fault(self, code: int) -> None:
         self.error_code, self.state = code, 4
@@ -327,7 +300,7 @@ class FakeController:
         if self._kin is None:
             from tasks.real.kinematics import ArmKinematics
 
-            self._kin = ArmKinematics(table=_table_name(self.serial))
+            self._kin = ArmKinematics(table=table_name(self.serial))
         return self._kin.tcp_mm(q7)
 
     def _pose(self) -> list[float]:
@@ -341,7 +314,7 @@ class FakeController:
 
     def _servo(self, payload: bytes, register: int = 29) -> None:
         """MOVE_SERVOJ (29, acted on in mode 1) or MOVE_JOINT (23, in mode 6: 7 joints, speed, acceleration, time)."""
-        values = _get_f32(payload, 10)
+        values = get_f32(payload, 10)
         target = np.array(values[:7], dtype=np.float64)
         q = self._q.copy()
         speed, acc = 0.0, math.inf
@@ -479,11 +452,11 @@ class FakeController:
             self._servo(p, reg)
             return b"", False
         if reg == 35:
-            self.tcp_offset = _get_f32(p, 6)
+            self.tcp_offset = get_f32(p, 6)
             return b"", False
         if reg == 36:
             if self._ready():  # a queued command: executed only when the arm is ready to move
-                self.tcp_load = _get_f32(p, 4)
+                self.tcp_load = get_f32(p, 4)
             return b"", False
         if reg in (37, 38):
             if p[0] > 5:
@@ -491,17 +464,17 @@ class FakeController:
             setattr(self, "collision_sensitivity" if reg == 37 else "teach_sensitivity", p[0])
             return b"", False
         if reg == 41:
-            return _f32(self._pose()), False
+            return f32(self._pose()), False
         if reg == 42:
             if not p:
-                return _f32(self._target), False
+                return f32(self._target), False
             blocks = [self._q, self._velocity, np.zeros(7)][: max(1, min(3, p[0] & 0x0F))]
-            return b"".join(_f32(b) for b in blocks), False
+            return b"".join(f32(b) for b in blocks), False
         if reg == 47:
-            self.reduced_tcp_speed = _get_f32(p, 1)[0]
+            self.reduced_tcp_speed = get_f32(p, 1)[0]
             return b"", False
         if reg == 48:
-            self.reduced_joint_speed = _get_f32(p, 1)[0]
+            self.reduced_joint_speed = get_f32(p, 1)[0]
             return b"", False
         if reg == 49:
             return bytes([self.reduced_mode]), False
@@ -514,7 +487,7 @@ class FakeController:
         if reg == 53:
             return self._reduced_states(), False
         if reg == 58:
-            self.reduced_joint_range = _get_f32(p, 14)
+            self.reduced_joint_range = get_f32(p, 14)
             return b"", False
         if reg == 59:
             self.fence_mode = int(bool(p[0]))
@@ -523,11 +496,12 @@ class FakeController:
             self.collision_rebound = int(bool(p[0]))
             return b"", False
         if reg == 124:
-            return self._gripper_rtu(p)
+            baud = BAUDRATES[self.tgpio_baud_index] if 0 <= self.tgpio_baud_index < len(BAUDRATES) else 0
+            return self.gripper.rtu(p, baud)
         if reg == 127:
             addr = struct.unpack(">H", p[1:3])[0]
             if addr == 0x1A0B:  # the tool RS-485 baud rate (the SDK's checkset_modbus_baud)
-                self.tgpio_baud_index = int(round(_get_f32(p, 1, 3)[0]))
+                self.tgpio_baud_index = int(round(get_f32(p, 1, 3)[0]))
             return b"", False
         if reg == 128:
             addr = struct.unpack(">H", p[1:3])[0]
@@ -542,70 +516,15 @@ class FakeController:
 
     def _reduced_states(self) -> bytes:
         return (bytes([self.reduced_mode]) + struct.pack(">6h", *self.boundary)
-                + _f32([self.reduced_tcp_speed, self.reduced_joint_speed]) + _f32(self.reduced_joint_range)
+                + f32([self.reduced_tcp_speed, self.reduced_joint_speed]) + f32(self.reduced_joint_range)
                 + bytes([self.fence_mode, self.collision_rebound]))
-
-    def _gripper_rtu(self, p: bytes) -> tuple[bytes, bool]:
-        """The xArm Gripper (Modbus-RTU slave 8 on the tool RS-485, host id 9): enable, mode, speed, target, position."""
-        if len(p) < 7 or p[1] != 8 or self.tgpio_baud_index != BAUDRATES.index(GRIPPER_BAUD):
-            return b"", True  # a wrong slave or baud rate: no answer from the gripper
-        host, slave, func = p[0], p[1], p[2]
-        addr, count = struct.unpack(">HH", p[3:7])
-        grip = self.gripper
-        if func == 0x10:
-            values = p[8:8 + 2 * count]
-            if addr == 0x0100:
-                grip["enabled"] = struct.unpack(">H", values[:2])[0]
-            elif addr == 0x0101:
-                grip["mode"] = struct.unpack(">H", values[:2])[0]
-            elif addr == 0x0303:
-                grip["speed"] = struct.unpack(">H", values[:2])[0]
-            elif addr == 0x0700 and grip["enabled"]:
-                grip["target"] = float(min(max(struct.unpack(">i", values[:4])[0], -10), 850))
-            elif addr == 0x0109:
-                grip["error"] = 0
-            return bytes([host, slave, func]) + p[3:7], False
-        if func == 0x03:
-            if addr == 0x0702:
-                data = struct.pack(">i", int(round(grip["pos"])))
-            elif addr == 0x000F:
-                data = struct.pack(">H", grip["error"])
-            else:
-                data = bytes(2 * count)
-            return bytes([host, slave, func, len(data)]) + data, False
-        return b"", True
 
     # ---- the report port -------------------------------------------------------------------------------
     def report(self) -> bytes:
         """One rich report packet (587 bytes) of the arm now."""
         with self._lock:
             self._advance()
-            b = bytearray(REPORT_SIZE)
-            struct.pack_into(">I", b, 0, REPORT_SIZE)
-            b[4] = (self.state & 0x0F) | (self.mode << 4)
-            struct.pack_into(">H", b, 5, self.cmdnum)
-            b[7:35] = _f32(self._q)
-            b[35:59] = _f32(self._pose())
-            motors = 0xFF if self.enabled else 0x00
-            b[87], b[88], b[89], b[90] = motors, motors, self.error_code, self.warn_code
-            b[91:115] = _f32(self.tcp_offset)
-            b[115:131] = _f32(self.tcp_load)
-            b[131], b[132] = self.collision_sensitivity, self.teach_sensitivity
-            b[133:145] = _f32([0.0, 0.0, -1.0])
-            b[145:151] = bytes([7, 7, 1, 7, 0, 0])
-            b[181:201] = _f32([1000.0, 1.0, 50000.0, 0.1, 1000.0])  # tcp jerk, min / max acc, min / max speed
-            b[201:221] = _f32([20.0, 0.01, 20.0, 0.0001, 4.0])  # joint jerk, min / max acc, min / max speed
-            b[221:229] = _f32([2.3, 2.7])
-            b[245:252] = bytes([30] * 7)
-            b[252:284] = _f32([0.0, *self._velocity])
-            b[341:355] = struct.pack(">7H", *([4800] * 7))
-            b[494] = self.reduced_mode | (self.fence_mode << 1)
-            b[495] = self.reduced_mode
-            b[496:508] = struct.pack(">6h", *self.boundary)
-            b[508:516] = _f32([self.reduced_tcp_speed, self.reduced_joint_speed])
-            b[516:572] = _f32(self.reduced_joint_range)
-            b[572], b[573] = self.fence_mode, self.collision_rebound
-            return bytes(b)
+            return rich_report(self, pose=self._pose(), q=self._q, velocity=self._velocity)
 
     def _serve_report(self, conn: socket.socket) -> None:
         try:

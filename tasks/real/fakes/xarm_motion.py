@@ -10,7 +10,19 @@ import math
 
 import numpy as np
 
-__all__ = ["servo_j", "online_plan"]
+__all__ = ["servo_j", "online_plan", "table_name"]
+
+
+def table_name(serial) -> str:
+    """The joint table a fake arm of this serial moves within: the SDK's choice (:func:`tasks.real.xarm_safety.
+    table_for_serial`), and the standard ``"X4"`` for a serial that is not an xArm7's (a fake of another arm still
+    runs, for the env to refuse)."""
+    from tasks.real.xarm_safety import table_for_serial
+
+    try:
+        return table_for_serial(serial)
+    except ValueError:
+        return "X4"
 
 
 def servo_j(q, v, target, vmax, dt: float, substep: float = 0.001):

@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from tasks.real.fakes.xarm_motion import online_plan
+from tasks.real.fakes.xarm_motion import online_plan, table_name
 from tasks.robots import HOME
 from tasks.safety import joint_table
 
@@ -173,8 +173,7 @@ class FakeXArmAPI:
         self._grip += (self.gripper_target - self._grip) * (1.0 - math.exp(-dt / 0.05))
 
     def _table(self) -> np.ndarray:
-        sn = self.serial or ""
-        return joint_table("X4_1305" if sn[2:6].isdigit() and 1305 <= int(sn[2:6]) < 8500 else "X4")
+        return joint_table(table_name(self.serial))
 
     def _kin(self):
         if self.kinematics is None:
