@@ -67,6 +67,7 @@ class DeployedPolicy:
     weights_id: str
     end_to_end: bool
     feature: str | None = None  # the encoder's feature mode at training (cls, mean, grid ...); None: the entry's default
+    feature_dim: int | None = None  # the feature size its controller reads
     info: dict = field(default_factory=dict)
     run: dict = field(default_factory=dict)
     actor: torch.nn.Module | None = None
@@ -98,7 +99,7 @@ def _read_spec(path: Path, alias: str, info: Mapping, run: Mapping) -> DeployedP
                           image_size=None if size is None else int(size), state_dim=int(ctrl["state_dim"]),
                           action_dim=int(ctrl["action_dim"]), encoder=str(meta["encoder"]),
                           weights_id=str(meta["weights_id"]), end_to_end=bool(ck.get("end_to_end")),
-                          feature=meta.get("feature"), info=dict(info),
+                          feature=meta.get("feature"), feature_dim=ctrl.get("feature_dim"), info=dict(info),
                           run={k: v for k, v in run.items() if k != "encoders"})
 
 
@@ -277,7 +278,7 @@ def load_actor(p: DeployedPolicy, *, device="cpu") -> torch.nn.Module:
     """
     from encoders import create_encoder, get_cfg
 
-    from mvp_tr.bc import load_policy, read_policy_config
+    from mvp_tr.bc import load_policy
 
     try:
         cfg = get_cfg(p.encoder)
@@ -291,10 +292,9 @@ def load_actor(p: DeployedPolicy, *, device="cpu") -> torch.nn.Module:
                                  feature=p.feature, device=device)
     else:
         encoder = create_encoder(p.encoder, weights=_weights_file(p, cfg), feature=p.feature, device=device)
-    want = read_policy_config(p.path)["controller"]["feature_dim"]
-    if not p.end_to_end and encoder.embed_dim != want:  # a feature mode the policy did not record (an older policy)
-        raise UserError(f"{p.describe()}: its controller reads {want} feature values, {p.encoder}'s {encoder.feature!r} "
-                        f"feature has {encoder.embed_dim}; it was trained on another feature mode")
+    if not p.end_to_end and p.feature_dim is not None and encoder.embed_dim != p.feature_dim:  # an unrecorded mode
+        raise UserError(f"{p.describe()}: its controller reads {p.feature_dim} feature values, {p.encoder}'s "
+                        f"{encoder.feature!r} feature has {encoder.embed_dim}; it was trained on another feature mode")
     policy = load_policy(p.path, encoder=encoder).to(device)
     if not p.end_to_end:  # frozen: the encoder writes the feature the controller reads
         enc = TensorDictModule(encoder, in_keys=[keys.image_key(p.camera)], out_keys=[keys.feature_key(p.camera)])

@@ -64,7 +64,7 @@ def violations(files: dict[str, str]) -> list[str]:
 @pytest.fixture(scope="module")
 def files() -> dict[str, str]:
     if not (ROOT / ".git").exists():
-        pytest.skip("not a git checkout")
+        pytest.skip("not a git checkout (the check reads the tracked files): run it in a clone of the repository to un-skip")
     return tracked_text_files()
 
 
