@@ -2,7 +2,7 @@
 
     python -m benchmarks.bc_cache [--demos 10] [--encoder mae_vit_small] [--repeats 3]
 
-Both sides train the same controller with the same trainer (``mvp_tr.bc.train_bc``) on the same
+Both sides train the same controller with the same trainer (``mvp_tr.bc.train.train_bc``) on the same
 frames of real ReachBlock demos; the only difference is where the feature comes from. Target:
 cached >= 100x faster. The one-off cost of building the cache is printed too.
 """
@@ -40,7 +40,7 @@ def main(argv=None) -> float:
 
     from encoders import create_encoder
     from mvp_tr.core import keys
-    from mvp_tr.bc import BCConfig, train_bc
+    from mvp_tr.bc.train import BCConfig, train_bc
     from mvp_tr.data import cached_features, collect_task_demos
     from mvp_tr.policy import ControllerConfig, make_policy
 

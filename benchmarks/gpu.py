@@ -48,22 +48,22 @@ def mae_row(arch: str, img: int, batch: int, steps: int, device: torch.device, d
     """img/s, GFLOP per image and peak memory of MAE training steps with the engine's GPU settings."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from benchmarks.encoders import _sync
-    from benchmarks.mae import _model, _step
+    from benchmarks.encoders import sync_device
+    from benchmarks.mae import build_model, train_step
 
-    model, opt = _model(arch, img, decoder, way="ours", attention="sdpa", device=str(device))
+    model, opt = build_model(arch, img, decoder, way="ours", attention="sdpa", device=str(device))
     x = torch.randn(batch, 3, img, img, device=device)
     with FlopCounterMode(display=False) as fc:
-        _step(model, opt, x, True)  # also the first warm-up
+        train_step(model, opt, x, True)  # also the first warm-up
     for _ in range(2):
-        _step(model, opt, x, True)
-    _sync(str(device))
+        train_step(model, opt, x, True)
+    sync_device(str(device))
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     t = time.perf_counter()
     for _ in range(steps):
-        _step(model, opt, x, True)
-    _sync(str(device))
+        train_step(model, opt, x, True)
+    sync_device(str(device))
     dt = (time.perf_counter() - t) / steps
     mem = torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else float("nan")
     return {"arch": arch, "img": img, "batch": batch, "ips": batch / dt,
@@ -74,24 +74,24 @@ def encoder_row(name: str, timm_name: str, img: int, batch: int, repeats: int, d
     """Frozen encoder (bf16 through ``EncoderTransform``, uint8 in) vs bare timm under bf16 autocast."""
     import timm
 
-    from benchmarks.encoders import _paired, _td, _through, autocast_call, flops_per_image
+    from benchmarks.encoders import paired_timing, frames_td, transform_call, autocast_call, flops_per_image
     from encoders import EncoderTransform, create_encoder
 
     enc = create_encoder(name, precision="bf16").to(device)
     transform = EncoderTransform(enc)
     bare = timm.create_model(timm_name, pretrained=False, num_classes=0, img_size=img).eval().to(device)
     frames = torch.randint(0, 256, (batch, 3, img, img), dtype=torch.uint8, device=device)
-    r_ours, r_timm = _paired(_through(transform, _td(frames), device.type),
+    r_ours, r_timm = paired_timing(transform_call(transform, frames_td(frames), device.type),
                              autocast_call(bare, enc.preprocess(frames), device.type), batch, repeats)
     gflop = flops_per_image(bare, img, device.type) / 1e9
     return {"name": name, "img": img, "batch": batch, "ours": r_ours, "timm": r_timm, "gflop_per_img": gflop}
 
 
 def compare_row(device: torch.device, smoke: bool) -> dict:
-    """``mvp_tr.pipeline.run_compare`` end to end on ``device`` at a reduced size; its timings."""
+    """``mvp_tr.study.compare.run_compare`` end to end on ``device`` at a reduced size; its timings."""
     import tempfile
 
-    from mvp_tr.pipeline import run_compare
+    from mvp_tr.study.compare import run_compare
 
     size = dict(demos=1, variations=1, image_size=64, encoders=["mae_vit_tiny:random", "scratch_convnet"],
                 bc={"epochs": 2, "warmup_epochs": 0}, bc_end_to_end={"epochs": 1, "warmup_epochs": 0}) if smoke else \

@@ -39,7 +39,7 @@ REF_FP32 = {"vit_small": 4.8, "vit_tiny": 5.4}
 WAYS = ("mae_repo", "ours")
 
 
-def _model(arch: str, img: int, decoder=(512, 8, 16), way: str = "ours", attention: str = "math",
+def build_model(arch: str, img: int, decoder=(512, 8, 16), way: str = "ours", attention: str = "math",
            device: str = "cpu"):
     """A seeded MAE on ``device`` and its AdamW, set up the way ``way`` runs it (see the module
     docstring); ``attention="sdpa"`` is the engine's choice off CPU."""
@@ -60,7 +60,7 @@ def _model(arch: str, img: int, decoder=(512, 8, 16), way: str = "ours", attenti
     return m, opt
 
 
-def _step(net, opt, x, bf16: bool) -> None:
+def train_step(net, opt, x, bf16: bool) -> None:
     """One forward + backward + AdamW step on ``x``'s device (no host sync: callers time whole loops)."""
     with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=bf16):
         loss, _, _ = net(x)
@@ -72,14 +72,14 @@ def _step(net, opt, x, bf16: bool) -> None:
 def _rate_worker(way: str, arch: str, bf16: bool, batch: int, steps: int, out) -> None:
     from torch.utils.flop_counter import FlopCounterMode
 
-    m, opt = _model(arch, 224, way=way)
+    m, opt = build_model(arch, 224, way=way)
     x = torch.randn(batch, 3, 224, 224)
     with FlopCounterMode(display=False) as fc:
-        _step(m, opt, x, bf16)  # also the warm-up
-    _step(m, opt, x, bf16)
+        train_step(m, opt, x, bf16)  # also the warm-up
+    train_step(m, opt, x, bf16)
     t = time.perf_counter()
     for _ in range(steps):
-        _step(m, opt, x, bf16)
+        train_step(m, opt, x, bf16)
     dt = (time.perf_counter() - t) / steps
     out.put((batch / dt, fc.get_total_flops() / 1e9))
 
@@ -100,16 +100,16 @@ def _ddp_worker(rank: int, world: int, port: int, steps: int, batch: int, bf16: 
     from mvp_tr.mae.engine import embedded_model_config
 
     c = embedded_model_config()
-    m, opt = _model(c.arch, c.img_size, (c.decoder_embed_dim, c.decoder_depth, c.decoder_num_heads))
+    m, opt = build_model(c.arch, c.img_size, (c.decoder_embed_dim, c.decoder_depth, c.decoder_num_heads))
     net = DDP(m) if world > 1 else m
     x = torch.randn(batch, 3, c.img_size, c.img_size)
     for _ in range(2):
-        _step(net, opt, x, bf16)
+        train_step(net, opt, x, bf16)
     if world > 1:
         dist.barrier()
     t = time.perf_counter()
     for _ in range(steps):
-        _step(net, opt, x, bf16)
+        train_step(net, opt, x, bf16)
     dt = time.perf_counter() - t
     if rank == 0:
         out.put(world * batch * steps / dt)

@@ -69,7 +69,7 @@ def main(argv=None) -> float:
 
     from benchmarks.encoders import cpu_model
     from mvp_tr.mae import embedded_encoder_path
-    from mvp_tr.pipeline import prepare_demos
+    from mvp_tr.study.compare import prepare_demos
 
     embedded_encoder_path()  # built once beforehand (minutes the first time), outside both clocks
     tmp = Path(tempfile.mkdtemp(prefix="studies_bench_"))

@@ -27,7 +27,7 @@ import torch.nn as nn
 
 from mvp_tr.core.checkpoint import strict_load
 
-from ._timm import hf_url
+from encoders.timm_support import hf_url
 from .registry import CLIP_MEAN, CLIP_STD, EncoderCfg, register_encoder
 from .weights import take_prefix
 

@@ -19,7 +19,7 @@ import torch.nn as nn
 
 from mvp_tr.core.checkpoint import strict_load
 
-from ._timm import hf_url, strip_module_prefix, timm_preprocessing
+from encoders.timm_support import hf_url, strip_module_prefix, timm_preprocessing
 from .mae import FEATURES, MAE_DROP, ViTFeatures, arch_params, build_mae, load_vit, vit_feature_dims
 from .registry import EncoderCfg, register_encoder
 

@@ -33,7 +33,7 @@ import torch.nn as nn
 
 from mvp_tr.core.checkpoint import strict_load
 
-from ._timm import strip_module_prefix, timm_preprocessing
+from encoders.timm_support import strip_module_prefix, timm_preprocessing
 from .registry import EncoderCfg, register_encoder
 
 # arch -> (embed_dim, depth, num_heads, img_size); patch 16, mlp 4, qkv_bias, LN eps 1e-6
@@ -177,7 +177,7 @@ register_encoder("mae_vit_small.mvp_hoi", aliases=("mvp_vits",), build=build_mae
 register_encoder("mae_vit_small.mvp_in", build=build_mae, load=load_vit,
                  file="mae_pretrain_imagenet_vit_small.pth", url=_BOX + "qlsjkv03nngu37eyvtjikfe7rz14k66d.pth",
                  md5_prefix="29a004", source="MVP, MAE on ImageNet", **_vit_fields("vit_small", **_MVP))
-register_encoder("mae_vit_base.mvp_ego", aliases=("mae", "mvp", "mvp_vitb"), build=build_mae, load=load_vit,
+register_encoder("mae_vit_base.mvp_ego", aliases=("mae",), build=build_mae, load=load_vit,
                  file="mae_pretrain_egosoup_vit_base.pth", url=_BOX + "0ckepd2ja3pi570z89ogd899cn387yut.pth",
                  md5_prefix="526093", source="MVP real-robot (Radosavovic et al. 2022), MAE on Ego soup",
                  **_vit_fields("vit_base", **_MVP))

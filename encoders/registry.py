@@ -143,7 +143,7 @@ class EncoderEntry:
     load: LoadFn | None
 
 
-_ENTRIES: dict[str, EncoderEntry] = {}
+ENTRIES: dict[str, EncoderEntry] = {}
 _ALIASES: dict[str, str] = {}
 _ARCH_DEFAULT: dict[str, str] = {}
 
@@ -171,15 +171,15 @@ def register_encoder(name: str, *, aliases: tuple[str, ...] | list[str] = (), bu
         >>> "mae_vit_small.mvp_hoi" in list_encoders("mae")
         True
     """
-    if name in _ENTRIES or name in _ALIASES:
+    if name in ENTRIES or name in _ALIASES:
         raise ValueError(f"encoder {name!r} is registered twice")
     cfg = EncoderCfg(name=name, **cfg_fields)
-    _ENTRIES[name] = EncoderEntry(cfg, build, load)
+    ENTRIES[name] = EncoderEntry(cfg, build, load)
     base = name.split(".", 1)[0]
     if "." in name and (arch_default or base not in _ARCH_DEFAULT):
         _ARCH_DEFAULT[base] = name
     for a in aliases:
-        if a in _ALIASES or a in _ENTRIES:
+        if a in _ALIASES or a in ENTRIES:
             raise ValueError(f"alias {a!r} of {name!r} is already taken")
         _ALIASES[a] = name
     return cfg
@@ -197,10 +197,10 @@ def list_encoders(family: str | None = None) -> list[str]:
         >>> list_encoders("scratch")[:2]
         ['scratch_convnet', 'scratch_resnet18']
     """
-    families = sorted({e.cfg.family for e in _ENTRIES.values()})
+    families = sorted({e.cfg.family for e in ENTRIES.values()})
     if family is not None and family not in families:
         raise ValueError(f"unknown encoder family {family!r}; known families: {', '.join(families)}")
-    return sorted(n for n, e in _ENTRIES.items() if family is None or e.cfg.family == family)
+    return sorted(n for n, e in ENTRIES.items() if family is None or e.cfg.family == family)
 
 
 def list_aliases() -> dict[str, str]:
@@ -217,22 +217,22 @@ def resolve_name(name_or_alias: str) -> str:
     if not isinstance(name_or_alias, str):
         raise ValueError(f"encoder name must be a string, got {type(name_or_alias).__name__}")
     n = name_or_alias.strip()
-    if n in _ENTRIES:
+    if n in ENTRIES:
         return n
     if n in _ALIASES:
         return _ALIASES[n]
     if n in _ARCH_DEFAULT:
         return _ARCH_DEFAULT[n]
-    known = sorted([*_ENTRIES, *_ALIASES, *_ARCH_DEFAULT])
+    known = sorted([*ENTRIES, *_ALIASES, *_ARCH_DEFAULT])
     close = difflib.get_close_matches(n, known, n=4, cutoff=0.5)
     hint = f"did you mean {', '.join(close)}? " if close else ""
-    raise ValueError(f"unknown encoder {name_or_alias!r}: {hint}known encoders: {', '.join(sorted(_ENTRIES))}; "
+    raise ValueError(f"unknown encoder {name_or_alias!r}: {hint}known encoders: {', '.join(sorted(ENTRIES))}; "
                      f"aliases: {', '.join(sorted(_ALIASES))} (python -m encoders list)")
 
 
 def get_entry(name_or_alias: str) -> EncoderEntry:
     """The registered :class:`EncoderEntry` of a name or alias (see :func:`resolve_name`)."""
-    return _ENTRIES[resolve_name(name_or_alias)]
+    return ENTRIES[resolve_name(name_or_alias)]
 
 
 def get_cfg(name_or_alias: str) -> EncoderCfg:

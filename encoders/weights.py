@@ -75,7 +75,7 @@ def read_checkpoint(path: Path, key: str | None) -> tuple[dict[str, torch.Tensor
                 meta = json.loads(raw["meta"])
             except json.JSONDecodeError:
                 meta = {"description": raw["meta"]}
-        return sd, _clean_meta(meta), path
+        return sd, clean_meta(meta), path
     obj = safe_load(path)
     meta = {}
     if isinstance(obj, Mapping) and key is not None and key in obj:
@@ -87,10 +87,10 @@ def read_checkpoint(path: Path, key: str | None) -> tuple[dict[str, torch.Tensor
     if not isinstance(obj, Mapping) or not obj or not all(isinstance(v, torch.Tensor) for v in obj.values()):
         raise CheckpointError(f"checkpoint {path} does not hold a state dict of tensors"
                               + (f" under {key!r}" if key else ""))
-    return dict(obj), _clean_meta(meta), path
+    return dict(obj), clean_meta(meta), path
 
 
-def _clean_meta(meta: Mapping) -> dict[str, Any]:
+def clean_meta(meta: Mapping) -> dict[str, Any]:
     out = {}
     for k, v in meta.items():
         if k in ARCH_KEYS:
@@ -130,10 +130,10 @@ def check_declared_arch(meta: Mapping[str, Any], cfg: EncoderCfg, source: str) -
 
 def _known_published(path: Path, sha256: str) -> EncoderCfg | None:
     """The registered entry whose published file this is (by pinned/recorded sha256 or md5 prefix)."""
-    from .registry import _ENTRIES
+    from .registry import ENTRIES
 
     md5 = None
-    for e in _ENTRIES.values():
+    for e in ENTRIES.values():
         c = e.cfg
         if c.file is None:
             continue
@@ -247,7 +247,7 @@ def hub_file(cfg: EncoderCfg) -> tuple[str, str] | None:
     file on the Hub; an entry whose ``url`` was pointed elsewhere (a mirror, a local server) keeps the
     plain verified downloader, like the non-Hub entries (MVP's Box files, R3M's Google Drive...).
     """
-    from ._timm import hf_url
+    from encoders.timm_support import hf_url
 
     hub, fname = cfg.params.get("hf_hub"), cfg.params.get("hf_file")
     return (hub, fname) if hub and fname and cfg.url == hf_url(hub, fname) else None

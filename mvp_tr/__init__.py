@@ -6,13 +6,13 @@ The Python API (docs/api.md), each name imported on first use (PEP 562)::
 
 * ``create_encoder``, ``EncoderTransform`` — :mod:`encoders` (a visual encoder; it as a torchrl transform);
 * ``make_env`` — :func:`tasks.make_env` (a task as a torchrl env);
-* ``compare`` — :func:`mvp_tr.pipeline.compare` (what ``recipes.compare`` / ``mvp-compare`` runs);
-* ``train_bc`` — :func:`mvp_tr.bc.train_bc` (BC on demos, as compare trains every policy);
+* ``compare`` — :func:`mvp_tr.study.compare.compare` (what ``recipes.compare`` / ``mvp-compare`` runs);
+* ``train_bc`` — :func:`mvp_tr.bc.train.train_bc` (BC on demos, as compare trains every policy);
 * ``evaluate`` — :func:`mvp_tr.evaluate.evaluate` (the fixed-variation protocol);
-* ``report`` — :func:`mvp_tr.study_report.report` (what ``recipes.report`` / ``mvp-report`` runs).
+* ``report`` — :func:`mvp_tr.reports.study.report` (what ``recipes.report`` / ``mvp-report`` runs).
 
-``mvp_tr.evaluate`` and ``mvp_tr.report`` are these functions even though modules of those names
-exist: import from the modules by their dotted names (``from mvp_tr.report import read_results``).
+``mvp_tr.evaluate`` is this function even though a module of that name exists: import from the module by
+its dotted name (``from mvp_tr.evaluate import Trial``).
 
 Kept deliberately light: importing ``mvp_tr`` (or a base module such as ``mvp_tr.core.keys``) pulls in
 nothing of ours but :mod:`mvp_tr.core`, so every layer may use the base, and none of torch, torchrl,
@@ -38,8 +38,8 @@ register_builtin_ids()
 __all__, __getattr__, __dir__ = lazy_exports(__name__, {
     "encoders": ("create_encoder", "EncoderTransform"),
     "tasks": ("make_env",),
-    "mvp_tr.pipeline": ("compare",),
-    "mvp_tr.bc": ("train_bc",),
+    "mvp_tr.study.compare": ("compare",),
+    "mvp_tr.bc.train": ("train_bc",),
     "mvp_tr.evaluate": ("evaluate",),
-    "mvp_tr.study_report": ("report",),
-}, over_submodules=("evaluate", "report"))
+    "mvp_tr.reports.study": ("report",),
+}, over_submodules=("evaluate",))

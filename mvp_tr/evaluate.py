@@ -25,7 +25,7 @@ from torchrl.envs import EnvBase, Transform, TransformedEnv
 from tqdm.auto import tqdm
 
 from mvp_tr.core import keys
-from mvp_tr.bc import flush_denormal
+from mvp_tr.core.runtime import flush_denormal
 from mvp_tr.core.runtime import FairShare
 
 __all__ = ["Contender", "Trial", "evaluate_protocol", "evaluate"]
@@ -113,7 +113,7 @@ def evaluate_protocol(env: EnvBase, contenders: Mapping[str, Contender], *, vari
         max_steps: step limit per trial (default: the env's own ``max_steps``).
         split: ``"test"`` (the reported variations) or ``"val"`` (where defaults are chosen).
         after_trial: ``after_trial(alias, variation, rollout)`` after each trial, with its rollout TensorDict
-            ``[T]`` up to its last step (videos: :func:`mvp_tr.run_log.trial_videos`), or None.
+            ``[T]`` up to its last step (videos: :func:`mvp_tr.results.log.trial_videos`), or None.
 
     Returns:
         alias -> list of :class:`Trial`, one per variation, in variation order.
@@ -192,7 +192,7 @@ def evaluate(env: EnvBase, policies, *, variations: int | None = None, seed: int
 
     Args:
         env: a task env (``tasks.make_env(name)``, or ``num_envs=N`` of them).
-        policies: alias -> policy (a trained one from :func:`mvp_tr.bc.load_policy`, an expert, any
+        policies: alias -> policy (a trained one from :func:`mvp_tr.bc.saved.load_policy`, an expert, any
             ``TensorDict -> TensorDict`` callable) or :class:`Contender` (a policy on features with
             its encoder's env transform); or one policy, evaluated as ``"policy"``.
         variations, seed, split, max_steps, progress, after_trial: as for :func:`evaluate_protocol`.

@@ -1,4 +1,4 @@
-"""Optimiser pieces shared by BC (:mod:`mvp_tr.bc`) and MAE pre-training (:mod:`mvp_tr.mae.engine`).
+"""Optimiser pieces shared by BC (:mod:`mvp_tr.bc.train`) and MAE pre-training (:mod:`mvp_tr.mae.engine`).
 
 * One weight-decay rule (:func:`param_groups`): AdamW decays weight matrices and kernels only —
   never norms, biases or other 1-d parameters, tokens (``cls_token``, ``mask_token``, ``reg_token``…)

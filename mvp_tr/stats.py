@@ -264,7 +264,7 @@ def _grid(outcomes) -> np.ndarray:
 def resampled_means(grids: Sequence[np.ndarray], draws: int, seed: int) -> np.ndarray:
     """Means of each grid over ``draws`` two-way resamples (rows and columns with replacement),
     the same resampled cells for every grid (paired). Returns ``[len(grids), draws]``. A grid of one
-    row is a plain bootstrap over its columns (``mvp_tr.offline``'s episodes). Over seeds x variations
+    row is a plain bootstrap over its columns (``mvp_tr.study.offline``'s episodes). Over seeds x variations
     this was the two-way cluster bootstrap of the success rate until 2026-12-23 (no longer the rule:
     ``tests/mvp_tr/test_stats_null.py``).
 

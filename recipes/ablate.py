@@ -27,12 +27,12 @@ from omegaconf import DictConfig, OmegaConf
 
 @hydra.main(version_base=None, config_path="conf", config_name="ablate")
 def main(cfg: DictConfig) -> None:
-    from recipes._cli import setup_process
+    from recipes.cli import setup_process
 
     setup_process("ablate")
     from mvp_tr.core.errors import UserError
-    from recipes._cli import user_errors
-    from recipes._study import run_study
+    from recipes.cli import user_errors
+    from recipes.studies import run_study
 
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     with user_errors():
@@ -48,6 +48,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    from recipes._cli import entry
+    from recipes.cli import entry
 
     entry(main, "ablate")

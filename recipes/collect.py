@@ -15,7 +15,7 @@ def run(cfg: DictConfig):
     """Check ``cfg`` (a mistake is a :class:`~mvp_tr.core.errors.UserError` before the simulator is
     built), then collect (or reuse) the demos it describes; returns the EpisodeDataset."""
     from mvp_tr.data import collect_task_demos
-    from mvp_tr.pipeline import check_count, check_env_inputs
+    from mvp_tr.study.inputs import check_count, check_env_inputs
 
     cameras = OmegaConf.to_container(cfg.cameras) if OmegaConf.is_config(cfg.cameras) else cfg.cameras
     env_cfg = check_env_inputs(cfg.task, cameras=cameras, image_size=cfg.image_size, seed=cfg.seed,
@@ -34,7 +34,7 @@ def run(cfg: DictConfig):
 
 @hydra.main(version_base=None, config_path="conf", config_name="collect")
 def main(cfg: DictConfig) -> None:
-    from recipes._cli import setup_process, user_errors
+    from recipes.cli import setup_process, user_errors
 
     setup_process("collect")
     with user_errors():
@@ -44,6 +44,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    from recipes._cli import entry
+    from recipes.cli import entry
 
     entry(main, "collect")

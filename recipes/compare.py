@@ -11,7 +11,7 @@ chosen; ``split=test`` (default) on the 16 reported variations.
     python -m recipes.compare dataset=/path/to/episodes 'encoders=[mae_sim,scratch_convnet]' seed=0
 
 ``dataset=`` trains on a recorded episode dataset (``recipes.convert``, ``recipes.record``) and
-evaluates offline: action error on held-out episodes (``offline.*``; ``mvp_tr.offline``), no
+evaluates offline: action error on held-out episodes (``offline.*``; ``mvp_tr.study.offline``), no
 success rate. ``task``, ``demos``, ``camera`` and ``image_size`` default to the dataset's there; the
 simulator's options (split, variations, eval_sets, env, ...) are refused.
 
@@ -42,7 +42,7 @@ SIMULATION_ONLY = ("split", "variations", "eval_sets", "collect_envs", "eval_env
 
 
 def compare_kwargs(c: dict) -> dict:
-    """:func:`mvp_tr.pipeline.compare` (``mvp_tr.compare``) keyword arguments from a resolved compare config
+    """:func:`mvp_tr.study.compare.compare` (``mvp_tr.compare``) keyword arguments from a resolved compare config
     (also the base of every study recipe, which then sets ``demos`` / ``seed`` per cell)."""
     if c.get("dataset") is not None:
         raise UserError("dataset= trains and evaluates offline on recorded episodes: only recipes.compare takes it")
@@ -60,7 +60,7 @@ def given_keys(overrides) -> set[str]:
 
 
 def offline_kwargs(c: dict, given: set[str]) -> dict:
-    """``mvp_tr.offline.run_offline`` keyword arguments from a resolved compare config with ``dataset``
+    """``mvp_tr.study.offline.run_offline`` keyword arguments from a resolved compare config with ``dataset``
     set; ``given``: the top-level keys on the command line (the others of task, demos, camera and
     image_size are left to the dataset)."""
     refused = sorted(given & set(SIMULATION_ONLY))
@@ -79,18 +79,18 @@ def offline_kwargs(c: dict, given: set[str]) -> dict:
 def run(cfg: DictConfig, recipe: str = "compare") -> tuple[dict, str]:
     """Apply the process settings, run one compare from a Hydra config in the Hydra run dir (user
     mistakes as one ``error:`` line); returns ``(results, run_dir)``. ``recipes.probe`` runs through it too."""
-    from recipes._cli import setup_process
+    from recipes.cli import setup_process
 
     setup_process(recipe)
-    from mvp_tr.pipeline import compare
-    from recipes._cli import user_errors
+    from mvp_tr.study.compare import compare
+    from recipes.cli import user_errors
 
     hc = HydraConfig.get()
     run_dir = hc.runtime.output_dir
     with user_errors():
         c = OmegaConf.to_container(cfg, resolve=True)
         if c.get("dataset") is not None and recipe == "compare":  # offline: action error on held-out episodes
-            from mvp_tr.offline import run_offline
+            from mvp_tr.study.offline import run_offline
 
             kwargs = offline_kwargs(c, given_keys(hc.overrides.task))
             return run_offline(**kwargs, run_dir=run_dir, resume=c["resume"], overwrite=c["overwrite"]), run_dir
@@ -117,7 +117,7 @@ def refuse_data_key(argv) -> None:
 
 def cli() -> None:
     """The command line (``python -m recipes.compare``, ``mvp-compare``): every override checked first."""
-    from recipes._cli import entry
+    from recipes.cli import entry
 
     refuse_data_key(sys.argv[1:])
     entry(main, "compare")

@@ -81,7 +81,7 @@ def run(cfg: DictConfig):
 
 @hydra.main(version_base=None, config_path="conf", config_name="convert")
 def main(cfg: DictConfig) -> None:
-    from recipes._cli import setup_process, user_errors
+    from recipes.cli import setup_process, user_errors
 
     setup_process("convert")
     with user_errors():
@@ -92,7 +92,7 @@ def main(cfg: DictConfig) -> None:
 
 def cli() -> None:
     """The command line (``python -m recipes.convert``, ``mvp-convert``): every override checked first."""
-    from recipes._cli import entry
+    from recipes.cli import entry
 
     entry(main, "convert")
 

@@ -12,7 +12,7 @@ every guard that fired. Before anything moves, every policy is checked against t
 state / action size, camera, image size) and its encoder weights are found; a mistake is one
 ``error: ...`` line and exit code 2. During an episode ``q`` / Esc (or Ctrl-C) e-stops the robot through
 the robot's ``stop()``; space / Enter ends the episode with the robot holding its pose.
-``mode=evaluate`` walks the operator through the fixed variations (mvp_tr.deploy.operator_evaluation):
+``mode=evaluate`` walks the operator through the fixed variations (mvp_tr.deploy.operator_eval.operator_evaluation):
 results.json + report.md as a compare run's; rerun with the same ``hydra.run.dir`` to resume.
 Prints the run dir last.
 """
@@ -26,10 +26,11 @@ from omegaconf import DictConfig, OmegaConf
 
 @hydra.main(version_base=None, config_path="conf", config_name="deploy")
 def main(cfg: DictConfig) -> None:
-    from recipes._cli import setup_process, user_errors
+    from recipes.cli import setup_process, user_errors
 
     setup_process("deploy")
-    from mvp_tr.deploy import TerminalKeys, run_deploy
+    from mvp_tr.deploy.loop import TerminalKeys
+    from mvp_tr.deploy.run import run_deploy
 
     run_dir = HydraConfig.get().runtime.output_dir
     with user_errors():
@@ -44,7 +45,7 @@ def main(cfg: DictConfig) -> None:
 
 def cli() -> None:
     """The command line (``python -m recipes.deploy``, ``mvp-deploy``): every override checked first."""
-    from recipes._cli import entry
+    from recipes.cli import entry
 
     entry(main, "deploy", interrupt=False)  # Ctrl-C is the operator's stop here
 

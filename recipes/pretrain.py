@@ -31,7 +31,7 @@ def to_config(cfg: DictConfig) -> PretrainConfig:
 
 @hydra.main(version_base=None, config_path="conf", config_name="pretrain")
 def main(cfg: DictConfig) -> None:
-    from recipes._cli import setup_process, user_errors
+    from recipes.cli import setup_process, user_errors
 
     setup_process("pretrain")
     run_dir = HydraConfig.get().runtime.output_dir
@@ -42,7 +42,7 @@ def main(cfg: DictConfig) -> None:
 
 def cli() -> None:
     """The command line (``python -m recipes.pretrain``, ``mvp-pretrain``): every override checked first."""
-    from recipes._cli import entry
+    from recipes.cli import entry
 
     entry(main, "pretrain")
 

@@ -41,6 +41,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    from recipes._cli import entry
+    from recipes.cli import entry
 
     entry(main, "probe")

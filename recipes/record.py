@@ -28,7 +28,7 @@ def run(cfg: DictConfig) -> Path:
     from mvp_tr.core.errors import UserError
     from mvp_tr.data import EpisodeDataset
     from tasks.real.base import make_robot_env
-    from mvp_tr.record import delete_episode, record_demos, replay, teleop_dir
+    from mvp_tr.deploy.record import delete_episode, record_demos, replay, teleop_dir
     from tasks.real.teleop import check_device, make_device, make_teleop
 
     c = OmegaConf.to_container(cfg, resolve=True)
@@ -60,7 +60,7 @@ def run(cfg: DictConfig) -> Path:
         teleop = make_teleop(env.core, device, **c["teleop"])
         # q / Esc in this terminal e-stops the robot the moment it is typed (a KeyListener thread), unless the
         # keyboard is the teleop device, which reads the same keys; without a terminal it reads nothing
-        from mvp_tr.deploy_loop import TerminalKeys
+        from mvp_tr.deploy.loop import TerminalKeys
 
         keys = None if c["device"] == "keyboard" else TerminalKeys()
         ds = record_demos(env, teleop, root, c["episodes"], max_steps=c["max_steps"], force_fps=c["force_fps"],
@@ -75,7 +75,7 @@ def run(cfg: DictConfig) -> Path:
 
 @hydra.main(version_base=None, config_path="conf", config_name="record")
 def main(cfg: DictConfig) -> None:
-    from recipes._cli import setup_process, user_errors
+    from recipes.cli import setup_process, user_errors
 
     setup_process("record")
     with user_errors():
@@ -85,7 +85,7 @@ def main(cfg: DictConfig) -> None:
 
 def cli() -> None:
     """The command line (``python -m recipes.record``, ``mvp-record``): every override checked first."""
-    from recipes._cli import entry
+    from recipes.cli import entry
 
     entry(main, "record", interrupt=False)  # Ctrl-C is the operator's stop here
 

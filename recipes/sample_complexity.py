@@ -22,11 +22,11 @@ from omegaconf import DictConfig, OmegaConf
 
 @hydra.main(version_base=None, config_path="conf", config_name="sample_complexity")
 def main(cfg: DictConfig) -> None:
-    from recipes._cli import setup_process
+    from recipes.cli import setup_process
 
     setup_process("sample_complexity")
-    from recipes._cli import user_errors
-    from recipes._study import run_study
+    from recipes.cli import user_errors
+    from recipes.studies import run_study
 
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     c = OmegaConf.to_container(cfg, resolve=True)
@@ -38,6 +38,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    from recipes._cli import entry
+    from recipes.cli import entry
 
     entry(main, "sample_complexity")

@@ -23,7 +23,7 @@ import numpy as np
 from tasks import register_task
 from tasks.experts import FingerIKExpert
 from tasks.sim import grid_point, val_point
-from tasks.sim.hand import FINGERS, PALM_TOP, HandSim
+from tasks.sim.hand import FINGERS, PALM_TOP, HandTask
 
 __all__ = ["AllegroFlip"]
 
@@ -79,7 +79,7 @@ class AllegroFlipExpert(FingerIKExpert):
 
 
 @register_task("allegro_flip")
-class AllegroFlip(HandSim):
+class AllegroFlip(HandTask):
     """Flip a cube resting on the palm: success when another face is up."""
 
     default_max_steps = 50

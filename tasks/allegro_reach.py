@@ -33,7 +33,7 @@ import numpy as np
 
 from tasks import register_task
 from tasks.sim import grid_point, val_point
-from tasks.sim.hand import PALM_TOP, HandConfig, HandSim
+from tasks.sim.hand import PALM_TOP, HandConfig, HandTask
 from tasks.experts import FingerIKExpert
 
 __all__ = ["AllegroReach", "AllegroReachConfig", "CATALOGUE", "SEEN", "UNSEEN", "object_info"]
@@ -137,7 +137,7 @@ class AllegroReachExpert(FingerIKExpert):
 
 
 @register_task("allegro_reach")
-class AllegroReach(HandSim):
+class AllegroReach(HandTask):
     """Reach the top of a seen or unseen object on the palm with the index fingertip."""
 
     config_class = AllegroReachConfig

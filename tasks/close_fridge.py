@@ -36,7 +36,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.sim import TaskSim
+from tasks.sim import ArmTask
 from tasks.experts import TCP_NAMES, IKExpert
 
 WIDTH, DEPTH, HEIGHT = 0.18, 0.16, 0.26  # carcass outer size, m
@@ -163,7 +163,7 @@ class CloseFridgeExpert(IKExpert):
 
 
 @register_task("close_fridge")
-class CloseFridge(TaskSim):
+class CloseFridge(ArmTask):
     """Close a toy fridge's door: success when the hinge angle is <= 3 deg (see the module docstring).
 
     Example:

@@ -2,7 +2,7 @@
 delta-joint interface under the per-step cap (they never touch the simulator state).
 
 An expert reads privileged state (object poses) from the env it was given, so it works on a
-single ``TaskEnv`` / gymnasium env / :class:`tasks.sim.TaskSim`, not on a batched ``ParallelEnv``.
+single ``TaskEnv`` / gymnasium env / :class:`tasks.sim.ArmTask`, not on a batched ``ParallelEnv``.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def _core_of(env):
         core = getattr(core, "unwrapped", core)  # gymnasium wrappers do not forward attributes
     core = getattr(core, "core", core)  # TaskEnv / TaskGymEnv (and torchrl TransformedEnv, which forwards)
     if not hasattr(core, "data") or not hasattr(core, "target"):
-        raise ValueError(f"an expert needs a single task env (TaskEnv, gymnasium env or TaskSim), got {type(env).__name__}")
+        raise ValueError(f"an expert needs a single task env (TaskEnv, gymnasium env or ArmTask), got {type(env).__name__}")
     return core
 
 
@@ -55,7 +55,7 @@ class IKExpert(_Policy):
     Subclasses implement ``goal(core) -> (tcp_target [3], gripper_command in [0, 1])``.
 
     Args:
-        env: the env to act on (``TaskEnv``, the gymnasium env or a ``TaskSim`` core).
+        env: the env to act on (``TaskEnv``, the gymnasium env or a ``ArmTask`` core).
         damping: DLS damping (m, rad).
         orientation_weight: weight of the tool-axis alignment rows relative to position.
         posture_gain: null-space pull toward the task's centre pose (keeps the redundant DoF tame).
@@ -127,7 +127,7 @@ class FingerIKExpert(_Policy):
     override :meth:`act` to move several fingers (:meth:`finger_step`).
 
     Args:
-        env: the env to act on (``TaskEnv``, the gymnasium env or a ``HandSim`` core).
+        env: the env to act on (``TaskEnv``, the gymnasium env or a ``HandTask`` core).
         damping: DLS damping (m).
 
     Example:
@@ -233,7 +233,7 @@ class PickExpert(_PhaseExpert):
     approach restarts (``release``).
 
     Args:
-        env: the env to act on (``TaskEnv``, the gymnasium env or a ``TaskSim`` core).
+        env: the env to act on (``TaskEnv``, the gymnasium env or a ``ArmTask`` core).
         hover: approach height above the grasp point (m).
         lift: lift height (m).
         close_steps: control steps spent closing the gripper.

@@ -26,7 +26,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.sim import TaskSim, grid_point, val_point
+from tasks.sim import ArmTask, grid_point, val_point
 from tasks.sim.grasp import GRIP_CONTACT, body_yaw, fingers_touch, grasp_height
 from tasks.experts import PICK_PRIVILEGED, PickExpert, pick_privileged
 
@@ -37,7 +37,7 @@ AREA_HIGH = np.array([0.55, 0.10])
 HALF = 0.025  # cube half size, m
 LIFT = 0.05  # success height above rest, m
 @register_task("pick_cube")
-class PickCube(TaskSim):
+class PickCube(ArmTask):
     """Pick a yellow cube: success when it is held with both fingers >= 5 cm above its rest height."""
 
     default_max_steps = 60

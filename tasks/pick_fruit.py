@@ -17,7 +17,7 @@
   ========== ================================================ ============ ========
 
   One fruit is on the table per episode; the other seven wait under the table, out of both
-  cameras' view, parked (:meth:`tasks.sim.TaskSim.park_body`: no contacts, no gravity, not drawn).
+  cameras' view, parked (:meth:`tasks.sim.ArmTask.park_body`: no contacts, no gravity, not drawn).
 * Random resets: the fruit's position uniformly in x in [0.35, 0.55] m, y in [-0.10, 0.10] m,
   its yaw uniformly in [-90, 90] deg, the robot's joints within ``robot_noise`` of home. The
   fruit is **balanced**: each reset takes the fruit with the fewest successful episodes so far
@@ -47,7 +47,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.sim import TaskSim, grid_point, val_point
+from tasks.sim import ArmTask, grid_point, val_point
 from tasks.sim.grasp import GRIP_CONTACT, body_yaw, fingers_touch, grasp_height
 from tasks.experts import PICK_PRIVILEGED, PickExpert, pick_privileged
 
@@ -110,7 +110,7 @@ def _park(i: int, rest_z: float) -> list[float]:
 
 
 @register_task("pick_fruit")
-class PickFruit(TaskSim):
+class PickFruit(ArmTask):
     """Pick one of eight fruits (balanced over random resets): success when lifted >= 5 cm and held."""
 
     default_max_steps = 60
@@ -159,7 +159,7 @@ class PickFruit(TaskSim):
         self._counted = False
 
     def step(self, action):
-        """As :meth:`tasks.sim.TaskSim.step`; also counts the fruit's success once per random episode."""
+        """As :meth:`tasks.sim.ArmTask.step`; also counts the fruit's success once per random episode."""
         obs, reward, terminated, truncated, info = super().step(action)
         if info["success"] and self.variation is None and not self._counted:
             self.fruit_successes[FRUITS.index(self.fruit)] += 1

@@ -9,7 +9,7 @@
   many of each (1-2 plates, 1-2 mugs, 2-3 pieces of silverware) and where they lie (uniform
   positions and yaws, no two overlapping, none over the bottle): the arrangement varies without
   bound. Unused pieces wait under the table, out of view, parked
-  (:meth:`tasks.sim.TaskSim.park_body`). Clutter collides through hidden boxes
+  (:meth:`tasks.sim.ArmTask.park_body`). Clutter collides through hidden boxes
   (box-box contacts rest flat), drawn as cylinders/ellipsoids.
 * Random resets: bottle uniformly in x in [0.37, 0.55] m, y in [-0.14, 0.14] m with yaw in
   [-90, 90] deg; a fresh clutter seed from the task RNG; robot joints within ``robot_noise`` of home.
@@ -36,7 +36,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.sim import TaskSim, grid_point, val_point
+from tasks.sim import ArmTask, grid_point, val_point
 from tasks.sim.grasp import GRIP_CONTACT, body_yaw, fingers_touch
 from tasks.experts import PICK_PRIVILEGED, PickExpert, pick_privileged
 
@@ -102,7 +102,7 @@ def _park(i: int) -> list[float]:
 
 
 @register_task("pick_sink")
-class PickSink(TaskSim):
+class PickSink(ArmTask):
     """Lift a detergent bottle clear of a cluttered sink: success when its bottom is above the rim."""
 
     default_max_steps = 60

@@ -33,7 +33,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.sim import TaskSim, grid_point, val_point
+from tasks.sim import ArmTask, grid_point, val_point
 from tasks.sim.grasp import body_yaw
 from tasks.experts import PUSH_PRIVILEGED, PushExpert, push_privileged
 
@@ -49,7 +49,7 @@ PUSH_Z = 0.015  # TCP height while pushing
 
 
 @register_task("push_cube")
-class PushCube(TaskSim):
+class PushCube(ArmTask):
     """Push a wooden cube into a green target patch: success when the cube centre is inside it."""
 
     default_max_steps = 60

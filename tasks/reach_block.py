@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.sim import TaskSim, grid_point, val_point
+from tasks.sim import ArmTask, grid_point, val_point
 from tasks.experts import TCP_NAMES, IKExpert
 
 AREA_LOW = np.array([0.35, -0.10])
@@ -42,7 +42,7 @@ class ReachBlockExpert(IKExpert):
 
 
 @register_task("reach_block")
-class ReachBlock(TaskSim):
+class ReachBlock(ArmTask):
     """Reach a red block: success when the TCP is within 3 cm of the block's top-face centre."""
 
     default_max_steps = 50

@@ -17,8 +17,8 @@ import pytest
 import mvp_tr
 from tests import ROOT
 
-API = {"create_encoder": "encoders", "EncoderTransform": "encoders", "make_env": "tasks", "compare": "mvp_tr.pipeline",
-       "train_bc": "mvp_tr.bc", "evaluate": "mvp_tr.evaluate", "report": "mvp_tr.study_report"}
+API = {"create_encoder": "encoders", "EncoderTransform": "encoders", "make_env": "tasks", "compare": "mvp_tr.study.compare",
+       "train_bc": "mvp_tr.bc.train", "evaluate": "mvp_tr.evaluate", "report": "mvp_tr.reports.study"}
 HEAVY = ("torch", "torchrl", "tensordict", "mujoco", "timm", "tasks", "encoders")
 SCRIPTS = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
 
@@ -45,20 +45,21 @@ def test_every_api_name_is_the_function_of_its_module():
 
 
 def test_import_mvp_tr_imports_nothing_heavy_and_each_name_on_first_use():
-    code = (f"import json, sys, mvp_tr\nbefore = [m for m in {HEAVY!r} + ('mvp_tr.pipeline',) if m in sys.modules]\n"
+    code = (f"import json, sys, mvp_tr\nbefore = [m for m in {HEAVY!r} + ('mvp_tr.study.compare',) if m in sys.modules]\n"
             "from mvp_tr import report\n"
-            "print(json.dumps({'before': before, 'report': 'mvp_tr.study_report' in sys.modules,"
-            " 'pipeline': 'mvp_tr.pipeline' in sys.modules}))")
+            "print(json.dumps({'before': before, 'report': 'mvp_tr.reports.study' in sys.modules,"
+            " 'pipeline': 'mvp_tr.study.compare' in sys.modules}))")
     assert _last_json(_python(code)) == {"before": [], "report": True, "pipeline": False}
 
 
 def test_evaluate_and_report_are_the_functions_whatever_was_imported_first():
-    """``mvp_tr/evaluate.py`` and ``mvp_tr/report.py`` are modules too: importing them must not rebind the names."""
-    code = ("import json, types\nimport mvp_tr.evaluate, mvp_tr.report\nfrom mvp_tr.report import read_results\n"
+    """``mvp_tr/evaluate.py`` is a module too: importing it must not rebind the name; the reports package is
+    ``mvp_tr.reports``, so it never meets the function ``report``."""
+    code = ("import json, types\nimport mvp_tr.evaluate, mvp_tr.reports.run\nfrom mvp_tr.evaluate import Trial\n"
             "import mvp_tr\nfrom mvp_tr import evaluate, report\nimport importlib\n"
-            "print(json.dumps([type(x).__name__ for x in (evaluate, report, mvp_tr.evaluate, mvp_tr.report,"
-            " importlib.import_module('mvp_tr.report'))] + [report.__module__]))")
-    assert _last_json(_python(code)) == ["function"] * 4 + ["module", "mvp_tr.study_report"]
+            "print(json.dumps([type(x).__name__ for x in (evaluate, report, mvp_tr.evaluate, mvp_tr.reports.run,"
+            " importlib.import_module('mvp_tr.evaluate'))] + [report.__module__]))")
+    assert _last_json(_python(code)) == ["function"] * 3 + ["module", "module", "mvp_tr.reports.study"]
 
 
 def test_compare_defaults_are_the_recipe_config():

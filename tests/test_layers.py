@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import pkgutil
 import shutil
 import subprocess
@@ -14,7 +15,7 @@ import pytest
 import mvp_tr
 from tests import ROOT
 
-PACKAGES = ("mvp_tr", "encoders", "tasks", "recipes")
+PACKAGES = ("mvp_tr", "encoders", "tasks", "recipes", "benchmarks")
 LINT = Path(sys.executable).with_name("lint-imports")
 pytestmark = pytest.mark.skipif(not LINT.exists(), reason="import-linter is not installed (pip install -e '.[dev]')")
 
@@ -38,7 +39,7 @@ def _copy_tree(tmp_path: Path) -> Path:
 def test_the_project_keeps_every_layer_contract():
     out = _lint(ROOT)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
-    assert "3 kept, 0 broken" in out.stdout
+    assert "4 kept, 0 broken" in out.stdout
 
 
 def test_the_base_contracts_name_every_module_of_mvp_tr_but_core():
@@ -50,10 +51,15 @@ def test_the_base_contracts_name_every_module_of_mvp_tr_but_core():
 
 
 @pytest.mark.parametrize("module, line, contract", [
-    ("tasks/safety.py", "import mvp_tr.pipeline", "encoders and tasks use only mvp_tr.core of mvp_tr"),
-    ("encoders/base.py", "import recipes", "recipes -> mvp_tr -> encoders | tasks"),
+    ("tasks/safety.py", "import mvp_tr.study.compare", "encoders and tasks use only mvp_tr.core of mvp_tr"),
+    ("encoders/base.py", "import recipes", "benchmarks -> recipes -> mvp_tr -> encoders | tasks"),
     ("mvp_tr/core/keys.py", "import encoders", "mvp_tr.core imports nothing else of ours"),
-    ("encoders/base.py", "import tasks", "recipes -> mvp_tr -> encoders | tasks"),
+    ("encoders/base.py", "import tasks", "benchmarks -> recipes -> mvp_tr -> encoders | tasks"),
+    ("recipes/compare.py", "import benchmarks.encoders", "benchmarks -> recipes -> mvp_tr -> encoders | tasks"),
+    # inside mvp_tr: a part reaching up to a workflow, and one stage using its sibling
+    ("mvp_tr/stats.py", "import mvp_tr.study.compare", "mvp_tr: workflows -> stages -> records and parts -> core"),
+    ("mvp_tr/evaluate.py", "import mvp_tr.bc.train", "mvp_tr: workflows -> stages -> records and parts -> core"),
+    ("mvp_tr/deploy/policies.py", "import mvp_tr.study.contenders", "mvp_tr: workflows -> stages -> records and parts -> core"),
 ])
 def test_a_reversed_arrow_breaks_its_contract(tmp_path, module, line, contract):
     root = _copy_tree(tmp_path)
@@ -62,3 +68,32 @@ def test_a_reversed_arrow_breaks_its_contract(tmp_path, module, line, contract):
     out = _lint(root)
     assert out.returncode != 0
     assert f"{contract} BROKEN" in out.stdout, out.stdout[-3000:]
+
+
+def _private_imports(root: Path) -> list[str]:
+    """``from <ours> import _name`` (or from a ``_module`` of ours), anywhere in the packages."""
+    found = []
+    for package in PACKAGES:
+        for path in sorted((root / package).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if not isinstance(node, ast.ImportFrom) or node.module == "__future__":
+                    continue
+                module = node.module or ""
+                if node.level == 0 and module.split(".")[0] not in PACKAGES:
+                    continue
+                private = [a.name for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
+                private += [p for p in module.split(".") if p.startswith("_") and not p.startswith("__")]
+                if private:
+                    found.append(f"{path.relative_to(root)}:{node.lineno}: {', '.join(private)}")
+    return found
+
+
+def test_no_file_imports_another_files_private_names():
+    assert _private_imports(ROOT) == []
+
+
+def test_a_private_import_is_found(tmp_path):
+    for package in PACKAGES:
+        (tmp_path / package).mkdir()
+    (tmp_path / "mvp_tr" / "a.py").write_text("from mvp_tr.stats import _helper\nfrom ._storage import x\n")
+    assert _private_imports(tmp_path) == ["mvp_tr/a.py:1: _helper", "mvp_tr/a.py:2: _storage"]

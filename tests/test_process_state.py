@@ -62,7 +62,7 @@ def test_plot_success_leaves_matplotlib_alone(tmp_path):
     import matplotlib
     import matplotlib.pyplot as plt
 
-    from mvp_tr.report import plot_success
+    from mvp_tr.reports.run import plot_success
 
     backend, figures = matplotlib.get_backend(), plt.get_fignums()
     results = {"task": "reach_block", "demos": 2, "variations": 2,

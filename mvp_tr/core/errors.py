@@ -2,7 +2,7 @@
 
 A recipe turns :class:`UserError` (and :class:`~mvp_tr.core.checkpoint.CheckpointError`, whose
 message names the user's file and the fix) into one ``error: ...`` line and exit code 2; every
-other exception is a bug and keeps its traceback (``recipes/_cli.py``). Raise it where user input
+other exception is a bug and keeps its traceback (``recipes/cli.py``). Raise it where user input
 enters: a recipe's config, a name looked up in a registry, a file the user must place. Its message
 names what was wrong and how to fix it, in one line.
 

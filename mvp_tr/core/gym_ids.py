@@ -17,8 +17,8 @@ from __future__ import annotations
 
 __all__ = ["ENTRY_POINT", "BUILTIN_TASKS", "default_gym_id", "register_gym_id", "register_builtin_ids"]
 
-#: what every task's gymnasium id makes: ``tasks.envs.gym_env.TaskGymEnv(task=name, **kwargs)``
-ENTRY_POINT = "tasks.envs.gym_env:TaskGymEnv"
+#: what every task's gymnasium id makes: ``tasks.envs.as_gymnasium.TaskGymEnv(task=name, **kwargs)``
+ENTRY_POINT = "tasks.envs.as_gymnasium:TaskGymEnv"
 
 #: the tasks of the ``tasks`` package, in its import order: name (also its module, ``tasks.<name>``) ->
 #: episode step limit (the task class's ``default_max_steps``; ``tasks.register_task`` refuses a

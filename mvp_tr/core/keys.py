@@ -106,3 +106,7 @@ def next_key(key) -> tuple:
 # Written by the tasks' action safety layer: True once an action was rejected in this episode.
 SAFETY_VIOLATION = "safety_violation"
 NEXT_SAFETY_VIOLATION = (NEXT, SAFETY_VIOLATION)
+
+# the privileged-state contender of recipes.compare: the controller on the task's privileged state
+# (what its expert reads) plus proprio, no pixels; a deployed policy of this name reads no camera
+ORACLE = "oracle_state"

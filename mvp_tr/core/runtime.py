@@ -40,7 +40,7 @@ import os
 import sys
 import time
 
-__all__ = ["resolve_device", "start_workers", "apply_process_settings", "keep_freed_memory", "openmp_spins", "oversubscribed", "torch_state",
+__all__ = ["resolve_device", "start_workers", "apply_process_settings", "keep_freed_memory", "openmp_spins", "oversubscribed", "torch_state", "flush_denormal",
            "usable_cpus", "other_runnable", "FairShare"]
 
 # glibc <malloc.h>
@@ -315,6 +315,12 @@ def torch_state(*, threads: int | None = None, deterministic: bool | None = None
                 undo.callback(_reseed_cuda_if_initialised, torch.initial_seed())
             torch.manual_seed(seed)
         yield
+
+
+def flush_denormal():
+    """Flush denormal floats to zero inside the block (CPU maths on denormals is ~100x slower); the
+    previous mode is back after it. Example: ``with flush_denormal(): policy(td)``."""
+    return torch_state(flush_denormal=True)
 
 
 def _flushes_denormals() -> bool:

@@ -50,7 +50,7 @@ def env_options(env_cfg: Mapping | None, task: str | None = None) -> dict:
     def defaults_of(cls) -> dict:
         return {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
 
-    defaults = {**defaults_of(tasks.SimConfig), **defaults_of(tasks.config_class(task) if task else tasks.TaskConfig)}
+    defaults = {**defaults_of(tasks.SimConfig), **defaults_of(tasks.config_class(task) if task else tasks.ArmConfig)}
     return {k: v for k, v in sorted((env_cfg or {}).items()) if v is not None and not (k in defaults and v == defaults[k])}
 
 

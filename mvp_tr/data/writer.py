@@ -21,9 +21,7 @@ from mvp_tr.core import locks
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.space import no_space, require_space
 
-from ._storage import (_COMPUTED_META, _IMAGE_ROOT, EPISODE_FORMAT, FORMAT, LOCK, MANIFEST, META, PARTIAL_PREFIX,
-                       _fsync_dir, _kstr, _meta_counts, _normalise, _published, _quarantine, _read_json,
-                       _split_episode, _write_files, _write_manifest, episode_name)
+from mvp_tr.data.storage import COMPUTED_META, IMAGE_ROOT, EPISODE_FORMAT, FORMAT, LOCK, MANIFEST, META, PARTIAL_PREFIX, fsync_dir, key_str, meta_counts, normalise_json, published_episodes, quarantine, read_json, split_episode, write_files, write_manifest, episode_name
 
 __all__ = ["EpisodeWriter", "episode_bytes", "require_episode_space"]
 
@@ -50,7 +48,7 @@ def episode_bytes(env, max_steps: int) -> int:
     for spec in (env.full_observation_spec, env.full_action_spec, env.full_reward_spec, env.full_done_spec):
         for key, leaf in spec.items(True, True):
             step = math.prod(leaf.shape[batch:]) * leaf.dtype.itemsize
-            image = spec is env.full_observation_spec and isinstance(key, tuple) and key[:2] == _IMAGE_ROOT
+            image = spec is env.full_observation_spec and isinstance(key, tuple) and key[:2] == IMAGE_ROOT
             files, steps = (1, max_steps + 1) if image else (2, 2 * max_steps)
             total += step * steps + files * _BLOCK
     return total
@@ -122,38 +120,38 @@ class EpisodeWriter:
         for p in self.root.glob(f"{PARTIAL_PREFIX}*"):
             log.warning("removing partial episode %s left by an interrupted writer", p)
             shutil.rmtree(p, ignore_errors=True)
-        bad = [k for k in meta if k in _COMPUTED_META]
+        bad = [k for k in meta if k in COMPUTED_META]
         if bad:
             raise ValueError(f"meta keys {bad} are computed by the writer; leave them out")
         stored = {}
         if (self.root / META).exists():
-            stored = _read_json(self.root / META)
+            stored = read_json(self.root / META)
             if stored.get("format") != FORMAT:
                 raise ValueError(f"{self.root / META} is not an mvp_tr episode dataset (format "
                                  f"{stored.get('format')!r}, expected {FORMAT!r}); use another folder")
         for k, v in meta.items():
-            if k in stored and stored[k] != _normalise(v):
+            if k in stored and stored[k] != normalise_json(v):
                 raise ValueError(f"{self.root} holds a dataset with {k}={stored[k]!r}, not {v!r}: "
                                  "use another data folder or delete this one")
-        self._meta = {"format": FORMAT, "fps": 5, **stored, **_normalise(meta)}
+        self._meta = {"format": FORMAT, "fps": 5, **stored, **normalise_json(meta)}
         self._lengths: dict[int, int] = {}
         self._refresh()
 
     def _refresh(self) -> None:
         """Sync the index -> length table with the published episodes and rewrite meta.json."""
-        on_disk = _published(self.root)
+        on_disk = published_episodes(self.root)
         self._lengths = {i: n for i, n in self._lengths.items() if i in on_disk}
         for i, p in on_disk.items():
             if i not in self._lengths:
                 try:
-                    manifest = _read_json(p / MANIFEST)
+                    manifest = read_json(p / MANIFEST)
                     self._lengths[i] = int(manifest["length"])
                 except (OSError, ValueError, KeyError, TypeError) as e:
-                    _quarantine(self.root, p, f"unreadable manifest ({type(e).__name__}: {e})")
+                    quarantine(self.root, p, f"unreadable manifest ({type(e).__name__}: {e})")
                     continue
                 if "schema" not in self._meta and "schema" in manifest:   # killed before meta.json caught up
                     self._meta["schema"] = manifest["schema"]
-        self._meta.update(_meta_counts(self._lengths))
+        self._meta.update(meta_counts(self._lengths))
         atomic_write_text(json.dumps(self._meta, indent=1, sort_keys=True), self.root / META)
 
     @property
@@ -163,10 +161,10 @@ class EpisodeWriter:
 
     def update_meta(self, **values) -> None:
         """Set free-form metadata entries (``attempts=12``) and rewrite ``meta.json`` atomically."""
-        bad = [k for k in values if k in _COMPUTED_META]
+        bad = [k for k in values if k in COMPUTED_META]
         if bad:
             raise ValueError(f"meta keys {bad} are computed by the writer; leave them out")
-        self._meta.update(_normalise(values))
+        self._meta.update(normalise_json(values))
         self._refresh()
 
     def _next_index(self) -> int:
@@ -186,12 +184,12 @@ class EpisodeWriter:
         """
         if self._lock_fd is None:
             raise RuntimeError(f"EpisodeWriter on {self.root} is closed")
-        data, frames, schema = _split_episode(episode, self._meta)
+        data, frames, schema = split_episode(episode, self._meta)
         parts = {"data": data, "frames": frames}
         for td in parts.values():
             for key in td.keys(True, True):
                 if not all(_KEY_PART.fullmatch(k) for k in (key if isinstance(key, tuple) else (key,))):
-                    raise RuntimeError(f"key {_kstr(key)!r} cannot be stored as a file name; "
+                    raise RuntimeError(f"key {key_str(key)!r} cannot be stored as a file name; "
                                        "rename it to plain [A-Za-z0-9_] parts")
         index = self._next_index()
         name = episode_name(index)
@@ -200,18 +198,18 @@ class EpisodeWriter:
             require_space(self.root, nbytes + _EPISODE_EXTRA)
             tmp = Path(tempfile.mkdtemp(prefix=f"{PARTIAL_PREFIX}{name}-", dir=self.root))
             try:
-                files = _write_files(tmp, parts, fsync=self.fsync)
+                files = write_files(tmp, parts, fsync=self.fsync)
                 success = episode.get(K.NEXT_SUCCESS, None)
                 manifest = {"format": EPISODE_FORMAT, "index": index, "length": data.batch_size[0],
                             "cameras": sorted(k[-1] for k in frames.keys(True, True)),
                             "success": None if success is None else bool(success.any()),
                             "schema": schema, "files": files}
-                _write_manifest(tmp, manifest)
+                write_manifest(tmp, manifest)
                 os.rename(tmp, self.root / name)
             except BaseException:
                 shutil.rmtree(tmp, ignore_errors=True)
                 raise
-        _fsync_dir(self.root)
+        fsync_dir(self.root)
         if "schema" not in self._meta:
             self._meta["schema"] = schema
             self._meta.setdefault("cameras", manifest["cameras"])

@@ -31,10 +31,10 @@ from torch.utils.data import Dataset, DistributedSampler
 
 from mvp_tr.core.errors import UserError
 from mvp_tr.core.paths import cache_dir
-from mvp_tr.mae.video import VIDEO_EXTS, extract_video_frames  # noqa: F401  (public here too)
+from mvp_tr.mae.video import extract_video_frames
 
-__all__ = ["IMAGE_EXTS", "VIDEO_EXTS", "BadDataError", "SourceConfig", "DataConfig", "list_images",
-           "decode_image", "MAEImageDataset", "ResumableDistributedSampler", "extract_video_frames",
+__all__ = ["IMAGE_EXTS", "BadDataError", "SourceConfig", "DataConfig", "list_images",
+           "decode_image", "MAEImageDataset", "ResumableDistributedSampler",
            "build_mixture", "build_dataset"]
 
 log = logging.getLogger(__name__)

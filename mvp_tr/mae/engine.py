@@ -18,7 +18,7 @@ to torchrun DDP.
   (:mod:`mvp_tr.mae.recon`) and an encoder-only export (:mod:`mvp_tr.mae.export`).
 * No hidden process state: threads, deterministic algorithms and the RNGs are set only while
   :func:`pretrain` runs (:func:`mvp_tr.core.runtime.torch_state`); process-wide settings such as
-  the allocator's belong to the recipes' entry points (``recipes/_cli.py``).
+  the allocator's belong to the recipes' entry points (``recipes/cli.py``).
 """
 
 from __future__ import annotations

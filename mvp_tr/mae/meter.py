@@ -16,7 +16,7 @@ class Meter:
 
     Args:
         logger: ``csv``, ``tensorboard``, ``wandb`` or ``mlflow`` (torchrl's loggers through ``get_logger``, under
-            ``run_dir/logs/mae``: :func:`mvp_tr.run_log.make_logger`) or ``none``.
+            ``run_dir/logs/mae``: :func:`mvp_tr.results.log.make_logger`) or ``none``.
         run_dir: the run's folder.
         total, initial: steps of the run and steps already done (a resumed run).
         every: steps between scalar lines (and the last step).
@@ -61,6 +61,6 @@ class Meter:
 
 
 def _make_logger(kind: str, run_dir: Path):
-    from mvp_tr.run_log import make_logger
+    from mvp_tr.results.log import make_logger
 
     return make_logger(kind, run_dir / "logs", "mae")

@@ -5,7 +5,7 @@
 task: reach_block
 # aliases from encoder_defs below, or any registry name or alias, which means here what it means to
 # encoders.create_encoder (published weights; weights after a colon: mae_vit_small:random):
-# mae (= mvp, MVP's ViT-B), clip, imagenet, r3m, vip, vc1, dinov2 ... (python -m encoders list);
+# mae (MVP's ViT-B), clip, imagenet, r3m, vip, vc1, dinov2 ... (python -m encoders list);
 # oracle_state: the same controller and BC on the task's privileged state (what its expert reads:
 # object and goal poses, the door angle) plus proprio, no pixels: the pipeline's upper bound
 encoders: [oracle_state, mae_sim, mae_sim_random, scratch_convnet]
@@ -21,7 +21,7 @@ image_size: 224
 data_root: null
 # a recorded episode dataset instead of the simulator (imported by recipes.convert from Open-X RLDS or
 # LeRobot, or recorded by recipes.record): BC on its train episodes, then an OFFLINE evaluation, the
-# action error on held-out episodes (no success rate; mvp_tr.offline). task, demos, camera and
+# action error on held-out episodes (no success rate; mvp_tr.study.offline). task, demos, camera and
 # image_size not given are the dataset's (its task, every train episode, wrist or its only camera,
 # its frame size); split, variations, eval_sets, env, robot, collect_envs, eval_envs, ray are refused.
 # (Named dataset, not data: `data` is recipes.pretrain's config group, so Hydra reserves data=.)
@@ -37,7 +37,7 @@ progress: true
 collect_envs: null
 eval_envs: null
 # demos and evaluation rollouts on Ray workers, for when one machine is not enough (the [ray] extra;
-# mvp_tr.distributed): workers=N, address=null (a local cluster) | auto | <head>:<port>. The trials are
+# mvp_tr.study.parallel): workers=N, address=null (a local cluster) | auto | <head>:<port>. The trials are
 # the same; Ray-collected demos are another dataset (folder suffix -rayN)
 ray:
   workers: null

@@ -2,7 +2,7 @@
 
 A :class:`Teleop` joins one device (:mod:`tasks.real.teleop_devices`, :class:`HandKeypointStream`,
 :class:`KinestheticTeaching`) to one core with the ``TaskEnv`` surface (the real xArm7 or Allegro,
-their fakes, or a simulated task) and is what :func:`mvp_tr.record.record_demos` runs each step:
+their fakes, or a simulated task) and is what :func:`mvp_tr.deploy.record.record_demos` runs each step:
 
 - **xArm7, pose or twist devices** (:class:`ArmTeleop`): the Vive pose (while the grip clutch is
   held, its motion since engagement moves the end-effector target) or a keyboard / SpaceMouse twist
@@ -294,7 +294,7 @@ class HandKeypointStream:
 
 
 class Teleop:
-    """One device driving one robot core, step by step (what :func:`mvp_tr.record.record_demos` runs).
+    """One device driving one robot core, step by step (what :func:`mvp_tr.deploy.record.record_demos` runs).
 
     Per episode: :meth:`begin`, then each step ``action(device.read(), core, state)`` before
     ``core.step`` and ``recorded(core, state, next_state)`` after it (the action to store), and

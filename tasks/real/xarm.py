@@ -163,7 +163,7 @@ class XArmReal(Variations, Robot):
 
     Building it connects, reads the serial, configures the controller's reduced mode and starts the
     cameras; nothing moves before :meth:`reset`. Success is not detected (always False): on the
-    real robot the operator judges it (``mvp_tr.deploy``).
+    real robot the operator judges it (``mvp_tr.deploy.policies``).
 
     Args:
         config: an :class:`XArmConfig`.
@@ -271,7 +271,7 @@ class XArmReal(Variations, Robot):
     def latched(self) -> str | None:
         """What must be cleared by an explicit :meth:`enable` before :meth:`reset` or teaching (None: nothing):
         ``"the e-stop"`` or ``"controller error <code> (<what>)"`` (codes 1, 2, 3, 22, 31, 35, ...: every controller
-        error that ends an episode latches; ``mvp_tr.deploy``'s evaluation asks the operator before clearing it)."""
+        error that ends an episode latches; ``mvp_tr.deploy.policies``'s evaluation asks the operator before clearing it)."""
         return self.link.latch()
 
     def _refuse_latched(self, before: str) -> None:

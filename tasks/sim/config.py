@@ -1,5 +1,5 @@
 """Task configs: :class:`ViewConfig` (every task), :class:`SimConfig` (every simulated embodiment),
-:class:`TaskConfig` (the xArm7). ``tasks.sim.core`` and ``tasks.sim`` re-export them."""
+:class:`ArmConfig` (the xArm7). ``tasks.sim.core`` and ``tasks.sim`` re-export them."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from mvp_tr.core.keys import CAMERAS
 from tasks.robots import ROBOTS
 from tasks.sim.render import RENDER_QUALITIES
 
-__all__ = ["ViewConfig", "SimConfig", "TaskConfig"]
+__all__ = ["ViewConfig", "SimConfig", "ArmConfig"]
 
 
 @dataclass
@@ -94,7 +94,7 @@ class SimConfig(ViewConfig):
 
 
 @dataclass
-class TaskConfig(SimConfig):
+class ArmConfig(SimConfig):
     """Settings of the xArm7 table-top tasks: :class:`SimConfig`'s, and
 
     Args:

@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 
 from tasks.robots import SCENE_XML
-from tasks.sim.render import _preload_triton
+from tasks.sim.render import preload_triton
 
 __all__ = ["SCENE_VERSION", "N_OBJECTS", "random_scene_spec", "RandomSceneRenderer"]
 
@@ -60,7 +60,7 @@ class RandomSceneRenderer:
     """
 
     def __init__(self, size: int = 112, seed: int = 0):
-        _preload_triton()
+        preload_triton()
         self.model = m = random_scene_spec().compile()
         self.data = mujoco.MjData(m)
         m.vis.global_.offwidth = max(m.vis.global_.offwidth, size)

@@ -17,7 +17,7 @@ RENDER_QUALITIES = ("fast", "high")
 _ORPHANS: list = []  # renderers whose GL context belongs to another thread (see CameraRenderer.render)
 
 
-def _preload_triton() -> None:
+def preload_triton() -> None:
     """Import triton (if installed) before the first EGL context exists.
 
     Loading triton's bundled LLVM after Mesa's llvmpipe has created an EGL context segfaults the
@@ -55,7 +55,7 @@ class CameraRenderer:
     def __init__(self, model: mujoco.MjModel, cameras: tuple[str, ...], size: int, quality: str = "fast"):
         if quality not in RENDER_QUALITIES:
             raise ValueError(f"render quality {quality!r}; choose one of {RENDER_QUALITIES}")
-        _preload_triton()
+        preload_triton()
         vis = model.vis
         vis.global_.offwidth = max(vis.global_.offwidth, size)
         vis.global_.offheight = max(vis.global_.offheight, size)

@@ -42,7 +42,9 @@ def test_registry_names_aliases_and_unknown():
     assert {"mae_vit_tiny", "mae_vit_small.mvp_hoi", "mae_vit_base.mvp_ego", "mae_vit_large_256.mvp_ego",
             "scratch_convnet", "scratch_vit_base", "scratch_resnet18", "scratch_resnet50"} <= set(names)
     assert list_encoders("scratch") == sorted(n for n in names if n.startswith("scratch_"))
-    assert list_aliases()["mae"] == list_aliases()["mvp"] == "mae_vit_base.mvp_ego"  # MVP ViT-B, as in recipes.compare
+    assert list_aliases()["mae"] == "mae_vit_base.mvp_ego"  # MVP ViT-B, as in recipes.compare
+    # one alias per entry at most: no second short name for the same weights
+    assert len(set(list_aliases().values())) == len(list_aliases())
     assert list_aliases()["scratch"] == "scratch_vit_base"
     assert get_cfg("mae_vit_small").name == "mae_vit_small.mvp_hoi"  # untagged -> default tag, like timm
     c = get_cfg("mae_vit_small.mvp_hoi")
@@ -355,5 +357,5 @@ def test_list_command_prints_the_table(capsys):
     assert set(rows) == set(list_encoders("mae"))
     assert rows["mae_vit_small.mvp_hoi"][2:5] == ["21.7M", "384", "224"]
     assert rows["mae_vit_large_256.mvp_ego"][2:5] == ["303.4M", "1024", "256"]
-    assert "missing" in rows["mae_vit_base.mvp_ego"] and "mae,mvp,mvp_vitb" in rows["mae_vit_base.mvp_ego"]
+    assert "missing" in rows["mae_vit_base.mvp_ego"] and "mae" in rows["mae_vit_base.mvp_ego"]
     assert main(["list", "--family", "nope"]) == 2

@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
-from mvp_tr.bc import BCConfig, mvp_frames, train_bc
+from mvp_tr.bc.train import BCConfig, mvp_frames, train_bc
 from mvp_tr.core import keys
 from mvp_tr.optim import param_groups
 from mvp_tr.policy import ControllerConfig, MVPController, attach_final_norm, controller_of, make_policy

@@ -9,13 +9,14 @@ import pytest
 import torch
 
 import tasks
-from mvp_tr.bc import BCConfig, refuse_evaluation_frames, train_bc
+from mvp_tr.bc.train import BCConfig, refuse_evaluation_frames, train_bc
 from mvp_tr.core import keys
 from mvp_tr.core.errors import UserError
 from mvp_tr.data import EpisodeDataset, EpisodeWriter
 from mvp_tr.testing import FakeReachEnv, fake_expert
 from mvp_tr.evaluate import Contender, evaluate_protocol
-from mvp_tr.pipeline import EncoderChoice, train_contender
+from mvp_tr.study.contenders import EncoderChoice
+from mvp_tr.study.compare import train_contender
 from mvp_tr.policy import ControllerConfig, make_policy
 
 

@@ -13,7 +13,7 @@ import time
 import pytest
 
 from mvp_tr.core.errors import UserError
-from recipes._cli import check_overrides
+from recipes.cli import check_overrides
 from tests import ROOT
 
 
@@ -100,8 +100,8 @@ def test_record_with_a_task_of_another_robot_is_one_error_line(tmp_path):
 
 
 def test_a_warm_up_longer_than_the_schedule_is_refused_before_any_work():
-    from mvp_tr.bc import BCConfig
-    from mvp_tr.inputs import check_sections
+    from mvp_tr.bc.train import BCConfig
+    from mvp_tr.study.inputs import check_sections
 
     with pytest.raises(UserError, match=r"bc_end_to_end.*warmup_epochs=4 must be in \[0, epochs=2\]"):
         check_sections(controller={"hidden": [8]}, bc={}, bc_end_to_end={"epochs": 2, "warmup_epochs": 4})

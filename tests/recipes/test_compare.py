@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from mvp_tr.core.errors import UserError
-from mvp_tr.pipeline import preflight, resolve_encoders, run_compare
+from mvp_tr.study.contenders import preflight, resolve_encoders
+from mvp_tr.study.compare import run_compare
 from tests import ROOT
 
 
@@ -123,7 +124,7 @@ def test_a_run_dir_holds_one_config(tiny_run, tmp_path):
     refuses a policies/<alias> its results.json does not list."""
     import shutil
 
-    from mvp_tr.deploy import find_policies
+    from mvp_tr.deploy.policies import find_policies
 
     src, _ = tiny_run
     run = tmp_path / "run"
@@ -186,7 +187,7 @@ def test_partial_outputs_of_another_config_are_refused_before_any_work(tmp_path,
 
 def test_only_user_mistakes_become_one_line(capsys):
     from mvp_tr.core.checkpoint import CheckpointError
-    from recipes._cli import user_errors
+    from recipes.cli import user_errors
 
     for err in (UserError("demos must be a positive integer, got 0"), CheckpointError("/x.pth is truncated")):
         with pytest.raises(SystemExit) as exit_info, user_errors():
@@ -199,7 +200,7 @@ def test_only_user_mistakes_become_one_line(capsys):
 
 
 def test_an_internal_value_error_keeps_its_traceback(tmp_path):
-    code = ("import sys\nimport mvp_tr.pipeline as p\n"
+    code = ("import sys\nimport mvp_tr.study.compare as p\n"
             "def bug(**kw):\n    raise ValueError('internal bug')\n"
             f"p.run_compare = bug\nsys.argv = ['compare', 'hydra.run.dir={tmp_path / 'run'}']\n"
             "from recipes.compare import main\nmain()\n")
@@ -261,10 +262,10 @@ def test_recipe_aliases_mean_what_the_registry_means():
     conf = _compare_yaml()
     assert conf["encoders"] == ["oracle_state", "mae_sim", "mae_sim_random", "scratch_convnet"]
     defs = conf["encoder_defs"]
-    for alias in ("mae", "mvp", "clip", "imagenet", "r3m"):
+    for alias in ("mae", "clip", "imagenet", "r3m"):
         (c,) = resolve_encoders([alias], defs)
         assert resolve_name(c.name) == resolve_name(alias) and c.weights == "published", alias
-    assert resolve_name("mae") == resolve_name("mvp") == "mae_vit_base.mvp_ego"
+    assert resolve_name("mae") == "mae_vit_base.mvp_ego"
     sim, sim_random = resolve_encoders(["mae_sim", "mae_sim_random"], defs)
     assert (sim.name, sim.weights) == ("mae_vit_tiny_112", "embedded")
     assert (sim_random.name, sim_random.weights) == ("mae_vit_tiny_112", "random")
@@ -279,12 +280,12 @@ def test_missing_weights_fail_at_once_naming_every_file(tmp_path):
     from encoders import get_cfg
 
     home, data = tmp_path / "home", tmp_path / "data"
-    out = _compare("encoders=[mae_sim,mvp,clip,r3m]", f"data_root={data}",
+    out = _compare("encoders=[mae_sim,mae,clip,r3m]", f"data_root={data}",
                    f"hydra.run.dir={tmp_path / 'run'}", "progress=false", cwd=ROOT, env={"MVP_TR_HOME": str(home)})
     assert out.returncode == 2, (out.stdout[-2000:], out.stderr[-2000:])
     err = out.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: 3 weight file(s) missing and downloads are off"), err[-5:]
-    for alias, name in (("mvp", "mae"), ("clip", "clip"), ("r3m", "r3m")):
+    for alias, name in (("mae", "mae"), ("clip", "clip"), ("r3m", "r3m")):
         cfg = get_cfg(name)
         assert f"{alias} ({cfg.name}): {cfg.url} -> {home / 'weights' / cfg.file}" in err[0]
     assert "mae_sim" not in err[0]
@@ -375,7 +376,7 @@ def test_controller_init_depends_on_the_seed_not_on_the_process_history(tiny_run
     """Two contenders trained after different amounts of unrelated random draws are the same policy."""
     import torch
 
-    from mvp_tr.pipeline import prepare_demos, train_contender
+    from mvp_tr.study.compare import prepare_demos, train_contender
 
     data = tiny_run[0].parent / "data"
     dataset = prepare_demos("reach_block", 2, camera="wrist", image_size=224, seed=1, data_root=str(data),
@@ -399,7 +400,7 @@ def test_device_reaches_encoder_policy_and_rollout_with_cuda_patched_away(tiny_r
     import torch
     from torchrl.envs import EnvBase
 
-    import mvp_tr.pipeline as pipeline
+    import mvp_tr.study.compare as pipeline
 
     evaluate = importlib.import_module("mvp_tr.evaluate")  # the module: the name mvp_tr.evaluate is the API function
 

@@ -8,11 +8,13 @@ import pytest
 import torch
 
 import tasks
-from mvp_tr.bc import read_policy_config
-from mvp_tr.contenders import ORACLE, check_oracle
+from mvp_tr.bc.saved import read_policy_config
+from mvp_tr.core.keys import ORACLE
+from mvp_tr.study.contenders import check_oracle
 from mvp_tr.core import keys
 from mvp_tr.core.errors import UserError
-from mvp_tr.pipeline import preflight, resolve_encoders, run_compare
+from mvp_tr.study.contenders import preflight, resolve_encoders
+from mvp_tr.study.compare import run_compare
 
 
 @pytest.mark.parametrize("task", tasks.list_tasks())
@@ -75,7 +77,7 @@ def test_oracle_trains_on_privileged_state_and_is_evaluated_like_any_contender(t
     assert "McNemar" not in report  # one visual model: nothing to test it against (the bound is no contender)
     assert json.loads((tmp_path / "run" / "results.json").read_text())["encoders"][ORACLE]["successes"] == e["successes"]
     # deploy: the bound reads object poses no robot has; a run's other models still deploy
-    from mvp_tr.deploy import find_policies
+    from mvp_tr.deploy.policies import find_policies
 
     assert [p.alias for p in find_policies(tmp_path / "run")] == ["mae_vit_tiny:random"]
     with pytest.raises(UserError, match="privileged state"):

@@ -7,7 +7,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from recipes._cli import CONF_DIR
+from recipes.cli import CONF_DIR
 from tasks import list_tasks, task_class
 from tests.recipes.test_cli import _one_error, _recipe
 
@@ -54,7 +54,7 @@ def test_an_unknown_preset_is_one_line(bad):
 
 def test_the_grid_contenders_are_the_embedded_vits_with_the_grid_feature():
     """``'encoders=[mae_sim_grid,mae_sim_random_grid]'``: mae_sim and mae_sim_random but for the feature mode."""
-    from mvp_tr.contenders import preflight, resolve_encoders
+    from mvp_tr.study.contenders import preflight, resolve_encoders
 
     defs = _compose()["encoder_defs"]
     grid, random_grid = resolve_encoders(["mae_sim_grid", "mae_sim_random_grid"], defs)

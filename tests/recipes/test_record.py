@@ -19,7 +19,7 @@ from hydra import compose, initialize_config_dir
 
 from mvp_tr.core import keys as K
 from mvp_tr.data import EpisodeDataset
-from mvp_tr.record import TIMESTAMP, sheet_path
+from mvp_tr.deploy.record import TIMESTAMP, sheet_path
 from tests import ROOT as REPO, sigkill_when
 
 CONF = str(REPO / "recipes" / "conf")
@@ -37,7 +37,7 @@ def test_dry_run_records_reviews_replays_and_deletes(tmp_path, capsys):
     from recipes.record import main
 
     out = tmp_path / "demos"
-    # force_fps: this shared 2-core machine may miss 5 Hz; the rate check has its own test (tests/mvp_tr/test_record.py)
+    # force_fps: this shared 2-core machine may miss 5 Hz; the rate check has its own test (tests/mvp_tr/deploy/test_record.py)
     main.__wrapped__(cfg(*DRY, "device=vive", "episodes=2", "dry_run_steps=5", f"out={out}", "force_fps=true"))
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[-1] == str(out) and lines[-2].startswith("2 episodes, 10 frames")

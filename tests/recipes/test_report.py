@@ -1,4 +1,4 @@
-"""recipes.report reads every results.json through one check (mvp_tr.report.read_results): a damaged one,
+"""recipes.report reads every results.json through one check (mvp_tr.results.document.read_results): a damaged one,
 or an output folder it cannot write, is one ``error:`` line and exit code 2, never a wrong number or a traceback."""
 
 from __future__ import annotations
@@ -12,8 +12,9 @@ from pathlib import Path
 import pytest
 
 from mvp_tr.core.errors import UserError
-from mvp_tr.report import build_results, read_results
-from mvp_tr.study import hashed_arguments, load_results, run_hash
+from mvp_tr.results.document import build_results, read_results
+from mvp_tr.results.document import hashed_arguments, run_hash
+from mvp_tr.results.groups import load_results
 from recipes import report as report_recipe
 from tests import ROOT
 

@@ -14,7 +14,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from mvp_tr import scale
+from mvp_tr.study import scale
 from mvp_tr.core.errors import UserError
 from recipes.scale import compose_pretrain
 from tests import ROOT
@@ -215,8 +215,8 @@ def _doc(alias_rates: dict, seed: int) -> dict:
 
 
 def test_report_draws_the_grid_and_each_step(tmp_path):
-    from mvp_tr.study import aggregate
-    from mvp_tr.study_report import write_study_report
+    from mvp_tr.results.groups import aggregate
+    from mvp_tr.reports.study import write_study_report
 
     docs = [_doc({"tiny_a": [0, 0, 0, 1], "tiny_b": [0, 1, 0, 1], "big_a": [1, 0, 1, 1], "big_b": [1, 1, 1, 1]}, s)
             for s in (0, 1)]

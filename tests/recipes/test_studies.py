@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 
 from mvp_tr.core.errors import UserError
 from recipes import report as report_recipe
-from recipes._study import run_study
+from recipes.studies import run_study
 from tests import ROOT
 
 TINY = ["task=reach_block", "encoders=[scratch_convnet]", "variations=1", "image_size=64", "bc_end_to_end.epochs=1",
@@ -52,7 +52,7 @@ def test_sample_complexity_cells_nested_demos_resume_and_report(tmp_path):  # 4 
     run_study("sample_complexity", c, tmp_path / "run", demos=c["demos"], seeds=c["seeds"], title="t", echo=log.append)
     assert sum("skipped" in line for line in log) == 4 and not any("running" in line for line in log)
     # a compare run (e.g. a Hydra multirun job rerun in the same sweep dir) resumes the same way
-    from mvp_tr.pipeline import run_compare
+    from mvp_tr.study.compare import run_compare
     from recipes.compare import compare_kwargs
 
     cell = tmp_path / "run" / "cells" / "demos002-seed1"
@@ -182,8 +182,8 @@ def test_ablate_augmentation_caches_k_copies_per_pixel_condition(tmp_path):  # 3
 def test_a_cell_and_its_compare_run_hash_alike(tmp_path):
     """What a study cell checks (``Cell.hash``) is what its compare run records (``compare_hash``),
     with every option of the real compare config, Ray's included."""
-    from mvp_tr.pipeline import compare_hash
-    from mvp_tr.study import Cell
+    from mvp_tr.study.compare import compare_hash
+    from mvp_tr.study.cells import Cell
     from recipes.compare import compare_kwargs
 
     for extra in ([], ["ray.workers=2", "ray.address=auto"], ["augment.shift=4"]):

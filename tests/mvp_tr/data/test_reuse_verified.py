@@ -86,7 +86,7 @@ class _FakeRayCollector:
 
 @pytest.fixture
 def fake_ray(monkeypatch):
-    import mvp_tr.distributed as dist
+    import mvp_tr.study.parallel as dist
 
     monkeypatch.setattr(dist, "require_ray", lambda *a, **k: None)
     monkeypatch.setattr(dist, "_collector", lambda makers, policy, frames: _FakeRayCollector(len(makers), 32))
@@ -95,7 +95,7 @@ def fake_ray(monkeypatch):
 def test_ray_demos_edited_in_place_are_quarantined_and_recollected(tmp_path, caplog, fake_ray):
     """pipeline.prepare_demos with ``ray={"workers": N}`` opened an existing folder with
     ``EpisodeDataset(root, verify=False)``: the edited episode was returned as is."""
-    from mvp_tr.pipeline import prepare_demos
+    from mvp_tr.study.compare import prepare_demos
 
     kw = dict(camera="wrist", image_size=32, seed=0, data_root=str(tmp_path), progress=False, ray={"workers": 2})
     first = prepare_demos("reach_block", 2, **kw)
@@ -115,7 +115,7 @@ def test_ray_recollection_after_a_quarantine_restores_the_lost_episode(tmp_path,
     """After quarantining episode 0, the re-collected Ray folder equals a fresh collection (the replay's
     first success back at index 0). Before: the first len(writer) replayed successes were skipped, so
     index 0 got the replay of episode 1 and the folder held it twice."""
-    from mvp_tr.pipeline import prepare_demos
+    from mvp_tr.study.compare import prepare_demos
 
     kw = dict(camera="wrist", image_size=32, seed=0, progress=False, ray={"workers": 2})
     fresh = prepare_demos("reach_block", 2, data_root=str(tmp_path / "fresh"), **kw)

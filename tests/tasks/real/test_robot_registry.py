@@ -14,7 +14,7 @@ import pytest
 from torchrl.envs.utils import check_env_specs
 
 from mvp_tr.core.errors import UserError
-from mvp_tr.deploy_loop import stop_robot
+from mvp_tr.deploy.loop import stop_robot
 from tasks.real.base import (Robot, list_robots, make_robot_env, register_robot, robot_core, robot_spec,
                              unregister_robot)
 from tasks.real.teleop import check_device, make_teleop

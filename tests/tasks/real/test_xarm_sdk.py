@@ -520,11 +520,11 @@ def test_the_command_line_serves_and_injects_its_faults():
 
 
 def test_the_stop_key_reaches_state_4_within_50_ms_while_a_call_is_stalled(controller, xarm_core):
-    """The operator's key thread (``mvp_tr.deploy_loop.KeyListener``, what ``recipes.deploy`` reads the keys with)
+    """The operator's key thread (``mvp_tr.deploy.loop.KeyListener``, what ``recipes.deploy`` reads the keys with)
     calls ``estop()`` the moment the key is typed, through the real SDK on the env's e-stop connection, while the
     control loop is stuck 0.5 s in a servo call whose reply is stalled. Measured on the controller: its receive time of
     SET_STATE(4) minus the key's time. The loop used to poll the key between steps: the stop waited for the stall."""
-    from mvp_tr.deploy_loop import KeyListener
+    from mvp_tr.deploy.loop import KeyListener
 
     ctl = controller()
     api, other = connect_xarm(ctl.host), connect_xarm(ctl.host, report=False)
