@@ -40,7 +40,10 @@ __all__ = ["BCConfig", "BCResult", "train_bc", "mvp_frames", "refuse_evaluation_
 
 @dataclass
 class BCConfig:
-    """BC hyper-parameters (MVP defaults, epochs scaled to the demo count by the recipes).
+    """BC hyper-parameters: MVP's (400 epochs with 40 of warm-up, batch 128, AdamW 1e-3 / 0.01).
+
+    These defaults are the source of the compare config's ``bc`` section (``recipes/conf/compare.yaml``,
+    schema ``recipes.schema.BC``; ``tests/recipes/test_schema.py`` keeps them equal).
 
     Args:
         epochs: passes over the data.
@@ -55,11 +58,11 @@ class BCConfig:
             fast bf16), "bf16" or "fp32".
     """
 
-    epochs: int = 100
+    epochs: int = 400
     batch_size: int = 128
     lr: float = 1e-3
     weight_decay: float = 0.01
-    warmup_epochs: float = 10.0
+    warmup_epochs: float = 40.0
     min_lr_ratio: float = 0.0
     grad_clip: float = 0.0
     seed: int = 0

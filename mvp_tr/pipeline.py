@@ -449,7 +449,8 @@ def compare(task: str, encoders: Sequence[str], *, run_dir: str | Path, demos: i
             ``device``, ``data_root``, ``progress``, ``resume``, ``overwrite``, ``env_cfg``, ``eval_sets``,
             ``collect_envs``, ``eval_envs``, ``ray``, ``augment``, and the ``controller`` / ``bc`` /
             ``bc_end_to_end`` sections, whose ``None`` means the library's defaults
-            (:class:`mvp_tr.bc.BCConfig`: 100 epochs), not the recipe's config (400).
+            (:class:`mvp_tr.bc.BCConfig`: MVP's 400 epochs with 40 of warm-up, as the recipe's ``bc``;
+            for ``bc_end_to_end`` too, where the recipe's config trains 40).
 
     Returns:
         The ``results.json`` document.

@@ -4,7 +4,9 @@
 commands ``mvp-<name>`` (``[project.scripts]``: each module's ``cli``, ``report``'s ``main``), the same
 command line as ``python -m``.
 
-Importing this package changes nothing in the process. Each recipe's ``main`` first calls
+Importing this package registers the recipes' config schemas (:mod:`recipes.schema`) in Hydra's
+ConfigStore, which every recipe's YAML names first in its defaults list, and changes nothing else in
+the process. Each recipe's ``main`` first calls
 :func:`recipes._cli.setup_process`, which applies the process settings of
 :func:`mvp_tr.core.runtime.apply_process_settings` (glibc's allocator keeping freed memory) and
 prints them once. OpenMP keeps libgomp's default (idle threads spin briefly, then sleep): on a
@@ -12,3 +14,5 @@ prints them once. OpenMP keeps libgomp's default (idle threads spin briefly, the
 ``OMP_WAIT_POLICY=PASSIVE`` when other busy processes share the cores (DataLoader workers on a small
 machine; ``recipes.pretrain`` warns).
 """
+
+from recipes import schema as schema  # noqa: E402  (the schemas, registered before any compose)

@@ -254,7 +254,11 @@ def _dotted(node: dict, prefix: str = ""):
 def _one_line(e: BaseException) -> str:
     """Hydra's message and its cause's first line, on one line, without the config search path."""
     text = str(e).split("Config search path")[0]
-    if e.__cause__ is not None:
-        text += "\n" + str(e.__cause__).splitlines()[0]
+    cause = e.__cause__
+    if cause is not None:
+        text += "\n" + str(cause).splitlines()[0]
+        schema = getattr(getattr(cause, "object_type", None), "__name__", None)
+        if getattr(cause, "full_key", None) and schema:  # a value of the wrong type: where the type is stated
+            text += f"\n(the type of {cause.full_key} in recipes.schema.{schema})"
     lines = [ln.strip().rstrip(".:") for ln in text.splitlines() if ln.strip() and "HYDRA_FULL_ERROR" not in ln]
     return "; ".join(dict.fromkeys(lines))

@@ -34,8 +34,9 @@ CONF = Path(__file__).parent / "conf"
 # The grid's axes are called ``model`` and ``data`` on the command line, as in the paper; in
 # recipes/conf those names are recipes.pretrain's config groups, which Hydra would select instead.
 # So this recipe's config lives in recipes/conf/scale/ (with its ``preset`` group) and compare's
-# config reaches it through Hydra's ConfigStore, without the pretrain groups beside it.
-ConfigStore.instance().store(name="compare", node=OmegaConf.load(CONF / "compare.yaml"))
+# config reaches it through Hydra's ConfigStore, without the pretrain groups beside it (as
+# ``compare_config``: a stored ``compare`` would be taken for the schema of compare.yaml itself).
+ConfigStore.instance().store(name="compare_config", node=OmegaConf.load(CONF / "compare.yaml"))
 
 
 def compose_pretrain(model: str, data: str, overrides=(), *, base: str | None = None):

@@ -4,6 +4,7 @@
 # turn; then one report (bars per condition and encoder). Every other key is recipes.compare's.
 defaults:
   - compare
+  - override schema: ablate
   - _self_
 
 study: null              # a name from `studies` below (required)

@@ -1,6 +1,10 @@
 # python -m recipes.collect task=reach_block demos=20
 # Demos go to mvp_tr.data.demo_dir(task, cameras, image_size, seed, data_root), not the run dir,
 # so recipes.compare reuses them. Re-running with a larger `demos` only records the missing ones.
+defaults:
+  - schema: collect
+  - _self_
+
 task: reach_block        # a name from tasks.list_tasks()
 demos: 20                # successful expert episodes wanted (> 0)
 seed: 0                  # env seed; attempt a runs after env.set_seed(seed * 1000000 + a): seeds share no episode

@@ -2,6 +2,11 @@
 # Collects (or reuses) expert demos, caches frozen-encoder features, trains one BC policy per
 # encoder and evaluates all of them under the fixed-variation protocol. Every contender's weights
 # are checked before any of that (a missing file fails at once, naming every missing file).
+# Validated against recipes.schema.Compare: a value of the wrong type (demos=abc) fails before any work.
+defaults:
+  - schema: compare
+  - _self_
+
 task: reach_block
 # aliases from encoder_defs below, or any registry name or alias, which means here what it means to
 # encoders.create_encoder (published weights; weights after a colon: mae_vit_small:random):

@@ -2,6 +2,10 @@
 # Loads the policies (frozen encoder rebuilt from each checkpoint's meta), checks them against the robot
 # (embodiment, state / action size, camera, image size), builds the robot's env and only then moves it.
 # A mistake is one `error: ...` line and exit code 2, before the robot moves.
+defaults:
+  - schema: deploy
+  - _self_
+
 policy: null             # a compare run dir (policies/<alias>/ + results.json), a policy folder, or a list
                          # (a run dir: the models its results.json lists; another policies/<alias>: refused)
 robot: xarm7             # xarm7 | allegro

@@ -6,6 +6,7 @@
 # recipes.compare's (its config is the base of this one).
 defaults:
   - compare
+  - override schema: probe
   - _self_
 
 task: allegro_reach

@@ -2,6 +2,10 @@
 # Teleoperated demos on the real robot (mvp_tr.record): the device starts / stops each episode, each kept
 # one is written crash-safe (fsync) with its measured rate and a contact sheet in <out>/review/.
 # A mistake (unknown robot or device, a device that cannot drive the robot) is one `error: ...` line, exit 2.
+defaults:
+  - schema: record
+  - _self_
+
 robot: xarm7             # xarm7 | allegro
 device: vive             # xarm7: vive | keyboard | spacemouse | kinesthetic; allegro: hand
 task: reach_block        # the task the demos are for: its step limit, recorded in meta.json

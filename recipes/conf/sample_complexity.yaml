@@ -4,6 +4,7 @@
 # Every other key is recipes.compare's (its config is the base of this one).
 defaults:
   - compare
+  - override schema: sample_complexity
   - _self_
 
 demos: [20, 40, 60, 80]   # strictly increasing; each seed's largest set is collected first

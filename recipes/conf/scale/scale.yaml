@@ -7,9 +7,10 @@
 # else the published MVP checkpoint, else (pretrain=true) pre-trained here on the cell's data with the
 # paper's schedule of that data (recipes/conf/data/<data>.yaml). Every other key is recipes.compare's.
 defaults:
-  - compare
+  - compare_config        # recipes/conf/compare.yaml (recipes/scale.py stores it)
   - _self_
   - optional preset: null
+  - override schema: scale
 
 # the study's cells, <model>_<data>, e.g. '[vits_hoi,vitb_ego,vitl_ego]': each must be buildable; null = model x data
 cells: null

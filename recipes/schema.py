@@ -1,0 +1,280 @@
+"""The recipes' config schemas: one dataclass per recipe, registered in Hydra's ConfigStore.
+
+Each recipe's YAML (``recipes/conf/<recipe>.yaml``) starts its defaults list with its schema
+(``defaults: [{schema: compare}, _self_]``), so OmegaConf checks the type of every key and every
+override while Hydra composes the config: ``demos=abc`` (an int expected) or ``seeds=3`` (a list
+expected) is one error naming the key and the type, before any work (``recipes._cli.check_overrides``).
+
+Where a value is stated: a recipe's own defaults are its YAML's (the file is their documentation,
+shown by ``--help``); the schema states the type of each key, not its value. The ``bc`` /
+``bc_end_to_end``, ``controller`` and ``augment`` sections are the fields of the library dataclasses
+they build (:class:`mvp_tr.bc.BCConfig`, :class:`mvp_tr.policy.ControllerConfig`,
+:class:`mvp_tr.data.augment.AugmentConfig`), whose defaults are the source; the YAML's values of those
+sections are checked equal to them (``tests/recipes/test_schema.py``). The library classes are not
+imported here: this module is read by every command line before it does anything (``--help``, an
+override refused in a second), which importing torch would slow down tenfold.
+
+The compare config's sections (the base of every study recipe):
+
+* ``bc``, ``bc_end_to_end``: :class:`BC` -> :class:`mvp_tr.bc.BCConfig` (:meth:`BC.build`)
+* ``controller``: :class:`Controller` -> :class:`mvp_tr.policy.ControllerConfig` (:meth:`Controller.build`)
+* ``augment``: :class:`Augment` -> :class:`mvp_tr.data.augment.AugmentConfig` (:meth:`Augment.build`)
+* the evaluation: the top-level ``split``, ``variations``, ``eval_sets``, ``eval_envs`` and
+  ``offline`` (:class:`Offline`, the evaluation of a recorded ``dataset=``).
+
+Python use: ``OmegaConf.to_object(cfg)`` of a composed config is a :class:`Compare` (or a study's
+subclass); ``Compare.bc.build()`` is the run's :class:`~mvp_tr.bc.BCConfig`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Any, Dict, List, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
+
+__all__ = ["BC", "Controller", "Augment", "Offline", "Ray", "Logger", "Compare", "Ablate", "SampleComplexity",
+           "Scale", "Collect", "Deploy", "Record", "SCHEMAS", "section_values"]
+
+
+def section_values(section) -> dict:
+    """The fields of a section dataclass instance as a dict (what the library dataclass takes)."""
+    return {f.name: getattr(section, f.name) for f in fields(section)}
+
+
+# ----------------------------------------------------------------------------- compare's sections
+@dataclass
+class BC:
+    """``bc`` (frozen encoders, on cached features) and ``bc_end_to_end`` (scratch / finetune on pixels):
+    :class:`mvp_tr.bc.BCConfig`'s fields that the recipes set."""
+
+    epochs: int = MISSING
+    batch_size: int = MISSING
+    lr: float = MISSING
+    weight_decay: float = MISSING
+    warmup_epochs: float = MISSING
+    seed: int = MISSING
+
+    def build(self):
+        """The :class:`mvp_tr.bc.BCConfig` of this section (its ``__post_init__`` checks the values)."""
+        from mvp_tr.bc import BCConfig
+
+        return BCConfig(**section_values(self))
+
+
+@dataclass
+class Controller:
+    """``controller``: :class:`mvp_tr.policy.ControllerConfig`'s fields that the recipes set; ``hidden``
+    null is the task's own width (``tasks.task_class(task).controller_hidden``)."""
+
+    hidden: Optional[List[int]] = MISSING
+    proj_dim: int = MISSING
+    normalize: bool = MISSING
+    normalize_features: bool = MISSING
+    use_image: bool = MISSING
+    use_state: bool = MISSING
+    mvp_exact: bool = MISSING
+
+    def build(self, feature_dim: int, **sizes):
+        """The :class:`mvp_tr.policy.ControllerConfig` for features of ``feature_dim`` (``sizes``:
+        ``state_dim``, ``action_dim``, ``hidden`` where the section leaves it to the task)."""
+        from mvp_tr.policy import ControllerConfig
+
+        values = {k: v for k, v in section_values(self).items() if v is not None}
+        return ControllerConfig(feature_dim=feature_dim, **{**values, **sizes})
+
+
+@dataclass
+class Augment:
+    """``augment``: :class:`mvp_tr.data.augment.AugmentConfig`'s fields."""
+
+    copies: int = MISSING
+    color_jitter: float = MISSING
+    shift: int = MISSING
+    blur: float = MISSING
+    grayscale: float = MISSING
+    joint_noise: float = MISSING
+    seed: int = MISSING
+
+    def build(self):
+        """The :class:`mvp_tr.data.augment.AugmentConfig` of this section."""
+        from mvp_tr.data.augment import AugmentConfig
+
+        return AugmentConfig(**section_values(self))
+
+
+@dataclass
+class Offline:
+    """``offline``: the offline evaluation of a recorded ``dataset=`` (``mvp_tr.offline.run_offline``)."""
+
+    heldout: float = MISSING
+    split_seed: int = MISSING
+    draws: int = MISSING
+
+
+@dataclass
+class Ray:
+    workers: Optional[int] = MISSING
+    address: Optional[str] = MISSING
+
+
+@dataclass
+class Logger:
+    backend: str = MISSING
+    video: bool = MISSING
+
+
+# ----------------------------------------------------------------------------- the recipes
+@dataclass
+class Compare:
+    """``recipes.compare`` (``recipes/conf/compare.yaml``, where every key is documented)."""
+
+    task: str = MISSING
+    encoders: List[str] = MISSING
+    demos: int = MISSING
+    split: str = MISSING
+    variations: Optional[int] = MISSING
+    seed: int = MISSING
+    camera: str = MISSING
+    image_size: int = MISSING
+    data_root: Optional[str] = MISSING
+    dataset: Optional[str] = MISSING
+    offline: Offline = field(default_factory=Offline)
+    progress: bool = MISSING
+    collect_envs: Optional[int] = MISSING
+    eval_envs: Optional[int] = MISSING
+    ray: Ray = field(default_factory=Ray)
+    device: str = MISSING
+    resume: bool = MISSING
+    overwrite: bool = MISSING
+    robot: str = MISSING
+    menagerie_path: Optional[str] = MISSING
+    env: Dict[str, Any] = MISSING            # free-form: the task's env options (tasks.config_class)
+    eval_sets: Optional[Dict[str, Any]] = MISSING
+    encoder_defs: Dict[str, Any] = MISSING   # alias -> encoders.create_encoder arguments
+    controller: Controller = field(default_factory=Controller)
+    bc: BC = field(default_factory=BC)
+    bc_end_to_end: BC = field(default_factory=BC)
+    logger: Logger = field(default_factory=Logger)
+    augment: Augment = field(default_factory=Augment)
+
+
+@dataclass
+class Probe(Compare):
+    """``recipes.probe``: compare's keys (``recipes/conf/probe.yaml`` sets the task, env and eval_sets)."""
+
+
+@dataclass
+class Ablate(Compare):
+    """``recipes.ablate``: compare's keys, one demo count, a list of seeds and the studies."""
+
+    study: Optional[str] = MISSING
+    seeds: List[int] = MISSING
+    studies: Dict[str, Any] = MISSING        # name -> condition -> dotted compare overrides
+
+
+@dataclass
+class SampleComplexity(Compare):
+    """``recipes.sample_complexity``: compare's keys with a list of demo counts and of seeds. ``demos``
+    is one count or a strictly increasing list (``recipes._study.check_demo_list``, before any work):
+    compare's one count is merged into it first, so its type is the check's, not OmegaConf's."""
+
+    demos: Any = MISSING
+    seeds: List[int] = MISSING
+
+
+@dataclass
+class Scale(Compare):
+    """``recipes.scale`` (``recipes/conf/scale/scale.yaml``): compare's keys and the study's grid.
+    ``model`` and ``data`` take one name or a list (``model=vitl``, ``'model=[vits,vitb]'``)."""
+
+    cells: Optional[List[str]] = MISSING
+    model: Any = MISSING
+    data: Any = MISSING
+    beside: str = MISSING
+    weights: Dict[str, Optional[str]] = MISSING
+    pretrain: bool = MISSING
+    data_base: Optional[str] = MISSING
+    pretrain_overrides: List[str] = MISSING
+    figure: List[str] = MISSING
+    axis_names: Dict[str, str] = MISSING
+    seeds: List[int] = MISSING
+    models: Dict[str, Any] = MISSING
+    datasets: Dict[str, Any] = MISSING
+
+
+@dataclass
+class Collect:
+    """``recipes.collect`` (``recipes/conf/collect.yaml``)."""
+
+    task: str = MISSING
+    demos: int = MISSING
+    seed: int = MISSING
+    cameras: List[str] = MISSING
+    image_size: int = MISSING
+    max_steps: Optional[int] = MISSING
+    only_success: bool = MISSING
+    max_attempts: Optional[int] = MISSING
+    data_root: Optional[str] = MISSING
+    num_envs: Optional[int] = MISSING
+    progress: bool = MISSING
+    robot: str = MISSING
+    menagerie_path: Optional[str] = MISSING
+
+
+@dataclass
+class Deploy:
+    """``recipes.deploy`` (``recipes/conf/deploy.yaml``); ``policy`` is one folder or a list of them."""
+
+    policy: Any = MISSING
+    robot: str = MISSING
+    dry_run: bool = MISSING
+    mode: str = MISSING
+    alias: Optional[str] = MISSING
+    models: Optional[List[str]] = MISSING
+    variations: Optional[int] = MISSING
+    split: str = MISSING
+    max_steps: Optional[int] = MISSING
+    device: str = MISSING
+    threads: Optional[int] = MISSING
+    preview: bool = MISSING
+    verbose: Optional[bool] = MISSING
+    cameras: Optional[List[str]] = MISSING
+    image_size: Optional[int] = MISSING
+    env: Dict[str, Any] = MISSING
+
+
+@dataclass
+class Record:
+    """``recipes.record`` (``recipes/conf/record.yaml``)."""
+
+    robot: str = MISSING
+    device: str = MISSING
+    task: str = MISSING
+    episodes: int = MISSING
+    mode: str = MISSING
+    episode: Optional[int] = MISSING
+    out: Optional[str] = MISSING
+    data_root: Optional[str] = MISSING
+    dry_run: bool = MISSING
+    dry_run_steps: int = MISSING
+    max_steps: Optional[int] = MISSING
+    force_fps: bool = MISSING
+    cameras: List[str] = MISSING
+    image_size: int = MISSING
+    progress: bool = MISSING
+    env: Dict[str, Any] = MISSING
+    device_options: Dict[str, Any] = MISSING
+    teleop: Dict[str, Any] = MISSING
+
+
+# The name each is registered under, in the config group ``schema`` at the config's root: a YAML's
+# defaults list names it first (``- schema: compare``); a study built on compare's config replaces
+# compare's with its own (``- override schema: ablate``), so the study's keys and types (``demos``, a
+# list in recipes.sample_complexity) are one schema, merged before compare's values.
+SCHEMAS = {"compare": Compare, "probe": Probe, "ablate": Ablate, "sample_complexity": SampleComplexity,
+           "scale": Scale, "collect": Collect, "deploy": Deploy, "record": Record}
+
+for _name, _node in SCHEMAS.items():
+    ConfigStore.instance().store(group="schema", name=_name, node=_node, package="_global_")

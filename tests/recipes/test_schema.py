@@ -1,0 +1,118 @@
+"""The recipes' config schemas (recipes/schema.py): a value of the wrong type is one error naming the key
+and the type, before any work; the compare config's library sections agree with the library's defaults."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from mvp_tr.core.errors import UserError
+from recipes import schema
+from recipes._cli import CONF_DIR, check_overrides
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _compose(name: str, *overrides: str, config_dir: Path = CONF_DIR):
+    if name == "scale":
+        import recipes.scale  # noqa: F401  (stores compare's config for recipes/conf/scale)
+    with initialize_config_dir(config_dir=str(config_dir), version_base=None):
+        return compose(name, overrides=list(overrides))
+
+
+@pytest.mark.parametrize("name, config_dir, schema_cls", [
+    ("compare", CONF_DIR, schema.Compare), ("probe", CONF_DIR, schema.Probe), ("ablate", CONF_DIR, schema.Ablate),
+    ("sample_complexity", CONF_DIR, schema.SampleComplexity), ("scale", CONF_DIR / "scale", schema.Scale),
+    ("collect", CONF_DIR, schema.Collect), ("deploy", CONF_DIR, schema.Deploy), ("record", CONF_DIR, schema.Record)])
+def test_every_recipe_config_is_its_schema_with_every_key_given(name, config_dir, schema_cls):
+    cfg = _compose(name, config_dir=config_dir)
+    assert OmegaConf.get_type(cfg) is schema_cls
+    assert not OmegaConf.missing_keys(cfg), f"{name}: keys of the schema the YAML leaves unset"
+    assert isinstance(OmegaConf.to_object(cfg), schema_cls)
+
+
+@pytest.mark.parametrize("name, config_dir, override, key, expected", [
+    ("compare", CONF_DIR, "demos=abc", "demos", "could not be converted to Integer"),
+    ("compare", CONF_DIR, "bc.warmup_epochs=soon", "bc.warmup_epochs", "could not be converted to Float"),
+    ("compare", CONF_DIR, "controller.use_state=maybe", "controller.use_state", "is not a valid bool"),
+    ("compare", CONF_DIR, "encoders=mae_sim", "encoders", "is not a ListConfig"),
+    ("ablate", CONF_DIR, "demos=abc", "demos", "could not be converted to Integer"),
+    ("sample_complexity", CONF_DIR, "seeds=3", "seeds", "is not a ListConfig"),
+    ("scale", CONF_DIR / "scale", "seeds=3", "seeds", "is not a ListConfig"),
+    ("collect", CONF_DIR, "cameras=wrist", "cameras", "is not a ListConfig"),
+    ("deploy", CONF_DIR, "threads=x", "threads", "could not be converted to Integer"),
+    ("record", CONF_DIR, "episodes=ten", "episodes", "could not be converted to Integer")])
+def test_a_value_of_the_wrong_type_is_one_error_naming_the_key_and_the_type(name, config_dir, override, key, expected):
+    if name == "scale":
+        import recipes.scale  # noqa: F401
+    with pytest.raises(UserError) as e:
+        check_overrides(name, [override], config_dir=config_dir)
+    msg = str(e.value)
+    assert "\n" not in msg and f"override {override}" in msg and expected in msg
+    assert f"(the type of {key} in recipes.schema." in msg
+
+
+def test_demos_abc_on_the_command_line_is_one_error_line_and_exit_2_before_any_work(tmp_path):
+    run = tmp_path / "run"
+    out = subprocess.run([sys.executable, "-m", "recipes.compare", "demos=abc", f"hydra.run.dir={run}"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert out.stderr.strip() == ("error: Error merging override demos=abc; Value 'abc' of type 'str' could not be "
+                                  "converted to Integer; (the type of demos in recipes.schema.Compare)")
+    assert out.stdout == "" and not run.exists()
+
+
+def test_right_values_of_the_declared_types_still_compose():
+    c = _compose("compare", "demos=20", "bc.warmup_epochs=0.5", "variations=null", "encoders=[mae_sim]")
+    assert (c.demos, c.bc.warmup_epochs, c.variations, list(c.encoders)) == (20, 0.5, None, ["mae_sim"])
+    assert list(_compose("sample_complexity", "demos=[2,4]").demos) == [2, 4]
+    assert _compose("sample_complexity", "demos=4").demos == 4  # one count: check_demo_list's, as before
+
+
+def _defaults(cls) -> dict:
+    return {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+
+
+def test_the_compare_configs_library_sections_are_the_library_defaults():
+    """BCConfig, ControllerConfig and AugmentConfig are the source of the bc, controller and augment values:
+    compare.yaml states them for --help, and must state the same ones (MVP: 400 epochs, 40 warm-up)."""
+    from mvp_tr.bc import BCConfig
+    from mvp_tr.data.augment import AugmentConfig
+    from mvp_tr.policy import ControllerConfig
+
+    c = OmegaConf.to_container(_compose("compare"), resolve=True)
+    bc, lib = c["bc"], _defaults(BCConfig)
+    assert {k: v for k, v in bc.items() if k != "seed"} == {k: lib[k] for k in bc if k != "seed"}
+    assert (lib["epochs"], lib["warmup_epochs"]) == (400, 40.0)
+    controller, lib = c["controller"], _defaults(ControllerConfig)
+    assert {k: v for k, v in controller.items() if k != "hidden"} == {k: lib[k] for k in controller if k != "hidden"}
+    augment, lib = c["augment"], _defaults(AugmentConfig)
+    assert {k: v for k, v in augment.items() if k != "seed"} == {k: lib[k] for k in augment if k != "seed"}
+    # each section's fields are the library class's
+    assert set(bc) <= set(lib_fields := {f.name for f in dataclasses.fields(BCConfig)}), lib_fields
+    assert set(controller) <= {f.name for f in dataclasses.fields(ControllerConfig)}
+    assert set(augment) == {f.name for f in dataclasses.fields(AugmentConfig)}
+
+
+def test_the_sections_build_the_library_dataclasses():
+    from mvp_tr.bc import BCConfig
+    from mvp_tr.data.augment import AugmentConfig
+    from mvp_tr.policy import ControllerConfig
+
+    cfg: schema.Compare = OmegaConf.to_object(_compose("compare", "seed=3", "controller.hidden=[32,16]"))
+    bc = cfg.bc.build()
+    assert isinstance(bc, BCConfig) and (bc.epochs, bc.warmup_epochs, bc.seed) == (400, 40.0, 3)
+    end_to_end = cfg.bc_end_to_end.build()
+    assert (end_to_end.epochs, end_to_end.warmup_epochs) == (40, 4.0)
+    ctrl = cfg.controller.build(feature_dim=192)
+    assert isinstance(ctrl, ControllerConfig) and (ctrl.feature_dim, ctrl.hidden) == (192, [32, 16])
+    assert isinstance(cfg.augment.build(), AugmentConfig) and cfg.augment.build().seed == 3
+    bad = OmegaConf.to_object(_compose("compare", "bc.epochs=2", "bc.warmup_epochs=4"))
+    with pytest.raises(ValueError, match=r"warmup_epochs=4 must be in \[0, epochs=2\]"):
+        bad.bc.build()
