@@ -151,7 +151,9 @@ class Compare:
     robot: str = MISSING
     menagerie_path: Optional[str] = MISSING
     env: Dict[str, Any] = MISSING            # free-form: the task's env options (tasks.config_class)
-    eval_sets: Optional[Dict[str, Any]] = MISSING
+    # null (the task's own), {} or name -> env options; Any, not Optional[Dict]: '+eval_sets={...}' adds to
+    # the null the YAML has, which OmegaConf refuses for a typed optional dict
+    eval_sets: Any = MISSING
     encoder_defs: Dict[str, Any] = MISSING   # alias -> encoders.create_encoder arguments
     controller: Controller = field(default_factory=Controller)
     bc: BC = field(default_factory=BC)
