@@ -137,7 +137,7 @@ class Compare:
     variations: Optional[int] = MISSING
     seed: int = MISSING
     camera: str = MISSING
-    image_size: int = MISSING
+    image_size: Optional[int] = MISSING  # null with dataset=: the dataset's frame size
     data_root: Optional[str] = MISSING
     dataset: Optional[str] = MISSING
     offline: Offline = field(default_factory=Offline)

@@ -10,6 +10,7 @@ from omegaconf import OmegaConf
 from mvp_tr.core.errors import UserError
 from mvp_tr.offline import run_offline
 from recipes._cli import user_errors
+from recipes._cli import check_overrides
 from recipes.compare import compare_kwargs, given_keys, offline_kwargs
 from tests import ROOT
 from tests.mvp_tr.test_offline import write_dataset
@@ -85,7 +86,9 @@ def test_only_the_given_task_demos_camera_and_size_override_the_datasets():
     kwargs = offline_kwargs(*_config("dataset=/x", "task=my_lab", "image_size=null", "camera=table"))
     assert (kwargs["task"], kwargs["image_size"], kwargs["camera"], kwargs["demos"]) == ("my_lab", None, "table", None)
     with pytest.raises(UserError, match="offline has unknown option"):
-        offline_kwargs(*_config("dataset=/x", "+offline.folds=5"))
+        offline_kwargs({**_config("dataset=/x")[0], "offline": {"heldout": 0.2, "folds": 5}}, set())
+    with pytest.raises(UserError, match=r"recipes.compare has no option 'offline.folds'"):  # the schema's, first
+        check_overrides("compare", ["dataset=/x", "+offline.folds=5"])
 
 
 def test_the_studies_refuse_a_dataset():
