@@ -1,7 +1,7 @@
 """The compare pipeline: demos -> (cached features | pixels) -> BC -> fixed-variation protocol -> report.
 
 ``recipes/compare.py`` only wires its Hydra config to :func:`run_compare`; every loop lives here
-or one layer further down (``mvp_tr.data``, ``mvp_tr.bc``, ``mvp_tr.evaluate``).
+or one layer further down (``mvp_tr.data``, ``mvp_tr.bc.train``, ``mvp_tr.evaluate``).
 """
 
 from __future__ import annotations
@@ -16,16 +16,17 @@ from mvp_tr.core import keys
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.errors import UserError
 from mvp_tr.core.runtime import resolve_device
-from mvp_tr.bc import BCConfig, refuse_evaluation_frames, train_bc
+from mvp_tr.bc.train import BCConfig, refuse_evaluation_frames, train_bc
 from mvp_tr.evaluate import Contender, evaluate_protocol
 from mvp_tr.policy import ControllerConfig, attach_final_norm, make_policy
-from mvp_tr.contenders import (ENCODER_OPTIONS, ORACLE, EncoderChoice, check_oracle, preflight,  # noqa: F401  (API)
-                               resolve_encoders)
-from mvp_tr.report import build_results, plot_success, write_report, write_results
-from mvp_tr.run_folder import claim, finished, swap_in
+from mvp_tr.study.contenders import ENCODER_OPTIONS, EncoderChoice, check_oracle, preflight, resolve_encoders
+from mvp_tr.core.keys import ORACLE
+from mvp_tr.results.document import build_results, write_results
+from mvp_tr.reports.run import plot_success, write_report
+from mvp_tr.results.folder import claim, finished, swap_in
 from mvp_tr.stats import success_summary
-from mvp_tr.study import hashed_arguments
-from mvp_tr.inputs import check_count, check_env_inputs, check_sections, resolve_eval_sets  # noqa: F401  (API)
+from mvp_tr.results.document import hashed_arguments
+from mvp_tr.study.inputs import check_count, check_env_inputs, check_sections, resolve_eval_sets
 
 __all__ = ["EncoderChoice", "resolve_encoders", "preflight", "check_env_inputs", "check_count", "build_encoder",
            "prepare_demos", "train_contender", "check_compare", "compare_hash", "run_compare", "compare"]
@@ -79,7 +80,7 @@ def prepare_demos(task: str, demos: int, *, camera: str, image_size: int, seed: 
 
         import tasks
         from mvp_tr.data import EpisodeDataset
-        from mvp_tr.distributed import ray_collect_demos, task_env
+        from mvp_tr.study.parallel import ray_collect_demos, task_env
 
         n = ray["workers"]
         opts = env_options(env_cfg, task)
@@ -195,7 +196,7 @@ def _train_oracle(frame, dataset, *, camera: str, controller: Mapping, bc: Mappi
 
 
 def _deploy_meta(dataset, camera: str) -> dict:
-    """What ``mvp_tr.deploy`` checks a policy against before a robot moves: its task, embodiment, camera, image size."""
+    """What ``mvp_tr.deploy.policies`` checks a policy against before a robot moves: its task, embodiment, camera, image size."""
     import tasks
 
     task = dataset.meta.get("task")
@@ -222,8 +223,8 @@ def _augments(augment: Mapping | None) -> bool:
 def compare_hash(kwargs: Mapping) -> str:
     """The hash of :func:`run_compare` arguments that decide its result (not ``run_dir``,
     ``progress``, ``echo``, ``extra``, ``resume``, ``overwrite`` or Ray's address): a study's cell and a resumed
-    run use it (:func:`mvp_tr.study.run_hash`)."""
-    from mvp_tr.study import run_hash
+    run use it (:func:`mvp_tr.results.document.run_hash`)."""
+    from mvp_tr.results.document import run_hash
 
     return run_hash(kwargs)
 
@@ -249,7 +250,7 @@ def check_compare(*, task: str, encoders: Sequence[str], demos: int, variations:
     """
     import tasks
 
-    from mvp_tr.run_log import check_logger
+    from mvp_tr.results.log import check_logger
 
     env_cfg = check_env_inputs(task, cameras=[camera], image_size=image_size, seed=seed, env_cfg=env_cfg)
     check_count("demos", demos, example="demos=20")
@@ -311,7 +312,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     ``policies/<alias>/`` (``model.safetensors`` + ``config.json``) per model into ``run_dir``; returns the results dict.
     ``env_cfg`` holds extra ``tasks.make_env`` options (``robot="menagerie"``, ``menagerie_path=...``).
     ``ray``: ``{"workers": N, "address": None | "auto" | "<host>:<port>"}``: demos and evaluation
-    rollouts on N Ray workers (:mod:`mvp_tr.distributed`; the same trials; another dataset).
+    rollouts on N Ray workers (:mod:`mvp_tr.study.parallel`; the same trials; another dataset).
     ``collect_envs`` / ``eval_envs``: ``None`` for one env in this process, N for N simulator worker
     processes (``tasks.make_env(num_envs=N)``) for demo collection / evaluation. The evaluation's
     trials are the same either way; N-worker demos are another dataset (its folder says so).
@@ -322,13 +323,13 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     ``{}``: none); results.json's ``eval_sets`` and a report section give them apart.
     ``logger``: ``{"backend": "csv" | "tensorboard" | "wandb" | "mlflow" | "none", "video": bool}`` (default csv,
     no video): BC loss and learning rate per epoch, success per contender and variation, and with ``video``
-    every evaluation rollout, under ``run_dir/logs/compare`` (:mod:`mvp_tr.run_log`); not part of the result.
+    every evaluation rollout, under ``run_dir/logs/compare`` (:mod:`mvp_tr.results.log`); not part of the result.
     ``results.json`` records the run's ``config`` (what a study pools over seeds by), ``extra``,
     ``config_hash`` (:func:`compare_hash` of these arguments) and ``arguments`` (what was hashed);
     with ``resume=True`` a ``run_dir`` whose ``results.json`` has the same hash is not recomputed:
     its results are returned. A ``run_dir`` holding another config's outputs is refused after the
     checks, before any work, unless ``overwrite=True``: then they are replaced whole when this run
-    is done (:mod:`mvp_tr.run_folder`).
+    is done (:mod:`mvp_tr.results.folder`).
 
     Raises:
         UserError: a bad input or missing weights (one message listing every missing file), or a
@@ -350,7 +351,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
     log_cfg = {"backend": "csv", "video": False, **dict(logger or {})}
     import tasks
 
-    from mvp_tr.run_log import close_logger, log_trials, make_logger, trial_videos
+    from mvp_tr.results.log import close_logger, log_trials, make_logger, trial_videos
 
     run_dir = Path(run_dir)
     out = claim(run_dir, arguments, overwrite=overwrite)  # run_dir, or where its replacement is built
@@ -372,7 +373,7 @@ def run_compare(*, task: str, encoders: Sequence[str], demos: int, variations: i
         if (ray or {}).get("workers"):  # rollouts on Ray workers (other machines); the same trials
             import functools
 
-            from mvp_tr.distributed import ray_evaluate, task_env
+            from mvp_tr.study.parallel import ray_evaluate, task_env
 
             return ray_evaluate(functools.partial(task_env, task, (camera,), image_size, dict(options)), contenders,
                                 variations=variations, split=split, seed=seed, num_workers=ray["workers"],
@@ -449,7 +450,7 @@ def compare(task: str, encoders: Sequence[str], *, run_dir: str | Path, demos: i
             ``device``, ``data_root``, ``progress``, ``resume``, ``overwrite``, ``env_cfg``, ``eval_sets``,
             ``collect_envs``, ``eval_envs``, ``ray``, ``augment``, and the ``controller`` / ``bc`` /
             ``bc_end_to_end`` sections, whose ``None`` means the library's defaults
-            (:class:`mvp_tr.bc.BCConfig`: MVP's 400 epochs with 40 of warm-up, as the recipe's ``bc``;
+            (:class:`mvp_tr.bc.train.BCConfig`: MVP's 400 epochs with 40 of warm-up, as the recipe's ``bc``;
             for ``bc_end_to_end`` too, where the recipe's config trains 40).
 
     Returns:

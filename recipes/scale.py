@@ -13,7 +13,7 @@ it, and the published cells of smaller models are run beside (``beside=published
 gets its encoder from ``weights.<cell>=PATH``, else the published MVP checkpoint (ViT-S HoI, ViT-B
 Ego, ViT-L/256 Ego), else (``pretrain=true``) its own pre-training with
 ``recipes/conf/model/<m>.yaml`` and ``recipes/conf/data/<d>.yaml`` (the paper's schedule of that
-data; ``mvp_tr.scale``). What cannot be built is reported before any work (offline, the missing
+data; ``mvp_tr.study.scale``). What cannot be built is reported before any work (offline, the missing
 published files before anything heavy is imported: :func:`fast_check`). All cells are then one
 ``recipes.compare`` cell per seed (every encoder at each variation in turn) under
 ``<run dir>/cells/``, resumable; the run dir gets ``report.md`` (with the model-size axis and the
@@ -107,18 +107,18 @@ def _typed_axes(argv) -> set[str]:
 
 
 def fast_check(argv: list[str]) -> str | None:
-    """The study's import-light checks (no torch: Hydra's compose and :mod:`mvp_tr.scale` only),
+    """The study's import-light checks (no torch: Hydra's compose and :mod:`mvp_tr.study.scale` only),
     run before anything heavy so that a command that cannot start fails in seconds even on a
     loaded machine: unknown model / data / cell names, named cells without a source, and offline
     every published file missing (URL and destination each). Returns the error line, or None where
     these checks pass or do not apply (flags, ``-m``, ``+keys``, user weights or ``pretrain=true``:
-    the full :func:`mvp_tr.scale.plan` in :func:`main` then checks everything at once)."""
+    the full :func:`mvp_tr.study.scale.plan` in :func:`main` then checks everything at once)."""
     if any(a.startswith("-") or a.startswith("+") or a.startswith("~") for a in argv):
         return None
     from hydra import compose, initialize_config_dir
     from hydra.errors import HydraException
 
-    from mvp_tr import scale
+    from mvp_tr.study import scale
     from mvp_tr.core.errors import UserError
 
     try:
@@ -148,15 +148,15 @@ def _check_axes(c: dict, typed: set[str]) -> None:
 # (mvp-scale, a test), and conf/scale is a folder, not a package
 @hydra.main(version_base=None, config_path=str(CONF / "scale"), config_name="scale")
 def main(cfg: DictConfig) -> None:
-    from recipes._cli import setup_process
+    from recipes.cli import setup_process
 
     setup_process("scale")
-    from mvp_tr import scale
-    from mvp_tr.pipeline import check_compare
+    from mvp_tr.study import scale
+    from mvp_tr.study.compare import check_compare
     from mvp_tr.core.checkpoint import atomic_write_text
-    from mvp_tr.study import aggregate, load_results
-    from recipes._cli import user_errors
-    from recipes._study import check_demo_list, check_seed_list, run_study
+    from mvp_tr.results.groups import aggregate, load_results
+    from recipes.cli import user_errors
+    from recipes.studies import check_demo_list, check_seed_list, run_study
     from recipes.compare import compare_kwargs
 
     hc = HydraConfig.get()
@@ -202,7 +202,7 @@ def cli() -> None:
     if error is not None:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
-    from recipes._cli import CONF_DIR, entry
+    from recipes.cli import CONF_DIR, entry
 
     entry(main, "scale", config_dir=CONF_DIR / "scale")
 

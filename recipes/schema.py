@@ -3,12 +3,12 @@
 Each recipe's YAML (``recipes/conf/<recipe>.yaml``) starts its defaults list with its schema
 (``defaults: [{schema: compare}, _self_]``), so OmegaConf checks the type of every key and every
 override while Hydra composes the config: ``demos=abc`` (an int expected) or ``seeds=3`` (a list
-expected) is one error naming the key and the type, before any work (``recipes._cli.check_overrides``).
+expected) is one error naming the key and the type, before any work (``recipes.cli.check_overrides``).
 
 Where a value is stated: a recipe's own defaults are its YAML's (the file is their documentation,
 shown by ``--help``); the schema states the type of each key, not its value. The ``bc`` /
 ``bc_end_to_end``, ``controller`` and ``augment`` sections are the fields of the library dataclasses
-they build (:class:`mvp_tr.bc.BCConfig`, :class:`mvp_tr.policy.ControllerConfig`,
+they build (:class:`mvp_tr.bc.train.BCConfig`, :class:`mvp_tr.policy.ControllerConfig`,
 :class:`mvp_tr.data.augment.AugmentConfig`), whose defaults are the source; the YAML's values of those
 sections are checked equal to them (``tests/recipes/test_schema.py``). The library classes are not
 imported here: this module is read by every command line before it does anything (``--help``, an
@@ -16,14 +16,14 @@ override refused in a second), which importing torch would slow down tenfold.
 
 The compare config's sections (the base of every study recipe):
 
-* ``bc``, ``bc_end_to_end``: :class:`BC` -> :class:`mvp_tr.bc.BCConfig` (:meth:`BC.build`)
+* ``bc``, ``bc_end_to_end``: :class:`BC` -> :class:`mvp_tr.bc.train.BCConfig` (:meth:`BC.build`)
 * ``controller``: :class:`Controller` -> :class:`mvp_tr.policy.ControllerConfig` (:meth:`Controller.build`)
 * ``augment``: :class:`Augment` -> :class:`mvp_tr.data.augment.AugmentConfig` (:meth:`Augment.build`)
 * the evaluation: the top-level ``split``, ``variations``, ``eval_sets``, ``eval_envs`` and
   ``offline`` (:class:`Offline`, the evaluation of a recorded ``dataset=``).
 
 Python use: ``OmegaConf.to_object(cfg)`` of a composed config is a :class:`Compare` (or a study's
-subclass); ``Compare.bc.build()`` is the run's :class:`~mvp_tr.bc.BCConfig`.
+subclass); ``Compare.bc.build()`` is the run's :class:`~mvp_tr.bc.train.BCConfig`.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def section_values(section) -> dict:
 @dataclass
 class BC:
     """``bc`` (frozen encoders, on cached features) and ``bc_end_to_end`` (scratch / finetune on pixels):
-    :class:`mvp_tr.bc.BCConfig`'s fields that the recipes set."""
+    :class:`mvp_tr.bc.train.BCConfig`'s fields that the recipes set."""
 
     epochs: int = MISSING
     batch_size: int = MISSING
@@ -57,8 +57,8 @@ class BC:
     seed: int = MISSING
 
     def build(self):
-        """The :class:`mvp_tr.bc.BCConfig` of this section (its ``__post_init__`` checks the values)."""
-        from mvp_tr.bc import BCConfig
+        """The :class:`mvp_tr.bc.train.BCConfig` of this section (its ``__post_init__`` checks the values)."""
+        from mvp_tr.bc.train import BCConfig
 
         return BCConfig(**section_values(self))
 
@@ -106,7 +106,7 @@ class Augment:
 
 @dataclass
 class Offline:
-    """``offline``: the offline evaluation of a recorded ``dataset=`` (``mvp_tr.offline.run_offline``)."""
+    """``offline``: the offline evaluation of a recorded ``dataset=`` (``mvp_tr.study.offline.run_offline``)."""
 
     heldout: float = MISSING
     split_seed: int = MISSING
@@ -179,7 +179,7 @@ class Ablate(Compare):
 @dataclass
 class SampleComplexity(Compare):
     """``recipes.sample_complexity``: compare's keys with a list of demo counts and of seeds. ``demos``
-    is one count or a strictly increasing list (``recipes._study.check_demo_list``, before any work):
+    is one count or a strictly increasing list (``recipes.studies.check_demo_list``, before any work):
     compare's one count is merged into it first, so its type is the check's, not OmegaConf's."""
 
     demos: Any = MISSING

@@ -26,7 +26,7 @@ image_size: 224
 data_root: null
 # a recorded episode dataset instead of the simulator (imported by recipes.convert from Open-X RLDS or
 # LeRobot, or recorded by recipes.record): BC on its train episodes, then an OFFLINE evaluation, the
-# action error on held-out episodes (no success rate; mvp_tr.offline). task, demos, camera and
+# action error on held-out episodes (no success rate; mvp_tr.study.offline). task, demos, camera and
 # image_size not given are the dataset's (its task, every train episode, wrist or its only camera,
 # its frame size); split, variations, eval_sets, env, robot, collect_envs, eval_envs, ray are refused.
 # (Named dataset, not data: `data` is recipes.pretrain's config group, so Hydra reserves data=.)
@@ -42,7 +42,7 @@ progress: true
 collect_envs: null
 eval_envs: null
 # demos and evaluation rollouts on Ray workers, for when one machine is not enough (the [ray] extra;
-# mvp_tr.distributed): workers=N, address=null (a local cluster) | auto | <head>:<port>. The trials are
+# mvp_tr.study.parallel): workers=N, address=null (a local cluster) | auto | <head>:<port>. The trials are
 # the same; Ray-collected demos are another dataset (folder suffix -rayN)
 ray:
   workers: null

@@ -1,5 +1,5 @@
 # python -m recipes.record robot=xarm7 device=vive task=reach_block episodes=20
-# Teleoperated demos on the real robot (mvp_tr.record): the device starts / stops each episode, each kept
+# Teleoperated demos on the real robot (mvp_tr.deploy.record): the device starts / stops each episode, each kept
 # one is written crash-safe (fsync) with its measured rate and a contact sheet in <out>/review/.
 # A mistake (unknown robot or device, a device that cannot drive the robot) is one `error: ...` line, exit 2.
 defaults:

@@ -14,7 +14,7 @@ from omegaconf import OmegaConf
 
 from mvp_tr.core.errors import UserError
 from recipes import schema
-from recipes._cli import CONF_DIR, check_overrides
+from recipes.cli import CONF_DIR, check_overrides
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -82,7 +82,7 @@ def _defaults(cls) -> dict:
 def test_the_compare_configs_library_sections_are_the_library_defaults():
     """BCConfig, ControllerConfig and AugmentConfig are the source of the bc, controller and augment values:
     compare.yaml states them for --help, and must state the same ones (MVP: 400 epochs, 40 warm-up)."""
-    from mvp_tr.bc import BCConfig
+    from mvp_tr.bc.train import BCConfig
     from mvp_tr.data.augment import AugmentConfig
     from mvp_tr.policy import ControllerConfig
 
@@ -101,7 +101,7 @@ def test_the_compare_configs_library_sections_are_the_library_defaults():
 
 
 def test_the_sections_build_the_library_dataclasses():
-    from mvp_tr.bc import BCConfig
+    from mvp_tr.bc.train import BCConfig
     from mvp_tr.data.augment import AugmentConfig
     from mvp_tr.policy import ControllerConfig
 
