@@ -40,9 +40,11 @@ def main(argv=None) -> float:
 
     from encoders import create_encoder
     from mvp_tr.core import keys
-    from mvp_tr.bc.train import BCConfig, train_bc
+    from mvp_tr.config import BCConfig
+    from mvp_tr.bc.train import train_bc
     from mvp_tr.data import cached_features, collect_task_demos
-    from mvp_tr.policy import ControllerConfig, make_policy
+    from mvp_tr.config import ControllerConfig
+    from mvp_tr.policy import make_policy
 
     tmp = tempfile.mkdtemp(prefix="bc_cache_bench_")
     ds = collect_task_demos("reach_block", args.demos, data_root=tmp, progress=False)

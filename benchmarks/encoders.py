@@ -191,7 +191,8 @@ def bf16_table(batches, repeats, device):
 def latency(frames: int, device: str):
     from encoders import EncoderTransform, create_encoder
     from mvp_tr.core.keys import STATE, image_key
-    from mvp_tr.policy import ControllerConfig, make_policy
+    from mvp_tr.config import ControllerConfig
+    from mvp_tr.policy import make_policy
 
     enc = create_encoder("mae_vit_base").to(device)  # precision auto
     t = EncoderTransform(enc)

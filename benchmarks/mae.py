@@ -43,7 +43,7 @@ def build_model(arch: str, img: int, decoder=(512, 8, 16), way: str = "ours", at
            device: str = "cpu"):
     """A seeded MAE on ``device`` and its AdamW, set up the way ``way`` runs it (see the module
     docstring); ``attention="sdpa"`` is the engine's choice off CPU."""
-    from mvp_tr.mae.engine import param_groups
+    from mvp_tr.optim import param_groups
     from mvp_tr.mae.model import MAEConfig, MaskedAutoencoder, set_attention
 
     if way == "ours":
@@ -97,7 +97,7 @@ def _ddp_worker(rank: int, world: int, port: int, steps: int, batch: int, bf16: 
 
         os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
         dist.init_process_group("gloo", rank=rank, world_size=world)
-    from mvp_tr.mae.engine import embedded_model_config
+    from mvp_tr.mae.config import embedded_model_config
 
     c = embedded_model_config()
     m, opt = build_model(c.arch, c.img_size, (c.decoder_embed_dim, c.decoder_depth, c.decoder_num_heads))

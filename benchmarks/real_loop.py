@@ -70,7 +70,8 @@ def build_actor(encoder: str, folder: Path):
     from encoders import Encoder, create_encoder
     from mvp_tr.bc.saved import save_policy
     from mvp_tr.deploy.policies import find_policies, load_actor
-    from mvp_tr.policy import ControllerConfig, make_policy
+    from mvp_tr.config import ControllerConfig
+    from mvp_tr.policy import make_policy
 
     enc = create_encoder(encoder)  # its name, embed_dim and weights id: load_actor rebuilds it from those
     policy = make_policy(ControllerConfig(feature_dim=enc.embed_dim, normalize_features=False))

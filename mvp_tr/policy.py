@@ -26,72 +26,22 @@ all four as ir413/mvp does them (``mvp/bc/actor.py``, ``mvp/bc/dataset.py``, ``c
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import replace
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import MLP
 
+from mvp_tr.config import ControllerConfig
 from mvp_tr.core import keys
 
-__all__ = ["ControllerConfig", "MVPController", "make_policy", "controller_of", "attach_final_norm",
+__all__ = ["MVPController", "make_policy", "controller_of", "attach_final_norm",
            "MVP_GRIPPER_SCALING"]
 
-PAPER_HIDDEN = (256, 128, 64)
-PICK_SINK_HIDDEN = (512, 256, 128)
 MVP_GRIPPER_SCALING = 0.2   # configs/bc/real.yaml: the gripper entry of the action target x 0.2
 
 
-@dataclass
-class ControllerConfig:
-    """Architecture of the controller; saved with every policy checkpoint.
-
-    Args:
-        feature_dim: image-feature size D (the encoder's ``embed_dim``).
-        state_dim: proprio size (7 joints + gripper = 8 for the xArm7).
-        action_dim: action size (delta joints + gripper = 8).
-        hidden: MLP hidden sizes; the paper uses [256,128,64] ([512,256,128] for PickSink).
-        proj_dim: size of each linear projection before the concat (128 in MVP).
-        use_image / use_state: the paper's modality ablation (drop one input).
-        normalize: standardise state and action with dataset statistics (off = MVP raw units).
-        normalize_features: also standardise each feature dimension with the training frames'
-            statistics (MVP feeds raw features; on ReachBlock the embedded MAE went from 0/16 to
-            16/16 with this, see docs/decisions.md). Applies to policies trained on fixed (cached)
-            features; :func:`make_policy` turns it off whenever it prepends an encoder (trainable or
-            not: BC then sees images, not features to take statistics of).
-        mvp_exact: MVP's code exactly (the module docstring's four points): raw units (both
-            normalisations off, whatever they are set to), a trainable copy of the frozen encoder's
-            final LayerNorm, default-init projections, the gripper action x 0.2 in the loss, static
-            frames dropped. Needs the xArm7's 7 joints + gripper (state and action of 8).
-    """
-
-    feature_dim: int
-    state_dim: int = 8
-    action_dim: int = 8
-    hidden: Sequence[int] = field(default_factory=lambda: list(PAPER_HIDDEN))
-    proj_dim: int = 128
-    use_image: bool = True
-    use_state: bool = True
-    normalize: bool = True
-    normalize_features: bool = True
-    mvp_exact: bool = False
-
-    def __post_init__(self):
-        self.hidden = [int(h) for h in self.hidden]
-        if self.mvp_exact:
-            if self.state_dim != 8 or self.action_dim != 8:
-                raise ValueError(f"controller.mvp_exact is MVP's xArm recipe: 7 joints + gripper (state and action of 8), "
-                                 f"got state {self.state_dim}, action {self.action_dim}")
-            self.normalize = self.normalize_features = False  # MVP feeds raw units
-        if self.feature_dim <= 0 or self.state_dim <= 0 or self.action_dim <= 0:
-            raise ValueError(f"controller sizes must be positive, got {self}")
-        if not (self.use_image or self.use_state):
-            raise ValueError("the controller needs at least one input: set use_image or use_state to true")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 class MVPController(nn.Module):

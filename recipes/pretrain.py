@@ -19,9 +19,21 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from mvp_tr.mae.engine import PretrainConfig, pretrain
+from mvp_tr.mae.config import PretrainConfig
+from mvp_tr.mae.engine import pretrain
+from mvp_tr.mae.model import MAEConfig
 
-ConfigStore.instance().store(name="pretrain_schema", node=PretrainConfig)
+
+def schema_node():
+    """What ``pretrain.yaml`` is composed onto: :class:`PretrainConfig`'s types and defaults, with the model
+    at :class:`MAEConfig`'s own defaults (the paper's decoder), so that each ``model/`` group file states
+    only how its model differs (the sim models read theirs from ``embedded_config``)."""
+    node = OmegaConf.structured(PretrainConfig)
+    node.model = OmegaConf.structured(MAEConfig)  # the class's defaults (sizes left to the arch), not an instance's
+    return node
+
+
+ConfigStore.instance().store(name="pretrain_schema", node=schema_node())
 
 
 def to_config(cfg: DictConfig) -> PretrainConfig:

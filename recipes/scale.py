@@ -49,11 +49,10 @@ def compose_pretrain(model: str, data: str, overrides=(), *, base: str | None = 
     from omegaconf.errors import MissingMandatoryValue
 
     import recipes.pretrain as rp
-    from mvp_tr.mae.engine import PretrainConfig
 
     body = OmegaConf.load(CONF / "pretrain.yaml")
     body.pop("defaults")
-    node = OmegaConf.merge(OmegaConf.structured(PretrainConfig), body)
+    node = OmegaConf.merge(rp.schema_node(), body)
     node = OmegaConf.merge(node, {"model": OmegaConf.load(CONF / "model" / f"{model}.yaml")})
     path = CONF / "data" / f"{data}.yaml"
     group = OmegaConf.load(path)

@@ -5,37 +5,40 @@ Each recipe's YAML (``recipes/conf/<recipe>.yaml``) starts its defaults list wit
 override while Hydra composes the config: ``demos=abc`` (an int expected) or ``seeds=3`` (a list
 expected) is one error naming the key and the type, before any work (``recipes.cli.check_overrides``).
 
-Where a value is stated: a recipe's own defaults are its YAML's (the file is their documentation,
-shown by ``--help``); the schema states the type of each key, not its value. The ``bc`` /
-``bc_end_to_end``, ``controller`` and ``augment`` sections are the fields of the library dataclasses
-they build (:class:`mvp_tr.bc.train.BCConfig`, :class:`mvp_tr.policy.ControllerConfig`,
-:class:`mvp_tr.data.augment.AugmentConfig`), whose defaults are the source; the YAML's values of those
-sections are checked equal to them (``tests/recipes/test_schema.py``). The library classes are not
-imported here: this module is read by every command line before it does anything (``--help``, an
-override refused in a second), which importing torch would slow down tenfold.
+Where a value is stated, once: a recipe's own values are its YAML's (the file is their documentation,
+shown by ``--help``), the schema states the type of each key. The ``bc`` / ``bc_end_to_end``,
+``controller`` and ``augment`` sections are the library's configuration (:mod:`mvp_tr.config`, plain
+dataclasses that import no torch): each schema field's default is read from
+:class:`~mvp_tr.config.BCConfig`, :class:`~mvp_tr.config.ControllerConfig` or
+:class:`~mvp_tr.config.AugmentConfig` (:func:`library_default`), and a YAML names only where its recipe
+departs from them (compare's ``bc_end_to_end``: 40 epochs, 4 of warm-up, batch 64 on a CPU; the seeds
+from ``seed``). ``tests/recipes/test_schema.py`` checks that no YAML restates a library default.
 
 The compare config's sections (the base of every study recipe):
 
-* ``bc``, ``bc_end_to_end``: :class:`BC` -> :class:`mvp_tr.bc.train.BCConfig` (:meth:`BC.build`)
-* ``controller``: :class:`Controller` -> :class:`mvp_tr.policy.ControllerConfig` (:meth:`Controller.build`)
-* ``augment``: :class:`Augment` -> :class:`mvp_tr.data.augment.AugmentConfig` (:meth:`Augment.build`)
+* ``bc``, ``bc_end_to_end``: :class:`BC` -> :class:`mvp_tr.config.BCConfig` (:meth:`BC.build`)
+* ``controller``: :class:`Controller` -> :class:`mvp_tr.config.ControllerConfig` (:meth:`Controller.build`)
+* ``augment``: :class:`Augment` -> :class:`mvp_tr.config.AugmentConfig` (:meth:`Augment.build`)
 * the evaluation: the top-level ``split``, ``variations``, ``eval_sets``, ``eval_envs`` and
   ``offline`` (:class:`Offline`, the evaluation of a recorded ``dataset=``).
 
 Python use: ``OmegaConf.to_object(cfg)`` of a composed config is a :class:`Compare` (or a study's
-subclass); ``Compare.bc.build()`` is the run's :class:`~mvp_tr.bc.train.BCConfig`.
+subclass); ``Compare.bc.build()`` is the run's :class:`~mvp_tr.config.BCConfig`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field, fields
 from typing import Any, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, OmegaConf
+
+from mvp_tr.config import AugmentConfig, BCConfig, ControllerConfig
 
 __all__ = ["BC", "Controller", "Augment", "Offline", "Ray", "Logger", "Compare", "Ablate", "SampleComplexity",
-           "Scale", "Collect", "Deploy", "Record", "SCHEMAS", "section_values"]
+           "Scale", "Collect", "Deploy", "Record", "SCHEMAS", "section_values", "library_default", "mae_sim", "mae_paper"]
 
 
 def section_values(section) -> dict:
@@ -44,63 +47,67 @@ def section_values(section) -> dict:
 
 
 # ----------------------------------------------------------------------------- compare's sections
+def library_default(cls, name: str):
+    """The default of field ``name`` of the library dataclass ``cls``: where the schema takes it from."""
+    f = {f.name: f for f in fields(cls)}[name]
+    return f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+
+
 @dataclass
 class BC:
     """``bc`` (frozen encoders, on cached features) and ``bc_end_to_end`` (scratch / finetune on pixels):
-    :class:`mvp_tr.bc.train.BCConfig`'s fields that the recipes set."""
+    :class:`mvp_tr.config.BCConfig`'s fields, with its defaults (MVP's schedule)."""
 
-    epochs: int = MISSING
-    batch_size: int = MISSING
-    lr: float = MISSING
-    weight_decay: float = MISSING
-    warmup_epochs: float = MISSING
-    seed: int = MISSING
+    epochs: int = library_default(BCConfig, "epochs")
+    batch_size: int = library_default(BCConfig, "batch_size")
+    lr: float = library_default(BCConfig, "lr")
+    weight_decay: float = library_default(BCConfig, "weight_decay")
+    warmup_epochs: float = library_default(BCConfig, "warmup_epochs")
+    min_lr_ratio: float = library_default(BCConfig, "min_lr_ratio")
+    grad_clip: float = library_default(BCConfig, "grad_clip")
+    seed: int = library_default(BCConfig, "seed")
+    precision: str = library_default(BCConfig, "precision")
 
-    def build(self):
-        """The :class:`mvp_tr.bc.train.BCConfig` of this section (its ``__post_init__`` checks the values)."""
-        from mvp_tr.bc.train import BCConfig
-
+    def build(self) -> BCConfig:
+        """The :class:`mvp_tr.config.BCConfig` of this section (its ``__post_init__`` checks the values)."""
         return BCConfig(**section_values(self))
 
 
 @dataclass
 class Controller:
-    """``controller``: :class:`mvp_tr.policy.ControllerConfig`'s fields that the recipes set; ``hidden``
-    null is the task's own width (``tasks.task_class(task).controller_hidden``)."""
+    """``controller``: :class:`mvp_tr.config.ControllerConfig`'s fields that a recipe sets, with its
+    defaults; ``hidden`` null (the recipes' default) is the task's own width
+    (``tasks.task_class(task).controller_hidden``). The sizes come from the data (:meth:`build`)."""
 
-    hidden: Optional[List[int]] = MISSING
-    proj_dim: int = MISSING
-    normalize: bool = MISSING
-    normalize_features: bool = MISSING
-    use_image: bool = MISSING
-    use_state: bool = MISSING
-    mvp_exact: bool = MISSING
+    hidden: Optional[List[int]] = None
+    proj_dim: int = library_default(ControllerConfig, "proj_dim")
+    normalize: bool = library_default(ControllerConfig, "normalize")
+    normalize_features: bool = library_default(ControllerConfig, "normalize_features")
+    use_image: bool = library_default(ControllerConfig, "use_image")
+    use_state: bool = library_default(ControllerConfig, "use_state")
+    mvp_exact: bool = library_default(ControllerConfig, "mvp_exact")
 
-    def build(self, feature_dim: int, **sizes):
-        """The :class:`mvp_tr.policy.ControllerConfig` for features of ``feature_dim`` (``sizes``:
+    def build(self, feature_dim: int, **sizes) -> ControllerConfig:
+        """The :class:`mvp_tr.config.ControllerConfig` for features of ``feature_dim`` (``sizes``:
         ``state_dim``, ``action_dim``, ``hidden`` where the section leaves it to the task)."""
-        from mvp_tr.policy import ControllerConfig
-
         values = {k: v for k, v in section_values(self).items() if v is not None}
         return ControllerConfig(feature_dim=feature_dim, **{**values, **sizes})
 
 
 @dataclass
 class Augment:
-    """``augment``: :class:`mvp_tr.data.augment.AugmentConfig`'s fields."""
+    """``augment``: :class:`mvp_tr.config.AugmentConfig`'s fields, with its defaults (all off)."""
 
-    copies: int = MISSING
-    color_jitter: float = MISSING
-    shift: int = MISSING
-    blur: float = MISSING
-    grayscale: float = MISSING
-    joint_noise: float = MISSING
-    seed: int = MISSING
+    copies: int = library_default(AugmentConfig, "copies")
+    color_jitter: float = library_default(AugmentConfig, "color_jitter")
+    shift: int = library_default(AugmentConfig, "shift")
+    blur: float = library_default(AugmentConfig, "blur")
+    grayscale: float = library_default(AugmentConfig, "grayscale")
+    joint_noise: float = library_default(AugmentConfig, "joint_noise")
+    seed: int = library_default(AugmentConfig, "seed")
 
-    def build(self):
-        """The :class:`mvp_tr.data.augment.AugmentConfig` of this section."""
-        from mvp_tr.data.augment import AugmentConfig
-
+    def build(self) -> AugmentConfig:
+        """The :class:`mvp_tr.config.AugmentConfig` of this section."""
         return AugmentConfig(**section_values(self))
 
 
@@ -280,3 +287,34 @@ SCHEMAS = {"compare": Compare, "probe": Probe, "ablate": Ablate, "sample_complex
 
 for _name, _node in SCHEMAS.items():
     ConfigStore.instance().store(group="schema", name=_name, node=_node, package="_global_")
+
+
+# ----------------------------------------------------------------------------- the pre-training schedules
+def _attribute(obj, path: str):
+    for part in path.split("."):
+        obj = obj[part] if isinstance(obj, dict) else getattr(obj, part)
+    return obj
+
+
+def mae_sim(path: str):
+    """``${mae_sim:epochs}`` in a YAML: a value of the project's own MAE run,
+    :func:`mvp_tr.mae.config.embedded_config` (the one place its schedule, data and model are stated;
+    ``recipes/conf/data/sim.yaml`` and ``model/vit_tiny_sim.yaml`` read it through this resolver)."""
+    from mvp_tr.mae.config import embedded_config
+
+    return _attribute(embedded_config(), path)
+
+
+def mae_paper(path: str):
+    """``${mae_paper:ego.epochs}``: the paper's pre-training schedule of a dataset,
+    :data:`mvp_tr.mae.config.PAPER_SCHEDULES` (read by ``recipes/conf/data/{ego,hoi}.yaml``)."""
+    from mvp_tr.mae.config import PAPER_SCHEDULES
+
+    return _attribute(PAPER_SCHEDULES, path)
+
+
+# resolved when a value is read (Hydra composes first), so the library is imported only by the recipes that
+# read these values (pre-training), never by --help or a refused override
+for _name, _fn in {"mae_sim": mae_sim, "mae_paper": mae_paper}.items():
+    if not OmegaConf.has_resolver(_name):
+        OmegaConf.register_new_resolver(_name, _fn)

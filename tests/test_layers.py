@@ -97,3 +97,51 @@ def test_a_private_import_is_found(tmp_path):
         (tmp_path / package).mkdir()
     (tmp_path / "mvp_tr" / "a.py").write_text("from mvp_tr.stats import _helper\nfrom ._storage import x\n")
     assert _private_imports(tmp_path) == ["mvp_tr/a.py:1: _helper", "mvp_tr/a.py:2: _storage"]
+
+
+def _top_level_names(path: Path) -> set[str]:
+    """What a module defines itself: its functions, classes and assigned names (conditional ones too)."""
+    names = set()
+    for node in ast.parse(path.read_text()).body:
+        for n in ast.walk(node) if isinstance(node, (ast.If, ast.Try)) else [node]:
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                names.add(n.name)
+            elif isinstance(n, (ast.Assign, ast.AnnAssign)):
+                for target in n.targets if isinstance(n, ast.Assign) else [n.target]:
+                    names |= {e.id for e in ast.walk(target) if isinstance(e, ast.Name)}
+    return names
+
+
+def _reexported_imports(root: Path) -> list[str]:
+    """``from <our module> import name`` where the module (a file, not a package's ``__init__``) does not
+    define ``name`` itself: an import through a module that only imported it (a re-export)."""
+    found = []
+    for package in PACKAGES + ("tests",):
+        for path in sorted((root / package).rglob("*.py")):
+            parts = path.relative_to(root).with_suffix("").parts
+            for node in ast.walk(ast.parse(path.read_text())):
+                if not isinstance(node, ast.ImportFrom) or node.module == "__future__":
+                    continue
+                base = parts[:-1][:len(parts) - node.level] if node.level else ()
+                module = ".".join(base + tuple((node.module or "").split(".")) if node.module else base)
+                target = root / (module.replace(".", "/") + ".py")
+                if module.split(".")[0] not in PACKAGES + ("tests",) or not target.is_file():
+                    continue
+                for alias in node.names:
+                    if alias.name not in _top_level_names(target) and not (target.with_suffix("") / alias.name).exists():
+                        found.append(f"{path.relative_to(root)}:{node.lineno}: {alias.name} from {module}")
+    return found
+
+
+def test_every_name_is_imported_from_the_module_that_defines_it():
+    """No re-export shims: a name comes from where it is defined (a package's __init__ may gather its API)."""
+    assert _reexported_imports(ROOT) == []
+
+
+def test_a_reexported_import_is_found(tmp_path):
+    for package in PACKAGES + ("tests",):
+        (tmp_path / package).mkdir()
+    (tmp_path / "mvp_tr" / "a.py").write_text("X = 1\n")
+    (tmp_path / "mvp_tr" / "b.py").write_text("from mvp_tr.a import X\n")
+    (tmp_path / "mvp_tr" / "c.py").write_text("from mvp_tr.b import X\nfrom .a import X as Y\n")
+    assert _reexported_imports(tmp_path) == ["mvp_tr/c.py:1: X from mvp_tr.b"]

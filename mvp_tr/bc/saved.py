@@ -18,7 +18,8 @@ from torch import nn
 from mvp_tr.core import keys
 from mvp_tr.core.checkpoint import (CheckpointError, atomic_write_text, load_state_dict_file, safe_load,
                                     save_state_dict_file, sha256_file, strict_load)
-from mvp_tr.policy import ControllerConfig, controller_of, make_policy
+from mvp_tr.config import ControllerConfig
+from mvp_tr.policy import controller_of, make_policy
 
 POLICY_WEIGHTS, POLICY_CONFIG, LEGACY_POLICY = "model.safetensors", "config.json", "policy.pt"
 

@@ -28,53 +28,14 @@ from tqdm.auto import tqdm
 from mvp_tr.core import keys
 from mvp_tr.core.errors import UserError
 from mvp_tr.core.runtime import FairShare, torch_state
+from mvp_tr.config import BCConfig
 from mvp_tr.optim import param_groups, warmup_cosine
 from mvp_tr.bc.saved import save_policy
 from mvp_tr.policy import controller_of
 
-__all__ = ['BCConfig', 'BCResult', 'train_bc', 'mvp_frames', 'refuse_evaluation_frames']
+__all__ = ['BCResult', 'train_bc', 'mvp_frames', 'refuse_evaluation_frames']
 
 
-@dataclass
-class BCConfig:
-    """BC hyper-parameters: MVP's (400 epochs with 40 of warm-up, batch 128, AdamW 1e-3 / 0.01).
-
-    These defaults are the source of the compare config's ``bc`` section (``recipes/conf/compare.yaml``,
-    schema ``recipes.schema.BC``; ``tests/recipes/test_schema.py`` keeps them equal).
-
-    Args:
-        epochs: passes over the data.
-        batch_size: frames per step (MVP: 128).
-        lr, weight_decay: AdamW (MVP: 1e-3, 0.01; no decay on norm / bias / tokens).
-        warmup_epochs: linear warm-up length (from 0), then cosine to ``min_lr_ratio * lr``
-            (:func:`mvp_tr.optim.lr_at`, per step).
-        grad_clip: max grad norm, 0 = off (MVP default).
-        seed: seeds init-independent randomness (batch order) while training; the caller's RNG
-            states are back afterwards.
-        precision: "auto" (bf16 autocast when training an encoder end to end on a CPU/GPU with
-            fast bf16), "bf16" or "fp32".
-    """
-
-    epochs: int = 400
-    batch_size: int = 128
-    lr: float = 1e-3
-    weight_decay: float = 0.01
-    warmup_epochs: float = 40.0
-    min_lr_ratio: float = 0.0
-    grad_clip: float = 0.0
-    seed: int = 0
-    precision: str = "auto"
-
-    def __post_init__(self):
-        if self.epochs < 1 or self.batch_size < 1:
-            raise ValueError(f"bc.epochs and bc.batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
-        if self.lr <= 0:
-            raise ValueError(f"bc.lr must be > 0, got {self.lr}")
-        if not 0 <= self.warmup_epochs <= self.epochs:
-            raise ValueError(f"warmup_epochs={self.warmup_epochs:g} must be in [0, epochs={self.epochs}]: a longer "
-                             "warm-up never reaches the peak learning rate; set warmup_epochs <= epochs")
-        if self.precision not in ("auto", "bf16", "fp32"):
-            raise ValueError(f"bc.precision must be auto, bf16 or fp32, got {self.precision!r}")
 
 
 @dataclass
@@ -227,7 +188,7 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
             :func:`save_policy`).
         meta: extra plain data stored in the checkpoint (encoder name, weights id, ...).
         source: what ``data`` is (a dataset folder), named in errors.
-        augment: an :class:`mvp_tr.data.augment.AugmentConfig`, or None. For a policy on fixed
+        augment: an :class:`mvp_tr.config.AugmentConfig`, or None. For a policy on fixed
             features with pixel augmentation on, ``data``'s feature holds K copies per frame
             (``[N, K, D]``, from ``cached_features(augment=...)``) and each sample draws one; an
             end-to-end policy's frames are augmented per batch; ``joint_noise`` perturbs the

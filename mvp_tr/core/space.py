@@ -33,7 +33,7 @@ from pathlib import Path
 
 from mvp_tr.core.errors import NoSpace
 
-__all__ = ["NoSpace", "no_space", "require_space", "write_reserved"]
+__all__ = ["no_space", "require_space", "write_reserved"]
 
 FULL = (errno.ENOSPC, errno.EDQUOT)
 _NO_FALLOCATE = (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS)   # write() still reports a full disk there

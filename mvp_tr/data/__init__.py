@@ -11,7 +11,9 @@ Test doubles of an env and an encoder live in :mod:`mvp_tr.testing` (not importe
 """
 
 from .demos import collect_task_demos, demo_dir, env_options
-from .episodes import EpisodeDataset, EpisodeRejected, EpisodeWriter, check_demos, collect_demos
+from .episodes import EpisodeDataset, check_demos, collect_demos
+from mvp_tr.data.storage import EpisodeRejected
+from mvp_tr.data.writer import EpisodeWriter
 from .features import cached_features, feature_cache_key
 
 __all__ = ["env_options", "EpisodeWriter", "EpisodeDataset", "EpisodeRejected", "collect_demos", "check_demos",

@@ -24,62 +24,14 @@ explicit generator.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import asdict, dataclass
 
 import torch
 
-__all__ = ["AugmentConfig", "augment_images", "episode_generator"]
+from mvp_tr.config import AugmentConfig
+
+__all__ = ["augment_images", "episode_generator"]
 
 
-@dataclass(frozen=True)
-class AugmentConfig:
-    """What BC augments (all off by default; the compare config's ``augment:`` section).
-
-    Args:
-        copies: augmented copies per frame kept in the feature cache for frozen encoders (K).
-        color_jitter: jitter strength s (0 = off).
-        shift: random shift in pixels (0 = off).
-        blur: probability of a gaussian blur (0 = off).
-        grayscale: probability of grayscale (0 = off).
-        joint_noise: std of gaussian noise on the proprio joints, in rad (0 = off).
-        seed: seeds the cached copies (BC's own seed drives the on-the-fly draws).
-
-    Example:
-        >>> AugmentConfig(shift=8).pixels, AugmentConfig(joint_noise=0.01).pixels
-        (True, False)
-    """
-
-    copies: int = 4
-    color_jitter: float = 0.0
-    shift: int = 0
-    blur: float = 0.0
-    grayscale: float = 0.0
-    joint_noise: float = 0.0
-    seed: int = 0
-
-    def __post_init__(self):
-        if isinstance(self.copies, bool) or not isinstance(self.copies, int) or self.copies < 1:
-            raise ValueError(f"augment.copies must be a positive integer, got {self.copies!r}")
-        if isinstance(self.shift, bool) or not isinstance(self.shift, int) or self.shift < 0:
-            raise ValueError(f"augment.shift must be a non-negative number of pixels, got {self.shift!r}")
-        if not 0 <= self.color_jitter < 1:
-            raise ValueError(f"augment.color_jitter must be in [0, 1), got {self.color_jitter!r}")
-        for name in ("blur", "grayscale"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ValueError(f"augment.{name} is a probability in [0, 1], got {getattr(self, name)!r}")
-        if self.joint_noise < 0:
-            raise ValueError(f"augment.joint_noise is a std in rad (>= 0), got {self.joint_noise!r}")
-
-    @property
-    def pixels(self) -> bool:
-        """Whether any pixel augmentation is on."""
-        return bool(self.color_jitter or self.shift or self.blur or self.grayscale)
-
-    def pixel_spec(self) -> dict | None:
-        """What decides the cached copies (None without pixel augmentation: the plain cache)."""
-        if not self.pixels:
-            return None
-        return {k: v for k, v in asdict(self).items() if k != "joint_noise"}
 
 
 def episode_generator(cfg: AugmentConfig, episode_fingerprint: str, copy: int) -> torch.Generator:

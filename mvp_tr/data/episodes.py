@@ -38,7 +38,7 @@ from mvp_tr.data.storage import FORMAT, LOCK, MANIFEST, META, EpisodeRejected, c
 
 from .writer import EpisodeWriter, require_episode_space
 
-__all__ = ["EpisodeWriter", "EpisodeDataset", "EpisodeRejected", "collect_demos", "check_demos"]
+__all__ = ["EpisodeDataset", "collect_demos", "check_demos"]
 
 log = logging.getLogger(__name__)
 

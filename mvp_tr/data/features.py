@@ -18,7 +18,7 @@ no longer read; delete them from the cache to reclaim their space.
 
 An episode's fingerprint is the sha256 of its manifest, which hashes every stored file; the encoder
 fingerprint covers name, weights and preprocessing. Without pixel augmentation K = 1; with it
-(:class:`~mvp_tr.data.augment.AugmentConfig`) the K copies are augmented frames, each drawn from
+(:class:`~mvp_tr.config.AugmentConfig`) the K copies are augmented frames, each drawn from
 a generator of (augmentation seed, episode, copy).
 """
 
@@ -42,7 +42,9 @@ from mvp_tr.core.checkpoint import atomic_write_bytes, atomic_write_text
 from mvp_tr.core.paths import cache_dir
 from mvp_tr.core.runtime import FairShare
 
-from .augment import AugmentConfig, augment_images, episode_generator
+from mvp_tr.config import AugmentConfig
+
+from .augment import augment_images, episode_generator
 from .episodes import EpisodeDataset
 
 __all__ = ["cached_features", "feature_cache_key"]

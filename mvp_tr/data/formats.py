@@ -30,7 +30,9 @@ from tensordict import TensorDict
 from mvp_tr.core import keys as K
 from mvp_tr.core.errors import UserError
 
-from .episodes import EpisodeDataset, EpisodeRejected, EpisodeWriter
+from .episodes import EpisodeDataset
+from mvp_tr.data.storage import EpisodeRejected
+from mvp_tr.data.writer import EpisodeWriter
 
 __all__ = ["SOURCE_EPISODE", "CROPS", "MVP_CROP", "require", "task_name", "crop_frame", "ted_episode",
            "dataset_sources", "open_writer", "require_files", "listing", "ImportSummary", "finish_import"]

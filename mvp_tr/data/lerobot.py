@@ -50,7 +50,8 @@ from mvp_tr.core import keys as K
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.errors import UserError
 
-from .episodes import EpisodeDataset, EpisodeRejected
+from .episodes import EpisodeDataset
+from mvp_tr.data.storage import EpisodeRejected
 from .formats import (CROPS, ImportSummary, crop_frame, dataset_sources, finish_import, listing, open_writer, require,
                       require_files, task_name, ted_episode)
 from .video import VideoFiles, probe, read_frames

@@ -66,7 +66,7 @@ from tqdm.auto import tqdm
 
 from mvp_tr.core.errors import UserError
 
-from .episodes import EpisodeRejected
+from mvp_tr.data.storage import EpisodeRejected
 from .formats import (ImportSummary, crop_frame, dataset_sources, finish_import, open_writer, require, require_files,
                       task_name, ted_episode)
 

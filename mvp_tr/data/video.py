@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .episodes import EpisodeRejected
+from mvp_tr.data.storage import EpisodeRejected
 from .formats import require
 
 __all__ = ["VideoFiles", "read_frames", "probe"]

@@ -27,7 +27,7 @@ __all__ = ["embedded_config_equal", "embedded_encoder_file", "embedded_encoder_i
 
 
 def _embedded_config():
-    from mvp_tr.mae.engine import embedded_config
+    from mvp_tr.mae.config import embedded_config
 
     return embedded_config()
 

@@ -26,8 +26,9 @@ def embedded_model_config() -> MAEConfig:
 
 @dataclass
 class PretrainConfig:
-    """Everything :func:`mvp_tr.mae.engine.pretrain` needs. The defaults are ``recipes/conf/pretrain.yaml``'s top level
-    (epochs 6, batch 64, blr 1.5e-4); the embedded default run is :func:`embedded_config`.
+    """Everything :func:`mvp_tr.mae.engine.pretrain` needs, and the schema of ``recipes.pretrain``: its defaults
+    (a short toy run: epochs 6, batch 64, blr 1.5e-4) are stated here only; the project's own run is
+    :func:`embedded_config`, the paper's schedules :data:`PAPER_SCHEDULES`.
 
     Args:
         model: :class:`~mvp_tr.mae.model.MAEConfig`.

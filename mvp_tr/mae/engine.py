@@ -35,7 +35,7 @@ import torch  # noqa: E402
 from mvp_tr.core.errors import UserError  # noqa: E402
 from mvp_tr.core.runtime import FairShare, oversubscribed, torch_state, usable_cpus  # noqa: E402
 from mvp_tr.mae.checkpoints import CheckpointManager  # noqa: E402
-from mvp_tr.mae.config import PretrainConfig, embedded_config, embedded_model_config, resolve_amp  # noqa: E402
+from mvp_tr.mae.config import PretrainConfig, resolve_amp  # noqa: E402
 from mvp_tr.mae.data import BadDataError, ResumableDistributedSampler, build_dataset  # noqa: E402
 from mvp_tr.mae.distributed import all_ranks, init_distributed, rank_zero_first  # noqa: E402
 from mvp_tr.mae.export import encoder_meta, export_encoder  # noqa: E402
@@ -45,9 +45,7 @@ from mvp_tr.mae.recon import normalise, save_reconstruction  # noqa: E402
 from mvp_tr.mae.state import Progress, Run, resume, save_checkpoint  # noqa: E402
 from mvp_tr.optim import lr_at, param_groups  # noqa: E402
 
-__all__ = ["PretrainConfig", "embedded_config", "embedded_model_config", "NonFiniteLossError", "pretrain",
-           "setup", "train_one_epoch", "finish", "Run", "Progress", "param_groups", "lr_at", "export_encoder",
-           "save_reconstruction", "resolve_amp"]
+__all__ = ["NonFiniteLossError", "pretrain", "setup", "train_one_epoch", "finish"]
 
 Callback = Callable[[dict], None]
 

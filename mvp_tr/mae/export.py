@@ -12,7 +12,8 @@ import json
 import os
 from pathlib import Path
 
-from mvp_tr.mae.model import IMAGENET_MEAN, IMAGENET_STD, MAEConfig, MaskedAutoencoder
+from encoders.registry import IMAGENET_MEAN, IMAGENET_STD
+from mvp_tr.mae.model import MAEConfig, MaskedAutoencoder
 
 __all__ = ["encoder_meta", "export_encoder"]
 

@@ -21,12 +21,10 @@ import torch.nn as nn
 # One definition of the MVP ViTs (arch -> (embed_dim, depth, num_heads, default img_size); MVP's
 # ViT-S has 12 heads, not timm's 6), shared with the encoder zoo so weights move 1:1.
 from encoders.mae import ARCHS, build_vit
-from encoders.registry import IMAGENET_MEAN, IMAGENET_STD
 from mvp_tr.core.errors import UserError
 
-__all__ = ["ARCHS", "ATTENTION", "MAEConfig", "MaskedAutoencoder", "build_encoder", "set_attention",
-           "sincos_pos_embed_2d",
-           "patchify", "unpatchify", "IMAGENET_MEAN", "IMAGENET_STD"]
+__all__ = ["ATTENTION", "MAEConfig", "MaskedAutoencoder", "build_encoder", "set_attention",
+           "sincos_pos_embed_2d", "patchify", "unpatchify"]
 
 
 

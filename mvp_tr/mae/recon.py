@@ -7,7 +7,8 @@ from pathlib import Path
 
 import torch
 
-from mvp_tr.mae.model import IMAGENET_MEAN, IMAGENET_STD, MaskedAutoencoder
+from encoders.registry import IMAGENET_MEAN, IMAGENET_STD
+from mvp_tr.mae.model import MaskedAutoencoder
 
 __all__ = ["normalise", "save_reconstruction"]
 

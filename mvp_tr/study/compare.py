@@ -16,9 +16,11 @@ from mvp_tr.core import keys
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.errors import UserError
 from mvp_tr.core.runtime import resolve_device
-from mvp_tr.bc.train import BCConfig, refuse_evaluation_frames, train_bc
+from mvp_tr.config import BCConfig
+from mvp_tr.bc.train import refuse_evaluation_frames, train_bc
 from mvp_tr.evaluate import Contender, evaluate_protocol
-from mvp_tr.policy import ControllerConfig, attach_final_norm, make_policy
+from mvp_tr.config import ControllerConfig
+from mvp_tr.policy import attach_final_norm, make_policy
 from mvp_tr.study.contenders import EncoderChoice, check_oracle, preflight, resolve_encoders
 from mvp_tr.core.keys import ORACLE
 from mvp_tr.results.document import build_results, write_results
@@ -113,7 +115,7 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     ``logger``: a torchrl logger for the BC curves (``bc/<alias>/loss``, ``bc/<alias>/lr``), or None.
 
     Encoder, feature caching, BC and the returned policy are on ``device``; the env stays on the CPU.
-    ``augment``: the ``augment`` section (:class:`mvp_tr.data.augment.AugmentConfig` fields): BC
+    ``augment``: the ``augment`` section (:class:`mvp_tr.config.AugmentConfig` fields): BC
     augmentation, through K cached copies for a frozen encoder and per batch end to end.
 
     Raises:
@@ -122,7 +124,7 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
     """
     from encoders import EncoderTransform
     from mvp_tr.data import cached_features
-    from mvp_tr.data.augment import AugmentConfig
+    from mvp_tr.config import AugmentConfig
 
     frames = dataset.frames()  # every non-image key: cheap
     refuse_evaluation_frames(frames, source=f"dataset {dataset.root}")
@@ -449,7 +451,7 @@ def compare(task: str, encoders: Sequence[str], *, run_dir: str | Path, demos: i
             ``device``, ``data_root``, ``progress``, ``resume``, ``overwrite``, ``env_cfg``, ``eval_sets``,
             ``collect_envs``, ``eval_envs``, ``ray``, ``augment``, and the ``controller`` / ``bc`` /
             ``bc_end_to_end`` sections, whose ``None`` means the library's defaults
-            (:class:`mvp_tr.bc.train.BCConfig`: MVP's 400 epochs with 40 of warm-up, as the recipe's ``bc``;
+            (:class:`mvp_tr.config.BCConfig`: MVP's 400 epochs with 40 of warm-up, as the recipe's ``bc``;
             for ``bc_end_to_end`` too, where the recipe's config trains 40).
 
     Returns:

@@ -91,9 +91,9 @@ def check_sections(*, controller: Mapping, bc: Mapping | None = None, bc_end_to_
     Raises:
         UserError: an unknown option or a value the dataclass refuses, named with its section.
     """
-    from mvp_tr.bc.train import BCConfig
-    from mvp_tr.data.augment import AugmentConfig
-    from mvp_tr.policy import ControllerConfig
+    from mvp_tr.config import BCConfig
+    from mvp_tr.config import AugmentConfig
+    from mvp_tr.config import ControllerConfig
 
     _check_section("controller", ControllerConfig, controller, feature_dim=1)
     _check_section("bc", BCConfig, bc or {})

@@ -40,7 +40,7 @@ from mvp_tr.reports.offline import plot_offline, write_offline_report
 from mvp_tr.core.keys import ORACLE
 from mvp_tr.study.contenders import preflight, resolve_encoders
 from mvp_tr.study.compare import train_contender
-from mvp_tr.policy import PAPER_HIDDEN
+from mvp_tr.config import PAPER_HIDDEN
 from mvp_tr.results.document import write_results
 from mvp_tr.results.folder import claim, finished, swap_in
 from mvp_tr.stats import resampled_means

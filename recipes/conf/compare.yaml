@@ -78,36 +78,30 @@ encoder_defs:
   mae_sim_grid: {name: mae_vit_tiny_112, weights: embedded, feature: grid}
   mae_sim_random_grid: {name: mae_vit_tiny_112, weights: random, feature: grid}
 
-controller:
-  hidden: null               # null = the task's: [256,128,64]; [512,256,128] for pick_sink
-  proj_dim: 128
-  normalize: true            # state and action; false (with normalize_features: false) = MVP's raw units
-  normalize_features: true   # standardise frozen features per dimension too; false = MVP's raw features
-  use_image: true            # the modality ablation (recipes.ablate study=modality): drop the image ...
-  use_state: true            # ... or the proprio input
-  # MVP's code exactly (docs/decisions.md, mvp_tr.policy): raw units (both normalisations off), the frozen
-  # ViT's final LayerNorm trained with the controller, default-init projections, the gripper action x 0.2
-  # in the loss, static frames dropped (a joint moved > 0.004 rad or the gripper changed) with actions
-  # from the kept states; needs 7 joints + gripper (the xArm7 tasks)
-  mvp_exact: false
+# The next three sections are the library's configuration (mvp_tr.config: ControllerConfig, BCConfig,
+# AugmentConfig): their defaults apply unless set here or on the command line (--cfg job shows them all).
+#
+# controller: hidden (null = the task's width: [256,128,64]; [512,256,128] for pick_sink), proj_dim (each
+#   linear projection before the concat), normalize (state and action) and normalize_features (each frozen
+#   feature dimension; both false = MVP's raw units), use_image / use_state (the modality ablation,
+#   recipes.ablate study=modality: drop one input), mvp_exact (MVP's code exactly, docs/decisions.md and
+#   mvp_tr.policy: raw units, the frozen ViT's final LayerNorm trained with the controller, default-init
+#   projections, the gripper action x 0.2 in the loss, static frames dropped; the xArm7 tasks only)
+controller: {}
 
-bc:                          # frozen encoders, cached features (MVP: 400 epochs, 40 warm-up)
-  epochs: 400
-  batch_size: 128
-  lr: 1.0e-3
-  weight_decay: 0.01
-  warmup_epochs: 40
+# bc: frozen encoders on cached features, MVP's schedule (epochs, warmup_epochs, batch_size, lr,
+#   weight_decay, min_lr_ratio, grad_clip, precision); the seed is the run's
+bc:
   seed: ${seed}
 
-# scratch / finetune on pixels. MVP trains 400 epochs with 40 warm-up; here 40 / 4 by default because
-# on 2 CPU cores one scratch_convnet epoch at 80 demos takes 23-70 s (17 ms per frame; 400 epochs: 2.5-8 h
-# per contender and seed, 10x the rest of a compare cell; docs/decisions.md). MVP's schedule:
-# bc_end_to_end.epochs=400 bc_end_to_end.warmup_epochs=40 (on a GPU, or where the time is there)
+# bc_end_to_end: scratch / finetune on pixels. MVP trains them on its schedule too; here 40 epochs with 4 of
+# warm-up at batch 64 by default because on 2 CPU cores one scratch_convnet epoch at 80 demos takes 23-70 s
+# (17 ms per frame; MVP's 400 epochs: 2.5-8 h per contender and seed, 10x the rest of a compare cell;
+# docs/decisions.md). MVP's schedule: +preset=paper, or bc_end_to_end.epochs=400 bc_end_to_end.warmup_epochs=40
+# bc_end_to_end.batch_size=128 (on a GPU, or where the time is there)
 bc_end_to_end:
   epochs: 40
   batch_size: 64
-  lr: 1.0e-3
-  weight_decay: 0.01
   warmup_epochs: 4
   seed: ${seed}
 
@@ -115,14 +109,12 @@ logger:                      # torchrl's loggers (get_logger), under <run dir>/l
   backend: csv               #   epoch, success per contender and variation; csv | tensorboard | wandb | mlflow | none
   video: false               # true: every evaluation rollout as a video (torchrl's VideoRecorder)
 
-augment:                     # BC augmentation, off by default (recipes.ablate study=augmentation). Frozen
-  copies: 4                  #   encoders: the feature cache holds `copies` augmented copies per frame and
-  color_jitter: 0.0          #   each BC sample draws one; end to end: each batch is augmented on the fly.
-  shift: 0                   # random shift, pixels (pad + crop back)
-  blur: 0.0                  # probability of a gaussian blur
-  grayscale: 0.0             # probability of grayscale
-  joint_noise: 0.0           # std (rad) of gaussian noise on the proprio input
-  seed: ${seed}              # seeds the cached copies
+# augment: BC augmentation, all off by default (recipes.ablate study=augmentation). Frozen encoders: the
+#   feature cache holds `copies` augmented copies per frame and each BC sample draws one; end to end: each
+#   batch is augmented on the fly. color_jitter (strength), shift (pixels, pad + crop back), blur and
+#   grayscale (probabilities), joint_noise (std in rad on the proprio input); seed seeds the cached copies
+augment:
+  seed: ${seed}
 
 hydra:
   run:

@@ -51,7 +51,7 @@ from tasks.sim.config import ViewConfig
 from tasks.sim.core import Variations
 from tasks.sim.hand import HAND_HOME
 
-__all__ = ["AllegroConfig", "AllegroReal", "make_allegro_env", "AllegroCAN", "HandFault"]
+__all__ = ["AllegroConfig", "AllegroReal", "make_allegro_env"]
 
 log = logging.getLogger(__name__)
 _GUARD_OF_KIND = {"nonfinite": "nan_action", "bad_shape": "bad_action", "delta_clipped": "delta_clipped",

@@ -33,7 +33,7 @@ from tasks.real.allegro_protocol import (COUNT_TO_RAD, FINGER_POSE, HAND_INFO, K
                                          torque_to_pwm, unpack4)
 from tasks.safety import JointSafetyLayer
 
-__all__ = ["AllegroCAN", "HandFault", "HandInfo", "INSTALL"]
+__all__ = ["AllegroCAN", "INSTALL"]
 
 log = logging.getLogger(__name__)
 INSTALL = "pip install -e '.[real]' -c constraints.txt"

@@ -31,7 +31,7 @@ import mujoco
 
 from tasks.robots import GRIPPER_TRAVEL, ROBOTS, SCENE_XML
 
-__all__ = ["ENV_VAR", "ROBOTS", "RobotSpec", "EMBEDDED", "MENAGERIE", "build_scene", "find_menagerie_xml"]
+__all__ = ["ENV_VAR", "RobotSpec", "EMBEDDED", "MENAGERIE", "build_scene", "find_menagerie_xml"]
 
 ENV_VAR = "MVP_TR_MENAGERIE"
 ROBOT_INCLUDE = '<include file="xarm7.xml"/>'

@@ -18,10 +18,12 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
-from mvp_tr.bc.train import BCConfig, mvp_frames, train_bc
+from mvp_tr.config import BCConfig
+from mvp_tr.bc.train import mvp_frames, train_bc
 from mvp_tr.core import keys
 from mvp_tr.optim import param_groups
-from mvp_tr.policy import ControllerConfig, MVPController, attach_final_norm, controller_of, make_policy
+from mvp_tr.config import ControllerConfig
+from mvp_tr.policy import MVPController, attach_final_norm, controller_of, make_policy
 
 
 def _frames(states: list[list[float]], episode: int = 0) -> TensorDict:

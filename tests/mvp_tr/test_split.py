@@ -9,7 +9,8 @@ import pytest
 import torch
 
 import tasks
-from mvp_tr.bc.train import BCConfig, refuse_evaluation_frames, train_bc
+from mvp_tr.config import BCConfig
+from mvp_tr.bc.train import refuse_evaluation_frames, train_bc
 from mvp_tr.core import keys
 from mvp_tr.core.errors import UserError
 from mvp_tr.data import EpisodeDataset, EpisodeWriter
@@ -17,7 +18,8 @@ from mvp_tr.testing import FakeReachEnv, fake_expert
 from mvp_tr.evaluate import Contender, evaluate_protocol
 from mvp_tr.study.contenders import EncoderChoice
 from mvp_tr.study.compare import train_contender
-from mvp_tr.policy import ControllerConfig, make_policy
+from mvp_tr.config import ControllerConfig
+from mvp_tr.policy import make_policy
 
 
 def test_variation_ids_of_both_splits():

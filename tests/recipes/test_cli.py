@@ -100,7 +100,7 @@ def test_record_with_a_task_of_another_robot_is_one_error_line(tmp_path):
 
 
 def test_a_warm_up_longer_than_the_schedule_is_refused_before_any_work():
-    from mvp_tr.bc.train import BCConfig
+    from mvp_tr.config import BCConfig
     from mvp_tr.study.inputs import check_sections
 
     with pytest.raises(UserError, match=r"bc_end_to_end.*warmup_epochs=4 must be in \[0, epochs=2\]"):

@@ -329,7 +329,7 @@ def test_preflight_says_the_embedded_mae_will_be_built_and_trusts_only_a_finishe
 
 def _tiny_embedded(time_limit_min=None):
     from mvp_tr.mae.data import DataConfig
-    from mvp_tr.mae.engine import PretrainConfig, embedded_model_config
+    from mvp_tr.mae.config import PretrainConfig, embedded_model_config
 
     # the embedded architecture (so it loads into mae_vit_tiny_112) on 8 rendered frames, 2 steps per epoch
     return PretrainConfig(model=embedded_model_config(), data=DataConfig(sim_frames=8, sim_size=112, num_workers=0),

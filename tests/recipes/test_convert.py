@@ -14,7 +14,8 @@ from mvp_tr.core import keys as K
 from mvp_tr.data import EpisodeDataset
 from tests import ROOT as REPO
 from tests.mvp_tr.data.test_lerobot import damage, write_v3
-from tests.mvp_tr.data.test_rlds import DATASET, episode, record_offsets, write_rlds
+from mvp_tr.data.rlds import DATASET
+from tests.mvp_tr.data.test_rlds import episode, record_offsets, write_rlds
 
 CONF = str(REPO / "recipes" / "conf")
 pytest.importorskip("av", reason="PyAV is the [data] extra: pip install -e '.[data]' -c constraints.txt")

@@ -14,7 +14,8 @@ import torch
 
 from mvp_tr.bc.saved import save_policy
 from mvp_tr.core.errors import UserError
-from mvp_tr.policy import ControllerConfig, make_policy
+from mvp_tr.config import ControllerConfig
+from mvp_tr.policy import make_policy
 from tests import ROOT
 
 ENCODER = "mae_vit_tiny_112"  # 192-d, random weights rebuilt from the checkpoint's seed

@@ -14,7 +14,8 @@ from PIL import Image
 
 from mvp_tr.core.checkpoint import load_state_dict_file, safe_load
 from mvp_tr.mae.data import DataConfig
-from mvp_tr.mae.engine import PretrainConfig, pretrain, resolve_amp
+from mvp_tr.mae.config import PretrainConfig, resolve_amp
+from mvp_tr.mae.engine import pretrain
 from mvp_tr.mae.model import MAEConfig
 from mvp_tr.mae.recon import normalise
 from tests import ROOT as REPO
@@ -53,7 +54,7 @@ def test_embedded_default_is_small_and_recorded():
 
     from recipes.pretrain import to_config
 
-    from mvp_tr.mae.engine import embedded_config
+    from mvp_tr.mae.config import embedded_config
 
     with initialize_config_dir(version_base=None, config_dir=str(CONF)):
         cfg = to_config(compose("pretrain"))
@@ -194,7 +195,7 @@ def test_small_input_vit_tiny_export_loads_into_mae_vit_tiny_at_its_size(tmp_pat
     """The embedded default's shape (ViT-tiny/16 at 112 px): create_encoder builds it at the declared size."""
     pytest.importorskip("encoders.mae", reason="encoders/ (the mae family) is not in this tree yet")
     from encoders import create_encoder
-    from mvp_tr.mae.engine import embedded_model_config
+    from mvp_tr.mae.config import embedded_model_config
     from mvp_tr.mae.model import MaskedAutoencoder
 
     data = image_folder(tmp_path / "imgs", 8, size=(120, 128), ext="jpg")

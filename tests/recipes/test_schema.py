@@ -76,34 +76,51 @@ def test_right_values_of_the_declared_types_still_compose():
 
 
 def _defaults(cls) -> dict:
-    return {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+    return {f.name: (f.default if f.default_factory is dataclasses.MISSING else f.default_factory())
+            for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING}
 
 
-def test_the_compare_configs_library_sections_are_the_library_defaults():
-    """BCConfig, ControllerConfig and AugmentConfig are the source of the bc, controller and augment values:
-    compare.yaml states them for --help, and must state the same ones (MVP: 400 epochs, 40 warm-up)."""
-    from mvp_tr.bc.train import BCConfig
-    from mvp_tr.data.augment import AugmentConfig
-    from mvp_tr.policy import ControllerConfig
+LIBRARY_SECTIONS = {"bc": "BCConfig", "bc_end_to_end": "BCConfig", "controller": "ControllerConfig", "augment": "AugmentConfig"}
 
-    c = OmegaConf.to_container(_compose("compare"), resolve=True)
-    bc, lib = c["bc"], _defaults(BCConfig)
-    assert {k: v for k, v in bc.items() if k != "seed"} == {k: lib[k] for k in bc if k != "seed"}
-    assert (lib["epochs"], lib["warmup_epochs"]) == (400, 40.0)
-    controller, lib = c["controller"], _defaults(ControllerConfig)
-    assert {k: v for k, v in controller.items() if k != "hidden"} == {k: lib[k] for k in controller if k != "hidden"}
-    augment, lib = c["augment"], _defaults(AugmentConfig)
-    assert {k: v for k, v in augment.items() if k != "seed"} == {k: lib[k] for k in augment if k != "seed"}
-    # each section's fields are the library class's
-    assert set(bc) <= set(lib_fields := {f.name for f in dataclasses.fields(BCConfig)}), lib_fields
-    assert set(controller) <= {f.name for f in dataclasses.fields(ControllerConfig)}
-    assert set(augment) == {f.name for f in dataclasses.fields(AugmentConfig)}
+
+def test_the_compare_configs_library_sections_take_the_library_defaults():
+    """BCConfig, ControllerConfig and AugmentConfig are the one source of the bc, controller and augment
+    values (MVP: 400 epochs, 40 warm-up): the composed config carries them, and the recipe's own departures
+    (bc_end_to_end's CPU schedule, hidden = the task's width, the run's seed) are the only other values."""
+    import mvp_tr.config as lib
+
+    c = OmegaConf.to_container(_compose("compare", "seed=5"), resolve=True)
+    departures = {"bc": {"seed": 5}, "bc_end_to_end": {"epochs": 40, "batch_size": 64, "warmup_epochs": 4, "seed": 5},
+                  "controller": {"hidden": None}, "augment": {"seed": 5}}
+    for section, cls in LIBRARY_SECTIONS.items():
+        defaults = _defaults(getattr(lib, cls))
+        assert set(c[section]) <= set(defaults), section
+        assert c[section] == {**{k: defaults[k] for k in c[section]}, **departures[section]}, section
+    assert (_defaults(lib.BCConfig)["epochs"], _defaults(lib.BCConfig)["warmup_epochs"]) == (400, 40.0)
+    assert set(c["augment"]) == set(_defaults(lib.AugmentConfig)) and set(c["bc"]) == set(_defaults(lib.BCConfig))
+
+
+@pytest.mark.parametrize("yaml_file", sorted(p.relative_to(CONF_DIR).as_posix() for p in CONF_DIR.rglob("*.yaml")
+                                             if "preset" not in p.parts))
+def test_no_recipe_yaml_restates_a_library_default(yaml_file):
+    """A library default is stated once, in mvp_tr.config; a recipe's YAML names only its departures
+    (a preset may set a value back to the library's, as +preset=paper does for bc_end_to_end)."""
+    import yaml
+
+    import mvp_tr.config as lib
+
+    doc = yaml.safe_load((CONF_DIR / yaml_file).read_text()) or {}
+    for section, cls in LIBRARY_SECTIONS.items():
+        stated = doc.get(section) or {}
+        defaults = _defaults(getattr(lib, cls))
+        same = {k: v for k, v in stated.items() if k in defaults and v == defaults[k]}
+        assert not same, f"{yaml_file}: {section} restates the library default(s) {same}"
 
 
 def test_the_sections_build_the_library_dataclasses():
-    from mvp_tr.bc.train import BCConfig
-    from mvp_tr.data.augment import AugmentConfig
-    from mvp_tr.policy import ControllerConfig
+    from mvp_tr.config import BCConfig
+    from mvp_tr.config import AugmentConfig
+    from mvp_tr.config import ControllerConfig
 
     cfg: schema.Compare = OmegaConf.to_object(_compose("compare", "seed=3", "controller.hidden=[32,16]"))
     bc = cfg.bc.build()
@@ -116,3 +133,41 @@ def test_the_sections_build_the_library_dataclasses():
     bad = OmegaConf.to_object(_compose("compare", "bc.epochs=2", "bc.warmup_epochs=4"))
     with pytest.raises(ValueError, match=r"warmup_epochs=4 must be in \[0, epochs=2\]"):
         bad.bc.build()
+
+
+def _pretrain_restated(yaml_file: str) -> dict:
+    """What a pre-training YAML states that the schema it merges onto already says (PretrainConfig's
+    top level, DataConfig for ``data``, MAEConfig for a model file; a model's arch and size name it)."""
+    import yaml
+
+    from mvp_tr.mae.config import PretrainConfig
+    from mvp_tr.mae.data import DataConfig
+    from mvp_tr.mae.model import MAEConfig
+
+    doc = yaml.safe_load((CONF_DIR / yaml_file).read_text()) or {}
+    doc.pop("defaults", None)
+    if yaml_file.startswith("model/"):
+        return {k: v for k, v in doc.items() if k not in ("arch", "img_size") and _defaults(MAEConfig).get(k, object()) == v}
+    top = {k: v for k, v in doc.items() if k != "data" and _defaults(PretrainConfig).get(k, object()) == v}
+    data = doc.get("data") if yaml_file.startswith("data/") and "data" in doc else (doc if yaml_file == "data/folder.yaml" else {})
+    return {**top, **{f"data.{k}": v for k, v in (data or {}).items() if _defaults(DataConfig).get(k, object()) == v}}
+
+
+@pytest.mark.parametrize("yaml_file", ["pretrain.yaml"] + sorted(f"{g}/{p.name}" for g in ("model", "data")
+                                                                   for p in (CONF_DIR / g).glob("*.yaml")))
+def test_no_pretraining_yaml_restates_the_schemas_defaults(yaml_file):
+    """The pre-training schedules are stated once: PretrainConfig's defaults, embedded_config (the project's
+    own run, read by data/sim.yaml and the sim models through the mae_sim resolver) and PAPER_SCHEDULES
+    (data/ego.yaml, data/hoi.yaml through mae_paper)."""
+    assert _pretrain_restated(yaml_file) == {}
+
+
+def test_the_resolvers_read_the_library_values():
+    import recipes.pretrain  # noqa: F401  (registers pretrain_schema)
+    from mvp_tr.mae.config import PAPER_SCHEDULES, embedded_config
+
+    c = _compose("pretrain")
+    assert OmegaConf.to_object(c) == embedded_config()
+    assert (c.epochs, c.model.img_size, c.data.num_workers) == (embedded_config().epochs, 112, 0)
+    ego = _compose("pretrain", "model=vit_base", "data=ego", "data.base=/d")
+    assert (ego.epochs, ego.warmup_epochs, ego.blr) == tuple(PAPER_SCHEDULES["ego"][k] for k in ("epochs", "warmup_epochs", "blr"))

@@ -1,12 +1,8 @@
 # ViT-S/16 at 112 px with the embedded default's light 256-d x 2 decoder: the larger model of the
 # embedded scale grid (python -m recipes.scale preset=embedded). Export meta records img_size=112.
 arch: vit_small
-img_size: 112
-decoder_embed_dim: 256
-decoder_depth: 2
-decoder_num_heads: 8
-mask_ratio: 0.75
-norm_pix_loss: true
-embed_dim: null
-depth: null
-num_heads: null
+# the project's own MAE's input size and decoder (mvp_tr.mae.config.embedded_model_config, stated there)
+img_size: ${mae_sim:model.img_size}
+decoder_embed_dim: ${mae_sim:model.decoder_embed_dim}
+decoder_depth: ${mae_sim:model.decoder_depth}
+decoder_num_heads: ${mae_sim:model.decoder_num_heads}

@@ -5,7 +5,7 @@ defaults:
 encoders: [oracle_state, mae, clip, imagenet, scratch]
 demos: 80
 device: cuda
-bc_end_to_end: {epochs: 400, warmup_epochs: 40}
+bc_end_to_end: {epochs: 400, warmup_epochs: 40, batch_size: 128}   # MVP's schedule end to end too
 hydra:
   sweeper:
     params:

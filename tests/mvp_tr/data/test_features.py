@@ -13,7 +13,7 @@ import torch
 
 from mvp_tr.core import keys as K
 from mvp_tr.data import EpisodeDataset, EpisodeWriter, cached_features, collect_demos
-from mvp_tr.data.augment import AugmentConfig
+from mvp_tr.config import AugmentConfig
 from mvp_tr.testing import FakeEncoder, FakeReachEnv, fake_expert
 from tests import sigkill_when
 

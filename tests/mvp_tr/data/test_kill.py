@@ -29,14 +29,14 @@ RECORDER = textwrap.dedent("""
     root, marker, k, phase = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
     env = FakeReachEnv(image_size=8, marker=marker if phase == "rollout" else None)
     if phase == "write":
-        real, calls = writer._write_manifest, [0]
+        real, calls = writer.write_manifest, [0]
         def stalled(folder, manifest):
             if calls[0] == k:
                 marker.write_text(f"writing {folder}")
                 time.sleep(120)
             calls[0] += 1
             real(folder, manifest)
-        writer._write_manifest = stalled
+        writer.write_manifest = stalled
     w = episodes.EpisodeWriter(root, meta={"task": "fake"})
     for i in range(k + 1):
         if phase == "rollout" and i == k:

@@ -15,8 +15,8 @@ import pytest
 import torch
 from PIL import Image
 
-from mvp_tr.mae.data import (BadDataError, DataConfig, MAEImageDataset, ResumableDistributedSampler, SourceConfig,
-                             build_mixture, decode_image, extract_video_frames, list_images)
+from mvp_tr.mae.data import BadDataError, DataConfig, MAEImageDataset, ResumableDistributedSampler, SourceConfig, build_mixture, decode_image, list_images
+from mvp_tr.mae.video import extract_video_frames
 from mvp_tr.mae.model import MAEConfig, MaskedAutoencoder, patchify, sincos_pos_embed_2d, unpatchify
 from mvp_tr.optim import lr_at, param_groups
 

@@ -18,7 +18,8 @@ import torch
 from mvp_tr.core.checkpoint import CheckpointError, safe_load
 from mvp_tr.mae.checkpoints import CheckpointManager, ResumeConfigWarning
 from mvp_tr.mae.data import DataConfig
-from mvp_tr.mae.engine import NonFiniteLossError, PretrainConfig, pretrain
+from mvp_tr.mae.engine import NonFiniteLossError, pretrain
+from mvp_tr.mae.config import PretrainConfig
 from mvp_tr.mae.model import MAEConfig, MaskedAutoencoder
 from tests import ROOT as REPO, sigkill_when
 
