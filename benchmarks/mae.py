@@ -193,7 +193,7 @@ def main() -> None:
                 achieved = gflop * ips / 32
                 got[arch, mode, way] = ips
                 rows.append((arch, mode, way, ips, gflop / 32, achieved))
-    ddp_batch = 128  # the embedded recipe's batch per process (recipes/conf/data/sim.yaml)
+    ddp_batch = 128  # the embedded recipe's batch per process (recipes/conf/pretrain/data/sim.yaml)
     ddp, mm_scale = {}, {}
     for mode in ("bf16", "fp32") if "ddp" in sections else ():  # the recipe's amp here, and fp32
         for world in (1, 2):

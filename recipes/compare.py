@@ -8,9 +8,9 @@
 ``split=val`` evaluates on the validation split (9 positions off the test grid) where defaults are
 chosen; ``split=test`` (default) on the 16 reported variations.
 
-    python -m recipes.compare dataset=/path/to/episodes 'encoders=[mae_sim,scratch_convnet]' seed=0
+    python -m recipes.compare data=/path/to/episodes 'encoders=[mae_sim,scratch_convnet]' seed=0
 
-``dataset=`` trains on a recorded episode dataset (``recipes.convert``, ``recipes.record``) and
+``data=`` (or its older name ``dataset=``) trains on a recorded episode dataset (``recipes.convert``, ``recipes.record``) and
 evaluates offline: action error on held-out episodes (``offline.*``; ``mvp_tr.study.offline``), no
 success rate. ``task``, ``demos``, ``camera`` and ``image_size`` default to the dataset's there; the
 simulator's options (split, variations, eval_sets, env, ...) are refused.
@@ -27,7 +27,6 @@ config: one whose outputs are another config's is refused (exit 2) before any wo
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import hydra
@@ -36,16 +35,26 @@ from omegaconf import DictConfig, OmegaConf
 
 from mvp_tr.core.errors import UserError
 
-# simulated evaluation only: given with dataset= they are refused (they would silently mean nothing)
+# simulated evaluation only: given with data= they are refused (they would silently mean nothing)
 SIMULATION_ONLY = ("split", "variations", "eval_sets", "collect_envs", "eval_envs", "ray", "env", "robot",
                    "menagerie_path")
+
+
+def recorded_dataset(c: dict) -> str | None:
+    """The recorded dataset a compare config names: ``data=<folder>`` or its older name ``dataset=``
+    (both naming different folders is refused), or None (the simulator)."""
+    given = {k: c.get(k) for k in ("data", "dataset") if c.get(k) is not None}
+    if len(set(map(str, given.values()))) > 1:
+        raise UserError(f"data={given['data']} and dataset={given['dataset']} name two datasets: give one (data=)")
+    return next(iter(given.values()), None)
 
 
 def compare_kwargs(c: dict) -> dict:
     """:func:`mvp_tr.study.compare.compare` (``mvp_tr.compare``) keyword arguments from a resolved compare config
     (also the base of every study recipe, which then sets ``demos`` / ``seed`` per cell)."""
-    if c.get("dataset") is not None:
-        raise UserError("dataset= trains and evaluates offline on recorded episodes: only recipes.compare takes it")
+    if recorded_dataset(c) is not None:
+        raise UserError("data= (a recorded dataset) trains and evaluates offline on recorded episodes: only "
+                        "recipes.compare takes it")
     return dict(task=c["task"], encoders=c["encoders"], demos=c["demos"], variations=c["variations"], seed=c["seed"],
                 camera=c["camera"], image_size=c["image_size"], split=c["split"], collect_envs=c["collect_envs"],
                 eval_envs=c["eval_envs"], device=c["device"], encoder_defs=c["encoder_defs"], controller=c["controller"], bc=c["bc"],
@@ -60,18 +69,18 @@ def given_keys(overrides) -> set[str]:
 
 
 def offline_kwargs(c: dict, given: set[str]) -> dict:
-    """``mvp_tr.study.offline.run_offline`` keyword arguments from a resolved compare config with ``dataset``
-    set; ``given``: the top-level keys on the command line (the others of task, demos, camera and
+    """``mvp_tr.study.offline.run_offline`` keyword arguments from a resolved compare config with ``data``
+    (or ``dataset``) set; ``given``: the top-level keys on the command line (the others of task, demos, camera and
     image_size are left to the dataset)."""
     refused = sorted(given & set(SIMULATION_ONLY))
     if refused:
-        raise UserError(f"{', '.join(refused)} choose(s) the simulated evaluation; with dataset= the evaluation is "
+        raise UserError(f"{', '.join(refused)} choose(s) the simulated evaluation; with data= the evaluation is "
                         "offline on held-out episodes (offline.heldout, offline.split_seed): leave them out")
     unknown = sorted(set(c["offline"]) - {"heldout", "split_seed", "draws"})
     if unknown:
         raise UserError(f"offline has unknown option(s) {unknown}; valid: draws, heldout, split_seed")
     own = {k: c[k] if k in given else None for k in ("task", "demos", "camera", "image_size")}
-    return dict(data=c["dataset"], encoders=c["encoders"], seed=c["seed"], **own, **c["offline"],
+    return dict(data=recorded_dataset(c), encoders=c["encoders"], seed=c["seed"], **own, **c["offline"],
                 encoder_defs=c["encoder_defs"], controller=c["controller"], bc=c["bc"], bc_end_to_end=c["bc_end_to_end"],
                 augment=c["augment"], data_root=c["data_root"], device=c["device"], progress=c["progress"])
 
@@ -89,7 +98,7 @@ def run(cfg: DictConfig, recipe: str = "compare") -> tuple[dict, str]:
     run_dir = hc.runtime.output_dir
     with user_errors():
         c = OmegaConf.to_container(cfg, resolve=True)
-        if c.get("dataset") is not None and recipe == "compare":  # offline: action error on held-out episodes
+        if recipe == "compare" and recorded_dataset(c) is not None:  # offline: action error on held-out episodes
             from mvp_tr.study.offline import run_offline
 
             kwargs = offline_kwargs(c, given_keys(hc.overrides.task))
@@ -105,21 +114,10 @@ def main(cfg: DictConfig) -> None:
     print(run_dir)
 
 
-def refuse_data_key(argv) -> None:
-    """``data=<folder>`` means ``dataset=<folder>`` here; ``data`` is ``recipes.pretrain``'s config group, and
-    Hydra's own message ("Could not override 'data'") would not say so."""
-    bad = [a for a in argv if a.split("=", 1)[0].lstrip("+~") == "data"]
-    if bad:
-        print(f"error: {bad[0]}: recipes.compare trains on a recorded or imported dataset with dataset=<folder> "
-              "(data= is recipes.pretrain's config group: hoi, ego, folder, sim)", file=sys.stderr)
-        sys.exit(2)
-
-
 def cli() -> None:
     """The command line (``python -m recipes.compare``, ``mvp-compare``): every override checked first."""
     from recipes.cli import entry
 
-    refuse_data_key(sys.argv[1:])
     entry(main, "compare")
 
 

@@ -41,7 +41,7 @@ def to_config(cfg: DictConfig) -> PretrainConfig:
     return OmegaConf.to_object(cfg)
 
 
-@hydra.main(version_base=None, config_path="conf", config_name="pretrain")
+@hydra.main(version_base=None, config_path="conf/pretrain", config_name="pretrain")
 def main(cfg: DictConfig) -> None:
     from recipes.cli import setup_process, user_errors
 
@@ -54,9 +54,9 @@ def main(cfg: DictConfig) -> None:
 
 def cli() -> None:
     """The command line (``python -m recipes.pretrain``, ``mvp-pretrain``): every override checked first."""
-    from recipes.cli import entry
+    from recipes.cli import CONF_DIR, entry
 
-    entry(main, "pretrain")
+    entry(main, "pretrain", config_dir=CONF_DIR / "pretrain")
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ The study is a list of cells ``<model>_<data>``: named (``cells=``) or the cross
 it, and the published cells of smaller models are run beside (``beside=published``). Each cell
 gets its encoder from ``weights.<cell>=PATH``, else the published MVP checkpoint (ViT-S HoI, ViT-B
 Ego, ViT-L/256 Ego), else (``pretrain=true``) its own pre-training with
-``recipes/conf/model/<m>.yaml`` and ``recipes/conf/data/<d>.yaml`` (the paper's schedule of that
+``recipes/conf/pretrain/model/<m>.yaml`` and ``recipes/conf/pretrain/data/<d>.yaml`` (the paper's schedule of that
 data; ``mvp_tr.study.scale``). What cannot be built is reported before any work (offline, the missing
 published files before anything heavy is imported: :func:`fast_check`). All cells are then one
 ``recipes.compare`` cell per seed (every encoder at each variation in turn) under
@@ -31,17 +31,16 @@ from omegaconf import DictConfig, OmegaConf
 
 
 CONF = Path(__file__).parent / "conf"
-# The grid's axes are called ``model`` and ``data`` on the command line, as in the paper; in
-# recipes/conf those names are recipes.pretrain's config groups, which Hydra would select instead.
-# So this recipe's config lives in recipes/conf/scale/ (with its ``preset`` group) and compare's
-# config reaches it through Hydra's ConfigStore, without the pretrain groups beside it (as
+# The grid's axes are called ``model`` and ``data`` on the command line, as in the paper, and its
+# ``preset`` group (preset=embedded) is not compare's (preset=paper). So this recipe's config lives in
+# recipes/conf/scale/ and compare's config reaches it through Hydra's ConfigStore (as
 # ``compare_config``: a stored ``compare`` would be taken for the schema of compare.yaml itself).
 ConfigStore.instance().store(name="compare_config", node=OmegaConf.load(CONF / "compare.yaml"))
 
 
 def compose_pretrain(model: str, data: str, overrides=(), *, base: str | None = None):
     """recipes.pretrain's config for ``model=<model> data=<data> <overrides>``, as Hydra composes it
-    (``recipes/conf/pretrain.yaml``: schema, body, model group, data group; a ``@package _global_``
+    (``recipes/conf/pretrain/pretrain.yaml``: schema, body, model group, data group; a ``@package _global_``
     data file merges at the root), validated into a :class:`PretrainConfig`. ``base`` sets
     ``data.base`` where the data group has one (sim frames read no folder, so their config, and the
     cache key of their weights, do not depend on it).
@@ -50,11 +49,11 @@ def compose_pretrain(model: str, data: str, overrides=(), *, base: str | None = 
 
     import recipes.pretrain as rp
 
-    body = OmegaConf.load(CONF / "pretrain.yaml")
+    body = OmegaConf.load(CONF / "pretrain" / "pretrain.yaml")
     body.pop("defaults")
     node = OmegaConf.merge(rp.schema_node(), body)
-    node = OmegaConf.merge(node, {"model": OmegaConf.load(CONF / "model" / f"{model}.yaml")})
-    path = CONF / "data" / f"{data}.yaml"
+    node = OmegaConf.merge(node, {"model": OmegaConf.load(CONF / "pretrain" / "model" / f"{model}.yaml")})
+    path = CONF / "pretrain" / "data" / f"{data}.yaml"
     group = OmegaConf.load(path)
     is_global = "@package _global_" in path.read_text().split("\n", 1)[0]  # ego, hoi, sim: data and its schedule
     data_node = group.get("data", OmegaConf.create({})) if is_global else group
@@ -87,7 +86,7 @@ def pretrain_config_maker(c: dict):
             return compose_pretrain(arch, group, overrides, base=c["data_base"])
         except MissingMandatoryValue:
             raise UserError(f"{m}_{d}: pretrain=true on data={d} needs data_base=<folder holding its datasets> "
-                            f"(recipes/conf/data/{group}.yaml)") from None
+                            f"(recipes/conf/pretrain/data/{group}.yaml)") from None
         except (OSError, ValueError, TypeError, KeyError) as e:
             raise UserError(f"{m}_{d}: its pre-training config (model={arch}, data={group}, {overrides}) "
                             f"is invalid: {e}") from None
@@ -169,7 +168,10 @@ def main(cfg: DictConfig) -> None:
         seeds = check_seed_list(c["seeds"])
         # every other input (task, split, variations, controller, BC, augment) before any pre-training;
         # the study's weights were checked by plan(), so an untrained twin stands in for them here
-        base = {k: v for k, v in compare_kwargs(c).items() if k not in ("data_root", "progress")}
+        # data is the study's pre-training axis here, not compare's recorded dataset: the cells' compare config
+        # has none
+        cells_c = {**c, "data": None}
+        base = {k: v for k, v in compare_kwargs(cells_c).items() if k not in ("data_root", "progress")}
         check_compare(**{**base, "encoders": [f"{cells[0].encoder}:random"], "demos": demos[-1], "seed": seeds[0]},
                       echo=lambda *_: None)
         for cell in cells:
@@ -178,9 +180,9 @@ def main(cfg: DictConfig) -> None:
         for cell in study.left_out:
             print(f"[scale] left out {cell.problem}")
         defs = scale.build(cells, run_dir, progress=c["progress"])
-        c["encoders"] = [cell.alias for cell in cells]
-        c["encoder_defs"] = {**c["encoder_defs"], **defs}
-        report = run_study("scale", c, run_dir, demos=demos, seeds=seeds, title=f"Scale: {c['task']}",
+        cells_c["encoders"] = [cell.alias for cell in cells]
+        cells_c["encoder_defs"] = {**c["encoder_defs"], **defs}
+        report = run_study("scale", cells_c, run_dir, demos=demos, seeds=seeds, title=f"Scale: {c['task']}",
                            extra={"scale": scale.grid_of(cells)})
         groups = aggregate(load_results(run_dir / "cells"))
         text = report.read_text()

@@ -146,7 +146,8 @@ class Compare:
     camera: str = MISSING
     image_size: Optional[int] = MISSING  # null with dataset=: the dataset's frame size
     data_root: Optional[str] = MISSING
-    dataset: Optional[str] = MISSING
+    data: Any = MISSING                     # a recorded dataset's folder (recipes.scale: its pre-training datasets)
+    dataset: Optional[str] = MISSING        # the same as data (its older name)
     offline: Offline = field(default_factory=Offline)
     progress: bool = MISSING
     collect_envs: Optional[int] = MISSING
@@ -299,7 +300,7 @@ def _attribute(obj, path: str):
 def mae_sim(path: str):
     """``${mae_sim:epochs}`` in a YAML: a value of the project's own MAE run,
     :func:`mvp_tr.mae.config.embedded_config` (the one place its schedule, data and model are stated;
-    ``recipes/conf/data/sim.yaml`` and ``model/vit_tiny_sim.yaml`` read it through this resolver)."""
+    ``recipes/conf/pretrain/data/sim.yaml`` and ``model/vit_tiny_sim.yaml`` read it through this resolver)."""
     from mvp_tr.mae.config import embedded_config
 
     return _attribute(embedded_config(), path)
@@ -307,7 +308,7 @@ def mae_sim(path: str):
 
 def mae_paper(path: str):
     """``${mae_paper:ego.epochs}``: the paper's pre-training schedule of a dataset,
-    :data:`mvp_tr.mae.config.PAPER_SCHEDULES` (read by ``recipes/conf/data/{ego,hoi}.yaml``)."""
+    :data:`mvp_tr.mae.config.PAPER_SCHEDULES` (read by ``recipes/conf/pretrain/data/{ego,hoi}.yaml``)."""
     from mvp_tr.mae.config import PAPER_SCHEDULES
 
     return _attribute(PAPER_SCHEDULES, path)

@@ -1,4 +1,4 @@
-"""What a pre-training run is: :class:`PretrainConfig` (the schema of ``recipes/conf/pretrain.yaml``),
+"""What a pre-training run is: :class:`PretrainConfig` (the schema of ``recipes/conf/pretrain/pretrain.yaml``),
 the embedded default run, and how ``amp=auto`` resolves on a device."""
 
 from __future__ import annotations
@@ -137,7 +137,7 @@ def embedded_config() -> PretrainConfig:
 # The paper's pre-training schedules (Radosavovic et al. 2022, Sec. 4: "400 epochs for the combined
 # Ego dataset; 1600 epochs for the HOI dataset", "the training recipe closely follows" MAE): MAE's
 # base lr 1.5e-4 at an effective batch of 4096, 40 warm-up epochs, weight decay 0.05. They live in
-# recipes/conf/data/{ego,hoi}.yaml (tests/recipes/test_scale.py checks both against this table).
+# recipes/conf/pretrain/data/{ego,hoi}.yaml (tests/recipes/test_scale.py checks both against this table).
 # A smaller batch keeps blr and scales the peak lr linearly, lr = blr x effective batch / 256 (MAE).
 PAPER_BATCH = 4096
 PAPER_SCHEDULES = {

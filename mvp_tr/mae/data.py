@@ -66,7 +66,7 @@ class DataConfig:
         root: an image folder (recursive). ``None`` and no ``sources`` = the embedded default:
             frames rendered from the project's simulated scenes (``sim_*`` fields).
         base: folder the mixture's source roots are relative to (``${data.base}/ego4d``).
-        sources: a named mixture of :class:`SourceConfig` (``recipes/conf/data/ego.yaml``).
+        sources: a named mixture of :class:`SourceConfig` (``recipes/conf/pretrain/data/ego.yaml``).
         frames_dir: where extracted video frames go (default: the user cache).
         sim_frames, sim_size, sim_seed: size of the rendered default set.
         sim_scene: the random-scene version those frames come from (``tasks.RANDOM_SCENE_VERSION``);

@@ -340,7 +340,7 @@ def plan(models: Sequence[str] | None, data: Sequence[str] | None, *, model_defs
         if lack:
             group = (data_defs[cell.data] or {}).get("pretrain_data", cell.data)
             cell.problem = (f"{cell.alias}: pretrain=true needs its data={cell.data} on this machine: {lack}; "
-                            f"set data_base=<folder holding them> (recipes/conf/data/{group}.yaml)")
+                            f"set data_base=<folder holding them> (recipes/conf/pretrain/data/{group}.yaml)")
             problems.append(cell.problem)
         else:
             cell.source = "pretrain"

@@ -29,8 +29,8 @@ data_root: null
 # action error on held-out episodes (no success rate; mvp_tr.study.offline). task, demos, camera and
 # image_size not given are the dataset's (its task, every train episode, wrist or its only camera,
 # its frame size); split, variations, eval_sets, env, robot, collect_envs, eval_envs, ray are refused.
-# (Named dataset, not data: `data` is recipes.pretrain's config group, so Hydra reserves data=.)
-dataset: null
+data: null
+dataset: null           # the same as data= (its older name)
 offline:
   heldout: 0.2       # share of episodes held out: a numpy default_rng(split_seed) permutation's first
   split_seed: 0      #   max(1, round(heldout * n)), at most n - 1; the same split for every seed=

@@ -13,7 +13,7 @@ import time
 import pytest
 
 from mvp_tr.core.errors import UserError
-from recipes.cli import check_overrides
+from recipes.cli import CONF_DIR, check_overrides
 from tests import ROOT
 
 
@@ -64,9 +64,9 @@ def test_a_group_option_that_does_not_exist_and_a_wrong_type_are_one_line():
         check_overrides("compare", ["+preset=nope"])
 
     with pytest.raises(UserError, match=r"Could not find 'data/nope'; Available options in 'data'; ego; folder"):
-        check_overrides("pretrain", ["data=nope"])
+        check_overrides("pretrain", ["data=nope"], config_dir=CONF_DIR / "pretrain")
     with pytest.raises(UserError, match=r"epochs=abc.*could not be converted to Integer"):
-        check_overrides("pretrain", ["epochs=abc"])
+        check_overrides("pretrain", ["epochs=abc"], config_dir=CONF_DIR / "pretrain")
 
 
 def test_the_command_line_refusal_is_one_error_line_exit_2():

@@ -1,4 +1,4 @@
-"""recipes.compare dataset=<folder>: BC on a recorded dataset, offline action error on held-out episodes,
+"""recipes.compare data=<folder> (or dataset=): BC on a recorded dataset, offline action error on held-out episodes,
 end to end through the CLI; the simulator's options refused; one clear error line for a bad dataset."""
 
 import json
@@ -21,7 +21,7 @@ from tests.recipes.test_compare import _compare
 def offline_cli(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("compare_data")
     data = write_dataset(tmp / "episodes", 8, image_size=20, meta={"task": "fake_lab_reach"})
-    args = (f"dataset={data}", "encoders=[mae_vit_tiny_112:random,scratch_convnet]", "seed=0", "bc.epochs=60",
+    args = (f"data={data}", "encoders=[mae_vit_tiny_112:random,scratch_convnet]", "seed=0", "bc.epochs=60",
             "bc.warmup_epochs=3", "bc_end_to_end.epochs=1", "bc_end_to_end.warmup_epochs=0", "offline.draws=500",
             "progress=false", f"data_root={tmp / 'cache'}", f"hydra.run.dir={tmp / 'run'}")
     out = _compare(*args, cwd=ROOT)
@@ -98,12 +98,19 @@ def test_the_studies_refuse_a_dataset():
     assert compare_kwargs(_config()[0])["task"] == "reach_block"  # without one, compare is as before
 
 
-def test_data_key_says_to_use_dataset(capsys):
-    from recipes.compare import refuse_data_key
+def test_data_names_the_dataset_and_dataset_is_its_alias():
+    """``compare data=<folder>`` is what a user types (pre-training's ``data`` group lives in its own folder,
+    recipes/conf/pretrain, so compare's ``data`` is a plain key); ``dataset=`` means the same."""
+    from recipes.compare import recorded_dataset
 
-    refuse_data_key(["task=reach_block", "seed=1"])  # nothing to refuse
-    with pytest.raises(SystemExit) as stop:
-        refuse_data_key(["data=/data/mvp/pick_cube"])
-    assert stop.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: data=/data/mvp/pick_cube") and "dataset=<folder>" in err[0]
+    for override in ("data=/data/mvp/pick_cube", "dataset=/data/mvp/pick_cube"):
+        c, given = _config(override)
+        assert recorded_dataset(c) == "/data/mvp/pick_cube"
+        assert offline_kwargs(c, given)["data"] == "/data/mvp/pick_cube"
+    assert recorded_dataset(_config("data=/x", "dataset=/x")[0]) == "/x"
+    with pytest.raises(UserError, match="name two datasets"):
+        recorded_dataset(_config("data=/x", "dataset=/y")[0])
+    assert recorded_dataset(_config()[0]) is None
+    check_overrides("compare", ["data=/x"])  # a plain key, not a config group
+    with pytest.raises(UserError, match="only recipes.compare takes it"):
+        compare_kwargs(_config("data=/x")[0])

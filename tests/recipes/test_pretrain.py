@@ -20,7 +20,7 @@ from mvp_tr.mae.model import MAEConfig
 from mvp_tr.mae.recon import normalise
 from tests import ROOT as REPO
 
-CONF = REPO / "recipes" / "conf"
+CONF = REPO / "recipes" / "conf" / "pretrain"
 TINY_OVERRIDES = ["model.arch=custom", "model.img_size=32", "model.patch_size=8", "model.embed_dim=32",
                   "model.depth=2", "model.num_heads=2", "model.decoder_embed_dim=32", "model.decoder_depth=1",
                   "model.decoder_num_heads=2"]

@@ -29,7 +29,7 @@ DATA = {"hoi": {"published": {"vits": "mae_vit_small.mvp_hoi"}}, "ego": {"publis
 def test_pretrain_configs_are_what_hydra_composes(model, data, overrides):
     import recipes.pretrain as rp
 
-    with initialize_config_dir(version_base=None, config_dir=str(ROOT / "recipes" / "conf")):
+    with initialize_config_dir(version_base=None, config_dir=str(ROOT / "recipes" / "conf" / "pretrain")):
         want = rp.to_config(compose("pretrain", overrides=[f"model={model}", f"data={data}", *overrides]))
     assert compose_pretrain(model, data, overrides).to_dict() == want.to_dict()
 

@@ -101,7 +101,7 @@ def test_the_compare_configs_library_sections_take_the_library_defaults():
 
 
 @pytest.mark.parametrize("yaml_file", sorted(p.relative_to(CONF_DIR).as_posix() for p in CONF_DIR.rglob("*.yaml")
-                                             if "preset" not in p.parts))
+                                             if "preset" not in p.parts and "pretrain" not in p.parts))
 def test_no_recipe_yaml_restates_a_library_default(yaml_file):
     """A library default is stated once, in mvp_tr.config; a recipe's YAML names only its departures
     (a preset may set a value back to the library's, as +preset=paper does for bc_end_to_end)."""
@@ -144,7 +144,7 @@ def _pretrain_restated(yaml_file: str) -> dict:
     from mvp_tr.mae.data import DataConfig
     from mvp_tr.mae.model import MAEConfig
 
-    doc = yaml.safe_load((CONF_DIR / yaml_file).read_text()) or {}
+    doc = yaml.safe_load((CONF_DIR / "pretrain" / yaml_file).read_text()) or {}
     doc.pop("defaults", None)
     if yaml_file.startswith("model/"):
         return {k: v for k, v in doc.items() if k not in ("arch", "img_size") and _defaults(MAEConfig).get(k, object()) == v}
@@ -154,7 +154,7 @@ def _pretrain_restated(yaml_file: str) -> dict:
 
 
 @pytest.mark.parametrize("yaml_file", ["pretrain.yaml"] + sorted(f"{g}/{p.name}" for g in ("model", "data")
-                                                                   for p in (CONF_DIR / g).glob("*.yaml")))
+                                                                   for p in (CONF_DIR / "pretrain" / g).glob("*.yaml")))
 def test_no_pretraining_yaml_restates_the_schemas_defaults(yaml_file):
     """The pre-training schedules are stated once: PretrainConfig's defaults, embedded_config (the project's
     own run, read by data/sim.yaml and the sim models through the mae_sim resolver) and PAPER_SCHEDULES
@@ -166,8 +166,8 @@ def test_the_resolvers_read_the_library_values():
     import recipes.pretrain  # noqa: F401  (registers pretrain_schema)
     from mvp_tr.mae.config import PAPER_SCHEDULES, embedded_config
 
-    c = _compose("pretrain")
+    c = _compose("pretrain", config_dir=CONF_DIR / "pretrain")
     assert OmegaConf.to_object(c) == embedded_config()
     assert (c.epochs, c.model.img_size, c.data.num_workers) == (embedded_config().epochs, 112, 0)
-    ego = _compose("pretrain", "model=vit_base", "data=ego", "data.base=/d")
+    ego = _compose("pretrain", "model=vit_base", "data=ego", "data.base=/d", config_dir=CONF_DIR / "pretrain")
     assert (ego.epochs, ego.warmup_epochs, ego.blr) == tuple(PAPER_SCHEDULES["ego"][k] for k in ("epochs", "warmup_epochs", "blr"))

@@ -5,7 +5,7 @@
 # A list of (model, pre-training data) MAE encoders, all frozen and compared in one cell per seed
 # (every encoder evaluated at each variation in turn). Each cell's encoder: weights.<model>_<data>=PATH,
 # else the published MVP checkpoint, else (pretrain=true) pre-trained here on the cell's data with the
-# paper's schedule of that data (recipes/conf/data/<data>.yaml). Every other key is recipes.compare's.
+# paper's schedule of that data (recipes/conf/pretrain/data/<data>.yaml). Every other key is recipes.compare's.
 defaults:
   - compare_config        # recipes/conf/compare.yaml (recipes/scale.py stores it)
   - _self_
@@ -27,7 +27,7 @@ weights:                   # weights.vits_hoi=/path/encoder.pth (or a recipes.pr
   vitl_hoi: null
   vitl_ego: null
 pretrain: false            # pre-train cells that have neither a path nor published weights (the paper's schedule per data)
-data_base: null            # folder holding the datasets of recipes/conf/data/<data>.yaml (pretrain=true)
+data_base: null            # folder holding the datasets of recipes/conf/pretrain/data/<data>.yaml (pretrain=true)
 pretrain_overrides: []     # extra recipes.pretrain overrides for every pre-trained cell, e.g. 'pretrain_overrides=["epochs=100"]'
 # the cells of the paper's scaling figure (Fig. "Scaling model and data": ViT-S vs ViT-B on HoI, ViT-B on
 # Ego, ViT-B -> ViT-L on Ego); the report lists each that did not run and why. MVP published vits_hoi,
