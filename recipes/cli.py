@@ -142,7 +142,7 @@ def recipe_help(main, config_name: str, *, config_dir: Path = CONF_DIR) -> str:
 
 def _groups(config_dir: Path, text: str) -> dict[str, list[str]]:
     """The config groups a recipe takes: those its defaults list names, ``preset`` where its folder has one,
-    and Hydra's launcher; each with the options on disk."""
+    and Hydra's launcher where its folder has the launcher configs; each with the options on disk."""
     import re
 
     names = re.findall(r"^\s*-\s*(?:optional\s+)?([\w/]+)\s*:", text, flags=re.M)
@@ -154,7 +154,9 @@ def _groups(config_dir: Path, text: str) -> dict[str, list[str]]:
         folder = config_dir / name
         if folder.is_dir():
             out[name] = sorted(p.stem for p in folder.glob("*.yaml"))
-    out["hydra/launcher"] = sorted(p.stem for p in (CONF_DIR / "hydra" / "launcher").glob("*.yaml"))
+    launchers = config_dir / "hydra" / "launcher"  # the recipes in recipes/conf (compare and its studies)
+    if launchers.is_dir():
+        out["hydra/launcher"] = sorted(p.stem for p in launchers.glob("*.yaml"))
     return out
 
 

@@ -156,3 +156,5 @@ def test_help_is_the_recipes_usage_its_documented_options_and_its_own_groups():
     assert "data:" not in groups and "model:" not in groups  # pre-training's groups are not compare's
     pretrain = _recipe("pretrain", "--help", timeout=120).stdout
     assert "data: ego, folder, hoi, sim" in pretrain and "preset:" not in pretrain
+    # the launchers are recipes/conf's (compare and its studies): pre-training's folder has none to offer
+    assert "hydra/launcher" not in pretrain
