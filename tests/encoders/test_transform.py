@@ -1,7 +1,8 @@
 """EncoderTransform against torchrl's transform test contract (TransformBase), on CPU.
 
-The project's fake task (``mvp_tr.testing.FakeReachEnv``) emits uint8 frames at ("observation",
-"image", "wrist"), so these tests need no simulator.
+The project's fake task (``mvp_tr.testing.FakeReachEnv``) emits uint8 ``[H, W, 3]`` frames at
+("observation", "image", "wrist"), so these tests need no simulator; one test runs a real sim task
+behind torchrl's ``ToTensorImage`` and ``Resize``.
 """
 
 from __future__ import annotations
@@ -11,7 +12,8 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.data import LazyTensorStorage, ReplayBuffer, Unbounded
-from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv, UnsqueezeTransform
+from torchrl.envs import (Compose, ParallelEnv, RenameTransform, Resize, SerialEnv, ToTensorImage, TransformedEnv,
+                          UnsqueezeTransform)
 from torchrl.envs.utils import check_env_specs
 
 from encoders import EncoderTransform, create_encoder
@@ -42,7 +44,13 @@ def _make_transformed_env():
 
 
 def _images(*lead):
-    return torch.randint(0, 256, (*lead, 3, H, W), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+    """uint8 frames in the image key's layout, [..., H, W, 3]."""
+    return torch.randint(0, 256, (*lead, H, W, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+
+
+def _chw(frames):
+    """The encoder's input layout, [..., 3, H, W], of [..., H, W, 3] frames."""
+    return frames.movedim(-1, -3)
 
 
 # ------------------------------------------------------------------ env contract
@@ -53,10 +61,10 @@ def test_single_trans_env_check(frozen):
     assert isinstance(spec, Unbounded) and spec.shape == (192,) and spec.dtype == torch.float32
     reset = env.reset()
     assert reset[FEAT].shape == (192,)  # _reset encodes the first frame too
-    torch.testing.assert_close(reset[FEAT], frozen(reset[IMG]), rtol=0, atol=1e-6)
+    torch.testing.assert_close(reset[FEAT], frozen(_chw(reset[IMG])), rtol=0, atol=1e-6)
     r = env.rollout(3)
     assert r[FEAT].shape == (3, 192) and r[next_key(FEAT)].shape == (3, 192)
-    torch.testing.assert_close(r[next_key(FEAT)], frozen(r[next_key(IMG)]), rtol=0, atol=1e-6)
+    torch.testing.assert_close(r[next_key(FEAT)], frozen(_chw(r[next_key(IMG)])), rtol=0, atol=1e-6)
 
 
 def test_serial_trans_env_check():
@@ -92,7 +100,7 @@ def test_trans_parallel_env_check(frozen):
         check_env_specs(env)
         r = env.rollout(2)
         assert r[FEAT].shape == (2, 2, 192)
-        torch.testing.assert_close(r[FEAT], frozen(r[IMG]), rtol=0, atol=1e-5)
+        torch.testing.assert_close(r[FEAT], frozen(_chw(r[IMG])), rtol=0, atol=1e-5)
     finally:
         env.close()
 
@@ -103,15 +111,15 @@ def test_transform_no_env(frozen):
     td = TensorDict({IMG: _images(4)}, [4])
     out = t(td)
     assert out[FEAT].shape == (4, 192) and out[FEAT].dtype == torch.float32
-    torch.testing.assert_close(out[FEAT], frozen(td[IMG]), rtol=0, atol=0)
+    torch.testing.assert_close(out[FEAT], frozen(_chw(td[IMG])), rtol=0, atol=0)
 
 
 def test_leading_batch_dims(frozen):
     t = EncoderTransform(frozen)
     imgs = _images(2, 5)
-    out = t(TensorDict({IMG: imgs}, [2, 5]))[FEAT]  # [2, 5, 3, H, W] -> [2, 5, D]
+    out = t(TensorDict({IMG: imgs}, [2, 5]))[FEAT]  # [2, 5, H, W, 3] -> [2, 5, D]
     assert out.shape == (2, 5, 192)
-    flat = frozen(imgs.reshape(10, 3, H, W))
+    flat = frozen(_chw(imgs.reshape(10, H, W, 3)))
     torch.testing.assert_close(out.reshape(10, 192), flat, rtol=0, atol=1e-6)
 
 
@@ -132,7 +140,7 @@ def test_transform_rb(frozen):
     rb.extend(data)
     s = rb.sample()
     assert s[FEAT].shape == (5, 192) and s[next_key(FEAT)].shape == (5, 192)
-    torch.testing.assert_close(s[FEAT], frozen(s[IMG]), rtol=0, atol=1e-6)
+    torch.testing.assert_close(s[FEAT], frozen(_chw(s[IMG])), rtol=0, atol=1e-6)
     assert FEAT not in rb.storage[torch.arange(10)].keys(True)  # the stored data is never modified
 
 
@@ -179,16 +187,16 @@ def test_transform_bad_arguments(frozen):
     with pytest.raises(ValueError, match="create_encoder"):
         EncoderTransform(torch.nn.Linear(2, 2))
     with pytest.raises(ValueError, match="uint8"):
-        EncoderTransform(frozen)(TensorDict({IMG: torch.ones(2, 3, H, W, dtype=torch.bool)}, [2]))
+        EncoderTransform(frozen)(TensorDict({IMG: torch.ones(2, H, W, 3, dtype=torch.bool)}, [2]))
     with pytest.raises(ValueError, match=r"RGB frames"):
         EncoderTransform(frozen)(TensorDict({IMG: torch.zeros(2, 4, H, W, dtype=torch.uint8)}, [2]))
 
 
 def test_transform_float_frames(frozen):
-    """Float frames in [0, 1] (torchrl's ToTensorImage output) give the features of the uint8 frames."""
+    """Float frames [3, H, W] in [0, 1] (torchrl's ToTensorImage output) give the features of the uint8 frames."""
     imgs = _images(3)
-    out = EncoderTransform(frozen)(TensorDict({IMG: imgs.float() / 255}, [3]))[FEAT]
-    torch.testing.assert_close(out, frozen(imgs), rtol=0, atol=0)
+    out = EncoderTransform(frozen)(TensorDict({IMG: _chw(imgs).float() / 255}, [3]))[FEAT]
+    torch.testing.assert_close(out, frozen(_chw(imgs)), rtol=0, atol=0)
 
 
 def test_transform_del_keys_in_place(frozen):
@@ -197,7 +205,46 @@ def test_transform_del_keys_in_place(frozen):
     out = EncoderTransform(frozen, del_keys=True)(td)
     assert out is td
     assert set(td.keys(True)) == {"observation", STATE, ("observation", "feature"), FEAT}
-    torch.testing.assert_close(td[FEAT], frozen(_images(2)), rtol=0, atol=0)
+    torch.testing.assert_close(td[FEAT], frozen(_chw(_images(2))), rtol=0, atol=0)
     two = TensorDict({image_key("wrist"): _images(2), image_key("table"): _images(2)}, [2])
     EncoderTransform(frozen, del_keys=True)(two)  # the other camera keeps its group
     assert image_key("table") in two.keys(True) and IMG not in two.keys(True)
+
+
+# ------------------------------------------------------------------ torchrl's image chain on a sim task
+def test_sim_env_behind_to_tensor_image_and_resize(frozen):
+    """make_env's uint8 [H, W, 3] frames -> ToTensorImage -> Resize -> EncoderTransform: the specs check,
+    the shapes are torchrl's, and the features equal the encoder on the raw frames resized the same way."""
+    from tasks import make_env
+
+    size, side = 32, 48
+    raw = ("raw", "wrist")
+    env = TransformedEnv(make_env("reach_block", image_size=size, seed=0), Compose(
+        RenameTransform([IMG], [raw], create_copy=True),  # the untouched uint8 frames, for the reference
+        ToTensorImage(in_keys=[IMG]), Resize(side, side, in_keys=[IMG]), EncoderTransform(frozen)))
+    check_env_specs(env)
+    spec = env.observation_spec
+    assert spec[IMG].shape == (3, side, side) and spec[IMG].dtype == torch.float32
+    assert spec[raw].shape == (size, size, 3) and spec[raw].dtype == torch.uint8 and spec[FEAT].shape == (192,)
+    r = env.rollout(3)
+    assert r[raw].shape == (3, size, size, 3) and r[IMG].shape == (3, 3, side, side) and r[FEAT].shape == (3, 192)
+    assert float(r[IMG].min()) >= 0 and float(r[IMG].max()) <= 1
+    frames = torch.cat([r[raw], r[next_key(raw)][-1:]])  # [4, size, size, 3]
+    resized = Resize(side, side, in_keys=["x"])(TensorDict(x=_chw(frames).float() / 255, batch_size=[4]))["x"]
+    want = EncoderTransform(frozen, in_keys=["x"], out_keys=["f"])(TensorDict(x=resized, batch_size=[4]))["f"]
+    torch.testing.assert_close(r[FEAT], want[:-1], rtol=0, atol=1e-5)
+    torch.testing.assert_close(r[next_key(FEAT)], want[1:], rtol=0, atol=1e-5)
+    same = EncoderTransform(frozen)(TensorDict({IMG: frames}, [4]))[FEAT]  # the raw HWC frames, no resize
+    torch.testing.assert_close(same, frozen(_chw(frames)), rtol=0, atol=0)
+    assert not torch.allclose(same, want, atol=1e-3)  # the resize is part of what was compared above
+    env.close()
+
+
+def test_channels_first_uint8_through_to_tensor_image_is_refused(frozen):
+    """The bug this layout fixes: channels-first uint8 through ToTensorImage is [W, 3, H]; refused by name."""
+    bad = ToTensorImage(in_keys=[IMG])(TensorDict({IMG: _chw(_images(2))}, [2]))
+    assert bad[IMG].shape == (2, W, 3, H)  # [3, H, W] read as [H, W, 3] and moved to the front
+    with pytest.raises(ValueError, match="ToTensorImage was given channels-first frames"):
+        EncoderTransform(frozen)(bad)
+    with pytest.raises(ValueError, match="ambiguous"):
+        EncoderTransform(frozen)(TensorDict({IMG: torch.zeros(2, 3, 8, 3, dtype=torch.uint8)}, [2]))

@@ -5,7 +5,8 @@ no-env, Compose, env, model, replay buffer, inverse), here on CPU and on torchrl
 envs (``torchrl.testing.mocking_classes``, shipped with the wheel: float ``[7, 7, 3]`` pixels), on
 a GymEnv-style env of uint8 ``[H, W, 3]`` frames, and on the same behind torchrl's
 ``ToTensorImage`` (float ``[3, H, W]`` in [0, 1]); then under torchrl's ``Collector`` over a project
-env. Features are compared with the encoder run on the same frames as uint8 ``[..., 3, H, W]``.
+env (uint8 ``[H, W, 3]`` at its image key). Features are compared with the encoder run on the same
+frames as uint8 ``[..., 3, H, W]``.
 """
 
 from __future__ import annotations
@@ -294,6 +295,6 @@ def test_collector_project_env(enc):
     for b in batches:
         assert b.batch_size == (4,) and b[feat].shape == (4, D) and b[next_key(feat)].shape == (4, D)
         assert not any("image" in k for k in b.keys(True, True) if isinstance(k, tuple))
-        torch.testing.assert_close(b[feat], enc(b[copy]), rtol=0, atol=1e-5)
-        torch.testing.assert_close(b[next_key(feat)], enc(b[next_key(copy)]), rtol=0, atol=1e-5)
+        torch.testing.assert_close(b[feat], enc(_uint8_chw(b[copy])), rtol=0, atol=1e-5)
+        torch.testing.assert_close(b[next_key(feat)], enc(_uint8_chw(b[next_key(copy)])), rtol=0, atol=1e-5)
     assert not torch.equal(batches[0][feat], batches[1][feat])  # the frames (and features) move on
