@@ -53,7 +53,7 @@ class FakeReachEnv(EnvBase):
     the state, so consecutive frames differ.
 
     Args:
-        cameras: camera names; each yields ``("observation","image",cam)`` uint8 ``[3,H,W]``.
+        cameras: camera names; each yields ``("observation","image",cam)`` uint8 ``[H,W,3]``.
         image_size: H = W of the frames.
         max_steps: episode step limit (``done`` is set at it).
         seed: seed of the reset generator.
@@ -95,7 +95,7 @@ class FakeReachEnv(EnvBase):
         h = self.image_size
         self.observation_spec = Composite(
             observation=Composite(
-                image=Composite({c: Bounded(0, 255, shape=(3, h, h), dtype=torch.uint8) for c in self.cameras}),
+                image=Composite({c: Bounded(0, 255, shape=(h, h, 3), dtype=torch.uint8) for c in self.cameras}),
                 state=Unbounded(shape=(_DIM,), dtype=torch.float32),
             ),
             variation=Unbounded(shape=(1,), dtype=torch.int64),
@@ -132,7 +132,8 @@ class FakeReachEnv(EnvBase):
         target = torch.zeros(1, h, h)
         ij = ((self.target[:2] + 1) / 2 * (h - 1)).round().long().clamp(0, h - 1)
         target[0, ij[1], ij[0]] = 255
-        return torch.cat([target, img]).nan_to_num(0).clamp(0, 255).to(torch.uint8)
+        chw = torch.cat([target, img]).nan_to_num(0).clamp(0, 255).to(torch.uint8)  # [3,H,W]
+        return chw.permute(1, 2, 0).contiguous()  # [H,W,3], the image key's layout
 
     def _obs(self, success: bool) -> TensorDict:
         images = {c: self._render(self._state, i) for i, c in enumerate(self.cameras)}

@@ -113,7 +113,7 @@ def make_sim(name: str, *, seed: int | None = None, **cfg) -> SimTask:
     Example:
         >>> core = make_sim("reach_block", cameras=("table",), image_size=64)
         >>> core.reset()["image"]["table"].shape
-        (3, 64, 64)
+        (64, 64, 3)
     """
     cls = task_class(name)
     return cls(cls.config_class.from_kwargs(name, **cfg), seed=seed)
@@ -146,7 +146,7 @@ def make_env(name: str, *, num_envs: int | None = None, cameras=("wrist",), imag
     Example:
         >>> env = make_env("reach_block", cameras=("wrist", "table"), image_size=128, seed=0)
         >>> env.reset()["observation", "image", "table"].shape
-        torch.Size([3, 128, 128])
+        torch.Size([128, 128, 3])
     """
     kwargs = dict(cameras=tuple(cameras), image_size=image_size, max_steps=max_steps, render_quality=render_quality,
                   device=device, expert_actions=bool(expert_actions), **cfg)

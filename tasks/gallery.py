@@ -72,9 +72,9 @@ def task_grid(name: str, *, variations=(0, 5, 10, 15), resets: int = 4, size: in
         starts = [(f"var {k}", k) for k in variations] + [(f"reset {i}", None) for i in range(resets)]
         for label, k in starts:
             core.set_variation(k)
-            images = core.reset()["image"]  # {cam: [3, H, W]}
+            images = core.reset()["image"]  # {cam: [H, W, 3]}
             columns.append(np.concatenate(
-                [_label(images[cam].transpose(1, 2, 0), f"{cam} | {label}") for cam in cameras], axis=0))
+                [_label(images[cam], f"{cam} | {label}") for cam in cameras], axis=0))
     finally:
         core.close()
     grid = np.concatenate(columns, axis=1)  # [2 * (LABEL_H + size), n * size, 3]

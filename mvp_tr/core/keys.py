@@ -4,7 +4,7 @@ The layout is torchrl's TED / VLA layout so that OpenX and LeRobot data map 1:1:
 
 | key                                   | dtype, shape            | meaning                                 |
 |---------------------------------------|-------------------------|-----------------------------------------|
-| ("observation", "image", <camera>)    | uint8 [..., 3, H, W]    | camera frames; cameras "wrist", "table" |
+| ("observation", "image", <camera>)    | uint8 [..., H, W, 3]    | camera frames; cameras "wrist", "table" |
 | ("observation", "state")              | float32 [..., n+1]      | joint positions (rad) + gripper         |
 | ("observation", "feature", <camera>)  | float32 [..., D]        | frozen encoder output                   |
 | ("observation", "privileged")         | float32 [..., P]        | simulated tasks only: the expert's state |
@@ -12,6 +12,12 @@ The layout is torchrl's TED / VLA layout so that OpenX and LeRobot data map 1:1:
 | ("next", "success"), ("next", "done") | bool [..., 1]           | task success; episode end               |
 | "variation"                           | int64 [..., 1]          | evaluation variation id, -1 for random resets |
 | "episode"                             | int64 [...]             | episode index inside a dataset          |
+
+Camera frames are channels last, torchrl's pixel layout (``GymEnv(from_pixels=True)``'s ``"pixels"``):
+``ToTensorImage(in_keys=[image_key(cam)])`` makes them float ``[..., 3, H, W]`` in [0, 1], which
+``Resize`` and :class:`encoders.EncoderTransform` take. The encoders themselves (``Encoder.forward``),
+the dataset's frames on disk and the pixel augmentation are channels first, uint8 ``[..., 3, H, W]``;
+:class:`~encoders.EncoderTransform` and :class:`~encoders.EncoderModule` convert at that boundary.
 
 The ``"variation"`` id says where an episode started: ``-1`` a random training reset, ``0..15`` test
 variation k (the 16 reported ones), ``16..24`` validation variation j = id - 16 (fixed positions

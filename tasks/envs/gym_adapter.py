@@ -6,7 +6,7 @@ env) and demos that come from elsewhere (teleoperation, another project's script
 project's episode format (``mvp_tr.data.EpisodeWriter``; ``docs/external.md``). What the adapter maps:
 
 - the frame of ``env.render()`` (``render_mode="rgb_array"``) -> ``("observation", "image", camera)``
-  uint8 ``[3, H, W]`` at ``image_size`` (resized with area interpolation when the env renders
+  uint8 ``[H, W, 3]`` at ``image_size`` (resized with area interpolation when the env renders
   another size), under one of the pipeline's camera names (``wrist`` or ``table``; the name is a
   label, the env decides what its camera sees);
 - a user-chosen slice, index list or function of the observation -> ``("observation", "state")``;
@@ -24,7 +24,7 @@ Example:
     ...                    success=lambda obs, info: bool(abs(obs[8:10]).max() < 0.01), seed=0)
     >>> env.set_variation(2)
     >>> env.reset()["observation", "image", "table"].shape
-    torch.Size([3, 64, 64])
+    torch.Size([64, 64, 3])
 """
 
 from __future__ import annotations
@@ -145,7 +145,7 @@ class ExternalCore(Variations):
         raise NotImplementedError
 
     def render(self) -> dict[str, np.ndarray]:
-        """Every requested camera: ``{camera: uint8 [3, H, W]}``."""
+        """Every requested camera: ``{camera: uint8 [H, W, 3]}``."""
         raise NotImplementedError
 
     def hold_action(self) -> np.ndarray:
@@ -201,7 +201,7 @@ class ExternalCore(Variations):
 
 
 def _resize(frame: np.ndarray, size: int) -> np.ndarray:
-    """``[H, W, 3]`` uint8 -> ``[3, size, size]`` uint8 (area interpolation when the size differs)."""
+    """``[H, W, 3]`` uint8 -> ``[size, size, 3]`` uint8 (area interpolation when the size differs)."""
     frame = np.asarray(frame)
     if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
         raise ValueError(f"env.render() must return a uint8 [H, W, 3] frame (render_mode='rgb_array'), "
@@ -210,7 +210,7 @@ def _resize(frame: np.ndarray, size: int) -> np.ndarray:
         from PIL import Image
 
         frame = np.asarray(Image.fromarray(np.ascontiguousarray(frame)).resize((size, size), Image.BOX))
-    return np.ascontiguousarray(frame.transpose(2, 0, 1))  # [3, H, W]
+    return np.array(frame, order="C")  # [size, size, 3], a fresh writable copy (never the env's buffer)
 
 
 def _state_fn(state) -> Callable:
@@ -247,7 +247,7 @@ class GymAdapter(ExternalCore):
         >>> core = GymAdapter("InvertedPendulum-v5", ExternalConfig(cameras=("table",), image_size=32),
         ...                   success=lambda obs, info: False)
         >>> core.reset()["image"]["table"].shape, core.state_dim, core.action_dim
-        ((3, 32, 32), 4, 1)
+        ((32, 32, 3), 4, 1)
     """
 
     def __init__(self, env, config: ExternalConfig | None = None, *, state=None,

@@ -17,7 +17,7 @@ __all__ = ["TaskGymEnv"]
 class TaskGymEnv(gymnasium.Env):
     """A simulated xArm7 task as a ``gymnasium.Env`` with a Dict observation of numpy arrays.
 
-    Observation: ``{"image": {cam: uint8 [3, H, W]}, "state": float32 [8], "variation": int64 [1]}``.
+    Observation: ``{"image": {cam: uint8 [H, W, 3]}, "state": float32 [8], "variation": int64 [1]}``.
     Action: float32 ``[8]`` delta joint target (rad) + gripper delta, bounded by the per-step cap.
     ``info`` carries ``success`` and ``safety_violation``. ``reset(options={"variation": k})`` sets the
     test variation (``None`` for random resets) like ``set_variation``;
@@ -34,7 +34,7 @@ class TaskGymEnv(gymnasium.Env):
         >>> env = gymnasium.make("mvp_tr/ReachBlock-v0", image_size=64)
         >>> obs, info = env.reset(seed=0)
         >>> obs["image"]["wrist"].shape
-        (3, 64, 64)
+        (64, 64, 3)
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
@@ -48,7 +48,7 @@ class TaskGymEnv(gymnasium.Env):
         self.render_mode = render_mode
         size = self.core.config.image_size
         self.observation_space = spaces.Dict({
-            "image": spaces.Dict({cam: spaces.Box(0, 255, (3, size, size), np.uint8) for cam in self.core.config.cameras}),
+            "image": spaces.Dict({cam: spaces.Box(0, 255, (size, size, 3), np.uint8) for cam in self.core.config.cameras}),
             "state": spaces.Box(-np.inf, np.inf, (self.core.state_dim,), np.float32),
             "variation": spaces.Box(RANDOM_VARIATION, variation_id(self.core.num_val_variations - 1, "val"), (1,),
                                     np.int64),
@@ -100,7 +100,7 @@ class TaskGymEnv(gymnasium.Env):
         if self._last_obs is None:
             return None
         first = self.core.config.cameras[0]
-        return self._last_obs["image"][first].transpose(1, 2, 0)
+        return self._last_obs["image"][first]
 
     def close(self):
         self.core.close()

@@ -9,7 +9,7 @@ expert path work as for the project's own tasks. What maps to what:
 
 - cameras: ``wrist`` is MetaWorld's ``gripperPOV`` (on the hand, looking past the fingers),
   ``table`` is its ``corner`` camera turned 180 degrees (MuJoCo renders that camera upside down);
-  uint8 ``[3, H, W]`` at ``image_size`` through :class:`tasks.sim.render.CameraRenderer`;
+  uint8 ``[H, W, 3]`` at ``image_size`` through :class:`tasks.sim.render.CameraRenderer`;
 - ``("observation", "state")``: float32 ``[4]``, MetaWorld's robot part of the observation: hand
   (end-effector) xyz in m and the gripper opening (0 closed .. 1 open); no object or goal;
 - action: MetaWorld's 4-d command (hand xyz displacement x 1 cm, gripper effort) in [-1, 1],
@@ -142,7 +142,7 @@ class MetaWorldTask(ExternalCore):
         >>> core = make_sim("metaworld/hammer", cameras=("wrist", "table"), image_size=64)
         >>> obs = core.reset()
         >>> obs["state"].shape, obs["image"]["table"].shape
-        ((4,), (3, 64, 64))
+        ((4,), (64, 64, 3))
     """
 
     name = "metaworld"
@@ -227,8 +227,8 @@ class MetaWorldTask(ExternalCore):
         frames = self.renderer.render(self.env.data)
         out = {}
         for cam in self.config.cameras:
-            img = frames[CAMERA_MAP[cam]]  # [3, H, W]
-            out[cam] = np.ascontiguousarray(img[:, ::-1, ::-1]) if cam in _TURNED else img
+            img = frames[CAMERA_MAP[cam]]  # [H, W, 3]
+            out[cam] = np.ascontiguousarray(img[::-1, ::-1]) if cam in _TURNED else img
         return out
 
     def close(self) -> None:

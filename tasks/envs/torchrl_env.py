@@ -20,7 +20,8 @@ _IMAGE, _STATE = image_key()[1], STATE[1]  # the nested names under "observation
 class TaskEnv(EnvBase):
     """A simulated xArm7 task as a torchrl env. Build it with :func:`tasks.make_env`.
 
-    Keys (``docs/design.md``): ``("observation", "image", cam)`` uint8 ``[3, H, W]`` per camera,
+    Keys (``docs/design.md``): ``("observation", "image", cam)`` uint8 ``[H, W, 3]`` per camera
+    (torchrl's pixel layout, as ``GymEnv(from_pixels=True)``: ``ToTensorImage`` makes it float ``[3, H, W]``),
     ``("observation", "state")`` float32 ``[8]`` (7 joint positions in rad + gripper 0 open .. 1 closed),
     ``"variation"`` int64 ``[1]`` (-1 for random resets, k for test variation k, 16 + k for val
     variation k: :func:`mvp_tr.core.keys.variation_id`), ``"action"`` float32 ``[8]`` delta target bounded
@@ -53,7 +54,7 @@ class TaskEnv(EnvBase):
         flag = lambda: Binary(n=1, shape=(1,), dtype=torch.bool, device=dev)  # noqa: E731
         obs = Composite(device=dev)
         for cam in core.config.cameras:
-            obs[image_key(cam)] = Bounded(low=0, high=255, shape=(3, size, size), dtype=torch.uint8, device=dev)
+            obs[image_key(cam)] = Bounded(low=0, high=255, shape=(size, size, 3), dtype=torch.uint8, device=dev)
         obs[STATE] = Unbounded(shape=(core.state_dim,), dtype=torch.float32, device=dev)
         if core.privileged_names:  # a simulated task: the expert's state, for the oracle_state contender
             obs[PRIVILEGED] = Unbounded(shape=(len(core.privileged_names),), dtype=torch.float32, device=dev)
@@ -123,7 +124,7 @@ class TaskEnv(EnvBase):
         return torch.tensor([value], dtype=torch.bool, device=self.device)  # [1]
 
     def _obs_td(self, obs: dict, success: bool, violation: bool, **extra) -> TensorDict:
-        images = {cam: torch.from_numpy(img) for cam, img in obs["image"].items()}  # uint8 [3, H, W]
+        images = {cam: torch.from_numpy(img) for cam, img in obs["image"].items()}  # uint8 [H, W, 3]
         observation = {_IMAGE: images, _STATE: torch.from_numpy(obs["state"])}
         if "privileged" in obs:
             observation[PRIVILEGED[1]] = torch.from_numpy(obs["privileged"])

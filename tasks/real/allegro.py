@@ -248,7 +248,7 @@ class AllegroReal(Variations, Robot):
         return obs, 0.0, terminated, truncated, info
 
     def observation(self) -> dict:
-        """``{"state": float32 [16], "image": {cam: uint8 [3, S, S]}, "variation": int}``; judges each
+        """``{"state": float32 [16], "image": {cam: uint8 [S, S, 3]}, "variation": int}``; judges each
         frame (``stale_frame``: older than ``frame_max_age_periods``, ``repeated_frame``: the same index
         as the last observation's), and a camera error trips the hand (``camera_error``)."""
         max_age = self.config.frame_max_age_periods * self.config.control_dt

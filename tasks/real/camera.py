@@ -13,7 +13,7 @@ Example:
     >>> cam = RealSenseCamera(rs=FakeRealSense(), warmup_s=0).start()
     >>> frame = cam.latest()
     >>> frame.image.shape, mvp_crop(frame.image, 224).shape
-    ((480, 640, 3), (3, 224, 224))
+    ((480, 640, 3), (224, 224, 3))
     >>> cam.close()
 """
 
@@ -61,11 +61,11 @@ def mvp_crop(image: np.ndarray, size: int = 224) -> np.ndarray:
         size: output side (the encoder's input size).
 
     Returns:
-        uint8 ``[3, size, size]`` (contiguous).
+        uint8 ``[size, size, 3]`` (contiguous).
 
     Example:
         >>> mvp_crop(np.zeros((480, 640, 3), np.uint8), 112).shape
-        (3, 112, 112)
+        (112, 112, 3)
     """
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
@@ -78,7 +78,7 @@ def mvp_crop(image: np.ndarray, size: int = 224) -> np.ndarray:
         from PIL import Image
 
         crop = np.asarray(Image.fromarray(np.ascontiguousarray(crop)).resize((size, size), Image.BILINEAR))
-    return np.ascontiguousarray(crop.transpose(2, 0, 1))  # [3, size, size]
+    return np.array(crop, order="C")  # [size, size, 3], a fresh writable copy (never the camera's buffer)
 
 
 def camera_dict(camera, names: tuple[str, ...], make=None) -> dict:
@@ -115,7 +115,7 @@ def read_cameras(cameras: dict, last_index: dict, size: int, max_age_s: float) -
         max_age_s: a frame older than this is ``"stale_frame"``.
 
     Returns:
-        ``(images {name: uint8 [3, size, size]}, flags, errors)``: ``flags`` the sorted subset of
+        ``(images {name: uint8 [size, size, 3]}, flags, errors)``: ``flags`` the sorted subset of
         ``{"repeated_frame", "stale_frame"}`` that applies to any camera, ``errors`` the :class:`CameraError` of
         each failed camera (its image is black).
     """
@@ -125,7 +125,7 @@ def read_cameras(cameras: dict, last_index: dict, size: int, max_age_s: float) -
             frame = camera.latest()
         except CameraError as err:
             errors.append(err)
-            images[cam] = np.zeros((3, size, size), dtype=np.uint8)
+            images[cam] = np.zeros((size, size, 3), dtype=np.uint8)
             continue
         if getattr(camera, "clock", time.monotonic)() - frame.timestamp > max_age_s:
             flags.add("stale_frame")

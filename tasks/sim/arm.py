@@ -33,7 +33,7 @@ class TaskSim(SimTask):
         >>> core = make_sim("reach_block")
         >>> obs = core.reset()
         >>> obs["state"].shape, obs["image"]["wrist"].shape
-        ((8,), (3, 224, 224))
+        ((8,), (224, 224, 3))
     """
 
     config_class = TaskConfig

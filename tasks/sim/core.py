@@ -264,7 +264,7 @@ class SimTask(Variations):
         return self._renderer
 
     def render(self) -> dict[str, np.ndarray]:
-        """Render every requested camera: ``{camera: uint8 [3, H, W]}``."""
+        """Render every requested camera: ``{camera: uint8 [H, W, 3]}``."""
         return self.renderer.render(self.data)
 
     def close(self) -> None:

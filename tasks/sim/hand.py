@@ -126,7 +126,7 @@ class HandSim(SimTask):
         >>> core = make_sim("allegro_reach", image_size=64)
         >>> obs = core.reset()
         >>> obs["state"].shape, obs["image"]["wrist"].shape
-        ((16,), (3, 64, 64))
+        ((16,), (64, 64, 3))
     """
 
     config_class = HandConfig

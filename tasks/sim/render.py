@@ -1,4 +1,4 @@
-"""Offscreen rendering of a task's cameras: one reused ``mujoco.Renderer``, uint8 ``[3, H, W]`` frames.
+"""Offscreen rendering of a task's cameras: one reused ``mujoco.Renderer``, uint8 ``[H, W, 3]`` frames.
 
 ``quality="fast"`` turns off shadows, reflections, the skybox and multisampling: on Mesa's
 software rasteriser a 224² frame then renders ~20x faster than with MuJoCo's defaults.
@@ -48,7 +48,7 @@ class CameraRenderer:
         >>> model = mujoco.MjModel.from_xml_string(xml)
         >>> r = CameraRenderer(model, ("c",), 32)
         >>> r.render(mujoco.MjData(model))["c"].shape
-        (3, 32, 32)
+        (32, 32, 3)
         >>> r.close()
     """
 
@@ -86,7 +86,7 @@ class CameraRenderer:
         return self._renderers.get(threading.get_ident()) or self._make()
 
     def render(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
-        """Every camera of this renderer: ``{camera: uint8 [3, H, W]}``, a fresh array per frame.
+        """Every camera of this renderer: ``{camera: uint8 [H, W, 3]}``, a fresh array per frame.
 
         An EGL context is current to one thread at a time, and MuJoCo's renderer never releases
         it; so each calling thread gets its own renderer, made on its first call (a Ray actor or a
@@ -98,9 +98,7 @@ class CameraRenderer:
         for cam in self.cameras:
             r.update_scene(data, camera=cam)
             r.render(out=self._hwc)  # [H, W, 3]
-            chw = np.empty((3, *self._hwc.shape[:2]), dtype=np.uint8)  # [3, H, W]
-            np.copyto(chw, self._hwc.transpose(2, 0, 1))  # 2x faster than ascontiguousarray
-            images[cam] = chw
+            images[cam] = self._hwc.copy()  # a fresh [H, W, 3]: the buffer is reused for the next camera
         return images
 
     def close(self) -> None:

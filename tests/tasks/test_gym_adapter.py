@@ -26,7 +26,7 @@ def test_specs_keys_and_frames_at_the_configured_size():
     env = _reacher(image_size=48, seed=0)  # Reacher renders 480 x 480: resized to 48
     check_env_specs(env, seed=0)
     td = env.reset()
-    assert td["observation", "image", "table"].shape == (3, 48, 48) and td["observation", "image", "table"].dtype == torch.uint8
+    assert td["observation", "image", "table"].shape == (48, 48, 3) and td["observation", "image", "table"].dtype == torch.uint8
     assert td["observation", "state"].shape == (4,) and env.action_spec.shape == (2,)
     assert td["variation"].item() == -1 and int(td["observation", "image", "table"].float().std()) > 5  # a real frame
     env.set_variation(0)  # a fixed start, and no motion: the fingertip stays away from the target
@@ -140,7 +140,7 @@ def test_own_demos_go_through_the_episode_format_and_back(tmp_path):
     ds = EpisodeDataset(tmp_path / "demos")
     frames = ds.frames(keys=[keys.image_key("table"), keys.STATE, keys.ACTION])
     assert len(ds) == 2 and frames.shape[0] == 40 and ds.cameras == ["table"]
-    assert frames[keys.image_key("table")].shape[1:] == (3, 32, 32)
+    assert frames[keys.image_key("table")].shape[1:] == (32, 32, 3)
     assert torch.equal(frames[keys.ACTION][0], torch.tensor([0.5, -0.5]))
 
 

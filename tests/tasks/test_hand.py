@@ -133,10 +133,10 @@ def test_bad_object_options_are_one_clear_error(bad, message):
 def test_the_object_drawn_is_the_one_named_and_rendered_in_its_colour():
     core = tasks.make_sim("allegro_reach", cameras=("wrist",), image_size=64, objects="blue_cube", seed=0)
     core.set_variation(5)
-    blue = core.reset()["image"]["wrist"].astype(np.float32)  # [3, H, W]
+    blue = core.reset()["image"]["wrist"].transpose(2, 0, 1).astype(np.float32)  # [3, H, W]
     core = tasks.make_sim("allegro_reach", cameras=("wrist",), image_size=64, objects="yellow_cube", seed=0)
     core.set_variation(5)
-    yellow = core.reset()["image"]["wrist"].astype(np.float32)
+    yellow = core.reset()["image"]["wrist"].transpose(2, 0, 1).astype(np.float32)
     diff = np.abs(blue - yellow).sum(0) > 60  # only the object's pixels change
     assert 10 < diff.sum() < 0.2 * diff.size
     assert blue[2][diff].mean() > blue[0][diff].mean() and yellow[0][diff].mean() > yellow[2][diff].mean()

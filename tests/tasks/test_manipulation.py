@@ -137,7 +137,7 @@ def test_pick_fruit_variations_cover_every_fruit_twice():
         core.set_variation(k)
         img = core.reset()["image"]["wrist"]
         seen.append(core.fruit)
-        colours.setdefault(core.fruit, img.reshape(3, -1).mean(1))
+        colours.setdefault(core.fruit, img.reshape(-1, 3).mean(0))  # [H, W, 3]: per channel
         # the other seven fruits wait under the table
         parked = [f for f in FRUITS if f != core.fruit]
         assert all(core.data.body(f).xpos[2] < -0.5 for f in parked)

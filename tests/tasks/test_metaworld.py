@@ -59,7 +59,7 @@ def test_specs_keys_and_both_cameras(mw):
     td = env.reset()
     for cam in ("wrist", "table"):
         img = td["observation", "image", cam]
-        assert img.shape == (3, 48, 48) and img.dtype == torch.uint8 and img.float().std() > 10
+        assert img.shape == (48, 48, 3) and img.dtype == torch.uint8 and img.float().std() > 10
     assert not torch.equal(td["observation", "image", "wrist"], td["observation", "image", "table"])
     core = env.core
     np.testing.assert_allclose(td["observation", "state"].numpy(), core.env_obs[:4].astype(np.float32))  # hand xyz + gripper
@@ -77,7 +77,7 @@ def test_table_camera_is_metaworlds_corner_turned_upright(mw):
     core = tasks.make_sim("metaworld/hammer", cameras=("table",), image_size=32)
     frame = core.reset()["image"]["table"]
     raw = CameraRenderer(core.env.model, ("corner",), 32).render(core.env.data)["corner"]
-    np.testing.assert_array_equal(frame, raw[:, ::-1, ::-1])
+    np.testing.assert_array_equal(frame, raw[::-1, ::-1])  # [H, W, 3]: rows and columns reversed
     core.close()
 
 
@@ -92,7 +92,7 @@ def test_gymnasium_check_env_on_the_registered_id(mw):
     env = gymnasium.make("mvp_tr/MetaWorldDrawerOpen-v0", image_size=32)
     check_env(env.unwrapped, skip_render_check=True)
     obs, _ = env.reset(seed=0, options={"variation": 4})
-    assert obs["image"]["wrist"].shape == (3, 32, 32) and obs["variation"].tolist() == [4]
+    assert obs["image"]["wrist"].shape == (32, 32, 3) and obs["variation"].tolist() == [4]
     env.close()
 
 

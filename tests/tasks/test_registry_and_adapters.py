@@ -66,7 +66,7 @@ def test_check_env_specs(name, cameras):
     td = env.reset()
     for cam in cameras:
         img = td[keys.image_key(cam)]
-        assert img.dtype == torch.uint8 and img.shape == (3, 48, 48)
+        assert img.dtype == torch.uint8 and img.shape == (48, 48, 3)
         assert img.float().std() > 5  # a real rendering, not a blank frame
     assert set(td["observation", "image"].keys()) == set(cameras)
     n = tasks.task_class(name).state_dim  # 7 joints + gripper for the xArm7, 16 joints for the Allegro hand
@@ -192,7 +192,7 @@ def test_gymnasium_make_and_step():
     assert env.spec.max_episode_steps == 50 == env.unwrapped.core.max_steps
     obs, info = env.reset(seed=0, options={"variation": 2})
     assert env.observation_space.contains(obs)
-    assert obs["variation"].tolist() == [2] and obs["image"]["table"].shape == (3, 32, 32)
+    assert obs["variation"].tolist() == [2] and obs["image"]["table"].shape == (32, 32, 3)
     policy = tasks.expert("reach_block")(env)
     for _ in range(50):
         obs, reward, terminated, truncated, info = env.step(policy.act())

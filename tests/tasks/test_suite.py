@@ -192,7 +192,7 @@ def test_check_env_specs_every_camera_set(name):
         assert set(td["observation", "image"].keys()) == set(cameras)
         for cam in cameras:
             img = td[keys.image_key(cam)]
-            assert img.dtype == torch.uint8 and img.shape == (3, 24, 24) and img.float().std() > 5
+            assert img.dtype == torch.uint8 and img.shape == (24, 24, 3) and img.float().std() > 5
             frames.setdefault(cam, []).append(img)
         env.close()
     for cam, imgs in frames.items():  # a camera renders the same frame whatever else is rendered
@@ -277,7 +277,7 @@ def test_make_env_num_envs_two_workers_every_task(name):  # ~10 s per task
 
 # ---- rendering ------------------------------------------------------------------------------------------
 def test_rendered_frames_are_mujoco_renderer_frames_in_chw():
-    """High quality keeps MuJoCo's own render settings: core.render() is a stock Renderer's frame, CHW."""
+    """High quality keeps MuJoCo's own render settings: core.render() is a stock Renderer's frame, HWC."""
     core = tasks.make_sim("close_fridge", cameras=("table", "wrist"), image_size=40, seed=0, render_quality="high")
     core.set_variation(1)
     frames = core.reset()["image"]
@@ -285,8 +285,8 @@ def test_rendered_frames_are_mujoco_renderer_frames_in_chw():
     try:
         for cam in ("table", "wrist"):
             reference.update_scene(core.data, camera=cam)
-            assert frames[cam].shape == (3, 40, 40)
-            assert np.array_equal(frames[cam], reference.render().transpose(2, 0, 1))
+            assert frames[cam].shape == (40, 40, 3)
+            assert np.array_equal(frames[cam], reference.render())
     finally:
         reference.close()
         core.close()

@@ -66,7 +66,7 @@ def test_the_real_hand_has_the_simulated_hands_keys_and_specs():
         assert (env.max_steps, env.num_variations, env.state_dim) == (sim.max_steps, sim.num_variations, 16)
         check_env_specs(env)
         td = env.rollout(3)
-        assert td["next", "observation", "image", "wrist"].shape == (3, 3, 64, 64)
+        assert td["next", "observation", "image", "wrist"].shape == (3, 64, 64, 3)
         assert td["next", "observation", "image", "wrist"].dtype == torch.uint8
     finally:
         env.close()

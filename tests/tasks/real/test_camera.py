@@ -234,7 +234,7 @@ def test_read_cameras_flags_stale_and_repeated_frames_and_failed_cameras():
     wrist, table = Stub(Frame(image, clock(), 7)), Stub(Frame(image, clock() - 1.0, 3))
     last = {}
     images, flags, errors = read_cameras({"wrist": wrist}, last, 32, 0.5)
-    assert images["wrist"].shape == (3, 32, 32) and flags == [] and errors == [] and last == {"wrist": 7}
+    assert images["wrist"].shape == (32, 32, 3) and flags == [] and errors == [] and last == {"wrist": 7}
     assert read_cameras({"wrist": wrist}, last, 32, 0.5)[1] == ["repeated_frame"]  # the same index again
     assert read_cameras({"table": table}, last, 32, 0.5)[1] == ["stale_frame"]  # 1 s old
     wrist.frame = Frame(image, clock(), 8)

@@ -55,7 +55,7 @@ def test_keys_and_specs_are_the_simulated_arms():
 def test_random_and_scripted_rollouts(env):
     td = env.rollout(8)  # a random policy inside the action spec
     assert td["next", "observation", "state"].shape == (8, 8)
-    assert td["next", "observation", "image", "wrist"].shape == (8, 3, 32, 32)
+    assert td["next", "observation", "image", "wrist"].shape == (8, 32, 32, 3)
     assert torch.isfinite(td["next", "observation", "state"]).all()
 
     def sweep(tensordict):  # a scripted policy: J1 forward, the gripper closing
