@@ -27,7 +27,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictSequential
 
 from mvp_tr.core import keys
 from mvp_tr.core.checkpoint import CheckpointError, atomic_write_text, sha256_file
@@ -236,7 +236,7 @@ def check_env(p: DeployedPolicy, env, robot: str) -> None:
     spec = env.observation_spec
     images = spec.get((keys.OBSERVATION, "image"), None)
     cameras = list(images.keys()) if images is not None else []
-    size = int(images[p.camera].shape[-1]) if p.camera in cameras else None
+    size = int(images[p.camera].shape[-2]) if p.camera in cameras else None  # [H, W, 3]
     check_policy(p, robot=robot, cameras=cameras, image_size=size, state_dim=int(spec[keys.STATE].shape[-1]),
                  action_dim=int(env.action_spec.shape[-1]), task=getattr(env, "task_name", None))
 
@@ -265,7 +265,7 @@ def _weights_file(p: DeployedPolicy, cfg) -> str:
 def load_actor(p: DeployedPolicy, *, device="cpu") -> torch.nn.Module:
     """Rebuild the policy's encoder and compose encoder + controller into one actor (also stored as ``p.actor``).
 
-    The actor maps a TensorDict holding ``("observation","image",camera)`` uint8 ``[..., 3, H, W]`` and
+    The actor maps a TensorDict holding ``("observation","image",camera)`` uint8 ``[..., H, W, 3]`` and
     ``("observation","state")`` to ``"action"`` ``[..., action_dim]``, in eval mode.
 
     Raises:
@@ -297,7 +297,9 @@ def load_actor(p: DeployedPolicy, *, device="cpu") -> torch.nn.Module:
                         f"{encoder.feature!r} feature has {encoder.embed_dim}; it was trained on another feature mode")
     policy = load_policy(p.path, encoder=encoder).to(device)
     if not p.end_to_end:  # frozen: the encoder writes the feature the controller reads
-        enc = TensorDictModule(encoder, in_keys=[keys.image_key(p.camera)], out_keys=[keys.feature_key(p.camera)])
+        from encoders import EncoderModule
+
+        enc = EncoderModule(encoder, in_keys=[keys.image_key(p.camera)], out_keys=[keys.feature_key(p.camera)])
         policy = TensorDictSequential(enc, policy)
     p.actor = policy.eval()
     return p.actor

@@ -342,7 +342,7 @@ def run_episode(env, actor, *, max_steps: int | None = None, echo: Callable[[str
     zero = env.observation_spec.zero()
     warm = act(zero)  # the cold start, outside the loop
     if preview is not None and camera is not None:
-        preview.update(zero.get(camera).permute(1, 2, 0).cpu().numpy(), warm.cpu().numpy(), "warming up", cap=cap)
+        preview.update(zero.get(camera).cpu().numpy(), warm.cpu().numpy(), "warming up", cap=cap)
     ep = Episode(stopped="step limit")
     first, late = (len(loop.periods), loop.overruns) if loop is not None else (0, 0)
     ctx = poll_key if hasattr(poll_key, "__enter__") else contextlib.nullcontext(poll_key)
@@ -377,7 +377,7 @@ def run_episode(env, actor, *, max_steps: int | None = None, echo: Callable[[str
                     echo(f"step {step:3d}  action {_fmt(action)}  sent {_fmt(sent) if sent is not None else '-'}  "
                          f"guards: {_summary(guards)}")
                 if preview is not None and camera is not None:
-                    preview.update(nxt.get(camera).permute(1, 2, 0).cpu().numpy(), action.cpu().numpy(),
+                    preview.update(nxt.get(camera).cpu().numpy(), action.cpu().numpy(),
                                    f"step {step}  guards: {_summary(guards)}", cap=cap)
                 key = listener.take() if listener is not None else None
                 if key in STOP_KEYS:  # the listener has already stopped the robot

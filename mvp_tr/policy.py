@@ -222,7 +222,9 @@ def make_policy(cfg: ControllerConfig, *, camera: str = keys.DEFAULT_CAMERA,
         return controller
     if getattr(encoder, "embed_dim", cfg.feature_dim) != cfg.feature_dim:
         raise ValueError(f"encoder embed_dim {encoder.embed_dim} != controller feature_dim {cfg.feature_dim}")
-    enc = TensorDictModule(encoder, in_keys=[keys.image_key(camera)], out_keys=[keys.feature_key(camera)])
+    from encoders.transform import EncoderModule  # the env's uint8 [..., H, W, 3] -> the encoder's [..., 3, H, W]
+
+    enc = EncoderModule(encoder, in_keys=[keys.image_key(camera)], out_keys=[keys.feature_key(camera)])
     return TensorDictSequential(enc, controller)
 
 

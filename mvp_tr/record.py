@@ -326,10 +326,10 @@ def contact_sheet(episode: TensorDictBase, path: str | os.PathLike, *, frames: i
     grid = fig.add_gridspec(rows + 1, columns, height_ratios=[2.2] * rows + [2.6])
     if camera:
         key = K.image_key(camera)
-        images = torch.cat([episode.get(key), episode.get(K.next_key(key))[-1:]])           # [T+1, 3, H, W]
+        images = torch.cat([episode.get(key), episode.get(K.next_key(key))[-1:]])           # [T+1, H, W, 3]
         for n, step in enumerate(picks):
             ax = fig.add_subplot(grid[n // columns, n % columns])
-            ax.imshow(images[step].permute(1, 2, 0).numpy())
+            ax.imshow(images[step].numpy())
             ax.set_title(f"step {step}", fontsize=8)
             ax.axis("off")
     ax = fig.add_subplot(grid[rows, :])

@@ -93,7 +93,7 @@ def log_trials(logger, trials: Mapping[str, Sequence], prefix: str = "eval") -> 
 
 def trial_videos(logger, image_key, *, fps: int = 5) -> Callable:
     """``after_trial(alias, variation, rollout)`` for :func:`mvp_tr.evaluate.evaluate_protocol`: each rollout's
-    frames (``image_key``, uint8 ``[T, 3, H, W]``) through a :class:`~torchrl.record.VideoRecorder`, dumped as
+    frames (``image_key``, uint8 ``[T, H, W, 3]``) through a :class:`~torchrl.record.VideoRecorder`, dumped as
     ``eval_<alias>_var<k>`` at step ``k``."""
     from torchrl.record import VideoRecorder
 

@@ -6,9 +6,10 @@ import warnings
 
 import pytest
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictSequential
 from torchrl.envs import SerialEnv
 
+from encoders import EncoderModule
 from mvp_tr.core import keys
 from mvp_tr.bc import (BCConfig, flush_denormal, load_policy, load_policy_weights, read_policy_config, save_policy,
                        train_bc)
@@ -39,7 +40,7 @@ def _demos(n=80, seed=0):
 def demo_frames():
     frames = _demos()
     enc = _encoder()
-    frames[keys.feature_key("wrist")] = enc(frames[keys.image_key("wrist")])
+    frames[keys.feature_key("wrist")] = enc(frames[keys.image_key("wrist")].movedim(-1, -3))  # [N,H,W,3] -> [N,3,H,W]
     return frames
 
 
@@ -138,7 +139,7 @@ def test_bc_loss_falls_tenfold_and_policy_succeeds(demo_frames, tmp_path):
     assert res.final_loss < res.first_loss / 10, res.epoch_losses[::10]
     assert (tmp_path / "model.safetensors").exists() and (tmp_path / "config.json").exists()
     # evaluate: the frozen encoder runs in front of the trained controller
-    enc = TensorDictModule(_encoder(), in_keys=[keys.image_key("wrist")], out_keys=[keys.feature_key("wrist")])
+    enc = EncoderModule(_encoder(), in_keys=[keys.image_key("wrist")], out_keys=[keys.feature_key("wrist")])
     contenders = {"bc": Contender(TensorDictSequential(enc, policy)), "zero": Contender(_Zero())}
     trials = evaluate_protocol(FakeReachEnv(image_size=SIZE, seed=1), contenders, variations=16, seed=3, progress=False)
     assert [t.variation for t in trials["bc"]] == list(range(16))

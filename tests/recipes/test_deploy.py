@@ -268,7 +268,7 @@ def test_actor_rebuilds_the_encoder_from_its_weights_file_and_refuses_a_missing_
     (run / "results.json").write_text(json.dumps({"task": "reach_block", "variations": 1, "encoders": {"m": info}}))
     (spec,) = find_policies(run)
     actor = load_actor(spec)
-    image = torch.randint(0, 256, (3, 64, 64), dtype=torch.uint8)
+    image = torch.randint(0, 256, (64, 64, 3), dtype=torch.uint8)  # the env's [H, W, 3]
     from tensordict import TensorDict
 
     td = TensorDict({("observation", "image", "wrist"): image, ("observation", "state"): torch.zeros(8)}, [])
@@ -276,7 +276,7 @@ def test_actor_rebuilds_the_encoder_from_its_weights_file_and_refuses_a_missing_
     # reference is the same weights at the same precision
     same = create_encoder(ENCODER, weights=str(weights), precision=actor[0].module.precision)
     with torch.no_grad():
-        want = policy(td.clone().set(("observation", "feature", "wrist"), same(image)))["action"]
+        want = policy(td.clone().set(("observation", "feature", "wrist"), same(image.permute(2, 0, 1))))["action"]
         torch.testing.assert_close(actor(td)["action"], want, rtol=0, atol=1e-6)  # encoder + controller, composed
 
     weights.unlink()  # the robot PC lacks the file: one clear line naming where it looked
@@ -295,11 +295,11 @@ def test_the_actor_rebuilds_the_feature_mode_the_policy_was_trained_on(tmp_path)
     _policy(tmp_path / "grid", feature_dim=9 * 192, feature="grid")
     actor = load_actor(_read_spec(tmp_path / "grid", "grid", {}, {}))
     assert actor[0].module.feature == "grid" and actor[0].module.embed_dim == 9 * 192
-    image = torch.randint(0, 256, (3, 64, 64), dtype=torch.uint8)
+    image = torch.randint(0, 256, (64, 64, 3), dtype=torch.uint8)  # the env's [H, W, 3]
     td = TensorDict({("observation", "image", "wrist"): image, ("observation", "state"): torch.zeros(8)}, [])
     same = create_encoder(ENCODER, weights="random", seed=0, feature="grid", precision=actor[0].module.precision)
     with torch.no_grad():
-        torch.testing.assert_close(actor(td)[("observation", "feature", "wrist")], same(image), rtol=0, atol=0)
+        torch.testing.assert_close(actor(td)[("observation", "feature", "wrist")], same(image.permute(2, 0, 1)), rtol=0, atol=0)
     # a policy that did not record its feature mode and does not fit the default: one line, before anything runs
     _policy(tmp_path / "old", feature_dim=9 * 192)
     with pytest.raises(UserError, match=r"its controller reads 1728 feature values, mae_vit_tiny_112's 'cls' feature "
