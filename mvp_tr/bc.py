@@ -151,7 +151,8 @@ def _augmenter(augment, feature_key, image_key, copies: bool):
             pick = torch.randint(f.shape[1], (f.shape[0],))
             batch.set(feature_key, f[torch.arange(f.shape[0]), pick])
         elif augment.pixels and image_key is not None:   # end to end: augment the sampled frames
-            batch.set(image_key, augment_images(batch.get(image_key), augment))
+            chw = batch.get(image_key).permute(0, 3, 1, 2)  # the key's [B,H,W,3] -> augment's [B,3,H,W]
+            batch.set(image_key, augment_images(chw, augment).permute(0, 2, 3, 1))
         if augment.joint_noise and keys.STATE in batch.keys(True):
             state = batch.get(keys.STATE)
             batch.set(keys.STATE, state + augment.joint_noise * torch.randn_like(state))

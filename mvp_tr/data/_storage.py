@@ -148,8 +148,11 @@ def _split_episode(episode, meta: dict) -> tuple[TensorDict, TensorDict, dict]:
     for cam in cams:
         key = K.image_key(cam)
         img, nxt = episode[key], episode.get(K.next_key(key), None)
-        if img.dtype != torch.uint8 or img.ndim != 4 or img.shape[1] != 3:
-            raise EpisodeRejected(f"{_kstr(key)} must be uint8 [T,3,H,W], got {img.dtype} {list(img.shape)}")
+        if img.dtype != torch.uint8 or img.ndim != 4 or img.shape[-1] != 3:
+            hint = " (channels first: the image key is [T,H,W,3] now)" if img.ndim == 4 and img.shape[1] == 3 else ""
+            raise EpisodeRejected(f"{_kstr(key)} must be uint8 [T,H,W,3], got {img.dtype} {list(img.shape)}{hint}")
+        img = img.permute(0, 3, 1, 2)                            # stored channels first: [T,3,H,W]
+        nxt = None if nxt is None or nxt.ndim != 4 else nxt.permute(0, 3, 1, 2)
         size = meta.get("image_size")
         if size is not None and list(img.shape[-2:]) != ([size, size] if isinstance(size, int) else list(size)):
             raise EpisodeRejected(f"{_kstr(key)} is {list(img.shape[-2:])} px, the dataset holds {size} px")
@@ -162,6 +165,10 @@ def _split_episode(episode, meta: dict) -> tuple[TensorDict, TensorDict, dict]:
     data = episode.exclude(*frames, *(K.next_key(k) for k in frames)).filter_empty_()
     schema = {_kstr(k): {"dtype": str(v.dtype).removeprefix("torch."), "shape": list(v.shape[1:])}
               for k, v in episode.items(True, True)}
+    for key in frames:  # images as stored, [3,H,W] (the schema of datasets written before the HWC key)
+        for k in (key, K.next_key(key)):
+            h, w, c = schema[_kstr(k)]["shape"]
+            schema[_kstr(k)]["shape"] = [c, h, w]
     stored = meta.get("schema")
     if stored is not None and stored != schema:
         diff = [k for k in sorted(set(stored) | set(schema)) if stored.get(k) != schema.get(k)]

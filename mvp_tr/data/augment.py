@@ -1,6 +1,7 @@
 """Augmentation during behaviour cloning (the paper's augmentation ablation): pixels and proprio.
 
-Pixel augmentations act on uint8 frames ``[B,3,H,W]``, each frame with its own random draw:
+Pixel augmentations act on uint8 frames ``[B,3,H,W]`` (the dataset's stored layout; BC permutes the
+image key's ``[B,H,W,3]`` to it and back), each frame with its own random draw:
 
 * ``color_jitter`` s: brightness, contrast and saturation factors in ``[1-s, 1+s]``, hue shift in
   ``[-s/4, s/4]`` (torchvision's ``ColorJitter`` ranges, applied in that fixed order);

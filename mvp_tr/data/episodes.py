@@ -12,8 +12,10 @@ Layout of a dataset folder (details and guarantees in ``docs/data.md``)::
       .partial-episode_000007-*  an episode being written (removed when a writer next opens root)
       quarantine/                episodes that failed verification, with the reason
 
-Images are stored once: ``("observation","image",c)`` of an episode is ``frames[:-1]`` and
-``("next","observation","image",c)`` is ``frames[1:]`` (two views of one memmap, no copy).
+Images are stored once, channels first (``[T+1,3,H,W]``, the encoders' input and the layout of
+every dataset written so far): ``("observation","image",c)`` of an episode is ``frames[:-1]`` and
+``("next","observation","image",c)`` is ``frames[1:]``, both seen as ``[T,H,W,3]`` (the key's layout,
+torchrl's) through a permuted view of one memmap, no copy. The writer takes ``[T,H,W,3]``.
 Loading maps every file copy-on-write (``torch.from_file(shared=False)``) from the manifest,
 so reading never changes the dataset and never unpickles anything.
 """
@@ -28,7 +30,7 @@ import os
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from mvp_tr.core import keys as K
@@ -167,17 +169,21 @@ class EpisodeDataset:
     def episode(self, i: int) -> TensorDict:
         """Episode ``i`` (position, 0..len-1) in TED layout ``[T]``, memmap-backed.
 
-        Root and next images are the views ``frames[:-1]`` and ``frames[1:]`` of one memmap.
+        Root and next images are the views ``frames[:-1]`` and ``frames[1:]`` of one memmap, uint8
+        ``[T,H,W,3]`` (the env's layout; stored ``[T+1,3,H,W]``).
         """
         data, frames = self._load(i)
         out = data.copy()                                        # shallow: new structure, same memmaps
-        for key, f in frames.items(True, True):                  # f: [T+1,3,H,W]
-            out.set(key, f[:-1])
-            out.set(K.next_key(key), f[1:])
+        for key, f in frames.items(True, True):                  # f: [T+1,3,H,W] on disk
+            hwc = MemoryMappedTensor(f.permute(0, 2, 3, 1))      # [T+1,H,W,3]: a view, still memmap-backed
+            hwc.filename = getattr(f, "filename", None)
+            out.set(key, hwc[:-1])
+            out.set(K.next_key(key), hwc[1:])
         return out
 
     def images(self, i: int, camera: str = K.DEFAULT_CAMERA) -> torch.Tensor:
-        """All ``T+1`` frames of camera ``camera`` in episode ``i``: uint8 ``[T+1,3,H,W]`` memmap."""
+        """All ``T+1`` frames of camera ``camera`` in episode ``i``: uint8 ``[T+1,3,H,W]`` memmap, as stored
+        (channels first, the encoders' input; :meth:`episode` shows them ``[T,H,W,3]``)."""
         _, frames = self._load(i)
         key = K.image_key(camera)
         if key not in frames.keys(True, True):
@@ -194,7 +200,7 @@ class EpisodeDataset:
         Args:
             keys: keys to include. ``None`` means every non-image key (state, action, done, ...),
                 which is small and is gathered into memory. Image keys are included only when
-                listed here; they are then copied (N x 3 x H x W bytes): for pixel training on
+                listed here; they are then copied (N x H x W x 3 bytes): for pixel training on
                 large datasets prefer :meth:`gather` on sampled indices.
         """
         if len(self) == 0:

@@ -2,7 +2,7 @@
 
 * :func:`ted_episode` builds one episode in the layout ``env.rollout`` returns from T+1
   observations and T actions, ready for :class:`~mvp_tr.data.episodes.EpisodeWriter`;
-* :func:`crop_frame` turns a stored camera frame into the ``uint8 [3,S,S]`` our datasets hold
+* :func:`crop_frame` turns a stored camera frame into the ``uint8 [S,S,3]`` our image key holds
   (MVP's lower-centre crop, a centred square, or a plain resize);
 * every imported step records its source episode under :data:`SOURCE_EPISODE`, so an interrupted
   import resumes by skipping what the output already holds (:func:`dataset_sources`);
@@ -58,7 +58,7 @@ def task_name(instruction: str) -> str:
 
 # ----------------------------------------------------------------------------- frames and episodes
 def crop_frame(image: np.ndarray, size: int | None, crop: str = "mvp") -> np.ndarray:
-    """One camera frame as stored: uint8 ``[H,W,3]`` -> uint8 ``[3,size,size]`` (the crop's own side for size None).
+    """One camera frame as the env gives it: uint8 ``[H,W,3]`` -> uint8 ``[size,size,3]`` (the crop's own side for size None).
 
     ``crop="mvp"`` is the real camera's preprocessing, :func:`tasks.real.camera.mvp_crop` (MVP's
     lower-centre 448 square of a 480x640 frame, resized), so imported frames match what a deployed
@@ -67,7 +67,7 @@ def crop_frame(image: np.ndarray, size: int | None, crop: str = "mvp") -> np.nda
 
     Example:
         >>> crop_frame(np.zeros((480, 640, 3), np.uint8), 224).shape
-        (3, 224, 224)
+        (224, 224, 3)
     """
     from PIL import Image
 
@@ -83,7 +83,7 @@ def crop_frame(image: np.ndarray, size: int | None, crop: str = "mvp") -> np.nda
         raise UserError(f"crop={crop!r} is unknown; use one of {CROPS}")
     if size is not None and image.shape[:2] != (size, size):
         image = np.asarray(Image.fromarray(np.ascontiguousarray(image)).resize((size, size), Image.BILINEAR))
-    return np.ascontiguousarray(image.transpose(2, 0, 1))
+    return np.array(image, order="C")  # a fresh writable [size, size, 3]
 
 
 def ted_episode(frames: dict[str, torch.Tensor], state: torch.Tensor, action: torch.Tensor, *,
@@ -92,7 +92,7 @@ def ted_episode(frames: dict[str, torch.Tensor], state: torch.Tensor, action: to
     """One recorded episode in the layout ``env.rollout`` returns (torchrl TED), for :class:`EpisodeWriter`.
 
     Args:
-        frames: camera -> uint8 ``[T+1,3,H,W]``: the T root observations and the final one.
+        frames: camera -> uint8 ``[T+1,H,W,3]``: the T root observations and the final one.
         state: float32 ``[T+1,S]``, same steps. action: float32 ``[T,A]``.
         reward: float32 ``[T]`` (``("next","reward")``) or None. success: bool ``[T]`` or None.
         terminated: the last transition ends in a terminal state (else it is truncated).
@@ -102,7 +102,7 @@ def ted_episode(frames: dict[str, torch.Tensor], state: torch.Tensor, action: to
         EpisodeRejected: observations, images and actions of different lengths.
 
     Example:
-        >>> frames = {"wrist": torch.zeros(4, 3, 8, 8, dtype=torch.uint8)}
+        >>> frames = {"wrist": torch.zeros(4, 8, 8, 3, dtype=torch.uint8)}
         >>> td = ted_episode(frames, torch.zeros(4, 8), torch.zeros(3, 8))
         >>> td.batch_size, td["next", "done"][-1].item()
         (torch.Size([3]), True)

@@ -257,10 +257,10 @@ def _steps(payload: bytes) -> dict:
 
 
 def _decode(jpegs: list[bytes], size: int) -> torch.Tensor:
-    """hand_image JPEGs -> uint8 [N,3,size,size] through MVP's crop; an undecodable frame rejects the episode."""
+    """hand_image JPEGs -> uint8 [N,size,size,3] through MVP's crop; an undecodable frame rejects the episode."""
     from PIL import Image
 
-    frames = np.empty((len(jpegs), 3, size, size), dtype=np.uint8)   # [N,3,S,S]; numpy: torch copies cost more here
+    frames = np.empty((len(jpegs), size, size, 3), dtype=np.uint8)   # [N,S,S,3]; numpy: torch copies cost more here
     for t, data in enumerate(jpegs):
         try:
             with Image.open(io.BytesIO(data)) as im:

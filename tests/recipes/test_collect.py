@@ -37,7 +37,7 @@ def test_collect_command_writes_reusable_demos(tmp_path):
     assert ds.meta["num_episodes"] == 2 and ds.meta["seed"] == 3
     for i in range(2):
         ep = ds.episode(i)
-        assert bool(ep[K.NEXT_SUCCESS][-1]) and ep[K.image_key("wrist")].shape[1:] == (3, 32, 32)
+        assert bool(ep[K.NEXT_SUCCESS][-1]) and ep[K.image_key("wrist")].shape[1:] == (32, 32, 3)
         assert ep[K.ACTION].shape[-1] == 8 and ep[K.STATE].shape[-1] == 8
 
     from recipes.collect import run                            # same config, in-process: reused as is

@@ -46,7 +46,7 @@ def test_dry_run_records_reviews_replays_and_deletes(tmp_path, capsys):
     assert ds.meta["fps"] == 5 and set(ds.meta["episode_fps"]) == {"0", "1"} and ds.meta["fps_measured"] > 0
     for i in range(2):
         ep = ds.episode(i)
-        assert ep[K.image_key("wrist")].shape[1:] == (3, 32, 32) and ep[K.ACTION].shape[-1] == 8
+        assert ep[K.image_key("wrist")].shape[1:] == (32, 32, 3) and ep[K.ACTION].shape[-1] == 8
         assert (ep[K.ACTION].abs() <= torch.tensor([0.1] * 7 + [0.25]) + 1e-6).all()
         assert ep[K.ACTION][1:, :7].abs().max() > 0.005                # the operator's 1 cm per step moved the arm
         assert (torch.diff(ep[TIMESTAMP]) > 0).all()

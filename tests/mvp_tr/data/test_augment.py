@@ -101,11 +101,12 @@ def test_end_to_end_frames_are_augmented_per_batch():
 
     enc = Trainable()
     n = 16
-    data = __import__("tensordict").TensorDict({IK: _frames(n), keys.STATE: torch.randn(n, 8),
+    data = __import__("tensordict").TensorDict({IK: _frames(n).permute(0, 2, 3, 1), keys.STATE: torch.randn(n, 8),
                                                 keys.ACTION: 0.01 * torch.randn(n, 8)}, [n])
     policy = make_policy(ControllerConfig(feature_dim=6), encoder=enc)
     train_bc(policy, data, BCConfig(epochs=2, batch_size=16, warmup_epochs=0), progress=False,
              augment=AugmentConfig(grayscale=1.0))
     seen = torch.cat(enc.inputs[:2])
+    assert seen.shape[1:] == (3, 16, 16)                        # the key's [B,H,W,3] reached the encoder as [B,3,H,W]
     assert torch.equal(seen[:, 0], seen[:, 1])                  # every training frame went grey
-    assert not torch.equal(data[IK][:, 0], data[IK][:, 1])      # the stored frames did not
+    assert not torch.equal(data[IK][..., 0], data[IK][..., 1])  # the stored frames did not

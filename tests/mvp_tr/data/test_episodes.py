@@ -120,7 +120,31 @@ def test_length_shape_and_camera_mismatches_rejected(tmp_path):
         crossed = torch.cat([good, good])                       # two trajectories in one TD
         with pytest.raises(EpisodeRejected, match="crosses a reset"):
             w.add(crossed)
+        chw = good.clone()                                      # the image key's layout before torchrl's
+        for key in (K.image_key(c) for c in CAMS):
+            for k in (key, K.next_key(key)):
+                chw.set(k, chw.get(k).permute(0, 3, 1, 2).contiguous())
+        with pytest.raises(EpisodeRejected, match=r"must be uint8 \[T,H,W,3\].*channels first"):
+            w.add(chw)
         assert len(w) == 1
+
+
+def test_frames_stored_channels_first_and_read_back_in_the_key_layout(tmp_path):
+    """The key is [T,H,W,3]; the memmap on disk is [T+1,3,H,W], as datasets written before hold them."""
+    (ep,) = rollouts(1)
+    write(tmp_path, [ep])
+    ds = EpisodeDataset(tmp_path)
+    img = ep[K.image_key("wrist")]
+    want = torch.cat([img, ep[K.next_key(K.image_key("wrist"))][-1:]]).permute(0, 3, 1, 2).contiguous()
+    raw = (tmp_path / "episode_000000" / "frames" / "observation" / "image" / "wrist.memmap").read_bytes()
+    assert raw == want.numpy().tobytes()
+    manifest = json.loads((tmp_path / "episode_000000" / "manifest.json").read_text())
+    assert manifest["files"]["frames/observation/image/wrist.memmap"]["shape"] == [img.shape[0] + 1, 3, 8, 8]
+    assert ds.meta["schema"]["next/observation/image/wrist"]["shape"] == [3, 8, 8]
+    assert torch.equal(ds.images(0, "wrist"), want)
+    assert ds.episode(0)[K.image_key("wrist")].shape == img.shape and torch.equal(ds.episode(0)[K.image_key("wrist")], img)
+    g = ds.gather(torch.tensor([2, 0]), keys=[K.image_key("wrist")])[K.image_key("wrist")]
+    assert g.shape == (2, 8, 8, 3) and torch.equal(g, img[[2, 0]])
 
 
 def test_bit_flip_quarantines_that_episode_only(tmp_path, caplog):

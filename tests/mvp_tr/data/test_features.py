@@ -32,8 +32,8 @@ def reference(ds, enc, camera="wrist"):
     with torch.no_grad():
         for i in range(len(ds)):
             ep = ds.episode(i)
-            root.append(enc(ep[K.image_key(camera)].clone()))
-            nxt.append(enc(ep[K.next_key(K.image_key(camera))].clone()))
+            root.append(enc(ep[K.image_key(camera)].movedim(-1, -3).clone()))   # the key's [T,H,W,3] -> [T,3,H,W]
+            nxt.append(enc(ep[K.next_key(K.image_key(camera))].movedim(-1, -3).clone()))
     return torch.cat(root), torch.cat(nxt)
 
 
@@ -53,6 +53,39 @@ def test_computed_once_then_reused_without_the_encoder(dataset, tmp_path):
     td2 = cached_features(dataset, again, cache_root=tmp_path / "cache", progress=False)
     assert again.calls == 0 and torch.equal(td2[FK], td[FK])
     assert len([p for p in (tmp_path / "cache").iterdir() if not p.name.startswith(".")]) == 1
+
+
+def test_features_and_keys_unchanged_by_the_hwc_image_key(tmp_path):
+    """The image key went from [T,3,H,W] to torchrl's [T,H,W,3]; the dataset still stores [T+1,3,H,W], so the
+    episode bytes, their fingerprints, the cache key and the features are the values the channels-first
+    layout gave (pinned here from a run before the change), and equal the encoder on channels-first frames."""
+    import hashlib
+
+    from mvp_tr.data.features import feature_cache_key
+
+    env = FakeReachEnv(cameras=("wrist",), image_size=8)
+    ds = collect_demos(env, fake_expert(env), tmp_path / "demos", 2, progress=False, seed=0)
+    enc = FakeEncoder(embed_dim=4)
+    td = cached_features(ds, enc, cache_root=tmp_path / "cache", progress=False)
+    assert feature_cache_key(enc, "wrist") == "e92fa3bef8fce0e25fd79b3152d6f5ae1d5541a1e75936287c00c05c2e886bc8"
+    assert [p.name for p in (tmp_path / "cache").iterdir() if not p.name.startswith(".")] == [
+        "fake_pool-wrist-e92fa3bef8fce0e2"]
+    assert list(ds.episode_fingerprints) == ["0f44fe182c4d9c88e5441ebd3486194614c975a17b44393a082355dab593b0c4",
+                                             "ca982f6770615aa798e7342de0b11ec405e958cf9875d0c5af183fb5edd51d32"]
+    assert ds.meta["schema"]["observation/image/wrist"] == {"dtype": "uint8", "shape": [3, 8, 8]}
+    stored = ds.images(0, "wrist")
+    assert stored.shape[1:] == (3, 8, 8)
+    assert hashlib.sha256(stored.contiguous().numpy().tobytes()).hexdigest() == \
+        "ad923b7f3fbd2e46c5cf7f85d0a67be1451d145cd990fe5b06ee98cca1f77ae9"
+    assert hashlib.sha256(td[FK].numpy().tobytes()).hexdigest() == \
+        "c1f8736b5b57a997c2ec0dbd80146c39c425ac3ba6f80b19aa8d03f84c4faba7"
+    hwc = ds.episode(0)[K.image_key("wrist")]                # the key's layout: a view of the stored frames
+    assert hwc.shape[1:] == (8, 8, 3) and torch.equal(hwc, stored[:-1].permute(0, 2, 3, 1))
+    with torch.no_grad():                                    # old way (stored CHW) == new way (HWC key, permuted)
+        old = torch.cat([FakeEncoder(embed_dim=4)(ds.images(i, "wrist")[:-1].clone()) for i in range(len(ds))])
+        new = torch.cat([FakeEncoder(embed_dim=4)(ds.episode(i)[K.image_key("wrist")].movedim(-1, -3).contiguous())
+                         for i in range(len(ds))])
+    assert torch.equal(old, new) and torch.equal(td[FK], old)
 
 
 def test_key_changes_with_encoder_camera_and_dataset(dataset, tmp_path):

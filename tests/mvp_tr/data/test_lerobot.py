@@ -34,7 +34,8 @@ def ours(root: Path, lengths=(5, 7, 4), cameras=("wrist", "table"), size: int = 
     rng = np.random.default_rng(0)
     with EpisodeWriter(root, meta={"task": "reach_block", "robot": "xarm7"}) as w:
         for e, T in enumerate(lengths):
-            frames = {c: torch.from_numpy(np.stack([picture(t, size, phase=i + e) for t in range(T + 1)]))
+            frames = {c: torch.from_numpy(np.stack([picture(t, size, phase=i + e).transpose(1, 2, 0)  # [H,W,3]
+                                                    for t in range(T + 1)]))
                       for i, c in enumerate(cameras)}
             success = torch.zeros(T, dtype=torch.bool)
             success[-1] = e != 1

@@ -145,8 +145,8 @@ def test_import_maps_every_key_and_the_gripper_convention(release, tmp_path):
         assert ep[K.NEXT_SUCCESS].squeeze(-1).tolist() == [False] * (n - 2) + [True]
         assert ep["next", "terminated"][-1].item() and not ep["next", "truncated"].any()
         assert float(ep["next", "reward"].sum()) == 1.0 and (ep[SOURCE_EPISODE] == 2 * pos).all()
-        img = ep[K.image_key("wrist")].float()               # [T,3,64,64]: only MVP's crop region (red) is kept
-        assert img.shape[1:] == (3, 64, 64)
+        assert ep[K.image_key("wrist")].shape[1:] == (64, 64, 3)
+        img = ep[K.image_key("wrist")].permute(0, 3, 1, 2).float()   # [T,3,64,64]: only MVP's crop region (red) is kept
         assert img[:, 0, :4].mean() > 200 and img[:, 2, :4].mean() < 40 and img[:, 2, :, :4].mean() < 40
 
 
