@@ -90,7 +90,8 @@ def _td(images):
 
     from mvp_tr.core.keys import image_key
 
-    return TensorDict({image_key("wrist"): images}, batch_size=images.shape[:1], device=images.device)
+    # the encoder's [B, 3, H, W] frames seen in the env's [B, H, W, 3] layout (a view: the same bytes)
+    return TensorDict({image_key("wrist"): images.permute(0, 2, 3, 1)}, batch_size=images.shape[:1], device=images.device)
 
 
 def _through(transform, td, device: str):
@@ -202,7 +203,7 @@ def latency(frames: int, device: str):
     with torch.no_grad():
         for i in range(frames + 5):
             x = td.clone(False)
-            x[image_key("wrist")] = torch.randint(0, 256, (1, 3, 224, 224), dtype=torch.uint8, device=device)
+            x[image_key("wrist")] = torch.randint(0, 256, (1, 224, 224, 3), dtype=torch.uint8, device=device)
             t0 = time.perf_counter()
             policy(t(x))
             _sync(device)

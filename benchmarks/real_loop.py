@@ -176,7 +176,7 @@ def latency_table(sizes: list[str], *, steps: int, emulated_steps: int, warmup: 
         size = fp32.input_size
         gflop = flops_per_image(fp32.backbone, size, "cpu") / 1e9
         imgs = render_frames(max(frames, 1), size)
-        obs = [obs_template.clone().set(image_key(), imgs[i]) for i in range(imgs.shape[0])]
+        obs = [obs_template.clone().set(image_key(), imgs[i].permute(1, 2, 0)) for i in range(imgs.shape[0])]  # the env's HWC
         for prec in PRECISIONS:
             row = {"encoder": name, "precision": prec, "input": size, "gflop": gflop, "params_m":
                    fp32.num_parameters() / 1e6, "floor_ms": gflop / peak32 * 1e3, "native": True, "cosine": None}

@@ -312,7 +312,7 @@ def bench_readout(task: str, rounds: int, block: int) -> tuple[float, float]:
     core.set_variation(0)
     core.reset()
     stock = core.render()["wrist"]
-    assert np.array_equal(stock, _fused_readout(core)["wrist"]), "the two readouts disagree"
+    assert np.array_equal(stock, _fused_readout(core)["wrist"].transpose(1, 2, 0)), "the two readouts disagree"  # HWC vs CHW
     best = {"public": 0.0, "fused": 0.0}
     for _ in range(rounds):
         for name, fn in (("public", core.render), ("fused", lambda: _fused_readout(core))):
