@@ -117,9 +117,9 @@ class EncoderTransform(Transform):
     are read the same way), the env's ``("observation", "image", cam)``; float ``[..., 3, H, W]`` in
     [0, 1], what ``ToTensorImage()`` (then ``Resize``) makes of them; either dtype in the other layout.
     The shape decides the layout: one whose last and third-to-last dims are both 3, or neither, is a
-    ``ValueError`` (in the spec check too), never a guess. Float frames are quantised to uint8 (``x * 255`` rounded) before the encoder's
-    preprocessing, which is exact for ``ToTensorImage`` output of uint8 frames; values outside the
-    range are clipped, with a warning the first time.
+    ``ValueError`` (in the spec check too), never a guess. Float frames are quantised to uint8
+    (``x * 255`` rounded) before the encoder's preprocessing, which is exact for ``ToTensorImage``
+    output of uint8 frames; values outside the range are clipped, with a warning the first time.
 
     Chained after torchrl's image transforms::
 

@@ -278,6 +278,26 @@ def test_transform_spec_rejects_non_rgb(enc):
         TransformedEnv(DiscreteActionConvMockEnv(), _transform(enc)).observation_spec
 
 
+def test_spec_refuses_channels_first_uint8_behind_to_tensor_image(enc):
+    """The issue's case: a channels-first uint8 env behind ToTensorImage has [W, 3, H] specs; refused at spec time."""
+    class ChannelsFirst(GymPixelsEnv):
+        def __init__(self):
+            super().__init__()
+            self.observation_spec = Composite(pixels=Bounded(0, 255, (3, H, W), dtype=torch.uint8))
+
+        def _frame(self, done):
+            td = super()._frame(done)
+            td["pixels"] = td["pixels"].permute(2, 0, 1).contiguous()
+            return td
+
+    env = TransformedEnv(ChannelsFirst(), ToTensorImage(in_keys=["pixels"]))
+    assert env.observation_spec["pixels"].shape == (W, 3, H)
+    with pytest.raises(ValueError, match=r"the spec of 'pixels' .*ToTensorImage was given channels-first frames"):
+        env.append_transform(_transform(enc)).observation_spec
+    ok = TransformedEnv(GymPixelsEnv(), ToTensorImage(in_keys=["pixels"])).append_transform(_transform(enc))
+    assert ok.observation_spec["vec"].shape == (D,)  # the same chain on torchrl's [H, W, 3]
+
+
 # ------------------------------------------------------------------ a project env under torchrl's Collector
 def test_collector_project_env(enc):
     from tasks import make_env
