@@ -31,7 +31,7 @@ One dataset per task, ``out/<task>/`` (``task`` = the language instruction as a 
 ==================================  ===========================================================
 ours                                RLDS
 ==================================  ===========================================================
-observation/image/wrist [T,3,S,S]   hand_image[t] through ``tasks.real.camera.mvp_crop`` (lower-centre 448, resized)
+observation/image/wrist [T,S,S,3]   hand_image[t] through ``tasks.real.camera.mvp_crop`` (lower-centre 448, resized)
 observation/state [T,8]             joint_pos[t] (7, rad) + gripper[t] (0 open .. 1 closed, as stored)
 action [T,8]                        action[t][:7] (delta joints) + the gripper (see below)
 next/...                            step t+1: the final RLDS step is the last next observation, its action dropped
