@@ -82,7 +82,9 @@ def encoder_input(images: torch.Tensor, *, warned: bool = True) -> tuple[torch.T
     if not isinstance(images, torch.Tensor):
         raise ValueError(f"EncoderTransform expects image tensors, got {type(images).__name__}")
     if _channels_last(images.shape, images.dtype, "an image"):
-        images = images.movedim(-1, -3)  # [..., H, W, 3] -> [..., 3, H, W]
+        # [..., H, W, 3] -> [..., 3, H, W], contiguous: the encoder sees the bytes a stored channels-first
+        # frame gives it (the feature cache's), not a channels-last stride whose kernels round differently
+        images = images.movedim(-1, -3).contiguous()
     if images.dtype == torch.uint8:
         return images, warned
     top = 1 if images.is_floating_point() else 255

@@ -111,7 +111,8 @@ def test_transform_no_env(frozen):
     td = TensorDict({IMG: _images(4)}, [4])
     out = t(td)
     assert out[FEAT].shape == (4, 192) and out[FEAT].dtype == torch.float32
-    torch.testing.assert_close(out[FEAT], frozen(_chw(td[IMG])), rtol=0, atol=0)
+    # bit for bit what the encoder gives on the stored channels-first frames (the feature cache's input)
+    torch.testing.assert_close(out[FEAT], frozen(_chw(td[IMG]).contiguous()), rtol=0, atol=0)
 
 
 def test_leading_batch_dims(frozen):
