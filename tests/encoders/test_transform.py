@@ -16,7 +16,7 @@ from torchrl.envs import (Compose, ParallelEnv, RenameTransform, Resize, SerialE
                           UnsqueezeTransform)
 from torchrl.envs.utils import check_env_specs
 
-from encoders import EncoderTransform, create_encoder
+from encoders import EncoderModule, EncoderTransform, create_encoder
 from mvp_tr.core.keys import STATE, feature_key, image_key, next_key
 from mvp_tr.testing import FakeReachEnv
 
@@ -249,3 +249,20 @@ def test_channels_first_uint8_through_to_tensor_image_is_refused(frozen):
         EncoderTransform(frozen)(bad)
     with pytest.raises(ValueError, match="ambiguous"):
         EncoderTransform(frozen)(TensorDict({IMG: torch.zeros(2, 3, 8, 3, dtype=torch.uint8)}, [2]))
+
+
+def test_encoder_module_reads_the_key_layout_and_keeps_the_plain_state_dict(frozen):
+    """EncoderModule (the encoder inside a policy) takes the HWC key, gives the encoder's features of the
+    channels-first frames, and its state dict is the plain TensorDictModule's, so saved policies load."""
+    m = EncoderModule(frozen, in_keys=[IMG], out_keys=[FEAT])
+    plain = TensorDictModule(frozen, in_keys=[IMG], out_keys=[FEAT])
+    assert list(m.state_dict()) == list(plain.state_dict()) and list(m.state_dict())[0].startswith("module.")
+    imgs = _images(3)
+    out = m(TensorDict({IMG: imgs}, [3]))[FEAT]
+    torch.testing.assert_close(out, plain(TensorDict({IMG: _chw(imgs).contiguous()}, [3]))[FEAT], rtol=0, atol=0)
+    floats = m(TensorDict({IMG: _chw(imgs).float() / 255}, [3]))[FEAT]  # behind ToTensorImage
+    torch.testing.assert_close(floats, out, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="neither|no dim of 3"):
+        m(TensorDict({IMG: torch.zeros(3, 8, 8, 4, dtype=torch.uint8)}, [3]))
+    with pytest.raises(ValueError, match="one image key"):
+        EncoderModule(frozen, in_keys=[IMG, next_key(IMG)], out_keys=[FEAT, next_key(FEAT)])
