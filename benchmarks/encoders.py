@@ -43,7 +43,7 @@ MODELS = {"ViT-S": "mae_vit_small", "ViT-B": "mae_vit_base", "ViT-L": "mae_vit_l
           "CLIP ViT-B-16": "clip_vit_b16"}
 
 
-def _paired(fa, fb, n_img: int, repeats: int) -> tuple[float, float]:
+def paired_timing(fa, fb, n_img: int, repeats: int) -> tuple[float, float]:
     """Images/s of ``fa()`` and ``fb()``, measured interleaved (A, B, A, B, ...) after one warm-up
     each, median of ``repeats`` calls: on a shared machine both see the same background load."""
     fa(), fb()
@@ -69,7 +69,7 @@ def _interleaved(fns, n_img: int, repeats: int) -> list[float]:
     return [n_img / statistics.median(acc) for acc in times]
 
 
-def _sync(device: str) -> None:
+def sync_device(device: str) -> None:
     if device.startswith("cuda"):
         torch.cuda.synchronize()
 
@@ -80,12 +80,12 @@ def autocast_call(model, x, device: str):
     def call():
         with torch.no_grad(), torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16):
             model(x)
-        _sync(device)
+        sync_device(device)
 
     return call
 
 
-def _td(images):
+def frames_td(images):
     from tensordict import TensorDict
 
     from mvp_tr.core.keys import image_key
@@ -94,12 +94,12 @@ def _td(images):
     return TensorDict({image_key("wrist"): images.permute(0, 2, 3, 1)}, batch_size=images.shape[:1], device=images.device)
 
 
-def _through(transform, td, device: str):
+def transform_call(transform, td, device: str):
     """A call of ``transform`` on a fresh shallow copy of ``td`` (uint8 frames -> features), synced."""
 
     def call():
         transform(td.clone(False))
-        _sync(device)
+        sync_device(device)
 
     return call
 
@@ -109,11 +109,11 @@ def matmul_peak(dtype: torch.dtype, device: str, n: int = 2048, repeats: int = 5
     a = torch.randn(n, n, device=device, dtype=dtype)
     b = torch.randn(n, n, device=device, dtype=dtype)
     a @ b
-    _sync(device)
+    sync_device(device)
     t = time.perf_counter()
     for _ in range(repeats):
         a @ b
-    _sync(device)
+    sync_device(device)
     return 2 * n ** 3 * repeats / (time.perf_counter() - t) / 1e9
 
 
@@ -142,9 +142,9 @@ def fp32_table(labels, batches, repeats, device):
             def bare():
                 with torch.no_grad():
                     enc.backbone(pre)
-                _sync(device)
+                sync_device(device)
 
-            r_t, r_b = _paired(_through(t, _td(imgs), device), bare, bs, repeats)
+            r_t, r_b = paired_timing(transform_call(t, frames_td(imgs), device), bare, bs, repeats)
             rows.append((label, bs, r_t, r_b, r_t / r_b))
             print(f"  {label} bs {bs}: transform {r_t:.1f} img/s, bare {r_b:.1f} img/s", file=sys.stderr)
         del enc, t
@@ -179,7 +179,7 @@ def bf16_table(batches, repeats, device):
     rows = []
     for bs in batches:
         imgs = torch.randint(0, 256, (bs, 3, 224, 224), dtype=torch.uint8, device=device)
-        r_o, r_t = _paired(_through(t, _td(imgs), device), autocast_call(bare, enc.preprocess(imgs), device), bs,
+        r_o, r_t = paired_timing(transform_call(t, frames_td(imgs), device), autocast_call(bare, enc.preprocess(imgs), device), bs,
                            repeats)
         r_f = in_fresh_process(_timm_autocast_worker, bs, repeats, device)
         gflops = r_o * fp / 1e9
@@ -197,7 +197,7 @@ def latency(frames: int, device: str):
     enc = create_encoder("mae_vit_base").to(device)  # precision auto
     t = EncoderTransform(enc)
     policy = make_policy(ControllerConfig(feature_dim=enc.embed_dim)).to(device).eval()
-    td = _td(torch.randint(0, 256, (1, 3, 224, 224), dtype=torch.uint8, device=device))
+    td = frames_td(torch.randint(0, 256, (1, 3, 224, 224), dtype=torch.uint8, device=device))
     td[STATE] = torch.zeros(1, 8, device=device)
     times = []
     with torch.no_grad():
@@ -206,7 +206,7 @@ def latency(frames: int, device: str):
             x[image_key("wrist")] = torch.randint(0, 256, (1, 224, 224, 3), dtype=torch.uint8, device=device)
             t0 = time.perf_counter()
             policy(t(x))
-            _sync(device)
+            sync_device(device)
             if i >= 5:
                 times.append((time.perf_counter() - t0) * 1e3)
     times.sort()

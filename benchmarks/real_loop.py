@@ -14,7 +14,7 @@ the arithmetic floor at the measured fp32 peak, and the latency bound (p99 < 0.5
 measured fp32 / bf16 matmul peaks head the table; the setups that keep 5 Hz follow it (by the median p99, then by
 the quietest round's: on a shared machine the second is the closer to a robot PC of this kind).
 
-Then the loop itself (``mvp_tr.deploy.run_episode``) on ``tasks.real.xarm.make_xarm_env(dry_run=True)``:
+Then the loop itself (``mvp_tr.deploy.loop.run_episode``) on ``tasks.real.xarm.make_xarm_env(dry_run=True)``:
 the fake SDK (:class:`tasks.real.fakes.FakeXArmAPI`, every guard of the real env on) and a fake RealSense streaming
 480 x 640 frames (MVP's crop to 224 px), paced by the env's own ``RateLoop`` at ``--control-dt`` (0.2 s = 5 Hz).
 The actor is built the way a deployed policy is (``save_policy`` -> ``find_policies`` -> ``load_actor``): the frozen
@@ -68,8 +68,8 @@ class ZeroActor(torch.nn.Module):
 def build_actor(encoder: str, folder: Path):
     """A policy saved and loaded as ``recipes.deploy`` loads one; returns ``(actor, its encoder)``."""
     from encoders import Encoder, create_encoder
-    from mvp_tr.bc import save_policy
-    from mvp_tr.deploy import find_policies, load_actor
+    from mvp_tr.bc.saved import save_policy
+    from mvp_tr.deploy.policies import find_policies, load_actor
     from mvp_tr.policy import ControllerConfig, make_policy
 
     enc = create_encoder(encoder)  # its name, embed_dim and weights id: load_actor rebuilds it from those
@@ -83,7 +83,7 @@ def build_actor(encoder: str, folder: Path):
 
 
 def run_row(actor, steps: int, warmup: int, control_dt: float, image_size: int) -> dict:
-    from mvp_tr.deploy import run_episode
+    from mvp_tr.deploy.loop import run_episode
     from tasks.real.xarm import make_xarm_env
 
     env = make_xarm_env("reach_block", dry_run=True, image_size=image_size, max_steps=steps, control_dt=control_dt,

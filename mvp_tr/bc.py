@@ -239,7 +239,7 @@ def train_bc(policy: TensorDictModuleBase, data: TensorDictBase, cfg: BCConfig, 
             (``[N, K, D]``, from ``cached_features(augment=...)``) and each sample draws one; an
             end-to-end policy's frames are augmented per batch; ``joint_noise`` perturbs the
             proprio input. The draws follow ``cfg.seed``.
-        logger: a torchrl logger (:func:`mvp_tr.run_log.make_logger`): ``<log_prefix>/loss`` and
+        logger: a torchrl logger (:func:`mvp_tr.results.log.make_logger`): ``<log_prefix>/loss`` and
             ``<log_prefix>/lr`` every epoch (step = the epoch, from 1), or None.
 
     Returns:
@@ -426,7 +426,7 @@ def policy_path(path: str | Path) -> Path:
     if path.is_file() and path.suffix == ".pt":
         return path
     raise CheckpointError(f"{path} is not a mvp_tr policy (a folder with {POLICY_CONFIG} and {POLICY_WEIGHTS}, "
-                          "written by mvp_tr.bc.save_policy)")
+                          "written by mvp_tr.bc.saved.save_policy)")
 
 
 def policy_sha256(path: str | Path) -> str:
@@ -446,11 +446,11 @@ def _read(path: str | Path, *, weights: bool = True) -> dict:
     if path.suffix == ".pt":
         logging.getLogger(__name__).warning(
             "%s is an old single-file policy (a torch pickle): it is read for this release only; re-save it with "
-            "mvp_tr.bc.save_policy(<folder>, load_policy(...), **meta) as %s + %s", path, POLICY_WEIGHTS, POLICY_CONFIG)
+            "mvp_tr.bc.saved.save_policy(<folder>, load_policy(...), **meta) as %s + %s", path, POLICY_WEIGHTS, POLICY_CONFIG)
         ck = safe_load(path)
         if not isinstance(ck, dict) or "controller" not in ck or "state_dict" not in ck:
             raise CheckpointError(f"{path} is not a mvp_tr policy checkpoint (expected keys 'controller', "
-                                  "'state_dict'; write it with mvp_tr.bc.save_policy)")
+                                  "'state_dict'; write it with mvp_tr.bc.saved.save_policy)")
         return ck
     try:
         ck = json.loads((path / POLICY_CONFIG).read_text())

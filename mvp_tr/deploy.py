@@ -77,7 +77,7 @@ class DeployedPolicy:
 
 
 def _read_spec(path: Path, alias: str, info: Mapping, run: Mapping) -> DeployedPolicy:
-    from mvp_tr.bc import policy_path, read_policy_config
+    from mvp_tr.bc.saved import policy_path, read_policy_config
 
     path = policy_path(path)
     ck = read_policy_config(path)
@@ -104,8 +104,8 @@ def _read_spec(path: Path, alias: str, info: Mapping, run: Mapping) -> DeployedP
 
 
 def _run_results(run_dir: Path) -> dict:
-    """A compare run dir's ``results.json``, checked (:func:`mvp_tr.report.read_results`); ``{}`` when it has none."""
-    from mvp_tr.report import read_results
+    """A compare run dir's ``results.json``, checked (:func:`mvp_tr.results.document.read_results`); ``{}`` when it has none."""
+    from mvp_tr.results.document import read_results
 
     path = run_dir / "results.json"
     return read_results(path) if path.exists() else {}
@@ -118,8 +118,8 @@ def _unlisted(run_dir: Path, alias: str, run: Mapping) -> UserError:
 
 
 def _is_policy(path: Path) -> bool:
-    """Whether ``path`` names a policy (:func:`mvp_tr.bc.policy_path`'s rule)."""
-    from mvp_tr.bc import policy_path
+    """Whether ``path`` names a policy (:func:`mvp_tr.bc.saved.policy_path`'s rule)."""
+    from mvp_tr.bc.saved import policy_path
 
     try:
         policy_path(path)
@@ -135,7 +135,7 @@ def find_policies(sources: str | os.PathLike | Sequence, *, aliases: Sequence[st
         sources: a run dir (``policies/<alias>/`` + ``results.json``), a policy folder (or an old ``policy.pt``), or
             a list of them.
             A run dir with a ``results.json`` gives the models it lists only (read by
-            :func:`mvp_tr.report.read_results`); one without (an unfinished run) every policy it holds.
+            :func:`mvp_tr.results.document.read_results`); one without (an unfinished run) every policy it holds.
         aliases: keep only these models (in this order); an alias found in two runs is ``alias@<run dir name>``.
 
     Raises:
@@ -189,7 +189,7 @@ def find_policies(sources: str | os.PathLike | Sequence, *, aliases: Sequence[st
             raise UserError(f"no policy named {unknown} in {[str(s) for s in sources]}; there are {list(by)}")
         found = [by[a] for a in aliases]
     # the privileged-state bound reads the simulator's object poses, which no robot has
-    from mvp_tr.contenders import ORACLE
+    from mvp_tr.core.keys import ORACLE
 
     oracle = [p.alias for p in found if p.encoder == ORACLE]
     if oracle and aliases:
@@ -278,7 +278,7 @@ def load_actor(p: DeployedPolicy, *, device="cpu") -> torch.nn.Module:
     """
     from encoders import create_encoder, get_cfg
 
-    from mvp_tr.bc import load_policy
+    from mvp_tr.bc.saved import load_policy
 
     try:
         cfg = get_cfg(p.encoder)
@@ -404,5 +404,5 @@ def run_deploy(*, policy, robot: str, run_dir: str | os.PathLike, mode: str = "e
 
 # running (mvp_tr/deploy_loop.py) and the operator's evaluation (mvp_tr/deploy_eval.py) live apart, one concept per
 # file; imported here for the stable path
-from mvp_tr.deploy_loop import Episode, Preview, TerminalKeys, run_episode  # noqa: E402,F401
-from mvp_tr.deploy_eval import operator_evaluation, variation_setup  # noqa: E402,F401
+from mvp_tr.deploy.loop import Episode, Preview, TerminalKeys, run_episode  # noqa: E402,F401
+from mvp_tr.deploy.operator_eval import operator_evaluation, variation_setup  # noqa: E402,F401

@@ -1,6 +1,6 @@
 """Running a deployed policy: one episode at the robot's rate, with a live preview and the operator's keys.
 
-:func:`run_episode` steps any torchrl env with a composed actor (:func:`mvp_tr.deploy.load_actor`). A real
+:func:`run_episode` steps any torchrl env with a composed actor (:func:`mvp_tr.deploy.policies.load_actor`). A real
 env paces its own ``step`` (its ``RateLoop``, 5 Hz) and lists the guards of the last step in
 ``env.core.guards``; for a simulated one the safety layer's counts stand in. :class:`Preview` keeps the
 camera frame and the action on screen and in a PNG; :class:`TerminalKeys` reads ``q`` without blocking;
@@ -313,7 +313,7 @@ def run_episode(env, actor, *, max_steps: int | None = None, echo: Callable[[str
 
     Args:
         env: a torchrl env with the task keys (``tasks.real.xarm.make_xarm_env(...)``, ``tasks.make_env(...)``).
-        actor: ``TensorDict -> TensorDict`` writing ``"action"`` (:func:`mvp_tr.deploy.load_actor`).
+        actor: ``TensorDict -> TensorDict`` writing ``"action"`` (:func:`mvp_tr.deploy.policies.load_actor`).
         max_steps: step limit (default: the env's ``max_steps``).
         echo: where the per-step lines go (``verbose``: step, action, the target commanded, the guards that fired).
         preview: a :class:`Preview` updated every step with the policy camera's frame and the action.
@@ -325,7 +325,7 @@ def run_episode(env, actor, *, max_steps: int | None = None, echo: Callable[[str
     Returns:
         :class:`Episode`.
     """
-    from mvp_tr.bc import flush_denormal
+    from mvp_tr.core.runtime import flush_denormal
 
     core = getattr(env, "core", env)
     loop = getattr(core, "loop", None)

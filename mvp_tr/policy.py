@@ -20,7 +20,7 @@ all four as ir413/mvp does them (``mvp/bc/actor.py``, ``mvp/bc/dataset.py``, ``c
    back to robot units;
 4. static frames are dropped (MVP's ``_filter_demo``: a step is kept when a joint moved more
    than 0.004 rad from the last kept step or the gripper changed) and each kept step's action is
-   the next kept state minus its own (:func:`mvp_tr.bc.mvp_frames`).
+   the next kept state minus its own (:func:`mvp_tr.bc.train.mvp_frames`).
 """
 
 from __future__ import annotations

@@ -40,7 +40,7 @@ from mvp_tr.core import keys as K
 from mvp_tr.core.errors import UserError
 from mvp_tr.core.paths import cache_dir
 from mvp_tr.data import EpisodeDataset, EpisodeWriter
-from mvp_tr.deploy_loop import KeyListener, stop_robot
+from mvp_tr.deploy.loop import KeyListener, stop_robot
 
 __all__ = ["record_demos", "contact_sheet", "replay", "Replay", "delete_episode", "teleop_dir", "sheet_path",
            "TIMESTAMP", "REVIEW", "DELETED"]
@@ -86,7 +86,7 @@ class _Take:
 
 def _take(env, teleop, max_steps: int, pace, listener=None) -> _Take:
     """Run one episode from a reset until the device stops it, the env is done, ``max_steps``, or the operator's
-    e-stop key (``listener``: a :class:`~mvp_tr.deploy_loop.KeyListener` that has already stopped the robot)."""
+    e-stop key (``listener``: a :class:`~mvp_tr.deploy.loop.KeyListener` that has already stopped the robot)."""
     core = env.core
     try:
         td = env.reset()
@@ -161,8 +161,8 @@ def record_demos(env, teleop, root: str | os.PathLike, episodes: int, *, max_ste
         idle_timeout_s: end the session when no episode starts for this long (None: wait).
         progress: tqdm bar.
         estop_keys: the operator's e-stop keys, ``() -> str | None`` or a context manager giving one
-            (:class:`mvp_tr.deploy_loop.TerminalKeys`), read for the whole session by a
-            :class:`~mvp_tr.deploy_loop.KeyListener` thread: ``q`` or Esc calls the robot's ``stop()`` the moment it
+            (:class:`mvp_tr.deploy.loop.TerminalKeys`), read for the whole session by a
+            :class:`~mvp_tr.deploy.loop.KeyListener` thread: ``q`` or Esc calls the robot's ``stop()`` the moment it
             is read (not at the next step), the episode being recorded is dropped and the session ends (the e-stop
             latches: check the robot, then record again). Not the terminal a ``keyboard`` device reads. None: none
             (the robot's e-stop button is the primary stop in any case).

@@ -2,7 +2,7 @@
 
 ``recipes.compare`` (and every study cell) logs, under ``<run dir>/logs/compare``:
 
-* ``bc/<alias>/loss`` and ``bc/<alias>/lr``, one point per BC epoch (:func:`mvp_tr.bc.train_bc`'s ``logger``);
+* ``bc/<alias>/loss`` and ``bc/<alias>/lr``, one point per BC epoch (:func:`mvp_tr.bc.train.train_bc`'s ``logger``);
 * ``eval/<alias>/success`` per variation (step = the variation's index) and ``eval/<alias>/success_rate``;
 * with ``logger.video=true``, every evaluation rollout as a video ``eval_<alias>_var<k>`` through torchrl's
   :class:`~torchrl.record.VideoRecorder` (:func:`trial_videos`).

@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import mvp_tr.core  # noqa: F401  (first: the project's MUJOCO_GL default, before mujoco loads)
 from mvp_tr.core.gym_ids import BUILTIN_TASKS, register_gym_id
-from tasks.sim import SimConfig, SimTask, TaskConfig, TaskSim
+from tasks.sim import SimConfig, TaskCore, ArmConfig, ArmTask
 from tasks.sim.random_scene import SCENE_VERSION as RANDOM_SCENE_VERSION
 
-__all__ = ["register_task", "list_tasks", "task_class", "make_env", "make_sim", "expert", "gym_id", "TaskSim",
-           "SimTask", "SimConfig", "TaskConfig", "config_class", "random_scene_renderer", "RANDOM_SCENE_VERSION"]
+__all__ = ["register_task", "list_tasks", "task_class", "make_env", "make_sim", "expert", "gym_id", "ArmTask",
+           "TaskCore", "SimConfig", "ArmConfig", "config_class", "random_scene_renderer", "RANDOM_SCENE_VERSION"]
 
-_TASKS: dict[str, type[SimTask]] = {}
+_TASKS: dict[str, type[TaskCore]] = {}
 _GYM_IDS: dict[str, str] = {}
 # external benchmarks, resolved lazily by name prefix ("metaworld/drawer-open"): the adapter module's
 # task_class(name) builds the class (and says which extra to install when the benchmark is missing)
@@ -30,8 +30,8 @@ _EXTERNAL = {"metaworld": "tasks.envs.metaworld"}
 
 
 def register_task(name: str, *, gym_id: str | None = None):
-    """Class decorator registering a :class:`tasks.sim.SimTask` subclass (an xArm7 :class:`TaskSim`,
-    an Allegro :class:`tasks.sim.hand.HandSim` ...) under ``name``.
+    """Class decorator registering a :class:`tasks.sim.TaskCore` subclass (an xArm7 :class:`ArmTask`,
+    an Allegro :class:`tasks.sim.hand.HandTask` ...) under ``name``.
 
     Args:
         name: registry name (snake_case), e.g. ``"reach_block"``.
@@ -41,12 +41,12 @@ def register_task(name: str, *, gym_id: str | None = None):
 
     Example:
         >>> @register_task("my_task")          # doctest: +SKIP
-        ... class MyTask(TaskSim): ...
+        ... class MyTask(ArmTask): ...
     """
 
-    def deco(cls: type[SimTask]) -> type[SimTask]:
-        if not (isinstance(cls, type) and issubclass(cls, SimTask)):
-            raise TypeError(f"register_task({name!r}) decorates a tasks.sim.SimTask subclass, got {cls!r}")
+    def deco(cls: type[TaskCore]) -> type[TaskCore]:
+        if not (isinstance(cls, type) and issubclass(cls, TaskCore)):
+            raise TypeError(f"register_task({name!r}) decorates a tasks.sim.TaskCore subclass, got {cls!r}")
         if name in _TASKS and _TASKS[name] is not cls:
             raise ValueError(f"task {name!r} is already registered by {_TASKS[name].__module__}")
         cls.name = name
@@ -67,8 +67,8 @@ def list_tasks() -> list[str]:
     return sorted(_TASKS)
 
 
-def task_class(name: str) -> type[SimTask]:
-    """The registered :class:`tasks.sim.SimTask` subclass of ``name`` (its class attributes without building it).
+def task_class(name: str) -> type[TaskCore]:
+    """The registered :class:`tasks.sim.TaskCore` subclass of ``name`` (its class attributes without building it).
 
     Example:
         >>> task_class("pick_sink").controller_hidden
@@ -85,12 +85,12 @@ def task_class(name: str) -> type[SimTask]:
 
 
 def config_class(name: str) -> type[SimConfig]:
-    """The config dataclass of a task's embodiment (:class:`tasks.sim.TaskConfig` for the xArm7
+    """The config dataclass of a task's embodiment (:class:`tasks.sim.ArmConfig` for the xArm7
     tasks, :class:`tasks.sim.hand.HandConfig` for the hand): what ``make_env(name, **cfg)`` accepts.
 
     Example:
         >>> config_class("reach_block").__name__
-        'TaskConfig'
+        'ArmConfig'
     """
     return task_class(name).config_class
 
@@ -101,13 +101,13 @@ def gym_id(name: str) -> str:
     return _GYM_IDS.get(name) or cls.gym_id  # external tasks carry their own id
 
 
-def make_sim(name: str, *, seed: int | None = None, **cfg) -> SimTask:
+def make_sim(name: str, *, seed: int | None = None, **cfg) -> TaskCore:
     """The bare MuJoCo/numpy task (no torch), shared by the torchrl and gymnasium adapters.
 
     Args:
         name: task name from :func:`list_tasks`.
         seed: seed of the random resets.
-        **cfg: fields of the task's config class (:func:`config_class`; :class:`tasks.sim.TaskConfig`
+        **cfg: fields of the task's config class (:func:`config_class`; :class:`tasks.sim.ArmConfig`
             for the xArm7 tasks: cameras, image_size, max_steps, max_delta, ...).
 
     Example:
@@ -139,7 +139,7 @@ def make_env(name: str, *, num_envs: int | None = None, cameras=("wrist",), imag
         expert_actions: also emit the scripted expert's next action as ``"expert_action"``
             (:class:`tasks.envs.expert_actions.ExpertActions`, computed where the simulator runs, so
             it works in ParallelEnv workers); the policy is then ``copy_expert_action``.
-        **cfg: further :class:`tasks.sim.TaskConfig` fields: ``max_delta`` (0.1 rad/step),
+        **cfg: further :class:`tasks.sim.ArmConfig` fields: ``max_delta`` (0.1 rad/step),
             ``gripper_max_delta`` (0.25/step), ``joint_margin`` (0.05 rad), ``joint_table`` ("X4"),
             ``control_dt`` (0.2 s), ``timestep`` (0.004 s), ``robot_noise`` (0.1 rad).
 

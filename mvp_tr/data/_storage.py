@@ -34,8 +34,8 @@ QUARANTINE = "quarantine"
 PARTIAL_PREFIX = ".partial-"
 _EPISODE_RE = re.compile(r"^episode_(\d{6})$")
 _ALLOWED_SUFFIXES = (".memmap", ".json")   # raw tensor bytes and JSON metadata; never pickle
-_COMPUTED_META = ("format", "num_episodes", "num_frames", "schema")
-_IMAGE_ROOT = (K.OBSERVATION, "image")
+COMPUTED_META = ("format", "num_episodes", "num_frames", "schema")
+IMAGE_ROOT = (K.OBSERVATION, "image")
 
 
 class EpisodeRejected(ValueError):
@@ -52,16 +52,16 @@ def episode_name(index: int) -> str:
     return f"episode_{index:06d}"
 
 
-def _kstr(key) -> str:
+def key_str(key) -> str:
     return "/".join(key) if isinstance(key, tuple) else key
 
 
-def _kfrom(s: str):
+def key_from_str(s: str):
     parts = tuple(s.split("/"))
     return parts if len(parts) > 1 else parts[0]
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
     with contextlib.suppress(OSError):
         fd = os.open(path, os.O_RDONLY)
         try:
@@ -70,7 +70,7 @@ def _fsync_dir(path: Path) -> None:
             os.close(fd)
 
 
-def _published(root: Path) -> dict[int, Path]:
+def published_episodes(root: Path) -> dict[int, Path]:
     """Complete episodes on disk: ``episode_XXXXXX`` folders holding a manifest."""
     out = {}
     if root.is_dir():
@@ -81,11 +81,11 @@ def _published(root: Path) -> dict[int, Path]:
     return dict(sorted(out.items()))
 
 
-def _read_json(path: Path) -> dict:
+def read_json(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def _quarantine(root: Path, ep_dir: Path, reason: str) -> None:
+def quarantine(root: Path, ep_dir: Path, reason: str) -> None:
     """Move a bad episode out of the dataset (or, if the move fails, only skip it) and log why."""
     log.warning("quarantining %s: %s", ep_dir, reason)
     dest = root / QUARANTINE / f"{ep_dir.name}-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
@@ -97,21 +97,21 @@ def _quarantine(root: Path, ep_dir: Path, reason: str) -> None:
         log.warning("could not move %s to %s (%s); it is skipped but left in place", ep_dir, dest, e)
 
 
-def _meta_counts(episodes: dict[int, int]) -> dict:
+def meta_counts(episodes: dict[int, int]) -> dict:
     return {"num_episodes": len(episodes), "num_frames": int(sum(episodes.values()))}
 
 
-def _normalise(v):
+def normalise_json(v):
     return json.loads(json.dumps(v, default=str))
 
 
 # ----------------------------------------------------------------------------- validation
 def _leading_lengths(td: TensorDictBase) -> dict[str, int]:
-    return {_kstr(k): (v.shape[0] if v.ndim else -1)
+    return {key_str(k): (v.shape[0] if v.ndim else -1)
             for k, v in td.items(include_nested=True, leaves_only=True) if isinstance(v, torch.Tensor)}
 
 
-def _split_episode(episode, meta: dict) -> tuple[TensorDict, TensorDict, dict]:
+def split_episode(episode, meta: dict) -> tuple[TensorDict, TensorDict, dict]:
     """Validate a rollout and split it into (data [T] without images, frames [T+1], schema)."""
     if not isinstance(episode, TensorDictBase):
         raise EpisodeRejected(f"expected a TensorDict as env.rollout returns it, got {type(episode).__name__}")
@@ -130,17 +130,17 @@ def _split_episode(episode, meta: dict) -> tuple[TensorDict, TensorDict, dict]:
     non_tensor = [k for k, v in episode.items(True, True) if not isinstance(v, torch.Tensor)]
     if non_tensor:
         log.warning("dropping non-tensor entries %s (demo storage holds tensors only, no pickle)",
-                    [_kstr(k) for k in non_tensor])
+                    [key_str(k) for k in non_tensor])
         episode = episode.exclude(*non_tensor)
     keys = set(episode.keys(True, True))
     for required in (K.ACTION, K.STATE, K.NEXT_DONE):
         if required not in keys:
-            raise EpisodeRejected(f"missing key {required!r} (found {sorted(_kstr(k) for k in keys)})")
+            raise EpisodeRejected(f"missing key {required!r} (found {sorted(key_str(k) for k in keys)})")
     for k, v in episode.items(True, True):
         if v.is_floating_point() and not bool(torch.isfinite(v).all()):
             bad = (~torch.isfinite(v)).reshape(T, -1).any(-1).nonzero()[0, 0].item()
-            raise EpisodeRejected(f"NaN/inf in {_kstr(k)!r} at step {bad}")
-    cams = sorted(k[-1] for k in keys if len(k) == 3 and k[:2] == _IMAGE_ROOT)
+            raise EpisodeRejected(f"NaN/inf in {key_str(k)!r} at step {bad}")
+    cams = sorted(k[-1] for k in keys if len(k) == 3 and k[:2] == IMAGE_ROOT)
     want = meta.get("cameras")
     if want is not None and sorted(want) != cams:
         raise EpisodeRejected(f"cameras {cams} do not match the dataset's {sorted(want)}")
@@ -150,25 +150,25 @@ def _split_episode(episode, meta: dict) -> tuple[TensorDict, TensorDict, dict]:
         img, nxt = episode[key], episode.get(K.next_key(key), None)
         if img.dtype != torch.uint8 or img.ndim != 4 or img.shape[-1] != 3:
             hint = " (channels first: the image key is [T,H,W,3] now)" if img.ndim == 4 and img.shape[1] == 3 else ""
-            raise EpisodeRejected(f"{_kstr(key)} must be uint8 [T,H,W,3], got {img.dtype} {list(img.shape)}{hint}")
+            raise EpisodeRejected(f"{key_str(key)} must be uint8 [T,H,W,3], got {img.dtype} {list(img.shape)}{hint}")
         img = img.permute(0, 3, 1, 2)                            # stored channels first: [T,3,H,W]
         nxt = None if nxt is None or nxt.ndim != 4 else nxt.permute(0, 3, 1, 2)
         size = meta.get("image_size")
         if size is not None and list(img.shape[-2:]) != ([size, size] if isinstance(size, int) else list(size)):
-            raise EpisodeRejected(f"{_kstr(key)} is {list(img.shape[-2:])} px, the dataset holds {size} px")
+            raise EpisodeRejected(f"{key_str(key)} is {list(img.shape[-2:])} px, the dataset holds {size} px")
         if nxt is None or nxt.shape != img.shape:
-            raise EpisodeRejected(f"{_kstr(K.next_key(key))} is missing or has another shape than {_kstr(key)}")
+            raise EpisodeRejected(f"{key_str(K.next_key(key))} is missing or has another shape than {key_str(key)}")
         if T > 1 and not torch.equal(nxt[:-1], img[1:]):
-            raise EpisodeRejected(f"{_kstr(K.next_key(key))}[t] differs from {_kstr(key)}[t+1]: the rollout "
+            raise EpisodeRejected(f"{key_str(K.next_key(key))}[t] differs from {key_str(key)}[t+1]: the rollout "
                                   "crosses a reset; record one episode per env.rollout(break_when_any_done=True)")
         frames[key] = torch.cat([img, nxt[-1:]])                 # [T+1,3,H,W]
     data = episode.exclude(*frames, *(K.next_key(k) for k in frames)).filter_empty_()
-    schema = {_kstr(k): {"dtype": str(v.dtype).removeprefix("torch."), "shape": list(v.shape[1:])}
+    schema = {key_str(k): {"dtype": str(v.dtype).removeprefix("torch."), "shape": list(v.shape[1:])}
               for k, v in episode.items(True, True)}
     for key in frames:  # images as stored, [3,H,W] (the schema of datasets written before the HWC key)
         for k in (key, K.next_key(key)):
-            h, w, c = schema[_kstr(k)]["shape"]
-            schema[_kstr(k)]["shape"] = [c, h, w]
+            h, w, c = schema[key_str(k)]["shape"]
+            schema[key_str(k)]["shape"] = [c, h, w]
     stored = meta.get("schema")
     if stored is not None and stored != schema:
         diff = [k for k in sorted(set(stored) | set(schema)) if stored.get(k) != schema.get(k)]
@@ -177,13 +177,13 @@ def _split_episode(episode, meta: dict) -> tuple[TensorDict, TensorDict, dict]:
     return data, TensorDict(frames, [T + 1]), schema
 
 
-def _write_files(folder: Path, parts: dict[str, TensorDictBase], *, fsync: bool) -> dict[str, dict]:
+def write_files(folder: Path, parts: dict[str, TensorDictBase], *, fsync: bool) -> dict[str, dict]:
     """Write each tensor of ``parts`` to ``folder/<part>/<key>.memmap`` (raw C-order bytes, the files
-    :func:`_map` maps), its space reserved before any byte is written; their manifest entries."""
+    :func:`map_tensor` maps), its space reserved before any byte is written; their manifest entries."""
     files = {}
     for sub, td in parts.items():
         for key, value in td.items(True, True):
-            rel = f"{sub}/{_kstr(key)}.memmap"
+            rel = f"{sub}/{key_str(key)}.memmap"
             raw = value.contiguous().view(-1).view(torch.uint8).numpy()
             path = folder / rel
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -192,17 +192,17 @@ def _write_files(folder: Path, parts: dict[str, TensorDictBase], *, fsync: bool)
                 write_reserved(fd, raw, fsync=fsync)
             finally:
                 os.close(fd)
-            files[rel] = {"sha256": hashlib.sha256(raw).hexdigest(), "size": raw.nbytes, "key": _kstr(key),
+            files[rel] = {"sha256": hashlib.sha256(raw).hexdigest(), "size": raw.nbytes, "key": key_str(key),
                           "dtype": str(value.dtype).removeprefix("torch."), "shape": list(value.shape)}
     return files
 
 
-def _write_manifest(folder: Path, manifest: dict) -> None:
+def write_manifest(folder: Path, manifest: dict) -> None:
     atomic_write_text(json.dumps(manifest, indent=1, sort_keys=True), folder / MANIFEST)
 
 
 # ----------------------------------------------------------------------------- reading
-def _map(path: Path, entry: dict) -> torch.Tensor:
+def map_tensor(path: Path, entry: dict) -> torch.Tensor:
     dtype = getattr(torch, entry["dtype"])
     shape = torch.Size(entry["shape"])
     if shape.numel() == 0:
@@ -213,7 +213,7 @@ def _map(path: Path, entry: dict) -> torch.Tensor:
     return out
 
 
-def _check_episode_dir(ep_dir: Path, manifest: dict, verify: bool) -> str | None:
+def check_episode_dir(ep_dir: Path, manifest: dict, verify: bool) -> str | None:
     """Why an episode folder is unusable, or None when it matches its manifest."""
     if manifest.get("format") != EPISODE_FORMAT:
         return f"manifest format {manifest.get('format')!r}, expected {EPISODE_FORMAT!r}"

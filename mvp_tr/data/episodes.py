@@ -36,8 +36,7 @@ from tqdm.auto import tqdm
 from mvp_tr.core import keys as K
 from mvp_tr.core.checkpoint import atomic_write_text
 
-from ._storage import (FORMAT, LOCK, MANIFEST, META, EpisodeRejected, _check_episode_dir, _kfrom, _map, _meta_counts,
-                       _published, _quarantine, _read_json, episode_name)
+from mvp_tr.data.storage import FORMAT, LOCK, MANIFEST, META, EpisodeRejected, check_episode_dir, key_from_str, map_tensor, meta_counts, published_episodes, quarantine, read_json, episode_name
 
 from .writer import EpisodeWriter, require_episode_space
 
@@ -81,25 +80,25 @@ class EpisodeDataset:
         if not (self.root / META).is_file():
             raise ValueError(f"{self.root} holds no episode dataset (no {META}); record one with "
                              "`python -m recipes.collect task=<task> demos=<n>` or pass the right folder")
-        meta = _read_json(self.root / META)
+        meta = read_json(self.root / META)
         if meta.get("format") != FORMAT:
             raise ValueError(f"{self.root / META} has format {meta.get('format')!r}, expected {FORMAT!r}")
         self._manifests: list[tuple[int, dict, bytes]] = []
         quarantined = False
-        for index, ep_dir in _published(self.root).items():
+        for index, ep_dir in published_episodes(self.root).items():
             try:
                 raw = (ep_dir / MANIFEST).read_bytes()
                 manifest = json.loads(raw)
-                why = _check_episode_dir(ep_dir, manifest, verify)
+                why = check_episode_dir(ep_dir, manifest, verify)
             except (OSError, ValueError, KeyError, TypeError) as e:
                 why = f"unreadable manifest or files ({type(e).__name__}: {e})"
             if why is not None:
-                _quarantine(self.root, ep_dir, why)
+                quarantine(self.root, ep_dir, why)
                 quarantined = True
                 continue
             self._manifests.append((index, manifest, raw))
         lengths = {i: int(m["length"]) for i, m, _ in self._manifests}
-        counts = _meta_counts(lengths)
+        counts = meta_counts(lengths)
         if any(meta.get(k) != v for k, v in counts.items()):
             stale = {k: meta.get(k) for k in counts}
             meta.update(counts)
@@ -112,7 +111,7 @@ class EpisodeDataset:
                 raise ValueError(f"{self.root} holds {len(self._manifests)} episodes, {num_episodes} asked for; "
                                  "collect more with collect_demos or recipes.collect demos=<n>")
             self._manifests = self._manifests[:num_episodes]
-        self.meta = {**meta, **_meta_counts({i: int(m["length"]) for i, m, _ in self._manifests})}
+        self.meta = {**meta, **meta_counts({i: int(m["length"]) for i, m, _ in self._manifests})}
         self.episode_ids = [i for i, _, _ in self._manifests]
         self.lengths = [int(m["length"]) for _, m, _ in self._manifests]
         self.num_frames = int(sum(self.lengths))
@@ -157,7 +156,7 @@ class EpisodeDataset:
             parts = {"data": TensorDict({}, [T]), "frames": TensorDict({}, [T + 1])}
             for rel, entry in manifest["files"].items():
                 if "key" in entry:
-                    parts[rel.split("/", 1)[0]].set(_kfrom(entry["key"]), _map(ep_dir / rel, entry))
+                    parts[rel.split("/", 1)[0]].set(key_from_str(entry["key"]), map_tensor(ep_dir / rel, entry))
             self._cache[i] = (parts["data"], parts["frames"])
         return self._cache[i]
 
@@ -335,7 +334,7 @@ def collect_demos(env, policy, root: str | os.PathLike, n: int, *, max_steps: in
     max_steps = max_steps if max_steps is not None else getattr(env, "max_steps", None)
     if not isinstance(max_steps, int) or max_steps <= 0:
         raise ValueError(f"max_steps must be a positive int (the env has no max_steps), got {max_steps!r}")
-    require_episode_space(env, root, n - len(_published(Path(root))), max_steps)   # NoSpace before any rollout
+    require_episode_space(env, root, n - len(published_episodes(Path(root))), max_steps)   # NoSpace before any rollout
     if max_attempts is not None and (isinstance(max_attempts, bool) or not isinstance(max_attempts, int)
                                      or max_attempts <= 0):
         raise ValueError(f"max_attempts must be a positive int or None, got {max_attempts!r}")

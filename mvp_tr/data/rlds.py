@@ -44,7 +44,7 @@ source_episode [T,1]                the record's position in the train split (re
 0 - open)" and the action's last entry as the "gripper binary state"; Octo's transform for this
 dataset inverts the action to its own 1 = open convention, which agrees. Ours is 0 open .. 1
 closed, so the state is copied as stored. ``gripper_action="delta"`` (default) makes the action's
-8th entry what our envs apply (``tasks.sim.arm.TaskSim``, the real xArm: the change of the gripper
+8th entry what our envs apply (``tasks.sim.arm.ArmTask``, the real xArm: the change of the gripper
 target, capped at ``gripper_max_delta`` per step): the capped steps that take the target to the
 recorded command. ``"absolute"`` stores the command itself (0 open .. 1 closed).
 """

@@ -1,4 +1,4 @@
-"""Any gymnasium env as a pipeline task: :class:`GymAdapter` (a core with the :class:`tasks.sim.SimTask`
+"""Any gymnasium env as a pipeline task: :class:`GymAdapter` (a core with the :class:`tasks.sim.TaskCore`
 surface) and :func:`make_gym_env` (a torchrl env with the pipeline's keys).
 
 For envs nobody here wrote (gymnasium's MuJoCo envs, gymnasium-robotics' Adroit door, a lab's own
@@ -71,9 +71,9 @@ class ExternalConfig(ViewConfig):
 
 
 class ExternalCore(Variations):
-    """Base of a core over a gymnasium env: the surface of :class:`tasks.sim.SimTask` (config,
+    """Base of a core over a gymnasium env: the surface of :class:`tasks.sim.TaskCore` (config,
     name, max_steps, state_dim, action_dim, safety, seed, set_variation, reset, step, render,
-    close), so :class:`tasks.envs.torchrl_env.TaskEnv`, :class:`tasks.envs.gym_env.TaskGymEnv` and
+    close), so :class:`tasks.envs.torchrl_env.TaskEnv`, :class:`tasks.envs.as_gymnasium.TaskGymEnv` and
     ``ParallelEnv`` take it unchanged.
 
     Subclasses implement :meth:`_reset_env`, :meth:`state_of`, :meth:`is_success` and :meth:`render`;
@@ -92,7 +92,7 @@ class ExternalCore(Variations):
     num_variations: int = NUM_VARIATIONS
     num_val_variations: int = NUM_VAL_VARIATIONS
     controller_hidden: tuple[int, ...] = (256, 128, 64)
-    eval_sets: dict[str, tuple[dict, ...]] = {}  # held-out evaluation conditions (SimTask's): none
+    eval_sets: dict[str, tuple[dict, ...]] = {}  # held-out evaluation conditions (TaskCore's): none
     end_on_success: bool = True
 
     def __init__(self, env, config: ExternalConfig | None = None, seed: int | None = None):

@@ -1,4 +1,4 @@
-"""gymnasium adapter: :class:`TaskGymEnv` over the same :class:`tasks.sim.TaskSim` core.
+"""gymnasium adapter: :class:`TaskGymEnv` over the same :class:`tasks.sim.ArmTask` core.
 
 Every registered task is a gymnasium id ``mvp_tr/<CamelName>-v0`` whose entry point is this class.
 """

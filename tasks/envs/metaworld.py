@@ -3,7 +3,7 @@
 ``tasks.task_class("metaworld/drawer-open")`` resolves here on first use; every MetaWorld v3 task
 works (:func:`list_metaworld_tasks`), the five of R3M's evaluation are ``drawer-open``,
 ``button-press-topdown``, ``assembly``, ``bin-picking`` and ``hammer``. A core is
-:class:`MetaWorldTask` (:class:`tasks.envs.gym_adapter.ExternalCore` over MetaWorld's
+:class:`MetaWorldTask` (:class:`tasks.envs.from_gymnasium.ExternalCore` over MetaWorld's
 goal-observable env), so ``make_env``, ``make_env(num_envs=N)``, the gymnasium ids and the
 expert path work as for the project's own tasks. What maps to what:
 
@@ -51,7 +51,7 @@ import numpy as np
 from mvp_tr.core.errors import UserError
 from mvp_tr.core.gym_ids import register_gym_id
 from mvp_tr.core.keys import NUM_VAL_VARIATIONS, NUM_VARIATIONS
-from tasks.envs.gym_adapter import ExternalConfig, ExternalCore
+from tasks.envs.from_gymnasium import ExternalConfig, ExternalCore
 from tasks.sim.render import RENDER_QUALITIES, CameraRenderer
 
 __all__ = ["PREFIX", "CAMERA_MAP", "R3M_TASKS", "DEFAULT_MAX_STEPS", "EVALUATION_SEED", "MetaWorldConfig",
@@ -112,7 +112,7 @@ def list_metaworld_tasks() -> list[str]:
 
 @dataclass
 class MetaWorldConfig(ExternalConfig):
-    """Settings of a MetaWorld task: :class:`tasks.envs.gym_adapter.ExternalConfig`'s, ``max_steps``
+    """Settings of a MetaWorld task: :class:`tasks.envs.from_gymnasium.ExternalConfig`'s, ``max_steps``
     at most 500 (MetaWorld's own limit), and
 
     Args:

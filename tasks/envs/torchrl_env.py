@@ -1,4 +1,4 @@
-"""torchrl adapter: :class:`TaskEnv`, an ``EnvBase`` (batch size ``[]``) over a :class:`tasks.sim.TaskSim`."""
+"""torchrl adapter: :class:`TaskEnv`, an ``EnvBase`` (batch size ``[]``) over a :class:`tasks.sim.ArmTask`."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from torchrl.envs import EnvBase
 from mvp_tr.core.keys import (ACTION, DONE, OBSERVATION, RANDOM_VARIATION, PRIVILEGED, REWARD, SAFETY_VIOLATION, STATE,
                               SUCCESS,
                               TERMINATED, TRUNCATED, VARIATION, image_key, variation_id)
-from tasks.sim import TaskSim
+from tasks.sim import ArmTask
 
 __all__ = ["TaskEnv"]
 
@@ -47,7 +47,7 @@ class TaskEnv(EnvBase):
 
     batch_locked = True
 
-    def __init__(self, core: TaskSim, device="cpu"):
+    def __init__(self, core: ArmTask, device="cpu"):
         super().__init__(device=device, batch_size=torch.Size([]))
         self.core = core
         size, dev = core.config.image_size, self.device

@@ -1,6 +1,6 @@
 """The real Allegro hand as a task core: :class:`AllegroReal` and :func:`make_allegro_env`.
 
-:class:`AllegroReal` has the surface of a simulated task core (:class:`tasks.sim.hand.HandSim`), so
+:class:`AllegroReal` has the surface of a simulated task core (:class:`tasks.sim.hand.HandTask`), so
 ``TaskEnv(AllegroReal(...))`` has the simulated hand's keys and specs and a policy trained on
 ``allegro_reach`` in simulation runs unchanged: state float32 ``[16]`` (joint angles, rad, in
 :data:`tasks.sim.hand.HAND_JOINTS` order), action float32 ``[16]`` delta joint targets through the
@@ -118,7 +118,7 @@ class AllegroConfig(ViewConfig):
 
 
 class AllegroReal(Variations, Robot):
-    """The real Allegro hand with the task-core surface of :class:`tasks.sim.hand.HandSim`.
+    """The real Allegro hand with the task-core surface of :class:`tasks.sim.hand.HandTask`.
 
     Args:
         config: :class:`AllegroConfig` (default: ``can0``, the wrist camera, 224 px).

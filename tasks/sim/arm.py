@@ -1,6 +1,6 @@
-"""The xArm7's task base: :class:`TaskSim` (the arm's hooks of :class:`tasks.sim.core.SimTask`).
+"""The xArm7's task base: :class:`ArmTask` (the arm's hooks of :class:`tasks.sim.core.TaskCore`).
 
-``tasks.sim.core.TaskSim`` and ``tasks.sim.TaskSim`` stay valid imports.
+``tasks.sim.core.ArmTask`` and ``tasks.sim.ArmTask`` stay valid imports.
 """
 
 from __future__ import annotations
@@ -10,13 +10,13 @@ import numpy as np
 
 from tasks.robots import HOME, build_scene, empty_prefix_quiet, find_menagerie_xml
 from tasks.safety import SafetyLayer
-from tasks.sim.core import ARM_JOINTS, SimTask, TaskConfig
+from tasks.sim.core import ARM_JOINTS, TaskCore, ArmConfig
 from tasks.sim.grasp import add_grip_pairs
 
-__all__ = ["TaskSim"]
+__all__ = ["ArmTask"]
 
 
-class TaskSim(SimTask):
+class ArmTask(TaskCore):
     """Base class of a table-top xArm7 task: the xArm7 scene (``tasks/robots``), 5 Hz delta-joint
     control of 7 joints + the gripper through :class:`tasks.safety.SafetyLayer`, robot initial-pose
     randomisation around the home pose.
@@ -25,7 +25,7 @@ class TaskSim(SimTask):
     implement :meth:`add_objects`, :meth:`place_objects` and :meth:`is_success`.
 
     Args:
-        config: a :class:`TaskConfig`.
+        config: a :class:`ArmConfig`.
         seed: seed of the random resets (``None``: fresh entropy).
 
     Example:
@@ -36,8 +36,8 @@ class TaskSim(SimTask):
         ((8,), (224, 224, 3))
     """
 
-    config_class = TaskConfig
-    embodiment = "xarm7"  # the robot a policy of this task drives (checked by mvp_tr.deploy)
+    config_class = ArmConfig
+    embodiment = "xarm7"  # the robot a policy of this task drives (checked by mvp_tr.deploy.policies)
     state_dim = 8
     action_dim = 8
 

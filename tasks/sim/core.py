@@ -1,6 +1,6 @@
 """The simulation core shared by every task and by both env adapters (torchrl and gymnasium).
 
-A task is one subclass of :class:`TaskSim` that adds its objects to the table-top scene, places
+A task is one subclass of :class:`ArmTask` that adds its objects to the table-top scene, places
 them for random resets and for the fixed variations of both splits (16 ``"test"`` variations,
 only ever reported, and 9 ``"val"`` ones off the test grid, where defaults are chosen; see
 :func:`grid_point` and :func:`val_point`), and says when the episode succeeded.
@@ -20,10 +20,10 @@ import numpy as np
 from mvp_tr.core.keys import NUM_VAL_VARIATIONS, NUM_VARIATIONS, RANDOM_VARIATION, SPLITS, variation_id
 from tasks.sim.render import CameraRenderer
 
-__all__ = ["Variations", "SimTask", "TaskSim", "ViewConfig", "SimConfig", "TaskConfig", "grid_point", "val_point", "check_variation", "ARM_JOINTS", "PARKED_GROUP"]
+__all__ = ["Variations", "TaskCore", "ArmTask", "ViewConfig", "SimConfig", "ArmConfig", "grid_point", "val_point", "check_variation", "ARM_JOINTS", "PARKED_GROUP"]
 
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
-PARKED_GROUP = 5  # geom group of parked bodies (TaskSim.park_body): not drawn by MuJoCo's default scene option
+PARKED_GROUP = 5  # geom group of parked bodies (ArmTask.park_body): not drawn by MuJoCo's default scene option
 
 
 def check_variation(k, num_variations: int, split: str = "test") -> int | None:
@@ -35,7 +35,7 @@ def check_variation(k, num_variations: int, split: str = "test") -> int | None:
 
 
 # the configs live in tasks/sim/config.py; imported here for the stable path
-from tasks.sim.config import SimConfig, TaskConfig, ViewConfig  # noqa: E402,F401
+from tasks.sim.config import SimConfig, ArmConfig, ViewConfig  # noqa: E402,F401
 
 
 def grid_point(k: int, low, high, n: int = 4) -> np.ndarray:
@@ -102,13 +102,13 @@ class Variations:
         self.split = split
 
 
-class SimTask(Variations):
+class TaskCore(Variations):
     """Base class of every simulated task, whatever the embodiment (the simulator core, no torch).
 
     It holds what every task shares: the config, the safety layer every action goes through, the
     compiled MuJoCo model, the fixed variations of both splits, the 5 Hz control step (physics
     sub-steps, success, truncation), rendering and the free-body helpers. An embodiment's base
-    (:class:`TaskSim` for the xArm7, :class:`tasks.sim.hand.HandSim` for the Allegro hand)
+    (:class:`ArmTask` for the xArm7, :class:`tasks.sim.hand.HandTask` for the Allegro hand)
     implements the robot hooks (:meth:`build_spec`, :meth:`make_safety`, :meth:`bind_robot`,
     :meth:`initial_target`, :meth:`set_robot`, :meth:`apply_ctrl`, :meth:`joint_state`); each task
     implements :meth:`add_objects`, :meth:`place_objects` and :meth:`is_success`.
@@ -335,4 +335,4 @@ class SimTask(Variations):
 
 
 # the xArm7 base lives in tasks/sim/arm.py (one concept per file); imported here for the stable path
-from tasks.sim.arm import TaskSim  # noqa: E402,F401
+from tasks.sim.arm import ArmTask  # noqa: E402,F401

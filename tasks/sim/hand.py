@@ -1,9 +1,9 @@
-"""The Allegro hand's simulation core: :class:`HandSim`, the base of the ``allegro_*`` tasks.
+"""The Allegro hand's simulation core: :class:`HandTask`, the base of the ``allegro_*`` tasks.
 
 The hand is the project's own right Allegro MJCF (``tasks/robots/allegro.xml``, from
 the kinematic figures of Menagerie's ``wonik_allegro``; ``docs/hand.md``) palm up on a fixed wrist mount, or Menagerie's
 ``wonik_allegro`` right hand from a local copy (``robot="menagerie"``, :func:`build_hand_scene`).
-It runs through the same machinery as the xArm7 (:class:`tasks.sim.core.SimTask`): 5 Hz control,
+It runs through the same machinery as the xArm7 (:class:`tasks.sim.core.TaskCore`): 5 Hz control,
 **delta joint-angle targets** for the 16 joints through the shared safety layer
 (:class:`tasks.safety.JointSafetyLayer`: per-step cap, the joint limits minus a margin, NaN /
 shape guard that holds the target), 16 joint angles as proprio, the fixed variations of both
@@ -25,9 +25,9 @@ import numpy as np
 
 from tasks.robots import ROBOTS_DIR, empty_prefix_quiet
 from tasks.safety import JointSafetyLayer
-from tasks.sim.core import SimConfig, SimTask
+from tasks.sim.core import SimConfig, TaskCore
 
-__all__ = ["HandConfig", "HandSim", "FINGERS", "HAND_JOINTS", "HAND_HOME", "PALM_TOP", "build_hand_scene", "hand_safety",
+__all__ = ["HandConfig", "HandTask", "FINGERS", "HAND_JOINTS", "HAND_HOME", "PALM_TOP", "build_hand_scene", "hand_safety",
            "find_menagerie_hand_xml", "hand_joint_limits"]
 
 HAND_XML = ROBOTS_DIR / "allegro.xml"
@@ -115,7 +115,7 @@ class HandConfig(SimConfig):
             raise ValueError(f"joint_margin={self.joint_margin} rad is outside [0, 0.1); pick e.g. 0.02")
 
 
-class HandSim(SimTask):
+class HandTask(TaskCore):
     """Base class of an Allegro hand task (16 joints, palm up, no gripper).
 
     Subclasses implement :meth:`add_objects`, :meth:`place_objects` and :meth:`is_success` as the

@@ -11,13 +11,16 @@ from torchrl.envs import SerialEnv
 
 from encoders import EncoderModule
 from mvp_tr.core import keys
-from mvp_tr.bc import (BCConfig, flush_denormal, load_policy, load_policy_weights, read_policy_config, save_policy,
-                       train_bc)
+from mvp_tr.config import BCConfig
+from mvp_tr.core.runtime import flush_denormal
+from mvp_tr.bc.saved import load_policy, load_policy_weights, read_policy_config, save_policy
+from mvp_tr.bc.train import train_bc
 from mvp_tr.core.checkpoint import CheckpointError, atomic_save
 from mvp_tr.evaluate import Contender, evaluate_protocol
 from mvp_tr.optim import param_groups
 from mvp_tr.policy import ControllerConfig, MVPController, controller_of, make_policy
-from mvp_tr.report import build_results, plot_success, write_report, write_results
+from mvp_tr.results.document import build_results, write_results
+from mvp_tr.reports.run import plot_success, write_report
 from mvp_tr.stats import mcnemar_exact, wilson_interval
 from mvp_tr.testing import FakeEncoder, FakeReachEnv, fake_expert
 
@@ -271,7 +274,7 @@ def test_feature_standardisation_statistics_switch_and_old_checkpoints(demo_fram
           "state_dict": raw.state_dict(), "meta": {}}
     ck["controller"].pop("normalize_features")
     atomic_save(ck, tmp_path / "old.pt")
-    with caplog.at_level("WARNING", logger="mvp_tr.bc"):
+    with caplog.at_level("WARNING", logger="mvp_tr.bc.train"):
         old = load_policy(tmp_path / "old.pt")
     assert any("old single-file policy" in r.getMessage() for r in caplog.records)
     assert not old.module.cfg.normalize_features

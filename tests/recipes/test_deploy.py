@@ -1,4 +1,4 @@
-"""recipes.deploy and mvp_tr.deploy: a policy deployed dry-run on the fake xArm (steps and guards printed, the
+"""recipes.deploy and mvp_tr.deploy.policies: a policy deployed dry-run on the fake xArm (steps and guards printed, the
 NaN hold, the e-stop key), one clear error per mismatch before any command reaches the fake SDK, and the
 operator's evaluation (model by model per variation, voided trials, resume after a crash)."""
 
@@ -12,7 +12,7 @@ import sys
 import pytest
 import torch
 
-from mvp_tr.bc import save_policy
+from mvp_tr.bc.saved import save_policy
 from mvp_tr.core.errors import UserError
 from mvp_tr.policy import ControllerConfig, make_policy
 from tests import ROOT
@@ -86,8 +86,8 @@ def test_recipe_dry_run_prints_each_step_and_the_run_dir_last(run, tmp_path):
 
 
 def test_bad_input_is_one_error_line_exit_2_before_the_robot_moves(run, tmp_path, capsys):
-    from mvp_tr.deploy import run_deploy
-    from recipes._cli import user_errors
+    from mvp_tr.deploy.run import run_deploy
+    from recipes.cli import user_errors
 
     api = _fake_api()
     with pytest.raises(SystemExit) as exit_info, user_errors():  # what recipes.deploy.main wraps run_deploy in
@@ -100,7 +100,8 @@ def test_bad_input_is_one_error_line_exit_2_before_the_robot_moves(run, tmp_path
 
 
 def test_dry_run_commands_reach_the_fake_sdk_and_a_nan_policy_holds(run, one_thread):
-    from mvp_tr.deploy import prepare_deployment, run_episode
+    from mvp_tr.deploy.policies import prepare_deployment
+    from mvp_tr.deploy.loop import run_episode
 
     api = _fake_api()
     (policy,), env = prepare_deployment(run, robot="xarm7", aliases=["a"], dry_run=True,  # at 5 Hz: no stall holds
@@ -134,7 +135,8 @@ def test_q_key_stops_through_the_envs_estop_the_moment_it_is_typed(run, one_thre
     The loop used to poll the key only between two steps, so the e-stop waited for the rest of the step (~150 ms)."""
     import time
 
-    from mvp_tr.deploy import prepare_deployment, run_episode
+    from mvp_tr.deploy.policies import prepare_deployment
+    from mvp_tr.deploy.loop import run_episode
 
     api = _fake_api()
     (policy,), env = prepare_deployment(run, robot="xarm7", aliases=["a"], dry_run=True,
@@ -161,7 +163,8 @@ def test_q_key_stops_through_the_envs_estop_the_moment_it_is_typed(run, one_thre
 def test_evaluation_asks_before_clearing_a_latched_controller_error(run, tmp_path, one_thread):
     """A collision during a trial latches (the next reset would refuse); the operator's prompt names the code it clears,
     and only after Enter is the arm re-enabled. The evaluation used to ask only after an e-stop."""
-    from mvp_tr.deploy import find_policies, load_actor, operator_evaluation
+    from mvp_tr.deploy.policies import find_policies, load_actor
+    from mvp_tr.deploy.operator_eval import operator_evaluation
     from tasks.real.xarm import make_xarm_env
 
     (policy,) = find_policies(run, aliases=["a"])
@@ -202,7 +205,8 @@ def test_evaluation_asks_before_clearing_a_latched_controller_error(run, tmp_pat
 
 
 def test_a_controller_error_ends_the_episode_on_its_guard(run, one_thread):
-    from mvp_tr.deploy import prepare_deployment, run_episode
+    from mvp_tr.deploy.policies import prepare_deployment
+    from mvp_tr.deploy.loop import run_episode
 
     api = _fake_api()
     (policy,), env = prepare_deployment(run, robot="xarm7", aliases=["a"], dry_run=True, env_options={"api": api, **FAST})
@@ -227,7 +231,7 @@ def test_a_controller_error_ends_the_episode_on_its_guard(run, one_thread):
 
 @pytest.mark.parametrize("case", ["robot", "dims", "camera", "image_size"])
 def test_mismatch_is_refused_before_any_command(run, tmp_path, case):
-    from mvp_tr.deploy import prepare_deployment
+    from mvp_tr.deploy.policies import prepare_deployment
 
     api, kw = _fake_api(), {}
     if case == "robot":  # an Allegro policy on the xArm
@@ -252,7 +256,7 @@ def test_actor_rebuilds_the_encoder_from_its_weights_file_and_refuses_a_missing_
     from encoders import create_encoder
     from encoders.mae import checkpoint_meta
     from mvp_tr.core.checkpoint import atomic_save
-    from mvp_tr.deploy import find_policies, load_actor
+    from mvp_tr.deploy.policies import find_policies, load_actor
 
     enc = create_encoder(ENCODER, seed=7, precision="fp32")  # "trained" weights: a file of its own
     weights = atomic_save({"model": enc.backbone.vit.state_dict(), "meta": checkpoint_meta("vit_tiny", img_size=112)},
@@ -290,7 +294,7 @@ def test_the_actor_rebuilds_the_feature_mode_the_policy_was_trained_on(tmp_path)
     from tensordict import TensorDict
 
     from encoders import create_encoder
-    from mvp_tr.deploy import _read_spec, load_actor
+    from mvp_tr.deploy.policies import _read_spec, load_actor
 
     _policy(tmp_path / "grid", feature_dim=9 * 192, feature="grid")
     actor = load_actor(_read_spec(tmp_path / "grid", "grid", {}, {}))
@@ -313,7 +317,7 @@ def test_the_actor_rebuilds_the_feature_mode_the_policy_was_trained_on(tmp_path)
 def test_policies_come_from_a_checked_results_json_and_only_its_models(run, tmp_path):
     import shutil
 
-    from mvp_tr.deploy import find_policies
+    from mvp_tr.deploy.policies import find_policies
 
     copy = tmp_path / "run"
     shutil.copytree(run, copy)
@@ -343,8 +347,9 @@ def _script(answers, prompts):
 
 
 def test_operator_evaluation_runs_model_by_model_per_variation_and_resumes(run, tmp_path, one_thread):
-    from mvp_tr.deploy import find_policies, operator_evaluation
-    from mvp_tr.study import aggregate, load_results
+    from mvp_tr.deploy.policies import find_policies
+    from mvp_tr.deploy.operator_eval import operator_evaluation
+    from mvp_tr.results.groups import aggregate, load_results
     from tasks.real.xarm import make_xarm_env
 
     policies = find_policies(run)
@@ -393,7 +398,7 @@ def test_terminal_keys_answer_the_stop_key_first_and_nothing_without_a_terminal(
     import os
     import time
 
-    from mvp_tr.deploy_loop import TerminalKeys
+    from mvp_tr.deploy.loop import TerminalKeys
 
     with TerminalKeys(io.StringIO()) as poll:  # a pipe / test stream: never a key
         assert poll() is None

@@ -19,7 +19,7 @@ from hydra import compose, initialize_config_dir
 
 from mvp_tr.core import keys as K
 from mvp_tr.data import EpisodeDataset
-from mvp_tr.record import TIMESTAMP, sheet_path
+from mvp_tr.deploy.record import TIMESTAMP, sheet_path
 from tests import ROOT as REPO, sigkill_when
 
 CONF = str(REPO / "recipes" / "conf")

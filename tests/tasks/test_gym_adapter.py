@@ -1,10 +1,10 @@
-"""tasks.envs.gym_adapter: a gymnasium MuJoCo env (Reacher-v5, InvertedPendulum-v5) under the pipeline's keys."""
+"""tasks.envs.from_gymnasium: a gymnasium MuJoCo env (Reacher-v5, InvertedPendulum-v5) under the pipeline's keys."""
 
 import numpy as np
 import pytest
 import torch
 
-from tasks.envs.gym_adapter import ExternalConfig, GymAdapter, make_gym_env, variation_seed
+from tasks.envs.from_gymnasium import ExternalConfig, GymAdapter, make_gym_env, variation_seed
 
 
 def reached(obs, info):  # Reacher-v5: obs[8:10] is fingertip - target (m); module level, so workers can pickle it

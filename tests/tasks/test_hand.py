@@ -293,7 +293,7 @@ def test_menagerie_hand_missing_copy_is_one_clear_error(tmp_path, monkeypatch):
 # ---- through the pipeline -------------------------------------------------------------------------------
 def test_eval_sets_are_the_tasks_own_and_checked():
     from mvp_tr.core.errors import UserError
-    from mvp_tr.pipeline import resolve_eval_sets
+    from mvp_tr.study.inputs import resolve_eval_sets
 
     kw = dict(env_cfg={}, camera="wrist", image_size=32, seed=0)
     sets = resolve_eval_sets("allegro_reach", None, **kw)

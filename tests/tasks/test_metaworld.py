@@ -32,7 +32,7 @@ def test_missing_extra_is_one_clear_error(monkeypatch):
     with pytest.raises(UserError, match=r"MetaWorld tasks need the \[metaworld\] extra.*pip install -e '\.\[metaworld\]' "
                                         r"-c constraints-metaworld\.txt"):
         tasks.task_class("metaworld/drawer-open")
-    from mvp_tr.pipeline import check_env_inputs
+    from mvp_tr.study.inputs import check_env_inputs
 
     with pytest.raises(UserError, match=r"\[metaworld\] extra"):
         check_env_inputs("metaworld/drawer-open", cameras=["wrist"], image_size=64, seed=0)

@@ -70,7 +70,7 @@ def test_check_env_specs(name, cameras):
         assert img.float().std() > 5  # a real rendering, not a blank frame
     assert set(td["observation", "image"].keys()) == set(cameras)
     n = tasks.task_class(name).state_dim  # 7 joints + gripper for the xArm7, 16 joints for the Allegro hand
-    assert n == (8 if issubclass(tasks.task_class(name), tasks.TaskSim) else 16)
+    assert n == (8 if issubclass(tasks.task_class(name), tasks.ArmTask) else 16)
     assert td[keys.STATE].dtype == torch.float32 and td[keys.STATE].shape == (n,)
     assert td[keys.VARIATION].dtype == torch.int64 and td[keys.VARIATION].item() == keys.RANDOM_VARIATION
     assert env.action_spec.shape == (n,) and env.state_dim == n and env.action_dim == n

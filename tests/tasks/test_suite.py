@@ -26,7 +26,7 @@ from tasks.robots import menagerie
 
 CAMERA_SETS = [("wrist",), ("table",), ("wrist", "table")]
 ALL_TASKS = tasks.list_tasks()
-ARM_TASKS = [n for n in ALL_TASKS if issubclass(tasks.task_class(n), tasks.TaskSim)]  # the xArm7's (Menagerie xarm7 switch)
+ARM_TASKS = [n for n in ALL_TASKS if issubclass(tasks.task_class(n), tasks.ArmTask)]  # the xArm7's (Menagerie xarm7 switch)
 
 
 # ---- a fake MuJoCo Menagerie ufactory_xarm7 folder --------------------------------------------------

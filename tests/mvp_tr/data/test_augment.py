@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-from mvp_tr.bc import BCConfig, train_bc
+from mvp_tr.config import BCConfig
+from mvp_tr.bc.train import train_bc
 from mvp_tr.core import keys
 from mvp_tr.data.augment import AugmentConfig, augment_images
 from mvp_tr.policy import ControllerConfig, make_policy
