@@ -31,7 +31,7 @@ One dataset per task, ``out/<task>/`` (``task`` = the language instruction as a 
 ==================================  ===========================================================
 ours                                RLDS
 ==================================  ===========================================================
-observation/image/wrist [T,3,S,S]   hand_image[t] through ``tasks.real.camera.mvp_crop`` (lower-centre 448, resized)
+observation/image/wrist [T,S,S,3]   hand_image[t] through ``tasks.real.camera.mvp_crop`` (lower-centre 448, resized)
 observation/state [T,8]             joint_pos[t] (7, rad) + gripper[t] (0 open .. 1 closed, as stored)
 action [T,8]                        action[t][:7] (delta joints) + the gripper (see below)
 next/...                            step t+1: the final RLDS step is the last next observation, its action dropped
@@ -257,10 +257,10 @@ def _steps(payload: bytes) -> dict:
 
 
 def _decode(jpegs: list[bytes], size: int) -> torch.Tensor:
-    """hand_image JPEGs -> uint8 [N,3,size,size] through MVP's crop; an undecodable frame rejects the episode."""
+    """hand_image JPEGs -> uint8 [N,size,size,3] through MVP's crop; an undecodable frame rejects the episode."""
     from PIL import Image
 
-    frames = np.empty((len(jpegs), 3, size, size), dtype=np.uint8)   # [N,3,S,S]; numpy: torch copies cost more here
+    frames = np.empty((len(jpegs), size, size, 3), dtype=np.uint8)   # [N,S,S,3]; numpy: torch copies cost more here
     for t, data in enumerate(jpegs):
         try:
             with Image.open(io.BytesIO(data)) as im:

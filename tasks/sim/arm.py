@@ -34,7 +34,7 @@ class ArmTask(TaskCore):
         >>> core = make_sim("reach_block")
         >>> obs = core.reset()
         >>> obs["state"].shape, obs["image"]["wrist"].shape
-        ((8,), (3, 224, 224))
+        ((8,), (224, 224, 3))
     """
 
     config_class = ArmConfig

@@ -127,7 +127,7 @@ class HandTask(TaskCore):
         >>> core = make_sim("allegro_reach", image_size=64)
         >>> obs = core.reset()
         >>> obs["state"].shape, obs["image"]["wrist"].shape
-        ((16,), (3, 64, 64))
+        ((16,), (64, 64, 3))
     """
 
     config_class = HandConfig

@@ -5,7 +5,8 @@ no-env, Compose, env, model, replay buffer, inverse), here on CPU and on torchrl
 envs (``torchrl.testing.mocking_classes``, shipped with the wheel: float ``[7, 7, 3]`` pixels), on
 a GymEnv-style env of uint8 ``[H, W, 3]`` frames, and on the same behind torchrl's
 ``ToTensorImage`` (float ``[3, H, W]`` in [0, 1]); then under torchrl's ``Collector`` over a project
-env. Features are compared with the encoder run on the same frames as uint8 ``[..., 3, H, W]``.
+env (uint8 ``[H, W, 3]`` at its image key). Features are compared with the encoder run on the same
+frames as uint8 ``[..., 3, H, W]``.
 """
 
 from __future__ import annotations
@@ -277,6 +278,26 @@ def test_transform_spec_rejects_non_rgb(enc):
         TransformedEnv(DiscreteActionConvMockEnv(), _transform(enc)).observation_spec
 
 
+def test_spec_refuses_channels_first_uint8_behind_to_tensor_image(enc):
+    """The issue's case: a channels-first uint8 env behind ToTensorImage has [W, 3, H] specs; refused at spec time."""
+    class ChannelsFirst(GymPixelsEnv):
+        def __init__(self):
+            super().__init__()
+            self.observation_spec = Composite(pixels=Bounded(0, 255, (3, H, W), dtype=torch.uint8))
+
+        def _frame(self, done):
+            td = super()._frame(done)
+            td["pixels"] = td["pixels"].permute(2, 0, 1).contiguous()
+            return td
+
+    env = TransformedEnv(ChannelsFirst(), ToTensorImage(in_keys=["pixels"]))
+    assert env.observation_spec["pixels"].shape == (W, 3, H)
+    with pytest.raises(ValueError, match=r"the spec of 'pixels' .*ToTensorImage was given channels-first frames"):
+        env.append_transform(_transform(enc)).observation_spec
+    ok = TransformedEnv(GymPixelsEnv(), ToTensorImage(in_keys=["pixels"])).append_transform(_transform(enc))
+    assert ok.observation_spec["vec"].shape == (D,)  # the same chain on torchrl's [H, W, 3]
+
+
 # ------------------------------------------------------------------ a project env under torchrl's Collector
 def test_collector_project_env(enc):
     from tasks import make_env
@@ -294,6 +315,6 @@ def test_collector_project_env(enc):
     for b in batches:
         assert b.batch_size == (4,) and b[feat].shape == (4, D) and b[next_key(feat)].shape == (4, D)
         assert not any("image" in k for k in b.keys(True, True) if isinstance(k, tuple))
-        torch.testing.assert_close(b[feat], enc(b[copy]), rtol=0, atol=1e-5)
-        torch.testing.assert_close(b[next_key(feat)], enc(b[next_key(copy)]), rtol=0, atol=1e-5)
+        torch.testing.assert_close(b[feat], enc(_uint8_chw(b[copy])), rtol=0, atol=1e-5)
+        torch.testing.assert_close(b[next_key(feat)], enc(_uint8_chw(b[next_key(copy)])), rtol=0, atol=1e-5)
     assert not torch.equal(batches[0][feat], batches[1][feat])  # the frames (and features) move on
