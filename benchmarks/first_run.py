@@ -6,9 +6,9 @@ with an empty cache (a new ``$MVP_TR_HOME``), and prints:
 * the CPU model and this run's measured matmul peaks (2048² ``mm``, fp32 and bf16);
 * each stage's wall time and share of the total: the install (``--clone``: a ``git clone`` of this
   checkout, a new venv and ``pip install -e . -c constraints.txt``, as command 1 does), the
-  process start, the demos, each contender's encoder (the embedded MAE: the shipped build
+  process start, the demos, each contender's encoder (the sim MAE: the shipped build
   installed, or with ``--build`` built here), feature caching and BC, the evaluation;
-* with ``--build``, the embedded MAE build's throughput (images per second over its schedule,
+* with ``--build``, the sim MAE build's throughput (images per second over its schedule,
   rendering included) and the same as a fraction of the measured peak of its precision
   (GFLOP per image from ``torch.utils.flop_counter`` on one training step);
 * with ``--under-load``, the same run again beside one other 2-thread job (a matmul loop), and each
@@ -46,9 +46,9 @@ def _burn(stop, threads: int = 2) -> None:
 def _compare(python: str, cwd: Path, home: Path, run_dir: Path, build: bool) -> tuple[float, dict]:
     env = {**os.environ, "MVP_TR_HOME": str(home), "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
     if build:
-        env["MVP_TR_BUILD_EMBEDDED"] = "1"
+        env["MVP_TR_BUILD_MAE_SIM"] = "1"
     else:
-        env.pop("MVP_TR_BUILD_EMBEDDED", None)
+        env.pop("MVP_TR_BUILD_MAE_SIM", None)
     t0 = time.perf_counter()
     out = subprocess.run([python, "-m", "recipes.compare", "progress=false", f"hydra.run.dir={run_dir}"], cwd=cwd,
                          env=env, capture_output=True, text=True)
@@ -73,14 +73,14 @@ def stages(wall: float, res: dict) -> dict[str, float]:
 
 
 def _mae_gflop_per_image() -> tuple[float, str]:
-    """GFLOP of one training step per image of the embedded MAE, and its precision (the engine's amp)."""
+    """GFLOP of one training step per image of the sim MAE, and its precision (the engine's amp)."""
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from mvp_tr.mae.config import embedded_config, resolve_amp
+    from mvp_tr.mae.config import mae_sim_config, resolve_amp
     from mvp_tr.mae.model import MaskedAutoencoder
 
-    cfg = embedded_config()
+    cfg = mae_sim_config()
     model = MaskedAutoencoder(cfg.model)
     x = torch.randn(8, 3, cfg.model.img_size, cfg.model.img_size)
     with FlopCounterMode(display=False) as fc:
@@ -92,7 +92,7 @@ def _mae_gflop_per_image() -> tuple[float, str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clone", action="store_true", help="time the install too: clone, venv, pip install (command 1)")
-    ap.add_argument("--build", action="store_true", help="build the embedded MAE here instead of the shipped file")
+    ap.add_argument("--build", action="store_true", help="build the sim MAE here instead of the shipped file")
     ap.add_argument("--under-load", action="store_true", help="rerun beside one other 2-thread job")
     args = ap.parse_args()
 
@@ -127,14 +127,14 @@ def main() -> None:
     print("success: " + ", ".join(f"{a} {r}" for a, r in rates.items()))
     sim = res["encoders"].get("mae_sim", {})
     if args.build and sim.get("encoder_s"):
-        from mvp_tr.mae.config import embedded_config
+        from mvp_tr.mae.config import mae_sim_config
 
-        cfg = embedded_config()
+        cfg = mae_sim_config()
         images = cfg.epochs * cfg.data.sim_frames
         gflop, amp = _mae_gflop_per_image()
         rate = images / sim["encoder_s"]
         peak = peaks["bf16" if amp == "bf16" else "fp32"]
-        print(f"embedded MAE build: {images:,} images in {sim['encoder_s']:.0f} s (rendering included) = {rate:.1f} img/s, "
+        print(f"sim MAE build: {images:,} images in {sim['encoder_s']:.0f} s (rendering included) = {rate:.1f} img/s, "
               f"{gflop:.2f} GFLOP/img ({amp}): {rate * gflop:.0f} GFLOP/s = {100 * rate * gflop / peak:.1f} % of the "
               f"measured peak")
     if args.under_load:

@@ -11,7 +11,7 @@ Measures, in one run on this machine:
   allocator as it comes). Each row runs in its own fresh process, so neither inherits the other's
   allocator state; both keep libgomp's default OpenMP waiting unless the caller exported one. The
   GFLOP/s come from ``torch.utils.flop_counter`` on the same step;
-* DDP scaling on CPU: 2 gloo processes × 1 thread vs 1 process × 1 thread (embedded model at its
+* DDP scaling on CPU: 2 gloo processes × 1 thread vs 1 process × 1 thread (the sim MAE model at its
   recipe's batch of 128 per process), in bf16 (the recipe's amp here) and fp32, beside what two
   concurrent single-thread 1024² matmul processes get over one in each dtype (the cores' own
   scaling, with no all-reduce).
@@ -97,9 +97,9 @@ def _ddp_worker(rank: int, world: int, port: int, steps: int, batch: int, bf16: 
 
         os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
         dist.init_process_group("gloo", rank=rank, world_size=world)
-    from mvp_tr.mae.config import embedded_model_config
+    from mvp_tr.mae.config import mae_sim_model_config
 
-    c = embedded_model_config()
+    c = mae_sim_model_config()
     m, opt = build_model(c.arch, c.img_size, (c.decoder_embed_dim, c.decoder_depth, c.decoder_num_heads))
     net = DDP(m) if world > 1 else m
     x = torch.randn(batch, 3, c.img_size, c.img_size)
@@ -118,7 +118,7 @@ def _ddp_worker(rank: int, world: int, port: int, steps: int, batch: int, bf16: 
 
 
 def ddp_rate(world: int, steps: int, batch: int, bf16: bool = True) -> float:
-    """img/s of ``world`` gloo DDP processes x 1 thread training the embedded MAE (fwd + bwd + step)."""
+    """img/s of ``world`` gloo DDP processes x 1 thread training the sim MAE (fwd + bwd + step)."""
     import torch.multiprocessing as mp
 
     with socket.socket() as s:
@@ -193,7 +193,7 @@ def main() -> None:
                 achieved = gflop * ips / 32
                 got[arch, mode, way] = ips
                 rows.append((arch, mode, way, ips, gflop / 32, achieved))
-    ddp_batch = 128  # the embedded recipe's batch per process (recipes/conf/pretrain/data/sim.yaml)
+    ddp_batch = 128  # the sim recipe's batch per process (recipes/conf/pretrain/data/sim.yaml)
     ddp, mm_scale = {}, {}
     for mode in ("bf16", "fp32") if "ddp" in sections else ():  # the recipe's amp here, and fp32
         for world in (1, 2):
@@ -213,7 +213,7 @@ def main() -> None:
         fig = (REF_BF16 if mode == "bf16" else REF_FP32)[arch]
         print(f"{arch:<32}{mode:<6}{way:<10}{ips:>8.1f}{fig:>11.1f}{gpi:>11.1f}{ach:>9.0f}{pct:>7.0f}%")
     if ddp:
-        print(f"\nDDP, embedded model (tiny/112, batch {ddp_batch} per process), gloo, 1 thread per process; "
+        print(f"\nDDP, sim MAE model (tiny/112, batch {ddp_batch} per process), gloo, 1 thread per process; "
               "'1024² mm 2 vs 1': two concurrent single-thread matmul processes over one (no all-reduce)")
         print(f"{'amp':<6}{'1 proc img/s':>14}{'2 procs img/s':>15}{'2 vs 1':>8}{'1024² mm 2 vs 1':>17}")
         for mode in ("bf16", "fp32"):

@@ -219,7 +219,7 @@ def shipped_cosine(frames: int, min_cosine: float) -> dict | None:
     rec = shipped_record()
     if rec is None or not int8_available():
         return None
-    enc = create_encoder("mae_vit_tiny", weights=SHIPPED_DIR / "embedded.safetensors", precision="fp32")
+    enc = create_encoder("mae_vit_tiny", weights=SHIPPED_DIR / "mae_sim.safetensors", precision="fp32")
     cos = feature_cosine(enc, quantize_int8(enc), render_frames(max(frames, 1), enc.input_size))
     return {"encoder": f"{enc.name} {enc.input_size} px (shipped sim build {rec['sha256'][:8]})",
             "min": float(cos.min()), "mean": float(cos.mean()), "frames": int(cos.numel()),

@@ -68,10 +68,10 @@ def main(argv=None) -> float:
         args.demos, args.variations, args.epochs = [1, 2], 2, 10
 
     from benchmarks.encoders import cpu_model
-    from mvp_tr.mae import embedded_encoder_path
+    from mvp_tr.mae import mae_sim_path
     from mvp_tr.study.compare import prepare_demos
 
-    embedded_encoder_path()  # built once beforehand (minutes the first time), outside both clocks
+    mae_sim_path()  # built once beforehand (minutes the first time), outside both clocks
     tmp = Path(tempfile.mkdtemp(prefix="studies_bench_"))
     seeds = (0, 1)
     common = [f"task={args.task}", f"variations={args.variations}", f"image_size={args.image_size}",

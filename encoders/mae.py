@@ -19,7 +19,7 @@ dataset importer), not part of the entry. MAE IN-1k entries use timm's eval tran
 (bicubic shortest-side 248, centre crop 224).
 
 Input size from the checkpoint: a file whose ``meta`` declares ``img_size`` (the project's own
-MAE exports do, e.g. the embedded ViT-Ti pre-trained at 112 px) builds the ViT at that size and
+MAE exports do, e.g. the sim MAE's ViT-Ti pre-trained at 112 px) builds the ViT at that size and
 resizes frames to it; every other declared field (heads, width, depth, patch) must still match.
 """
 
@@ -160,17 +160,17 @@ _MVP = dict(licence="see github.com/ir413/mvp", allow_unexpected=MAE_DROP)
 register_encoder("mae_vit_tiny", build=build_mae, load=load_vit, paper=False,
                  source="no published weights; the project's own MAE pre-training target",
                  **_vit_fields("vit_tiny", licence="n/a", allow_unexpected=MAE_DROP))
-# The same ViT-tiny at 112 px: the input size of the project's embedded MAE, pre-trained on rendered
-# sim frames (mvp_tr.mae.embedded_encoder_path); with weights="random" it is that model's untrained twin.
+# The same ViT-tiny at 112 px: the input size of the project's sim MAE, pre-trained on rendered
+# sim frames (mvp_tr.mae.mae_sim_path); with weights="random" it is that model's untrained twin.
 _tiny112 = _vit_fields("vit_tiny", licence="n/a", allow_unexpected=MAE_DROP)
 _tiny112.update(input_size=112, params={**_tiny112["params"], "img_size": 112})
 register_encoder("mae_vit_tiny_112", build=build_mae, load=load_vit, paper=False,
-                 source="no published weights; the embedded MAE's input size (112 px)", **_tiny112)
-# ViT-S at 112 px: the larger model of the embedded scale grid (recipes.scale preset=embedded)
+                 source="no published weights; the sim MAE's input size (112 px)", **_tiny112)
+# ViT-S at 112 px: the larger model of the laptop scale grid (recipes.scale preset=laptop)
 _small112 = _vit_fields("vit_small", licence="n/a", allow_unexpected=MAE_DROP)
 _small112.update(input_size=112, params={**_small112["params"], "img_size": 112})
 register_encoder("mae_vit_small_112", build=build_mae, load=load_vit, paper=False,
-                 source="no published weights; ViT-S at the embedded MAE's input size (112 px)", **_small112)
+                 source="no published weights; ViT-S at the sim MAE's input size (112 px)", **_small112)
 register_encoder("mae_vit_small.mvp_hoi", aliases=("mvp_vits",), build=build_mae, load=load_vit,
                  file="mae_pretrain_hoi_vit_small.pth", url=_BOX + "m93ynem558jo8vltlads5rcmnahgsyzr.pth",
                  md5_prefix="fe6e30", source="MVP (Xiao et al. 2022), MAE on HOI frames", **_vit_fields("vit_small", **_MVP))

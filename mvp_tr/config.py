@@ -123,7 +123,7 @@ class ControllerConfig:
         use_image / use_state: the paper's modality ablation (drop one input).
         normalize: standardise state and action with dataset statistics (off = MVP raw units).
         normalize_features: also standardise each feature dimension with the training frames'
-            statistics (MVP feeds raw features; on ReachBlock the embedded MAE went from 0/16 to
+            statistics (MVP feeds raw features; on ReachBlock the sim MAE went from 0/16 to
             16/16 with this, see docs/decisions.md). Applies to policies trained on fixed (cached)
             features; :func:`make_policy` turns it off whenever it prepends an encoder (trainable or
             not: BC then sees images, not features to take statistics of).

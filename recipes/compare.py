@@ -1,6 +1,6 @@
 """Compare encoders on one task under the paper's protocol.
 
-    python -m recipes.compare                                  # embedded default: [oracle_state, mae_sim, mae_sim_random, scratch]
+    python -m recipes.compare                                  # sim default: [oracle_state, mae_sim, mae_sim_random, scratch]
     python -m recipes.compare task=reach_block 'encoders=[mae_sim,scratch]' demos=20 variations=16 seed=0
     python -m recipes.compare 'encoders=[mae,clip,r3m]'        # the paper's published encoders
     python -m recipes.compare split=val -m seed=0,1,2 controller.normalize_features=true,false   # choose a default

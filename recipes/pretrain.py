@@ -2,7 +2,7 @@
 
 Examples::
 
-    python -m recipes.pretrain                               # embedded default (sim frames, ViT-tiny)
+    python -m recipes.pretrain                               # sim default (sim frames, ViT-tiny)
     python -m recipes.pretrain model=vit_tiny data.root=/data/frames epochs=2 batch_size=32 \\
         seed=0 checkpoint_every=100 resume=auto hydra.run.dir=runs/mae_tiny
     torchrun --standalone --nproc_per_node=2 -m recipes.pretrain model=vit_small data=folder data.root=/data
@@ -27,7 +27,7 @@ from mvp_tr.mae.model import MAEConfig
 def schema_node():
     """What ``pretrain.yaml`` is composed onto: :class:`PretrainConfig`'s types and defaults, with the model
     at :class:`MAEConfig`'s own defaults (the paper's decoder), so that each ``model/`` group file states
-    only how its model differs (the sim models read theirs from ``embedded_config``)."""
+    only how its model differs (the sim models read theirs from ``mae_sim_config``)."""
     node = OmegaConf.structured(PretrainConfig)
     node.model = OmegaConf.structured(MAEConfig)  # the class's defaults (sizes left to the arch), not an instance's
     return node

@@ -5,7 +5,7 @@
     python -m recipes.scale 'model=[vits,vitb,vitl]' 'data=[hoi,ego]'   # the cross product; cells with no source left out
     python -m recipes.scale 'cells=[vitb_hoi]' weights.vitb_hoi=runs/mae_vitb_hoi   # a recipes.pretrain run dir
     python -m recipes.scale 'cells=[vits_hoi,vitb_hoi]' pretrain=true data_base=/datasets   # the paper's 1600 HoI epochs
-    python -m recipes.scale preset=embedded                 # laptop study: ViT-tiny/S x 3k/12k sim frames
+    python -m recipes.scale preset=laptop                 # laptop study: ViT-tiny/S x 3k/12k sim frames
 
 The study is a list of cells ``<model>_<data>``: named (``cells=``) or the cross product of
 ``model`` and ``data``, where a cell with no source is listed and left out, with what would build
@@ -32,7 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 
 CONF = Path(__file__).parent / "conf"
 # The grid's axes are called ``model`` and ``data`` on the command line, as in the paper, and its
-# ``preset`` group (preset=embedded) is not compare's (preset=paper). So this recipe's config lives in
+# ``preset`` group (preset=laptop) is not compare's (preset=paper). So this recipe's config lives in
 # recipes/conf/scale/ and compare's config reaches it through Hydra's ConfigStore (as
 # ``compare_config``: a stored ``compare`` would be taken for the schema of compare.yaml itself).
 ConfigStore.instance().store(name="compare_config", node=OmegaConf.load(CONF / "compare.yaml"))

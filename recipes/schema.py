@@ -299,11 +299,11 @@ def _attribute(obj, path: str):
 
 def mae_sim(path: str):
     """``${mae_sim:epochs}`` in a YAML: a value of the project's own MAE run,
-    :func:`mvp_tr.mae.config.embedded_config` (the one place its schedule, data and model are stated;
+    :func:`mvp_tr.mae.config.mae_sim_config` (the one place its schedule, data and model are stated;
     ``recipes/conf/pretrain/data/sim.yaml`` and ``model/vit_tiny_sim.yaml`` read it through this resolver)."""
-    from mvp_tr.mae.config import embedded_config
+    from mvp_tr.mae.config import mae_sim_config
 
-    return _attribute(embedded_config(), path)
+    return _attribute(mae_sim_config(), path)
 
 
 def mae_paper(path: str):

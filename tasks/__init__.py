@@ -187,7 +187,7 @@ def _make_single_env(name: str, *, device="cpu", expert_actions: bool = False, *
 
 def random_scene_renderer(size: int = 112, seed: int = 0):
     """A :class:`tasks.sim.random_scene.RandomSceneRenderer`: random table-top scenes around the
-    project's xArm7, ``frame(i) -> uint8 [size, size, 3]`` (the embedded MAE's pre-training frames);
+    project's xArm7, ``frame(i) -> uint8 [size, size, 3]`` (the sim MAE's pre-training frames);
     frames of a seed change only with :data:`RANDOM_SCENE_VERSION`."""
     from tasks.sim.random_scene import RandomSceneRenderer
 

@@ -1,7 +1,7 @@
 """Inter-process file locks that wait for the other process and say so.
 
 Two jobs on one machine often want the same thing at once: the demos of one task and seed (a
-sweep's jobs), the features of one encoder on one episode, the embedded MAE. The first takes an
+sweep's jobs), the features of one encoder on one episode, the sim MAE. The first takes an
 exclusive ``flock`` and does the work; the second prints one line naming the holder and waits, then
 finds the work done and reuses it. The OS releases a lock when its process dies, even on SIGKILL,
 so a crashed holder never blocks anyone; its partial state is the next holder's to resume.

@@ -2,7 +2,7 @@
 
 Layout under the root: ``demos/`` (episode datasets), ``features/`` (frozen-encoder feature
 cache), ``weights/`` (published checkpoints, downloaded or placed by hand), ``pretrained/`` (the
-embedded MAE), ``frames/`` and ``sim_frames/`` (pre-training images).
+sim MAE), ``frames/`` and ``sim_frames/`` (pre-training images).
 
 Example:
     >>> import os, tempfile

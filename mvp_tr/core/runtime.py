@@ -11,9 +11,9 @@ Imports nothing heavy (no torch), so the recipes can apply it before torch loads
 * :func:`openmp_spins` — whether OpenMP's idle threads spin between parallel regions (libgomp's
   default: for a bounded spin count, then sleep) or sleep at once (``OMP_WAIT_POLICY=PASSIVE``).
   Spinning is what makes back-to-back ops cheap: a ViT-S MAE bf16 step ran at 10.5–13.0 img/s
-  spinning and 7.1–8.8 img/s with PASSIVE, the embedded pre-training 140–212 vs 97–113 img/s. It
+  spinning and 7.1–8.8 img/s with PASSIVE, the sim MAE pre-training 140–212 vs 97–113 img/s. It
   is harmful only when other busy processes of the same job share the cores (a spinning pool
-  starves a DataLoader worker: the embedded pre-training with one worker dropped to 23–34 img/s),
+  starves a DataLoader worker: the sim MAE pre-training with one worker dropped to 23–34 img/s),
   so the engine warns about that combination (see :func:`oversubscribed`).
 * :class:`FairShare` — torch's intra-op threads follow the machine's other load while a long loop
   runs: with another busy job on the cores, a team of threads that meets at a barrier every op

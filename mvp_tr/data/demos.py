@@ -35,10 +35,10 @@ def env_options(env_cfg: Mapping | None, task: str | None = None) -> dict:
     """The ``tasks.make_env`` options of ``env_cfg`` that change the env: ``None`` values and values
     equal to their default dropped, sorted by name. The defaults are the task's config class's
     (``tasks.config_class(task)``: the hand's differ from the arm's), over the shared
-    :class:`tasks.sim.SimConfig` ones (so ``robot="embedded"`` is dropped for any task).
+    :class:`tasks.sim.SimConfig` ones (so ``robot="builtin"`` is dropped for any task).
 
     Example:
-        >>> env_options({"robot": "embedded", "menagerie_path": None, "max_delta": 0.05})
+        >>> env_options({"robot": "builtin", "menagerie_path": None, "max_delta": 0.05})
         {'max_delta': 0.05}
         >>> env_options({"robot_noise": 0.1}, "reach_block"), env_options({"robot_noise": 0.1}, "allegro_reach")
         ({}, {'robot_noise': 0.1})

@@ -248,9 +248,9 @@ def _weights_file(p: DeployedPolicy, cfg) -> str:
     published = str(published_cache_path(cfg)) if cfg.has_published else None
     candidates = [p.info.get("weights_file"), published]
     if cfg.family == "mae":  # the project's own MAE, where the pipeline builds and caches it
-        from mvp_tr.mae import embedded_encoder_info
+        from mvp_tr.mae import mae_sim_info
 
-        candidates.append(embedded_encoder_info()["file"])
+        candidates.append(mae_sim_info()["file"])
     for c in filter(None, candidates):
         path = Path(c).expanduser()
         for f in (path.with_suffix(".safetensors"), path):  # the file read is the .safetensors twin where there is one

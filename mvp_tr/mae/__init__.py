@@ -5,10 +5,10 @@ Public API::
     MAEConfig, MaskedAutoencoder                     # mvp_tr.mae.model
     DataConfig, build_dataset, extract_video_frames  # mvp_tr.mae.data
     PretrainConfig, pretrain, export_encoder         # mvp_tr.mae.engine
-    embedded_encoder_path(progress=True) -> Path     # the project's own pre-trained ViT-tiny (built once)
-    embedded_encoder_file() -> Path                  # where it is cached (nothing built)
-    embedded_encoder_info(path=None) -> dict         # its schedule, and whether the cached file finished it
-    embedded_config_equal(cfg) -> bool               # whether a config makes exactly the default's weights
+    mae_sim_path(progress=True) -> Path     # the project's own pre-trained ViT-tiny (built once)
+    mae_sim_file() -> Path                  # where it is cached (nothing built)
+    mae_sim_info(path=None) -> dict         # its schedule, and whether the cached file finished it
+    mae_sim_config_equal(cfg) -> bool               # whether a config makes exactly the default's weights
 
 Importing this package is light; the submodules load torch / timm when used.
 """
@@ -23,34 +23,34 @@ from pathlib import Path
 
 from mvp_tr.core import locks
 
-__all__ = ["embedded_config_equal", "embedded_encoder_file", "embedded_encoder_info", "embedded_encoder_path"]
+__all__ = ["mae_sim_config_equal", "mae_sim_file", "mae_sim_info", "mae_sim_path"]
 
 
-def _embedded_config():
-    from mvp_tr.mae.config import embedded_config
+def _mae_sim_config():
+    from mvp_tr.mae.config import mae_sim_config
 
-    return embedded_config()
+    return mae_sim_config()
 
 
-def embedded_encoder_file(cfg=None) -> Path:
-    """Where the embedded encoder is cached: ``<cache>/pretrained/mae_<arch>_sim<px>_<hash>.pth``.
+def mae_sim_file(cfg=None) -> Path:
+    """Where the sim MAE is cached: ``<cache>/pretrained/mae_<arch>_sim<px>_<hash>.pth``.
 
     ``cfg``: another :class:`~mvp_tr.mae.engine.PretrainConfig` on rendered sim frames (a cell of
-    ``recipes.scale preset=embedded``); default the embedded default's. Equal configs share a file.
+    ``recipes.scale preset=laptop``); default the sim default's. Equal configs share a file.
 
-    Nothing is built. :func:`embedded_encoder_path` writes it only after a build ran its whole
+    Nothing is built. :func:`mae_sim_path` writes it only after a build ran its whole
     schedule (an unfinished file left by an older version is resumed to the end and replaced; see
-    :func:`embedded_encoder_info`). The name carries a hash of the embedded configuration, so a
+    :func:`mae_sim_info`). The name carries a hash of the sim configuration, so a
     changed default names a new file.
 
     Example:
-        >>> from mvp_tr.mae import embedded_encoder_file
-        >>> embedded_encoder_file().name  # doctest: +SKIP
+        >>> from mvp_tr.mae import mae_sim_file
+        >>> mae_sim_file().name  # doctest: +SKIP
         'mae_vit_tiny_sim112_3f2a9c1b0d.pth'
     """
     from mvp_tr.core.paths import cache_dir
 
-    cfg = cfg if cfg is not None else _embedded_config()
+    cfg = cfg if cfg is not None else _mae_sim_config()
     # progress/resume/logger never change the weights. time_limit_min does not change a finished
     # run either (the schedule is in epochs) but stays in the hash: caches made before builds always
     # ran to the end keep their name, so an unfinished one is found and resumed, not orphaned
@@ -61,22 +61,22 @@ def embedded_encoder_file(cfg=None) -> Path:
     return cache_dir("pretrained") / f"mae_{cfg.model.arch}_sim{cfg.model.img_size}_{tag}.pth"
 
 
-def embedded_config_equal(cfg) -> bool:
-    """Whether pre-training config ``cfg`` makes the embedded default's weights (the same cache file)."""
-    return embedded_encoder_file(cfg) == embedded_encoder_file()
+def mae_sim_config_equal(cfg) -> bool:
+    """Whether pre-training config ``cfg`` makes the sim default's weights (the same cache file)."""
+    return mae_sim_file(cfg) == mae_sim_file()
 
 
 def _finished(epochs: float, steps: int, cfg) -> bool:
     return epochs >= cfg.epochs or (cfg.max_steps is not None and steps >= cfg.max_steps)
 
 
-def embedded_encoder_info(path: str | os.PathLike | None = None, cfg=None) -> dict:
-    """The embedded default's schedule and what an export of it holds, from its ``.safetensors``
+def mae_sim_info(path: str | os.PathLike | None = None, cfg=None) -> dict:
+    """The sim default's schedule and what an export of it holds, from its ``.safetensors``
     header (no weights loaded, nothing built).
 
     Args:
-        path: an export (default: :func:`embedded_encoder_file` of ``cfg``, the cached default).
-        cfg: the schedule it is judged against (default: the embedded default's).
+        path: an export (default: :func:`mae_sim_file` of ``cfg``, the cached default).
+        cfg: the schedule it is judged against (default: the sim default's).
 
     Returns:
         ``{"file", "arch", "img_size", "schedule_epochs", "exists", "finished", "description",
@@ -86,14 +86,14 @@ def embedded_encoder_info(path: str | os.PathLike | None = None, cfg=None) -> di
         the schedule to its end.
 
     Example:
-        >>> from mvp_tr.mae import embedded_encoder_info
-        >>> embedded_encoder_info()["finished"]  # doctest: +SKIP
+        >>> from mvp_tr.mae import mae_sim_info
+        >>> mae_sim_info()["finished"]  # doctest: +SKIP
         True
     """
     from safetensors import SafetensorError, safe_open
 
-    cfg = cfg if cfg is not None else _embedded_config()
-    path = Path(path) if path is not None else embedded_encoder_file(cfg)
+    cfg = cfg if cfg is not None else _mae_sim_config()
+    path = Path(path) if path is not None else mae_sim_file(cfg)
     out = {"file": str(path), "arch": f"mae_{cfg.model.arch}", "img_size": cfg.model.img_size,
            "schedule_epochs": cfg.epochs, "exists": False, "finished": False, "description": None, "frames": None,
            "epochs": None, "steps": None}
@@ -110,14 +110,14 @@ def embedded_encoder_info(path: str | os.PathLike | None = None, cfg=None) -> di
             "frames": meta.get("frames"), "epochs": epochs, "steps": steps}
 
 
-def embedded_encoder_path(progress: bool = True, cfg=None) -> Path:
+def mae_sim_path(progress: bool = True, cfg=None) -> Path:
     """The project's own MAE encoder (ViT-tiny/16, pre-trained on rendered sim frames), built once.
 
     On first use this installs the build the package ships (:mod:`mvp_tr.mae.shipped`: the same
     configuration, built once by ``python -m mvp_tr.mae.shipped --rebuild``, its sha256 checked),
-    or, without one (``MVP_TR_BUILD_EMBEDDED=1``, another configuration), renders the sim frames and runs the embedded default pre-training
-    (``mvp_tr.mae.engine.embedded_config``) **to the end of its schedule** with a progress bar,
-    then caches ``encoder.pth`` (+ ``.safetensors``) at :func:`embedded_encoder_file`. The
+    or, without one (``MVP_TR_BUILD_MAE_SIM=1``, another configuration), renders the sim frames and runs the sim default pre-training
+    (``mvp_tr.mae.engine.mae_sim_config``) **to the end of its schedule** with a progress bar,
+    then caches ``encoder.pth`` (+ ``.safetensors``) at :func:`mae_sim_file`. The
     configuration's ``time_limit_min`` is not applied here: a run cut short would make the default
     depend on how fast the machine was, so only a finished run is ever cached (a cached file that
     is not finished, left by an older version, is resumed to the end and replaced). An interrupted
@@ -130,32 +130,32 @@ def embedded_encoder_path(progress: bool = True, cfg=None) -> Path:
     Args:
         progress: show progress bars while building.
         cfg: another pre-training config on sim frames, built and cached the same way (default:
-            the embedded default's; ``recipes.scale preset=embedded`` passes its cells').
+            the sim default's; ``recipes.scale preset=laptop`` passes its cells').
 
     Returns:
         Path of the cached ``encoder.pth``.
 
     Example:
-        >>> from mvp_tr.mae import embedded_encoder_path
-        >>> path = embedded_encoder_path()  # doctest: +SKIP
+        >>> from mvp_tr.mae import mae_sim_path
+        >>> path = mae_sim_path()  # doctest: +SKIP
         >>> path.name  # doctest: +SKIP
         'mae_vit_tiny_sim112_3f2a9c1b0d.pth'
     """
     import copy
 
-    cfg = copy.deepcopy(cfg) if cfg is not None else _embedded_config()
-    dest = embedded_encoder_file(cfg)
-    if embedded_encoder_info(dest, cfg)["finished"]:
+    cfg = copy.deepcopy(cfg) if cfg is not None else _mae_sim_config()
+    dest = mae_sim_file(cfg)
+    if mae_sim_info(dest, cfg)["finished"]:
         return dest
-    with locks.exclusive(dest.parent / f".{dest.stem}.lock", what=f"building the embedded MAE {dest.name}"):
-        if embedded_encoder_info(dest, cfg)["finished"]:
+    with locks.exclusive(dest.parent / f".{dest.stem}.lock", what=f"building the sim MAE {dest.name}"):
+        if mae_sim_info(dest, cfg)["finished"]:
             return dest
         from mvp_tr.mae.shipped import install_shipped, shipped_record
 
-        if install_shipped(dest) and embedded_encoder_info(dest, cfg)["finished"]:  # the package's own build
+        if install_shipped(dest) and mae_sim_info(dest, cfg)["finished"]:  # the package's own build
             rec = shipped_record()
-            print(f"[embedded] the shipped build of this MAE ({rec['date']}, {rec['machine']}; sha256 "
-                  f"{rec['sha256'][:12]}…) installed at {dest}; MVP_TR_BUILD_EMBEDDED=1 builds it here instead")
+            print(f"[mae_sim] the shipped build of this MAE ({rec['date']}, {rec['machine']}; sha256 "
+                  f"{rec['sha256'][:12]}…) installed at {dest}; MVP_TR_BUILD_MAE_SIM=1 builds it here instead")
             return dest
         from mvp_tr.mae.engine import pretrain
 
@@ -168,7 +168,7 @@ def embedded_encoder_path(progress: bool = True, cfg=None) -> Path:
         run_dir = dest.parent / f"run_{dest.stem}"
         summary = pretrain(cfg, run_dir)
         if not _finished(summary["epochs"], summary["steps"], cfg):
-            raise RuntimeError(f"the embedded MAE build in {run_dir} stopped at {summary['epochs']} of {cfg.epochs} "
+            raise RuntimeError(f"the sim MAE build in {run_dir} stopped at {summary['epochs']} of {cfg.epochs} "
                                "epochs without an error; it was not cached")
         src = Path(summary["encoder"])
         for a, b in ((src.with_suffix(".safetensors"), dest.with_suffix(".safetensors")), (src, dest)):

@@ -1,5 +1,5 @@
 """What a pre-training run is: :class:`PretrainConfig` (the schema of ``recipes/conf/pretrain/pretrain.yaml``),
-the embedded default run, and how ``amp=auto`` resolves on a device."""
+the sim default run, and how ``amp=auto`` resolves on a device."""
 
 from __future__ import annotations
 
@@ -13,14 +13,14 @@ from mvp_tr.core.errors import UserError
 from mvp_tr.mae.data import DataConfig
 from mvp_tr.mae.model import MAEConfig
 
-__all__ = ["PretrainConfig", "PAPER_SCHEDULES", "PAPER_BATCH", "embedded_config", "embedded_model_config", "resolve_amp",
+__all__ = ["PretrainConfig", "PAPER_SCHEDULES", "PAPER_BATCH", "mae_sim_config", "mae_sim_model_config", "resolve_amp",
            "schedule_of"]
 
 AMP = ("auto", "bf16", "fp16", "fp32")
 
 
-def embedded_model_config() -> MAEConfig:
-    """The embedded default's model: ViT-tiny/16 at 112 px with a 256-d, 2-block decoder."""
+def mae_sim_model_config() -> MAEConfig:
+    """The sim default's model: ViT-tiny/16 at 112 px with a 256-d, 2-block decoder."""
     return MAEConfig(arch="vit_tiny", img_size=112, decoder_embed_dim=256, decoder_depth=2, decoder_num_heads=8)
 
 
@@ -28,7 +28,7 @@ def embedded_model_config() -> MAEConfig:
 class PretrainConfig:
     """Everything :func:`mvp_tr.mae.engine.pretrain` needs, and the schema of ``recipes.pretrain``: its defaults
     (a short toy run: epochs 6, batch 64, blr 1.5e-4) are stated here only; the project's own run is
-    :func:`embedded_config`, the paper's schedules :data:`PAPER_SCHEDULES`.
+    :func:`mae_sim_config`, the paper's schedules :data:`PAPER_SCHEDULES`.
 
     Args:
         model: :class:`~mvp_tr.mae.model.MAEConfig`.
@@ -58,13 +58,13 @@ class PretrainConfig:
         nonfinite_tolerance: non-finite steps skipped before stopping (0 = stop at the first).
         time_limit_min: stop this many minutes after ``pretrain`` started, frame rendering and
             extraction included (at a step boundary, with a checkpoint and the export); None = no
-            limit. The embedded default sets 9 so that it keeps its 10-minute promise on a busy
+            limit. The sim default sets 9 so that it keeps its 10-minute promise on a busy
             machine; the export's meta records the epochs actually done.
         progress: tqdm bar on rank 0.
         export: write ``encoder.pth`` / ``encoder.safetensors`` at the end.
     """
 
-    model: MAEConfig = field(default_factory=embedded_model_config)
+    model: MAEConfig = field(default_factory=mae_sim_model_config)
     data: DataConfig = field(default_factory=DataConfig)
     epochs: int = 6
     max_steps: Optional[int] = None
@@ -121,8 +121,8 @@ class PretrainConfig:
         return asdict(self)
 
 
-def embedded_config() -> PretrainConfig:
-    """The embedded default run (``python -m recipes.pretrain`` with no arguments).
+def mae_sim_config() -> PretrainConfig:
+    """The sim default run (``python -m recipes.pretrain`` with no arguments).
 
     ViT-tiny/16 at 112 px with a 256-d × 2 decoder on 12,000 rendered sim frames, batch 128,
     4 epochs, base lr 1.5e-3 (10× MAE's: a short run needs a larger step), capped at 9 minutes
@@ -147,13 +147,13 @@ PAPER_SCHEDULES = {
 
 
 def schedule_of(cfg: PretrainConfig, world: int = 1) -> str:
-    """One line naming the schedule a run uses: the paper's of a dataset, the embedded one, the
+    """One line naming the schedule a run uses: the paper's of a dataset, the project's own (mae_sim), the
     toy top level of ``pretrain.yaml``, or another; with its epochs, warm-up, effective batch and
     peak lr, and how the batch relates to the paper's 4096.
 
     Example:
-        >>> print(schedule_of(embedded_config()))
-        embedded (laptop; not the paper's): 4 epochs, warm-up 0.5, effective batch 128, peak lr 7.50e-04
+        >>> print(schedule_of(mae_sim_config()))
+        mae_sim (laptop; not the paper's): 4 epochs, warm-up 0.5, effective batch 128, peak lr 7.50e-04
     """
     eff = cfg.batch_size * cfg.accum_iter * world
     lr = cfg.lr if cfg.lr is not None else cfg.blr * eff / 256
@@ -163,9 +163,9 @@ def schedule_of(cfg: PretrainConfig, world: int = 1) -> str:
             scaled = ("the paper's batch" if eff == PAPER_BATCH else
                       f"the paper's batch {PAPER_BATCH} scaled to {eff}, lr by MAE's linear rule")
             return f"paper {name} (MVP/MAE): {base} ({scaled})"
-    emb = embedded_config()
+    emb = mae_sim_config()
     if (cfg.epochs, cfg.batch_size, cfg.blr, cfg.warmup_epochs) == (emb.epochs, emb.batch_size, emb.blr, emb.warmup_epochs):
-        return f"embedded (laptop; not the paper's): {base}"
+        return f"mae_sim (laptop; not the paper's): {base}"
     top = PretrainConfig.__dataclass_fields__
     if all(getattr(cfg, k) == top[k].default for k in ("epochs", "batch_size", "blr", "warmup_epochs")):
         return f"toy (pretrain.yaml's top level; not the paper's): {base}"

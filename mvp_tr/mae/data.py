@@ -63,14 +63,14 @@ class DataConfig:
     """Where the pre-training frames come from.
 
     Args:
-        root: an image folder (recursive). ``None`` and no ``sources`` = the embedded default:
+        root: an image folder (recursive). ``None`` and no ``sources`` = the sim default:
             frames rendered from the project's simulated scenes (``sim_*`` fields).
         base: folder the mixture's source roots are relative to (``${data.base}/ego4d``).
         sources: a named mixture of :class:`SourceConfig` (``recipes/conf/pretrain/data/ego.yaml``).
         frames_dir: where extracted video frames go (default: the user cache).
         sim_frames, sim_size, sim_seed: size of the rendered default set.
         sim_scene: the random-scene version those frames come from (``tasks.RANDOM_SCENE_VERSION``);
-            part of the embedded encoder's cache key, so new scenes never reuse an old encoder.
+            part of the sim MAE's cache key, so new scenes never reuse an old encoder.
         scale_min, scale_max, hflip: MAE augmentation.
         num_workers: DataLoader workers per process.
         max_pixels: images declaring more pixels are rejected from the header (decompression bombs).

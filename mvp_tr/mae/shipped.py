@@ -1,15 +1,15 @@
-"""The embedded MAE as the project ships it: built once by the project's own command, recorded, installed.
+"""The sim MAE as the project ships it: built once by the project's own command, recorded, installed.
 
-Building the embedded default (:func:`mvp_tr.mae.embedded_encoder_path`) takes 5-40 minutes on a
+Building the sim default (:func:`mvp_tr.mae.mae_sim_path`) takes 5-40 minutes on a
 2-core CPU, most of a first run. So the package carries one build of it, ``shipped/`` beside this
 file: the encoder's ``.safetensors`` export (its weights and, in its header, the export's ``meta``)
-and ``embedded.json``, the record of that build (its configuration hash, the sha256 of the file,
+and ``mae_sim.json``, the record of that build (its configuration hash, the sha256 of the file,
 the command, the date and the machine it ran on).
 
 :func:`install_shipped` puts it into the cache where a build would have written it, when it is the
-build of exactly the embedded configuration asked for (the cache file's name carries that
+build of exactly the sim configuration asked for (the cache file's name carries that
 configuration's hash, so a changed default never picks up a stale file) and its sha256 matches the
-record; otherwise nothing happens and the caller builds. ``MVP_TR_BUILD_EMBEDDED=1`` skips the
+record; otherwise nothing happens and the caller builds. ``MVP_TR_BUILD_MAE_SIM=1`` skips the
 shipped file (build here, e.g. to check the recipe on your machine).
 
 Rebuild and re-record it (one command; it runs the full schedule, renders the frames, and writes
@@ -34,12 +34,12 @@ from pathlib import Path
 __all__ = ["SHIPPED_DIR", "shipped_record", "install_shipped", "rebuild", "ship"]
 
 SHIPPED_DIR = Path(__file__).parent / "shipped"
-_WEIGHTS = "embedded.safetensors"
-_RECORD = "embedded.json"
+_WEIGHTS = "mae_sim.safetensors"
+_RECORD = "mae_sim.json"
 
 
 def shipped_record() -> dict | None:
-    """The record of the shipped build (``embedded.json``), or None when the package has none.
+    """The record of the shipped build (``mae_sim.json``), or None when the package has none.
 
     Example:
         >>> rec = shipped_record()
@@ -67,20 +67,20 @@ def install_shipped(dest: str | os.PathLike) -> bool:
 
     Returns:
         True when installed; False (nothing written) when there is no shipped build, it is of
-        another configuration, ``MVP_TR_BUILD_EMBEDDED=1`` is set, or the file fails its check
+        another configuration, ``MVP_TR_BUILD_MAE_SIM=1`` is set, or the file fails its check
         (then the caller builds, as without it).
     """
     from mvp_tr.core.checkpoint import atomic_save, sha256_file
 
     dest = Path(dest)
     rec = shipped_record()
-    if rec is None or os.environ.get("MVP_TR_BUILD_EMBEDDED", "").strip() in ("1", "true", "yes"):
+    if rec is None or os.environ.get("MVP_TR_BUILD_MAE_SIM", "").strip() in ("1", "true", "yes"):
         return False
     if rec.get("config_tag") != _tag(dest):
         return False
     src = SHIPPED_DIR / _WEIGHTS
     if sha256_file(src) != rec.get("sha256"):
-        print(f"[embedded] {src} does not match its recorded sha256: not used, building instead", file=sys.stderr)
+        print(f"[mae_sim] {src} does not match its recorded sha256: not used, building instead", file=sys.stderr)
         return False
     from safetensors import safe_open
     from safetensors.torch import load_file
@@ -97,31 +97,31 @@ def install_shipped(dest: str | os.PathLike) -> bool:
 
 
 def rebuild(out_dir: str | os.PathLike = SHIPPED_DIR, *, progress: bool = True) -> dict:
-    """Build the embedded default here (its full schedule, ignoring any shipped or cached file)
+    """Build the sim default here (its full schedule, ignoring any shipped or cached file)
     and write it with its record into ``out_dir``; returns the record."""
     from mvp_tr.core.paths import cache_dir
-    from mvp_tr.mae import embedded_encoder_file, embedded_encoder_path
+    from mvp_tr.mae import mae_sim_file, mae_sim_path
 
-    dest = embedded_encoder_file()
+    dest = mae_sim_file()
     for p in (dest, dest.with_suffix(".safetensors")):
         p.unlink(missing_ok=True)
     run = cache_dir("pretrained") / f"run_{dest.stem}"
     if run.exists():
         shutil.rmtree(run)  # a fresh schedule, not a resume of an older one
-    os.environ["MVP_TR_BUILD_EMBEDDED"] = "1"
+    os.environ["MVP_TR_BUILD_MAE_SIM"] = "1"
     try:
-        path = embedded_encoder_path(progress=progress)
+        path = mae_sim_path(progress=progress)
     finally:
-        os.environ.pop("MVP_TR_BUILD_EMBEDDED", None)
+        os.environ.pop("MVP_TR_BUILD_MAE_SIM", None)
     return ship(path, out_dir)
 
 
 def ship(built: str | os.PathLike, out_dir: str | os.PathLike = SHIPPED_DIR) -> dict:
-    """Copy a finished build of the embedded default (its cache ``.pth``; the ``.safetensors`` twin
+    """Copy a finished build of the sim default (its cache ``.pth``; the ``.safetensors`` twin
     is what is shipped) into ``out_dir`` with its record; returns the record.
 
     Raises:
-        ValueError: ``built`` is not a finished build of today's embedded default.
+        ValueError: ``built`` is not a finished build of today's sim default.
     """
     import datetime
 
@@ -129,11 +129,11 @@ def ship(built: str | os.PathLike, out_dir: str | os.PathLike = SHIPPED_DIR) -> 
 
     from mvp_tr.core.checkpoint import sha256_file
     from mvp_tr.core.runtime import usable_cpus
-    from mvp_tr.mae import embedded_encoder_file, embedded_encoder_info
+    from mvp_tr.mae import mae_sim_file, mae_sim_info
 
     built = Path(built)
-    if built.name != embedded_encoder_file().name or not embedded_encoder_info(built)["finished"]:
-        raise ValueError(f"{built} is not a finished build of the embedded default ({embedded_encoder_file().name})")
+    if built.name != mae_sim_file().name or not mae_sim_info(built)["finished"]:
+        raise ValueError(f"{built} is not a finished build of the sim default ({mae_sim_file().name})")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(built.with_suffix(".safetensors"), out / _WEIGHTS)
@@ -159,8 +159,8 @@ if __name__ == "__main__":
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m mvp_tr.mae.shipped",
-                                 description="Show, or rebuild and re-record, the embedded MAE the package ships.")
-    ap.add_argument("--rebuild", action="store_true", help="build the embedded default here and write shipped/")
+                                 description="Show, or rebuild and re-record, the sim MAE the package ships.")
+    ap.add_argument("--rebuild", action="store_true", help="build the sim default here and write shipped/")
     ap.add_argument("--out", default=str(SHIPPED_DIR), help="where to write it (default: the package's shipped/)")
     args = ap.parse_args()
     print(json.dumps(rebuild(args.out) if args.rebuild else shipped_record(), indent=2))

@@ -1,4 +1,4 @@
-"""The embedded MAE's pre-training images: random sim scenes rendered once to a JPEG folder (cached).
+"""The sim MAE's pre-training images: random sim scenes rendered once to a JPEG folder (cached).
 
 The scenes are the task layer's (:func:`tasks.random_scene_renderer`: the project's xArm7 on the
 tasks' table with random objects, colours, lights and cameras); this module writes them to

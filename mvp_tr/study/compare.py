@@ -33,20 +33,20 @@ from mvp_tr.study.inputs import check_count, check_env_inputs, check_sections, r
 __all__ = ["build_encoder", "prepare_demos", "train_contender", "check_compare", "compare_hash", "run_compare", "compare"]
 
 def build_encoder(choice: EncoderChoice, *, progress: bool = True, device="cpu"):
-    """``create_encoder`` for a choice, on ``device``; ``weights: embedded`` is the project's own
+    """``create_encoder`` for a choice, on ``device``; ``weights: sim`` is the project's own
     sim-pretrained MAE."""
     from encoders import create_encoder
 
     weights = choice.weights
-    if weights == "embedded":
-        from mvp_tr.mae import embedded_encoder_path
+    if weights == "sim":
+        from mvp_tr.mae import mae_sim_path
 
-        weights = str(embedded_encoder_path(progress=progress))
+        weights = str(mae_sim_path(progress=progress))
     return create_encoder(choice.name, weights=weights, device=device, **choice.options)
 
 
 def _provenance(choice: EncoderChoice, encoder) -> dict:
-    """Which file a contender's weights came from (results.json), and for the embedded MAE whether
+    """Which file a contender's weights came from (results.json), and for the sim MAE whether
     its pre-training ran its whole schedule."""
     if choice.weights == "random":
         return {"weights_file": None}
@@ -54,10 +54,10 @@ def _provenance(choice: EncoderChoice, encoder) -> dict:
         from encoders.weights import published_provenance
 
         return published_provenance(encoder.cfg)  # its cache path and, from the Hub, the commit
-    if choice.weights == "embedded":
-        from mvp_tr.mae import embedded_encoder_info
+    if choice.weights == "sim":
+        from mvp_tr.mae import mae_sim_info
 
-        info = embedded_encoder_info()
+        info = mae_sim_info()
         return {"weights_file": info["file"], "pretraining": {k: info[k] for k in
                                                               ("frames", "epochs", "schedule_epochs", "finished")}}
     return {"weights_file": str(Path(choice.weights).expanduser())}
@@ -134,16 +134,16 @@ def train_contender(choice: EncoderChoice, dataset, *, camera: str, controller: 
                              progress=progress, device=device, augment=augment, aug=aug,
                              log=dict(logger=logger, log_prefix=f"bc/{choice.alias}"))
     t0 = time.perf_counter()
-    encoder = build_encoder(choice, progress=progress, device=device)  # the embedded MAE: pre-trained on first use
+    encoder = build_encoder(choice, progress=progress, device=device)  # the sim MAE: pre-trained on first use
     t_built = time.perf_counter()
     ccfg = ControllerConfig(feature_dim=encoder.embed_dim, **dict(controller))
     info = {"name": encoder.name, "family": encoder.cfg.family, "params_m": round(encoder.num_parameters() / 1e6, 1),
             "weights": encoder.weights_description, "weights_id": encoder.weights_id,
             "trainable": bool(encoder.trainable), **_provenance(choice, encoder)}
-    if "pretraining" in info:  # the report's weights column says which embedded model this was
+    if "pretraining" in info:  # the report's weights column says which sim MAE this was
         pt = info["pretraining"]
         state = "full schedule" if pt["finished"] else "UNFINISHED"
-        info["weights"] = (f"embedded MAE, {state} ({pt['epochs']:g} of {pt['schedule_epochs']} epochs): "
+        info["weights"] = (f"sim MAE, {state} ({pt['epochs']:g} of {pt['schedule_epochs']} epochs): "
                            f"{info['weights']}")
     bcfg = BCConfig(**dict(bc_end_to_end if encoder.trainable else bc))
     # the controller's init depends on the seed alone, not on what ran before in the process (another
@@ -447,7 +447,7 @@ def compare(task: str, encoders: Sequence[str], *, run_dir: str | Path, demos: i
         demos, seed, variations, camera, image_size: as in ``recipes/conf/compare.yaml`` (80 demos, seed 0,
             all 16 test variations, the wrist camera at 224 px).
         **options: the other arguments of :func:`run_compare`: ``encoder_defs`` (the recipe's
-            ``mae_sim`` is ``{"mae_sim": {"name": "mae_vit_tiny_112", "weights": "embedded"}}``), ``split``,
+            ``mae_sim`` is ``{"mae_sim": {"name": "mae_vit_tiny_112", "weights": "sim"}}``), ``split``,
             ``device``, ``data_root``, ``progress``, ``resume``, ``overwrite``, ``env_cfg``, ``eval_sets``,
             ``collect_envs``, ``eval_envs``, ``ray``, ``augment``, and the ``controller`` / ``bc`` /
             ``bc_end_to_end`` sections, whose ``None`` means the library's defaults

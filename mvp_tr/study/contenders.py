@@ -44,8 +44,8 @@ def check_oracle(task: str, choices) -> None:
 class EncoderChoice:
     """One entry of ``encoders=[...]``: the alias shown in reports, a registry name and weights.
 
-    ``weights`` is ``published``, ``random``, a file path, or ``embedded`` (the project's own
-    MAE, pre-trained on sim frames on first use: :func:`mvp_tr.mae.embedded_encoder_path`).
+    ``weights`` is ``published``, ``random``, a file path, or ``sim`` (the project's own
+    MAE, pre-trained on sim frames on first use: :func:`mvp_tr.mae.mae_sim_path`).
     """
 
     alias: str
@@ -121,16 +121,16 @@ def _check_choice(c: EncoderChoice, missing: list[str]) -> str:
                         f"choose one of {sorted(cfg.feature_dims)}")
     if c.weights == "random":
         return f"{label}: random init"
-    if c.weights == "embedded":
-        from mvp_tr.mae import embedded_encoder_info
+    if c.weights == "sim":
+        from mvp_tr.mae import mae_sim_info
 
-        info = embedded_encoder_info()
+        info = mae_sim_info()
         if cfg.family != "mae" or cfg.arch != info["arch"].removeprefix("mae_"):
-            raise UserError(f"weights 'embedded' are the project's {info['arch']} MAE and do not fit {cfg.name}; "
+            raise UserError(f"weights 'sim' are the project's {info['arch']} MAE and do not fit {cfg.name}; "
                             f"use them with name {info['arch']}_{info['img_size']}")
         if info["finished"]:
-            return f"{label}: embedded MAE, cached at {info['file']} ({info['description']})"
-        return (f"{label}: the embedded MAE is not built yet: it is pre-trained (its full schedule, "
+            return f"{label}: sim MAE, cached at {info['file']} ({info['description']})"
+        return (f"{label}: the sim MAE is not built yet: it is pre-trained (its full schedule, "
                 f"{info['schedule_epochs']} epochs on rendered sim frames; minutes on a CPU) before {c.alias} "
                 f"trains, then cached at {info['file']}")
     if c.weights == "published":
@@ -153,7 +153,7 @@ def preflight(choices: Sequence[EncoderChoice]) -> list[str]:
 
     Published files must be in the verified cache (or the Hugging Face cache); online a missing one
     is downloaded and verified now. Local files must exist, be safe to read and declare a fitting
-    architecture. The embedded MAE is not missing when it is not built yet: the note says it will
+    architecture. The sim MAE is not missing when it is not built yet: the note says it will
     be pre-trained, and where it will be cached.
 
     Returns:

@@ -38,7 +38,7 @@ def check_env_inputs(task: str, *, cameras, image_size: int, seed: int, max_step
         UserError: the first bad value, named with how to fix it.
 
     Example:
-        >>> check_env_inputs("reach_block", cameras=["wrist"], image_size=224, seed=0, env_cfg={"robot": "embedded"})
+        >>> check_env_inputs("reach_block", cameras=["wrist"], image_size=224, seed=0, env_cfg={"robot": "builtin"})
         {}
     """
     import tasks

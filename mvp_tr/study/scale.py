@@ -16,7 +16,7 @@ Each cell takes its encoder from, in this order:
 3. its own pre-training, with ``pretrain=true``: the model's and the data's pre-training config
    (the paper's schedule of that data: :data:`mvp_tr.mae.config.PAPER_SCHEDULES`).
    Rendered sim frames are pre-trained once into the user cache, keyed by the whole config
-   (:func:`mvp_tr.mae.embedded_encoder_path`), so the cell equal to the embedded default *is* the
+   (:func:`mvp_tr.mae.mae_sim_path`), so the cell equal to the sim default *is* the
    default's cached MAE; other data pre-train resumably under ``<run dir>/pretrain/<cell>/``.
 
 :func:`plan` resolves every cell and raises one :class:`~mvp_tr.core.errors.UserError` listing
@@ -384,12 +384,12 @@ def build(cells: Sequence[ScaleCell], run_dir: str | Path, *, progress: bool = T
           echo: Callable[[str], None] = print) -> dict[str, dict]:
     """Pre-train the cells that need it (resumably) and return compare's ``encoder_defs`` per cell alias.
 
-    Sim-frame cells go through :func:`mvp_tr.mae.embedded_encoder_path` (built once, cached by
-    config: the cell equal to the embedded default reuses its file); other data pre-train under
+    Sim-frame cells go through :func:`mvp_tr.mae.mae_sim_path` (built once, cached by
+    config: the cell equal to the sim default reuses its file); other data pre-train under
     ``<run_dir>/pretrain/<cell>/`` with ``resume=auto``, so a killed study continues the run.
     Each pre-trained cell's log line names its schedule (:func:`mvp_tr.mae.config.schedule_of`).
     """
-    from mvp_tr.mae import embedded_config_equal, embedded_encoder_path
+    from mvp_tr.mae import mae_sim_config_equal, mae_sim_path
     from mvp_tr.mae.config import schedule_of
 
     defs = {}
@@ -398,14 +398,14 @@ def build(cells: Sequence[ScaleCell], run_dir: str | Path, *, progress: bool = T
             defs[cell.alias] = _encoder_def(cell)
         elif cell.source == "pretrain":
             echo(f"[scale] {cell.alias}: schedule {schedule_of(cell.pretrain_cfg)}")
-            if cell.on_sim_frames and embedded_config_equal(cell.pretrain_cfg):
-                echo(f"[scale] {cell.alias}: the embedded default's MAE (cached; built on first use)")
-                defs[cell.alias] = _encoder_def(cell, "embedded")
+            if cell.on_sim_frames and mae_sim_config_equal(cell.pretrain_cfg):
+                echo(f"[scale] {cell.alias}: the sim default's MAE (cached; built on first use)")
+                defs[cell.alias] = _encoder_def(cell, "sim")
                 continue
             if cell.on_sim_frames:
                 echo(f"[scale] {cell.alias}: pre-training on {cell.pretrain_cfg.data.sim_frames} sim frames "
                      "(cached by config; reused on a rerun)")
-                path = embedded_encoder_path(progress=progress, cfg=cell.pretrain_cfg)
+                path = mae_sim_path(progress=progress, cfg=cell.pretrain_cfg)
             else:
                 from mvp_tr.mae.engine import pretrain
 

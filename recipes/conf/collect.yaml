@@ -16,5 +16,5 @@ max_attempts: null       # rollouts allowed; null = 3 x missing + 10
 data_root: null          # project data folder (demos in <data_root>/demos); null = $MVP_TR_HOME or ~/.cache/mvp_tr
 num_envs: null           # null = one env in this process; N = N simulator processes (N episodes per round)
 progress: true
-robot: embedded         # embedded | menagerie (MuJoCo Menagerie's ufactory_xarm7 from a local copy)
+robot: builtin         # builtin | menagerie (MuJoCo Menagerie's ufactory_xarm7 from a local copy)
 menagerie_path: null     # folder of a mujoco_menagerie checkout (or set MVP_TR_MENAGERIE)

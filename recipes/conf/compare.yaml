@@ -57,7 +57,7 @@ resume: true
 # before any work; true: replace them whole (built aside, swapped in when this run is done: no
 # policy of the other config survives). A study applies it to each of its cells
 overwrite: false
-robot: embedded          # embedded | menagerie (MuJoCo Menagerie's ufactory_xarm7 from a local copy)
+robot: builtin          # builtin | menagerie (MuJoCo Menagerie's ufactory_xarm7 from a local copy)
 menagerie_path: null     # folder of a mujoco_menagerie checkout (or set MVP_TR_MENAGERIE)
 # further options of the task's env (tasks.config_class(task)), for demos and evaluation alike:
 # +env.objects=yellow_cube (allegro_reach), +env.max_delta=0.05 ...
@@ -69,13 +69,13 @@ eval_sets: null
 
 encoder_defs:
   # the project's own MAE: ViT-tiny/16 at 112 px pre-trained here on rendered sim frames, built on
-  # first use (its full schedule, minutes on a CPU) and cached (mvp_tr.mae.embedded_encoder_path)
-  mae_sim: {name: mae_vit_tiny_112, weights: embedded}
+  # first use (its full schedule, minutes on a CPU) and cached (mvp_tr.mae.mae_sim_path)
+  mae_sim: {name: mae_vit_tiny_112, weights: sim}
   # the same architecture and input size with random weights: what pre-training adds
   mae_sim_random: {name: mae_vit_tiny_112, weights: random}
   # the same two with the "grid" feature instead of the paper's CLS token: the patch tokens average-pooled to
   # 3 x 3 cells of the image and flattened (9 x 192), so the controller sees where things are (docs/compare.md)
-  mae_sim_grid: {name: mae_vit_tiny_112, weights: embedded, feature: grid}
+  mae_sim_grid: {name: mae_vit_tiny_112, weights: sim, feature: grid}
   mae_sim_random_grid: {name: mae_vit_tiny_112, weights: random, feature: grid}
 
 # The next three sections are the library's configuration (mvp_tr.config: ControllerConfig, BCConfig,

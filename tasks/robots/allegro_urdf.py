@@ -71,7 +71,7 @@ def allegro_urdf(path: str | os.PathLike | None = None, *, xml: str | os.PathLik
 
     Args:
         path: where to write; a folder gets ``allegro.urdf`` inside it.
-        xml: the hand's MJCF (the embedded ``tasks/robots/allegro.xml``).
+        xml: the hand's MJCF (the built-in ``tasks/robots/allegro.xml``).
 
     Example:
         >>> import tempfile

@@ -1,19 +1,19 @@
-"""Robot models for the table-top scene: the embedded xArm7 (default) or MuJoCo Menagerie's.
+"""Robot models for the table-top scene: the built-in xArm7 (default) or MuJoCo Menagerie's.
 
 ``make_env(name, robot="menagerie", menagerie_path=...)`` (or ``MVP_TR_MENAGERIE=<path>`` in the
 environment) builds every task around MuJoCo Menagerie's ``ufactory_xarm7/xarm7.xml`` (meshes and
 the real four-bar xArm Gripper) from a local copy the user points at; nothing is downloaded. The
-embedded primitive-geometry robot (``tasks/robots/xarm7.xml``) stays the default.
+built-in primitive-geometry robot (``tasks/robots/xarm7.xml``) stays the default.
 
 What the loader adapts so that the rest of the package runs unchanged on either robot:
 
 * the scene is ``tasks/robots/scene.xml`` without its robot include, with Menagerie's arm attached
   at the same place (the arm's ``link_base`` at z = 0.12 m on the pedestal); compiler angles in
-  radians and the ``implicitfast`` integrator as in the embedded model;
+  radians and the ``implicitfast`` integrator as in the built-in model;
 * a ``tcp`` site (= Menagerie's ``link_tcp``, 0.172 m from the gripper base) and the ``wrist``
-  camera are added to ``xarm_gripper_base_link`` at the embedded model's poses;
-* robot bodies get ``gravcomp`` (as the embedded model; the real controller compensates gravity)
-  and robot geoms the embedded collision filter (``contype=2, conaffinity=1``: no self-contacts);
+  camera are added to ``xarm_gripper_base_link`` at the built-in model's poses;
+* robot bodies get ``gravcomp`` (as the built-in model; the real controller compensates gravity)
+  and robot geoms the built-in collision filter (``contype=2, conaffinity=1``: no self-contacts);
 * the gripper command 0 (open) .. 1 (closed) maps to Menagerie's tendon actuator 0 .. 255, the
   proprio gripper value is ``left_driver_joint / 0.85 rad``; Menagerie's keyframe is dropped
   (resets set the joints explicitly).
@@ -31,7 +31,7 @@ import mujoco
 
 from tasks.robots import GRIPPER_TRAVEL, ROBOTS, SCENE_XML
 
-__all__ = ["ENV_VAR", "RobotSpec", "EMBEDDED", "MENAGERIE", "build_scene", "find_menagerie_xml"]
+__all__ = ["ENV_VAR", "RobotSpec", "BUILTIN", "MENAGERIE", "build_scene", "find_menagerie_xml"]
 
 ENV_VAR = "MVP_TR_MENAGERIE"
 ROBOT_INCLUDE = '<include file="xarm7.xml"/>'
@@ -39,7 +39,7 @@ MENAGERIE_URL = "https://github.com/google-deepmind/mujoco_menagerie"
 
 ARM_BODIES = ("link_base", "link1", "link2", "link3", "link4", "link5", "link6", "link7")
 GRIPPER_BODY = "xarm_gripper_base_link"
-# the embedded wrist camera and TCP, in the gripper-base frame (tasks/robots/xarm7.xml)
+# the built-in wrist camera and TCP, in the gripper-base frame (tasks/robots/xarm7.xml)
 WRIST_CAMERA = dict(pos=[0.072, 0.0, 0.095], xyaxes=[0, 1, 0, 0.956, 0, 0.292], fovy=65.0)
 TCP_POS = [0.0, 0.0, 0.172]
 EMPTY_PREFIX_WARNING = "Attaching a spec with an empty prefix"
@@ -50,7 +50,7 @@ class RobotSpec:
     """What the shared task machinery needs to know about a robot model's gripper.
 
     Args:
-        name: ``"embedded"`` or ``"menagerie"``.
+        name: ``"builtin"`` or ``"menagerie"``.
         gripper_joints: joints set to 0 (open) on reset; the first one is read for the proprio value.
         gripper_travel: travel of the first gripper joint from open (0) to closed (m or rad).
         gripper_ctrl: actuator command that closes the gripper (the command 1.0 maps to it).
@@ -62,7 +62,7 @@ class RobotSpec:
     gripper_ctrl: float
 
 
-EMBEDDED = RobotSpec("embedded", ("left_finger", "right_finger"), GRIPPER_TRAVEL, GRIPPER_TRAVEL)
+BUILTIN = RobotSpec("builtin", ("left_finger", "right_finger"), GRIPPER_TRAVEL, GRIPPER_TRAVEL)
 MENAGERIE = RobotSpec("menagerie", ("left_driver_joint", "right_driver_joint", "left_finger_joint",
                                     "right_finger_joint", "left_inner_knuckle_joint", "right_inner_knuckle_joint"),
                       0.85, 255.0)
@@ -139,12 +139,12 @@ def _menagerie_arm(xml: Path) -> mujoco.MjSpec:
     return arm
 
 
-def build_scene(robot: str = "embedded", menagerie_path: str | os.PathLike | None = None
+def build_scene(robot: str = "builtin", menagerie_path: str | os.PathLike | None = None
                 ) -> tuple[mujoco.MjSpec, RobotSpec]:
     """The table-top scene spec with the chosen robot, before the task adds its objects.
 
     Args:
-        robot: ``"embedded"`` (the package's own model) or ``"menagerie"``.
+        robot: ``"builtin"`` (the package's own model) or ``"menagerie"``.
         menagerie_path: where Menagerie is (see :func:`find_menagerie_xml`); only for ``"menagerie"``.
 
     Returns:
@@ -153,10 +153,10 @@ def build_scene(robot: str = "embedded", menagerie_path: str | os.PathLike | Non
     Example:
         >>> spec, rs = build_scene()
         >>> rs.name, spec.compile().nu
-        ('embedded', 8)
+        ('builtin', 8)
     """
-    if robot == "embedded":
-        return mujoco.MjSpec.from_file(str(SCENE_XML)), EMBEDDED
+    if robot == "builtin":
+        return mujoco.MjSpec.from_file(str(SCENE_XML)), BUILTIN
     if robot != "menagerie":
         raise ValueError(f"robot={robot!r} is unknown; choose one of {ROBOTS}")
     arm = _menagerie_arm(find_menagerie_xml(menagerie_path))

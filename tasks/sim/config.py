@@ -61,7 +61,7 @@ class SimConfig(ViewConfig):
         timestep: physics time step in s.
         robot_noise: half-width (rad) of the uniform noise on each joint around the centre pose
             for random training resets.
-        robot: ``"embedded"`` (the package's own model) or ``"menagerie"`` (MuJoCo Menagerie's model
+        robot: ``"builtin"`` (the package's own model) or ``"menagerie"`` (MuJoCo Menagerie's model
             from a local copy; see :mod:`tasks.robots.menagerie`).
         menagerie_path: the Menagerie checkout (or the robot's folder in it) for ``robot="menagerie"``;
             ``None`` reads ``$MVP_TR_MENAGERIE``.
@@ -73,7 +73,7 @@ class SimConfig(ViewConfig):
     control_dt: float = 0.2
     timestep: float = 0.004
     robot_noise: float = 0.1
-    robot: str = "embedded"
+    robot: str = "builtin"
     menagerie_path: str | None = None
 
     def __post_init__(self):
@@ -86,7 +86,7 @@ class SimConfig(ViewConfig):
         if not 0.0 <= self.robot_noise <= 0.5:
             raise ValueError(f"robot_noise={self.robot_noise} rad must be in [0, 0.5]")
         if self.robot not in ROBOTS:
-            raise ValueError(f"robot={self.robot!r} is unknown; choose 'embedded' (default) or 'menagerie'")
+            raise ValueError(f"robot={self.robot!r} is unknown; choose 'builtin' (default) or 'menagerie'")
 
     @property
     def substeps(self) -> int:

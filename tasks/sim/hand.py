@@ -66,17 +66,17 @@ def find_menagerie_hand_xml(path: str | os.PathLike | None = None) -> Path:
                      "checkout or its wonik_allegro folder")
 
 
-def build_hand_scene(robot: str = "embedded", menagerie_path: str | None = None) -> mujoco.MjSpec:
-    """The hand scene as an ``MjSpec``: the embedded MJCF, or the same scene with Menagerie's hand.
+def build_hand_scene(robot: str = "builtin", menagerie_path: str | None = None) -> mujoco.MjSpec:
+    """The hand scene as an ``MjSpec``: the built-in MJCF, or the same scene with Menagerie's hand.
 
-    For ``robot="menagerie"`` the embedded hand's ``palm`` body is removed and Menagerie's right
+    For ``robot="menagerie"`` the built-in hand's ``palm`` body is removed and Menagerie's right
     hand is attached to the ``mount`` (its ``palm`` body carries the palm pose, quat 0 1 0 1, as
-    the embedded one does); its joint names are
-    Menagerie's own (``ffj0`` ... ``thj3``, as the embedded model), fingertip sites ``ff_tip`` ...
-    are added at its tip bodies if it has none, and its geoms get the embedded collision filter.
+    the built-in one does); its joint names are
+    Menagerie's own (``ffj0`` ... ``thj3``, as the built-in model), fingertip sites ``ff_tip`` ...
+    are added at its tip bodies if it has none, and its geoms get the built-in collision filter.
     """
     spec = mujoco.MjSpec.from_file(str(HAND_XML))
-    if robot == "embedded":
+    if robot == "builtin":
         return spec
     xml = find_menagerie_hand_xml(menagerie_path)
     spec.delete(spec.body("palm"))
@@ -202,14 +202,14 @@ _LIMITS: np.ndarray | None = None
 
 
 def hand_safety(margin: float = 0.02, max_delta: float = 0.1) -> JointSafetyLayer:
-    """The shared safety layer on the embedded Allegro MJCF's joint limits minus ``margin`` (rad), capped at
+    """The shared safety layer on the built-in Allegro MJCF's joint limits minus ``margin`` (rad), capped at
     ``max_delta`` rad per step: the simulated hand's and the real driver's (``tasks.real.allegro``) bounds."""
-    limits = _embedded_limits()  # known before any model is compiled: read from the embedded MJCF once
+    limits = _mae_sim_limits()  # known before any model is compiled: read from the built-in MJCF once
     return JointSafetyLayer(lower=limits[:, 0] + margin, upper=limits[:, 1] - margin, cap=max_delta,
                             label=f"the Allegro joint limits minus {margin} rad")
 
 
-def _embedded_limits() -> np.ndarray:
+def _mae_sim_limits() -> np.ndarray:
     global _LIMITS
     if _LIMITS is None:
         _LIMITS = hand_joint_limits(mujoco.MjModel.from_xml_path(str(HAND_XML)))

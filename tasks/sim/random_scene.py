@@ -1,7 +1,7 @@
-"""Random table-top scenes around the project's own xArm7: the frames the embedded MAE pre-trains on.
+"""Random table-top scenes around the project's own xArm7: the frames the sim MAE pre-trains on.
 
 Each frame is an independent random scene seeded by ``(seed, frame index)``: the tasks' table-top
-scene (``tasks/robots/scene.xml`` with the embedded xArm7 MJCF) in a random joint configuration
+scene (``tasks/robots/scene.xml`` with the built-in xArm7 MJCF) in a random joint configuration
 within the arm's joint limits, 3-8 primitive objects of random shape, size, pose and colour on the
 table, random floor / table / arm colours, two randomised lights and a random camera pose ranging
 from a wide table view to a close, wrist-like one. Rendering has shadows, reflections, the skybox
@@ -34,7 +34,7 @@ _LOOK_CENTRE = np.array([0.45, 0.0, 0.05])
 
 
 def random_scene_spec() -> mujoco.MjSpec:
-    """The tasks' table-top scene with the embedded xArm7, a second light and ``N_OBJECTS`` object slots."""
+    """The tasks' table-top scene with the built-in xArm7, a second light and ``N_OBJECTS`` object slots."""
     spec = mujoco.MjSpec.from_file(str(SCENE_XML))
     spec.worldbody.add_light(name="fill", pos=[1.0, 1.0, 2.0], dir=[-1.0, -1.0, -2.0], castshadow=False)
     for i in range(N_OBJECTS):

@@ -138,13 +138,18 @@ def test_attach_final_norm_takes_a_frozen_vits_norm_and_nothing_else():
 
 
 def test_mvp_exact_is_raw_units_on_the_arm_and_a_compare_key():
-    from omegaconf import OmegaConf
-
     from tests import ROOT
 
     cfg = ControllerConfig(feature_dim=4, mvp_exact=True)
     assert not cfg.normalize and not cfg.normalize_features
     with pytest.raises(ValueError, match="7 joints \\+ gripper"):
         ControllerConfig(feature_dim=4, state_dim=16, action_dim=16, mvp_exact=True)
-    controller = OmegaConf.load(ROOT / "recipes" / "conf" / "compare.yaml").controller
-    assert controller.mvp_exact is False  # the switch exists (every override is checked against the yaml), off
+    from hydra import compose, initialize_config_dir
+
+    import recipes  # noqa: F401  (registers the recipes' schemas, which compare.yaml names first)
+
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "conf"), version_base=None):
+        controller = compose("compare", overrides=["controller.mvp_exact=true"]).controller
+    assert controller.mvp_exact is True  # the switch exists in compare's config (its schema: ControllerConfig's), off by default
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "conf"), version_base=None):
+        assert compose("compare").controller.mvp_exact is False

@@ -54,7 +54,6 @@ def test_collect_command_writes_reusable_demos(tmp_path):
     ("image_size=-4", r"image_size=-4 must be an int in \[16, 1024\]"),
     ("cameras=[]", "cameras must be a non-empty list"),
     ("cameras=[head]", "unknown camera 'head'"),
-    ("seed=0.5", "seed must be an integer"),
     ("max_attempts=0", "max_attempts must be a positive integer"),
     ("robot=ur5", "robot='ur5' is unknown"),
 ])
@@ -64,6 +63,14 @@ def test_bad_config_fails_before_the_simulator(tmp_path, override, message):
 
     with pytest.raises(UserError, match=message):
         run(cfg(override, f"data_root={tmp_path}"))
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_seed_of_the_wrong_type_is_refused_by_the_schema_as_it_is_composed(tmp_path):
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException, match=r"seed=0.5"):
+        cfg("seed=0.5", f"data_root={tmp_path}")
     assert not any(tmp_path.iterdir())
 
 

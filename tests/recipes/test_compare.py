@@ -256,7 +256,7 @@ def _compare_yaml():
 
 
 def test_recipe_aliases_mean_what_the_registry_means():
-    """``mae`` is MVP's published encoder in the recipes as in create_encoder; the embedded one is ``mae_sim``."""
+    """``mae`` is MVP's published encoder in the recipes as in create_encoder; the project's own is ``mae_sim``."""
     from encoders import resolve_name
 
     conf = _compare_yaml()
@@ -267,7 +267,7 @@ def test_recipe_aliases_mean_what_the_registry_means():
         assert resolve_name(c.name) == resolve_name(alias) and c.weights == "published", alias
     assert resolve_name("mae") == "mae_vit_base.mvp_ego"
     sim, sim_random = resolve_encoders(["mae_sim", "mae_sim_random"], defs)
-    assert (sim.name, sim.weights) == ("mae_vit_tiny_112", "embedded")
+    assert (sim.name, sim.weights) == ("mae_vit_tiny_112", "sim")
     assert (sim_random.name, sim_random.weights) == ("mae_vit_tiny_112", "random")
     for alias in ("mae_sim", "mae_sim_random"):  # no second meaning in the registry
         with pytest.raises(ValueError, match="unknown encoder"):
@@ -276,7 +276,7 @@ def test_recipe_aliases_mean_what_the_registry_means():
 
 def test_missing_weights_fail_at_once_naming_every_file(tmp_path):
     """Offline on a fresh machine: one line naming each missing file, its URL and where to place it;
-    the embedded MAE is not missing (it is built later), and nothing was collected or pre-trained."""
+    the sim MAE is not missing (it is built later), and nothing was collected or pre-trained."""
     from encoders import get_cfg
 
     home, data = tmp_path / "home", tmp_path / "data"
@@ -293,19 +293,19 @@ def test_missing_weights_fail_at_once_naming_every_file(tmp_path):
     assert not any(p.is_file() for p in (home / "pretrained").rglob("*"))  # no pre-training started
 
 
-def test_preflight_says_the_embedded_mae_will_be_built_and_trusts_only_a_finished_one(tmp_path, monkeypatch):
+def test_preflight_says_the_sim_mae_will_be_built_and_trusts_only_a_finished_one(tmp_path, monkeypatch):
     import json
 
     import torch
 
     import mvp_tr.mae.engine as engine
     from mvp_tr.core.checkpoint import atomic_save, save_state_dict_file
-    from mvp_tr.mae import embedded_encoder_file
+    from mvp_tr.mae import mae_sim_file
 
     monkeypatch.setenv("MVP_TR_HOME", str(tmp_path))
     monkeypatch.setattr(engine, "pretrain", lambda *a, **k: pytest.fail("the preflight must not pre-train"))
     choices = resolve_encoders(["mae_sim"], _compare_yaml()["encoder_defs"])
-    dest = embedded_encoder_file()
+    dest = mae_sim_file()
     assert dest.parent == tmp_path / "pretrained"
     (note,) = preflight(choices)
     assert "not built yet" in note and "4 epochs" in note and str(dest) in note
@@ -320,56 +320,56 @@ def test_preflight_says_the_embedded_mae_will_be_built_and_trusts_only_a_finishe
     export(2.41)  # cut short by a time limit (an older version cached such runs)
     assert "not built yet" in preflight(choices)[0]
     export(4.0)
-    assert preflight(choices) == [f"mae_sim (mae_vit_tiny_112): embedded MAE, cached at {dest} "
+    assert preflight(choices) == [f"mae_sim (mae_vit_tiny_112): sim MAE, cached at {dest} "
                                   "(pretrained here on 12,000 sim frames, 4 epochs)"]
-    bad = resolve_encoders(["x"], {"x": {"name": "mae_vit_small", "weights": "embedded"}})
+    bad = resolve_encoders(["x"], {"x": {"name": "mae_vit_small", "weights": "sim"}})
     with pytest.raises(UserError, match="do not fit mae_vit_small.mvp_hoi; use them with name mae_vit_tiny_112"):
         preflight(bad)
 
 
-def _tiny_embedded(time_limit_min=None):
+def _tiny_mae_sim(time_limit_min=None):
     from mvp_tr.mae.data import DataConfig
-    from mvp_tr.mae.config import PretrainConfig, embedded_model_config
+    from mvp_tr.mae.config import PretrainConfig, mae_sim_model_config
 
-    # the embedded architecture (so it loads into mae_vit_tiny_112) on 8 rendered frames, 2 steps per epoch
-    return PretrainConfig(model=embedded_model_config(), data=DataConfig(sim_frames=8, sim_size=112, num_workers=0),
+    # the sim MAE's architecture (so it loads into mae_vit_tiny_112) on 8 rendered frames, 2 steps per epoch
+    return PretrainConfig(model=mae_sim_model_config(), data=DataConfig(sim_frames=8, sim_size=112, num_workers=0),
                           epochs=2, batch_size=4, amp="fp32", logger="none", progress=False, vis_images=0,
                           time_limit_min=time_limit_min)
 
 
-def test_a_time_limited_embedded_build_is_resumed_to_the_end_before_it_is_cached(tmp_path, monkeypatch):
+def test_a_time_limited_sim_mae_build_is_resumed_to_the_end_before_it_is_cached(tmp_path, monkeypatch):
     import mvp_tr.mae as mae_pkg
     from mvp_tr.mae.engine import pretrain
 
     monkeypatch.setenv("MVP_TR_HOME", str(tmp_path))
-    monkeypatch.setattr(mae_pkg, "_embedded_config", lambda: _tiny_embedded(time_limit_min=0.0))
-    dest = mae_pkg.embedded_encoder_file()
+    monkeypatch.setattr(mae_pkg, "_mae_sim_config", lambda: _tiny_mae_sim(time_limit_min=0.0))
+    dest = mae_pkg.mae_sim_file()
     # an older version cached a run its time limit cut short: one step of four
-    cut = pretrain(_tiny_embedded(time_limit_min=0.0), dest.parent / f"run_{dest.stem}", echo=lambda *_: None)
+    cut = pretrain(_tiny_mae_sim(time_limit_min=0.0), dest.parent / f"run_{dest.stem}", echo=lambda *_: None)
     assert cut["steps"] == 1
     for src, dst in ((Path(cut["encoder"]), dest), (Path(cut["encoder"]).with_suffix(".safetensors"),
                                                     dest.with_suffix(".safetensors"))):
         dst.write_bytes(src.read_bytes())
-    assert not mae_pkg.embedded_encoder_info()["finished"]
-    assert mae_pkg.embedded_encoder_path(progress=False) == dest
-    info = mae_pkg.embedded_encoder_info()
+    assert not mae_pkg.mae_sim_info()["finished"]
+    assert mae_pkg.mae_sim_path(progress=False) == dest
+    info = mae_pkg.mae_sim_info()
     assert info["finished"] and info["steps"] == 4 and info["epochs"] == 2.0  # resumed past the time limit
 
 
-def test_report_names_the_embedded_file_and_that_it_finished(tiny_run, tmp_path, monkeypatch):
+def test_report_names_the_sim_mae_file_and_that_it_finished(tiny_run, tmp_path, monkeypatch):
     import mvp_tr.mae as mae_pkg
 
-    monkeypatch.setattr(mae_pkg, "_embedded_config", _tiny_embedded)
+    monkeypatch.setattr(mae_pkg, "_mae_sim_config", _tiny_mae_sim)
     data = tiny_run[0].parent / "data"
     res = run_compare(task="reach_block", encoders=["mae_sim"], encoder_defs=_compare_yaml()["encoder_defs"], demos=2,
                       variations=1, seed=1, camera="wrist", image_size=224, run_dir=tmp_path / "run",
                       bc={"epochs": 2, "warmup_epochs": 0}, data_root=str(data), progress=False, echo=lambda *_: None)
     e = res["encoders"]["mae_sim"]
-    dest = str(mae_pkg.embedded_encoder_file())
+    dest = str(mae_pkg.mae_sim_file())
     assert e["name"] == "mae_vit_tiny_112" and e["weights_file"] == dest
     assert e["pretraining"] == {"frames": 8, "epochs": 2.0, "schedule_epochs": 2, "finished": True}
     report = (tmp_path / "run" / "report.md").read_text()
-    assert "embedded MAE, full schedule (2 of 2 epochs): local file" in report and dest in report
+    assert "sim MAE, full schedule (2 of 2 epochs): local file" in report and dest in report
 
 
 def test_controller_init_depends_on_the_seed_not_on_the_process_history(tiny_run, tmp_path):

@@ -52,7 +52,7 @@ def test_an_unknown_preset_is_one_line(bad):
     assert "Could not find 'preset/papr'" in _one_error(_recipe("compare", bad, timeout=120))
 
 
-def test_the_grid_contenders_are_the_embedded_vits_with_the_grid_feature():
+def test_the_grid_contenders_are_the_sim_vits_with_the_grid_feature():
     """``'encoders=[mae_sim_grid,mae_sim_random_grid]'``: mae_sim and mae_sim_random but for the feature mode."""
     from mvp_tr.study.contenders import preflight, resolve_encoders
 

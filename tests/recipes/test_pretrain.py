@@ -49,17 +49,17 @@ def test_every_config_group_composes_and_validates(model, data):
         assert cfg.data.sources["imagenet"].root == "/datasets/imagenet/train" and "100doh" in cfg.data.sources
 
 
-def test_embedded_default_is_small_and_recorded():
+def test_sim_default_is_small_and_recorded():
     from hydra import compose, initialize_config_dir
 
     from recipes.pretrain import to_config
 
-    from mvp_tr.mae.config import embedded_config
+    from mvp_tr.mae.config import mae_sim_config
 
     with initialize_config_dir(version_base=None, config_dir=str(CONF)):
         cfg = to_config(compose("pretrain"))
         general = to_config(compose("pretrain", overrides=["data=folder", "data.root=/x"]))
-    assert cfg == embedded_config()  # the yaml and embedded_encoder_path() build the same run
+    assert cfg == mae_sim_config()  # the yaml and mae_sim_path() build the same run
     assert cfg.data.root is None and cfg.model.img_size == 112 and cfg.model.decoder_depth == 2
     assert cfg.time_limit_min == 9.0 and general.time_limit_min is None and general.blr == 1.5e-4
 
@@ -169,7 +169,7 @@ def test_ddp_two_cpu_processes(tmp_path, image_folder):
     assert "resumed from" in p2.stdout and "step 8" in p2.stdout
 
 
-def test_embedded_encoder_path_builds_once_and_caches(monkeypatch):
+def test_mae_sim_path_builds_once_and_caches(monkeypatch):
     import mvp_tr.mae as mae_pkg
     import mvp_tr.mae.engine as engine
 
@@ -177,8 +177,8 @@ def test_embedded_encoder_path_builds_once_and_caches(monkeypatch):
                                           num_heads=2, decoder_embed_dim=32, decoder_depth=1, decoder_num_heads=2),
                           data=DataConfig(sim_frames=8, sim_size=32, num_workers=0), epochs=1, batch_size=4,
                           amp="fp32", logger="none", progress=False, vis_images=0)
-    monkeypatch.setattr(mae_pkg, "_embedded_config", lambda: tiny)
-    path = mae_pkg.embedded_encoder_path(progress=False)
+    monkeypatch.setattr(mae_pkg, "_mae_sim_config", lambda: tiny)
+    path = mae_pkg.mae_sim_path(progress=False)
     assert path.parent == Path(os.environ["MVP_TR_HOME"]) / "pretrained" and path.name.startswith("mae_custom_sim32_")
     meta = safe_load(path)["meta"]
     assert meta["description"] == "pretrained here on 8 sim frames, 1 epochs" and meta["frames"] == 8
@@ -188,18 +188,18 @@ def test_embedded_encoder_path_builds_once_and_caches(monkeypatch):
         raise AssertionError("the cached encoder must not be rebuilt")
 
     monkeypatch.setattr(engine, "pretrain", no_rebuild)
-    assert mae_pkg.embedded_encoder_path(progress=False) == path
+    assert mae_pkg.mae_sim_path(progress=False) == path
 
 
 def test_small_input_vit_tiny_export_loads_into_mae_vit_tiny_at_its_size(tmp_path, image_folder):
-    """The embedded default's shape (ViT-tiny/16 at 112 px): create_encoder builds it at the declared size."""
+    """The sim default's shape (ViT-tiny/16 at 112 px): create_encoder builds it at the declared size."""
     pytest.importorskip("encoders.mae", reason="encoders/ (the mae family) is not in this tree yet")
     from encoders import create_encoder
-    from mvp_tr.mae.config import embedded_model_config
+    from mvp_tr.mae.config import mae_sim_model_config
     from mvp_tr.mae.model import MaskedAutoencoder
 
     data = image_folder(tmp_path / "imgs", 8, size=(120, 128), ext="jpg")
-    model = embedded_model_config()
+    model = mae_sim_model_config()
     cfg = PretrainConfig(model=model, data=DataConfig(root=str(data), num_workers=0), epochs=1, batch_size=4,
                          amp="fp32", logger="none", progress=False, vis_images=0)
     res = pretrain(cfg, tmp_path / "run", echo=lambda *_: None)

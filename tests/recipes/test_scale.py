@@ -34,17 +34,17 @@ def test_pretrain_configs_are_what_hydra_composes(model, data, overrides):
     assert compose_pretrain(model, data, overrides).to_dict() == want.to_dict()
 
 
-def test_the_embedded_preset_reuses_the_default_mae_for_one_cell():
-    from mvp_tr.mae import embedded_config_equal
+def test_the_laptop_preset_reuses_the_default_mae_for_one_cell():
+    from mvp_tr.mae import mae_sim_config_equal
     from recipes.scale import pretrain_config_maker
 
     with initialize_config_dir(version_base=None, config_dir=str(ROOT / "recipes" / "conf" / "scale")):
-        c = OmegaConf.to_container(compose("scale", overrides=["preset=embedded"]), resolve=True)
+        c = OmegaConf.to_container(compose("scale", overrides=["preset=laptop"]), resolve=True)
     assert c["task"] == "reach_block" and c["seeds"] == [0, 1, 2, 3, 4] and c["encoders"]  # compare's config is the base
     cells = scale.plan(c["model"], c["data"], model_defs=c["models"], data_defs=c["datasets"], weights=c["weights"],
                        pretrain=c["pretrain"], pretrain_config=pretrain_config_maker(c))
     assert [x.alias for x in cells] == ["tiny_sim3k", "tiny_sim12k", "small_sim3k", "small_sim12k"]
-    assert [embedded_config_equal(x.pretrain_cfg) for x in cells] == [False, True, False, False]
+    assert [mae_sim_config_equal(x.pretrain_cfg) for x in cells] == [False, True, False, False]
     assert {x.pretrain_cfg.data.sim_frames for x in cells} == {3000, 12000}
     assert {x.pretrain_cfg.model.arch for x in cells} == {"vit_tiny", "vit_small"}
 
@@ -184,8 +184,8 @@ def test_pretrain_uses_the_papers_schedule_per_dataset_and_says_which():
         assert line.startswith(f"paper {data} (MVP/MAE): {epochs} epochs, warm-up 40, effective batch 64, peak lr 3.75e-05")
         assert "the paper's batch 4096 scaled to 64, lr by MAE's linear rule" in line
     assert schedule_of(compose_pretrain("vit_base", "ego", ["data.base=/d", "accum_iter=64"])).endswith("(the paper's batch)")
-    emb = _scale_cfg("preset=embedded")
-    assert schedule_of(pretrain_config_maker(emb)("tiny", "sim3k")).startswith("embedded (laptop; not the paper's)")
+    emb = _scale_cfg("preset=laptop")
+    assert schedule_of(pretrain_config_maker(emb)("tiny", "sim3k")).startswith("mae_sim (laptop; not the paper's)")
     assert schedule_of(compose_pretrain("vit_small", "folder", ["data.root=/x"])).startswith("toy (pretrain.yaml")
 
 
@@ -229,9 +229,9 @@ def test_report_draws_the_grid_and_each_step(tmp_path):
     assert (tmp_path / "scale_reach_block.png").stat().st_size > 0
 
 
-def test_embedded_preset_end_to_end_on_a_tiny_grid(tmp_path):  # ~60 s: 3 tiny pre-trainings, one compare cell
+def test_laptop_preset_end_to_end_on_a_tiny_grid(tmp_path):  # ~60 s: 3 tiny pre-trainings, one compare cell
     env = {**os.environ, "MVP_TR_HOME": str(tmp_path / "home"), "HF_HUB_OFFLINE": "1"}
-    cmd = [sys.executable, "-m", "recipes.scale", "preset=embedded", "seeds=[0]", "demos=1", "variations=1",
+    cmd = [sys.executable, "-m", "recipes.scale", "preset=laptop", "seeds=[0]", "demos=1", "variations=1",
            'datasets.sim3k.pretrain_overrides=["data.sim_frames=48"]',
            'datasets.sim12k.pretrain_overrides=["data.sim_frames=96"]',
            'pretrain_overrides=["epochs=1","batch_size=16"]', "bc.epochs=2", "bc.warmup_epochs=0", "image_size=64",
@@ -253,7 +253,7 @@ def test_embedded_preset_end_to_end_on_a_tiny_grid(tmp_path):  # ~60 s: 3 tiny p
                                                ("task=reach_blok", "unknown task 'reach_blok'")])
 def test_bad_input_is_one_line_before_any_pretraining(tmp_path, override, message):
     env = {**os.environ, "MVP_TR_HOME": str(tmp_path / "home"), "HF_HUB_OFFLINE": "1"}
-    out = subprocess.run([sys.executable, "-m", "recipes.scale", "preset=embedded", override,
+    out = subprocess.run([sys.executable, "-m", "recipes.scale", "preset=laptop", override,
                           f"hydra.run.dir={tmp_path / 'run'}"], capture_output=True, text=True, env=env, cwd=ROOT)
     assert out.returncode == 2 and out.stderr.strip().splitlines()[-1].startswith(f"error: {message}"), out.stderr[-2000:]
     assert not (tmp_path / "home" / "pretrained").exists() and not (tmp_path / "home" / "sim_frames").exists()
@@ -268,12 +268,12 @@ def _tiny_export(path, img_size=112):
 
 
 def test_a_cross_product_runs_the_cells_it_can_and_reports_the_rest(tmp_path):  # ~40 s: one compare cell
-    """The embedded study without pre-training and one cell given by path: that cell runs, the
+    """The laptop study without pre-training and one cell given by path: that cell runs, the
     three without a source are listed in the report with what would build them (before, the grid
     refused to start)."""
     path = _tiny_export(tmp_path / "tiny" / "encoder.pth")
     env = {**os.environ, "MVP_TR_HOME": str(tmp_path / "home"), "HF_HUB_OFFLINE": "1"}
-    cmd = [sys.executable, "-m", "recipes.scale", "preset=embedded", "pretrain=false", f"weights.tiny_sim3k={path.parent}",
+    cmd = [sys.executable, "-m", "recipes.scale", "preset=laptop", "pretrain=false", f"weights.tiny_sim3k={path.parent}",
            "seeds=[0]", "demos=1", "variations=1", "bc.epochs=2", "bc.warmup_epochs=0", "image_size=64",
            "progress=false", f"hydra.run.dir={tmp_path / 'run'}"]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)

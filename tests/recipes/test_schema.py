@@ -156,7 +156,7 @@ def _pretrain_restated(yaml_file: str) -> dict:
 @pytest.mark.parametrize("yaml_file", ["pretrain.yaml"] + sorted(f"{g}/{p.name}" for g in ("model", "data")
                                                                    for p in (CONF_DIR / "pretrain" / g).glob("*.yaml")))
 def test_no_pretraining_yaml_restates_the_schemas_defaults(yaml_file):
-    """The pre-training schedules are stated once: PretrainConfig's defaults, embedded_config (the project's
+    """The pre-training schedules are stated once: PretrainConfig's defaults, mae_sim_config (the project's
     own run, read by data/sim.yaml and the sim models through the mae_sim resolver) and PAPER_SCHEDULES
     (data/ego.yaml, data/hoi.yaml through mae_paper)."""
     assert _pretrain_restated(yaml_file) == {}
@@ -164,10 +164,10 @@ def test_no_pretraining_yaml_restates_the_schemas_defaults(yaml_file):
 
 def test_the_resolvers_read_the_library_values():
     import recipes.pretrain  # noqa: F401  (registers pretrain_schema)
-    from mvp_tr.mae.config import PAPER_SCHEDULES, embedded_config
+    from mvp_tr.mae.config import PAPER_SCHEDULES, mae_sim_config
 
     c = _compose("pretrain", config_dir=CONF_DIR / "pretrain")
-    assert OmegaConf.to_object(c) == embedded_config()
-    assert (c.epochs, c.model.img_size, c.data.num_workers) == (embedded_config().epochs, 112, 0)
+    assert OmegaConf.to_object(c) == mae_sim_config()
+    assert (c.epochs, c.model.img_size, c.data.num_workers) == (mae_sim_config().epochs, 112, 0)
     ego = _compose("pretrain", "model=vit_base", "data=ego", "data.base=/d", config_dir=CONF_DIR / "pretrain")
     assert (ego.epochs, ego.warmup_epochs, ego.blr) == tuple(PAPER_SCHEDULES["ego"][k] for k in ("epochs", "warmup_epochs", "blr"))

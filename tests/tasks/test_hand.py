@@ -273,12 +273,12 @@ def test_menagerie_hand_loads_through_the_switch(tmp_path):
     folder = make_fake_menagerie_hand(tmp_path / "mujoco_menagerie")
     core = tasks.make_sim("allegro_reach", cameras=("wrist",), image_size=32, robot="menagerie",
                           menagerie_path=str(folder.parent))
-    embedded = tasks.make_sim("allegro_reach", cameras=("wrist",), image_size=32)
-    for c in (core, embedded):
+    builtin = tasks.make_sim("allegro_reach", cameras=("wrist",), image_size=32)
+    for c in (core, builtin):
         c.set_variation(4)
         c.reset()
     assert core.model.nu == 16 and core.model.site("ff_tip").id >= 0
-    assert np.allclose(core.tip_pos("ff"), embedded.tip_pos("ff"), atol=1e-6)  # the same palm pose
+    assert np.allclose(core.tip_pos("ff"), builtin.tip_pos("ff"), atol=1e-6)  # the same palm pose
     assert _rollout(core, tasks.expert("allegro_reach")(core))["success"]
 
 

@@ -324,17 +324,17 @@ def test_menagerie_missing_copy_is_one_clear_error(monkeypatch, tmp_path):
 
 def test_menagerie_fake_copy_loads_through_the_switch(monkeypatch, tmp_path):
     folder = make_fake_menagerie(tmp_path / "mujoco_menagerie")
-    embedded = tasks.make_sim("reach_block", image_size=24)
+    builtin = tasks.make_sim("reach_block", image_size=24)
     core = tasks.make_sim("reach_block", image_size=24, robot="menagerie", menagerie_path=str(folder.parent))
     m = core.model
     assert core.robot is menagerie.MENAGERIE and m.nmesh == 1 and m.nu == 8
     assert [m.actuator(i).name for i in range(m.nu)] == [f"act{i}" for i in range(1, 8)] + ["gripper"]
     core.set_variation(0)
     core.reset()
-    embedded.set_variation(0)
-    embedded.reset()
-    # same kinematic chain: the TCP at home is where the embedded robot's is; tcp == Menagerie's link_tcp
-    assert np.allclose(core.tcp_pos(), embedded.tcp_pos(), atol=1e-6)
+    builtin.set_variation(0)
+    builtin.reset()
+    # same kinematic chain: the TCP at home is where the built-in robot's is; tcp == Menagerie's link_tcp
+    assert np.allclose(core.tcp_pos(), builtin.tcp_pos(), atol=1e-6)
     assert np.allclose(core.data.site("tcp").xpos, core.data.site("link_tcp").xpos)
     for _ in range(4):  # close the gripper: the normalised command maps to Menagerie's 0..255 tendon actuator
         obs, *_ = core.step(np.array([0.0] * 7 + [0.25], dtype=np.float32))
@@ -361,9 +361,9 @@ def test_menagerie_switch_builds_every_task(name, tmp_path):
     core.close()
 
 
-# ---- the random scenes of the embedded MAE's pre-training frames ---------------------------------------
+# ---- the random scenes of the sim MAE's pre-training frames ---------------------------------------
 def test_random_scenes_draw_the_projects_xarm7_and_are_deterministic():
-    """Segmentation of random-scene frames: the embedded xArm7 (its link geoms) is drawn in most frames."""
+    """Segmentation of random-scene frames: the built-in xArm7 (its link geoms) is drawn in most frames."""
     from tasks.sim.random_scene import RandomSceneRenderer, _in_subtree
 
     r = RandomSceneRenderer(size=48, seed=3)

@@ -1,7 +1,7 @@
 # python -m recipes.scale model=vitl                      # ViT-L/256 Ego beside MVP's ViT-S HoI and ViT-B Ego
 # python -m recipes.scale 'cells=[vits_hoi,vitb_ego,vitl_ego]' 'seeds=[0,1,2]' task=pick_fruit
 # python -m recipes.scale 'model=[vits,vitb,vitl]' 'data=[hoi,ego]'   # the cross product
-# python -m recipes.scale preset=embedded                 # the laptop study: ViT-tiny / ViT-S x 3k / 12k sim frames
+# python -m recipes.scale preset=laptop                 # the laptop study: ViT-tiny / ViT-S x 3k / 12k sim frames
 # A list of (model, pre-training data) MAE encoders, all frozen and compared in one cell per seed
 # (every encoder evaluated at each variation in turn). Each cell's encoder: weights.<model>_<data>=PATH,
 # else the published MVP checkpoint, else (pretrain=true) pre-trained here on the cell's data with the

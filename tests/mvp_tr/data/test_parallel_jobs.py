@@ -232,13 +232,13 @@ def test_two_jobs_encode_each_episode_once_in_total(tmp_path, jobs):
     assert len(list(entry.glob("ep-*.safetensors"))) == len(ds) and not list(entry.glob(".tmp-*"))
 
 
-# ----------------------------------------------------------------------------- embedded MAE
+# ----------------------------------------------------------------------------- sim MAE
 BUILD = """
     import json, sys
     from pathlib import Path
     if __name__ == "__main__":
         import mvp_tr.mae.engine as engine
-        from mvp_tr.mae import embedded_encoder_info, embedded_encoder_path
+        from mvp_tr.mae import mae_sim_info, mae_sim_path
         from mvp_tr.mae.data import DataConfig
         from mvp_tr.mae.engine import PretrainConfig
         from mvp_tr.mae.model import MAEConfig
@@ -257,13 +257,13 @@ BUILD = """
                                               num_heads=2, decoder_embed_dim=32, decoder_depth=1, decoder_num_heads=2),
                               data=DataConfig(sim_frames=8, sim_size=32, num_workers=0), epochs=1, batch_size=4,
                               amp="fp32", logger="none", progress=False, vis_images=0)
-        path = embedded_encoder_path(cfg=tiny, progress=False)
+        path = mae_sim_path(cfg=tiny, progress=False)
         print(json.dumps({"path": str(path), "pretrain_calls": len(calls),
-                          "finished": embedded_encoder_info(path, tiny)["finished"]}))
+                          "finished": mae_sim_info(path, tiny)["finished"]}))
 """
 
 
-def test_two_jobs_build_the_embedded_mae_once(tmp_path, jobs, private_cache):
+def test_two_jobs_build_the_sim_mae_once(tmp_path, jobs, private_cache):
     """The build is serialised on ``.<stem>.lock``: B waits, saying so, and returns A's finished file
     without pre-training. Before: a bare flock and not a word, so the second job looked hung for the
     whole build (no ``[wait]`` line: this test times out waiting for it)."""
@@ -282,7 +282,7 @@ def test_two_jobs_build_the_embedded_mae_once(tmp_path, jobs, private_cache):
     path = Path(ra["path"])
     assert path.parent == private_cache / "pretrained" and path.is_file() and path.with_suffix(".safetensors").is_file()
     assert [p.name for p in path.parent.glob("run_*")] == [f"run_{path.stem}"]
-    assert wait_lines(b.stderr())[0].startswith(f"[wait] another process (pid {a.pid}) is building the embedded "
+    assert wait_lines(b.stderr())[0].startswith(f"[wait] another process (pid {a.pid}) is building the sim "
                                                 f"MAE {path.name}; waiting for it to finish")
     assert not list(path.parent.glob(".*.tmp"))
 

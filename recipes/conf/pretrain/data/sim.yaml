@@ -1,7 +1,7 @@
 # @package _global_
-# The embedded default: random scenes around the project's xArm7 (tasks.random_scene_renderer),
+# The sim default: random scenes around the project's xArm7 (tasks.random_scene_renderer),
 # cached in the user cache, and the short-run schedule that fits in 10 minutes on 2 CPU cores
-# (mvp_tr.mae.config.embedded_config, where its values are stated: read here through
+# (mvp_tr.mae.config.mae_sim_config, where its values are stated: read here through
 # the mae_sim resolver; the frame count, size and seed are DataConfig's defaults). data.root=<folder> keeps this schedule but reads the folder;
 # data=folder / data=ego use the general schedule of pretrain.yaml instead.
 data:

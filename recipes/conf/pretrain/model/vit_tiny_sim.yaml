@@ -1,7 +1,7 @@
-# Embedded default: ViT-tiny/16 at 112 px (7x7 patches) with a light 256-d x 2 decoder, so that
+# Sim default: ViT-tiny/16 at 112 px (7x7 patches) with a light 256-d x 2 decoder, so that
 # ~10 minutes on 2 CPU cores see enough frames. Export meta records img_size=112.
 arch: vit_tiny
-# the project's own MAE's input size and decoder (mvp_tr.mae.config.embedded_model_config, stated there)
+# the project's own MAE's input size and decoder (mvp_tr.mae.config.mae_sim_model_config, stated there)
 img_size: ${mae_sim:model.img_size}
 decoder_embed_dim: ${mae_sim:model.decoder_embed_dim}
 decoder_depth: ${mae_sim:model.decoder_depth}

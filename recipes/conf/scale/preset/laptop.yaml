@@ -1,8 +1,8 @@
 # @package _global_
-# The embedded scale grid: ViT-tiny and ViT-S (both 112 px, the embedded decoder and schedule:
+# The laptop scale grid: ViT-tiny and ViT-S (both 112 px, the sim decoder and schedule:
 # 4 epochs, batch 128) x 3,000 and 12,000 rendered sim frames, on reach_block, 3 seeds.
-# tiny_sim12k is exactly the embedded default, so it is the default's cached MAE; the other three
-# are pre-trained once and cached by config. python -m recipes.scale preset=embedded
+# tiny_sim12k is exactly the sim default, so it is the default's cached MAE; the other three
+# are pre-trained once and cached by config. python -m recipes.scale preset=laptop
 task: reach_block
 model: [tiny, small]
 data: [sim3k, sim12k]
