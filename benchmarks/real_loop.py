@@ -214,7 +214,7 @@ def shipped_cosine(frames: int, min_cosine: float) -> dict | None:
     """The int8 cosine of the shipped, trained sim MAE (``mvp_tr/mae/shipped``), or None when the package has none."""
     from encoders import create_encoder
     from encoders.quant import feature_cosine, int8_available, quantize_int8
-    from mvp_tr.mae.shipped import SHIPPED_DIR, shipped_record
+    from mvp_tr.mae.sim import SHIPPED_DIR, shipped_record
 
     rec = shipped_record()
     if rec is None or not int8_available():

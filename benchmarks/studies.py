@@ -68,7 +68,7 @@ def main(argv=None) -> float:
         args.demos, args.variations, args.epochs = [1, 2], 2, 10
 
     from benchmarks.encoders import cpu_model
-    from mvp_tr.mae import mae_sim_path
+    from mvp_tr.mae.sim import mae_sim_path
     from mvp_tr.study.compare import prepare_demos
 
     mae_sim_path()  # built once beforehand (minutes the first time), outside both clocks

@@ -161,7 +161,7 @@ register_encoder("mae_vit_tiny", build=build_mae, load=load_vit, paper=False,
                  source="no published weights; the project's own MAE pre-training target",
                  **_vit_fields("vit_tiny", licence="n/a", allow_unexpected=MAE_DROP))
 # The same ViT-tiny at 112 px: the input size of the project's sim MAE, pre-trained on rendered
-# sim frames (mvp_tr.mae.mae_sim_path); with weights="random" it is that model's untrained twin.
+# sim frames (mvp_tr.mae.sim.mae_sim_path); with weights="random" it is that model's untrained twin.
 _tiny112 = _vit_fields("vit_tiny", licence="n/a", allow_unexpected=MAE_DROP)
 _tiny112.update(input_size=112, params={**_tiny112["params"], "img_size": 112})
 register_encoder("mae_vit_tiny_112", build=build_mae, load=load_vit, paper=False,

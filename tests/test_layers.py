@@ -145,3 +145,45 @@ def test_a_reexported_import_is_found(tmp_path):
     (tmp_path / "mvp_tr" / "b.py").write_text("from mvp_tr.a import X\n")
     (tmp_path / "mvp_tr" / "c.py").write_text("from mvp_tr.b import X\nfrom .a import X as Y\n")
     assert _reexported_imports(tmp_path) == ["mvp_tr/c.py:1: X from mvp_tr.b"]
+
+
+def import_cycles(imports: dict[str, set[str]]) -> list[list[str]]:
+    """The groups of modules that import each other in a ring (strongly connected, more than one module)."""
+    index, low, stack, on_stack, found = {}, {}, [], set(), []
+
+    def visit(v):  # Tarjan
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(imports.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            ring = []
+            while not ring or ring[-1] != v:
+                ring.append(stack.pop())
+                on_stack.discard(ring[-1])
+            if len(ring) > 1:
+                found.append(sorted(ring))
+
+    for v in sorted(imports):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_no_module_of_ours_is_in_an_import_cycle():
+    """No cycle, not even through an import inside a function or under TYPE_CHECKING (grimp sees them all)."""
+    import grimp
+
+    graph = grimp.build_graph(*PACKAGES, cache_dir=None)
+    imports = {m: set(graph.find_modules_directly_imported_by(m)) for m in graph.modules}
+    assert import_cycles(imports) == []
+
+
+def test_an_import_cycle_is_found():
+    assert import_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert import_cycles({"a": {"b"}, "b": set()}) == []

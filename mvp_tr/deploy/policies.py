@@ -248,7 +248,7 @@ def _weights_file(p: DeployedPolicy, cfg) -> str:
     published = str(published_cache_path(cfg)) if cfg.has_published else None
     candidates = [p.info.get("weights_file"), published]
     if cfg.family == "mae":  # the project's own MAE, where the pipeline builds and caches it
-        from mvp_tr.mae import mae_sim_info
+        from mvp_tr.mae.sim import mae_sim_info
 
         candidates.append(mae_sim_info()["file"])
     for c in filter(None, candidates):

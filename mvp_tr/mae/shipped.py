@@ -1,6 +1,6 @@
 """The sim MAE as the project ships it: built once by the project's own command, recorded, installed.
 
-Building the sim default (:func:`mvp_tr.mae.mae_sim_path`) takes 5-40 minutes on a
+Building the sim default (:func:`mvp_tr.mae.sim.mae_sim_path`) takes 5-40 minutes on a
 2-core CPU, most of a first run. So the package carries one build of it, ``shipped/`` beside this
 file: the encoder's ``.safetensors`` export (its weights and, in its header, the export's ``meta``)
 and ``mae_sim.json``, the record of that build (its configuration hash, the sha256 of the file,
@@ -28,79 +28,25 @@ import json
 import os
 import platform
 import shutil
-import sys
 from pathlib import Path
 
-__all__ = ["SHIPPED_DIR", "shipped_record", "install_shipped", "rebuild", "ship"]
+from mvp_tr.mae.sim import SHIPPED_DIR, SHIPPED_RECORD, SHIPPED_WEIGHTS, shipped_tag, shipped_record
 
-SHIPPED_DIR = Path(__file__).parent / "shipped"
-_WEIGHTS = "mae_sim.safetensors"
-_RECORD = "mae_sim.json"
+__all__ = ["rebuild", "ship"]
 
 
-def shipped_record() -> dict | None:
-    """The record of the shipped build (``mae_sim.json``), or None when the package has none.
-
-    Example:
-        >>> rec = shipped_record()
-        >>> rec is None or {"config_tag", "sha256", "command"} <= set(rec)
-        True
-    """
-    path = SHIPPED_DIR / _RECORD
-    if not path.is_file() or not (SHIPPED_DIR / _WEIGHTS).is_file():
-        return None
-    try:
-        rec = json.loads(path.read_text())
-    except ValueError:
-        return None
-    return rec if isinstance(rec, dict) else None
 
 
-def _tag(dest: Path) -> str:
-    """The configuration hash in a cache file name ``mae_<arch>_sim<px>_<tag>.pth``."""
-    return dest.stem.rpartition("_")[2]
 
 
-def install_shipped(dest: str | os.PathLike) -> bool:
-    """Install the shipped build at ``dest`` (the ``.pth`` and its ``.safetensors`` twin) when it is
-    the build of the configuration ``dest``'s name hashes and its sha256 matches the record.
 
-    Returns:
-        True when installed; False (nothing written) when there is no shipped build, it is of
-        another configuration, ``MVP_TR_BUILD_MAE_SIM=1`` is set, or the file fails its check
-        (then the caller builds, as without it).
-    """
-    from mvp_tr.core.checkpoint import atomic_save, sha256_file
-
-    dest = Path(dest)
-    rec = shipped_record()
-    if rec is None or os.environ.get("MVP_TR_BUILD_MAE_SIM", "").strip() in ("1", "true", "yes"):
-        return False
-    if rec.get("config_tag") != _tag(dest):
-        return False
-    src = SHIPPED_DIR / _WEIGHTS
-    if sha256_file(src) != rec.get("sha256"):
-        print(f"[mae_sim] {src} does not match its recorded sha256: not used, building instead", file=sys.stderr)
-        return False
-    from safetensors import safe_open
-    from safetensors.torch import load_file
-
-    with safe_open(str(src), framework="pt") as f:
-        meta = json.loads((f.metadata() or {}).get("meta", "{}"))
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    twin = dest.with_suffix(".safetensors")
-    tmp = twin.with_name(f".{twin.name}.tmp")
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, twin)  # the twin first: a finished .pth always has it (as export_encoder writes them)
-    atomic_save({"model": load_file(str(src)), "meta": meta}, dest)
-    return True
 
 
 def rebuild(out_dir: str | os.PathLike = SHIPPED_DIR, *, progress: bool = True) -> dict:
     """Build the sim default here (its full schedule, ignoring any shipped or cached file)
     and write it with its record into ``out_dir``; returns the record."""
     from mvp_tr.core.paths import cache_dir
-    from mvp_tr.mae import mae_sim_file, mae_sim_path
+    from mvp_tr.mae.sim import mae_sim_file, mae_sim_path
 
     dest = mae_sim_file()
     for p in (dest, dest.with_suffix(".safetensors")):
@@ -129,19 +75,19 @@ def ship(built: str | os.PathLike, out_dir: str | os.PathLike = SHIPPED_DIR) -> 
 
     from mvp_tr.core.checkpoint import sha256_file
     from mvp_tr.core.runtime import usable_cpus
-    from mvp_tr.mae import mae_sim_file, mae_sim_info
+    from mvp_tr.mae.sim import mae_sim_file, mae_sim_info
 
     built = Path(built)
     if built.name != mae_sim_file().name or not mae_sim_info(built)["finished"]:
         raise ValueError(f"{built} is not a finished build of the sim default ({mae_sim_file().name})")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(built.with_suffix(".safetensors"), out / _WEIGHTS)
-    rec = {"config_tag": _tag(built), "cache_name": built.name, "sha256": sha256_file(out / _WEIGHTS),
+    shutil.copyfile(built.with_suffix(".safetensors"), out / SHIPPED_WEIGHTS)
+    rec = {"config_tag": shipped_tag(built), "cache_name": built.name, "sha256": sha256_file(out / SHIPPED_WEIGHTS),
            "command": "python -m mvp_tr.mae.shipped --rebuild",
            "date": datetime.date.today().isoformat(), "machine": _cpu_model(), "cpus": usable_cpus(),
            "python": platform.python_version(), "torch": torch.__version__}
-    (out / _RECORD).write_text(json.dumps(rec, indent=2) + "\n")
+    (out / SHIPPED_RECORD).write_text(json.dumps(rec, indent=2) + "\n")
     return rec
 
 

@@ -39,7 +39,7 @@ def build_encoder(choice: EncoderChoice, *, progress: bool = True, device="cpu")
 
     weights = choice.weights
     if weights == "sim":
-        from mvp_tr.mae import mae_sim_path
+        from mvp_tr.mae.sim import mae_sim_path
 
         weights = str(mae_sim_path(progress=progress))
     return create_encoder(choice.name, weights=weights, device=device, **choice.options)
@@ -55,7 +55,7 @@ def _provenance(choice: EncoderChoice, encoder) -> dict:
 
         return published_provenance(encoder.cfg)  # its cache path and, from the Hub, the commit
     if choice.weights == "sim":
-        from mvp_tr.mae import mae_sim_info
+        from mvp_tr.mae.sim import mae_sim_info
 
         info = mae_sim_info()
         return {"weights_file": info["file"], "pretraining": {k: info[k] for k in

@@ -45,7 +45,7 @@ class EncoderChoice:
     """One entry of ``encoders=[...]``: the alias shown in reports, a registry name and weights.
 
     ``weights`` is ``published``, ``random``, a file path, or ``sim`` (the project's own
-    MAE, pre-trained on sim frames on first use: :func:`mvp_tr.mae.mae_sim_path`).
+    MAE, pre-trained on sim frames on first use: :func:`mvp_tr.mae.sim.mae_sim_path`).
     """
 
     alias: str
@@ -122,7 +122,7 @@ def _check_choice(c: EncoderChoice, missing: list[str]) -> str:
     if c.weights == "random":
         return f"{label}: random init"
     if c.weights == "sim":
-        from mvp_tr.mae import mae_sim_info
+        from mvp_tr.mae.sim import mae_sim_info
 
         info = mae_sim_info()
         if cfg.family != "mae" or cfg.arch != info["arch"].removeprefix("mae_"):

@@ -16,7 +16,7 @@ Each cell takes its encoder from, in this order:
 3. its own pre-training, with ``pretrain=true``: the model's and the data's pre-training config
    (the paper's schedule of that data: :data:`mvp_tr.mae.config.PAPER_SCHEDULES`).
    Rendered sim frames are pre-trained once into the user cache, keyed by the whole config
-   (:func:`mvp_tr.mae.mae_sim_path`), so the cell equal to the sim default *is* the
+   (:func:`mvp_tr.mae.sim.mae_sim_path`), so the cell equal to the sim default *is* the
    default's cached MAE; other data pre-train resumably under ``<run dir>/pretrain/<cell>/``.
 
 :func:`plan` resolves every cell and raises one :class:`~mvp_tr.core.errors.UserError` listing
@@ -384,12 +384,12 @@ def build(cells: Sequence[ScaleCell], run_dir: str | Path, *, progress: bool = T
           echo: Callable[[str], None] = print) -> dict[str, dict]:
     """Pre-train the cells that need it (resumably) and return compare's ``encoder_defs`` per cell alias.
 
-    Sim-frame cells go through :func:`mvp_tr.mae.mae_sim_path` (built once, cached by
+    Sim-frame cells go through :func:`mvp_tr.mae.sim.mae_sim_path` (built once, cached by
     config: the cell equal to the sim default reuses its file); other data pre-train under
     ``<run_dir>/pretrain/<cell>/`` with ``resume=auto``, so a killed study continues the run.
     Each pre-trained cell's log line names its schedule (:func:`mvp_tr.mae.config.schedule_of`).
     """
-    from mvp_tr.mae import mae_sim_config_equal, mae_sim_path
+    from mvp_tr.mae.sim import mae_sim_config_equal, mae_sim_path
     from mvp_tr.mae.config import schedule_of
 
     defs = {}

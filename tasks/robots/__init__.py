@@ -12,17 +12,8 @@ Example:
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import numpy as np
-
-ROBOTS_DIR = Path(__file__).resolve().parent
-SCENE_XML = ROBOTS_DIR / "scene.xml"
-HOME = np.array([0.0, -0.247, 0.0, 0.909, 0.0, 1.15644, 0.0])  # the home pose, rad (every reset starts from it)
-GRIPPER_TRAVEL = 0.0425  # m each finger moves from open (85 mm gap) to closed
-ROBOTS = ("builtin", "menagerie")  # robot models a task can be built with
-
-from tasks.robots.menagerie import (BUILTIN, MENAGERIE, RobotSpec, build_scene, empty_prefix_quiet,  # noqa: E402
+from tasks.robots.builtin import GRIPPER_TRAVEL, HOME, ROBOTS, ROBOTS_DIR, SCENE_XML
+from tasks.robots.menagerie import (BUILTIN, MENAGERIE, RobotSpec, build_scene, empty_prefix_quiet,
                                     find_menagerie_xml)
 
 __all__ = ["ROBOTS_DIR", "SCENE_XML", "HOME", "GRIPPER_TRAVEL", "ROBOTS", "RobotSpec", "BUILTIN", "MENAGERIE",

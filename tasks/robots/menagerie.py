@@ -29,7 +29,7 @@ from pathlib import Path
 
 import mujoco
 
-from tasks.robots import GRIPPER_TRAVEL, ROBOTS, SCENE_XML
+from tasks.robots.builtin import GRIPPER_TRAVEL, ROBOTS, SCENE_XML
 
 __all__ = ["ENV_VAR", "RobotSpec", "BUILTIN", "MENAGERIE", "build_scene", "find_menagerie_xml"]
 

@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 
 if TYPE_CHECKING:
-    from tasks.sim.arm import ArmTask
+    from tasks.sim.core import TaskCore
 
 __all__ = ["GRIP_CONTACT", "GRIP_PRIORITY", "GRASP_DEPTH", "add_grip_pairs", "fingers_touch", "body_yaw",
            "grasp_height"]
@@ -63,7 +63,7 @@ def add_grip_pairs(spec: mujoco.MjSpec, finger_bodies=("left_finger", "right_fin
 GRASP_DEPTH = 0.005  # TCP this far below the object's centre (never below 8 mm above the table)
 
 
-def fingers_touch(core: ArmTask, body: str) -> bool:
+def fingers_touch(core: TaskCore, body: str) -> bool:
     """Whether both gripper fingers are in contact with ``body`` (any of its geoms) right now.
 
     Example:
@@ -88,7 +88,7 @@ def fingers_touch(core: ArmTask, body: str) -> bool:
     return left in touched and right in touched
 
 
-def body_yaw(core: ArmTask, body: str) -> float:
+def body_yaw(core: TaskCore, body: str) -> float:
     """Yaw (rad, about world z) of a body's x axis."""
     rot = core.data.body(body).xmat.reshape(3, 3)
     return math.atan2(rot[1, 0], rot[0, 0])

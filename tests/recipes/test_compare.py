@@ -300,7 +300,7 @@ def test_preflight_says_the_sim_mae_will_be_built_and_trusts_only_a_finished_one
 
     import mvp_tr.mae.engine as engine
     from mvp_tr.core.checkpoint import atomic_save, save_state_dict_file
-    from mvp_tr.mae import mae_sim_file
+    from mvp_tr.mae.sim import mae_sim_file
 
     monkeypatch.setenv("MVP_TR_HOME", str(tmp_path))
     monkeypatch.setattr(engine, "pretrain", lambda *a, **k: pytest.fail("the preflight must not pre-train"))
@@ -338,7 +338,7 @@ def _tiny_mae_sim(time_limit_min=None):
 
 
 def test_a_time_limited_sim_mae_build_is_resumed_to_the_end_before_it_is_cached(tmp_path, monkeypatch):
-    import mvp_tr.mae as mae_pkg
+    import mvp_tr.mae.sim as mae_pkg
     from mvp_tr.mae.engine import pretrain
 
     monkeypatch.setenv("MVP_TR_HOME", str(tmp_path))
@@ -357,7 +357,7 @@ def test_a_time_limited_sim_mae_build_is_resumed_to_the_end_before_it_is_cached(
 
 
 def test_report_names_the_sim_mae_file_and_that_it_finished(tiny_run, tmp_path, monkeypatch):
-    import mvp_tr.mae as mae_pkg
+    import mvp_tr.mae.sim as mae_pkg
 
     monkeypatch.setattr(mae_pkg, "_mae_sim_config", _tiny_mae_sim)
     data = tiny_run[0].parent / "data"

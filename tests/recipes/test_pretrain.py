@@ -170,7 +170,7 @@ def test_ddp_two_cpu_processes(tmp_path, image_folder):
 
 
 def test_mae_sim_path_builds_once_and_caches(monkeypatch):
-    import mvp_tr.mae as mae_pkg
+    import mvp_tr.mae.sim as mae_pkg
     import mvp_tr.mae.engine as engine
 
     tiny = PretrainConfig(model=MAEConfig(arch="custom", img_size=32, patch_size=8, embed_dim=32, depth=1,

@@ -35,7 +35,7 @@ def test_pretrain_configs_are_what_hydra_composes(model, data, overrides):
 
 
 def test_the_laptop_preset_reuses_the_default_mae_for_one_cell():
-    from mvp_tr.mae import mae_sim_config_equal
+    from mvp_tr.mae.sim import mae_sim_config_equal
     from recipes.scale import pretrain_config_maker
 
     with initialize_config_dir(version_base=None, config_dir=str(ROOT / "recipes" / "conf" / "scale")):

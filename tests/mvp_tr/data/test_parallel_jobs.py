@@ -238,7 +238,7 @@ BUILD = """
     from pathlib import Path
     if __name__ == "__main__":
         import mvp_tr.mae.engine as engine
-        from mvp_tr.mae import mae_sim_info, mae_sim_path
+        from mvp_tr.mae.sim import mae_sim_info, mae_sim_path
         from mvp_tr.mae.data import DataConfig
         from mvp_tr.mae.engine import PretrainConfig
         from mvp_tr.mae.model import MAEConfig

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from mvp_tr.core.checkpoint import safe_load, save_state_dict_file, sha256_file
-from mvp_tr.mae import mae_sim_file, shipped
+from mvp_tr.mae import sim as shipped  # the shipped build is read and installed by mvp_tr.mae.sim
+from mvp_tr.mae.sim import mae_sim_file
 
 
 def _ship(folder, tag, *, sha=None):
@@ -57,7 +58,7 @@ def test_the_shipped_build_is_of_todays_sim_default():
 
 
 def test_the_default_first_use_installs_the_shipped_build_without_building(tmp_path, monkeypatch):
-    import mvp_tr.mae as mae_pkg
+    import mvp_tr.mae.sim as mae_pkg
     import mvp_tr.mae.engine as engine
 
     rec = shipped.shipped_record()
