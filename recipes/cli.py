@@ -80,7 +80,10 @@ def entry(main, config_name: str, argv: list[str] | None = None, *, config_dir: 
 
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--help" in argv or "-h" in argv:  # Hydra's own: --hydra-help
-        print(recipe_help(main, config_name, config_dir=config_dir))
+        try:
+            print(recipe_help(main, config_name, config_dir=config_dir), flush=True)
+        except BrokenPipeError:  # `--help | head`: the reader left; say nothing more (Python's own advice)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         sys.exit(0)
     try:
         check_overrides(config_name, argv, config_dir=config_dir)
