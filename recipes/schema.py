@@ -33,12 +33,12 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, OmegaConf
+from omegaconf import MISSING, OmegaConf, open_dict
 
 from mvp_tr.config import AugmentConfig, BCConfig, ControllerConfig
 
 __all__ = ["BC", "Controller", "Augment", "Offline", "Ray", "Logger", "Compare", "Ablate", "SampleComplexity",
-           "Scale", "Collect", "Deploy", "Record", "SCHEMAS", "section_values", "library_default", "mae_sim", "mae_paper"]
+           "Scale", "Collect", "Deploy", "Record", "Convert", "convert_schema", "SCHEMAS", "section_values", "library_default", "mae_sim", "mae_paper"]
 
 
 def section_values(section) -> dict:
@@ -279,6 +279,40 @@ class Record:
     teleop: Dict[str, Any] = MISSING
 
 
+@dataclass
+class Convert:
+    """``recipes.convert`` (``recipes/conf/convert.yaml``). Its key ``from`` (``from=rlds``) is no Python
+    name, so no dataclass field can carry it: :func:`convert_schema` adds it to this one as a typed
+    optional string, and every other key is a field here."""
+
+    to: Optional[str] = MISSING
+    src: Optional[str] = MISSING
+    out: Optional[str] = MISSING
+    image_size: Optional[int] = MISSING
+    episodes: Optional[int] = MISSING
+    tasks: Any = MISSING                     # from=rlds: a list; from=lerobot: one name (or a list of one)
+    gripper_action: str = MISSING
+    cameras: Optional[Dict[str, str]] = MISSING
+    crop: str = MISSING
+    state_key: str = MISSING
+    action_key: str = MISSING
+    vcodec: str = MISSING
+    crf: int = MISSING
+    gop: int = MISSING
+    fsync: bool = MISSING
+    progress: bool = MISSING
+
+
+def convert_schema():
+    """:class:`Convert` with the key ``from`` (a typed optional string) beside its fields."""
+    from omegaconf import StringNode
+
+    node = OmegaConf.structured(Convert)
+    with open_dict(node):
+        node["from"] = StringNode(value=MISSING, is_optional=True, key="from")
+    return node
+
+
 # The name each is registered under, in the config group ``schema`` at the config's root: a YAML's
 # defaults list names it first (``- schema: compare``); a study built on compare's config replaces
 # compare's with its own (``- override schema: ablate``), so the study's keys and types (``demos``, a
@@ -286,7 +320,7 @@ class Record:
 SCHEMAS = {"compare": Compare, "probe": Probe, "ablate": Ablate, "sample_complexity": SampleComplexity,
            "scale": Scale, "collect": Collect, "deploy": Deploy, "record": Record}
 
-for _name, _node in SCHEMAS.items():
+for _name, _node in {**SCHEMAS, "convert": convert_schema()}.items():
     ConfigStore.instance().store(group="schema", name=_name, node=_node, package="_global_")
 
 

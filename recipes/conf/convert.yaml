@@ -4,6 +4,10 @@
 # Imports resume: rerunning an interrupted one continues. The output folder is printed last.
 # A file the source's metadata lists missing or empty, columns unlike its metadata, or an import that
 # rejects every episode: one error line, exit 2, no folder. Rejections are counted per reason at the end.
+defaults:
+  - schema: convert
+  - _self_
+
 from: null               # rlds | lerobot: import src into our episode format at out
 to: null                 # lerobot: export our episode dataset src as a LeRobot v3 dataset at out (must be new)
 src: null                # the folder to read

@@ -29,7 +29,8 @@ def _compose(name: str, *overrides: str, config_dir: Path = CONF_DIR):
 @pytest.mark.parametrize("name, config_dir, schema_cls", [
     ("compare", CONF_DIR, schema.Compare), ("probe", CONF_DIR, schema.Probe), ("ablate", CONF_DIR, schema.Ablate),
     ("sample_complexity", CONF_DIR, schema.SampleComplexity), ("scale", CONF_DIR / "scale", schema.Scale),
-    ("collect", CONF_DIR, schema.Collect), ("deploy", CONF_DIR, schema.Deploy), ("record", CONF_DIR, schema.Record)])
+    ("collect", CONF_DIR, schema.Collect), ("deploy", CONF_DIR, schema.Deploy), ("record", CONF_DIR, schema.Record),
+    ("convert", CONF_DIR, schema.Convert)])
 def test_every_recipe_config_is_its_schema_with_every_key_given(name, config_dir, schema_cls):
     cfg = _compose(name, config_dir=config_dir)
     assert OmegaConf.get_type(cfg) is schema_cls
@@ -47,7 +48,9 @@ def test_every_recipe_config_is_its_schema_with_every_key_given(name, config_dir
     ("scale", CONF_DIR / "scale", "seeds=3", "seeds", "is not a ListConfig"),
     ("collect", CONF_DIR, "cameras=wrist", "cameras", "is not a ListConfig"),
     ("deploy", CONF_DIR, "threads=x", "threads", "could not be converted to Integer"),
-    ("record", CONF_DIR, "episodes=ten", "episodes", "could not be converted to Integer")])
+    ("record", CONF_DIR, "episodes=ten", "episodes", "could not be converted to Integer"),
+    ("convert", CONF_DIR, "episodes=abc", "episodes", "could not be converted to Integer"),
+    ("convert", CONF_DIR, "fsync=sometimes", "fsync", "is not a valid bool")])
 def test_a_value_of_the_wrong_type_is_one_error_naming_the_key_and_the_type(name, config_dir, override, key, expected):
     if name == "scale":
         import recipes.scale  # noqa: F401
@@ -171,3 +174,11 @@ def test_the_resolvers_read_the_library_values():
     assert (c.epochs, c.model.img_size, c.data.num_workers) == (mae_sim_config().epochs, 112, 0)
     ego = _compose("pretrain", "model=vit_base", "data=ego", "data.base=/d", config_dir=CONF_DIR / "pretrain")
     assert (ego.epochs, ego.warmup_epochs, ego.blr) == tuple(PAPER_SCHEDULES["ego"][k] for k in ("epochs", "warmup_epochs", "blr"))
+
+
+def test_converts_from_is_typed_beside_its_dataclass_fields():
+    """``from`` is no Python name: convert's schema carries it as a typed optional string next to the fields."""
+    c = _compose("convert", "from=rlds", "src=/x", "out=/y", "tasks=[a]")
+    assert (c["from"], c.src, list(c.tasks)) == ("rlds", "/x", ["a"])
+    assert _compose("convert", "from=lerobot", "tasks=push").tasks == "push"  # one task by name
+    assert _compose("convert")["from"] is None
