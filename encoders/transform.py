@@ -231,6 +231,7 @@ class EncoderModule(TensorDictModule):
     the plain ``TensorDictModule`` (``module.<encoder's keys>``).
 
     Example:
+        >>> from tensordict import TensorDict
         >>> from encoders import create_encoder
         >>> m = EncoderModule(create_encoder("mae_vit_tiny", precision="fp32"), in_keys=[image_key()],
         ...                   out_keys=[feature_key()])
