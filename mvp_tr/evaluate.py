@@ -25,8 +25,7 @@ from torchrl.envs import EnvBase, Transform, TransformedEnv
 from tqdm.auto import tqdm
 
 from mvp_tr.core import keys
-from mvp_tr.core.runtime import flush_denormal
-from mvp_tr.core.runtime import FairShare
+from mvp_tr.core.runtime import FairShare, flush_denormal
 
 __all__ = ["Contender", "Trial", "evaluate_protocol", "evaluate"]
 

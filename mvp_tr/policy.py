@@ -42,8 +42,6 @@ __all__ = ["MVPController", "make_policy", "controller_of", "attach_final_norm",
 MVP_GRIPPER_SCALING = 0.2   # configs/bc/real.yaml: the gripper entry of the action target x 0.2
 
 
-
-
 class MVPController(nn.Module):
     """Projections + SELU MLP. ``forward(feature [..., D], state [..., s]) -> action [..., a]``.
 
@@ -184,7 +182,6 @@ def controller_of(policy: TensorDictModule | TensorDictSequential) -> MVPControl
         if isinstance(m, MVPController):
             return m
     raise ValueError("policy holds no MVPController: build it with mvp_tr.policy.make_policy")
-
 
 
 def attach_final_norm(policy: TensorDictModule | TensorDictSequential, encoder) -> bool:

@@ -115,7 +115,6 @@ class IKExpert(_Policy):
         return np.append(joint_delta, grip_delta).astype(np.float32)
 
 
-
 class FingerIKExpert(_Policy):
     """Base scripted expert of the hand: per-finger DLS IK on MuJoCo's Jacobian.
 
@@ -166,7 +165,6 @@ class FingerIKExpert(_Policy):
         want[4 * i:4 * i + 4] = q[4 * i:4 * i + 4] + self.finger_step(core, self.finger, self.goal(core))
         cap = core.safety.cap
         return np.clip(want - core.target, -cap, cap).astype(np.float32)
-
 
 
 # ---- shared primitives for the manipulation tasks ------------------------------------------------

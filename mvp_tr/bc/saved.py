@@ -1,12 +1,7 @@
-"""Behaviour cloning with torchrl's ``BCLoss``: on cached features or end to end on pixels.
-
-The MVP recipe (ir413/mvp ``tools/train_bc.py``, ``configs/bc/real.yaml``): MSE on delta-joint
-actions, AdamW lr 1e-3 / wd 0.01 with **no weight decay on norms, biases and tokens**, a
-per-iteration cosine schedule with linear warm-up (40 of 400 epochs), batch 128, no grad clip.
-The parameter groups and the schedule are :mod:`mvp_tr.optim`'s, shared with MAE pre-training.
-One trainer serves every encoder: frozen ones are trained on cached features (the batch holds
-``("observation","feature",cam)``), trainable ones (scratch, finetune) on the uint8 images.
-"""
+"""A trained policy on disk: ``model.safetensors`` (its weights) + ``config.json`` (the controller's
+architecture, its camera, end to end or not, the weights' sha256 and the run's meta), the
+``save_pretrained`` layout any tool can read; loading it back, and an old single-file ``policy.pt``
+for one release."""
 
 from __future__ import annotations
 

@@ -36,8 +36,6 @@ from mvp_tr.policy import controller_of
 __all__ = ['BCResult', 'train_bc', 'mvp_frames', 'refuse_evaluation_frames']
 
 
-
-
 @dataclass
 class BCResult:
     epoch_losses: list[float] = field(default_factory=list)

@@ -33,8 +33,6 @@ from mvp_tr.config import AugmentConfig
 __all__ = ["augment_images", "episode_generator"]
 
 
-
-
 def episode_generator(cfg: AugmentConfig, episode_fingerprint: str, copy: int) -> torch.Generator:
     """The generator of cached copy ``copy`` of one episode: a function of the augmentation, the
     episode's bytes and the copy index only."""

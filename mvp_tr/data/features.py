@@ -36,8 +36,7 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from mvp_tr.core import keys as K
-from mvp_tr.core import locks
+from mvp_tr.core import keys as K, locks
 from mvp_tr.core.checkpoint import atomic_write_bytes, atomic_write_text
 from mvp_tr.core.paths import cache_dir
 from mvp_tr.core.runtime import FairShare

@@ -16,8 +16,7 @@ from pathlib import Path
 
 from tensordict import TensorDictBase
 
-from mvp_tr.core import keys as K
-from mvp_tr.core import locks
+from mvp_tr.core import keys as K, locks
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.space import no_space, require_space
 

@@ -1,5 +1,4 @@
-"""Deploy trained policies on a robot: load and check them, run episodes at the robot's rate, and walk an
-operator through the paper's evaluation protocol (Appendix B) with success read from a key press.
+"""Trained policies for a robot: found, checked and loaded as actors.
 
 A policy comes from a compare run dir (``policies/<alias>/`` + ``results.json``) or a bare policy folder
 (``model.safetensors`` + ``config.json``; an old single-file ``policy.pt`` is read for one release). Its
@@ -8,13 +7,6 @@ random init from its seed, or the file whose sha256 is that id) and composed wit
 one actor, ``TensorDict(image, state) -> action``. Before anything moves, every policy is checked
 against the robot: its embodiment (the recorded task's, an xArm policy on the Allegro and vice
 versa), state / action sizes, camera and image size; each mismatch is one :class:`UserError` line.
-
-The loop itself is the env's: a real env paces every ``step`` with its own ``RateLoop`` (5 Hz) and
-lists the guards that fired (``env.core.guards``); :func:`run_episode` prints them, keeps a live
-preview and stops on done, on ``q`` / Ctrl-C (the robot's ``stop()``) or a terminating guard.
-:func:`operator_evaluation` runs every model, in a fixed order, at each fixed variation before the
-next, records each trial after it ends (atomically, so an interrupted evaluation resumes at the next
-trial) and writes ``results.json`` + ``report.md`` shaped like a compare run's.
 """
 
 from __future__ import annotations

@@ -1,20 +1,13 @@
-"""Deploy trained policies on a robot: load and check them, run episodes at the robot's rate, and walk an
-operator through the paper's evaluation protocol (Appendix B) with success read from a key press.
-
-A policy comes from a compare run dir (``policies/<alias>/`` + ``results.json``) or a bare policy folder
-(``model.safetensors`` + ``config.json``; an old single-file ``policy.pt`` is read for one release). Its
-frozen encoder is rebuilt from the policy's meta (registry name + weights id: a
-random init from its seed, or the file whose sha256 is that id) and composed with the controller into
-one actor, ``TensorDict(image, state) -> action``. Before anything moves, every policy is checked
-against the robot: its embodiment (the recorded task's, an xArm policy on the Allegro and vice
-versa), state / action sizes, camera and image size; each mismatch is one :class:`UserError` line.
+"""What ``recipes.deploy`` runs: the policies checked (:mod:`mvp_tr.deploy.policies`), then one episode at the
+robot's rate (:mod:`mvp_tr.deploy.loop`) or the operator's walk through the paper's evaluation protocol
+(Appendix B, :mod:`mvp_tr.deploy.operator_eval`) with success read from a key press.
 
 The loop itself is the env's: a real env paces every ``step`` with its own ``RateLoop`` (5 Hz) and
-lists the guards that fired (``env.core.guards``); :func:`run_episode` prints them, keeps a live
-preview and stops on done, on ``q`` / Ctrl-C (the robot's ``stop()``) or a terminating guard.
-:func:`operator_evaluation` runs every model, in a fixed order, at each fixed variation before the
-next, records each trial after it ends (atomically, so an interrupted evaluation resumes at the next
-trial) and writes ``results.json`` + ``report.md`` shaped like a compare run's.
+lists the guards that fired (``env.core.guards``); the episode prints them, keeps a live preview and
+stops on done, on ``q`` / Ctrl-C (the robot's ``stop()``) or a terminating guard. The evaluation runs
+every model, in a fixed order, at each fixed variation before the next, records each trial after it
+ends (atomically, so an interrupted evaluation resumes at the next trial) and writes ``results.json``
++ ``report.md`` shaped like a compare run's.
 """
 
 from __future__ import annotations

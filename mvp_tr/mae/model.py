@@ -27,7 +27,6 @@ __all__ = ["ATTENTION", "MAEConfig", "MaskedAutoencoder", "build_encoder", "set_
            "sincos_pos_embed_2d", "patchify", "unpatchify"]
 
 
-
 @dataclass
 class MAEConfig:
     """Architecture and objective of a masked autoencoder.

@@ -35,13 +35,6 @@ from mvp_tr.mae.sim import SHIPPED_DIR, SHIPPED_RECORD, SHIPPED_WEIGHTS, shipped
 __all__ = ["rebuild", "ship"]
 
 
-
-
-
-
-
-
-
 def rebuild(out_dir: str | os.PathLike = SHIPPED_DIR, *, progress: bool = True) -> dict:
     """Build the sim default here (its full schedule, ignoring any shipped or cached file)
     and write it with its record into ``out_dir``; returns the record."""

@@ -1,4 +1,5 @@
-"""Run outputs: ``results.json``, ``report.md`` and a bar chart with Wilson intervals."""
+"""One run's report: ``report.md`` (the success table, per variation, the evaluation sets) and a bar chart
+with Wilson intervals."""
 
 from __future__ import annotations
 
@@ -10,7 +11,6 @@ from mvp_tr.results.document import is_bound
 from mvp_tr.stats import mcnemar_exact
 
 __all__ = ['write_report', 'plot_success']
-
 
 
 def _mark(s: bool) -> str:

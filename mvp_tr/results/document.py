@@ -1,4 +1,5 @@
-"""Run outputs: ``results.json``, ``report.md`` and a bar chart with Wilson intervals."""
+"""A run's ``results.json``: built, written, read back with every field checked, and the config hash
+that says which config made it."""
 
 from __future__ import annotations
 

@@ -20,8 +20,7 @@ from pathlib import Path
 
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.errors import UserError
-from mvp_tr.results.document import read_results
-from mvp_tr.results.document import hashed_arguments, run_hash
+from mvp_tr.results.document import hashed_arguments, read_results, run_hash
 
 __all__ = ["MARKER", "recorded_hash", "finished", "conflict", "claim", "swap_in"]
 

@@ -1,13 +1,10 @@
-"""Studies: many compare runs (cells), resumable, and their pooled statistics.
+"""Runs pooled over seeds: the ``results.json`` of any set of runs, grouped and compared seed by seed.
 
-A study is a grid of cells; each cell is one :func:`mvp_tr.study.compare.run_compare` call (one task,
-demo count and seed, every encoder evaluated at each variation in turn) that writes its own
-``results.json``. :func:`run_cells` runs a grid resumably: a cell whose ``results.json`` carries
-the same ``config_hash`` is not recomputed, a cell that raises is recorded and the others go on.
-:func:`aggregate` pools any set of ``results.json`` over seeds: the cells that differ only in
-their seed form one group, and within it each encoder gets the pooled rate over seeds x
-variations with a seed-level interval, per-seed rates, and a paired comparison with the group's
-best encoder, seed by seed (:mod:`mvp_tr.stats`: the seed is the unit that was trained).
+:func:`load_results` reads (and checks) every ``results.json`` under the given paths;
+:func:`aggregate` groups the runs that differ only in their seed, and within a group each encoder
+gets the pooled rate over seeds x variations with a seed-level interval, per-seed rates, and a paired
+comparison with the group's best encoder, seed by seed (:mod:`mvp_tr.stats`: the seed is the unit
+that was trained).
 """
 
 from __future__ import annotations

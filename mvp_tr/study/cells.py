@@ -1,13 +1,10 @@
-"""Studies: many compare runs (cells), resumable, and their pooled statistics.
+"""Studies as cells: many compare runs, resumable.
 
 A study is a grid of cells; each cell is one :func:`mvp_tr.study.compare.run_compare` call (one task,
 demo count and seed, every encoder evaluated at each variation in turn) that writes its own
 ``results.json``. :func:`run_cells` runs a grid resumably: a cell whose ``results.json`` carries
 the same ``config_hash`` is not recomputed, a cell that raises is recorded and the others go on.
-:func:`aggregate` pools any set of ``results.json`` over seeds: the cells that differ only in
-their seed form one group, and within it each encoder gets the pooled rate over seeds x
-variations with a seed-level interval, per-seed rates, and a paired comparison with the group's
-best encoder, seed by seed (:mod:`mvp_tr.stats`: the seed is the unit that was trained).
+The cells are pooled by :func:`mvp_tr.results.groups.aggregate`.
 """
 
 from __future__ import annotations
@@ -22,7 +19,6 @@ from mvp_tr.results.document import run_hash
 
 
 __all__ = ['Cell', 'run_cells']
-
 
 
 @dataclass

@@ -16,18 +16,16 @@ from mvp_tr.core import keys
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.errors import UserError
 from mvp_tr.core.runtime import resolve_device
-from mvp_tr.config import BCConfig
+from mvp_tr.config import BCConfig, ControllerConfig
 from mvp_tr.bc.train import refuse_evaluation_frames, train_bc
 from mvp_tr.evaluate import Contender, evaluate_protocol
-from mvp_tr.config import ControllerConfig
 from mvp_tr.policy import attach_final_norm, make_policy
 from mvp_tr.study.contenders import EncoderChoice, check_oracle, preflight, resolve_encoders
 from mvp_tr.core.keys import ORACLE
-from mvp_tr.results.document import build_results, write_results
+from mvp_tr.results.document import build_results, hashed_arguments, write_results
 from mvp_tr.reports.run import plot_success, write_report
 from mvp_tr.results.folder import claim, finished, swap_in
 from mvp_tr.stats import success_summary
-from mvp_tr.results.document import hashed_arguments
 from mvp_tr.study.inputs import check_count, check_env_inputs, check_sections, resolve_eval_sets
 
 __all__ = ["build_encoder", "prepare_demos", "train_contender", "check_compare", "compare_hash", "run_compare", "compare"]

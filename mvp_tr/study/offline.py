@@ -29,11 +29,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mvp_tr.core.runtime import flush_denormal
+from mvp_tr.core.runtime import flush_denormal, resolve_device
 from mvp_tr.bc.train import refuse_evaluation_frames
 from mvp_tr.core import keys
 from mvp_tr.core.errors import UserError
-from mvp_tr.core.runtime import resolve_device
 from mvp_tr.data import EpisodeDataset
 from mvp_tr.study.inputs import check_count, check_sections
 from mvp_tr.reports.offline import plot_offline, write_offline_report
@@ -41,10 +40,9 @@ from mvp_tr.core.keys import ORACLE
 from mvp_tr.study.contenders import preflight, resolve_encoders
 from mvp_tr.study.compare import train_contender
 from mvp_tr.config import PAPER_HIDDEN
-from mvp_tr.results.document import write_results
+from mvp_tr.results.document import hashed_arguments, run_hash, write_results
 from mvp_tr.results.folder import claim, finished, swap_in
 from mvp_tr.stats import resampled_means
-from mvp_tr.results.document import hashed_arguments, run_hash
 
 __all__ = ["STD_FLOOR", "EpisodeSubset", "split_episodes", "check_offline", "predict_actions", "episode_errors",
            "summarise", "paired_differences", "run_offline"]

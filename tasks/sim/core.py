@@ -35,7 +35,6 @@ def check_variation(k, num_variations: int, split: str = "test") -> int | None:
     return None if k is None else int(k)
 
 
-
 def grid_point(k: int, low, high, n: int = 4) -> np.ndarray:
     """Centre of cell ``k`` of an ``n x n`` grid over the box ``[low, high]`` (row-major, x first).
 

@@ -11,14 +11,13 @@ from torchrl.envs import SerialEnv
 
 from encoders import EncoderModule
 from mvp_tr.core import keys
-from mvp_tr.config import BCConfig
+from mvp_tr.config import BCConfig, ControllerConfig
 from mvp_tr.bc.train import train_bc
 from mvp_tr.core.runtime import flush_denormal
 from mvp_tr.bc.saved import load_policy, load_policy_weights, read_policy_config, save_policy
 from mvp_tr.core.checkpoint import CheckpointError, atomic_save
 from mvp_tr.evaluate import Contender, evaluate_protocol
 from mvp_tr.optim import param_groups
-from mvp_tr.config import ControllerConfig
 from mvp_tr.policy import MVPController, controller_of, make_policy
 from mvp_tr.results.document import build_results, write_results
 from mvp_tr.reports.run import plot_success, write_report

@@ -18,11 +18,10 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
-from mvp_tr.config import BCConfig
+from mvp_tr.config import BCConfig, ControllerConfig
 from mvp_tr.bc.train import mvp_frames, train_bc
 from mvp_tr.core import keys
 from mvp_tr.optim import param_groups
-from mvp_tr.config import ControllerConfig
 from mvp_tr.policy import MVPController, attach_final_norm, controller_of, make_policy
 
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import tasks
-from mvp_tr.config import BCConfig
+from mvp_tr.config import BCConfig, ControllerConfig
 from mvp_tr.bc.train import refuse_evaluation_frames, train_bc
 from mvp_tr.core import keys
 from mvp_tr.core.errors import UserError
@@ -18,7 +18,6 @@ from mvp_tr.testing import FakeReachEnv, fake_expert
 from mvp_tr.evaluate import Contender, evaluate_protocol
 from mvp_tr.study.contenders import EncoderChoice
 from mvp_tr.study.compare import train_contender
-from mvp_tr.config import ControllerConfig
 from mvp_tr.policy import make_policy
 
 

@@ -15,7 +15,6 @@ from mvp_tr.study.compare import run_compare
 from tests import ROOT
 
 
-
 def _compare(*overrides, cwd, env=None):
     env = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", **(env or {})}
     return subprocess.run([sys.executable, "-m", "recipes.compare", *overrides], cwd=cwd, env=env,

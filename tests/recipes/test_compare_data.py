@@ -9,8 +9,7 @@ from omegaconf import OmegaConf
 
 from mvp_tr.core.errors import UserError
 from mvp_tr.study.offline import run_offline
-from recipes.cli import user_errors
-from recipes.cli import check_overrides
+from recipes.cli import check_overrides, user_errors
 from recipes.compare import compare_kwargs, given_keys, offline_kwargs
 from tests import ROOT
 from tests.mvp_tr.study.test_offline import write_dataset

@@ -10,10 +10,9 @@ import torch
 import tasks
 from mvp_tr.bc.saved import read_policy_config
 from mvp_tr.core.keys import ORACLE
-from mvp_tr.study.contenders import check_oracle
+from mvp_tr.study.contenders import check_oracle, preflight, resolve_encoders
 from mvp_tr.core import keys
 from mvp_tr.core.errors import UserError
-from mvp_tr.study.contenders import preflight, resolve_encoders
 from mvp_tr.study.compare import run_compare
 
 

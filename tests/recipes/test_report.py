@@ -12,8 +12,7 @@ from pathlib import Path
 import pytest
 
 from mvp_tr.core.errors import UserError
-from mvp_tr.results.document import build_results, read_results
-from mvp_tr.results.document import hashed_arguments, run_hash
+from mvp_tr.results.document import build_results, hashed_arguments, read_results, run_hash
 from mvp_tr.results.groups import load_results
 from recipes import report as report_recipe
 from tests import ROOT

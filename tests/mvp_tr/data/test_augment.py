@@ -5,12 +5,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from mvp_tr.config import BCConfig
+from mvp_tr.config import AugmentConfig, BCConfig, ControllerConfig
 from mvp_tr.bc.train import train_bc
 from mvp_tr.core import keys
-from mvp_tr.config import AugmentConfig
 from mvp_tr.data.augment import augment_images
-from mvp_tr.config import ControllerConfig
 from mvp_tr.policy import make_policy
 
 FK, IK = keys.feature_key("wrist"), keys.image_key("wrist")

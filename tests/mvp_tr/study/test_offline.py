@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from mvp_tr.config import BCConfig
+from mvp_tr.config import BCConfig, ControllerConfig
 from mvp_tr.bc.train import train_bc
 from mvp_tr.bc.saved import load_policy
 from mvp_tr.core import keys
@@ -17,7 +17,6 @@ from mvp_tr.core.errors import UserError
 from mvp_tr.data import EpisodeDataset, EpisodeWriter, cached_features
 from mvp_tr.evaluate import Contender
 from mvp_tr.study.offline import EpisodeSubset, episode_errors, paired_differences, predict_actions, run_offline, split_episodes, summarise
-from mvp_tr.config import ControllerConfig
 from mvp_tr.policy import controller_of, make_policy
 from mvp_tr.testing import FakeEncoder, FakeReachEnv
 
