@@ -28,7 +28,9 @@ subclass); ``Compare.bc.build()`` is the run's :class:`~mvp_tr.config.BCConfig`.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import typing
 from dataclasses import dataclass, field, fields
 from typing import Any, Dict, List, Optional
 
@@ -53,62 +55,37 @@ def library_default(cls, name: str):
     return f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
 
 
-@dataclass
-class BC:
-    """``bc`` (frozen encoders, on cached features) and ``bc_end_to_end`` (scratch / finetune on pixels):
-    :class:`mvp_tr.config.BCConfig`'s fields, with its defaults (MVP's schedule)."""
+def library_section(cls, name: str, doc: str, *, omit=(), recipe_defaults=None):
+    """A schema section made of the library dataclass ``cls``'s fields: its types and defaults
+    (:func:`library_default`), so a field added to ``cls`` is in the schema at once; ``omit``: fields the
+    recipe fills from the data; ``recipe_defaults``: ``name -> (type, default)`` where the recipe's meaning
+    differs. Its ``build(**extra)`` is ``cls`` of the section's values (None: left to ``cls`` or ``extra``),
+    which runs ``cls``'s checks."""
+    hints, recipe_defaults = typing.get_type_hints(cls), recipe_defaults or {}
+    spec = [(f.name, *recipe_defaults.get(f.name, (hints[f.name], library_default(cls, f.name))))
+            for f in fields(cls) if f.name not in omit]
 
-    epochs: int = library_default(BCConfig, "epochs")
-    batch_size: int = library_default(BCConfig, "batch_size")
-    lr: float = library_default(BCConfig, "lr")
-    weight_decay: float = library_default(BCConfig, "weight_decay")
-    warmup_epochs: float = library_default(BCConfig, "warmup_epochs")
-    min_lr_ratio: float = library_default(BCConfig, "min_lr_ratio")
-    grad_clip: float = library_default(BCConfig, "grad_clip")
-    seed: int = library_default(BCConfig, "seed")
-    precision: str = library_default(BCConfig, "precision")
+    def build(self, **extra):
+        return cls(**{**{k: v for k, v in section_values(self).items() if v is not None}, **extra})
 
-    def build(self) -> BCConfig:
-        """The :class:`mvp_tr.config.BCConfig` of this section (its ``__post_init__`` checks the values)."""
-        return BCConfig(**section_values(self))
+    build.__doc__ = f"The :class:`{cls.__module__}.{cls.__name__}` of this section (its checks run)."
+    def default(d):  # a list or dict default (hidden's, say) is made fresh per instance, as dataclasses require
+        return field(default_factory=lambda: copy.deepcopy(d)) if isinstance(d, (list, dict)) else field(default=d)
 
-
-@dataclass
-class Controller:
-    """``controller``: :class:`mvp_tr.config.ControllerConfig`'s fields that a recipe sets, with its
-    defaults; ``hidden`` null (the recipes' default) is the task's own width
-    (``tasks.task_class(task).controller_hidden``). The sizes come from the data (:meth:`build`)."""
-
-    hidden: Optional[List[int]] = None
-    proj_dim: int = library_default(ControllerConfig, "proj_dim")
-    normalize: bool = library_default(ControllerConfig, "normalize")
-    normalize_features: bool = library_default(ControllerConfig, "normalize_features")
-    use_image: bool = library_default(ControllerConfig, "use_image")
-    use_state: bool = library_default(ControllerConfig, "use_state")
-    mvp_exact: bool = library_default(ControllerConfig, "mvp_exact")
-
-    def build(self, feature_dim: int, **sizes) -> ControllerConfig:
-        """The :class:`mvp_tr.config.ControllerConfig` for features of ``feature_dim`` (``sizes``:
-        ``state_dim``, ``action_dim``, ``hidden`` where the section leaves it to the task)."""
-        values = {k: v for k, v in section_values(self).items() if v is not None}
-        return ControllerConfig(feature_dim=feature_dim, **{**values, **sizes})
+    return dataclasses.make_dataclass(name, [(n, typ, default(d)) for n, typ, d in spec],
+                                      namespace={"build": build, "__doc__": doc, "__module__": __name__})
 
 
-@dataclass
-class Augment:
-    """``augment``: :class:`mvp_tr.config.AugmentConfig`'s fields, with its defaults (all off)."""
-
-    copies: int = library_default(AugmentConfig, "copies")
-    color_jitter: float = library_default(AugmentConfig, "color_jitter")
-    shift: int = library_default(AugmentConfig, "shift")
-    blur: float = library_default(AugmentConfig, "blur")
-    grayscale: float = library_default(AugmentConfig, "grayscale")
-    joint_noise: float = library_default(AugmentConfig, "joint_noise")
-    seed: int = library_default(AugmentConfig, "seed")
-
-    def build(self) -> AugmentConfig:
-        """The :class:`mvp_tr.config.AugmentConfig` of this section."""
-        return AugmentConfig(**section_values(self))
+BC = library_section(BCConfig, "BC", """``bc`` (frozen encoders, on cached features) and ``bc_end_to_end``
+    (scratch / finetune on pixels): :class:`mvp_tr.config.BCConfig`'s fields, with its defaults (MVP's schedule).""")
+Controller = library_section(ControllerConfig, "Controller", """``controller``:
+    :class:`mvp_tr.config.ControllerConfig`'s fields but the sizes, which come from the data
+    (``build(feature_dim=..., state_dim=..., action_dim=...)``); ``hidden`` null (the recipes' default) is
+    the task's own width (``tasks.task_class(task).controller_hidden``).""",
+                             omit=("feature_dim", "state_dim", "action_dim"),
+                             recipe_defaults={"hidden": (Optional[List[int]], None)})
+Augment = library_section(AugmentConfig, "Augment", """``augment``: :class:`mvp_tr.config.AugmentConfig`'s
+    fields, with its defaults (all off).""")
 
 
 @dataclass
