@@ -10,7 +10,7 @@ shown by ``--help``), the schema states the type of each key. The ``bc`` / ``bc_
 ``controller`` and ``augment`` sections are the library's configuration (:mod:`mvp_tr.config`, plain
 dataclasses that import no torch): each schema field's default is read from
 :class:`~mvp_tr.config.BCConfig`, :class:`~mvp_tr.config.ControllerConfig` or
-:class:`~mvp_tr.config.AugmentConfig` (:func:`library_default`), and a YAML names only where its recipe
+:class:`~mvp_tr.config.AugmentConfig` (:func:`library_section`), and a YAML names only where its recipe
 departs from them (compare's ``bc_end_to_end``: 40 epochs, 4 of warm-up, batch 64 on a CPU; the seeds
 from ``seed``). ``tests/recipes/test_schema.py`` checks that no YAML restates a library default.
 
@@ -40,7 +40,7 @@ from omegaconf import MISSING, OmegaConf, open_dict
 from mvp_tr.config import AugmentConfig, BCConfig, ControllerConfig
 
 __all__ = ["BC", "Controller", "Augment", "Offline", "Ray", "Logger", "Compare", "Ablate", "SampleComplexity",
-           "Scale", "Collect", "Deploy", "Record", "Convert", "convert_schema", "SCHEMAS", "section_values", "library_default", "mae_sim", "mae_paper"]
+           "Scale", "Collect", "Deploy", "Record", "Convert", "convert_schema", "SCHEMAS", "section_values", "library_default", "library_section", "mae_sim", "mae_paper"]
 
 
 def section_values(section) -> dict:
