@@ -25,7 +25,8 @@ ENTRY_POINT = "tasks.envs.as_gymnasium:TaskGymEnv"
 #: mismatch). A new task is one file in ``tasks/`` plus its line here.
 BUILTIN_TASKS = {"reach_block": 50, "close_fridge": 60, "pick_cube": 60, "push_cube": 60, "pick_fruit": 60,
                  "pick_sink": 60, "allegro_reach": 50, "allegro_flip": 50,
-                 "allegro_reach_wide": 50, "allegro_flip_wide": 50, "close_fridge_wide": 60}
+                 "allegro_reach_wide": 50, "allegro_flip_wide": 50, "close_fridge_wide": 60,
+                 "allegro_flip_target": 50}
 
 
 def default_gym_id(name: str) -> str:

@@ -200,6 +200,16 @@ def shipped_tag(dest: Path) -> str:
     return dest.stem.rpartition("_")[2]
 
 
+def shipped_for(dest: str | os.PathLike) -> dict | None:
+    """The shipped build's record when :func:`install_shipped` would use it for ``dest`` (a build of
+    the configuration ``dest``'s name hashes, ``MVP_TR_BUILD_MAE_SIM`` unset), else None; the file's
+    sha256 is checked only on installing."""
+    rec = shipped_record()
+    if rec is None or os.environ.get("MVP_TR_BUILD_MAE_SIM", "").strip() in ("1", "true", "yes"):
+        return None
+    return rec if rec.get("config_tag") == shipped_tag(Path(dest)) else None
+
+
 def install_shipped(dest: str | os.PathLike) -> bool:
     """Install the shipped build at ``dest`` (the ``.pth`` and its ``.safetensors`` twin) when it is
     the build of the configuration ``dest``'s name hashes and its sha256 matches the record.
@@ -212,10 +222,8 @@ def install_shipped(dest: str | os.PathLike) -> bool:
     from mvp_tr.core.checkpoint import atomic_save, sha256_file
 
     dest = Path(dest)
-    rec = shipped_record()
-    if rec is None or os.environ.get("MVP_TR_BUILD_MAE_SIM", "").strip() in ("1", "true", "yes"):
-        return False
-    if rec.get("config_tag") != shipped_tag(dest):
+    rec = shipped_for(dest)
+    if rec is None:
         return False
     src = SHIPPED_DIR / SHIPPED_WEIGHTS
     if sha256_file(src) != rec.get("sha256"):

@@ -155,6 +155,9 @@ def _comparisons(g: Group, label: str) -> list[str]:
         for alias in g.visual():
             d = g.compare(bound, alias)
             lines.append(f"  - the bound {bound} − {alias}: {_evidence(d)}")
+    room = g.room()
+    span = "" if room["span"] is None else f"; visual models {percent(room['span'][0])}–{percent(room['span'][1])}%"
+    lines.append(f"  - room for a representation: **{room['verdict']}** ({room['why']}{span})")
     return lines
 
 

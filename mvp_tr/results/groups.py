@@ -17,7 +17,12 @@ from mvp_tr.core.errors import UserError
 from mvp_tr.results.document import config_hash, read_results
 from mvp_tr.stats import cluster_bootstrap, paired_difference
 
-__all__ = ['load_results', 'Group', 'aggregate', 'group_key']
+__all__ = ['load_results', 'Group', 'aggregate', 'group_key', 'ROOM_POINTS', 'SATURATED', 'FLOORED']
+
+#: what a task needs to rank encoders: the bound leads the random-weight ViT by at least this much
+#: success, and neither every visual model is at or above :data:`SATURATED` nor every one at or below
+#: :data:`FLOORED` (:meth:`Group.room`)
+ROOM_POINTS, SATURATED, FLOORED = 0.30, 0.95, 0.15
 
 
 def load_results(paths: str | Path | Iterable[str | Path]) -> list[dict]:
@@ -110,6 +115,40 @@ class Group:
 
     def compare(self, a: str, b: str) -> dict:
         return paired_difference([self.outcomes[a][s] for s in self.seeds], [self.outcomes[b][s] for s in self.seeds])
+
+    def random_weights(self) -> list[str]:
+        """The visual models with random, untrained weights (``mae_sim_random``; not ``scratch_*``,
+        which BC trains end to end)."""
+        return [a for a in self.visual() if "random init" in str(self.encoders.get(a, {}).get("weights"))
+                and self.encoders[a].get("family") != "scratch" and not self.encoders[a].get("trainable")]
+
+    def room(self) -> dict:
+        """Whether this task, at this condition, leaves a representation room to matter.
+
+        Returns ``{"verdict", "why", "span", "bound", "random", "gap"}``: ``verdict`` is ``"can rank"``,
+        ``"saturated"`` (every visual model at or above :data:`SATURATED`), ``"floored"`` (every one at
+        or below :data:`FLOORED`), ``"little room"`` (the bound leads the best random-weight model by
+        less than :data:`ROOM_POINTS`: the conservative choice when several are run) or ``"unknown"``
+        (no bound or no random-weight model was run); ``span`` the visual models' lowest and highest
+        pooled rate; ``gap`` the paired difference bound − random (:mod:`mvp_tr.stats`), or None.
+        """
+        rates = [self.pooled(a)["success_rate"] for a in self.visual()]
+        span = (min(rates), max(rates)) if rates else None
+        bound = max(self.bounds(), key=lambda a: self.pooled(a)["success_rate"], default=None)
+        random = max(self.random_weights(), key=lambda a: self.pooled(a)["success_rate"], default=None)
+        gap = self.compare(bound, random) if bound and random else None
+        if span and span[0] >= SATURATED:
+            verdict, why = "saturated", f"every visual model at or above {100 * SATURATED:.0f}%"
+        elif span and span[1] <= FLOORED:
+            verdict, why = "floored", f"every visual model at or below {100 * FLOORED:.0f}%"
+        elif gap is None:
+            verdict, why = "unknown", "needs oracle_state and a random-weight ViT in the same runs"
+        elif gap["difference"] < ROOM_POINTS:
+            verdict, why = "little room", (f"{bound} leads {random} by {100 * gap['difference']:.1f} points, "
+                                           f"under {100 * ROOM_POINTS:.0f}")
+        else:
+            verdict, why = "can rank", f"{bound} leads {random} by {100 * gap['difference']:.1f} points"
+        return {"verdict": verdict, "why": why, "span": span, "bound": bound, "random": random, "gap": gap}
 
 
 def aggregate(results: Sequence[Mapping]) -> list[Group]:

@@ -122,7 +122,7 @@ def _check_choice(c: EncoderChoice, missing: list[str]) -> str:
     if c.weights == "random":
         return f"{label}: random init"
     if c.weights == "sim":
-        from mvp_tr.mae.sim import mae_sim_info
+        from mvp_tr.mae.sim import mae_sim_info, shipped_for
 
         info = mae_sim_info()
         if cfg.family != "mae" or cfg.arch != info["arch"].removeprefix("mae_"):
@@ -130,6 +130,10 @@ def _check_choice(c: EncoderChoice, missing: list[str]) -> str:
                             f"use them with name {info['arch']}_{info['img_size']}")
         if info["finished"]:
             return f"{label}: sim MAE, cached at {info['file']} ({info['description']})"
+        rec = shipped_for(info["file"])
+        if rec is not None:
+            return (f"{label}: the shipped sim MAE (sha256 {rec['sha256'][:12]}…) is installed at {info['file']} "
+                    f"before {c.alias} trains; MVP_TR_BUILD_MAE_SIM=1 pre-trains it here instead")
         return (f"{label}: the sim MAE is not built yet: it is pre-trained (its full schedule, "
                 f"{info['schedule_epochs']} epochs on rendered sim frames; minutes on a CPU) before {c.alias} "
                 f"trains, then cached at {info['file']}")

@@ -69,6 +69,7 @@ DEFAULT_MAX_STEPS = {"bin-picking": 300}
 #: ``metaworld.MT1(name, seed=EVALUATION_SEED).train_tasks``: [0, 16) test, [16, 25) val variations
 EVALUATION_SEED = 1_000_000_000
 _STARTS_PER_SEED = 50  # MT1 makes 50 start states per benchmark seed
+MAX_HAND_START = 0.15  # m: MetaWorldConfig.hand_start's limit (the hand stays above the table, in reach)
 INSTALL = "pip install -e '.[metaworld]' -c constraints-metaworld.txt (in its own venv: it pins mujoco==3.3.0)"
 
 
@@ -117,9 +118,15 @@ class MetaWorldConfig(ExternalConfig):
 
     Args:
         render_quality: ``"fast"`` (no shadows, reflections, skybox; offsamples=0) or ``"high"``.
+        hand_start: a wider start distribution (m): 0 keeps MetaWorld's fixed hand start; ``h > 0``
+            draws the hand's start from the box MetaWorld's start +- ``h`` in x and y and +- ``h / 2``
+            in z, as a pure function of the start state (its MT1 seed and index), so every fixed
+            variation keeps one start. The objects, the goal and MetaWorld's success signal are
+            MetaWorld's own.
     """
 
     render_quality: str = "fast"
+    hand_start: float = 0.0
 
     def __post_init__(self):
         super().__post_init__()
@@ -127,6 +134,8 @@ class MetaWorldConfig(ExternalConfig):
             raise ValueError(f"max_steps={self.max_steps} is over MetaWorld's limit of 500 steps per episode")
         if self.render_quality not in RENDER_QUALITIES:
             raise ValueError(f"render_quality={self.render_quality!r}; choose one of {RENDER_QUALITIES}")
+        if not (0.0 <= self.hand_start <= MAX_HAND_START):
+            raise ValueError(f"hand_start={self.hand_start} m is outside [0, {MAX_HAND_START}]; pick e.g. 0.1")
 
 
 class MetaWorldTask(ExternalCore):
@@ -159,6 +168,7 @@ class MetaWorldTask(ExternalCore):
         envs, _ = _metaworld()
         # seed=0: MetaWorld's constructor then restores numpy's global RNG (it resets once inside)
         env = envs[f"{self.metaworld_name}-v3-goal-observable"](seed=0)
+        self._hand_home = np.array(env.unwrapped.hand_init_pos, dtype=np.float64)  # MetaWorld's own hand start
         self._renderer: CameraRenderer | None = None
         self._training: tuple[int, list] | None = None  # (MT1 seed, its 50 start states) of the training resets
         self._next_training = 0  # index of the next training reset's start in that list
@@ -185,9 +195,19 @@ class MetaWorldTask(ExternalCore):
         seed, index = start
         states = _evaluation_starts(self.metaworld_name) if seed == EVALUATION_SEED else self._training[1]
         self.env.set_task(states[index])
+        self.env.unwrapped.hand_init_pos = self.hand_start_of(start)
         obs, info = self.env.reset()
         self.start_observation = np.array(obs, dtype=np.float64)  # [39]
         return obs, info
+
+    def hand_start_of(self, start: tuple[int, int]) -> np.ndarray:
+        """The hand's start ``[3]`` (m) for a start state ``(MT1 seed, index)``: MetaWorld's own with
+        ``hand_start=0``, else drawn from its box (see :class:`MetaWorldConfig`)."""
+        h = self.config.hand_start
+        if h == 0.0:
+            return self._hand_home.copy()
+        offset = np.random.default_rng(list(start)).uniform(-1.0, 1.0, size=3) * np.array([h, h, h / 2])
+        return self._hand_home + offset
 
     @property
     def start_vector(self) -> np.ndarray:

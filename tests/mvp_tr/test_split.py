@@ -41,7 +41,7 @@ def _object_xy(core) -> np.ndarray:
         return core.model.body_pos[core.model.body("fridge").id][:2].copy()
     body = {"reach_block": "block", "pick_cube": "cube", "push_cube": "cube", "pick_sink": "bottle",
             "allegro_reach": "object", "allegro_flip": "cube",
-            "allegro_reach_wide": "object", "allegro_flip_wide": "cube"}.get(core.name)
+            "allegro_reach_wide": "object", "allegro_flip_wide": "cube", "allegro_flip_target": "cube"}.get(core.name)
     return core.data.body(body or core.fruit).xpos[:2].copy()
 
 

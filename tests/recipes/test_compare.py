@@ -299,13 +299,17 @@ def test_preflight_says_the_sim_mae_will_be_built_and_trusts_only_a_finished_one
 
     import mvp_tr.mae.engine as engine
     from mvp_tr.core.checkpoint import atomic_save, save_state_dict_file
-    from mvp_tr.mae.sim import mae_sim_file
+    from mvp_tr.mae.sim import mae_sim_file, shipped_record
 
     monkeypatch.setenv("MVP_TR_HOME", str(tmp_path))
+    monkeypatch.delenv("MVP_TR_BUILD_MAE_SIM", raising=False)
     monkeypatch.setattr(engine, "pretrain", lambda *a, **k: pytest.fail("the preflight must not pre-train"))
     choices = resolve_encoders(["mae_sim"], _compare_yaml()["encoder_defs"])
     dest = mae_sim_file()
     assert dest.parent == tmp_path / "pretrained"
+    (note,) = preflight(choices)  # the package ships this configuration's build: it is installed, not pre-trained
+    assert f"the shipped sim MAE (sha256 {shipped_record()['sha256'][:12]}…) is installed at {dest}" in note
+    monkeypatch.setenv("MVP_TR_BUILD_MAE_SIM", "1")  # the switch that pre-trains it here instead
     (note,) = preflight(choices)
     assert "not built yet" in note and "4 epochs" in note and str(dest) in note
 

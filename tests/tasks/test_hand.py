@@ -244,6 +244,84 @@ def test_flip_wide_counts_only_the_far_face_up_with_the_cube_on_the_palm():
     assert info["success"] and core.up_face()[:2] == (0, 1.0)
 
 
+def _turn(core, body, angle):
+    """Turn ``body`` about its own y axis by ``angle`` (rad); -pi/2 brings its +x face up."""
+    adr = core.model.jnt_qposadr[core.model.body(body).jntadr[0]]
+    core.data.qpos[adr + 3:adr + 7] = (np.cos(angle / 2), 0.0, np.sin(angle / 2), 0.0)
+    mujoco.mj_kinematics(core.model, core.data)
+
+
+def test_flip_target_puts_the_marked_cube_in_either_lane_and_needs_the_other_one_standing():
+    core = tasks.make_sim("allegro_flip_target", image_size=24)
+    sides = []
+    for k in range(16):
+        core.set_variation(k)
+        core.reset()
+        sides.append(core.side)
+        target, other = core.cube_pos(), core.data.body("other").xpos
+        assert np.sign(target[1]) == (1 if core.side else -1) and np.sign(other[1]) == -np.sign(target[1])
+        assert abs(target[0] - other[0]) < 1e-6 and not core.is_success()
+    grid = np.array(sides).reshape(4, 4)
+    assert (grid.sum(0) == 2).all() and (grid.sum(1) == 2).all()  # a chessboard: each side on every row and column
+    _turn(core, "cube", -np.pi / 2)
+    assert core.is_success()
+    _turn(core, "other", -np.pi / 2)  # the other cube tipped as well: no success
+    assert not core.is_success()
+    _turn(core, "other", 0.0)
+    _turn(core, "cube", np.pi / 2)  # the target's near face up: the wrong way
+    assert not core.is_success()
+    names = tasks.task_class("allegro_flip_target").privileged_names
+    assert len(names) == core.privileged_state().shape[0] == 21
+
+
+def test_flip_target_cue_is_a_marker_on_the_target_or_the_colour_and_is_checked():
+    def blue_vs_orange(core, k):
+        """(bluish pixels, mean column of the bluish ones - mean column of the orange ones) at variation k."""
+        core.set_variation(k)
+        img = core.reset()["image"]["wrist"].astype(int)  # [H, W, 3] uint8
+        blue = np.argwhere(img[..., 2] - img[..., 0] > 80)[:, 1]
+        orange = np.argwhere((img[..., 0] > 150) & (img[..., 2] < 60))[:, 1]
+        return len(blue), blue.mean() - orange.mean()
+
+    marker = tasks.make_sim("allegro_flip_target", image_size=96)
+    colour = tasks.make_sim("allegro_flip_target", image_size=96, cue="colour")
+    for k in (0, 1):  # side 0 (the target left in the image), then side 1
+        (m_n, m_dx), (c_n, c_dx) = blue_vs_orange(marker, k), blue_vs_orange(colour, k)
+        # the marker is blue on the target's side; with cue=colour the other cube is the blue one
+        assert (m_dx < 0) == (marker.side == 0) and (c_dx > 0) == (colour.side == 0)
+        assert 0 < m_n < c_n / 2  # the marker is a small square, the blue cube a whole cube
+    assert marker.model.geom("marker").contype == 0 and "marker" not in [colour.model.geom(i).name
+                                                                            for i in range(colour.model.ngeom)]
+    for bad, message in (({"cue": "size"}, "cue='size'; choose one of"), ({"marker": 0.05}, "marker=0.05 m is outside")):
+        with pytest.raises(ValueError, match=message):
+            tasks.make_sim("allegro_flip_target", **bad)
+
+
+@pytest.mark.parametrize("variation", [0, 1])  # one of each side
+def test_flip_target_needs_the_lane_the_camera_shows(variation):
+    """The expert flips the marked cube; the same motion on the other lane (what a controller that
+    cannot see the marker does half the time) tips the other one and fails."""
+    from tasks.allegro_flip_target import AllegroFlipTargetExpert
+
+    class OtherLane(AllegroFlipTargetExpert):
+        def _goals(self, core):
+            real, core.side = core.side, 1 - core.side
+            pos = core.cube_pos
+            core.cube_pos = lambda: pos() * np.array([1.0, -1.0, 1.0])  # the mirrored cube: the other one's place
+            try:
+                return super()._goals(core)
+            finally:
+                core.side = real
+                del core.cube_pos
+
+    for policy, ok in ((AllegroFlipTargetExpert, True), (OtherLane, False)):
+        core = tasks.make_sim("allegro_flip_target", image_size=24, seed=0)
+        core.set_variation(variation)
+        core.reset()
+        info = _rollout(core, policy(core))
+        assert bool(info["success"]) is ok, policy.__name__
+
+
 # ---- gymnasium ------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", HAND_TASKS)
 def test_gymnasium_check_env(name):

@@ -162,6 +162,38 @@ def test_variations_are_metaworlds_own_mt1_start_states(mw):
     env.close(), core.close()
 
 
+def test_hand_start_widens_the_start_keeping_metaworlds_objects_and_fixed_variations(mw):
+    """hand_start=h: the hand starts anywhere in MetaWorld's start +- h (x, y), +- h/2 (z), one start per
+    fixed variation; the objects and goal are MetaWorld's; the expert still solves it."""
+    plain = tasks.make_sim("metaworld/drawer-open", image_size=16)
+    wide, again = (tasks.make_sim("metaworld/drawer-open", image_size=16, hand_start=0.1) for _ in range(2))
+    home = np.array(plain.env.unwrapped.hand_init_pos)
+    hands = []
+    for k in range(16):
+        for c in (plain, wide, again):
+            c.set_variation(k)
+            c.reset()
+        np.testing.assert_array_equal(wide.start_vector, plain.start_vector)  # the same drawer and goal
+        np.testing.assert_array_equal(wide.start_observation, again.start_observation)  # fixed: a pure function
+        offset = wide.hand_start_of(wide.start) - home
+        assert (np.abs(offset) <= [0.1, 0.1, 0.05]).all()
+        hands.append(wide.start_observation[:3])
+    assert np.ptp(np.array(hands), 0)[:2].min() > 0.1  # the hand's start spreads over most of the box
+    np.testing.assert_array_equal(plain.hand_start_of(plain.start), home)  # hand_start=0: MetaWorld's own start
+    expert = tasks.expert("metaworld/drawer-open")(wide)
+    wide.set_variation(5)
+    wide.reset()
+    while True:
+        _, _, terminated, truncated, info = wide.step(expert.act())
+        if terminated or truncated:
+            break
+    assert info["success"]
+    with pytest.raises(ValueError, match=r"hand_start=0.5 m is outside \[0, 0.15\]"):
+        tasks.make_sim("metaworld/drawer-open", hand_start=0.5)
+    for c in (plain, wide, again):
+        c.close()
+
+
 def test_default_max_steps_per_task(mw):
     from tasks.envs.metaworld import DEFAULT_MAX_STEPS
 

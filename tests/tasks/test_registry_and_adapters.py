@@ -40,7 +40,7 @@ def test_registry_lists_reach_block_and_gym_id():
 def test_a_harder_variant_names_the_task_it_varies_which_stays_registered():
     variants = {t: tasks.task_class(t).variant_of for t in tasks.list_tasks() if tasks.task_class(t).variant_of}
     assert variants == {"close_fridge_wide": "close_fridge", "allegro_reach_wide": "allegro_reach",
-                        "allegro_flip_wide": "allegro_flip"}
+                        "allegro_flip_wide": "allegro_flip", "allegro_flip_target": "allegro_flip"}
     for variant, base in variants.items():
         assert base in tasks.list_tasks() and tasks.task_class(base).variant_of is None
         assert issubclass(tasks.task_class(variant), tasks.task_class(base))  # the same scene, objects and expert

@@ -218,6 +218,30 @@ def test_the_privileged_state_bound_is_no_contender_but_its_gap_is_reported(tmp_
     text = write_study_report([g], tmp_path, title="t").read_text()
     assert "best mae:" in text and "  - mae − scratch" in text and "  - oracle_state − " not in text
     assert "the bound oracle_state − mae" in text and "the bound oracle_state − scratch" in text
+    assert "room for a representation: **unknown** (needs oracle_state and a random-weight ViT" in text
+
+
+@pytest.mark.parametrize("counts, verdict", [
+    ({"oracle_state": 16, "mae": 12, "rnd": 4, "scratch": 2}, "can rank"),
+    ({"oracle_state": 16, "mae": 12, "rnd": 12, "scratch": 2}, "little room"),  # the bound leads the random ViT by 25
+    ({"oracle_state": 16, "mae": 16, "rnd": 16, "scratch": 16}, "saturated"),
+    ({"oracle_state": 16, "mae": 2, "rnd": 1, "scratch": 2}, "floored"),
+    ({"mae": 12, "rnd": 4, "scratch": 2}, "unknown"),  # no bound run
+])
+def test_the_report_says_whether_a_task_leaves_room_for_a_representation(tmp_path, counts, verdict):
+    docs = [{**_doc(seed=s, **{a: _succ(n, shift=s) for a, n in counts.items()}), "_path": str(s)} for s in range(3)]
+    for d in docs:
+        d["encoders"].get("oracle_state", {})["family"] = "oracle"
+        d["encoders"]["rnd"].update(weights="random init (seed 0)", family="mae", trainable=False)
+        d["encoders"]["scratch"].update(weights="random init (seed 0)", family="scratch", trainable=True)
+    (g,) = aggregate(docs)
+    assert g.random_weights() == ["rnd"]  # the CNN trained end to end is not a random-weight model
+    room = g.room()
+    assert room["verdict"] == verdict
+    assert room["span"] == (min(counts[a] for a in ("mae", "rnd", "scratch")) / 16, max(counts[a] for a in ("mae", "rnd", "scratch")) / 16)
+    if "oracle_state" in counts:
+        assert room["gap"]["difference"] == pytest.approx((counts["oracle_state"] - counts["rnd"]) / 16)
+    assert f"room for a representation: **{verdict}**" in write_study_report([g], tmp_path, title="t").read_text()
 
 
 def test_evaluation_sets_pool_over_seeds_like_the_tasks_own_variations(tmp_path):
