@@ -12,11 +12,12 @@ import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from mvp_tr.core.errors import UserError
 from mvp_tr.core.paths import cache_dir
 
 from .episodes import ATTEMPT_SEEDS, EpisodeDataset, check_demos, collect_demos
 
-__all__ = ["demo_dir", "collect_task_demos"]
+__all__ = ["demo_dir", "collect_task_demos", "task_settings"]
 
 
 def _cameras(cameras) -> list[str]:
@@ -94,6 +95,26 @@ def demo_dir(task: str, cameras: Sequence[str], image_size: int, seed: int,
     return parent / f"{folder}-{'+'.join(_cameras(cameras))}-{image_size}px-seed{seed}{_env_suffix(env_cfg, task)}"
 
 
+def task_settings(task: str, cameras: Sequence[str], image_size: int, max_steps: int | None = None,
+                  env_cfg: Mapping | None = None) -> dict:
+    """Every setting of the env the demos come from: the task's config class (``tasks.config_class``)
+    filled with these options and its own defaults, as JSON-able values. Recorded in a demo
+    dataset's ``meta.json`` (``task_settings``), so that demos recorded under other defaults are
+    never reused in silence (:func:`collect_task_demos`).
+
+    Example:
+        >>> task_settings("allegro_flip_target", ["wrist"], 224)["marker"]
+        0.008
+    """
+    import dataclasses
+
+    import tasks  # the task layer's config schema (no simulator is built)
+
+    cfg = tasks.config_class(task)(cameras=tuple(_cameras(cameras)), image_size=image_size, max_steps=max_steps,
+                                   **dict(env_cfg or {}))
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+
+
 def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wrist",), image_size: int = 224,
                        seed: int = 0, data_root: str | os.PathLike | None = None, max_steps: int | None = None,
                        only_success: bool = True, max_attempts: int | None = None,
@@ -136,11 +157,18 @@ def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wris
     meta = {"task": task, "cameras": cams, "image_size": image_size, "source": "scripted expert"}
     if env_cfg:
         meta["env_cfg"] = {k: str(v) for k, v in env_cfg.items()}
+    settings = task_settings(task, cams, image_size, max_steps, env_cfg)
     if (root / "meta.json").exists():
         try:
             ds = EpisodeDataset(root)
         except ValueError:
             ds = None
+        stored = ds.meta.get("task_settings") if ds is not None else None
+        if stored is not None and stored != settings:  # a dataset from before task_settings has none: not checked
+            diff = ", ".join(f"{k}={stored.get(k)!r} there, {settings.get(k)!r} now"
+                             for k in sorted(set(stored) | set(settings)) if stored.get(k) != settings.get(k))
+            raise UserError(f"{root} holds demos of {task} recorded with other settings ({diff}): the task's defaults "
+                            "changed since; delete the folder to record them again, or pass data_root=<another folder>")
         want = {**meta, "only_success": only_success, "seed": seed}
         if seed:  # seed 0's attempt seeds are the same in both schemes; others were shared with seed +- 1
             want["attempt_seeds"] = ATTEMPT_SEEDS
@@ -161,6 +189,7 @@ def collect_task_demos(task: str, demos: int, *, cameras: Sequence[str] = ("wris
         else:
             policy = tasks.expert(task)(env)
         return collect_demos(env, policy, root, demos, max_steps=max_steps, only_success=only_success,
-                             progress=progress, max_attempts=max_attempts, seed=seed, meta=meta)
+                             progress=progress, max_attempts=max_attempts, seed=seed,
+                             meta={**meta, "task_settings": settings})
     finally:
         env.close()

@@ -133,3 +133,26 @@ def test_collect_with_two_worker_processes(tmp_path, twice):
                                    progress=False)
         for a, b in zip(states, _states(again)):
             assert a.shape == b.shape and (a == b).all()
+
+
+def test_demos_recorded_under_other_task_defaults_are_refused_not_reused(tmp_path, monkeypatch):
+    """meta.json records every setting of the env the demos came from; when the task's defaults change
+    (a new marker size, a wider box), the old demos are one error naming the settings, not reused."""
+    import json
+
+    from mvp_tr.core.errors import UserError
+    from mvp_tr.data import collect_task_demos
+
+    ds = collect_task_demos("reach_block", 1, image_size=16, seed=0, data_root=tmp_path, progress=False)
+    assert ds.meta["task_settings"]["robot_noise"] == 0.1 and ds.meta["task_settings"]["image_size"] == 16
+    again = collect_task_demos("reach_block", 1, image_size=16, seed=0, data_root=tmp_path, progress=False)
+    assert again.root == ds.root and len(again) == 1  # the same settings: reused
+    meta_path = ds.root / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    meta["task_settings"]["max_delta"] = 0.2  # as if recorded when the default was 0.2 rad per step
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(UserError, match=r"recorded with other settings \(max_delta=0\.2 there, 0\.1 now\).*delete the folder"):
+        collect_task_demos("reach_block", 1, image_size=16, seed=0, data_root=tmp_path, progress=False)
+    del meta["task_settings"]  # a dataset from before the settings were recorded: reused as before
+    meta_path.write_text(json.dumps(meta))
+    assert len(collect_task_demos("reach_block", 1, image_size=16, seed=0, data_root=tmp_path, progress=False)) == 1
