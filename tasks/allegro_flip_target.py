@@ -41,7 +41,7 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.allegro_flip import HALF, TIP_RADIUS, UPRIGHT_COS, AllegroFlip, AllegroFlipExpert
+from tasks.allegro_flip import HALF, SPREAD, TIP_RADIUS, UPRIGHT_COS, AllegroFlip, AllegroFlipExpert
 from tasks.allegro_flip_wide import ON_PALM, TARGET_FACE
 from tasks.sim import grid_point, val_point
 from tasks.sim.hand import PALM_TOP, HandConfig
@@ -90,15 +90,13 @@ class AllegroFlipTargetExpert(AllegroFlipExpert):
         sign = 1.0 if core.side == 1 else -1.0  # the lane's side of the middle finger's line
         outer, middle = PUSHERS_OF[core.side]
         # the outer tip SPREAD outside the cube's centre line, the middle one inside, each in its lane
-        lanes = {outer: sign * max(sign * c[1] + self.spread, LANE_END),
-                 middle: sign * min(sign * c[1] - self.spread, SPLIT)}
+        lanes = {outer: sign * max(sign * c[1] + SPREAD, LANE_END),
+                 middle: sign * min(sign * c[1] - SPREAD, SPLIT)}
         if self.phase == "over":
             x, z = c[0] + HALF + TIP_RADIUS + 0.006, top + 0.006
         else:
             x, z = c[0] - HALF - 0.05, top - 0.01
         return {f: np.array([x, y, z]) for f, y in lanes.items()}
-
-    spread = 0.008
 
 
 @register_task("allegro_flip_target")
