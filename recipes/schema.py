@@ -69,6 +69,7 @@ def library_section(cls, name: str, doc: str, *, omit=(), recipe_defaults=None):
         return cls(**{**{k: v for k, v in section_values(self).items() if v is not None}, **extra})
 
     build.__doc__ = f"The :class:`{cls.__module__}.{cls.__name__}` of this section (its checks run)."
+
     def default(d):  # a list or dict default (hidden's, say) is made fresh per instance, as dataclasses require
         return field(default_factory=lambda: copy.deepcopy(d)) if isinstance(d, (list, dict)) else field(default=d)
 

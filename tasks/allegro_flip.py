@@ -46,18 +46,19 @@ class AllegroFlipExpert(FingerIKExpert):
         self._episode_step = -1
         self.phase = "over"
 
+    def lanes(self, core, cube: np.ndarray) -> dict[str, float]:
+        """Each pushing finger's world y: its tip SPREAD off the cube's centre line, inside the lane
+        the finger reaches."""
+        return {"ff": min(cube[1] - SPREAD, FF_MAX_Y), "mf": max(cube[1] + SPREAD, MF_MIN_Y)}
+
     def _goals(self, core) -> dict[str, np.ndarray]:
         c = core.cube_pos()
         top = c[2] + HALF
-        goals = {}
-        for f in PUSHERS:
-            # each fingertip SPREAD off the centre line, inside the lane its finger reaches
-            y = min(c[1] - SPREAD, FF_MAX_Y) if f == "ff" else max(c[1] + SPREAD, MF_MIN_Y)
-            if self.phase == "over":
-                goals[f] = np.array([c[0] + HALF + TIP_RADIUS + 0.006, y, top + 0.006])
-            else:
-                goals[f] = np.array([c[0] - HALF - 0.05, y, top - 0.01])
-        return goals
+        if self.phase == "over":  # just behind the cube's top far edge
+            x, z = c[0] + HALF + TIP_RADIUS + 0.006, top + 0.006
+        else:  # toward the wrist and down
+            x, z = c[0] - HALF - 0.05, top - 0.01
+        return {f: np.array([x, y, z]) for f, y in self.lanes(core, c).items()}
 
     def act(self) -> np.ndarray:
         core = self.core

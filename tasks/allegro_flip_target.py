@@ -14,8 +14,8 @@ flips it as often as any encoder. Here the motion depends on what only the camer
   centres of a 4 x 4 grid over that box (yaw 0) with the target's side alternating like a
   chessboard (8 on each side, each side on every row and column of the grid); validation
   variation j sits at interior corner j of the grid, side ``j % 2``.
-* Success: the target's far face (its +x face at the reset) points up within 25 deg and the cube
-  still rests on the palm, while the other cube still stands on its bottom face (its +z axis
+* Success: :mod:`tasks.allegro_flip_wide`'s on the target (its far face, the +x face at the reset,
+  up within 25 deg, the cube still on the palm), while the other cube still stands on its bottom face (its +z axis
   within 25 deg of world +z) on the palm; the episode terminates on success; 50 steps.
 * Expert: :class:`tasks.allegro_flip.AllegroFlipExpert`'s flip on the target with the two
   fingers on either side of its lane (index and middle, or middle and ring); the third finger and
@@ -41,8 +41,8 @@ import mujoco
 import numpy as np
 
 from tasks import register_task
-from tasks.allegro_flip import HALF, SPREAD, TIP_RADIUS, UPRIGHT_COS, AllegroFlip, AllegroFlipExpert
-from tasks.allegro_flip_wide import ON_PALM, TARGET_FACE
+from tasks.allegro_flip import HALF, SPREAD, UPRIGHT_COS, AllegroFlipExpert
+from tasks.allegro_flip_wide import ON_PALM, AllegroFlipWide
 from tasks.sim import grid_point, val_point
 from tasks.sim.hand import PALM_TOP, HandConfig
 
@@ -84,23 +84,15 @@ class AllegroFlipTargetConfig(HandConfig):
 class AllegroFlipTargetExpert(AllegroFlipExpert):
     """AllegroFlipExpert on the target cube, with the two fingers either side of its lane."""
 
-    def _goals(self, core) -> dict[str, np.ndarray]:
-        c = core.cube_pos()
-        top = c[2] + HALF
+    def lanes(self, core, cube: np.ndarray) -> dict[str, float]:
+        """The outer tip SPREAD outside the cube's centre line, the middle one inside, each in its lane."""
         sign = 1.0 if core.side == 1 else -1.0  # the lane's side of the middle finger's line
         outer, middle = PUSHERS_OF[core.side]
-        # the outer tip SPREAD outside the cube's centre line, the middle one inside, each in its lane
-        lanes = {outer: sign * max(sign * c[1] + SPREAD, LANE_END),
-                 middle: sign * min(sign * c[1] - SPREAD, SPLIT)}
-        if self.phase == "over":
-            x, z = c[0] + HALF + TIP_RADIUS + 0.006, top + 0.006
-        else:
-            x, z = c[0] - HALF - 0.05, top - 0.01
-        return {f: np.array([x, y, z]) for f, y in lanes.items()}
+        return {outer: sign * max(sign * cube[1] + SPREAD, LANE_END), middle: sign * min(sign * cube[1] - SPREAD, SPLIT)}
 
 
 @register_task("allegro_flip_target")
-class AllegroFlipTarget(AllegroFlip):
+class AllegroFlipTarget(AllegroFlipWide):
     """Flip the marked cube of two (which lane it is in varies), leave the other one standing."""
 
     variant_of = "allegro_flip"
@@ -152,8 +144,7 @@ class AllegroFlipTarget(AllegroFlip):
                                self._up_axis("other"), *tips]).astype(np.float32)
 
     def is_success(self) -> bool:
-        axis, sign, cos = self.up_face()
-        rest = PALM_TOP + HALF
-        flipped = (axis, sign) == TARGET_FACE and cos >= UPRIGHT_COS and abs(self.cube_pos()[2] - rest) <= ON_PALM
-        standing = self._up_axis("other")[2] >= UPRIGHT_COS and abs(self.data.body("other").xpos[2] - rest) <= ON_PALM
-        return bool(flipped and standing)
+        """allegro_flip_wide's success on the target, and the other cube still standing on the palm."""
+        other = self.data.body("other")
+        standing = self._up_axis("other")[2] >= UPRIGHT_COS and abs(other.xpos[2] - (PALM_TOP + HALF)) <= ON_PALM
+        return bool(super().is_success() and standing)

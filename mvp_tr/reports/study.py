@@ -24,6 +24,7 @@ from pathlib import Path
 from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.errors import UserError
 from mvp_tr.stats import cluster_bootstrap, paired_difference, seed_count_warning
+from mvp_tr.results.document import is_random_weights
 from mvp_tr.results.groups import Group, aggregate, load_results
 
 __all__ = ["condition_labels", "series", "demos_to_reach", "models_table", "scale_section", "write_study_report",
@@ -123,7 +124,7 @@ def models_table(g: Group) -> list[str]:
     for alias in sorted(g.aliases(), key=lambda a: (g.encoders[a].get("params_m") or 0, a)):
         e = g.encoders[alias]
         sup = SUPERVISION.get(e.get("family") or "", "?")
-        if "random init" in str(e.get("weights")) and e.get("family") != "scratch":
+        if is_random_weights(e):
             sup = "none (random weights)"
         params = "?" if e.get("params_m") is None else f"{e['params_m']:g}"
         lines.append(f"| {alias} | {sup} | {params} | {100 * g.pooled(alias)['success_rate']:.1f} |")

@@ -13,7 +13,7 @@ from mvp_tr.core.checkpoint import atomic_write_text
 from mvp_tr.core.errors import UserError
 from mvp_tr.stats import success_summary
 
-__all__ = ['config_hash', 'hashed_arguments', 'run_hash', 'build_results', 'write_results', 'read_results', 'check_results', 'is_bound']
+__all__ = ['config_hash', 'hashed_arguments', 'run_hash', 'build_results', 'write_results', 'read_results', 'check_results', 'is_bound', 'is_random_weights']
 
 
 def build_results(*, task: str, demos: int, seed: int, outcomes: Mapping[str, list[bool]],
@@ -41,6 +41,13 @@ def build_results(*, task: str, demos: int, seed: int, outcomes: Mapping[str, li
 def is_bound(encoder: Mapping) -> bool:
     """Whether a results.json encoder entry is the privileged-state bound (``oracle_state``), not a visual model."""
     return encoder.get("family") == "oracle"
+
+
+def is_random_weights(encoder: Mapping) -> bool:
+    """Whether a results.json encoder entry is a frozen model with random, untrained weights
+    (``mae_sim_random``), not one BC trains end to end (``scratch_*``)."""
+    return ("random init" in str(encoder.get("weights")) and encoder.get("family") != "scratch"
+            and not encoder.get("trainable"))
 
 
 def write_results(results: dict, run_dir: str | Path) -> Path:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mvp_tr.core.errors import UserError
-from mvp_tr.results.document import config_hash, read_results
+from mvp_tr.results.document import config_hash, is_bound, is_random_weights, read_results
 from mvp_tr.stats import cluster_bootstrap, paired_difference
 
 __all__ = ['load_results', 'Group', 'aggregate', 'group_key', 'ROOM_POINTS', 'SATURATED', 'FLOORED']
@@ -101,8 +101,6 @@ class Group:
 
     def visual(self) -> list[str]:
         """The aliases of the visual models: every one but the privileged-state bound (``oracle_state``)."""
-        from mvp_tr.results.document import is_bound
-
         return [a for a in self.aliases() if not is_bound(self.encoders.get(a, {}))]
 
     def bounds(self) -> list[str]:
@@ -119,8 +117,7 @@ class Group:
     def random_weights(self) -> list[str]:
         """The visual models with random, untrained weights (``mae_sim_random``; not ``scratch_*``,
         which BC trains end to end)."""
-        return [a for a in self.visual() if "random init" in str(self.encoders.get(a, {}).get("weights"))
-                and self.encoders[a].get("family") != "scratch" and not self.encoders[a].get("trainable")]
+        return [a for a in self.visual() if is_random_weights(self.encoders.get(a, {}))]
 
     def room(self) -> dict:
         """Whether this task, at this condition, leaves a representation room to matter.

@@ -221,6 +221,13 @@ def test_reach_wide_needs_the_object_where_allegro_reach_does_not():
     assert _rollout(wide, tasks.expert("allegro_reach_wide")(wide))["success"]
 
 
+def _turn(core, body, angle):
+    """Turn ``body`` about its own y axis by ``angle`` (rad); -pi/2 brings its +x face up."""
+    adr = core.model.jnt_qposadr[core.model.body(body).jntadr[0]]
+    core.data.qpos[adr + 3:adr + 7] = (np.cos(angle / 2), 0.0, np.sin(angle / 2), 0.0)
+    mujoco.mj_kinematics(core.model, core.data)
+
+
 def test_flip_wide_counts_only_the_far_face_up_with_the_cube_on_the_palm():
     core = tasks.make_sim("allegro_flip_wide", image_size=24)
     old = tasks.make_sim("allegro_flip", image_size=24)
@@ -232,8 +239,7 @@ def test_flip_wide_counts_only_the_far_face_up_with_the_cube_on_the_palm():
     for angle, wide_ok, old_ok in ((-np.pi / 2, True, True), (np.pi / 2, False, True), (np.pi, False, True),
                                    (np.pi / 4, False, False)):
         for c in (core, old):
-            c.data.qpos[adr + 3:adr + 7] = (np.cos(angle / 2), 0.0, np.sin(angle / 2), 0.0)
-            mujoco.mj_kinematics(c.model, c.data)
+            _turn(c, "cube", angle)
         assert (core.is_success(), old.is_success()) == (wide_ok, old_ok), angle
     core.data.qpos[adr + 2] -= 0.05  # the far face up, but the cube fell off the palm
     mujoco.mj_kinematics(core.model, core.data)
@@ -242,13 +248,6 @@ def test_flip_wide_counts_only_the_far_face_up_with_the_cube_on_the_palm():
     core.reset()
     info = _rollout(core, tasks.expert("allegro_flip_wide")(core))
     assert info["success"] and core.up_face()[:2] == (0, 1.0)
-
-
-def _turn(core, body, angle):
-    """Turn ``body`` about its own y axis by ``angle`` (rad); -pi/2 brings its +x face up."""
-    adr = core.model.jnt_qposadr[core.model.body(body).jntadr[0]]
-    core.data.qpos[adr + 3:adr + 7] = (np.cos(angle / 2), 0.0, np.sin(angle / 2), 0.0)
-    mujoco.mj_kinematics(core.model, core.data)
 
 
 def test_flip_target_puts_the_marked_cube_in_either_lane_and_needs_the_other_one_standing():
